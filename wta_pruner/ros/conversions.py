@@ -1,0 +1,109 @@
+"""Between wta_pruner_msgs messages and numpy arrays, without per-element Python work.
+
+``float32[]`` fields are ``array.array('f')`` in rclpy: reading them with
+``np.frombuffer`` is a view, and filling them from ``array.array`` bytes is about 100x
+faster than assigning a numpy array (the generated setter checks numpy element by
+element; ../shared/docs/ros2-from-pypi.md).
+"""
+
+import array
+import math
+
+from builtin_interfaces.msg import Duration, Time
+from geometry_msgs.msg import Pose
+import numpy as np
+from std_msgs.msg import Header
+from wta_pruner_msgs.msg import AgentForecast, AgentStateArray, ForecastArray
+
+
+def float32_field(values) -> array.array:
+    """An ``array.array('f')`` holding ``values`` flattened, for a float32[] field."""
+    field = array.array('f')
+    field.frombytes(np.ascontiguousarray(values, dtype=np.float32).tobytes())
+    return field
+
+
+def float32_values(field) -> np.ndarray:
+    """A read-only float32 view of a float32[] field."""
+    if isinstance(field, array.array):
+        return np.frombuffer(field, dtype=np.float32) if len(field) else np.zeros(0, np.float32)
+    return np.asarray(field, dtype=np.float32)
+
+
+def stamp_to_ns(stamp) -> int:
+    """Nanoseconds of a builtin_interfaces Time or Duration."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def time_from_ns(nanoseconds: int) -> Time:
+    """builtin_interfaces Time from nanoseconds."""
+    return Time(sec=int(nanoseconds // 1_000_000_000), nanosec=int(nanoseconds % 1_000_000_000))
+
+
+def duration_from_ns(nanoseconds: int) -> Duration:
+    """builtin_interfaces Duration from nanoseconds (>= 0)."""
+    return Duration(sec=int(nanoseconds // 1_000_000_000),
+                    nanosec=int(nanoseconds % 1_000_000_000))
+
+
+def pose_from_xy_heading(x: float, y: float, heading: float) -> Pose:
+    """A planar pose: position (x, y, 0) and a rotation of ``heading`` about z."""
+    pose = Pose()
+    pose.position.x = float(x)
+    pose.position.y = float(y)
+    pose.orientation.z = math.sin(0.5 * heading)
+    pose.orientation.w = math.cos(0.5 * heading)
+    return pose
+
+
+def heading_of(pose: Pose) -> float:
+    """The yaw of a pose's orientation, in radians."""
+    q = pose.orientation
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def agent_forecast(agent_id: str, agent_type: int, current_pose: Pose, time_step: Duration,
+                   positions: np.ndarray, probabilities: np.ndarray,
+                   covariances=None) -> AgentForecast:
+    """An AgentForecast from (K, T, 2) positions, (K,) weights and (K, T, 3) or None."""
+    num_modes, num_steps = positions.shape[:2]
+    return AgentForecast(
+        agent_id=agent_id, agent_type=int(agent_type), current_pose=current_pose,
+        num_modes=int(num_modes), num_steps=int(num_steps), time_step=time_step,
+        positions=float32_field(positions),
+        covariances=float32_field(() if covariances is None else covariances),
+        probabilities=float32_field(probabilities))
+
+
+def forecast_frame_to_msg(frame, frame_id: str) -> ForecastArray:
+    """A ForecastArray from a :class:`wta_pruner.core.simulation.ForecastFrame`."""
+    step = duration_from_ns(frame.step_ns)
+    agents = [
+        agent_forecast(agent_id, agent_type, pose_from_xy_heading(*pose), step, positions,
+                       probabilities, covariances)
+        for agent_id, agent_type, pose, positions, probabilities, covariances in zip(
+            frame.agent_ids, frame.agent_types, frame.poses, frame.positions,
+            frame.probabilities, frame.covariances)
+    ]
+    return ForecastArray(header=Header(stamp=time_from_ns(frame.stamp_ns), frame_id=frame_id),
+                         agents=agents, selection='')
+
+
+def track_frame_to_msg(frame, frame_id: str) -> AgentStateArray:
+    """An AgentStateArray from a :class:`wta_pruner.core.simulation.TrackFrame`."""
+    return AgentStateArray(
+        header=Header(stamp=time_from_ns(frame.stamp_ns), frame_id=frame_id),
+        agent_ids=list(frame.agent_ids),
+        agent_types=array.array('B', np.asarray(frame.agent_types, np.uint8).tobytes()),
+        positions=float32_field(frame.positions),
+        velocities=float32_field(frame.velocities),
+        headings=float32_field(frame.headings))
+
+
+def agent_state_positions(msg: AgentStateArray) -> np.ndarray:
+    """(N, 2) positions of an AgentStateArray; raises ValueError on a length mismatch."""
+    positions = float32_values(msg.positions)
+    if positions.size != 2 * len(msg.agent_ids):
+        raise ValueError(f'AgentStateArray has {len(msg.agent_ids)} ids but '
+                         f'{positions.size} position values')
+    return positions.reshape(-1, 2)

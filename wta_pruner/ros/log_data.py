@@ -1,0 +1,87 @@
+"""What tools read out of logs: track histories, forecasts as arrays, ground truth.
+
+One reader for every tool that consumes logs: ground-truth futures follow from the
+log alone, from its ``AgentStateArray`` track topic.
+"""
+
+from dataclasses import dataclass
+from typing import Iterator, List, Optional
+
+import numpy as np
+
+from wta_pruner.core.tracks import TrackHistory
+from wta_pruner.ros.conversions import agent_state_positions, float32_values, stamp_to_ns
+from wta_pruner.ros.mcap_log import LogError, LogReader
+
+FORECAST_TYPE = 'wta_pruner_msgs/msg/ForecastArray'
+TRACK_TYPE = 'wta_pruner_msgs/msg/AgentStateArray'
+DEFAULT_TRACK_TOPIC = '/tracks'
+
+
+def topics_of_type(reader: LogReader, type_name: str) -> list:
+    """Topics of the log that carry ``type_name``."""
+    return sorted(topic for topic, name in reader.topics.items() if name == type_name)
+
+
+def only_topic_of_type(reader: LogReader, type_name: str, topic: Optional[str] = None) -> str:
+    """``topic`` if given, else the single topic of that type; LogError if ambiguous."""
+    if topic is not None:
+        if reader.topics.get(topic) != type_name:
+            raise LogError(f'{reader.path}: topic {topic} is not a {type_name} topic')
+        return topic
+    candidates = topics_of_type(reader, type_name)
+    if len(candidates) != 1:
+        raise LogError(f'{reader.path}: expected one {type_name} topic, found '
+                       f'{", ".join(candidates) or "none"}; name the topic')
+    return candidates[0]
+
+
+def load_tracks(reader: LogReader, topic: Optional[str] = None) -> TrackHistory:
+    """Every agent's observed positions from the log's AgentStateArray topic."""
+    topic = only_topic_of_type(reader, TRACK_TYPE, topic)
+    history = TrackHistory()
+    for _, msg in reader.decoded([topic]):
+        try:
+            positions = agent_state_positions(msg)
+        except ValueError as error:
+            raise LogError(f'{reader.path}: {topic}: {error}') from None
+        history.add_frame(stamp_to_ns(msg.header.stamp), list(msg.agent_ids), positions)
+    return history
+
+
+@dataclass
+class ForecastBatch:
+    """The agents of one ForecastArray that share M and T, as arrays."""
+
+    stamp_ns: int
+    step_ns: int
+    agent_ids: List[str]
+    positions: np.ndarray  # (N, M, T, 2)
+    probabilities: np.ndarray  # (N, M)
+    current: np.ndarray  # (N, 2)
+
+
+def forecast_batches(msg) -> List[ForecastBatch]:
+    """Split a ForecastArray into batches of agents with equal (M, T, time step)."""
+    groups = {}
+    for agent in msg.agents:
+        key = (agent.num_modes, agent.num_steps, stamp_to_ns(agent.time_step))
+        groups.setdefault(key, []).append(agent)
+    stamp = stamp_to_ns(msg.header.stamp)
+    batches = []
+    for (num_modes, num_steps, step_ns), agents in groups.items():
+        batches.append(ForecastBatch(
+            stamp_ns=stamp, step_ns=step_ns, agent_ids=[a.agent_id for a in agents],
+            positions=np.stack([float32_values(a.positions) for a in agents]).reshape(
+                len(agents), num_modes, num_steps, 2).astype(np.float64),
+            probabilities=np.stack([float32_values(a.probabilities) for a in agents]).astype(
+                np.float64),
+            current=np.array([[a.current_pose.position.x, a.current_pose.position.y]
+                              for a in agents])))
+    return batches
+
+
+def read_forecasts(reader: LogReader, topic: Optional[str] = None) -> Iterator[tuple]:
+    """(LogMessage, ForecastArray) of the log's forecast topic, in log-time order."""
+    topic = only_topic_of_type(reader, FORECAST_TYPE, topic)
+    yield from reader.decoded([topic])

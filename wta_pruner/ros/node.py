@@ -1,0 +1,262 @@
+"""The wta_pruner node: 64-mode forecasts in, M-mode forecasts out, for planners.
+
+Topics (relative to the node, default name ``wta_pruner``):
+
+- ``~/input/forecasts`` (wta_pruner_msgs/ForecastArray): forecasts from upstream.
+- ``~/output/forecasts`` (wta_pruner_msgs/ForecastArray): pruned forecasts, the input
+  header unchanged so planners can measure latency against header.stamp.
+- ``~/output/markers`` (visualization_msgs/MarkerArray): a line strip per kept mode,
+  opacity by probability; built only when ``publish_markers`` is true and somebody
+  subscribes.
+- ``~/debug/processing_time_ms`` (std_msgs/Float64): received to published, per message.
+- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): counts and processing times.
+
+QoS for forecasts in and out: reliable, volatile, keep-last ``qos_depth`` (1, as
+Autoware planners use).
+"""
+
+from collections import Counter
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point
+import numpy as np
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import ColorRGBA, Float64
+from visualization_msgs.msg import Marker, MarkerArray
+from wta_pruner_msgs.msg import ForecastArray
+
+from wta_pruner.core.selection import METHODS
+from wta_pruner.core.validation import REASON_TEXT, REJECTION_REASONS
+from wta_pruner.ros.conversions import float32_values
+from wta_pruner.ros.pruning import prune_forecast_array, PruningConfig
+
+NODE_NAME = 'wta_pruner'
+INPUT_TOPIC = '~/input/forecasts'
+OUTPUT_TOPIC = '~/output/forecasts'
+MARKER_TOPIC = '~/output/markers'
+PROCESSING_TIME_TOPIC = '~/debug/processing_time_ms'
+DEFAULT_INPUT_TOPIC = f'/{NODE_NAME}/input/forecasts'
+DEFAULT_OUTPUT_TOPIC = f'/{NODE_NAME}/output/forecasts'
+DEFAULT_PROCESSING_TIME_TOPIC = f'/{NODE_NAME}/debug/processing_time_ms'
+WARNING_THROTTLE_S = 2.0
+
+
+def forecast_qos(depth: int) -> QoSProfile:
+    """Reliable, volatile, keep-last ``depth``: what planners subscribe with."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def _descriptor(description, type_, read_only=False, integer_range=None,
+                float_range=None, choices=None):
+    text = description if choices is None else f'{description} One of: {", ".join(choices)}.'
+    descriptor = ParameterDescriptor(description=text, type=type_, read_only=read_only)
+    if integer_range is not None:
+        descriptor.integer_range = [IntegerRange(from_value=integer_range[0],
+                                                 to_value=integer_range[1], step=1)]
+    if float_range is not None:
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float_range[0], to_value=float_range[1], step=0.0)]
+    return descriptor
+
+
+# name: (default, descriptor). Ranges are enforced by rclpy; the set-parameters
+# callback checks what a range cannot express.
+PARAMETERS = {
+    'selection': ('merge', _descriptor(
+        'How each agent is pruned: greedy (top M by weight), nms (MTR non-maximum '
+        'suppression on final points), merge (probability-weighted K-means seeded by NMS).',
+        ParameterType.PARAMETER_STRING, choices=METHODS)),
+    'num_modes': (6, _descriptor(
+        'M, the modes kept per agent. Agents with K <= M pass through sorted.',
+        ParameterType.PARAMETER_INTEGER, integer_range=(1, 1024))),
+    'nms_distance_m': (2.5, _descriptor(
+        'NMS threshold on final-waypoint distance, metres; a mode strictly closer than '
+        'this to a kept one is suppressed. Also seeds merge.',
+        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 1000.0))),
+    'merge_max_iterations': (10, _descriptor(
+        'Most K-means iterations per message for merge.',
+        ParameterType.PARAMETER_INTEGER, integer_range=(1, 1000))),
+    'publish_markers': (True, _descriptor(
+        'Publish ~/output/markers (only built while somebody subscribes).',
+        ParameterType.PARAMETER_BOOL)),
+    'qos_depth': (1, _descriptor(
+        'Keep-last depth of the forecast subscription and publication.',
+        ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
+    'diagnostics_period_s': (1.0, _descriptor(
+        'Period of the /diagnostics report, seconds.',
+        ParameterType.PARAMETER_DOUBLE, read_only=True, float_range=(0.05, 60.0))),
+}
+
+
+class PruningStats:
+    """Counters and processing times since start, and since the last report."""
+
+    def __init__(self) -> None:
+        self.received = 0
+        self.published = 0
+        self.agents_in = 0
+        self.agents_out = 0
+        self.rejected = Counter()
+        self.rejected_since_report = 0
+        self.times_ms = []
+        self.last_ms = float('nan')
+
+    def record(self, result, elapsed_ms: float) -> None:
+        """Count one processed message."""
+        self.published += 1
+        self.agents_in += result.agents_in
+        self.agents_out += result.agents_out
+        self.rejected.update(reason for _, reason in result.rejections)
+        self.rejected_since_report += len(result.rejections)
+        self.times_ms.append(elapsed_ms)
+        self.last_ms = elapsed_ms
+
+    def report_values(self) -> list:
+        """Key-value pairs for diagnostics; clears the per-report window."""
+        window = np.array(self.times_ms) if self.times_ms else np.array([np.nan])
+        values = {
+            'messages_received': self.received,
+            'messages_published': self.published,
+            'agents_received': self.agents_in,
+            'agents_published': self.agents_out,
+            'agents_rejected': sum(self.rejected.values()),
+            'processing_time_ms_last': f'{self.last_ms:.3f}',
+            'processing_time_ms_mean': f'{np.mean(window):.3f}',
+            'processing_time_ms_max': f'{np.max(window):.3f}',
+            'processing_window_messages': len(self.times_ms),
+        }
+        for reason in REJECTION_REASONS:
+            values[f'rejected_{reason}'] = self.rejected.get(reason, 0)
+        self.times_ms = []
+        return [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+
+
+class WtaPrunerNode(Node):
+    """Subscribes to 64-mode forecasts, prunes each agent to M modes, republishes."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        for name, (default, descriptor) in PARAMETERS.items():
+            self.declare_parameter(name, default, descriptor)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._config = PruningConfig()
+        self._publish_markers = True
+        self._apply_parameters([])
+        self._stats = PruningStats()
+
+        depth = self.get_parameter('qos_depth').value
+        self._output = self.create_publisher(ForecastArray, OUTPUT_TOPIC, forecast_qos(depth))
+        self._markers = self.create_publisher(MarkerArray, MARKER_TOPIC, forecast_qos(depth))
+        self._processing_time = self.create_publisher(Float64, PROCESSING_TIME_TOPIC, 10)
+        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._input = self.create_subscription(ForecastArray, INPUT_TOPIC, self._on_forecasts,
+                                               forecast_qos(depth))
+        self.create_timer(self.get_parameter('diagnostics_period_s').value,
+                          self._publish_diagnostics)
+        self.get_logger().info(
+            f'pruning {self._input.topic_name} -> {self._output.topic_name} with '
+            f'{self._config}')
+
+    @property
+    def config(self) -> PruningConfig:
+        """The selection settings the next message will use."""
+        return self._config
+
+    def _check_parameters(self, parameters) -> SetParametersResult:
+        for parameter in parameters:
+            if parameter.name == 'selection' and parameter.value not in METHODS:
+                return SetParametersResult(
+                    successful=False,
+                    reason=f'selection must be one of {", ".join(METHODS)}; '
+                           f'got {parameter.value!r}')
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, _parameters) -> None:
+        value = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self._config = PruningConfig(
+            selection=value['selection'], num_modes=value['num_modes'],
+            nms_distance_m=value['nms_distance_m'],
+            merge_max_iterations=value['merge_max_iterations'])
+        self._publish_markers = value['publish_markers']
+
+    def _on_forecasts(self, msg: ForecastArray) -> None:
+        started = time.perf_counter()
+        self._stats.received += 1
+        result = prune_forecast_array(msg, self._config)
+        self._output.publish(result.output)
+        elapsed_ms = 1000.0 * (time.perf_counter() - started)
+        self._stats.record(result, elapsed_ms)
+        self._processing_time.publish(Float64(data=elapsed_ms))
+        if result.rejections:
+            listed = ', '.join(f'{agent_id or "<empty id>"} ({REASON_TEXT[reason]})'
+                               for agent_id, reason in result.rejections[:5])
+            more = len(result.rejections) - 5
+            self.get_logger().warning(
+                f'dropped {len(result.rejections)} of {result.agents_in} agents: {listed}'
+                + (f' and {more} more' if more > 0 else ''),
+                throttle_duration_sec=WARNING_THROTTLE_S)
+        if self._publish_markers and self._markers.get_subscription_count() > 0:
+            self._markers.publish(forecast_markers(result.output))
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',
+                                  hardware_id=self.get_fully_qualified_name())
+        rejected = self._stats.rejected_since_report
+        status.level = DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK
+        status.message = (f'{rejected} agents rejected since last report' if rejected
+                          else f'{self._config.selection}, {self._config.num_modes} modes')
+        self._stats.rejected_since_report = 0
+        status.values = self._stats.report_values()
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics.publish(array)
+
+
+def forecast_markers(msg: ForecastArray, line_width_m: float = 0.15) -> MarkerArray:
+    """A DELETEALL, then a line strip per kept mode from the current pose, by probability."""
+    markers = [Marker(header=msg.header, action=Marker.DELETEALL)]
+    for agent in msg.agents:
+        positions = float32_values(agent.positions).reshape(agent.num_modes, agent.num_steps, 2)
+        probabilities = float32_values(agent.probabilities)
+        top = float(probabilities.max()) if probabilities.size else 1.0
+        start = Point(x=agent.current_pose.position.x, y=agent.current_pose.position.y)
+        for mode, (path, probability) in enumerate(zip(positions.tolist(),
+                                                        probabilities.tolist())):
+            shade = probability / top if top > 0 else 1.0
+            marker = Marker(header=msg.header, ns=agent.agent_id, id=mode,
+                            type=Marker.LINE_STRIP, action=Marker.ADD)
+            marker.pose.orientation.w = 1.0
+            marker.scale.x = line_width_m
+            marker.color = ColorRGBA(r=1.0, g=0.6 * (1.0 - shade), b=0.1,
+                                     a=0.25 + 0.75 * shade)
+            marker.points = [start] + [Point(x=x, y=y) for x, y in path]
+            markers.append(marker)
+    return MarkerArray(markers=markers)
+
+
+def main(args=None) -> None:
+    """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = WtaPrunerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,180 @@
+"""Play MCAP logs onto ROS topics at recorded timing, and record topics into MCAP logs.
+
+Both move CDR bytes without decoding them: the player publishes serialized messages,
+the recorder subscribes in raw mode, as rosbag2 does.
+"""
+
+from dataclasses import dataclass, field
+import time
+from typing import Dict, Iterable, Optional
+
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from wta_pruner.ros import schemas
+from wta_pruner.ros.mcap_log import LogError, LogReader, LogWriter, qos_profiles_yaml
+
+
+def transport_qos(depth: int = 100) -> QoSProfile:
+    """Reliable, volatile, keep-last ``depth``: matches reliable and best-effort peers."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+@dataclass
+class PlaybackReport:
+    """What a playback sent."""
+
+    sent: Dict[str, int] = field(default_factory=dict)
+    duration_s: float = 0.0
+    max_lateness_ms: float = 0.0
+
+    def lines(self) -> list:
+        """Human-readable summary, one line per topic."""
+        rows = [f'{count:8d}  {topic}' for topic, count in sorted(self.sent.items())]
+        return rows + [f'sent {sum(self.sent.values())} messages in {self.duration_s:.2f} s '
+                       f'(at most {self.max_lateness_ms:.1f} ms behind schedule)']
+
+
+class LogPlayer:
+    """Publishes a log's messages at their recorded log times, scaled by ``rate``."""
+
+    def __init__(self, node: Node, reader: LogReader, topics: Optional[Iterable[str]] = None,
+                 remap: Optional[Dict[str, str]] = None, rate: float = 1.0,
+                 depth: int = 10) -> None:
+        if rate <= 0:
+            raise ValueError(f'rate must be > 0, got {rate}')
+        self._node = node
+        self._reader = reader
+        self._topics = None if topics is None else list(topics)
+        self._remap = dict(remap or {})
+        self._rate = rate
+        available = reader.topics
+        selected = self._topics if self._topics is not None else list(available)
+        missing = [topic for topic in selected if topic not in available]
+        if missing:
+            raise LogError(f'{reader.path}: no topic {", ".join(missing)} in the log '
+                           f'(has {", ".join(sorted(available)) or "none"})')
+        self._publishers = {
+            topic: node.create_publisher(schemas.message_class(available[topic]),
+                                         self._remap.get(topic, topic), transport_qos(depth))
+            for topic in selected
+        }
+
+    @property
+    def output_topics(self) -> list:
+        """The topics this player publishes on, after remapping."""
+        return [publisher.topic_name for publisher in self._publishers.values()]
+
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
+        """Wait until every publisher has a matched subscriber; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if all(p.get_subscription_count() > 0 for p in self._publishers.values()):
+                return True
+            time.sleep(0.02)
+        return False
+
+    def play(self) -> PlaybackReport:
+        """Publish every selected message; returns what was sent."""
+        report = PlaybackReport(sent={self._publishers[t].topic_name: 0
+                                      for t in self._publishers})
+        started = time.monotonic()
+        first_log_time = None
+        for message in self._reader.messages(self._publishers):
+            if first_log_time is None:
+                first_log_time = message.log_time_ns
+            due = started + (message.log_time_ns - first_log_time) * 1e-9 / self._rate
+            wait = due - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                report.max_lateness_ms = max(report.max_lateness_ms, -1000.0 * wait)
+            publisher = self._publishers[message.topic]
+            publisher.publish(message.data)
+            report.sent[publisher.topic_name] += 1
+        report.duration_s = time.monotonic() - started
+        return report
+
+
+class TopicRecorder:
+    """Records topics into a :class:`LogWriter` from raw subscriptions of ``node``.
+
+    A topic's type comes from ``types`` or, failing that, from the ROS graph (the
+    recorder waits for a publisher to appear). Spin ``node`` to record.
+    """
+
+    def __init__(self, node: Node, writer: LogWriter, topics: Iterable[str],
+                 types: Optional[Dict[str, str]] = None, depth: int = 100) -> None:
+        self._node = node
+        self._writer = writer
+        self._depth = depth
+        self._types = {topic: schemas.full_type_name(type_name)
+                       for topic, type_name in (types or {}).items()}
+        self._pending = [node.resolve_topic_name(topic) for topic in topics]
+        self._subscriptions = {}
+        self.counts = {}
+        self._try_subscribe()
+
+    @property
+    def missing(self) -> list:
+        """Topics whose type is still unknown."""
+        return list(self._pending)
+
+    def _try_subscribe(self) -> None:
+        graph = dict(self._node.get_topic_names_and_types())
+        for topic in list(self._pending):
+            type_name = self._types.get(topic)
+            if type_name is None and graph.get(topic):
+                type_name = graph[topic][0]
+            if type_name is None:
+                continue
+            self._subscribe(topic, type_name)
+            self._pending.remove(topic)
+
+    def _subscribe(self, topic: str, type_name: str) -> None:
+        message_class = schemas.message_class(type_name)
+        self.counts[topic] = 0
+        qos_yaml = self._offered_qos(topic)
+
+        def on_message(data, info, topic=topic, type_name=type_name, qos_yaml=qos_yaml):
+            self._writer.write_serialized(
+                topic, type_name, data, log_time_ns=self._node.get_clock().now().nanoseconds,
+                publish_time_ns=info.get('source_timestamp'), qos_yaml=qos_yaml)
+            self.counts[topic] += 1
+
+        self._subscriptions[topic] = self._node.create_subscription(
+            message_class, topic, on_message, transport_qos(self._depth), raw=True)
+
+    def _offered_qos(self, topic: str) -> str:
+        publishers = self._node.get_publishers_info_by_topic(topic)
+        if not publishers:
+            return qos_profiles_yaml()
+        qos = publishers[0].qos_profile
+        return qos_profiles_yaml(reliable=qos.reliability == ReliabilityPolicy.RELIABLE,
+                                 depth=max(int(qos.depth), 0),
+                                 transient_local=qos.durability == DurabilityPolicy.TRANSIENT_LOCAL)
+
+    def close(self) -> None:
+        """Stop recording: destroy the subscriptions (the writer stays open)."""
+        for subscription in self._subscriptions.values():
+            self._node.destroy_subscription(subscription)
+        self._subscriptions.clear()
+
+    def wait_for_types(self, timeout_s: float) -> bool:
+        """Poll the ROS graph until every topic has a type; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while self._pending and time.monotonic() < deadline:
+            time.sleep(0.05)
+            self._try_subscribe()
+        return not self._pending
+
+    def wait_for_publishers(self, timeout_s: float) -> bool:
+        """Wait until every subscription has matched a publisher; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if all(s.get_publisher_count() > 0 for s in self._subscriptions.values()):
+                return True
+            time.sleep(0.02)
+        return False
