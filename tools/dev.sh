@@ -73,7 +73,7 @@ cmd=${1:-}
 case "$cmd" in
     setup) setup ;;
     demo) setup; exec wta_pruner demo "$@" ;;
-    test) setup; cd "$root"; exec python -m pytest test "$@" ;;
+    test) setup; cd "$root"; exec python -m pytest "$@" ;;
     shell) setup; exec "$@" ;;
     *) sed -n '2,10p' "$0" >&2; exit 2 ;;
 esac

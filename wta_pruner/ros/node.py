@@ -121,7 +121,10 @@ class PruningStats:
 
     def report_values(self) -> list:
         """Key-value pairs for diagnostics; clears the per-report window."""
-        window = np.array(self.times_ms) if self.times_ms else np.array([np.nan])
+        window = np.array(self.times_ms)
+
+        def summary(reduce):
+            return f'{reduce(window):.3f}' if window.size else 'n/a'
         values = {
             'messages_received': self.received,
             'messages_published': self.published,
@@ -129,8 +132,8 @@ class PruningStats:
             'agents_published': self.agents_out,
             'agents_rejected': sum(self.rejected.values()),
             'processing_time_ms_last': f'{self.last_ms:.3f}',
-            'processing_time_ms_mean': f'{np.mean(window):.3f}',
-            'processing_time_ms_max': f'{np.max(window):.3f}',
+            'processing_time_ms_mean': summary(np.mean),
+            'processing_time_ms_max': summary(np.max),
             'processing_window_messages': len(self.times_ms),
         }
         for reason in REJECTION_REASONS:

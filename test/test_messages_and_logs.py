@@ -1,0 +1,151 @@
+"""Messages, schemas and MCAP logs: round trips, Foxglove's decoder, bad files."""
+
+import subprocess
+
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from wta_pruner_msgs.msg import AgentForecast, AgentStateArray, ForecastArray
+
+from wta_pruner.core.simulation import simulate, SimulationConfig
+from wta_pruner.ros import schemas
+from wta_pruner.ros.conversions import (float32_values, forecast_frame_to_msg, heading_of,
+                                        track_frame_to_msg)
+from wta_pruner.ros.log_data import load_tracks, read_forecasts
+from wta_pruner.ros.mcap_log import LogError, LogReader, LogWriter
+from wta_pruner.ros.simulated_log import write_simulated_log
+
+SMALL = SimulationConfig(seed=1, duration_s=8.0)
+
+
+@pytest.fixture(scope='module')
+def small_log(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp('logs') / 'small.mcap')
+    write_simulated_log(path, SMALL)
+    return path
+
+
+def test_agent_forecast_constants_and_fields():
+    assert (AgentForecast.UNKNOWN, AgentForecast.VEHICLE, AgentForecast.PEDESTRIAN,
+            AgentForecast.CYCLIST) == (0, 1, 2, 3)
+    fields = AgentForecast.get_fields_and_field_types()
+    assert fields['positions'] == 'sequence<float>'
+    assert fields['time_step'] == 'builtin_interfaces/Duration'
+    assert fields['current_pose'] == 'geometry_msgs/Pose'
+    assert ForecastArray.get_fields_and_field_types()['selection'] == 'string'
+
+
+def test_forecast_message_round_trip_preserves_arrays():
+    frame = simulate(SMALL).forecasts[0]
+    msg = forecast_frame_to_msg(frame, 'map')
+    back = deserialize_message(serialize_message(msg), ForecastArray)
+    assert back.header.frame_id == 'map'
+    assert [a.agent_id for a in back.agents] == frame.agent_ids
+    agent = back.agents[0]
+    assert (agent.num_modes, agent.num_steps) == (64, SMALL.num_steps)
+    np.testing.assert_array_equal(
+        float32_values(agent.positions).reshape(64, -1, 2), frame.positions[0])
+    np.testing.assert_array_equal(float32_values(agent.covariances).reshape(64, -1, 3),
+                                  frame.covariances[0])
+    assert heading_of(agent.current_pose) == pytest.approx(frame.poses[0, 2], abs=1e-6)
+    assert agent.time_step.nanosec == frame.step_ns
+
+
+def test_track_message_round_trip():
+    frame = simulate(SMALL).tracks[5]
+    back = deserialize_message(serialize_message(track_frame_to_msg(frame, 'map')),
+                               AgentStateArray)
+    assert list(back.agent_ids) == frame.agent_ids
+    np.testing.assert_array_equal(float32_values(back.positions).reshape(-1, 2),
+                                  frame.positions)
+
+
+def test_schema_text_is_the_msg_files_with_each_dependency_once():
+    text = schemas.ros2msg_schema('wta_pruner_msgs/msg/ForecastArray')
+    assert text.startswith(schemas.message_definition('wta_pruner_msgs/msg/ForecastArray'))
+    names = [line[5:] for line in text.splitlines() if line.startswith('MSG: ')]
+    assert names == ['std_msgs/Header', 'builtin_interfaces/Time',
+                     'wta_pruner_msgs/AgentForecast', 'geometry_msgs/Pose',
+                     'geometry_msgs/Point', 'geometry_msgs/Quaternion',
+                     'builtin_interfaces/Duration']
+    assert text.count('=' * 80) == len(names)
+    assert schemas.type_hash('wta_pruner_msgs/msg/ForecastArray').startswith('RIHS01_')
+
+
+def test_log_is_rosbag2_style_and_foxglove_decodes_it(small_log):
+    with open(small_log, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == 'ros2'
+        summary = reader.get_summary()
+        for channel in summary.channels.values():
+            assert channel.message_encoding == 'cdr'
+            assert 'reliability: reliable' in channel.metadata['offered_qos_profiles']
+            assert channel.metadata['topic_type_hash'].startswith('RIHS01_')
+            assert summary.schemas[channel.schema_id].encoding == 'ros2msg'
+        decoded = {}
+        for _, channel, _, message in reader.iter_decoded_messages():
+            decoded.setdefault(channel.topic, []).append(message)
+    sim = simulate(SMALL)
+    forecasts = decoded['/wta_pruner/input/forecasts']
+    assert len(forecasts) == len(sim.forecasts)
+    first = forecasts[0].agents[0]
+    assert first.agent_id == sim.forecasts[0].agent_ids[0]
+    np.testing.assert_allclose(np.array(first.positions).reshape(64, -1, 2),
+                               sim.forecasts[0].positions[0])
+    assert len(decoded['/tracks']) == len(sim.tracks)
+
+
+def test_reader_round_trip_and_ground_truth_from_the_log(small_log):
+    reader = LogReader(small_log)
+    assert reader.topics == {'/tracks': 'wta_pruner_msgs/msg/AgentStateArray',
+                             '/wta_pruner/input/forecasts': 'wta_pruner_msgs/msg/ForecastArray'}
+    sim = simulate(SMALL)
+    tracks = load_tracks(reader)
+    messages = list(read_forecasts(reader))
+    assert len(messages) == len(sim.forecasts)
+    log_message, msg = messages[0]
+    assert log_message.log_time_ns == sim.forecasts[0].stamp_ns
+    truth, valid = tracks.futures([msg.agents[0].agent_id], sim.forecasts[0].stamp_ns,
+                                  sim.forecasts[0].step_ns, SMALL.num_steps)
+    assert valid.all()
+    assert np.linalg.norm(truth[0, 0] - sim.forecasts[0].poses[0, :2]) < 3.0
+
+
+def test_writer_accepts_any_ros_message(tmp_path):
+    from std_msgs.msg import Float64
+    path = str(tmp_path / 'float.mcap')
+    with LogWriter(path) as writer:
+        for i in range(3):
+            writer.write('/value', Float64(data=float(i)), 1000 + i)
+    values = [msg.data for _, msg in LogReader(path).decoded()]
+    assert values == [0.0, 1.0, 2.0]
+
+
+@pytest.mark.parametrize('damage', ['truncated', 'garbage', 'empty'])
+def test_bad_files_give_one_line_errors(tmp_path, small_log, damage):
+    data = open(small_log, 'rb').read()
+    path = tmp_path / f'{damage}.mcap'
+    path.write_bytes({'truncated': data[:len(data) // 2], 'garbage': b'not an mcap' * 50,
+                      'empty': b''}[damage])
+    with pytest.raises(LogError) as error:
+        list(LogReader(str(path)).messages())
+    assert '\n' not in str(error.value) and str(path) in str(error.value)
+
+
+def test_cli_reports_a_truncated_log_in_one_line(tmp_path, small_log, installed_executable,
+                                                 ros_domain):
+    data = open(small_log, 'rb').read()
+    path = tmp_path / 'cut.mcap'
+    path.write_bytes(data[:len(data) - 100])
+    result = subprocess.run([installed_executable('wta_pruner'), 'replay', str(path)],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'error' in lines[0] and 'Traceback' not in result.stderr
+
+
+def test_unknown_topic_is_a_clear_error(small_log):
+    with pytest.raises(LogError, match='no topic /nope'):
+        list(LogReader(small_log).messages(['/nope']))

@@ -1,0 +1,211 @@
+"""The node over real DDS on loopback: replay round trip, parameters, bad input, markers."""
+
+import subprocess
+import time
+
+from builtin_interfaces.msg import Duration
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from visualization_msgs.msg import Marker, MarkerArray
+from wta_pruner_msgs.msg import ForecastArray
+
+from wta_pruner.core.simulation import simulate, SimulationConfig
+from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_values,
+                                        forecast_frame_to_msg, pose_from_xy_heading)
+from wta_pruner.ros.log_data import read_forecasts
+from wta_pruner.ros.mcap_log import LogReader
+from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, forecast_qos,
+                                 WtaPrunerNode)
+from wta_pruner.ros.simulated_log import write_simulated_log
+
+SMALL = SimulationConfig(seed=2, duration_s=10.0)
+
+
+def start_node_process(executable, *parameters):
+    command = [executable, '--ros-args']
+    for parameter in parameters:
+        command += ['-p', parameter]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def stop(process):
+    process.terminate()
+    try:
+        output, _ = process.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        output, _ = process.communicate()
+    return output
+
+
+def set_remote(harness, values, node_name='wta_pruner'):
+    client = AsyncParameterClient(harness.node, node_name)
+    assert client.wait_for_services(timeout_sec=20.0)
+    future = client.set_parameters([Parameter(n, value=v) for n, v in values.items()])
+    harness.wait_for(future.done, what='set_parameters answer')
+    return future.result().results
+
+
+def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, installed_executable):
+    log = str(tmp_path / 'in.mcap')
+    write_simulated_log(log, SMALL)
+    inputs = [msg for _, msg in read_forecasts(LogReader(log))]
+    node = start_node_process(installed_executable('wta_pruner_node'), 'selection:=nms',
+                              'num_modes:=5')
+    try:
+        outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
+        ros.wait_for_publishers()
+        replay = subprocess.run(
+            [installed_executable('wta_pruner'), 'replay', log, '--rate', '2',
+             '--topics', DEFAULT_INPUT_TOPIC, '--wait-for-subscribers', '20'],
+            capture_output=True, text=True, timeout=120)
+        assert replay.returncode == 0, replay.stderr
+        assert f'{len(inputs):8d}  {DEFAULT_INPUT_TOPIC}' in replay.stdout
+        ros.wait_for(lambda: len(outputs) >= len(inputs), what='all outputs')
+        time.sleep(0.3)
+    finally:
+        log_text = stop(node)
+    assert len(outputs) == len(inputs), log_text
+    for source, result in zip(inputs, outputs):
+        assert result.header == source.header
+        assert result.selection == 'nms(2.5 m)'
+        assert [a.agent_id for a in result.agents] == [a.agent_id for a in source.agents]
+        for agent in result.agents:
+            assert agent.num_modes == 5 and len(agent.probabilities) == 5
+            assert len(agent.positions) == 5 * agent.num_steps * 2
+            assert len(agent.covariances) == 5 * agent.num_steps * 3
+            probabilities = float32_values(agent.probabilities)
+            assert probabilities.sum() == pytest.approx(1.0, abs=1e-5)
+            assert np.all(np.diff(probabilities) <= 0)
+
+
+def publish_and_receive(ros, publisher, outputs, msg):
+    before = len(outputs)
+    publisher.publish(msg)
+    ros.wait_for(lambda: len(outputs) > before, what='an output')
+    return outputs[-1]
+
+
+def test_runtime_parameter_changes_apply_to_the_next_message(ros, ros_context):
+    pruner = ros.add_node(WtaPrunerNode(context=ros_context))
+    outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
+    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
+    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
+
+    first = publish_and_receive(ros, publisher, outputs, msg)
+    assert first.agents[0].num_modes == 6 and first.selection.startswith('merge(')
+
+    results = set_remote(ros, {'num_modes': 3, 'selection': 'greedy'})
+    assert all(r.successful for r in results)
+    second = publish_and_receive(ros, publisher, outputs, msg)
+    assert second.agents[0].num_modes == 3 and second.selection == 'greedy'
+    np.testing.assert_allclose(
+        float32_values(second.agents[0].probabilities),
+        np.sort(float32_values(msg.agents[0].probabilities))[::-1][:3]
+        / np.sort(float32_values(msg.agents[0].probabilities))[::-1][:3].sum(), rtol=1e-5)
+
+    refused = {
+        'selection': 'top5', 'num_modes': 0, 'nms_distance_m': -1.0, 'qos_depth': 5,
+    }
+    for name, value in refused.items():
+        (result,) = set_remote(ros, {name: value})
+        assert not result.successful, name
+        assert result.reason, name
+    (result,) = set_remote(ros, {'selection': 'top5'})
+    assert 'greedy, nms, merge' in result.reason
+    assert pruner.config.num_modes == 3 and pruner.config.selection == 'greedy'
+
+
+def bad_input_message():
+    rng = np.random.default_rng(0)
+    good = rng.normal(size=(8, 4, 2)).astype(np.float32)
+    weights = np.linspace(1, 2, 8).astype(np.float32)
+    time_step = Duration(sec=0, nanosec=100_000_000)
+    pose = pose_from_xy_heading(0, 0, 0)
+
+    def agent(agent_id, positions=good, probabilities=weights, **fields):
+        msg = agent_forecast(agent_id, 1, pose, time_step, positions, probabilities)
+        for name, value in fields.items():
+            setattr(msg, name, value)
+        return msg
+
+    nan_positions = good.copy()
+    nan_positions[3, 2, 0] = np.nan
+    agents = [
+        agent('good'),
+        agent('nan', positions=nan_positions),
+        agent('short', positions=good[:, :3], num_steps=4),
+        agent('negative', probabilities=weights * np.r_[-1, np.ones(7)].astype(np.float32)),
+        agent('nanprob', probabilities=np.r_[np.nan, weights[1:]].astype(np.float32)),
+        agent('zero_k', num_modes=0),
+        agent('zero_t', num_steps=0),
+        agent('good'),  # duplicate id
+        agent('badcov', covariances=float32_field(np.zeros(8 * 4 * 3))),
+        agent('uniform', probabilities=np.zeros(8, np.float32)),
+        agent('inf', positions=np.where(good > 1.5, np.inf, good)),
+    ]
+    msg = ForecastArray(agents=agents)
+    msg.header.frame_id = 'map'
+    msg.header.stamp.sec = 42
+    return msg
+
+
+def test_bad_agents_are_dropped_counted_and_logged(ros, installed_executable):
+    node = start_node_process(installed_executable('wta_pruner_node'), 'selection:=greedy',
+                              'num_modes:=3', 'diagnostics_period_s:=0.2')
+    try:
+        outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
+        diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+        publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
+                                              forecast_qos(1))
+        ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the node')
+        ros.wait_for_publishers()
+        output = publish_and_receive(ros, publisher, outputs, bad_input_message())
+
+        def counted():
+            values = {kv.key: kv.value for d in diagnostics for s in d.status
+                      for kv in s.values}
+            return values.get('agents_rejected') == '9' and values
+        ros.wait_for(counted, what='diagnostics with the rejections')
+        values = counted()
+    finally:
+        log_text = stop(node)
+    assert [a.agent_id for a in output.agents] == ['good', 'uniform']
+    np.testing.assert_allclose(float32_values(output.agents[1].probabilities), 1 / 3)
+    assert output.header.stamp.sec == 42
+    expected = {'non_finite_positions': 2, 'positions_length_mismatch': 1,
+                'invalid_probabilities': 2, 'zero_modes': 1, 'zero_steps': 1,
+                'duplicate_agent_id': 1, 'invalid_covariances': 1}
+    for reason, count in expected.items():
+        assert values[f'rejected_{reason}'] == str(count), reason
+    assert values['messages_published'] == '1'
+    assert any(s.level == s.WARN for d in diagnostics for s in d.status)
+    assert 'dropped 9 of 11 agents' in log_text
+    assert 'positions contain NaN or infinity' in log_text
+
+
+def test_markers_are_line_strips_shaded_by_probability(ros, ros_context):
+    ros.add_node(WtaPrunerNode(context=ros_context))
+    markers = ros.collect(MarkerArray, '/wta_pruner/output/markers')
+    outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
+    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
+    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    ros.wait_for_publishers()
+    msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
+    publish_and_receive(ros, publisher, outputs, msg)
+    ros.wait_for(lambda: markers, what='markers')
+    array = markers[-1].markers
+    assert array[0].action == Marker.DELETEALL
+    strips = array[1:]
+    assert len(strips) == 6 * len(msg.agents)
+    assert all(m.type == Marker.LINE_STRIP and m.header.frame_id == 'map' for m in strips)
+    first_agent = [m for m in strips if m.ns == msg.agents[0].agent_id]
+    assert [m.id for m in first_agent] == list(range(6))
+    alphas = [m.color.a for m in first_agent]
+    assert alphas == sorted(alphas, reverse=True) and alphas[0] == pytest.approx(1.0)
+    assert len(first_agent[0].points) == msg.agents[0].num_steps + 1

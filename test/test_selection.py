@@ -1,0 +1,213 @@
+"""Selection core: exact answers on constructed cases and properties over random ones."""
+
+import numpy as np
+import pytest
+
+from wta_pruner.core.selection import (covariance_matrices, greedy_indices, merge_modes,
+                                       nms_indices, normalize_probabilities, select)
+
+
+def straight_modes(finals, num_steps=4):
+    """(1, K, T, 2) straight lines from the origin to each final point."""
+    finals = np.asarray(finals, dtype=np.float64)
+    fractions = np.arange(1, num_steps + 1) / num_steps
+    return (fractions[None, :, None] * finals[:, None, :])[None]
+
+
+def reference_nms(finals, probabilities, num_modes, threshold):
+    """Per-agent NMS written plainly, as MTR's batch_nms behaves for one agent."""
+    order = sorted(range(len(probabilities)), key=lambda k: (-probabilities[k], k))
+    picked, suppressed = [], set()
+    for _ in range(num_modes):
+        free = [k for k in order if k not in picked and k not in suppressed]
+        choice = free[0] if free else [k for k in order if k not in picked][0]
+        picked.append(choice)
+        for k in order:
+            if np.hypot(*(np.asarray(finals[k]) - finals[choice])) < threshold:
+                suppressed.add(k)
+    return picked
+
+
+def random_batch(rng, num_agents=7, num_input=64, num_steps=6, spread=6.0):
+    positions = np.cumsum(rng.normal(0, spread / num_steps, (num_agents, num_input,
+                                                             num_steps, 2)), axis=2)
+    probabilities = rng.dirichlet(np.ones(num_input), num_agents)
+    sigmas = rng.uniform(0.2, 2.0, (num_agents, num_input, num_steps, 2))
+    rho = rng.uniform(-0.8, 0.8, (num_agents, num_input, num_steps, 1))
+    return positions, probabilities, np.concatenate([sigmas, rho], axis=-1)
+
+
+def test_greedy_keeps_top_weights_in_order_ties_to_lower_index():
+    probabilities = np.array([[0.1, 0.4, 0.2, 0.4, 0.05]])
+    assert greedy_indices(probabilities, 3).tolist() == [[1, 3, 2]]
+
+
+def test_nms_suppresses_strictly_closer_and_keeps_the_threshold_distance():
+    # Final points on a line: 0 m, 1 m (close to 0), exactly 2 m, 10 m.
+    positions = straight_modes([[10, 0], [11, 0], [12, 0], [20, 0]])
+    probabilities = np.array([[0.4, 0.3, 0.2, 0.1]])
+    assert nms_indices(positions, probabilities, 3, 2.0).tolist() == [[0, 2, 3]]
+
+
+def test_nms_fills_from_suppressed_modes_in_score_order():
+    # Three modes near each other and one far: after the two picks nothing is left
+    # unsuppressed, so the third pick is the best suppressed mode.
+    positions = straight_modes([[10, 0], [10.5, 0], [10, 0.5], [30, 0]])
+    probabilities = np.array([[0.4, 0.1, 0.3, 0.2]])
+    assert nms_indices(positions, probabilities, 3, 2.5).tolist() == [[0, 3, 2]]
+
+
+def test_merge_recovers_two_behaviours_with_their_mass():
+    # Two groups of final points: around (10, 0) and around (0, 10).
+    finals = [[10, 0], [10.4, 0], [9.8, 0.2], [0, 10], [0.2, 10.2]]
+    probabilities = np.array([[0.1, 0.1, 0.2, 0.3, 0.3]])
+    result = select(straight_modes(finals), probabilities, method='merge', num_modes=2,
+                    nms_distance=2.0)
+    np.testing.assert_allclose(result.probabilities, [[0.6, 0.4]])
+    expected_first = (0.3 * np.array([0, 10]) + 0.3 * np.array([0.2, 10.2])) / 0.6
+    np.testing.assert_allclose(result.positions[0, 0, -1], expected_first, atol=1e-6)
+    expected_second = (0.1 * np.array([10, 0]) + 0.1 * np.array([10.4, 0])
+                       + 0.2 * np.array([9.8, 0.2])) / 0.4
+    np.testing.assert_allclose(result.positions[0, 1, -1], expected_second, atol=1e-6)
+    assert result.assignment.tolist() == [[1, 1, 1, 0, 0]]
+
+
+def test_merge_covariance_is_moment_matched():
+    # Two equally weighted modes 2 m apart in x with unit isotropic covariance:
+    # the merged x variance is 1 + 1 (spread), y stays 1, correlation 0.
+    positions = np.zeros((1, 3, 1, 2))
+    positions[0, 0, 0] = [-1, 0]
+    positions[0, 1, 0] = [1, 0]
+    positions[0, 2, 0] = [50, 0]
+    covariances = np.zeros((1, 3, 1, 3))
+    covariances[..., 0] = 1.0
+    covariances[..., 1] = 1.0
+    probabilities = np.array([[0.4, 0.4, 0.2]])
+    result = select(positions, probabilities, covariances, method='merge', num_modes=2,
+                    nms_distance=5.0)
+    merged = result.covariances[0, 0, 0]
+    np.testing.assert_allclose(merged, [np.sqrt(2.0), 1.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(result.covariances[0, 1, 0], [1.0, 1.0, 0.0])
+
+
+def test_merge_refills_an_empty_cluster():
+    # Every mode has the same final point: one centre takes all on assignment and
+    # the others must be refilled from it, so M clusters with mass come out.
+    positions = np.ones((1, 5, 3, 2))
+    probabilities = np.array([[0.2, 0.2, 0.2, 0.2, 0.2]])
+    result = select(positions, probabilities, method='merge', num_modes=3)
+    assert result.positions.shape == (1, 3, 3, 2)
+    assert np.all(result.probabilities > 0)
+    assert sorted(np.bincount(result.assignment[0], minlength=3).tolist()) == [1, 1, 3]
+
+
+def test_zero_probabilities_are_uniform():
+    np.testing.assert_allclose(normalize_probabilities(np.zeros((2, 4))), 0.25)
+    result = select(straight_modes([[1, 0], [5, 0], [9, 0]]), np.zeros((1, 3)),
+                    method='greedy', num_modes=2)
+    np.testing.assert_allclose(result.probabilities, [[0.5, 0.5]])
+    assert result.source_indices.tolist() == [[0, 1]]
+
+
+def test_agents_with_few_modes_pass_through_sorted_and_renormalised():
+    positions = straight_modes([[1, 0], [2, 0], [3, 0]])
+    probabilities = np.array([[1.0, 3.0, 2.0]])
+    for method in ('greedy', 'nms', 'merge'):
+        result = select(positions, probabilities, method=method, num_modes=5)
+        assert result.source_indices.tolist() == [[1, 2, 0]]
+        np.testing.assert_allclose(result.probabilities, [[0.5, 1 / 3, 1 / 6]])
+        np.testing.assert_allclose(result.positions, positions[:, [1, 2, 0]])
+
+
+@pytest.mark.parametrize('method', ['greedy', 'nms', 'merge'])
+def test_random_cases_give_m_sorted_modes_summing_to_one(method):
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        positions, probabilities, covariances = random_batch(rng)
+        result = select(positions, probabilities, covariances, method=method, num_modes=6)
+        assert result.positions.shape == (7, 6, 6, 2)
+        assert result.covariances.shape == (7, 6, 6, 3)
+        np.testing.assert_allclose(result.probabilities.sum(axis=1), 1.0)
+        assert np.all(np.diff(result.probabilities, axis=1) <= 1e-12)
+        assert np.all(result.covariances[..., :2] >= 0)
+        assert np.all(np.abs(result.covariances[..., 2]) <= 1)
+        if method != 'merge':
+            for row in result.source_indices:
+                assert len(set(row.tolist())) == 6
+            # The kept modes are exactly the input modes named by source_indices.
+            np.testing.assert_array_equal(
+                result.positions, np.take_along_axis(
+                    positions, result.source_indices[:, :, None, None], axis=1))
+
+
+def test_nms_equals_the_per_agent_reference_on_random_cases():
+    rng = np.random.default_rng(11)
+    for threshold in (0.5, 2.5, 6.0):
+        positions, probabilities, _ = random_batch(rng, num_agents=20)
+        # Coarse weights give ties, which both must break towards the lower index.
+        probabilities = np.round(probabilities * 50) / 50
+        got = nms_indices(positions, probabilities, 6, threshold)
+        for agent in range(20):
+            expected = reference_nms(positions[agent, :, -1], probabilities[agent], 6,
+                                     threshold)
+            assert got[agent].tolist() == expected
+
+
+def test_merge_with_k_equal_m_is_the_identity():
+    rng = np.random.default_rng(5)
+    positions, probabilities, covariances = random_batch(rng, num_input=6)
+    seeds = np.tile(np.arange(6), (7, 1))
+    centres, mass, merged, assignment, _ = merge_modes(positions, probabilities,
+                                                       covariances, seeds, 10)
+    np.testing.assert_allclose(centres, positions)
+    np.testing.assert_allclose(mass, probabilities)
+    np.testing.assert_allclose(merged, covariances, atol=1e-9)
+    assert assignment.tolist() == seeds.tolist()
+
+
+def test_merge_keeps_total_mass_and_centres_are_weighted_means():
+    rng = np.random.default_rng(8)
+    positions, probabilities, _ = random_batch(rng)
+    result = select(positions, probabilities, method='merge', num_modes=5)
+    weights = normalize_probabilities(probabilities)
+    for agent in range(positions.shape[0]):
+        for cluster in range(5):
+            members = result.assignment[agent] == cluster
+            assert members.any()
+            w = weights[agent, members]
+            np.testing.assert_allclose(result.probabilities[agent, cluster], w.sum(),
+                                       rtol=1e-9)
+            expected = (w[:, None, None] * positions[agent, members]).sum(0) / w.sum()
+            np.testing.assert_allclose(result.positions[agent, cluster], expected,
+                                       atol=1e-9)
+
+
+def test_merge_assignment_is_a_fixed_point_when_converged():
+    rng = np.random.default_rng(9)
+    positions, probabilities, _ = random_batch(rng)
+    result = select(positions, probabilities, method='merge', num_modes=5,
+                    merge_max_iterations=200)
+    assert result.iterations < 200
+    finals = positions[:, :, -1, :]
+    centre_finals = result.positions[:, :, -1, :]
+    distances = np.linalg.norm(finals[:, :, None] - centre_finals[:, None], axis=-1)
+    np.testing.assert_array_equal(distances.argmin(axis=2), result.assignment)
+
+
+def test_covariance_matrices_round_trip():
+    params = np.array([[1.5, 0.5, -0.3], [0.2, 2.0, 0.9]])
+    xx, yy, xy = covariance_matrices(params)
+    np.testing.assert_allclose([xx[0], yy[0], xy[0]], [2.25, 0.25, -0.3 * 1.5 * 0.5])
+
+
+@pytest.mark.parametrize('bad, message', [
+    (dict(method='top'), 'unknown selection method'),
+    (dict(num_modes=0), 'num_modes'),
+    (dict(probabilities=-np.ones((1, 3))), 'non-negative'),
+])
+def test_invalid_arguments_raise_clear_errors(bad, message):
+    arguments = dict(positions=straight_modes([[1, 0], [2, 0], [3, 0]]),
+                     probabilities=np.ones((1, 3)), method='nms', num_modes=2)
+    arguments.update(bad)
+    with pytest.raises(ValueError, match=message):
+        select(**arguments)
