@@ -23,7 +23,7 @@ def _next_domain() -> int:
 
 @pytest.fixture
 def ros_domain(monkeypatch):
-    """A ROS_DOMAIN_ID of this test's own, exported to child processes too."""
+    """Give the test a ROS_DOMAIN_ID of its own, exported to child processes too."""
     domain = _next_domain()
     monkeypatch.setenv('ROS_DOMAIN_ID', str(domain))
     return domain
@@ -31,7 +31,7 @@ def ros_domain(monkeypatch):
 
 @pytest.fixture
 def ros_context(ros_domain):
-    """An initialised private rclpy context on the test's domain."""
+    """Give the test an initialised private rclpy context on its domain."""
     import rclpy
     from rclpy.context import Context
     context = Context()
@@ -42,7 +42,7 @@ def ros_context(ros_domain):
 
 @pytest.fixture
 def installed_executable():
-    """Path of an executable installed into lib/wta_pruner by colcon."""
+    """Find an executable installed into lib/wta_pruner by colcon."""
     def find(name: str) -> str:
         path = INSTALL / 'wta_pruner' / 'lib' / 'wta_pruner' / name
         if not path.exists():
@@ -53,7 +53,7 @@ def installed_executable():
 
 @pytest.fixture
 def python_executable():
-    """The interpreter running the tests (the project venv)."""
+    """Return the interpreter running the tests (the project venv)."""
     return sys.executable
 
 
@@ -111,7 +111,7 @@ class RosHarness:
 
 @pytest.fixture
 def ros(ros_context):
-    """A :class:`RosHarness` on the test's private context and domain."""
+    """Give the test a :class:`RosHarness` on its private context and domain."""
     harness = RosHarness(ros_context)
     yield harness
     harness.close()

@@ -18,24 +18,24 @@ def arrays(num_modes=2, num_steps=3, covariances=True):
 
 
 @pytest.mark.parametrize('change, reason', [
-    (dict(num_modes=0), validation.ZERO_MODES),
-    (dict(num_steps=0), validation.ZERO_STEPS),
-    (dict(positions=np.zeros(5, np.float32)), validation.POSITIONS_LENGTH),
-    (dict(covariances=np.ones(4, np.float32)), validation.COVARIANCES_LENGTH),
-    (dict(probabilities=np.ones(3, np.float32)), validation.PROBABILITIES_LENGTH),
-    (dict(positions=np.r_[np.nan, np.zeros(11)].astype(np.float32)),
+    ({'num_modes': 0}, validation.ZERO_MODES),
+    ({'num_steps': 0}, validation.ZERO_STEPS),
+    ({'positions': np.zeros(5, np.float32)}, validation.POSITIONS_LENGTH),
+    ({'covariances': np.ones(4, np.float32)}, validation.COVARIANCES_LENGTH),
+    ({'probabilities': np.ones(3, np.float32)}, validation.PROBABILITIES_LENGTH),
+    ({'positions': np.r_[np.nan, np.zeros(11)].astype(np.float32)},
      validation.NON_FINITE_POSITIONS),
-    (dict(positions=np.r_[np.inf, np.zeros(11)].astype(np.float32)),
+    ({'positions': np.r_[np.inf, np.zeros(11)].astype(np.float32)},
      validation.NON_FINITE_POSITIONS),
-    (dict(covariances=np.tile(np.float32([1, 0, 0]), 6)), validation.INVALID_COVARIANCES),
-    (dict(covariances=np.tile(np.float32([1, 1, 1]), 6)), validation.INVALID_COVARIANCES),
-    (dict(probabilities=np.float32([0.5, -0.1])), validation.INVALID_PROBABILITIES),
-    (dict(probabilities=np.float32([0.5, np.nan])), validation.INVALID_PROBABILITIES),
+    ({'covariances': np.tile(np.float32([1, 0, 0]), 6)}, validation.INVALID_COVARIANCES),
+    ({'covariances': np.tile(np.float32([1, 1, 1]), 6)}, validation.INVALID_COVARIANCES),
+    ({'probabilities': np.float32([0.5, -0.1])}, validation.INVALID_PROBABILITIES),
+    ({'probabilities': np.float32([0.5, np.nan])}, validation.INVALID_PROBABILITIES),
 ])
 def test_each_bad_forecast_has_its_reason(change, reason):
     positions, covariances, probabilities = arrays()
-    fields = dict(num_modes=2, num_steps=3, positions=positions, covariances=covariances,
-                  probabilities=probabilities)
+    fields = {'num_modes': 2, 'num_steps': 3, 'positions': positions,
+              'covariances': covariances, 'probabilities': probabilities}
     fields.update(change)
     assert validation.check_forecast(**fields) == reason
     assert reason in validation.REASON_TEXT

@@ -10,7 +10,6 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 from visualization_msgs.msg import Marker, MarkerArray
-from wta_pruner_msgs.msg import ForecastArray
 
 from wta_pruner.core.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_values,
@@ -20,6 +19,7 @@ from wta_pruner.ros.mcap_log import LogReader
 from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, forecast_qos,
                                  WtaPrunerNode)
 from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner_msgs.msg import ForecastArray
 
 SMALL = SimulationConfig(seed=2, duration_s=10.0)
 

@@ -201,13 +201,13 @@ def test_covariance_matrices_round_trip():
 
 
 @pytest.mark.parametrize('bad, message', [
-    (dict(method='top'), 'unknown selection method'),
-    (dict(num_modes=0), 'num_modes'),
-    (dict(probabilities=-np.ones((1, 3))), 'non-negative'),
+    ({'method': 'top'}, 'unknown selection method'),
+    ({'num_modes': 0}, 'num_modes'),
+    ({'probabilities': -np.ones((1, 3))}, 'non-negative'),
 ])
 def test_invalid_arguments_raise_clear_errors(bad, message):
-    arguments = dict(positions=straight_modes([[1, 0], [2, 0], [3, 0]]),
-                     probabilities=np.ones((1, 3)), method='nms', num_modes=2)
+    arguments = {'positions': straight_modes([[1, 0], [2, 0], [3, 0]]),
+                 'probabilities': np.ones((1, 3)), 'method': 'nms', 'num_modes': 2}
     arguments.update(bad)
     with pytest.raises(ValueError, match=message):
         select(**arguments)

@@ -1,4 +1,5 @@
-"""Point the ROS wheels' exported CMake files at this venv's Python.
+"""
+Point the ROS wheels' exported CMake files at this venv's Python.
 
 The rosidl wheels were built on a manylinux image; their exported
 ``export_*__rosidl_generator_pyExport.cmake`` files name that image's Python include

@@ -1,4 +1,5 @@
-"""The main job: the node, started as ``ros2 run`` would, prunes a replayed demo log.
+"""
+The main job: the node, started as ``ros2 run`` would, prunes a replayed demo log.
 
 1. ``wta_pruner simulate`` writes the built-in demo log (deterministic by seed).
 2. The node starts from ``<prefix>/lib/wta_pruner/wta_pruner_node``, in its own
@@ -45,7 +46,7 @@ def node_executable() -> str:
 
 
 def isolated_ros_environment() -> dict:
-    """This process's environment, DDS on loopback, a domain of its own unless given."""
+    """Put DDS on loopback and on a domain of its own unless given; return the env."""
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 100)))
     return dict(os.environ)
@@ -158,4 +159,3 @@ def run_demo(args) -> int:
     plot_examples(png, reader, {m: LogReader(p) for m, p in outputs.items()}, tracks)
     print(f'\nwrote {png}')
     return 0 if all(r['messages'] == expected for r in rows[1:]) else 1
-

@@ -1,4 +1,5 @@
-"""The ``wta_pruner`` command: simulate, replay, record, demo.
+"""
+The ``wta_pruner`` command: simulate, replay, record, demo.
 
 Every command that reads a log turns a malformed or truncated file into a one-line
 error and exit status 2, never a traceback.
@@ -119,7 +120,7 @@ def cmd_demo(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of every subcommand."""
+    """Build the argument parser of every subcommand."""
     from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
     from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 

@@ -36,7 +36,7 @@ def evaluate_log(reader, tracks, label: str, topic=None) -> dict:
 
 
 def format_table(rows: list) -> str:
-    """A fixed-width table, one row per method."""
+    """Format a fixed-width table, one row per method."""
     header = ('method', 'messages', 'agents', 'modes', 'minADE m', 'minFDE m',
               'brier-minFDE', 'miss rate', 'node p50 ms', 'node p99 ms')
     modes_in = rows[0]['modes'] if rows else '-'
@@ -77,7 +77,8 @@ def _agent_arrays(msg, agent_id):
 
 def plot_examples(path: str, input_reader, output_readers: dict, tracks,
                   num_examples: int = 3) -> None:
-    """A grid: one row per example agent, one column per method.
+    """
+    Plot a grid: one row per example agent, one column per method.
 
     Grey: the 64 input modes, darker for higher weight. Colour: the kept modes, line
     width by probability. Black: the ground truth.

@@ -1,4 +1,5 @@
-"""Forecast metrics against ground truth, batched over agents (definitions as in Argoverse 2).
+"""
+Forecast metrics against ground truth, batched over agents (definitions as in Argoverse 2).
 
 Shapes: ``modes`` (N, M, T, 2), ``probabilities`` (N, M) normalised over the M kept
 modes, ``ground_truth`` (N, T, 2), ``valid`` (N, T) bool. A step that is not valid is
@@ -37,7 +38,8 @@ class AgentMetrics:
 
 def displacement_errors(modes: np.ndarray, ground_truth: np.ndarray,
                         valid: np.ndarray) -> tuple:
-    """Average and final displacement (N, M) of every mode over the valid steps.
+    """
+    Average and final displacement (N, M) of every mode over the valid steps.
 
     The final displacement is taken at each agent's last valid step.
     """

@@ -1,4 +1,5 @@
-"""Mode selection for multi-modal forecasts: greedy, NMS and probability-weighted merging.
+"""
+Mode selection for multi-modal forecasts: greedy, NMS and probability-weighted merging.
 
 Every function works on a batch of agents that share K (modes) and T (steps):
 
@@ -23,7 +24,8 @@ METHODS = (GREEDY, NMS, MERGE)
 
 @dataclass(frozen=True)
 class Selection:
-    """The M kept modes of every agent, sorted by probability (highest first).
+    """
+    The M kept modes of every agent, sorted by probability (highest first).
 
     ``source_indices`` (N, M) names the input mode each kept mode is, for greedy and
     NMS; for merge it is the input mode that seeded the cluster. ``assignment`` (N, K)
@@ -60,13 +62,14 @@ def order_by_probability(probabilities: np.ndarray) -> np.ndarray:
 
 
 def greedy_indices(probabilities: np.ndarray, num_modes: int) -> np.ndarray:
-    """Indices (N, M) of the M most probable modes of each agent."""
+    """Return the indices (N, M) of the M most probable modes of each agent."""
     return order_by_probability(probabilities)[:, :num_modes]
 
 
 def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int,
                 distance_threshold: float) -> np.ndarray:
-    """Indices (N, M) picked by non-maximum suppression on final waypoints (MTR semantics).
+    """
+    Pick (N, M) indices by non-maximum suppression on final waypoints (MTR semantics).
 
     Modes are visited in decreasing probability. Each pick suppresses every mode whose
     final point lies strictly closer than ``distance_threshold`` to the pick's final
@@ -102,7 +105,8 @@ def _assign_to_centres(final_points: np.ndarray, centre_finals: np.ndarray) -> t
 
 def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
                            num_clusters: int) -> np.ndarray:
-    """Give every empty cluster the mode farthest from its own centre.
+    """
+    Give every empty cluster the mode farthest from its own centre.
 
     Only modes of clusters with more than one member move, so refilling one cluster
     never empties another. The mode moved is the farthest by final-waypoint distance,
@@ -131,7 +135,8 @@ def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
 
 def _cluster_weights(weights: np.ndarray, assignment: np.ndarray,
                      num_clusters: int) -> tuple:
-    """Per-cluster normalised member weights (N, K, M) and cluster masses (N, M).
+    """
+    Per-cluster normalised member weights (N, K, M) and cluster masses (N, M).
 
     A non-empty cluster whose members all have zero weight averages them uniformly.
     """
@@ -165,7 +170,8 @@ def covariance_parameters(xx: np.ndarray, yy: np.ndarray, xy: np.ndarray) -> np.
 def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
                                 member_weights: np.ndarray,
                                 centres: np.ndarray) -> np.ndarray:
-    """Covariance of each cluster's mixture: members' covariances plus their spread.
+    """
+    Covariance of each cluster's mixture: members' covariances plus their spread.
 
     Sigma_m = sum_k w_km (Sigma_k + y_k y_k^T) - c_m c_m^T, per step, in float64.
     """
@@ -183,7 +189,8 @@ def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
 def merge_modes(positions: np.ndarray, weights: np.ndarray,
                 covariances: Optional[np.ndarray], seed_indices: np.ndarray,
                 max_iterations: int) -> tuple:
-    """Probability-weighted K-means of the K modes into M = seed_indices.shape[1] modes.
+    """
+    Probability-weighted K-means of the K modes into M = seed_indices.shape[1] modes.
 
     Each iteration assigns every mode to the nearest centre by final-waypoint distance
     (ties to the lower centre), refills empty clusters, and moves every centre to the
@@ -246,7 +253,8 @@ def _gather(array: Optional[np.ndarray], indices: np.ndarray) -> Optional[np.nda
 def select(positions: np.ndarray, probabilities: np.ndarray,
            covariances: Optional[np.ndarray] = None, *, method: str, num_modes: int,
            nms_distance: float = 2.5, merge_max_iterations: int = 10) -> Selection:
-    """Reduce every agent's K modes to M = min(num_modes, K) with the named method.
+    """
+    Reduce every agent's K modes to M = min(num_modes, K) with the named method.
 
     greedy keeps the M most probable modes; nms the NMS picks (:func:`nms_indices`);
     merge the weighted K-means clusters seeded with the NMS picks (same threshold).

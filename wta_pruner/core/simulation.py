@@ -1,4 +1,5 @@
-"""Deterministic demo scenes: vehicles at a four-way junction with WTA-like forecasts.
+"""
+Deterministic demo scenes: vehicles at a four-way junction with WTA-like forecasts.
 
 Each vehicle approaches the junction centre (0, 0) from one of four directions in the
 right-hand lane and then goes straight, turns left, turns right or stops at the stop
@@ -85,7 +86,8 @@ class Simulation:
 
 def path_points(arclength: np.ndarray, behaviour: np.ndarray, start_distance: np.ndarray,
                 radius_scale: np.ndarray, lateral_offset: np.ndarray) -> np.ndarray:
-    """Points (..., 2) at ``arclength`` along each behaviour's path, in the approach frame.
+    """
+    Points (..., 2) at ``arclength`` along each behaviour's path, in the approach frame.
 
     The approach frame has the vehicle driving along +x towards the junction centre at
     x = 0, starting at x = -start_distance on the lane centre y = -LANE_OFFSET_M. All
@@ -109,22 +111,23 @@ def path_points(arclength: np.ndarray, behaviour: np.ndarray, start_distance: np
 
 def _speed_profile_arclength(start: np.ndarray, speed: np.ndarray, acceleration: np.ndarray,
                              stop_at: np.ndarray, times: np.ndarray) -> np.ndarray:
-    """Arclength at ``times`` from constant acceleration, capped at ``stop_at``.
+    """
+    Arclength at ``times`` from constant acceleration, capped at ``stop_at``.
 
     ``acceleration`` below zero brakes to standstill; speeds stay within [0, 16] m/s.
     """
     # Past the time at which braking reaches zero speed, the vehicle stands still.
+    braking = acceleration < 0
     with np.errstate(divide='ignore', invalid='ignore'):
-        t_stop = np.where(acceleration < 0, -speed / np.where(acceleration < 0, acceleration,
-                                                             -1.0), np.inf)
+        t_stop = np.where(braking, -speed / np.where(braking, acceleration, -1.0), np.inf)
     stopped = speed * np.minimum(times, t_stop) + 0.5 * acceleration * np.minimum(
         times, t_stop) ** 2
     # Accelerating vehicles level off at 16 m/s.
-    t_max = np.where(acceleration > 0, (16.0 - speed) / np.where(acceleration > 0,
-                                                               acceleration, 1.0), 1e9)
+    speeding = acceleration > 0
+    t_max = np.where(speeding, (16.0 - speed) / np.where(speeding, acceleration, 1.0), 1e9)
     t_cap = np.minimum(times, t_max)
     capped = speed * t_cap + 0.5 * acceleration * t_cap ** 2 + 16.0 * (times - t_cap)
-    travelled = np.where(acceleration < 0, stopped, capped)
+    travelled = np.where(braking, stopped, capped)
     return np.minimum(start + travelled, stop_at)
 
 
@@ -160,7 +163,8 @@ def _covariances(positions: np.ndarray, current: np.ndarray, step_s: float) -> n
 
 
 def _mode_parameters(rng: np.random.Generator) -> tuple:
-    """Behaviour, acceleration, radius scale, offset and stop shift of the 64 modes.
+    """
+    Behaviour, acceleration, radius scale, offset and stop shift of the 64 modes.
 
     Within a behaviour the modes tile its parameter range, as WTA's K-means-like
     partition does; the true agent draws from the same ranges.
@@ -242,7 +246,7 @@ def simulate(config: SimulationConfig = SimulationConfig()) -> Simulation:
 
 def _forecast_frame(config, rng, modes, rows, ids, column, horizon, arclength, start_distance,
                     priors, behaviour, approach, world, heading, now_s) -> ForecastFrame:
-    """The 64 WTA-like modes of the vehicles ``rows`` at track column ``column``."""
+    """Forecast 64 WTA-like modes for the vehicles ``rows`` at track column ``column``."""
     mode_behaviour, mode_accel, mode_radius, mode_lateral, mode_stop = modes
     s_now = arclength[rows, column][:, None, None]
     # The current speed along the path, from the observed track.

@@ -7,7 +7,8 @@ import numpy as np
 
 
 class TrackHistory:
-    """Positions of every agent over time, filled from observation frames.
+    """
+    Positions of every agent over time, filled from observation frames.
 
     Times are integer nanoseconds. A forecast step is matched to an observation of
     the same agent within ``tolerance_ns``; a step with no such observation is

@@ -1,4 +1,5 @@
-"""Checks of one agent's forecast arrays before they reach the selection core.
+"""
+Checks of one agent's forecast arrays before they reach the selection core.
 
 Each check returns the reason an agent is rejected, or None. Reasons are short
 snake_case names, stable so that diagnostics and logs can count them.
@@ -38,7 +39,8 @@ REASON_TEXT = {
 
 def check_forecast(num_modes: int, num_steps: int, positions: np.ndarray,
                    covariances: np.ndarray, probabilities: np.ndarray) -> Optional[str]:
-    """Return why a forecast with these declared sizes and flat arrays is invalid, or None.
+    """
+    Return why a forecast with these declared sizes and flat arrays is invalid, or None.
 
     ``positions``, ``covariances`` and ``probabilities`` are the flat float arrays of
     the message (covariances may be empty). All-zero probabilities are valid: the

@@ -1,4 +1,5 @@
-"""Between wta_pruner_msgs messages and numpy arrays, without per-element Python work.
+"""
+Between wta_pruner_msgs messages and numpy arrays, without per-element Python work.
 
 ``float32[]`` fields are ``array.array('f')`` in rclpy: reading them with
 ``np.frombuffer`` is a view, and filling them from ``array.array`` bytes is about 100x
@@ -17,37 +18,37 @@ from wta_pruner_msgs.msg import AgentForecast, AgentStateArray, ForecastArray
 
 
 def float32_field(values) -> array.array:
-    """An ``array.array('f')`` holding ``values`` flattened, for a float32[] field."""
+    """Flatten ``values`` into an ``array.array('f')`` for a float32[] field."""
     field = array.array('f')
     field.frombytes(np.ascontiguousarray(values, dtype=np.float32).tobytes())
     return field
 
 
 def float32_values(field) -> np.ndarray:
-    """A read-only float32 view of a float32[] field."""
+    """Return a read-only float32 view of a float32[] field."""
     if isinstance(field, array.array):
         return np.frombuffer(field, dtype=np.float32) if len(field) else np.zeros(0, np.float32)
     return np.asarray(field, dtype=np.float32)
 
 
 def stamp_to_ns(stamp) -> int:
-    """Nanoseconds of a builtin_interfaces Time or Duration."""
+    """Return the nanoseconds of a builtin_interfaces Time or Duration."""
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
 def time_from_ns(nanoseconds: int) -> Time:
-    """builtin_interfaces Time from nanoseconds."""
+    """Make a builtin_interfaces Time from nanoseconds."""
     return Time(sec=int(nanoseconds // 1_000_000_000), nanosec=int(nanoseconds % 1_000_000_000))
 
 
 def duration_from_ns(nanoseconds: int) -> Duration:
-    """builtin_interfaces Duration from nanoseconds (>= 0)."""
+    """Make a builtin_interfaces Duration from nanoseconds (>= 0)."""
     return Duration(sec=int(nanoseconds // 1_000_000_000),
                     nanosec=int(nanoseconds % 1_000_000_000))
 
 
 def pose_from_xy_heading(x: float, y: float, heading: float) -> Pose:
-    """A planar pose: position (x, y, 0) and a rotation of ``heading`` about z."""
+    """Make a planar pose: position (x, y, 0), rotated by ``heading`` about z."""
     pose = Pose()
     pose.position.x = float(x)
     pose.position.y = float(y)
@@ -57,7 +58,7 @@ def pose_from_xy_heading(x: float, y: float, heading: float) -> Pose:
 
 
 def heading_of(pose: Pose) -> float:
-    """The yaw of a pose's orientation, in radians."""
+    """Return the yaw of a pose's orientation, in radians."""
     q = pose.orientation
     return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
@@ -65,7 +66,7 @@ def heading_of(pose: Pose) -> float:
 def agent_forecast(agent_id: str, agent_type: int, current_pose: Pose, time_step: Duration,
                    positions: np.ndarray, probabilities: np.ndarray,
                    covariances=None) -> AgentForecast:
-    """An AgentForecast from (K, T, 2) positions, (K,) weights and (K, T, 3) or None."""
+    """Build an AgentForecast from (K, T, 2) positions, (K,) weights, (K, T, 3) or None."""
     num_modes, num_steps = positions.shape[:2]
     return AgentForecast(
         agent_id=agent_id, agent_type=int(agent_type), current_pose=current_pose,
@@ -76,7 +77,7 @@ def agent_forecast(agent_id: str, agent_type: int, current_pose: Pose, time_step
 
 
 def forecast_frame_to_msg(frame, frame_id: str) -> ForecastArray:
-    """A ForecastArray from a :class:`wta_pruner.core.simulation.ForecastFrame`."""
+    """Build a ForecastArray from a :class:`wta_pruner.core.simulation.ForecastFrame`."""
     step = duration_from_ns(frame.step_ns)
     agents = [
         agent_forecast(agent_id, agent_type, pose_from_xy_heading(*pose), step, positions,
@@ -90,7 +91,7 @@ def forecast_frame_to_msg(frame, frame_id: str) -> ForecastArray:
 
 
 def track_frame_to_msg(frame, frame_id: str) -> AgentStateArray:
-    """An AgentStateArray from a :class:`wta_pruner.core.simulation.TrackFrame`."""
+    """Build an AgentStateArray from a :class:`wta_pruner.core.simulation.TrackFrame`."""
     return AgentStateArray(
         header=Header(stamp=time_from_ns(frame.stamp_ns), frame_id=frame_id),
         agent_ids=list(frame.agent_ids),
@@ -101,7 +102,7 @@ def track_frame_to_msg(frame, frame_id: str) -> AgentStateArray:
 
 
 def agent_state_positions(msg: AgentStateArray) -> np.ndarray:
-    """(N, 2) positions of an AgentStateArray; raises ValueError on a length mismatch."""
+    """Return the (N, 2) positions of an AgentStateArray; ValueError on a bad length."""
     positions = float32_values(msg.positions)
     if positions.size != 2 * len(msg.agent_ids):
         raise ValueError(f'AgentStateArray has {len(msg.agent_ids)} ids but '

@@ -1,4 +1,5 @@
-"""What tools read out of logs: track histories, forecasts as arrays, ground truth.
+"""
+What tools read out of logs: track histories, forecasts as arrays, ground truth.
 
 One reader for every tool that consumes logs: ground-truth futures follow from the
 log alone, from its ``AgentStateArray`` track topic.

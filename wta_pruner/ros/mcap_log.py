@@ -1,4 +1,5 @@
-"""rosbag2-style MCAP logs: profile ros2, ros2msg schemas, CDR messages, QoS metadata.
+"""
+rosbag2-style MCAP logs: profile ros2, ros2msg schemas, CDR messages, QoS metadata.
 
 :class:`LogWriter` writes what ``ros2 bag record -s mcap`` writes (schemas from the
 installed .msg files, see :mod:`wta_pruner.ros.schemas`); :class:`LogReader` reads such
@@ -27,7 +28,7 @@ class LogError(Exception):
 
 
 def qos_profiles_yaml(reliable: bool = True, depth: int = 1, transient_local: bool = False) -> str:
-    """The ``offered_qos_profiles`` channel metadata, in rosbag2 Jazzy's YAML style."""
+    """Format ``offered_qos_profiles`` channel metadata in rosbag2 Jazzy's YAML style."""
     def duration(name):
         return f'  {name}:\n    sec: {_INFINITE["sec"]}\n    nsec: {_INFINITE["nsec"]}\n'
     return (
@@ -52,7 +53,7 @@ class LogMessage:
     publish_time_ns: int
 
     def decode(self):
-        """The message as an instance of its ROS Python class."""
+        """Deserialize into an instance of the type's ROS Python class."""
         return deserialize_message(self.data, schemas.message_class(self.type_name))
 
 
@@ -77,7 +78,7 @@ class LogWriter:
         self.counts = {}
 
     def channel(self, topic: str, type_name: str, qos_yaml: Optional[str] = None) -> int:
-        """The channel id of ``topic``, registering its schema and channel on first use."""
+        """Return the channel id of ``topic``; register schema and channel on first use."""
         key = (topic, type_name)
         if key in self._channels:
             return self._channels[key]
@@ -162,11 +163,11 @@ class LogReader:
 
     @property
     def topics(self) -> dict:
-        """Topic name -> 'pkg/msg/Type' of every CDR channel."""
+        """Map topic name to 'pkg/msg/Type' for every CDR channel."""
         return dict(self._channels)
 
     def messages(self, topics: Optional[Iterable[str]] = None) -> Iterator[LogMessage]:
-        """Messages in log-time order, optionally only those of ``topics``."""
+        """Yield messages in log-time order, optionally only those of ``topics``."""
         wanted = None if topics is None else set(topics)
         unknown = set() if wanted is None else wanted - set(self._channels)
         if unknown:
@@ -185,7 +186,7 @@ class LogReader:
             raise LogError(f'{self.path}: corrupt MCAP data ({self._describe(error)})') from None
 
     def decoded(self, topics: Optional[Iterable[str]] = None) -> Iterator[tuple]:
-        """(LogMessage, decoded ROS message) pairs in log-time order."""
+        """Yield (LogMessage, decoded ROS message) pairs in log-time order."""
         for message in self.messages(topics):
             try:
                 yield message, message.decode()

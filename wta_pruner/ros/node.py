@@ -1,4 +1,5 @@
-"""The wta_pruner node: 64-mode forecasts in, M-mode forecasts out, for planners.
+"""
+The wta_pruner node: 64-mode forecasts in, M-mode forecasts out, for planners.
 
 Topics (relative to the node, default name ``wta_pruner``):
 
@@ -29,12 +30,12 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA, Float64
 from visualization_msgs.msg import Marker, MarkerArray
-from wta_pruner_msgs.msg import ForecastArray
 
 from wta_pruner.core.selection import METHODS
 from wta_pruner.core.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
 from wta_pruner.ros.pruning import prune_forecast_array, PruningConfig
+from wta_pruner_msgs.msg import ForecastArray
 
 NODE_NAME = 'wta_pruner'
 INPUT_TOPIC = '~/input/forecasts'
@@ -120,7 +121,7 @@ class PruningStats:
         self.last_ms = elapsed_ms
 
     def report_values(self) -> list:
-        """Key-value pairs for diagnostics; clears the per-report window."""
+        """Return key-value pairs for diagnostics and clear the per-report window."""
         window = np.array(self.times_ms)
 
         def summary(reduce):
@@ -171,7 +172,7 @@ class WtaPrunerNode(Node):
 
     @property
     def config(self) -> PruningConfig:
-        """The selection settings the next message will use."""
+        """Return the selection settings the next message will use."""
         return self._config
 
     def _check_parameters(self, parameters) -> SetParametersResult:
@@ -225,15 +226,15 @@ class WtaPrunerNode(Node):
 
 
 def forecast_markers(msg: ForecastArray, line_width_m: float = 0.15) -> MarkerArray:
-    """A DELETEALL, then a line strip per kept mode from the current pose, by probability."""
+    """Draw a DELETEALL, then a line strip per kept mode, opacity by probability."""
     markers = [Marker(header=msg.header, action=Marker.DELETEALL)]
     for agent in msg.agents:
         positions = float32_values(agent.positions).reshape(agent.num_modes, agent.num_steps, 2)
         probabilities = float32_values(agent.probabilities)
         top = float(probabilities.max()) if probabilities.size else 1.0
         start = Point(x=agent.current_pose.position.x, y=agent.current_pose.position.y)
-        for mode, (path, probability) in enumerate(zip(positions.tolist(),
-                                                        probabilities.tolist())):
+        for mode, (path, probability) in enumerate(
+                zip(positions.tolist(), probabilities.tolist())):
             shade = probability / top if top > 0 else 1.0
             marker = Marker(header=msg.header, ns=agent.agent_id, id=mode,
                             type=Marker.LINE_STRIP, action=Marker.ADD)

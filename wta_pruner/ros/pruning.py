@@ -1,4 +1,5 @@
-"""A ForecastArray in, a pruned ForecastArray out: validation, batching, selection.
+"""
+A ForecastArray in, a pruned ForecastArray out: validation, batching, selection.
 
 Agents are validated one by one (:mod:`wta_pruner.core.validation`); the valid ones
 are grouped by (K, T, has covariances) and each group goes through
@@ -10,11 +11,11 @@ from dataclasses import dataclass, field
 from typing import List, Tuple
 
 import numpy as np
-from wta_pruner_msgs.msg import ForecastArray
 
 from wta_pruner.core import selection as core_selection
 from wta_pruner.core.validation import check_forecast, DUPLICATE_AGENT_ID
 from wta_pruner.ros.conversions import agent_forecast, float32_values
+from wta_pruner_msgs.msg import ForecastArray
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,7 @@ class PruneResult:
 
 
 def describe_selection(config: PruningConfig, iterations: int) -> str:
-    """The output's ``selection`` string: method and what it used."""
+    """Format the output's ``selection`` string: method and what it used."""
     if config.selection == core_selection.NMS:
         return f'nms({config.nms_distance_m:g} m)'
     if config.selection == core_selection.MERGE:

@@ -1,4 +1,5 @@
-"""Message types by name, and their rosbag2 ``ros2msg`` schemas built from the .msg files.
+"""
+Message types by name, and their rosbag2 ``ros2msg`` schemas built from the .msg files.
 
 The installed ``.msg`` files (``share/<pkg>/msg/<Type>.msg``, found through the ament
 index) are the single source of truth: the schema text stored in MCAP logs is the
@@ -42,7 +43,7 @@ def full_type_name(type_name: str) -> str:
 
 
 def message_class(type_name: str):
-    """The Python class of a message type such as 'wta_pruner_msgs/msg/ForecastArray'."""
+    """Import the Python class of a type such as 'wta_pruner_msgs/msg/ForecastArray'."""
     package, name = split_type_name(type_name)
     try:
         return getattr(importlib.import_module(f'{package}.msg'), name)
@@ -73,7 +74,7 @@ def _interface_file(type_name: str, suffix: str) -> str:
 
 @functools.lru_cache(maxsize=None)
 def message_definition(type_name: str) -> str:
-    """The text of the type's installed .msg file."""
+    """Read the text of the type's installed .msg file."""
     with open(_interface_file(type_name, '.msg'), encoding='utf-8') as stream:
         return stream.read()
 
@@ -104,7 +105,7 @@ def field_types(definition: str, package: str) -> list:
 
 @functools.lru_cache(maxsize=None)
 def ros2msg_schema(type_name: str) -> str:
-    """The rosbag2 ``ros2msg`` schema text of ``type_name`` with all its dependencies."""
+    """Build the rosbag2 ``ros2msg`` schema text of ``type_name`` with its dependencies."""
     package, _ = split_type_name(type_name)
     root = message_definition(type_name)
     seen = set()
@@ -128,7 +129,7 @@ def ros2msg_schema(type_name: str) -> str:
 
 @functools.lru_cache(maxsize=None)
 def type_hash(type_name: str) -> str:
-    """The RIHS01 type hash of ``type_name`` from its installed type description."""
+    """Return the RIHS01 type hash of ``type_name`` from its installed description."""
     try:
         path = _interface_file(type_name, '.json')
     except UnknownMessageType:

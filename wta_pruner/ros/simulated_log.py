@@ -12,7 +12,8 @@ from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
 def write_simulated_log(path: str, config: SimulationConfig = SimulationConfig(),
                         forecast_topic: str = DEFAULT_INPUT_TOPIC,
                         track_topic: str = DEFAULT_TRACK_TOPIC) -> str:
-    """Simulate ``config`` and write tracks and forecasts in time order; returns a summary.
+    """
+    Simulate ``config`` and write tracks and forecasts in time order; returns a summary.
 
     Log and publish times equal header stamps, so a replay reproduces the timing the
     forecasts were made at.

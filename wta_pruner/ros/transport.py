@@ -1,4 +1,5 @@
-"""Play MCAP logs onto ROS topics at recorded timing, and record topics into MCAP logs.
+"""
+Play MCAP logs onto ROS topics at recorded timing, and record topics into MCAP logs.
 
 Both move CDR bytes without decoding them: the player publishes serialized messages,
 the recorder subscribes in raw mode, as rosbag2 does.
@@ -64,7 +65,7 @@ class LogPlayer:
 
     @property
     def output_topics(self) -> list:
-        """The topics this player publishes on, after remapping."""
+        """Return the topics this player publishes on, after remapping."""
         return [publisher.topic_name for publisher in self._publishers.values()]
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
@@ -99,7 +100,8 @@ class LogPlayer:
 
 
 class TopicRecorder:
-    """Records topics into a :class:`LogWriter` from raw subscriptions of ``node``.
+    """
+    Records topics into a :class:`LogWriter` from raw subscriptions of ``node``.
 
     A topic's type comes from ``types`` or, failing that, from the ROS graph (the
     recorder waits for a publisher to appear). Spin ``node`` to record.
@@ -152,9 +154,9 @@ class TopicRecorder:
         if not publishers:
             return qos_profiles_yaml()
         qos = publishers[0].qos_profile
-        return qos_profiles_yaml(reliable=qos.reliability == ReliabilityPolicy.RELIABLE,
-                                 depth=max(int(qos.depth), 0),
-                                 transient_local=qos.durability == DurabilityPolicy.TRANSIENT_LOCAL)
+        return qos_profiles_yaml(
+            reliable=qos.reliability == ReliabilityPolicy.RELIABLE, depth=max(int(qos.depth), 0),
+            transient_local=qos.durability == DurabilityPolicy.TRANSIENT_LOCAL)
 
     def close(self) -> None:
         """Stop recording: destroy the subscriptions (the writer stays open)."""

@@ -1,0 +1,19 @@
+# Defaults of the wta_pruner node; load with
+#   ros2 run wta_pruner wta_pruner_node --ros-args --params-file config/wta_pruner.yaml
+# or through launch/wta_pruner.launch.py.
+wta_pruner:
+  ros__parameters:
+    # greedy | nms | merge
+    selection: merge
+    # M, modes kept per agent
+    num_modes: 6
+    # NMS threshold on final-waypoint distance (m); also seeds merge
+    nms_distance_m: 2.5
+    # most K-means iterations per message for merge
+    merge_max_iterations: 10
+    # publish ~/output/markers (built only while somebody subscribes)
+    publish_markers: true
+    # keep-last depth of the forecast topics (read only)
+    qos_depth: 1
+    # /diagnostics period, seconds (read only)
+    diagnostics_period_s: 1.0
