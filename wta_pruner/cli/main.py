@@ -25,6 +25,13 @@ def _parse_pairs(pairs, what):
     return mapping
 
 
+def _positive_float(text):
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f'must be > 0, got {text}')
+    return value
+
+
 def _init_ros(ros_args):
     import rclpy
     rclpy.init(args=['wta_pruner'] + (['--ros-args'] + ros_args if ros_args else []))
@@ -138,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     replay = sub.add_parser('replay', help='publish a log at recorded timing')
     replay.add_argument('log', help='MCAP file (rosbag2 style)')
-    replay.add_argument('--rate', type=float, default=1.0, help='speed factor (2 = twice)')
+    replay.add_argument('--rate', type=_positive_float, default=1.0,
+                        help='speed factor (2 = twice)')
     replay.add_argument('--topics', nargs='+', help='only these topics (default: all)')
     replay.add_argument('--remap', nargs='+', metavar='FROM:=TO', help='publish FROM on TO')
     replay.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='SECONDS',
@@ -161,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument('--seed', type=int, default=0)
     demo.add_argument('--modes', type=int, default=6, help='M, modes kept per agent')
     demo.add_argument('--nms-distance', type=float, default=2.5, help='metres')
-    demo.add_argument('--rate', type=float, default=2.0, help='replay speed factor')
+    demo.add_argument('--rate', type=_positive_float, default=2.0, help='replay speed factor')
     demo.set_defaults(func=cmd_demo)
     return parser
 

@@ -17,6 +17,7 @@ Autoware planners use).
 """
 
 from collections import Counter
+import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -25,6 +26,7 @@ import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 import rclpy
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -97,6 +99,10 @@ PARAMETERS = {
 }
 
 
+class ConfigurationError(Exception):
+    """A parameter value the node cannot start with; the message is one line."""
+
+
 class PruningStats:
     """Counters and processing times since start, and since the last report."""
 
@@ -149,7 +155,14 @@ class WtaPrunerNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         for name, (default, descriptor) in PARAMETERS.items():
-            self.declare_parameter(name, default, descriptor)
+            try:
+                self.declare_parameter(name, default, descriptor)
+            except ParameterException as error:
+                raise ConfigurationError(f'parameter {name}: {error}'.splitlines()[0]) from None
+        # Values from a params file or the command line skip the set callback: check them.
+        verdict = self._check_parameters([self.get_parameter(name) for name in PARAMETERS])
+        if not verdict.successful:
+            raise ConfigurationError(verdict.reason)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self._config = PruningConfig()
@@ -247,20 +260,25 @@ def forecast_markers(msg: ForecastArray, line_width_m: float = 0.15) -> MarkerAr
     return MarkerArray(markers=markers)
 
 
-def main(args=None) -> None:
+def main(args=None) -> int:
     """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
+    exit_code = 0
     rclpy.init(args=args)
     node = None
     try:
         node = WtaPrunerNode()
         rclpy.spin(node)
+    except ConfigurationError as error:
+        print(f'wta_pruner_node: error: {error}', file=sys.stderr)
+        exit_code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    return exit_code
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
