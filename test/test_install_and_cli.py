@@ -1,6 +1,7 @@
 """The colcon install layout that ros2 run relies on, and the command line tools."""
 
 import os
+import pathlib
 import subprocess
 import time
 
@@ -11,7 +12,7 @@ from wta_pruner.ros.log_data import read_forecasts
 from wta_pruner.ros.mcap_log import LogReader
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
 
-from conftest import INSTALL
+INSTALL = pathlib.Path(__file__).resolve().parents[1] / 'install'
 
 
 def test_install_tree_has_what_ros2_run_needs():
