@@ -78,9 +78,11 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     """
     num_agents, num_input = probabilities.shape
     order = order_by_probability(probabilities)
-    goals = np.take_along_axis(positions[:, :, -1, :], order[:, :, None], axis=1)
-    distances = np.linalg.norm(goals[:, :, None, :] - goals[:, None, :, :], axis=-1)
-    close = distances < distance_threshold
+    goals = _gather(positions[:, :, -1, :], order)
+    # Squared distances against the squared threshold: the same strict test, no sqrt.
+    dx = goals[:, :, None, 0] - goals[:, None, :, 0]
+    dy = goals[:, :, None, 1] - goals[:, None, :, 1]
+    close = dx * dx + dy * dy < distance_threshold * distance_threshold
     rows = np.arange(num_agents)
     picked = np.zeros((num_agents, num_input), dtype=bool)
     suppressed = np.zeros((num_agents, num_input), dtype=bool)
@@ -97,10 +99,11 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
 
 
 def _assign_to_centres(final_points: np.ndarray, centre_finals: np.ndarray) -> tuple:
-    """Nearest centre (N, K) by final-waypoint distance, and the distances (N, K, M)."""
-    distances = np.linalg.norm(final_points[:, :, None, :] - centre_finals[:, None, :, :],
-                               axis=-1)
-    return distances.argmin(axis=2), distances
+    """Nearest centre (N, K) by final-waypoint distance, and squared distances (N, K, M)."""
+    dx = final_points[:, :, None, 0] - centre_finals[:, None, :, 0]
+    dy = final_points[:, :, None, 1] - centre_finals[:, None, :, 1]
+    squared = dx * dx + dy * dy
+    return squared.argmin(axis=2), squared
 
 
 def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
@@ -167,23 +170,32 @@ def covariance_parameters(xx: np.ndarray, yy: np.ndarray, xy: np.ndarray) -> np.
     return np.stack([sigma_x, sigma_y, np.clip(rho, -1.0, 1.0)], axis=-1)
 
 
+def _weighted_rows(member_weights: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Sum_k w_km values_k for values (N, K, ...): (N, M, ...), one batched BLAS matmul."""
+    num_agents, num_input = values.shape[:2]
+    flat = values.reshape(num_agents, num_input, -1)
+    merged = np.matmul(member_weights.transpose(0, 2, 1), flat)
+    return merged.reshape((num_agents, member_weights.shape[2]) + values.shape[2:])
+
+
 def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
                                 member_weights: np.ndarray,
                                 centres: np.ndarray) -> np.ndarray:
     """
     Covariance of each cluster's mixture: members' covariances plus their spread.
 
-    Sigma_m = sum_k w_km (Sigma_k + y_k y_k^T) - c_m c_m^T, per step, in float64.
+    Sigma_m = sum_k w_km (Sigma_k + y_k y_k^T) - c_m c_m^T, per step; ``positions``
+    and ``centres`` in float64.
     """
     xx, yy, xy = covariance_matrices(covariances)
-    x = positions[..., 0].astype(np.float64)
-    y = positions[..., 1].astype(np.float64)
-    second_moments = np.stack([xx + x * x, yy + y * y, xy + x * y], axis=-1)
-    merged = np.einsum('nkm,nktc->nmtc', member_weights, second_moments)
+    x = positions[..., 0]
+    y = positions[..., 1]
     cx = centres[..., 0]
     cy = centres[..., 1]
-    return covariance_parameters(merged[..., 0] - cx * cx, merged[..., 1] - cy * cy,
-                                 merged[..., 2] - cx * cy)
+    merged_xx = _weighted_rows(member_weights, xx + x * x) - cx * cx
+    merged_yy = _weighted_rows(member_weights, yy + y * y) - cy * cy
+    merged_xy = _weighted_rows(member_weights, xy + x * y) - cx * cy
+    return covariance_parameters(merged_xx, merged_yy, merged_xy)
 
 
 def merge_modes(positions: np.ndarray, weights: np.ndarray,
@@ -198,28 +210,33 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     changes or after ``max_iterations`` iterations; the centres returned are always
     the weighted means of the returned assignment.
 
+    Only final points decide assignments, and a centre's final point is the weighted
+    mean of its members' final points, so the iterations run on final points alone and
+    whole trajectories are averaged once, for the final assignment.
+
     Returns (centres (N, M, T, 2), masses (N, M), covariances (N, M, T, 3) or None,
     assignment (N, K), iterations run).
     """
     num_clusters = seed_indices.shape[1]
-    positions64 = positions.astype(np.float64)
-    final_points = positions64[:, :, -1, :]
-    centres = np.take_along_axis(positions64, seed_indices[:, :, None, None], axis=1)
+    final_points = positions[:, :, -1, :].astype(np.float64)
+    centre_finals = _gather(final_points, seed_indices)
     assignment = None
     iterations = 0
     member_weights = mass = None
     while iterations < max_iterations:
-        new_assignment, distances = _assign_to_centres(final_points, centres[:, :, -1, :])
+        new_assignment, distances = _assign_to_centres(final_points, centre_finals)
         new_assignment = _refill_empty_clusters(new_assignment, distances, num_clusters)
         if assignment is not None and np.array_equal(new_assignment, assignment):
             break
         assignment = new_assignment
         member_weights, mass = _cluster_weights(weights, assignment, num_clusters)
-        centres = np.einsum('nkm,nktd->nmtd', member_weights, positions64)
+        centre_finals = _weighted_rows(member_weights, final_points)
         iterations += 1
+    positions64 = positions.astype(np.float64)
+    centres = _weighted_rows(member_weights, positions64)
     merged_covariances = None
     if covariances is not None:
-        merged_covariances = _moment_matched_covariances(positions, covariances,
+        merged_covariances = _moment_matched_covariances(positions64, covariances,
                                                          member_weights, centres)
     return centres, mass, merged_covariances, assignment, iterations
 
@@ -244,10 +261,11 @@ def _check_inputs(positions, probabilities, covariances, num_modes) -> None:
 
 
 def _gather(array: Optional[np.ndarray], indices: np.ndarray) -> Optional[np.ndarray]:
+    """Rows ``indices`` (N, M) along axis 1 of ``array`` (N, K, ...): (N, M, ...)."""
     if array is None:
         return None
-    expand = indices.reshape(indices.shape + (1,) * (array.ndim - 2))
-    return np.take_along_axis(array, expand, axis=1)
+    # Basic-slice copies per (agent, mode); take_along_axis would index every element.
+    return array[np.arange(indices.shape[0])[:, None], indices]
 
 
 def select(positions: np.ndarray, probabilities: np.ndarray,
