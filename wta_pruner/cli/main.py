@@ -6,6 +6,7 @@ error and exit status 2, never a traceback.
 """
 
 import argparse
+import os
 import signal
 import sys
 import time
@@ -128,8 +129,9 @@ def cmd_demo(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
-    from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
+    from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
+    from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
 
     parser = argparse.ArgumentParser(
         prog='wta_pruner', description='Prune 64-mode trajectory forecasts: tools and demo.')
@@ -171,7 +173,13 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument('--nms-distance', type=float, default=2.5, help='metres')
     demo.add_argument('--rate', type=_positive_float, default=2.0, help='replay speed factor')
     demo.set_defaults(func=cmd_demo)
+
+    add_forecasting_commands(sub)
     return parser
+
+
+def _exit_status(result) -> int:
+    return result if isinstance(result, int) else 0
 
 
 def main(argv=None) -> int:
@@ -185,9 +193,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.ros_args = ros_args
     try:
-        return args.func(args)
-    except LogError as error:
-        print(f'wta_pruner {args.command}: error: {error}', file=sys.stderr)
+        return _exit_status(args.func(args))
+    except (LogError, OSError, ValueError) as error:
+        # CheckpointError, UsageError and bad track files are ValueErrors or LogErrors.
+        if os.environ.get('WTA_PRUNER_DEBUG'):
+            raise
+        text = str(error).strip().splitlines()
+        print(f'wta_pruner {args.command}: error: {text[0] if text else type(error).__name__}',
+              file=sys.stderr)
         return EXIT_USAGE
     except argparse.ArgumentTypeError as error:
         parser.error(str(error))

@@ -24,6 +24,11 @@ def float32_field(values) -> array.array:
     return field
 
 
+def uint8_field(values) -> array.array:
+    """Pack ``values`` into an ``array.array('B')`` for a uint8[] field."""
+    return array.array('B', np.ascontiguousarray(values, dtype=np.uint8).tobytes())
+
+
 def float32_values(field) -> np.ndarray:
     """Return a read-only float32 view of a float32[] field."""
     if isinstance(field, array.array):
@@ -95,7 +100,7 @@ def track_frame_to_msg(frame, frame_id: str) -> AgentStateArray:
     return AgentStateArray(
         header=Header(stamp=time_from_ns(frame.stamp_ns), frame_id=frame_id),
         agent_ids=list(frame.agent_ids),
-        agent_types=array.array('B', np.asarray(frame.agent_types, np.uint8).tobytes()),
+        agent_types=uint8_field(frame.agent_types),
         positions=float32_field(frame.positions),
         velocities=float32_field(frame.velocities),
         headings=float32_field(frame.headings))

@@ -27,7 +27,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType, SetParametersResult)
 import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA, Float64
@@ -260,6 +260,23 @@ def forecast_markers(msg: ForecastArray, line_width_m: float = 0.15) -> MarkerAr
     return MarkerArray(markers=markers)
 
 
+def spin_until_shutdown(node: Node, period_s: float = 0.1) -> None:
+    """
+    Spin ``node`` until the context shuts down (SIGINT, SIGTERM, rclpy.shutdown).
+
+    A plain ``rclpy.spin`` can block for good when the signal arrives while the node is
+    still starting up (seen with a model being loaded): polling ``rclpy.ok`` between
+    short waits ends the process within ``period_s`` either way.
+    """
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while node.context.ok():
+            executor.spin_once(timeout_sec=period_s)
+    finally:
+        executor.shutdown()
+
+
 def main(args=None) -> int:
     """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
     exit_code = 0
@@ -267,7 +284,7 @@ def main(args=None) -> int:
     node = None
     try:
         node = WtaPrunerNode()
-        rclpy.spin(node)
+        spin_until_shutdown(node)
     except ConfigurationError as error:
         print(f'wta_pruner_node: error: {error}', file=sys.stderr)
         exit_code = 1

@@ -1,0 +1,268 @@
+"""
+Commands around the reference forecaster: train it, forecast logs, show the WTA failure.
+
+- ``train-forecaster``: fit the K-mode WTA model (or the direct-M reference) on tracks.
+- ``forecast``: write a log of its forecasts with the observed tracks as ground truth.
+- ``wta-report``: the failure the pruner exists for, measured on such logs.
+- ``eth-ucy``: all of it for the five leave-one-scene-out ETH/UCY splits.
+"""
+
+import json
+import os
+import sys
+
+import numpy as np
+
+from wta_pruner.core import datasets
+from wta_pruner.core.analysis import wta_diagnostics
+from wta_pruner.core.metrics import evaluate
+from wta_pruner.core.selection import normalize_probabilities, select
+
+REPORT_METHODS = ('greedy', 'nms', 'merge')
+
+
+class UsageError(ValueError):
+    """Command-line arguments that do not fit together."""
+
+
+def read_tracks(paths, step_s: float) -> list:
+    """Read ETH/UCY ``.txt`` files and generic CSV files into tracks."""
+    tracks = []
+    for path in paths:
+        if path.endswith('.csv'):
+            tracks += datasets.read_csv_tracks(path, step_s)
+        else:
+            tracks += datasets.read_eth_ucy(path, step_s)
+    return tracks
+
+
+def split_parts(args) -> dict:
+    """Train/val/test tracks from ``--eth-ucy ROOT --scene S`` or ``--tracks`` files."""
+    if args.eth_ucy:
+        if not args.scene:
+            raise UsageError('--eth-ucy needs --scene')
+        return datasets.eth_ucy_split(args.eth_ucy, args.scene)
+    if not args.tracks:
+        raise UsageError('give --tracks FILE... or --eth-ucy ROOT --scene NAME')
+    tracks = read_tracks(args.tracks, args.step)
+    return datasets.split_tracks(tracks, by=args.split, seed=args.seed)
+
+
+def windows_of(tracks, config):
+    """(history, future) arrays of every window of ``tracks``."""
+    windows = datasets.make_windows(tracks, config.history_steps, config.future_steps)
+    return windows.history, windows.future
+
+
+def train(args, out=sys.stdout) -> dict:
+    """Train and save a forecaster; returns the training summary."""
+    from wta_pruner.core.forecaster import ForecasterConfig, save_model, train_forecaster
+    parts = split_parts(args)
+    config = ForecasterConfig(history_steps=args.history, future_steps=args.future,
+                              step_s=args.step, num_modes=args.modes, hidden=args.hidden,
+                              agent_type=args.agent_type)
+    train_windows = windows_of(parts['train'], config)
+    val_windows = windows_of(parts['val'], config)
+    print(f'training {config.num_modes}-mode WTA forecaster on {len(train_windows[0])} '
+          f'windows, validating on {len(val_windows[0])}', file=out)
+    model, config, report = train_forecaster(train_windows, val_windows, config,
+                                             epochs=args.epochs, seed=args.seed)
+    summary = {
+        'train_windows': int(len(train_windows[0])), 'val_windows': int(len(val_windows[0])),
+        'epochs_run': report.epochs_run, 'best_epoch': report.best_epoch,
+        'best_val_loss': float(min(report.val_loss)), 'alive_modes': report.alive_modes,
+        'win_counts': report.win_counts, 'seconds': round(report.seconds, 1),
+        'seed': args.seed,
+    }
+    save_model(model, args.out, {'training': summary})
+    print(f'{report.alive_modes} of {config.num_modes} modes win on validation; best epoch '
+          f'{report.best_epoch} of {report.epochs_run}; {report.seconds:.0f} s; saved '
+          f'{args.out}', file=out)
+    if report.warning:
+        print(f'warning: {report.warning}', file=sys.stderr)
+    return summary
+
+
+def forecast(args, out=sys.stdout) -> dict:
+    """Forecast tracks into a log."""
+    from wta_pruner.core.forecaster import load_model
+    from wta_pruner.ros.forecast_log import write_forecast_log
+    model = load_model(args.model)
+    if args.eth_ucy:
+        if not args.scene:
+            raise UsageError('--eth-ucy needs --scene')
+        tracks = datasets.eth_ucy_split(args.eth_ucy, args.scene)[args.part]
+    elif args.tracks:
+        tracks = read_tracks(args.tracks, model.config.step_s)
+    else:
+        raise UsageError('give --tracks FILE... or --eth-ucy ROOT --scene NAME')
+    counts = write_forecast_log(args.out, model, tracks)
+    print(f'wrote {args.out}: {counts["forecast_messages"]} forecast messages '
+          f'({counts["agent_forecasts"]} agent forecasts, K={model.config.num_modes}) and '
+          f'{counts["track_messages"]} track messages from {counts["scenes"]} scenes', file=out)
+    return counts
+
+
+def _mean(values) -> float:
+    values = np.concatenate(values) if values else np.zeros(0)
+    return float(np.mean(values)) if values.size else float('nan')
+
+
+def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
+    """Oracle, greedy / NMS / merge at M, redundancy and mass near the truth, from logs."""
+    from wta_pruner.ros.log_data import forecast_batches, load_tracks, read_forecasts
+    from wta_pruner.ros.mcap_log import LogReader
+    rows = {name: {'min_ade': [], 'min_fde': [], 'brier_min_fde': [], 'miss': []}
+            for name in ('oracle',) + REPORT_METHODS}
+    redundant, mass = [], []
+    agents = 0
+    for path in paths:
+        reader = LogReader(path)
+        tracks = load_tracks(reader)
+        for _, msg in read_forecasts(reader):
+            for batch in forecast_batches(msg):
+                truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
+                                              batch.positions.shape[2])
+                keep = valid.any(axis=1)
+                if not keep.any():
+                    continue
+                positions, weights = batch.positions[keep], batch.probabilities[keep]
+                truth, valid = truth[keep], valid[keep]
+                agents += int(keep.sum())
+                results = {'oracle': (positions, normalize_probabilities(weights))}
+                for method in REPORT_METHODS:
+                    kept = select(positions, weights, method=method, num_modes=num_modes,
+                                  nms_distance=nms_distance)
+                    results[method] = (kept.positions, kept.probabilities)
+                for name, (modes, probabilities) in results.items():
+                    metrics = evaluate(modes, probabilities, truth, valid)
+                    for metric in rows[name]:
+                        rows[name][metric].append(getattr(metrics, metric))
+                diagnostics = wta_diagnostics(positions, weights, truth, valid)
+                redundant.append(diagnostics['redundant_modes'])
+                mass.append(diagnostics['mass_near_truth'])
+    report = {'agents': agents, 'modes_kept': num_modes, 'nms_distance_m': nms_distance,
+              'redundant_modes_within_1m': _mean(redundant),
+              'weight_mass_within_2m_of_truth': _mean(mass)}
+    for name, values in rows.items():
+        report[name] = {('miss_rate' if k == 'miss' else k): _mean(v) for k, v in values.items()}
+    return report
+
+
+def format_wta_reports(reports: dict) -> str:
+    """One row per scene: oracle and M-mode minADE/minFDE, redundancy, mass near truth."""
+    header = ['scene', 'agents', 'K=64 ADE/FDE']
+    first = next(iter(reports.values()))
+    m = first['modes_kept']
+    header += [f'{name} M={m} ADE/FDE' for name in REPORT_METHODS]
+    header += ['redundant <1m', 'mass <2m']
+    lines = [header]
+    for scene, report in reports.items():
+        line = [scene, str(report['agents'])]
+        for name in ('oracle',) + REPORT_METHODS:
+            line.append(f'{report[name]["min_ade"]:.2f}/{report[name]["min_fde"]:.2f}')
+        line += [f'{report["redundant_modes_within_1m"]:.1f}',
+                 f'{report["weight_mass_within_2m_of_truth"]:.3f}']
+        lines.append(line)
+    widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
+    text = ['  '.join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
+                      enumerate(zip(line, widths))) for line in lines]
+    text.insert(1, '  '.join('-' * w for w in widths))
+    text.append(f'NMS threshold {first["nms_distance_m"]:g} m (also seeds merge); redundant: '
+                'modes ending within 1 m of a higher-weighted mode (of 64); mass: weight of '
+                'the modes ending within 2 m of the true final point.')
+    return '\n'.join(text)
+
+
+def wta_report(args, out=sys.stdout) -> dict:
+    """Print (and write as JSON) the WTA failure report of logs."""
+    report = wta_report_of_logs(args.logs, args.modes, args.nms_distance)
+    print(format_wta_reports({'logs': report}), file=out)
+    if args.json:
+        with open(args.json, 'w', encoding='utf-8') as stream:
+            json.dump(report, stream, indent=2)
+    return report
+
+
+def eth_ucy_experiment(args, out=sys.stdout) -> dict:
+    """Train, forecast and report every leave-one-scene-out split; reuse trained models."""
+    reports = {}
+    for scene in args.scenes:
+        scene_dir = os.path.join(args.out, scene)
+        model_dir = os.path.join(scene_dir, 'model')
+        log = os.path.join(scene_dir, 'test_forecasts.mcap')
+        if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
+            print(f'== {scene}: training', file=out)
+            train(_Namespace(eth_ucy=args.data, scene=scene, out=model_dir, history=8,
+                             future=12, step=0.4, modes=64, hidden=args.hidden,
+                             agent_type=2, epochs=args.epochs, seed=args.seed), out)
+        if not os.path.isfile(log) or args.retrain:
+            forecast(_Namespace(model=model_dir, eth_ucy=args.data, scene=scene, part='test',
+                                out=log, tracks=None), out)
+        reports[scene] = wta_report_of_logs([log], args.modes, args.nms_distance)
+    print(format_wta_reports(reports), file=out)
+    path = os.path.join(args.out, 'wta_failure.json')
+    with open(path, 'w', encoding='utf-8') as stream:
+        json.dump(reports, stream, indent=2)
+    print(f'wrote {path}', file=out)
+    return reports
+
+
+class _Namespace:
+    def __init__(self, **values):
+        self.__dict__.update(values)
+
+
+def add_commands(sub) -> None:
+    """Register the forecaster commands on the ``wta_pruner`` parser."""
+    def track_source(parser):
+        parser.add_argument('--tracks', nargs='+', metavar='FILE',
+                            help='ETH/UCY .txt (frame id x y) or CSV (t,agent_id,x,y) files')
+        parser.add_argument('--eth-ucy', metavar='ROOT',
+                            help='ETH/UCY folder with the eth/hotel/univ/zara1/zara2 splits')
+        parser.add_argument('--scene', choices=datasets.ETH_UCY_SCENES,
+                            help='with --eth-ucy: the leave-one-out split')
+
+    training = sub.add_parser('train-forecaster', help='train the K-mode WTA forecaster')
+    track_source(training)
+    training.add_argument('--out', required=True, help='model folder to write')
+    training.add_argument('--split', choices=('time', 'agent'), default='time',
+                          help='with --tracks: how to hold out validation data')
+    training.add_argument('--history', type=int, default=8, help='observed steps H')
+    training.add_argument('--future', type=int, default=12, help='future steps T')
+    training.add_argument('--step', type=float, default=0.4, help='seconds per step')
+    training.add_argument('--modes', type=int, default=64,
+                          help='K (64; 5 gives the direct-M reference model)')
+    training.add_argument('--hidden', type=int, default=256)
+    training.add_argument('--agent-type', type=int, default=2)
+    training.add_argument('--epochs', type=int, default=60)
+    training.add_argument('--seed', type=int, default=0)
+    training.set_defaults(func=train)
+
+    forecasting = sub.add_parser('forecast', help="write a log of the model's forecasts")
+    track_source(forecasting)
+    forecasting.add_argument('--model', required=True, help='folder from train-forecaster')
+    forecasting.add_argument('--part', choices=('train', 'val', 'test'), default='test',
+                             help='with --eth-ucy: which part of the split')
+    forecasting.add_argument('--out', required=True, help='MCAP log to write')
+    forecasting.set_defaults(func=forecast)
+
+    report = sub.add_parser('wta-report', help='measure the WTA failure on forecast logs')
+    report.add_argument('logs', nargs='+', help='logs written by forecast')
+    report.add_argument('--modes', type=int, default=5, help='M')
+    report.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    report.add_argument('--json', help='also write the report here')
+    report.set_defaults(func=wta_report)
+
+    experiment = sub.add_parser('eth-ucy', help='train, forecast and report every ETH/UCY split')
+    experiment.add_argument('--data', default='../shared/data/eth_ucy', help='ETH/UCY root')
+    experiment.add_argument('--out', default='out/eth_ucy', help='models, logs and JSON')
+    experiment.add_argument('--scenes', nargs='+', choices=datasets.ETH_UCY_SCENES,
+                            default=list(datasets.ETH_UCY_SCENES))
+    experiment.add_argument('--modes', type=int, default=5, help='M')
+    experiment.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    experiment.add_argument('--hidden', type=int, default=256)
+    experiment.add_argument('--epochs', type=int, default=60)
+    experiment.add_argument('--seed', type=int, default=0)
+    experiment.add_argument('--retrain', action='store_true', help='ignore saved models')
+    experiment.set_defaults(func=eth_ucy_experiment)
