@@ -155,11 +155,14 @@ def format_wta_reports(reports: dict) -> str:
     first = next(iter(reports.values()))
     m = first['modes_kept']
     header += [f'{name} M={m} ADE/FDE' for name in REPORT_METHODS]
+    direct = 'direct' in first
+    if direct:
+        header.append(f'direct M={m} ADE/FDE')
     header += ['redundant <1m', 'mass <2m']
     lines = [header]
     for scene, report in reports.items():
         line = [scene, str(report['agents'])]
-        for name in ('oracle',) + REPORT_METHODS:
+        for name in ('oracle',) + REPORT_METHODS + (('direct',) if direct else ()):
             line.append(f'{report[name]["min_ade"]:.2f}/{report[name]["min_fde"]:.2f}')
         line += [f'{report["redundant_modes_within_1m"]:.1f}',
                  f'{report["weight_mass_within_2m_of_truth"]:.3f}']
@@ -168,9 +171,12 @@ def format_wta_reports(reports: dict) -> str:
     text = ['  '.join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
                       enumerate(zip(line, widths))) for line in lines]
     text.insert(1, '  '.join('-' * w for w in widths))
-    text.append(f'NMS threshold {first["nms_distance_m"]:g} m (also seeds merge); redundant: '
-                'modes ending within 1 m of a higher-weighted mode (of 64); mass: weight of '
-                'the modes ending within 2 m of the true final point.')
+    note = (f'NMS threshold {first["nms_distance_m"]:g} m (also seeds merge); redundant: '
+            'modes ending within 1 m of a higher-weighted mode (of 64); mass: weight of the '
+            'modes ending within 2 m of the true final point.')
+    if direct:
+        note += f' direct: the same network trained for {m} modes.'
+    text.append(note)
     return '\n'.join(text)
 
 
@@ -185,21 +191,32 @@ def wta_report(args, out=sys.stdout) -> dict:
 
 
 def eth_ucy_experiment(args, out=sys.stdout) -> dict:
-    """Train, forecast and report every leave-one-scene-out split; reuse trained models."""
+    """
+    Train, forecast and report every leave-one-scene-out split; reuse trained models.
+
+    Per scene: the 64-mode WTA model and the paper's reference row, the same network
+    trained directly for M modes, both on the split's train part with early stopping
+    on its val part, then forecasting the test scene.
+    """
     reports = {}
     for scene in args.scenes:
         scene_dir = os.path.join(args.out, scene)
-        model_dir = os.path.join(scene_dir, 'model')
-        log = os.path.join(scene_dir, 'test_forecasts.mcap')
-        if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
-            print(f'== {scene}: training', file=out)
-            train(_Namespace(eth_ucy=args.data, scene=scene, out=model_dir, history=8,
-                             future=12, step=0.4, modes=64, hidden=args.hidden,
-                             agent_type=2, epochs=args.epochs, seed=args.seed), out)
-        if not os.path.isfile(log) or args.retrain:
-            forecast(_Namespace(model=model_dir, eth_ucy=args.data, scene=scene, part='test',
-                                out=log, tracks=None), out)
-        reports[scene] = wta_report_of_logs([log], args.modes, args.nms_distance)
+        logs = {}
+        for name, modes in (('wta', 64), ('direct', args.modes)):
+            model_dir = os.path.join(scene_dir, f'model_{name}')
+            log = os.path.join(scene_dir, f'test_forecasts_{name}.mcap')
+            if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
+                print(f'== {scene}: training the {modes}-mode model', file=out)
+                train(_Namespace(eth_ucy=args.data, scene=scene, out=model_dir, history=8,
+                                 future=12, step=0.4, modes=modes, hidden=args.hidden,
+                                 agent_type=2, epochs=args.epochs, seed=args.seed), out)
+            if not os.path.isfile(log) or args.retrain:
+                forecast(_Namespace(model=model_dir, eth_ucy=args.data, scene=scene,
+                                    part='test', out=log, tracks=None), out)
+            logs[name] = log
+        reports[scene] = wta_report_of_logs([logs['wta']], args.modes, args.nms_distance)
+        direct = wta_report_of_logs([logs['direct']], args.modes, args.nms_distance)
+        reports[scene]['direct'] = direct['oracle']
     print(format_wta_reports(reports), file=out)
     path = os.path.join(args.out, 'wta_failure.json')
     with open(path, 'w', encoding='utf-8') as stream:

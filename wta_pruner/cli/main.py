@@ -127,6 +127,24 @@ def cmd_demo(args) -> int:
     return run_demo(args)
 
 
+def cmd_toy(args) -> int:
+    """Run the paper's 2D example (its Figure 3) and write the six-panel figure."""
+    from wta_pruner.core.toy import NUM_MERGED, plot_toy, run_toy, WEIGHTS
+    result = run_toy(args.seed)
+    plot_toy(result, args.out)
+
+    def top(fit, count=NUM_MERGED):
+        order = fit.weights.argsort()[::-1][:count]
+        return ', '.join(f'({x:.1f}, {y:.1f}) {w:.2f}' for (x, y), w in zip(
+            fit.means[order], fit.weights[order]))
+    print(f'true components (weights {", ".join(f"{w:g}" for w in WEIGHTS)}); top '
+          f'{NUM_MERGED} modes by weight:')
+    for name in ('gmm', 'kmeans', 'wta', 'wta_em', 'merged'):
+        print(f'  {name:>7}: {top(getattr(result, name))}')
+    print(f'wrote {args.out}')
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
@@ -173,6 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument('--nms-distance', type=float, default=2.5, help='metres')
     demo.add_argument('--rate', type=_positive_float, default=2.0, help='replay speed factor')
     demo.set_defaults(func=cmd_demo)
+
+    toy = sub.add_parser('toy', help="the paper's minimal 2D example (Figure 3)")
+    toy.add_argument('--out', default='toy.png', help='PNG to write')
+    toy.add_argument('--seed', type=int, default=0)
+    toy.set_defaults(func=cmd_toy)
 
     add_forecasting_commands(sub)
     return parser

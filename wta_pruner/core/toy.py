@@ -14,38 +14,45 @@ Data. Three well separated Gaussian behaviours with unequal weights (``WEIGHTS``
 - C, weight 0.2, compact (std 0.4) at (1, 7.5).
 
 The heaviest behaviour is also the broadest on purpose: quantisation puts a number of
-centres on a behaviour that grows with its spread, so with ``NUM_MODES`` = 10 modes A is
-over-segmented into about seven cells (one central mode and a ring), B into two and C
-into one. Each of A's modes then holds less probability mass than B's two halves, and the
-WTA top three by weight are C and the two halves of B: the most likely behaviour is not
-among them at all. That is the paper's "uninformative weights" in its plainest form.
+centres on a behaviour that grows with its spread, so with ``NUM_MODES`` = 9 modes A is
+over-segmented into six cells (one central mode and a ring of five), B into two halves
+and C into one. Each of A's modes then holds less mass (central about 0.12, ring about
+0.07) than B's halves (about 0.15), and the WTA top three by weight are C and the two
+halves of B: the most likely behaviour is not among them at all. That is the paper's
+"uninformative weights" in its plainest form.
 
 Fits with ``NUM_MODES`` components, each returned as a :class:`ModeFit`:
 
 (b) a GMM (isotropic components) fitted by maximum likelihood with Adam, started as an
     untrained mixture head would be: all means jittered around the data mean, one common
-    sigma and uniform weights. Gradient descent leaves most components unused (weight near
-    zero, parked between behaviours) and piles the rest on few places, so its K means are
-    far less diverse than K-means' (mode collapse);
-(c) K-means (Lloyd) from a k-means++ seeding drawn with the seed;
-(d) the WTA objective by gradient descent (Adam) from the same seeding: per sample the
-    squared distance to the nearest mean (only the winner gets a gradient) plus the
-    cross-entropy of the logits on the winner's index, so the weights become the winner
-    frequencies. Same objective as K-means, hence the same centres;
+    sigma and uniform weights. It models A's spread with one broad component and leaves
+    the other components unused (weight near zero, parked between behaviours) or piled on
+    B: as K hypotheses its means are far less diverse than K-means' (mode collapse);
+(c) K-means (Lloyd), the best of ``KMEANS_RESTARTS`` k-means++ seedings drawn with the
+    seed (restarts make the split 6 / 2 / 1 of A / B / C the rule rather than luck);
+(d) the WTA objective by plain gradient descent from the seeding of the kept K-means run:
+    per sample the squared distance to the nearest mean (only the winner gets a gradient)
+    plus the cross-entropy of the logits on the winner's index, so the weights become the
+    winner frequencies. Same objective and start as (c), only the optimiser differs; it
+    ends on a fixed point of Lloyd's algorithm, usually K-means' own;
 (e) WTA followed by one EM update of the weights: responsibilities
     ``p_k N(x | mu_k, s^2 I) / sum_z p_z N(x | mu_z, s^2 I)`` in log space, new weights the
     mean responsibilities. ``s`` is taken from the WTA modes themselves: the median
     distance from a mode to its nearest other mode, i.e. the scale at which neighbouring
-    modes share mass;
+    modes share mass (about 2.7 here);
 (f) probability-weighted merging of the WTA modes into ``NUM_MERGED`` = 3: seeds greedy by
     weight with NMS-style suppression within ``MERGE_RADIUS``, then weighted K-means on
     the modes (centre = sum p_k mu_k / sum p_k over its members, weight = member mass).
 
-What one EM step does here, measured: the means stay fixed, so it can only move mass
-between neighbouring modes of the same behaviour. It moves mass from A's ring to A's
-central mode (about +20 % for that mode) while each behaviour keeps its total; that is
-often not enough to lift A's central mode above B's halves, so in this example the EM
-top three do not reliably cover all three behaviours (merging does).
+Measured over seeds 0-19: the WTA top three miss A in 20 of 20; merging recovers all
+three means within 0.18 and the weights within 0.03 in 20 of 20. One EM step keeps the
+means, so it can only move mass between neighbouring modes: it moves it from A's ring to
+A's central mode (+8 % to +19 %, median +18 %) while each behaviour's total changes by
+less than 0.01. That is a near fixed point by construction (WTA weights are the cell
+masses, so the mixture already matches the data's mass), and the lift is often too small
+to carry A's central mode (about 0.12) past B's halves (about 0.15): the EM top three
+cover all three behaviours in only 8 of 20 seeds. Merging, not the EM step, is what
+fixes the ranking in this example.
 """
 
 from dataclasses import dataclass
@@ -293,7 +300,22 @@ def merge_modes(means: np.ndarray, weights: np.ndarray, num_merged: int = NUM_ME
 
 
 def run_toy(seed: int = 0) -> ToyResult:
-    """Draw the data for ``seed`` and run every fit of the example."""
+    """
+    Draw the data for ``seed`` and run every fit of the example.
+
+    Torch runs on one thread meanwhile (restored afterwards): the tensors are small, and
+    intra-op threads only lose time when the CPU is shared.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run_toy(seed)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run_toy(seed: int) -> ToyResult:
+    """Run the example for ``seed`` (see :func:`run_toy`)."""
     rng = np.random.default_rng(seed)
     samples, labels = sample_mixture(NUM_SAMPLES, rng)
     kmeans, init_means = None, None
@@ -358,7 +380,8 @@ def plot_toy(result: ToyResult, path) -> None:
                            textcoords='offset points', fontsize=8)
     panels[0].set_title('(a) data: 3 true components, 1-sigma ellipses')
     fits = [
-        (result.gmm, 'tab:purple', f'(b) GMM by gradient descent, K={NUM_MODES}'),
+        (result.gmm, 'tab:purple', f'(b) GMM by gradient descent, K={NUM_MODES}: '
+         f'{int((result.gmm.weights < 0.01).sum())} with w < 0.01'),
         (result.kmeans, 'tab:brown', f'(c) K-means, K={NUM_MODES}'),
         (result.wta, 'tab:red', f'(d) WTA by gradient descent, K={NUM_MODES}'),
         (result.wta_em, 'tab:cyan',

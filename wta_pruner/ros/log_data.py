@@ -11,7 +11,8 @@ from typing import Iterator, List, Optional
 import numpy as np
 
 from wta_pruner.core.tracks import TrackHistory
-from wta_pruner.ros.conversions import agent_state_positions, float32_values, stamp_to_ns
+from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
+                                        stamp_to_ns)
 from wta_pruner.ros.mcap_log import LogError, LogReader
 
 FORECAST_TYPE = 'wta_pruner_msgs/msg/ForecastArray'
@@ -60,17 +61,24 @@ class ForecastBatch:
     positions: np.ndarray  # (N, M, T, 2)
     probabilities: np.ndarray  # (N, M)
     current: np.ndarray  # (N, 2)
+    headings: np.ndarray  # (N,) yaw of current_pose
+    covariances: Optional[np.ndarray] = None  # (N, M, T, 3) when every agent has them
 
 
 def forecast_batches(msg) -> List[ForecastBatch]:
-    """Split a ForecastArray into batches of agents with equal (M, T, time step)."""
+    """Split a ForecastArray into batches of agents with equal (M, T, time step, covs)."""
     groups = {}
     for agent in msg.agents:
-        key = (agent.num_modes, agent.num_steps, stamp_to_ns(agent.time_step))
+        key = (agent.num_modes, agent.num_steps, stamp_to_ns(agent.time_step),
+               len(agent.covariances) > 0)
         groups.setdefault(key, []).append(agent)
     stamp = stamp_to_ns(msg.header.stamp)
     batches = []
-    for (num_modes, num_steps, step_ns), agents in groups.items():
+    for (num_modes, num_steps, step_ns, has_covariances), agents in groups.items():
+        covariances = None
+        if has_covariances:
+            covariances = np.stack([float32_values(a.covariances) for a in agents]).reshape(
+                len(agents), num_modes, num_steps, 3).astype(np.float64)
         batches.append(ForecastBatch(
             stamp_ns=stamp, step_ns=step_ns, agent_ids=[a.agent_id for a in agents],
             positions=np.stack([float32_values(a.positions) for a in agents]).reshape(
@@ -78,7 +86,9 @@ def forecast_batches(msg) -> List[ForecastBatch]:
             probabilities=np.stack([float32_values(a.probabilities) for a in agents]).astype(
                 np.float64),
             current=np.array([[a.current_pose.position.x, a.current_pose.position.y]
-                              for a in agents])))
+                              for a in agents]),
+            headings=np.array([heading_of(a.current_pose) for a in agents]),
+            covariances=covariances))
     return batches
 
 
@@ -86,3 +96,45 @@ def read_forecasts(reader: LogReader, topic: Optional[str] = None) -> Iterator[t
     """(LogMessage, ForecastArray) of the log's forecast topic, in log-time order."""
     topic = only_topic_of_type(reader, FORECAST_TYPE, topic)
     yield from reader.decoded([topic])
+
+
+def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
+    """
+    Read every agent forecast of the logs that has ground truth, as one HeadData.
+
+    Only forecasts of the most common (K, T) are kept (a head is for one K and T);
+    returns (HeadData, number of forecasts skipped for another shape or no truth).
+    """
+    from wta_pruner.core.em_fit import HeadData
+    chunks = {}
+    skipped = 0
+    for path in paths:
+        reader = LogReader(path)
+        tracks = load_tracks(reader)
+        for _, msg in read_forecasts(reader, topic):
+            for batch in forecast_batches(msg):
+                truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
+                                              batch.positions.shape[2])
+                keep = valid.any(axis=1)
+                skipped += int((~keep).sum())
+                if not keep.any():
+                    continue
+                key = batch.positions.shape[1:3]
+                chunks.setdefault(key, []).append((batch, keep, truth[keep], valid[keep]))
+    if not chunks:
+        raise LogError(f'no forecasts with ground truth in {", ".join(paths)}')
+    key = max(chunks, key=lambda k: sum(int(c[1].sum()) for c in chunks[k]))
+    skipped += sum(int(c[1].sum()) for k, v in chunks.items() if k != key for c in v)
+    parts = chunks[key]
+    with_covariances = all(batch.covariances is not None for batch, *_ in parts)
+
+    def stack(name):
+        return np.concatenate([getattr(batch, name)[keep] for batch, keep, *_ in parts])
+
+    data = HeadData(
+        positions=stack('positions'), probabilities=stack('probabilities'),
+        covariances=stack('covariances') if with_covariances else None,
+        truth=np.concatenate([p[2] for p in parts]), valid=np.concatenate([p[3] for p in parts]),
+        current=stack('current'), headings=stack('headings'),
+        groups=np.concatenate([np.asarray(batch.agent_ids)[keep] for batch, keep, *_ in parts]))
+    return data, skipped

@@ -1,0 +1,80 @@
+"""
+The E-step of one-step EM: how much each mode explains the ground truth.
+
+w_k = p_k N(y* | y_k, S_k) / sum_z p_z N(y* | y_z, S_z), with N the product over the
+valid steps of bivariate Gaussians from the forecast's own (sigma_x, sigma_y, rho), or
+a fixed isotropic sigma where a forecast has none (as with EMP). Computed in log space
+with logsumexp: with tens of steps the likelihoods underflow.
+
+``temperature`` divides the log-likelihood before normalising. A 64-mode WTA forecaster
+has small sigmas, and the product over 12 steps makes w almost one-hot (the WTA label
+again); a temperature above 1 shares mass among neighbouring modes, which is the point
+of the EM step. Numpy only.
+"""
+
+from typing import Optional
+
+import numpy as np
+
+LOG_TWO_PI = float(np.log(2.0 * np.pi))
+
+
+def trajectory_log_likelihood(positions: np.ndarray, covariances: Optional[np.ndarray],
+                              truth: np.ndarray, valid: np.ndarray,
+                              sigma_m: float = 1.0) -> np.ndarray:
+    """
+    Return log N(y* | y_k, S_k) (N, K): the sum over valid steps of 2D Gaussian terms.
+
+    ``covariances`` (N, K, T, 3) as [sigma_x, sigma_y, rho], or None for an isotropic
+    ``sigma_m``. Invalid steps contribute nothing.
+    """
+    delta = truth[:, None, :, :] - positions  # (N, K, T, 2)
+    if covariances is None:
+        sigma_x = sigma_y = np.full(delta.shape[:-1], float(sigma_m))
+        rho = np.zeros(delta.shape[:-1])
+    else:
+        sigma_x = covariances[..., 0].astype(np.float64)
+        sigma_y = covariances[..., 1].astype(np.float64)
+        rho = covariances[..., 2].astype(np.float64)
+    dx = delta[..., 0] / sigma_x
+    dy = delta[..., 1] / sigma_y
+    one_minus = 1.0 - rho * rho
+    quadratic = (dx * dx + dy * dy - 2.0 * rho * dx * dy) / one_minus
+    per_step = -(0.5 * quadratic + np.log(sigma_x) + np.log(sigma_y)
+                 + 0.5 * np.log(one_minus) + LOG_TWO_PI)
+    return (per_step * valid[:, None, :]).sum(axis=-1)
+
+
+def logsumexp(values: np.ndarray, axis: int = -1, keepdims: bool = False) -> np.ndarray:
+    """Return log(sum(exp(values))) along ``axis`` without overflow or underflow."""
+    peak = np.max(values, axis=axis, keepdims=True)
+    peak = np.where(np.isfinite(peak), peak, 0.0)
+    total = np.log(np.sum(np.exp(values - peak), axis=axis, keepdims=True)) + peak
+    return total if keepdims else np.squeeze(total, axis=axis)
+
+
+def log_weights(probabilities: np.ndarray) -> np.ndarray:
+    """Log of weights normalised per row; all-zero rows count as uniform."""
+    p = np.asarray(probabilities, dtype=np.float64)
+    total = p.sum(axis=-1, keepdims=True)
+    p = np.where(total > 0, p / np.where(total > 0, total, 1.0), 1.0 / p.shape[-1])
+    with np.errstate(divide='ignore'):
+        return np.log(p)
+
+
+def responsibilities(positions: np.ndarray, probabilities: np.ndarray,
+                     covariances: Optional[np.ndarray], truth: np.ndarray, valid: np.ndarray,
+                     sigma_m: float = 1.0, temperature: float = 1.0) -> np.ndarray:
+    """Return the E-step weights w (N, K), rows summing to 1; ``temperature`` > 0."""
+    if temperature <= 0:
+        raise ValueError(f'temperature must be > 0, got {temperature}')
+    log_joint = log_weights(probabilities) + trajectory_log_likelihood(
+        positions, covariances, truth, valid, sigma_m) / temperature
+    return np.exp(log_joint - logsumexp(log_joint, axis=1, keepdims=True))
+
+
+def entropy(weights: np.ndarray) -> np.ndarray:
+    """Return the entropy (nats) of each row of weights."""
+    with np.errstate(divide='ignore', invalid='ignore'):
+        terms = np.where(weights > 0, weights * np.log(weights), 0.0)
+    return -terms.sum(axis=-1)

@@ -1,0 +1,169 @@
+"""
+Fitting the one-step-EM probability head on forecasts with known ground truth.
+
+The data: K-mode forecasts the upstream model did not train on, with ground truth. For
+each temperature of a grid, the head is trained on the E-step responsibilities at that
+temperature with the soft cross-entropy, early-stopped on the validation NLL of the
+ground truth under the rescored K-mode mixture (a proper score, at temperature 1); the
+temperature with the best validation NLL wins. Torch and numpy; no ROS.
+"""
+
+from dataclasses import dataclass, replace
+import hashlib
+import sys
+import time
+from typing import Optional
+
+import numpy as np
+import torch
+
+from wta_pruner.core.em import entropy, log_weights, logsumexp, trajectory_log_likelihood
+from wta_pruner.core.em_head import (head_features, HeadConfig, ProbabilityHead,
+                                     soft_cross_entropy)
+
+DEFAULT_TEMPERATURES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+
+
+@dataclass
+class HeadData:
+    """Forecasts with ground truth: everything the head and the E-step need."""
+
+    positions: np.ndarray  # (N, K, T, 2)
+    probabilities: np.ndarray  # (N, K)
+    covariances: Optional[np.ndarray]  # (N, K, T, 3) or None
+    truth: np.ndarray  # (N, T, 2)
+    valid: np.ndarray  # (N, T)
+    current: np.ndarray  # (N, 2)
+    headings: np.ndarray  # (N,)
+    groups: np.ndarray  # (N,) track ids, for splits by track
+
+    def __len__(self) -> int:
+        """Count the agent forecasts."""
+        return len(self.probabilities)
+
+    def subset(self, rows: np.ndarray) -> 'HeadData':
+        """Select rows."""
+        return HeadData(*(None if value is None else value[rows] for value in (
+            self.positions, self.probabilities, self.covariances, self.truth, self.valid,
+            self.current, self.headings, self.groups)))
+
+    def digest(self) -> str:
+        """Hash the data the head is trained on (positions, weights, truth)."""
+        sha = hashlib.sha256()
+        for array in (self.positions, self.probabilities, self.truth, self.valid):
+            sha.update(np.ascontiguousarray(array).tobytes())
+        return sha.hexdigest()
+
+
+def split_by_track(data: HeadData, val_fraction: float, seed: int) -> tuple:
+    """Split into train and validation by track id, deterministic for a seed."""
+    tracks = np.unique(data.groups)
+    rng = np.random.default_rng(seed)
+    held_out = set(rng.permutation(tracks)[:max(1, int(round(val_fraction * len(tracks))))])
+    is_val = np.array([group in held_out for group in data.groups])
+    return data.subset(np.flatnonzero(~is_val)), data.subset(np.flatnonzero(is_val))
+
+
+def mixture_nll(log_probabilities: np.ndarray, log_likelihood: np.ndarray) -> np.ndarray:
+    """Return -log sum_k p_k N_k per agent (N,) from log weights and log-likelihoods."""
+    return -logsumexp(log_probabilities + log_likelihood, axis=1)
+
+
+@dataclass
+class FitReport:
+    """What the fit did: the temperature grid, the chosen one, and validation scores."""
+
+    temperature: float
+    entropy_nats: float
+    val_nll_before: float
+    val_nll_after: float
+    by_temperature: dict
+    epochs: int
+    seconds: float
+
+
+def _train_one(config, features, log_p, targets, val_features, val_log_p, val_loglik,
+               epochs, batch_size, learning_rate, patience, seed):
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    head = ProbabilityHead(config)
+    optimiser = torch.optim.Adam(head.parameters(), lr=learning_rate)
+    best = (float(np.mean(mixture_nll(val_log_p.numpy(), val_loglik))), 0,
+            {k: v.clone() for k, v in head.state_dict().items()})
+    epoch = 0
+    for epoch in range(1, epochs + 1):
+        order = torch.as_tensor(rng.permutation(len(features)))
+        for start in range(0, len(order), batch_size):
+            index = order[start:start + batch_size]
+            loss = soft_cross_entropy(head(features[index], log_p[index]), targets[index])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        with torch.no_grad():
+            new_log_p = torch.log_softmax(head(val_features, val_log_p), dim=1).numpy()
+        val_nll = float(np.mean(mixture_nll(new_log_p, val_loglik)))
+        if val_nll < best[0]:
+            best = (val_nll, epoch, {k: v.clone() for k, v in head.state_dict().items()})
+        elif epoch - best[1] >= patience:
+            break
+    head.load_state_dict(best[2])
+    head.eval()
+    return head, best[0], epoch
+
+
+def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
+             temperatures=DEFAULT_TEMPERATURES, epochs: int = 40, batch_size: int = 256,
+             learning_rate: float = 3e-3, patience: int = 5, seed: int = 0,
+             progress=sys.stderr) -> tuple:
+    """
+    Fit the head; return (head, report). The config gets the chosen temperature.
+
+    ``config.position_scale`` is measured on ``train`` (RMS of the local final points).
+    """
+    started = time.monotonic()
+    if len(train) == 0 or len(val) == 0:
+        raise ValueError('need forecasts with ground truth in both train and validation')
+    finals = train.positions[:, :, -1, :] - train.current[:, None, :]
+    config = replace(config, position_scale=float(max(np.sqrt(np.mean(finals ** 2)), 1e-2)),
+                     data_hash=train.digest())
+
+    def tensors(data):
+        features = torch.from_numpy(head_features(data.positions, data.probabilities,
+                                                  data.current, data.headings, config))
+        log_p = torch.from_numpy(log_weights(data.probabilities).astype(np.float32))
+        loglik = trajectory_log_likelihood(data.positions, data.covariances, data.truth,
+                                           data.valid, config.sigma_m)
+        return features, log_p, loglik
+
+    features, log_p, loglik = tensors(train)
+    val_features, val_log_p, val_loglik = tensors(val)
+    before = float(np.mean(mixture_nll(val_log_p.numpy(), val_loglik)))
+    results = {}
+    best = None
+    for temperature in temperatures:
+        joint = log_p.numpy() + loglik / temperature
+        targets = np.exp(joint - logsumexp(joint, axis=1, keepdims=True))
+        head, val_nll, ran = _train_one(
+            replace(config, temperature=float(temperature)), features, log_p,
+            torch.from_numpy(targets.astype(np.float32)), val_features, val_log_p,
+            val_loglik, epochs, batch_size, learning_rate, patience, seed)
+        results[float(temperature)] = {'val_nll': val_nll,
+                                       'entropy_nats': float(np.mean(entropy(targets))),
+                                       'epochs': ran}
+        if progress is not None:
+            progress.write(f'temperature {temperature:g}: responsibility entropy '
+                           f'{results[float(temperature)]["entropy_nats"]:.2f} nats, '
+                           f'validation NLL {val_nll:.3f} (before {before:.3f}), '
+                           f'{ran} epochs\n')
+        if best is None or val_nll < best[1]:
+            best = (head, val_nll, float(temperature))
+    head, val_nll, temperature = best
+    head.config.training = {'by_temperature': {str(k): v for k, v in results.items()},
+                            'val_nll_before': before, 'val_nll_after': val_nll,
+                            'train_forecasts': len(train), 'val_forecasts': len(val)}
+    report = FitReport(temperature=temperature,
+                       entropy_nats=results[temperature]['entropy_nats'],
+                       val_nll_before=before, val_nll_after=val_nll, by_temperature=results,
+                       epochs=results[temperature]['epochs'],
+                       seconds=time.monotonic() - started)
+    return head, report
