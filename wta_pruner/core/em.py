@@ -74,7 +74,7 @@ def responsibilities(positions: np.ndarray, probabilities: np.ndarray,
 
 
 def entropy(weights: np.ndarray) -> np.ndarray:
-    """Return the entropy (nats) of each row of weights."""
+    """Measure the Shannon entropy, in nats, of each row of weights."""
     with np.errstate(divide='ignore', invalid='ignore'):
         terms = np.where(weights > 0, weights * np.log(weights), 0.0)
     return -terms.sum(axis=-1)
