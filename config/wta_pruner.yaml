@@ -11,6 +11,10 @@ wta_pruner:
     nms_distance_m: 2.5
     # most K-means iterations per message for merge
     merge_max_iterations: 10
+    # EM probability head from wta_pruner fit-em; empty: no rescoring
+    em_head_path: ''
+    # reject agents whose K/T does not fit the head (else: passed on unrescored)
+    strict: false
     # publish ~/output/markers (built only while somebody subscribes)
     publish_markers: true
     # keep-last depth of the forecast topics (read only)

@@ -147,6 +147,8 @@ def cmd_toy(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
+    from wta_pruner.cli.evaluate import add_evaluate_command
+    from wta_pruner.cli.fit_em import add_fit_em_command
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
     from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
@@ -198,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     toy.set_defaults(func=cmd_toy)
 
     add_forecasting_commands(sub)
+    add_fit_em_command(sub)
+    add_evaluate_command(sub)
     return parser
 
 

@@ -21,7 +21,7 @@ from wta_pruner.core.em import entropy, log_weights, logsumexp, trajectory_log_l
 from wta_pruner.core.em_head import (head_features, HeadConfig, ProbabilityHead,
                                      soft_cross_entropy)
 
-DEFAULT_TEMPERATURES = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
 
 
 @dataclass
@@ -36,6 +36,7 @@ class HeadData:
     current: np.ndarray  # (N, 2)
     headings: np.ndarray  # (N,)
     groups: np.ndarray  # (N,) track ids, for splits by track
+    step_s: float = 0.0  # time between forecast steps
 
     def __len__(self) -> int:
         """Count the agent forecasts."""
@@ -45,7 +46,7 @@ class HeadData:
         """Select rows."""
         return HeadData(*(None if value is None else value[rows] for value in (
             self.positions, self.probabilities, self.covariances, self.truth, self.valid,
-            self.current, self.headings, self.groups)))
+            self.current, self.headings, self.groups)), step_s=self.step_s)
 
     def digest(self) -> str:
         """Hash the data the head is trained on (positions, weights, truth)."""
@@ -112,8 +113,8 @@ def _train_one(config, features, log_p, targets, val_features, val_log_p, val_lo
 
 
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
-             temperatures=DEFAULT_TEMPERATURES, epochs: int = 40, batch_size: int = 256,
-             learning_rate: float = 3e-3, patience: int = 5, seed: int = 0,
+             temperatures=DEFAULT_TEMPERATURES, epochs: int = 30, batch_size: int = 256,
+             learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
              progress=sys.stderr) -> tuple:
     """
     Fit the head; return (head, report). The config gets the chosen temperature.

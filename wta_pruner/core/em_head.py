@@ -84,7 +84,8 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
     dx = finals[:, :, None, 0] - finals[:, None, :, 0]
     dy = finals[:, :, None, 1] - finals[:, None, :, 1]
     squared = dx * dx + dy * dy
-    weights = np.exp(logs)
+    # Weight near each mode, in units of a uniform mode's weight (about 1 when alone).
+    weights = np.exp(logs) * num_modes
     density = [(np.exp(-squared / (2.0 * r * r)) * weights[:, None, :]).sum(axis=2)
                for r in config.density_radii_m]
     columns = [trajectory.reshape(num_agents, num_modes, -1), centred_logs[..., None],

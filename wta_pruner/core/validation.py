@@ -18,10 +18,12 @@ NON_FINITE_POSITIONS = 'non_finite_positions'
 INVALID_COVARIANCES = 'invalid_covariances'
 INVALID_PROBABILITIES = 'invalid_probabilities'
 DUPLICATE_AGENT_ID = 'duplicate_agent_id'
+HEAD_MISMATCH = 'head_mismatch'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
+    HEAD_MISMATCH,
 )
 
 REASON_TEXT = {
@@ -34,6 +36,7 @@ REASON_TEXT = {
     INVALID_COVARIANCES: 'covariances need finite sigma > 0 and -1 < rho < 1',
     INVALID_PROBABILITIES: 'probabilities must be finite and >= 0',
     DUPLICATE_AGENT_ID: 'agent_id already used by an earlier agent of the message',
+    HEAD_MISMATCH: 'K or T does not fit the EM head (strict mode)',
 }
 
 

@@ -102,7 +102,7 @@ def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
     """
     Read every agent forecast of the logs that has ground truth, as one HeadData.
 
-    Only forecasts of the most common (K, T) are kept (a head is for one K and T);
+    Only forecasts of the most common (K, T, step) are kept (a head is for one K and T);
     returns (HeadData, number of forecasts skipped for another shape or no truth).
     """
     from wta_pruner.core.em_fit import HeadData
@@ -119,7 +119,7 @@ def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
                 skipped += int((~keep).sum())
                 if not keep.any():
                     continue
-                key = batch.positions.shape[1:3]
+                key = batch.positions.shape[1:3] + (batch.step_ns,)
                 chunks.setdefault(key, []).append((batch, keep, truth[keep], valid[keep]))
     if not chunks:
         raise LogError(f'no forecasts with ground truth in {", ".join(paths)}')
@@ -136,5 +136,6 @@ def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
         covariances=stack('covariances') if with_covariances else None,
         truth=np.concatenate([p[2] for p in parts]), valid=np.concatenate([p[3] for p in parts]),
         current=stack('current'), headings=stack('headings'),
-        groups=np.concatenate([np.asarray(batch.agent_ids)[keep] for batch, keep, *_ in parts]))
+        groups=np.concatenate([np.asarray(batch.agent_ids)[keep] for batch, keep, *_ in parts]),
+        step_s=key[2] * 1e-9)
     return data, skipped

@@ -87,6 +87,12 @@ PARAMETERS = {
     'merge_max_iterations': (10, _descriptor(
         'Most K-means iterations per message for merge.',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 1000))),
+    'em_head_path': ('', _descriptor(
+        'Folder written by wta_pruner fit-em; empty: no rescoring. Validated on load.',
+        ParameterType.PARAMETER_STRING)),
+    'strict': (False, _descriptor(
+        'Reject agents whose K or T does not fit the EM head, instead of passing them on '
+        'with their own weights.', ParameterType.PARAMETER_BOOL)),
     'publish_markers': (True, _descriptor(
         'Publish ~/output/markers (only built while somebody subscribes).',
         ParameterType.PARAMETER_BOOL)),
@@ -103,6 +109,14 @@ class ConfigurationError(Exception):
     """A parameter value the node cannot start with; the message is one line."""
 
 
+def load_em_head(path: str):
+    """Load the EM head of ``em_head_path``; None for an empty path. HeadError if bad."""
+    if not path:
+        return None
+    from wta_pruner.core.em_head import load_head  # torch only when a head is used
+    return load_head(path)
+
+
 class PruningStats:
     """Counters and processing times since start, and since the last report."""
 
@@ -113,6 +127,8 @@ class PruningStats:
         self.agents_out = 0
         self.rejected = Counter()
         self.rejected_since_report = 0
+        self.rescored = 0
+        self.not_rescored = 0
         self.times_ms = []
         self.last_ms = float('nan')
 
@@ -123,6 +139,8 @@ class PruningStats:
         self.agents_out += result.agents_out
         self.rejected.update(reason for _, reason in result.rejections)
         self.rejected_since_report += len(result.rejections)
+        self.rescored += result.rescored
+        self.not_rescored += result.not_rescored
         self.times_ms.append(elapsed_ms)
         self.last_ms = elapsed_ms
 
@@ -138,6 +156,8 @@ class PruningStats:
             'agents_received': self.agents_in,
             'agents_published': self.agents_out,
             'agents_rejected': sum(self.rejected.values()),
+            'agents_rescored': self.rescored,
+            'agents_not_rescored_head_mismatch': self.not_rescored,
             'processing_time_ms_last': f'{self.last_ms:.3f}',
             'processing_time_ms_mean': summary(np.mean),
             'processing_time_ms_max': summary(np.max),
@@ -154,6 +174,8 @@ class WtaPrunerNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        self._head = self._pending_head = None
+        self._head_path = ''
         for name, (default, descriptor) in PARAMETERS.items():
             try:
                 self.declare_parameter(name, default, descriptor)
@@ -163,11 +185,9 @@ class WtaPrunerNode(Node):
         verdict = self._check_parameters([self.get_parameter(name) for name in PARAMETERS])
         if not verdict.successful:
             raise ConfigurationError(verdict.reason)
+        self._apply_parameters([])
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
-        self._config = PruningConfig()
-        self._publish_markers = True
-        self._apply_parameters([])
         self._stats = PruningStats()
 
         depth = self.get_parameter('qos_depth').value
@@ -189,12 +209,19 @@ class WtaPrunerNode(Node):
         return self._config
 
     def _check_parameters(self, parameters) -> SetParametersResult:
+        # A new em_head_path is loaded here, so a bad file is refused with its reason.
+        self._pending_head = self._head
         for parameter in parameters:
             if parameter.name == 'selection' and parameter.value not in METHODS:
                 return SetParametersResult(
                     successful=False,
                     reason=f'selection must be one of {", ".join(METHODS)}; '
                            f'got {parameter.value!r}')
+            if parameter.name == 'em_head_path' and parameter.value != self._head_path:
+                try:
+                    self._pending_head = load_em_head(parameter.value)
+                except ValueError as error:  # HeadError: missing, corrupt or tampered
+                    return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, _parameters) -> None:
@@ -202,13 +229,15 @@ class WtaPrunerNode(Node):
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
             nms_distance_m=value['nms_distance_m'],
-            merge_max_iterations=value['merge_max_iterations'])
+            merge_max_iterations=value['merge_max_iterations'], strict=value['strict'])
         self._publish_markers = value['publish_markers']
+        if value['em_head_path'] != self._head_path:
+            self._head, self._head_path = self._pending_head, value['em_head_path']
 
     def _on_forecasts(self, msg: ForecastArray) -> None:
         started = time.perf_counter()
         self._stats.received += 1
-        result = prune_forecast_array(msg, self._config)
+        result = prune_forecast_array(msg, self._config, self._head)
         self._output.publish(result.output)
         elapsed_ms = 1000.0 * (time.perf_counter() - started)
         self._stats.record(result, elapsed_ms)

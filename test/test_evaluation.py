@@ -1,0 +1,429 @@
+"""Evaluation metrics on constructed cases, and the ``evaluate`` command on a simulated log."""
+
+import argparse
+import json
+import math
+
+import numpy as np
+import pytest
+
+from wta_pruner.core import evaluation
+from wta_pruner.core.metrics import displacement_errors
+
+FAR = 100.0
+
+
+def _case(errors, far_mode=True):
+    """Build modes (N, M, T, 2) as truth + errors, truth (N, T, 2) along x, all valid."""
+    errors = np.asarray(errors, dtype=np.float64)  # (N, M, T, 2)
+    num_agents, _, num_steps, _ = errors.shape
+    truth = np.zeros((num_agents, num_steps, 2))
+    truth[..., 0] = np.arange(1, num_steps + 1) * 10.0
+    modes = truth[:, None] + errors
+    if far_mode:
+        modes = np.concatenate([modes, truth[:, None] + FAR], axis=1)
+    return modes, truth, np.ones((num_agents, num_steps), dtype=bool)
+
+
+def _error(num_steps=5, at=None):
+    """Return a (T, 2) error, zero except the {step: (dx, dy)} of ``at``."""
+    error = np.zeros((num_steps, 2))
+    for step, value in (at or {}).items():
+        error[step] = value
+    return error
+
+
+def _disagreeing_case():
+    """Agents on which the three miss definitions disagree (T = 5 steps of 1 s)."""
+    spike = _error(at={1: (0.0, 2.5)})  # small ADE, one far step
+    uniform = np.tile([1.5, 0.0], (5, 1))  # 1.5 m off everywhere
+    errors = [
+        [_error(at={4: (2.5, 0.0)}), _error(at={4: (FAR, FAR)})],  # 2.5 m ahead at the end
+        [_error(at={2: (0.0, 3.0), 4: (0.0, 1.5)}), _error(at={4: (FAR, FAR)})],  # sideways
+        [_error(at={4: (0.0, 2.5)}), _error(at={4: (FAR, FAR)})],  # 2.5 m along y
+        [spike, uniform],
+    ]
+    modes, truth, valid = _case(errors, far_mode=False)
+    return modes, truth, valid
+
+
+def test_miss_definitions_disagree_on_constructed_agents():
+    modes, truth, valid = _disagreeing_case()
+    headings = np.array([0.0, 0.0, math.pi / 2, 0.0])
+    fast = np.full(4, 20.0)  # factor 1: 1.8 m lateral / 3.6 m longitudinal at 5 s
+    argoverse = evaluation.miss('argoverse', modes, truth, valid)
+    nuscenes = evaluation.miss('nuscenes', modes, truth, valid)
+    waymo = evaluation.miss('waymo', modes, truth, valid, headings=headings, speeds=fast,
+                            step_s=1.0)
+    np.testing.assert_array_equal(argoverse, [1, 0, 1, 0])
+    np.testing.assert_array_equal(nuscenes, [1, 1, 1, 0])
+    np.testing.assert_array_equal(waymo, [0, 0, 0, 0])
+    # Slow agents: thresholds halve (0.9 / 1.8 m); agent 3's first mode ends on the truth.
+    slow = evaluation.miss('waymo', modes, truth, valid, headings=headings,
+                           speeds=np.full(4, 1.0), step_s=1.0)
+    np.testing.assert_array_equal(slow, [1, 1, 1, 0])
+    # Agent 2's error is longitudinal only in its own frame: heading 0 makes it lateral.
+    sideways = evaluation.miss('waymo', modes, truth, valid, headings=np.zeros(4), speeds=fast,
+                               step_s=1.0)
+    np.testing.assert_array_equal(sideways, [0, 0, 1, 0])
+
+
+def test_nuscenes_best_mode_is_the_smallest_maximum_not_the_min_ade_mode():
+    modes, truth, valid = _disagreeing_case()
+    ade, _ = displacement_errors(modes, truth, valid)
+    assert np.argmin(ade[3]) == 0  # the spiky mode has the smaller ADE, max 2.5 m
+    # ... yet the agent is a hit, as in the devkit: the uniform mode stays within 1.5 m.
+    assert evaluation.nuscenes_miss(modes, truth, valid)[3] == 0.0
+    assert evaluation.nuscenes_miss(modes[3:, :1], truth[3:], valid[3:])[0] == 1.0
+
+
+def test_miss_boundaries_and_invalid_steps():
+    modes, truth, valid = _case([[_error(at={4: (2.0, 0.0)})]])
+    assert evaluation.argoverse_miss(modes, truth, valid)[0] == 0.0  # > 2 m misses
+    assert evaluation.nuscenes_miss(modes, truth, valid)[0] == 1.0  # >= 2 m misses
+    # A far step that is not valid counts for nothing; the final step is then step 3.
+    modes, truth, valid = _case([[_error(at={1: (0.0, 9.0), 4: (9.0, 0.0)})]])
+    valid[0, [1, 4]] = False
+    assert evaluation.nuscenes_miss(modes, truth, valid)[0] == 0.0
+    assert evaluation.argoverse_miss(modes, truth, valid)[0] == 0.0
+    # An agent without a valid step gets NaN.
+    valid[:] = False
+    for name in ('argoverse', 'nuscenes'):
+        assert np.isnan(evaluation.miss(name, modes, truth, valid)[0])
+
+
+def test_waymo_thresholds_interpolate_clamp_and_scale():
+    lateral, longitudinal = evaluation.waymo_thresholds(np.array([2.0, 3.0, 4.0, 6.5, 9.0]),
+                                                        np.full(5, 20.0))
+    np.testing.assert_allclose(lateral, [1.0, 1.0, 1.4, 2.4, 3.0])
+    np.testing.assert_allclose(longitudinal, [2.0, 2.0, 2.8, 4.8, 6.0])
+    np.testing.assert_allclose(evaluation.waymo_speed_scale([0.0, 1.4, 6.2, 11.0, 30.0]),
+                               [0.5, 0.5, 0.75, 1.0, 1.0])
+    lateral, _ = evaluation.waymo_thresholds(5.0, 6.2)
+    assert lateral == pytest.approx(1.8 * 0.75)
+
+
+def test_waymo_uses_the_last_valid_step_time():
+    # 1.5 m lateral error at the end: a hit at 5 s (1.8 m), a miss at 3 s (1.0 m).
+    modes, truth, valid = _case([[_error(at={2: (0.0, 1.5), 4: (0.0, 1.5)})]])
+    kwargs = {'headings': np.zeros(1), 'speeds': np.full(1, 20.0), 'step_s': 1.0}
+    assert evaluation.waymo_miss(modes, truth, valid, **kwargs)[0] == 0.0
+    valid[0, 3:] = False
+    assert evaluation.waymo_miss(modes, truth, valid, **kwargs)[0] == 1.0
+
+
+def test_miss_rate_names_are_checked():
+    modes, truth, valid = _disagreeing_case()
+    with pytest.raises(ValueError, match='unknown miss rate .*argoverse, nuscenes, waymo'):
+        evaluation.miss('ade', modes, truth, valid)
+    with pytest.raises(ValueError, match='needs headings'):
+        evaluation.miss('waymo', modes, truth, valid)
+
+
+def _bivariate_density(point, mean, sigma_x, sigma_y, rho):
+    cov = np.array([[sigma_x ** 2, rho * sigma_x * sigma_y],
+                    [rho * sigma_x * sigma_y, sigma_y ** 2]])
+    delta = np.asarray(point) - np.asarray(mean)
+    return math.exp(-0.5 * delta @ np.linalg.inv(cov) @ delta) / (
+        2.0 * math.pi * math.sqrt(np.linalg.det(cov)))
+
+
+def test_gmm_nll_matches_a_direct_computation_one_step_two_modes():
+    modes = np.array([[[[0.0, 0.0]], [[1.0, 2.0]]]])  # (1, 2, 1, 2)
+    covariances = np.array([[[[0.5, 1.5, 0.3]], [[2.0, 0.7, -0.6]]]])
+    probabilities = np.array([[1.0, 3.0]])  # normalised over the kept modes: 0.25 / 0.75
+    truth = np.array([[[0.4, 1.1]]])
+    valid = np.ones((1, 1), dtype=bool)
+    direct = -math.log(0.25 * _bivariate_density([0.4, 1.1], [0, 0], 0.5, 1.5, 0.3)
+                       + 0.75 * _bivariate_density([0.4, 1.1], [1, 2], 2.0, 0.7, -0.6))
+    nll = evaluation.gmm_nll(modes, probabilities, covariances, truth, valid)
+    assert nll[0] == pytest.approx(direct, rel=1e-12)
+    # Without covariances: isotropic sigma_m.
+    iso = -math.log(0.25 * _bivariate_density([0.4, 1.1], [0, 0], 0.8, 0.8, 0.0)
+                    + 0.75 * _bivariate_density([0.4, 1.1], [1, 2], 0.8, 0.8, 0.0))
+    assert evaluation.gmm_nll(modes, probabilities, None, truth, valid,
+                              sigma_m=0.8)[0] == pytest.approx(iso, rel=1e-12)
+    # Top-1: the 0.75 mode alone.
+    top1 = -math.log(_bivariate_density([0.4, 1.1], [1, 2], 2.0, 0.7, -0.6))
+    assert evaluation.top1_nll(modes, probabilities, covariances, truth,
+                               valid)[0] == pytest.approx(top1, rel=1e-12)
+
+
+def test_gmm_nll_is_finite_where_the_direct_product_underflows():
+    num_steps, sigma = 40, 0.05
+    truth = np.zeros((1, num_steps, 2))
+    modes = np.zeros((1, 2, num_steps, 2))
+    modes[0, 0, :, 0] = 1.0  # 1 m off at every step
+    modes[0, 1, :, 1] = 2.0  # 2 m off
+    valid = np.ones((1, num_steps), dtype=bool)
+    probabilities = np.array([[0.1, 0.9]])
+    per_step = [-0.5 * (d / sigma) ** 2 - 2 * math.log(sigma) - math.log(2 * math.pi)
+                for d in (1.0, 2.0)]
+    log_terms = [math.log(0.1) + num_steps * per_step[0],
+                 math.log(0.9) + num_steps * per_step[1]]
+    with np.errstate(under='ignore'):
+        product = sum(math.exp(term) for term in log_terms)
+    assert product == 0.0  # what a direct computation would take the log of
+    expected = -np.logaddexp(*log_terms)
+    nll = evaluation.gmm_nll(modes, probabilities, None, truth, valid, sigma_m=sigma)
+    assert np.isfinite(nll[0]) and nll[0] == pytest.approx(expected, rel=1e-12)
+    # The far mode is the top-1 one: its NLL is larger than the mixture's.
+    top1 = evaluation.top1_nll(modes, probabilities, None, truth, valid, sigma_m=sigma)
+    assert top1[0] == pytest.approx(-num_steps * per_step[1], rel=1e-12)
+    assert top1[0] > nll[0]
+
+
+def test_probability_concentration_counts_kept_modes_near_the_truth():
+    final_errors = [(0.5, 0.0), (0.0, 2.0), (2.1, 0.0)]  # in, in (<=), out
+    errors = [[_error(at={4: e}) for e in final_errors]]
+    modes, truth, valid = _case(errors, far_mode=False)
+    mass = evaluation.probability_concentration(modes, np.array([[2.0, 1.0, 1.0]]), truth,
+                                                valid)
+    assert mass[0] == pytest.approx(0.75)
+    # At the last valid step: step 3 (all errors zero there) makes every mode count.
+    valid[0, 4] = False
+    assert evaluation.probability_concentration(modes, np.array([[2.0, 1.0, 1.0]]), truth,
+                                                valid)[0] == pytest.approx(1.0)
+
+
+def test_agent_metrics_has_every_column():
+    modes, truth, valid = _disagreeing_case()
+    columns = evaluation.agent_metrics(modes, np.ones((4, 2)), None, truth, valid,
+                                       miss_rate='nuscenes')
+    assert set(columns) == set(evaluation.COLUMN_KEYS)
+    np.testing.assert_array_equal(columns['miss'], [1, 1, 1, 0])
+    np.testing.assert_allclose(columns['min_fde'], [2.5, 1.5, 2.5, 0.0])
+    # brier: minFDE + (1 - p)^2 with p = 0.5 of the best of two equally weighted modes.
+    np.testing.assert_allclose(columns['brier_min_fde'], columns['min_fde'] + 0.25)
+
+
+def test_bootstrap_ci_contains_the_mean_and_is_deterministic():
+    rng = np.random.default_rng(3)
+    values = rng.normal(1.0, 1.0, 200)
+    groups = rng.integers(0, 40, 200)
+    mean, low, high = evaluation.bootstrap_ci(values, groups, seed=5)
+    assert mean == pytest.approx(values.mean())
+    assert low < mean < high
+    assert evaluation.bootstrap_ci(values, groups, seed=5) == (mean, low, high)
+    assert evaluation.bootstrap_ci(values, groups, seed=6) != (mean, low, high)
+    # NaN values are left out; no finite value gives NaNs.
+    with_nan = np.append(values, np.nan)
+    assert evaluation.bootstrap_ci(with_nan, np.append(groups, 0), seed=5)[0] == mean
+    assert all(np.isnan(evaluation.bootstrap_ci([np.nan], [0])))
+
+
+def test_bootstrap_ci_narrows_with_more_tracks():
+    rng = np.random.default_rng(0)
+
+    def width(num_tracks):
+        values = rng.normal(0.0, 1.0, num_tracks * 3)
+        groups = np.repeat(np.arange(num_tracks), 3)
+        _, low, high = evaluation.bootstrap_ci(values, groups, num_resamples=500)
+        return high - low
+
+    assert width(400) < 0.5 * width(25)
+
+
+def test_bootstrap_ci_resamples_tracks_not_agents():
+    rng = np.random.default_rng(1)
+    track_values = rng.normal(0.0, 1.0, 12)
+    one_each = evaluation.bootstrap_ci(track_values, np.arange(12), seed=2)
+    # Fifty identical agents per track: the same information as one agent per track.
+    agents = np.repeat(track_values, 50)
+    tracks = np.repeat(np.array([f'track{i:02d}' for i in range(12)]), 50)
+    by_track = evaluation.bootstrap_ci(agents, tracks, seed=2)
+    np.testing.assert_allclose(by_track, one_each, rtol=1e-12)
+    # Resampling the agents one by one would claim a much narrower interval.
+    by_agent = evaluation.bootstrap_ci(agents, np.arange(agents.size), seed=2)
+    assert by_agent[2] - by_agent[1] < 0.4 * (by_track[2] - by_track[1])
+
+
+def test_bootstrap_ci_weights_a_drawn_track_by_its_agents():
+    # One track of 100 agents at 1.0 and 19 tracks of one agent at 0.0: the agent mean is
+    # 100 / 119. A resample with the big track twice has mean 200 / 218 > 0.9, and that
+    # happens in about a quarter of the resamples; averaging track means instead would
+    # put the upper bound near 0.15.
+    values = np.concatenate([np.ones(100), np.zeros(19)])
+    groups = np.concatenate([np.zeros(100, dtype=int), np.arange(1, 20)])
+    mean, low, high = evaluation.bootstrap_ci(values, groups, num_resamples=2000)
+    assert mean == pytest.approx(100 / 119)
+    assert low == 0.0 and high > 0.9
+
+
+def test_bootstrap_ci_checks_its_arguments():
+    with pytest.raises(ValueError, match='differ in length'):
+        evaluation.bootstrap_ci([1.0, 2.0], [0])
+    with pytest.raises(ValueError, match='level'):
+        evaluation.bootstrap_ci([1.0], [0], level=1.0)
+    assert evaluation.bootstrap_ci([2.0, 2.0], [0, 1]) == (2.0, 2.0, 2.0)
+
+
+def test_table_row_has_means_cis_and_medians():
+    per_agent = {key: np.array([1.0, 2.0, 3.0, 10.0, np.nan]) for key in evaluation.COLUMN_KEYS}
+    row = evaluation.table_row(per_agent, np.array(['a', 'a', 'b', 'c', 'd']), 'greedy',
+                               num_resamples=200)
+    assert row['method'] == 'greedy' and row['agents'] == 4 and row['tracks'] == 3
+    for key in evaluation.COLUMN_KEYS:
+        assert row[key]['mean'] == pytest.approx(4.0)
+        assert row[key]['low'] <= 4.0 <= row[key]['high']
+    assert row['nll_median'] == pytest.approx(2.5)
+    assert row['nll_top1_median'] == pytest.approx(2.5)
+
+
+def test_truth_headings_and_speeds_for_the_waymo_frame():
+    from wta_pruner.cli.evaluate import agent_speeds, truth_headings
+    from wta_pruner.core.tracks import TrackHistory
+    step_ns = 200_000_000
+    current = np.array([[0.0, 0.0], [5.0, 5.0], [0.0, 0.0]])
+    truth = np.zeros((3, 4, 2))
+    truth[0, :, 1] = [1.0, 2.0, 3.0, 4.0]  # north at 5 m/s
+    truth[1] = 5.0 + np.array([[0.01, 0.0]] * 4)  # standing still
+    truth[2, :, 0] = [-1.0, -2.0, 0.0, 0.0]  # west, then its last two steps are invalid
+    valid = np.ones((3, 4), dtype=bool)
+    valid[2, 2:] = False
+    headings = truth_headings(current, truth, valid, fallback=np.array([0.3, 0.7, 0.0]))
+    np.testing.assert_allclose(headings, [math.pi / 2, 0.7, math.pi])
+    # Speeds: agent a seen one step before the stamp 1 m south; agent b only in the future.
+    tracks = TrackHistory()
+    tracks.add_frame(800_000_000, ['a'], np.array([[0.0, -1.0]]))
+    speeds = agent_speeds(tracks, ['a', 'b'], 1_000_000_000, step_ns, current[:2],
+                          truth[:2], valid[:2])
+    np.testing.assert_allclose(speeds, [5.0, 0.01 / 0.2])
+
+
+# --- the evaluate command, end to end on a simulated log --------------------------------
+
+@pytest.fixture(scope='module')
+def simulated(tmp_path_factory):
+    """Write a short simulated log, an identity EM head and a head for the wrong K."""
+    from wta_pruner.core.em_head import HeadConfig, ProbabilityHead, save_head
+    from wta_pruner.core.simulation import SimulationConfig
+    from wta_pruner.ros.simulated_log import write_simulated_log
+    root = tmp_path_factory.mktemp('evaluation')
+    log = str(root / 'sim.mcap')
+    write_simulated_log(log, SimulationConfig(seed=1, duration_s=8.0))
+    head = str(root / 'head')
+    save_head(ProbabilityHead(HeadConfig(num_modes=64, num_steps=25, step_s=0.2)), head)
+    wrong = str(root / 'head_k32')
+    save_head(ProbabilityHead(HeadConfig(num_modes=32, num_steps=25, step_s=0.2)), wrong)
+    return {'root': root, 'log': log, 'head': head, 'wrong_head': wrong}
+
+
+@pytest.fixture(scope='module')
+def collected(simulated):
+    """Score the simulated log with the identity head."""
+    from wta_pruner.cli.evaluate import collect_logs
+    return collect_logs([simulated['log']], head=simulated['head'], num_modes=5,
+                        nms_distance=1.0)
+
+
+def test_evaluate_logs_rows_in_the_papers_layout(simulated):
+    from wta_pruner.cli.evaluate import evaluate_logs
+    result = evaluate_logs([simulated['log']], head=simulated['head'], num_resamples=200)
+    rows = {row['method']: row for row in result['rows']}
+    assert [row['method'] for row in result['rows']] == [
+        'greedy', 'NMS', 'merging', 'greedy+EM', 'NMS+EM', 'merging+EM']
+    counts = result['counts']
+    assert counts['agents'] > 20 and counts['tracks'] >= 3
+    assert counts['rescored'] == counts['agents'] and counts['not_rescored'] == 0
+    assert result['notices'] == []
+    for row in result['rows']:
+        assert row['agents'] == counts['agents'] and row['tracks'] == counts['tracks']
+        for key in evaluation.COLUMN_KEYS:
+            assert row[key]['low'] <= row[key]['mean'] <= row[key]['high'], (row['method'], key)
+        assert 0.0 <= row['miss']['mean'] <= 1.0 and 0.0 <= row['mass_within']['mean'] <= 1.0
+        assert row['brier_min_fde']['mean'] >= row['min_fde']['mean']
+    # On these over-segmented scenes merging lowers the final error of greedy top-5.
+    assert rows['merging']['min_fde']['mean'] < rows['greedy']['min_fde']['mean']
+    # An untrained head is the identity: the +EM rows are the rows without it (the head
+    # computes in float32, so weight-dependent values agree to float32 rounding).
+    for label in ('greedy', 'NMS', 'merging'):
+        for key in evaluation.COLUMN_KEYS:
+            for stat in ('mean', 'low', 'high'):
+                assert rows[label + '+EM'][key][stat] == pytest.approx(
+                    rows[label][key][stat], rel=1e-6, abs=1e-9), (label, key, stat)
+    assert result['settings']['miss_rate'] == 'argoverse'
+    assert result['settings']['nms_distance_m'] == 1.0
+
+
+def test_identity_head_keeps_exactly_the_same_modes(collected):
+    rows = collected.rows
+    for label in ('greedy', 'NMS'):
+        before, groups, rescored = rows[label].arrays()
+        after, groups_after, _ = rows[label + '+EM'].arrays()
+        assert rescored.all()
+        np.testing.assert_array_equal(groups, groups_after)
+        for key in ('min_ade', 'min_fde', 'miss', 'nll_top1'):
+            np.testing.assert_array_equal(after[key], before[key])
+    # The EM rows differ from one another: greedy and NMS keep different modes.
+    greedy, _, _ = rows['greedy'].arrays()
+    merging, _, _ = rows['merging'].arrays()
+    assert not np.array_equal(greedy['min_fde'], merging['min_fde'])
+
+
+def test_a_head_that_does_not_fit_is_reported_not_fatal(simulated):
+    from wta_pruner.cli.evaluate import evaluate_logs
+    result = evaluate_logs([simulated['log']], head=simulated['wrong_head'], num_resamples=50)
+    counts = result['counts']
+    assert counts['rescored'] == 0 and counts['not_rescored'] == counts['agents'] > 0
+    assert [row['method'] for row in result['rows']] == ['greedy', 'NMS', 'merging']
+    assert any(f'does not fit {counts["agents"]} agent forecasts' in notice
+               and 'K=32' in notice for notice in result['notices'])
+    assert any('no +EM rows' in notice for notice in result['notices'])
+
+
+def test_miss_rate_choice_changes_only_the_miss_column(simulated):
+    from wta_pruner.cli.evaluate import evaluate_logs
+    results = {name: evaluate_logs([simulated['log']], miss_rate=name, num_resamples=20)
+               for name in evaluation.MISS_RATES}
+    greedy = {name: result['rows'][0] for name, result in results.items()}
+    assert greedy['waymo']['min_fde'] == greedy['argoverse']['min_fde']
+    misses = {name: row['miss']['mean'] for name, row in greedy.items()}
+    assert len(set(misses.values())) > 1, misses
+    assert results['waymo']['settings']['miss_rate_definition'].startswith('waymo')
+
+
+def test_evaluate_command_prints_writes_json_figures_and_direct(simulated, capsys):
+    from wta_pruner.cli.evaluate import add_evaluate_command
+    parser = argparse.ArgumentParser()
+    add_evaluate_command(parser.add_subparsers(dest='command'))
+    out_json = simulated['root'] / 'out' / 'evaluation.json'
+    figures = simulated['root'] / 'figures'
+    args = parser.parse_args(['evaluate', simulated['log'], '--em-head', simulated['head'],
+                              '--direct', simulated['log'], '--modes', '4', '--bootstrap', '100',
+                              '--json', str(out_json), '--figures', str(figures)])
+    result = args.func(args)
+    text = capsys.readouterr().out
+    assert 'brier-minFDE_4' in text and 'NLL top-4 median' in text
+    assert 'miss rate: argoverse' in text and 'NMS threshold 1 m' in text
+    assert 'merge seeding nms' in text
+    assert f'{result["counts"]["agents"]} agent forecasts on {result["counts"]["tracks"]} tracks'\
+        in text
+    assert 'direct-64' in text and 'not M=4' in text
+    greedy = result['rows'][0]
+    assert f'{greedy["min_fde"]["mean"]:.3f} [{greedy["min_fde"]["low"]:.2f}, ' in text
+    saved = json.loads(out_json.read_text())
+    assert [row['method'] for row in saved['rows']][-1] == 'direct-64'
+    assert saved['settings']['num_modes'] == 4 and saved['settings']['em_head']
+    assert saved['rows'][0]['nll_median'] == pytest.approx(greedy['nll_median'])
+    for name in ('minfde_cdf.png', 'weight_by_rank.png', 'example_agent.png'):
+        assert (figures / name).stat().st_size > 5000
+    # A miss-rate name that does not exist is refused by the parser.
+    with pytest.raises(SystemExit):
+        parser.parse_args(['evaluate', simulated['log'], '--miss-rate', 'ade'])
+
+
+def test_invalid_settings_and_logs_without_forecasts(simulated):
+    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.ros.log_data import FORECAST_TYPE, TRACK_TYPE
+    from wta_pruner.ros.mcap_log import LogWriter
+    with pytest.raises(ValueError, match='unknown miss rate'):
+        evaluate_logs([simulated['log']], miss_rate='minfde')
+    with pytest.raises(ValueError, match='M .* >= 1'):
+        evaluate_logs([simulated['log']], num_modes=0)
+    empty = str(simulated['root'] / 'empty.mcap')
+    with LogWriter(empty) as writer:
+        writer.channel('/tracks', TRACK_TYPE)
+        writer.channel('/forecasts', FORECAST_TYPE)
+    with pytest.raises(ValueError, match='no agent forecasts with a ground-truth future'):
+        evaluate_logs([empty])

@@ -1,0 +1,97 @@
+"""
+``wta_pruner fit-em``: fit the one-step-EM probability head on logs with ground truth.
+
+The logs should hold forecasts the upstream model did not train on. The forecasts are
+split by track into train and validation; the head is fitted (temperature chosen and
+early stopping on validation NLL), and the validation scores of greedy and NMS before
+and after rescoring are printed, with a plain warning when the head does not help.
+"""
+
+import sys
+
+import numpy as np
+
+from wta_pruner.core.metrics import evaluate
+from wta_pruner.core.selection import select
+
+VALIDATION_METHODS = ('greedy', 'nms')
+
+
+def _top_m_nll(kept, data, sigma_m: float) -> float:
+    from wta_pruner.core.em import logsumexp, trajectory_log_likelihood
+    log_p = np.log(np.maximum(kept.probabilities, 1e-300))
+    loglik = trajectory_log_likelihood(kept.positions, kept.covariances, data.truth, data.valid,
+                                       sigma_m)
+    return float(np.mean(-logsumexp(log_p + loglik, axis=1)))
+
+
+def selection_scores(data, probabilities, num_modes: int, nms_distance: float,
+                     sigma_m: float) -> dict:
+    """Return NLL of the top-M mixture and brier-minFDE_M of greedy and NMS."""
+    scores = {}
+    for method in VALIDATION_METHODS:
+        kept = select(data.positions, probabilities, data.covariances, method=method,
+                      num_modes=num_modes, nms_distance=nms_distance)
+        metrics = evaluate(kept.positions, kept.probabilities, data.truth, data.valid)
+        scores[method] = {'nll': _top_m_nll(kept, data, sigma_m),
+                          'brier_min_fde': metrics.means()['brier_min_fde']}
+    return scores
+
+
+def run_fit_em(args, out=sys.stdout) -> dict:
+    """Fit, save and report; returns the summary."""
+    from wta_pruner.core.em_fit import fit_head, split_by_track
+    from wta_pruner.core.em_head import HeadConfig, rescore, save_head
+    from wta_pruner.ros.log_data import load_forecasts_with_truth
+
+    data, skipped = load_forecasts_with_truth(args.logs)
+    train, val = split_by_track(data, args.val_fraction, args.seed)
+    num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
+    print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
+          f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth or '
+          f'another K/T)', file=out)
+    config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
+                        hidden=args.hidden, sigma_m=args.sigma)
+    head, report = fit_head(train, val, config, temperatures=args.temperatures,
+                            epochs=args.epochs, seed=args.seed)
+    save_head(head, args.out)
+    before = selection_scores(val, val.probabilities, args.modes, args.nms_distance,
+                              args.sigma)
+    new = rescore(head, val.positions, val.probabilities, val.current, val.headings)
+    after = selection_scores(val, new, args.modes, args.nms_distance, args.sigma)
+    print(f'temperature {report.temperature:g} (responsibility entropy '
+          f'{report.entropy_nats:.2f} nats); K-mode validation NLL {report.val_nll_before:.3f}'
+          f' -> {report.val_nll_after:.3f}; {report.seconds:.0f} s; saved {args.out}', file=out)
+    print(f'validation, M={args.modes}, NMS {args.nms_distance:g} m:   NLL before -> after   '
+          'brier-minFDE before -> after', file=out)
+    improved = True
+    for method in VALIDATION_METHODS:
+        b, a = before[method], after[method]
+        print(f'  {method:>6}: {b["nll"]:9.3f} -> {a["nll"]:9.3f}   {b["brier_min_fde"]:8.3f} -> '
+              f'{a["brier_min_fde"]:8.3f}', file=out)
+        improved &= a['nll'] < b['nll'] and a['brier_min_fde'] < b['brier_min_fde']
+    if not improved:
+        print('warning: the head does not improve both NLL and brier-minFDE of greedy and NMS '
+              "on validation; check that the logs were not the forecaster's training data",
+              file=sys.stderr)
+    return {'temperature': report.temperature, 'entropy_nats': report.entropy_nats,
+            'before': before, 'after': after, 'improved': improved}
+
+
+def add_fit_em_command(sub) -> None:
+    """Register ``fit-em`` on the ``wta_pruner`` parser."""
+    from wta_pruner.core.em_fit import DEFAULT_TEMPERATURES
+    parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
+    parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
+    parser.add_argument('--out', required=True, help='head folder to write')
+    parser.add_argument('--modes', type=int, default=5, help='M for the validation report')
+    parser.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    parser.add_argument('--sigma', type=float, default=1.0,
+                        help='isotropic sigma (m) for forecasts without covariances')
+    parser.add_argument('--temperatures', type=float, nargs='+',
+                        default=list(DEFAULT_TEMPERATURES))
+    parser.add_argument('--val-fraction', type=float, default=0.2)
+    parser.add_argument('--hidden', type=int, default=64)
+    parser.add_argument('--epochs', type=int, default=30)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.set_defaults(func=run_fit_em)

@@ -1,0 +1,309 @@
+"""
+Evaluation of kept modes against the ground truth: the columns of the paper's tables.
+
+Shapes, as in :mod:`wta_pruner.core.metrics`: ``modes`` (N, M, T, 2), ``probabilities``
+(N, M) (any non-negative scale; normalised here over the M kept modes, all-zero rows
+count as uniform), ``covariances`` None or (N, M, T, 3) as [sigma_x, sigma_y, rho],
+``truth`` (N, T, 2), ``valid`` (N, T) bool. Steps that are not valid are ignored; an
+agent without a valid step gets NaN in every column and is left out of the summaries.
+
+Columns (per agent):
+
+- ``brier_min_fde``, ``min_ade``, ``min_fde``: :func:`wta_pruner.core.metrics.evaluate`.
+- ``miss``: 1.0 / 0.0 by one of :data:`MISS_RATES` (:func:`miss`).
+- ``nll``: -log sum_m p_m prod_t N(y_t | mu_mt, S_mt) over the valid steps, the
+  trajectory-level mixture of the kept modes (nats per trajectory); ``nll_top1``: the
+  same under the most probable kept mode alone.
+- ``mass_within``: the weight of the kept modes whose point at the last valid step lies
+  within 2 m (<=) of the truth there ("probability concentration").
+
+Summaries: :func:`bootstrap_ci` resamples tracks (groups of agents), not agents, and
+:func:`table_row` gives a method's row (mean and CI per column, median NLL). Numpy only.
+"""
+
+from typing import Optional
+
+import numpy as np
+
+from wta_pruner.core.em import log_weights, logsumexp, trajectory_log_likelihood
+from wta_pruner.core.metrics import displacement_errors, evaluate, MISS_THRESHOLD_M
+from wta_pruner.core.selection import normalize_probabilities
+
+ARGOVERSE = 'argoverse'
+NUSCENES = 'nuscenes'
+WAYMO = 'waymo'
+MISS_RATES = (ARGOVERSE, NUSCENES, WAYMO)
+MISS_RATE_DEFINITIONS = {
+    ARGOVERSE: 'argoverse: miss when minFDE_M > 2 m (final = last valid step)',
+    NUSCENES: ('nuscenes (devkit MissRateTopK_2): miss when every kept mode has a '
+               'pointwise L2 >= 2 m at some valid step'),
+    WAYMO: ('waymo: miss when no kept mode is within the lateral and longitudinal '
+            'thresholds at the last valid step (ground-truth heading there; 1.0/2.0 m at '
+            '3 s, 1.8/3.6 m at 5 s, 3.0/6.0 m at 8 s, linear in time, clamped; times '
+            '0.5..1.0 for speeds 1.4..11 m/s)'),
+}
+
+WAYMO_TIMES_S = (3.0, 5.0, 8.0)
+WAYMO_LATERAL_M = (1.0, 1.8, 3.0)
+WAYMO_LONGITUDINAL_M = (2.0, 3.6, 6.0)
+WAYMO_SPEEDS_MPS = (1.4, 11.0)
+WAYMO_SPEED_SCALES = (0.5, 1.0)
+
+# (key, table heading); ``{m}`` is replaced by M.
+COLUMNS = (
+    ('brier_min_fde', 'brier-minFDE_{m}'),
+    ('min_ade', 'minADE_{m}'),
+    ('min_fde', 'minFDE_{m}'),
+    ('miss', 'miss rate'),
+    ('nll', 'NLL top-{m}'),
+    ('nll_top1', 'NLL top-1'),
+    ('mass_within', 'mass <2 m'),
+)
+COLUMN_KEYS = tuple(key for key, _ in COLUMNS)
+
+# Cap on the (resamples x tracks) draw matrix held at once by bootstrap_ci.
+_BOOTSTRAP_CELLS = 4_000_000
+
+
+def last_valid_step(valid: np.ndarray) -> tuple:
+    """Return each agent's last valid step index (N,) and whether it has one (N,)."""
+    valid = np.asarray(valid, dtype=bool)
+    has_valid = valid.any(axis=1)
+    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
+    return last, has_valid
+
+
+def _as_float_flags(flags: np.ndarray, has_valid: np.ndarray) -> np.ndarray:
+    return np.where(has_valid, flags.astype(np.float64), np.nan)
+
+
+def argoverse_miss(modes: np.ndarray, truth: np.ndarray, valid: np.ndarray,
+                   threshold: float = MISS_THRESHOLD_M) -> np.ndarray:
+    """Return 1.0 where minFDE_M > ``threshold`` (Argoverse 2, UniTraj), else 0.0; (N,)."""
+    _, fde = displacement_errors(modes, truth, valid)
+    has_valid = np.asarray(valid, dtype=bool).any(axis=1)
+    min_fde = np.min(np.where(has_valid[:, None], fde, 0.0), axis=1)
+    return _as_float_flags(min_fde > threshold, has_valid)
+
+
+def nuscenes_miss(modes: np.ndarray, truth: np.ndarray, valid: np.ndarray,
+                  threshold: float = MISS_THRESHOLD_M) -> np.ndarray:
+    """
+    Return 1.0 where the nuScenes MissRateTopK (2 m) counts a miss, else 0.0; (N,).
+
+    As the devkit does it (``nuscenes/eval/prediction/metrics.py``: ``miss_max_distances``
+    then ``rank_metric_over_top_k_modes(..., 'min')``): a mode misses when its maximum
+    pointwise L2 distance over the horizon is >= ``threshold``, and the agent misses when
+    every kept mode misses. The "best" mode is thus the one with the smallest maximum
+    distance, not the min-ADE mode: a mode with a small ADE but one far step does not
+    save an agent that another mode, uniformly 1.5 m off, does. The maximum is taken
+    over the valid steps only.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    distances = np.linalg.norm(modes - truth[:, None, :, :], axis=-1)  # (N, M, T)
+    worst = np.max(np.where(valid[:, None, :], distances, -np.inf), axis=-1)  # (N, M)
+    has_valid = valid.any(axis=1)
+    return _as_float_flags(np.min(worst, axis=1) >= threshold, has_valid)
+
+
+def waymo_speed_scale(speeds: np.ndarray) -> np.ndarray:
+    """Return Waymo's threshold factor: 0.5 below 1.4 m/s, 1.0 above 11 m/s, linear between."""
+    return np.interp(np.asarray(speeds, dtype=np.float64), WAYMO_SPEEDS_MPS, WAYMO_SPEED_SCALES)
+
+
+def waymo_thresholds(time_s: np.ndarray, speeds: np.ndarray) -> tuple:
+    """
+    Return the Waymo (lateral, longitudinal) miss thresholds in metres at ``time_s``.
+
+    Linear in time between the 3 s, 5 s and 8 s values and clamped outside them, then
+    scaled by :func:`waymo_speed_scale` of ``speeds``; arrays broadcast.
+    """
+    time_s = np.asarray(time_s, dtype=np.float64)
+    scale = waymo_speed_scale(speeds)
+    lateral = np.interp(time_s, WAYMO_TIMES_S, WAYMO_LATERAL_M) * scale
+    longitudinal = np.interp(time_s, WAYMO_TIMES_S, WAYMO_LONGITUDINAL_M) * scale
+    return lateral, longitudinal
+
+
+def waymo_miss(modes: np.ndarray, truth: np.ndarray, valid: np.ndarray, headings: np.ndarray,
+               speeds: np.ndarray, step_s: float) -> np.ndarray:
+    """
+    Return 1.0 where no kept mode is within both Waymo thresholds, else 0.0; (N,).
+
+    Evaluated at each agent's last valid step s (time (s + 1) * ``step_s``): the error
+    of each mode there is split into longitudinal (along ``headings`` (N,), radians)
+    and lateral parts, and a mode hits when |lateral| <= the lateral threshold and
+    |longitudinal| <= the longitudinal one (:func:`waymo_thresholds` with ``speeds``
+    (N,), m/s). Waymo rotates by the ground-truth heading at the evaluated step and
+    scales by the speed at the current time; the caller passes those.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    last, has_valid = last_valid_step(valid)
+    rows = np.arange(valid.shape[0])
+    error = modes[rows, :, last, :] - truth[rows, last, :][:, None, :]  # (N, M, 2)
+    c = np.cos(headings)[:, None]
+    s = np.sin(headings)[:, None]
+    longitudinal = c * error[..., 0] + s * error[..., 1]
+    lateral = -s * error[..., 0] + c * error[..., 1]
+    lateral_limit, longitudinal_limit = waymo_thresholds((last + 1) * float(step_s), speeds)
+    hit = ((np.abs(lateral) <= lateral_limit[:, None])
+           & (np.abs(longitudinal) <= longitudinal_limit[:, None]))
+    return _as_float_flags(~hit.any(axis=1), has_valid)
+
+
+def miss(name: str, modes: np.ndarray, truth: np.ndarray, valid: np.ndarray, *,
+         headings: Optional[np.ndarray] = None, speeds: Optional[np.ndarray] = None,
+         step_s: Optional[float] = None) -> np.ndarray:
+    """
+    Return 1.0 / 0.0 per agent (N,): a miss by the definition ``name`` (of MISS_RATES).
+
+    ``waymo`` needs ``headings``, ``speeds`` and ``step_s``; the others ignore them.
+    """
+    check_miss_rate(name)
+    if name == ARGOVERSE:
+        return argoverse_miss(modes, truth, valid)
+    if name == NUSCENES:
+        return nuscenes_miss(modes, truth, valid)
+    if headings is None or speeds is None or step_s is None:
+        raise ValueError('the waymo miss rate needs headings, speeds and step_s')
+    return waymo_miss(modes, truth, valid, np.asarray(headings, dtype=np.float64),
+                      np.asarray(speeds, dtype=np.float64), step_s)
+
+
+def check_miss_rate(name: str) -> None:
+    """Raise ValueError naming the choices when ``name`` is not a miss-rate definition."""
+    if name not in MISS_RATES:
+        raise ValueError(f'unknown miss rate {name!r}; expected one of {", ".join(MISS_RATES)}')
+
+
+def mode_log_likelihoods(modes: np.ndarray, covariances: Optional[np.ndarray],
+                         truth: np.ndarray, valid: np.ndarray,
+                         sigma_m: float = 1.0) -> np.ndarray:
+    """Return log prod_t N(y_t | mu_mt, S_mt) (N, M) over the valid steps."""
+    return trajectory_log_likelihood(modes, covariances, truth, np.asarray(valid, dtype=bool),
+                                     sigma_m)
+
+
+def gmm_nll(modes: np.ndarray, probabilities: np.ndarray, covariances: Optional[np.ndarray],
+            truth: np.ndarray, valid: np.ndarray, sigma_m: float = 1.0) -> np.ndarray:
+    """
+    Return -log sum_m p_m prod_t N(y_t | mu_mt, S_mt) per agent (N,), in nats.
+
+    The mixture is over whole trajectories (one component per kept mode), with weights
+    normalised over the kept modes; S from ``covariances`` or isotropic ``sigma_m`` when
+    None. Computed with logsumexp, finite where the direct product underflows.
+    """
+    log_likelihood = mode_log_likelihoods(modes, covariances, truth, valid, sigma_m)
+    nll = -logsumexp(log_weights(probabilities) + log_likelihood, axis=1)
+    return np.where(np.asarray(valid, dtype=bool).any(axis=1), nll, np.nan)
+
+
+def top1_nll(modes: np.ndarray, probabilities: np.ndarray, covariances: Optional[np.ndarray],
+             truth: np.ndarray, valid: np.ndarray, sigma_m: float = 1.0) -> np.ndarray:
+    """Return -log prod_t N(y_t | mu_t, S_t) of the most probable kept mode (N,), in nats."""
+    log_likelihood = mode_log_likelihoods(modes, covariances, truth, valid, sigma_m)
+    top = np.argmax(np.asarray(probabilities), axis=1)  # ties: the lower index
+    nll = -np.take_along_axis(log_likelihood, top[:, None], axis=1)[:, 0]
+    return np.where(np.asarray(valid, dtype=bool).any(axis=1), nll, np.nan)
+
+
+def probability_concentration(modes: np.ndarray, probabilities: np.ndarray, truth: np.ndarray,
+                              valid: np.ndarray,
+                              threshold: float = MISS_THRESHOLD_M) -> np.ndarray:
+    """Return the normalised weight (N,) of the kept modes ending within ``threshold`` (<=)."""
+    _, fde = displacement_errors(modes, truth, valid)
+    weights = normalize_probabilities(probabilities)
+    mass = np.sum(np.where(fde <= threshold, weights, 0.0), axis=1)
+    return np.where(np.asarray(valid, dtype=bool).any(axis=1), mass, np.nan)
+
+
+def agent_metrics(modes: np.ndarray, probabilities: np.ndarray,
+                  covariances: Optional[np.ndarray], truth: np.ndarray, valid: np.ndarray, *,
+                  miss_rate: str = ARGOVERSE, headings: Optional[np.ndarray] = None,
+                  speeds: Optional[np.ndarray] = None, step_s: Optional[float] = None,
+                  sigma_m: float = 1.0) -> dict:
+    """Return every column of :data:`COLUMNS` per agent, as {key: (N,) float array}."""
+    valid = np.asarray(valid, dtype=bool)
+    weights = normalize_probabilities(probabilities)
+    base = evaluate(modes, weights, truth, valid)
+    has_valid = valid.any(axis=1)
+    return {
+        'brier_min_fde': np.where(has_valid, base.brier_min_fde, np.nan),
+        'min_ade': np.where(has_valid, base.min_ade, np.nan),
+        'min_fde': np.where(has_valid, base.min_fde, np.nan),
+        'miss': miss(miss_rate, modes, truth, valid, headings=headings, speeds=speeds,
+                     step_s=step_s),
+        'nll': gmm_nll(modes, weights, covariances, truth, valid, sigma_m),
+        'nll_top1': top1_nll(modes, weights, covariances, truth, valid, sigma_m),
+        'mass_within': probability_concentration(modes, weights, truth, valid),
+    }
+
+
+def bootstrap_ci(values: np.ndarray, groups: np.ndarray, num_resamples: int = 1000,
+                 seed: int = 0, level: float = 0.95) -> tuple:
+    """
+    Return (mean, low, high): the mean of ``values`` and its percentile bootstrap CI.
+
+    The resampling unit is the group (track): ``num_resamples`` times, draw as many
+    groups as there are, with replacement, and take the mean over every agent of the
+    drawn groups (a group drawn twice counts twice). Vectorised as per-group sums and
+    counts times multinomial draw counts. NaN values are left out first; no finite value
+    gives NaNs. Deterministic for a given ``seed``.
+    """
+    values = np.asarray(values, dtype=np.float64).ravel()
+    groups = np.asarray(groups).ravel()
+    if values.shape != groups.shape:
+        raise ValueError(f'values and groups differ in length: {values.size} vs {groups.size}')
+    if num_resamples < 1:
+        raise ValueError(f'num_resamples must be at least 1, got {num_resamples}')
+    if not 0.0 < level < 1.0:
+        raise ValueError(f'level must be in (0, 1), got {level}')
+    finite = np.isfinite(values)
+    values, groups = values[finite], groups[finite]
+    if values.size == 0:
+        return float('nan'), float('nan'), float('nan')
+    mean = float(values.mean())
+    _, inverse = np.unique(groups, return_inverse=True)
+    sums = np.bincount(inverse, weights=values)
+    counts = np.bincount(inverse).astype(np.float64)
+    num_groups = sums.size
+    rng = np.random.default_rng(seed)
+    chunk = max(1, min(num_resamples, _BOOTSTRAP_CELLS // num_groups))
+    uniform = np.full(num_groups, 1.0 / num_groups)
+    means = []
+    for start in range(0, num_resamples, chunk):
+        draws = rng.multinomial(num_groups, uniform, size=min(chunk, num_resamples - start))
+        means.append((draws @ sums) / (draws @ counts))
+    tail = 0.5 * (1.0 - level)
+    low, high = np.quantile(np.concatenate(means), [tail, 1.0 - tail])
+    # Keep the mean inside the interval despite floating-point rounding of equal draws.
+    return mean, float(min(low, mean)), float(max(high, mean))
+
+
+def table_row(per_agent: dict, groups: np.ndarray, method: str = '',
+              num_resamples: int = 1000, seed: int = 0, level: float = 0.95) -> dict:
+    """
+    Return one method's table row from its per-agent columns {key: (N,)}.
+
+    Each key of :data:`COLUMN_KEYS` present becomes {'mean', 'low', 'high'} (bootstrap
+    over ``groups``, the agents' track ids); ``nll_median`` and ``nll_top1_median`` sit
+    beside the means, ``agents`` and ``tracks`` count the agents with a finite minFDE.
+    """
+    groups = np.asarray(groups)
+    row = {'method': method}
+    reference = per_agent.get('min_fde')
+    if reference is not None:
+        finite = np.isfinite(np.asarray(reference, dtype=np.float64))
+        row['agents'] = int(finite.sum())
+        row['tracks'] = int(np.unique(groups[finite]).size)
+    for key in COLUMN_KEYS:
+        if key not in per_agent:
+            continue
+        mean, low, high = bootstrap_ci(per_agent[key], groups, num_resamples, seed, level)
+        row[key] = {'mean': mean, 'low': low, 'high': high}
+    for key in ('nll', 'nll_top1'):
+        if key in per_agent:
+            values = np.asarray(per_agent[key], dtype=np.float64)
+            values = values[np.isfinite(values)]
+            row[f'{key}_median'] = float(np.median(values)) if values.size else float('nan')
+    return row
