@@ -203,3 +203,37 @@ def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_
     assert not refused.successful and 'not an EM head' in refused.reason
     assert all(r.successful for r in set_remote(ros, {'em_head_path': ''}))
     assert send(msg).selection == 'greedy'
+
+
+def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ros, ros_context,
+                                                              tmp_path):
+    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.ros.mcap_log import LogReader, LogWriter
+    from wta_pruner.ros.transport import LogPlayer, TopicRecorder
+    _, _, head_path, log = simulated_head
+    ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter('em_head_path', value=head_path), Parameter('selection', value='nms'),
+        Parameter('num_modes', value=5), Parameter('nms_distance_m', value=1.0),
+        Parameter('qos_depth', value=50)]))
+    recorded = str(tmp_path / 'node_output.mcap')
+    reader = LogReader(log)
+    expected = reader.message_counts[DEFAULT_INPUT_TOPIC]
+    with LogWriter(recorded) as writer:
+        recorder = TopicRecorder(ros.node, writer, [DEFAULT_OUTPUT_TOPIC, '/tracks'], types={
+            DEFAULT_OUTPUT_TOPIC: 'wta_pruner_msgs/msg/ForecastArray',
+            '/tracks': 'wta_pruner_msgs/msg/AgentStateArray'})
+        player = LogPlayer(ros.node, reader, rate=20.0, depth=50)
+        assert player.wait_for_subscribers(20.0) and recorder.wait_for_publishers(20.0)
+        player.play()
+        ros.wait_for(lambda: recorder.counts[DEFAULT_OUTPUT_TOPIC] >= expected,
+                     what='every output recorded')
+        recorder.close()
+    offline = evaluate_logs([log], head=head_path, direct_paths=[recorded], num_modes=5,
+                            nms_distance=1.0, num_resamples=50)
+    rows = {row['method']: row for row in offline['rows']}
+    from_node, computed = rows['direct-5'], rows['NMS+EM']
+    assert from_node['agents'] == computed['agents'] > 100
+    for key in ('brier_min_fde', 'min_ade', 'min_fde', 'miss', 'nll', 'nll_top1',
+                'mass_within'):
+        assert from_node[key]['mean'] == pytest.approx(computed[key]['mean'], rel=1e-4,
+                                                       abs=1e-4), key

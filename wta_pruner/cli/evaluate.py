@@ -428,11 +428,12 @@ def format_evaluation(result: dict) -> str:
     return '\n'.join(out)
 
 
-def _json_ready(value):
+def json_ready(value):
+    """Replace non-finite floats by None, recursively, for JSON."""
     if isinstance(value, dict):
-        return {key: _json_ready(item) for key, item in value.items()}
+        return {key: json_ready(item) for key, item in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_ready(item) for item in value]
+        return [json_ready(item) for item in value]
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
@@ -548,7 +549,7 @@ def run_evaluate(args, out=None) -> dict:
         directory = os.path.dirname(os.path.abspath(args.json))
         os.makedirs(directory, exist_ok=True)
         with open(args.json, 'w', encoding='utf-8') as stream:
-            json.dump(_json_ready(result), stream, indent=2)
+            json.dump(json_ready(result), stream, indent=2)
     return result
 
 

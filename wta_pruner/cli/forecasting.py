@@ -199,6 +199,7 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
     on its val part, then forecasting the test scene.
     """
     reports = {}
+    em_results = {}
     for scene in args.scenes:
         scene_dir = os.path.join(args.out, scene)
         logs = {}
@@ -217,12 +218,71 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
         reports[scene] = wta_report_of_logs([logs['wta']], args.modes, args.nms_distance)
         direct = wta_report_of_logs([logs['direct']], args.modes, args.nms_distance)
         reports[scene]['direct'] = direct['oracle']
+        if args.em:
+            em_results[scene] = em_experiment(args, scene, scene_dir, logs, out)
     print(format_wta_reports(reports), file=out)
     path = os.path.join(args.out, 'wta_failure.json')
     with open(path, 'w', encoding='utf-8') as stream:
         json.dump(reports, stream, indent=2)
     print(f'wrote {path}', file=out)
+    if em_results:
+        from wta_pruner.cli.evaluate import format_evaluation, json_ready
+        for scene, result in em_results.items():
+            print(f'\n== {scene}', file=out)
+            print(format_evaluation(result), file=out)
+        print('\n== average over scenes', file=out)
+        print(format_scene_average(em_results), file=out)
+        path = os.path.join(args.out, 'em_results.json')
+        with open(path, 'w', encoding='utf-8') as stream:
+            json.dump(json_ready(em_results), stream, indent=2)
+        print(f'wrote {path}', file=out)
     return reports
+
+
+def em_experiment(args, scene: str, scene_dir: str, logs: dict, out) -> dict:
+    """
+    Fit the EM head on held-out forecasts of the split's val part; evaluate on the test.
+
+    The forecaster trained on the train part only (early stopping on val), so its
+    forecasts of the val part are forecasts it did not train on.
+    """
+    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.cli.fit_em import run_fit_em
+    val_log = os.path.join(scene_dir, 'val_forecasts_wta.mcap')
+    head_dir = os.path.join(scene_dir, 'em_head')
+    if not os.path.isfile(val_log) or args.retrain:
+        forecast(_Namespace(model=os.path.join(scene_dir, 'model_wta'), eth_ucy=args.data,
+                            scene=scene, part='val', out=val_log, tracks=None), out)
+    if not os.path.isfile(os.path.join(head_dir, 'head.json')) or args.retrain:
+        run_fit_em(_Namespace(logs=[val_log], out=head_dir, modes=args.modes,
+                              nms_distance=args.nms_distance, sigma=1.0,
+                              temperatures=list(args.temperatures), val_fraction=0.2,
+                              hidden=64, epochs=30, seed=args.seed), out)
+    return evaluate_logs([logs['wta']], head=head_dir, direct_paths=[logs['direct']],
+                         num_modes=args.modes, nms_distance=args.nms_distance)
+
+
+def format_scene_average(results: dict) -> str:
+    """Average each row's column means over scenes (the ETH/UCY convention)."""
+    from wta_pruner.core.evaluation import COLUMNS
+    first = next(iter(results.values()))
+    methods = [row['method'] for row in first['rows']]
+    m = first['settings']['num_modes']
+    header = ['method'] + [title.format(m=m) for _, title in COLUMNS]
+    lines = [header]
+    for index, method in enumerate(methods):
+        line = [method]
+        for key, _ in COLUMNS:
+            values = [result['rows'][index][key]['mean'] for result in results.values()
+                      if len(result['rows']) > index]
+            line.append(f'{np.nanmean(values):.3f}')
+        lines.append(line)
+    widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
+    text = ['  '.join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
+                      enumerate(zip(line, widths))) for line in lines]
+    text.insert(1, '  '.join('-' * w for w in widths))
+    text.append(f'mean over {len(results)} scenes ({", ".join(results)}) of the per-scene means')
+    return '\n'.join(text)
 
 
 class _Namespace:
@@ -282,4 +342,8 @@ def add_commands(sub) -> None:
     experiment.add_argument('--epochs', type=int, default=60)
     experiment.add_argument('--seed', type=int, default=0)
     experiment.add_argument('--retrain', action='store_true', help='ignore saved models')
+    experiment.add_argument('--no-em', dest='em', action='store_false',
+                            help='skip fitting and evaluating the EM head')
+    experiment.add_argument('--temperatures', type=float, nargs='+',
+                            default=[1.0, 3.0, 10.0, 30.0], help='E-step temperature grid')
     experiment.set_defaults(func=eth_ucy_experiment)
