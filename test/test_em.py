@@ -110,12 +110,13 @@ def simulated_head(tmp_path_factory):
     train, val = split_by_track(data, 0.3, seed=0)
     config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
     head, report = fit_head(train, val, config, temperatures=(1.0, 10.0), epochs=15,
-                            progress=None)
+                            criterion='mixture', progress=None)
     save_head(head, str(folder / 'head'))
     return head, report, str(folder / 'head'), log
 
 
 def test_a_short_fit_lowers_the_validation_nll(simulated_head):
+    # On the K-mode NLL: the demo scenes' NMS picks hardly move with the weights.
     head, report, _, _ = simulated_head
     assert report.temperature in (1.0, 10.0)
     assert report.val_nll_after < report.val_nll_before - 0.05

@@ -17,23 +17,17 @@ from wta_pruner.core.selection import select
 VALIDATION_METHODS = ('greedy', 'nms')
 
 
-def _top_m_nll(kept, data, sigma_m: float) -> float:
-    from wta_pruner.core.em import logsumexp, trajectory_log_likelihood
-    log_p = np.log(np.maximum(kept.probabilities, 1e-300))
-    loglik = trajectory_log_likelihood(kept.positions, kept.covariances, data.truth, data.valid,
-                                       sigma_m)
-    return float(np.mean(-logsumexp(log_p + loglik, axis=1)))
-
-
 def selection_scores(data, probabilities, num_modes: int, nms_distance: float,
                      sigma_m: float) -> dict:
     """Return NLL of the top-M mixture and brier-minFDE_M of greedy and NMS."""
+    from wta_pruner.core.em_fit import selected_nll
     scores = {}
     for method in VALIDATION_METHODS:
         kept = select(data.positions, probabilities, data.covariances, method=method,
                       num_modes=num_modes, nms_distance=nms_distance)
         metrics = evaluate(kept.positions, kept.probabilities, data.truth, data.valid)
-        scores[method] = {'nll': _top_m_nll(kept, data, sigma_m),
+        scores[method] = {'nll': selected_nll(data, probabilities, num_modes, nms_distance,
+                                              sigma_m, method),
                           'brier_min_fde': metrics.means()['brier_min_fde']}
     return scores
 
@@ -53,15 +47,17 @@ def run_fit_em(args, out=sys.stdout) -> dict:
     config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
                         hidden=args.hidden, sigma_m=args.sigma)
     head, report = fit_head(train, val, config, temperatures=args.temperatures,
-                            epochs=args.epochs, seed=args.seed)
+                            epochs=args.epochs, seed=args.seed, selection_modes=args.modes,
+                            nms_distance=args.nms_distance)
     save_head(head, args.out)
     before = selection_scores(val, val.probabilities, args.modes, args.nms_distance,
                               args.sigma)
     new = rescore(head, val.positions, val.probabilities, val.current, val.headings)
     after = selection_scores(val, new, args.modes, args.nms_distance, args.sigma)
     print(f'temperature {report.temperature:g} (responsibility entropy '
-          f'{report.entropy_nats:.2f} nats); K-mode validation NLL {report.val_nll_before:.3f}'
-          f' -> {report.val_nll_after:.3f}; {report.seconds:.0f} s; saved {args.out}', file=out)
+          f'{report.entropy_nats:.2f} nats); validation NLL under the NMS top-{args.modes} '
+          f'{report.val_nll_before:.3f} -> {report.val_nll_after:.3f}; '
+          f'{report.seconds:.0f} s; saved {args.out}', file=out)
     print(f'validation, M={args.modes}, NMS {args.nms_distance:g} m:   NLL before -> after   '
           'brier-minFDE before -> after', file=out)
     improved = True

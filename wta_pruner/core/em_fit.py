@@ -3,9 +3,12 @@ Fitting the one-step-EM probability head on forecasts with known ground truth.
 
 The data: K-mode forecasts the upstream model did not train on, with ground truth. For
 each temperature of a grid, the head is trained on the E-step responsibilities at that
-temperature with the soft cross-entropy, early-stopped on the validation NLL of the
-ground truth under the rescored K-mode mixture (a proper score, at temperature 1); the
-temperature with the best validation NLL wins. Torch and numpy; no ROS.
+temperature with the soft cross-entropy, and early-stopped on the validation NLL of the
+ground truth under the mixture a planner receives: the M modes NMS keeps from the
+rescored weights. The temperature with the best validation NLL wins. (The NLL under all
+K modes barely moves with the weights and, tried first on ETH/UCY, always chose the
+near-one-hot temperature 1, which the top-M NLL on the test scenes showed was not the
+best.) Torch and numpy; no ROS.
 """
 
 from dataclasses import dataclass, replace
@@ -20,6 +23,7 @@ import torch
 from wta_pruner.core.em import entropy, log_weights, logsumexp, trajectory_log_likelihood
 from wta_pruner.core.em_head import (head_features, HeadConfig, ProbabilityHead,
                                      soft_cross_entropy)
+from wta_pruner.core.selection import select
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
 
@@ -70,6 +74,17 @@ def mixture_nll(log_probabilities: np.ndarray, log_likelihood: np.ndarray) -> np
     return -logsumexp(log_probabilities + log_likelihood, axis=1)
 
 
+def selected_nll(data: HeadData, probabilities: np.ndarray, num_modes: int,
+                 nms_distance: float, sigma_m: float, method: str = 'nms') -> float:
+    """Return the mean NLL of the truth under the M modes ``method`` keeps."""
+    kept = select(data.positions, probabilities, data.covariances, method=method,
+                  num_modes=num_modes, nms_distance=nms_distance)
+    loglik = trajectory_log_likelihood(kept.positions, kept.covariances, data.truth,
+                                       data.valid, sigma_m)
+    with np.errstate(divide='ignore'):
+        return float(np.mean(mixture_nll(np.log(kept.probabilities), loglik)))
+
+
 @dataclass
 class FitReport:
     """What the fit did: the temperature grid, the chosen one, and validation scores."""
@@ -83,14 +98,13 @@ class FitReport:
     seconds: float
 
 
-def _train_one(config, features, log_p, targets, val_features, val_log_p, val_loglik,
+def _train_one(config, features, log_p, targets, val_features, val_log_p, score,
                epochs, batch_size, learning_rate, patience, seed):
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     head = ProbabilityHead(config)
     optimiser = torch.optim.Adam(head.parameters(), lr=learning_rate)
-    best = (float(np.mean(mixture_nll(val_log_p.numpy(), val_loglik))), 0,
-            {k: v.clone() for k, v in head.state_dict().items()})
+    best = (score(val_log_p.numpy()), 0, {k: v.clone() for k, v in head.state_dict().items()})
     epoch = 0
     for epoch in range(1, epochs + 1):
         order = torch.as_tensor(rng.permutation(len(features)))
@@ -102,7 +116,7 @@ def _train_one(config, features, log_p, targets, val_features, val_log_p, val_lo
             optimiser.step()
         with torch.no_grad():
             new_log_p = torch.log_softmax(head(val_features, val_log_p), dim=1).numpy()
-        val_nll = float(np.mean(mixture_nll(new_log_p, val_loglik)))
+        val_nll = score(new_log_p)
         if val_nll < best[0]:
             best = (val_nll, epoch, {k: v.clone() for k, v in head.state_dict().items()})
         elif epoch - best[1] >= patience:
@@ -115,12 +129,18 @@ def _train_one(config, features, log_p, targets, val_features, val_log_p, val_lo
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              temperatures=DEFAULT_TEMPERATURES, epochs: int = 30, batch_size: int = 256,
              learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
-             progress=sys.stderr) -> tuple:
+             selection_modes: int = 5, nms_distance: float = 1.0,
+             criterion: str = 'selected', progress=sys.stderr) -> tuple:
     """
     Fit the head; return (head, report). The config gets the chosen temperature.
 
     ``config.position_scale`` is measured on ``train`` (RMS of the local final points).
+    The validation score (``criterion``) is ``'selected'``, the NLL under the
+    ``selection_modes`` modes that NMS at ``nms_distance`` keeps (:func:`selected_nll`),
+    or ``'mixture'``, the NLL under all K modes.
     """
+    if criterion not in ('selected', 'mixture'):
+        raise ValueError(f"criterion must be 'selected' or 'mixture', got {criterion!r}")
     started = time.monotonic()
     if len(train) == 0 or len(val) == 0:
         raise ValueError('need forecasts with ground truth in both train and validation')
@@ -138,7 +158,13 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
 
     features, log_p, loglik = tensors(train)
     val_features, val_log_p, val_loglik = tensors(val)
-    before = float(np.mean(mixture_nll(val_log_p.numpy(), val_loglik)))
+
+    def score(new_log_p):
+        if criterion == 'mixture':
+            return float(np.mean(mixture_nll(new_log_p, val_loglik)))
+        return selected_nll(val, np.exp(new_log_p), selection_modes, nms_distance,
+                            config.sigma_m)
+    before = score(val_log_p.numpy())
     results = {}
     best = None
     for temperature in temperatures:
@@ -147,7 +173,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         head, val_nll, ran = _train_one(
             replace(config, temperature=float(temperature)), features, log_p,
             torch.from_numpy(targets.astype(np.float32)), val_features, val_log_p,
-            val_loglik, epochs, batch_size, learning_rate, patience, seed)
+            score, epochs, batch_size, learning_rate, patience, seed)
         results[float(temperature)] = {'val_nll': val_nll,
                                        'entropy_nats': float(np.mean(entropy(targets))),
                                        'epochs': ran}
@@ -159,7 +185,8 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         if best is None or val_nll < best[1]:
             best = (head, val_nll, float(temperature))
     head, val_nll, temperature = best
-    head.config.training = {'by_temperature': {str(k): v for k, v in results.items()},
+    head.config.training = {'criterion': criterion,
+                            'by_temperature': {str(k): v for k, v in results.items()},
                             'val_nll_before': before, 'val_nll_after': val_nll,
                             'train_forecasts': len(train), 'val_forecasts': len(val)}
     report = FitReport(temperature=temperature,
