@@ -126,6 +126,20 @@ def test_a_short_fit_lowers_the_validation_nll(simulated_head):
     assert head.config.training['val_nll_after'] == pytest.approx(report.val_nll_after)
 
 
+def test_the_fit_lowers_the_validation_soft_cross_entropy(simulated_head):
+    head, report, _, log = simulated_head
+    from wta_pruner.core.em_head import soft_cross_entropy
+    data, _ = load_forecasts_with_truth([log])
+    _, val = split_by_track(data, 0.3, seed=0)
+    targets = torch.from_numpy(responsibilities(
+        val.positions, val.probabilities, val.covariances, val.truth, val.valid,
+        temperature=report.temperature))
+    new = rescore(head, val.positions, val.probabilities, val.current, val.headings)
+    before = soft_cross_entropy(torch.log(torch.from_numpy(val.probabilities)), targets)
+    after = soft_cross_entropy(torch.log(torch.from_numpy(new)), targets)
+    assert float(after) < float(before) - 0.01
+
+
 def test_head_file_round_trip_and_refusals(simulated_head, tmp_path):
     head, _, path, _ = simulated_head
     loaded = load_head(path)
