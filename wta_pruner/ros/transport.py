@@ -23,6 +23,16 @@ def transport_qos(depth: int = 100) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
+def poll_until(predicate, timeout_s: float, period_s: float = 0.02) -> bool:
+    """Poll ``predicate`` until it is true (True) or ``timeout_s`` passes (False)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
+
+
 @dataclass
 class PlaybackReport:
     """What a playback sent."""
@@ -70,12 +80,8 @@ class LogPlayer:
 
     def wait_for_subscribers(self, timeout_s: float) -> bool:
         """Wait until every publisher has a matched subscriber; False on timeout."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if all(p.get_subscription_count() > 0 for p in self._publishers.values()):
-                return True
-            time.sleep(0.02)
-        return False
+        return poll_until(lambda: all(p.get_subscription_count() > 0
+                                      for p in self._publishers.values()), timeout_s)
 
     def play(self) -> PlaybackReport:
         """Publish every selected message; returns what was sent."""
@@ -174,9 +180,5 @@ class TopicRecorder:
 
     def wait_for_publishers(self, timeout_s: float) -> bool:
         """Wait until every subscription has matched a publisher; False on timeout."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if all(s.get_publisher_count() > 0 for s in self._subscriptions.values()):
-                return True
-            time.sleep(0.02)
-        return False
+        return poll_until(lambda: all(s.get_publisher_count() > 0
+                                      for s in self._subscriptions.values()), timeout_s)
