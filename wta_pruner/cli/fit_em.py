@@ -9,7 +9,6 @@ and after rescoring are printed, with a plain warning when the head does not hel
 
 import sys
 
-import numpy as np
 
 from wta_pruner.core.metrics import evaluate
 from wta_pruner.core.selection import select

@@ -40,9 +40,9 @@ Fits with ``NUM_MODES`` components, each returned as a :class:`ModeFit`:
     mean responsibilities. ``s`` is taken from the WTA modes themselves: the median
     distance from a mode to its nearest other mode, i.e. the scale at which neighbouring
     modes share mass (about 2.7 here);
-(f) probability-weighted merging of the WTA modes into ``NUM_MERGED`` = 3: seeds greedy by
-    weight with NMS-style suppression within ``MERGE_RADIUS``, then weighted K-means on
-    the modes (centre = sum p_k mu_k / sum p_k over its members, weight = member mass).
+(f) probability-weighted merging of the WTA modes into ``NUM_MERGED`` = 3 with the
+    pruner's own merge: NMS seeds within ``MERGE_RADIUS``, then weighted K-means on the
+    modes (centre = sum p_k mu_k / sum p_k over its members, weight = member mass).
 
 Measured over seeds 0-19: the WTA top three miss A in 20 of 20; merging recovers all
 three means within 0.18 and the weights within 0.03 in 20 of 20. One EM step keeps the
@@ -60,6 +60,9 @@ from typing import Optional
 
 import numpy as np
 import torch
+
+from wta_pruner.core.em import responsibilities
+from wta_pruner.core.selection import select
 
 MEANS = np.array([[0.0, 0.0], [8.0, 0.0], [1.0, 7.5]])
 COVARIANCES = np.array([
@@ -249,40 +252,14 @@ def em_weights(samples: np.ndarray, means: np.ndarray, weights: np.ndarray,
     """
     Return the weights (K,) after one EM step with fixed means and isotropic ``sigma``.
 
-    Responsibilities p_k N(x | mu_k, sigma^2 I) / sum_z p_z N(x | mu_z, sigma^2 I) are
-    formed in log space; the new weights are their mean over the samples.
+    The E-step is the project's own (:func:`wta_pruner.core.em.responsibilities`, in log
+    space) with each sample as a one-step ground truth; the new weights are the mean
+    responsibilities over the samples.
     """
-    distances = torch.as_tensor(squared_distances(samples, means))
-    with np.errstate(divide='ignore'):
-        log_prior = torch.as_tensor(np.log(weights))
-    log_joint = log_prior[None, :] - 0.5 * distances / sigma ** 2
-    log_responsibilities = log_joint - torch.logsumexp(log_joint, dim=1, keepdim=True)
-    return torch.exp(log_responsibilities).mean(dim=0).numpy()
-
-
-def merge_seeds(means: np.ndarray, weights: np.ndarray, num_merged: int,
-                radius: float) -> np.ndarray:
-    """
-    Pick ``num_merged`` seed indices greedily by weight, suppressing within ``radius``.
-
-    When suppression leaves too few candidates, the heaviest suppressed modes fill up.
-    """
-    order = np.argsort(-weights, kind='stable')
-    distances = np.sqrt(squared_distances(means, means))
-    picked = []
-    free = np.ones(len(means), dtype=bool)
-    for index in order:
-        if len(picked) == num_merged:
-            break
-        if free[index]:
-            picked.append(index)
-            free &= distances[index] >= radius
-    for index in order:
-        if len(picked) == num_merged:
-            break
-        if index not in picked:
-            picked.append(index)
-    return np.array(picked)
+    modes = np.broadcast_to(means[None, :, None, :], (len(samples), len(means), 1, 2))
+    prior = np.broadcast_to(weights, (len(samples), len(weights)))
+    return responsibilities(modes, prior, None, samples[:, None, :],
+                            np.ones((len(samples), 1), dtype=bool), sigma_m=sigma).mean(axis=0)
 
 
 def merge_modes(means: np.ndarray, weights: np.ndarray, num_merged: int = NUM_MERGED,
@@ -290,13 +267,14 @@ def merge_modes(means: np.ndarray, weights: np.ndarray, num_merged: int = NUM_ME
     """
     Merge K modes into ``num_merged`` by probability-weighted K-means on the modes.
 
-    Each mode goes to its nearest centre; a centre is the weight-averaged mean of its
-    members and its weight their total mass. Seeds come from :func:`merge_seeds`.
+    This is the pruner's own merge (:func:`wta_pruner.core.selection.select`) on
+    one-step "trajectories": NMS seeds at ``radius``, each mode to its nearest centre, a
+    centre the weight-averaged mean of its members and its weight their total mass.
     """
-    seeds = means[merge_seeds(means, weights, num_merged, radius)]
-    centres, masses, _ = weighted_kmeans(means, weights, seeds, MERGE_MAX_ITERATIONS)
-    order = np.argsort(-masses, kind='stable')
-    return ModeFit(centres[order], masses[order] / masses.sum())
+    merged = select(means[None, :, None, :], weights[None], method='merge',
+                    num_modes=num_merged, nms_distance=radius,
+                    merge_max_iterations=MERGE_MAX_ITERATIONS)
+    return ModeFit(merged.positions[0, :, 0, :], merged.probabilities[0])
 
 
 def run_toy(seed: int = 0) -> ToyResult:
