@@ -9,16 +9,14 @@ Topics (relative to the node, default name ``wta_pruner``):
 - ``~/output/markers`` (visualization_msgs/MarkerArray): a line strip per kept mode,
   opacity by probability; built only when ``publish_markers`` is true and somebody
   subscribes.
-- ``~/debug/processing_time_ms`` (std_msgs/Float64): received to published, per message
-  (from the serialized message in, so deserialising counts).
-- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): counts, budget fallbacks and
-  overruns, processing-time percentiles.
+- ``~/debug/processing_time_ms`` (std_msgs/Float64): received to published, per message.
+- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): counts and processing times.
 
 QoS for forecasts in and out: reliable, volatile, keep-last ``qos_depth`` (1, as
 Autoware planners use).
 """
 
-from collections import Counter, deque
+from collections import Counter
 import sys
 import time
 
@@ -32,15 +30,13 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
 from std_msgs.msg import ColorRGBA, Float64
 from visualization_msgs.msg import Marker, MarkerArray
 
-from wta_pruner.core.budget import CostModel, SELECTIONS
 from wta_pruner.core.selection import METHODS
 from wta_pruner.core.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
-from wta_pruner.ros.pruning import observe_publish, prune_forecast_array, PruningConfig, Timing
+from wta_pruner.ros.pruning import prune_forecast_array, PruningConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 NODE_NAME = 'wta_pruner'
@@ -52,7 +48,6 @@ DEFAULT_INPUT_TOPIC = f'/{NODE_NAME}/input/forecasts'
 DEFAULT_OUTPUT_TOPIC = f'/{NODE_NAME}/output/forecasts'
 DEFAULT_PROCESSING_TIME_TOPIC = f'/{NODE_NAME}/debug/processing_time_ms'
 WARNING_THROTTLE_S = 2.0
-PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
 
 
 def forecast_qos(depth: int) -> QoSProfile:
@@ -80,9 +75,8 @@ def _descriptor(description, type_, read_only=False, integer_range=None,
 PARAMETERS = {
     'selection': ('merge', _descriptor(
         'How each agent is pruned: greedy (top M by weight), nms (MTR non-maximum '
-        'suppression on final points), merge (probability-weighted K-means seeded by NMS), '
-        'auto (the best of merge, nms, greedy whose predicted cost fits latency_budget_ms).',
-        ParameterType.PARAMETER_STRING, choices=SELECTIONS)),
+        'suppression on final points), merge (probability-weighted K-means seeded by NMS).',
+        ParameterType.PARAMETER_STRING, choices=METHODS)),
     'num_modes': (6, _descriptor(
         'M, the modes kept per agent. Agents with K <= M pass through sorted.',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 1024))),
@@ -93,11 +87,6 @@ PARAMETERS = {
     'merge_max_iterations': (10, _descriptor(
         'Most K-means iterations per message for merge.',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 1000))),
-    'latency_budget_ms': (0.0, _descriptor(
-        'Deadline per message, received to published, ms; 0: none. Under a budget a '
-        'method whose predicted cost does not fit falls back (merge, nms, greedy) and '
-        'merge stops between iterations when time runs out.',
-        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 10000.0))),
     'em_head_path': ('', _descriptor(
         'Folder written by wta_pruner fit-em; empty: no rescoring. Validated on load.',
         ParameterType.PARAMETER_STRING)),
@@ -141,24 +130,11 @@ class PruningStats:
         self.rescored = 0
         self.not_rescored = 0
         self.times_ms = []
-        self.recent_ms = deque(maxlen=PERCENTILE_WINDOW)
         self.last_ms = float('nan')
-        self.applied = Counter()
-        self.fallbacks = 0
-        self.merges_stopped = 0
-        self.overruns = 0
-        self.overruns_since_report = 0
 
-    def record(self, result, elapsed_ms: float, budget_ms: float = 0.0) -> None:
-        """Count one processed message; ``budget_ms`` > 0 counts it late past that."""
+    def record(self, result, elapsed_ms: float) -> None:
+        """Count one processed message."""
         self.published += 1
-        self.applied.update(outcome.method for outcome in result.outcomes)
-        self.fallbacks += result.fallback
-        self.merges_stopped += result.stopped
-        late = budget_ms > 0 and elapsed_ms > budget_ms
-        self.overruns += late
-        self.overruns_since_report += late
-        self.recent_ms.append(elapsed_ms)
         self.agents_in += result.agents_in
         self.agents_out += result.agents_out
         self.rejected.update(reason for _, reason in result.rejections)
@@ -171,13 +147,9 @@ class PruningStats:
     def report_values(self) -> list:
         """Return key-value pairs for diagnostics and clear the per-report window."""
         window = np.array(self.times_ms)
-        recent = np.array(self.recent_ms)
 
         def summary(reduce):
             return f'{reduce(window):.3f}' if window.size else 'n/a'
-
-        def percentile(q):
-            return f'{np.percentile(recent, q):.3f}' if recent.size else 'n/a'
         values = {
             'messages_received': self.received,
             'messages_published': self.published,
@@ -190,17 +162,7 @@ class PruningStats:
             'processing_time_ms_mean': summary(np.mean),
             'processing_time_ms_max': summary(np.max),
             'processing_window_messages': len(self.times_ms),
-            'processing_time_ms_p50': percentile(50),
-            'processing_time_ms_p90': percentile(90),
-            'processing_time_ms_p99': percentile(99),
-            'processing_time_ms_recent_max': percentile(100),
-            'processing_recent_messages': len(self.recent_ms),
-            'budget_fallbacks': self.fallbacks,
-            'budget_merges_stopped': self.merges_stopped,
-            'budget_overruns': self.overruns,
         }
-        for method in METHODS:
-            values[f'applied_{method}'] = self.applied.get(method, 0)
         for reason in REJECTION_REASONS:
             values[f'rejected_{reason}'] = self.rejected.get(reason, 0)
         self.times_ms = []
@@ -208,16 +170,10 @@ class PruningStats:
 
 
 class WtaPrunerNode(Node):
-    """
-    Subscribes to 64-mode forecasts, prunes each agent to M modes, republishes.
+    """Subscribes to 64-mode forecasts, prunes each agent to M modes, republishes."""
 
-    ``clock`` (seconds) times every message and its budget; tests inject one.
-    """
-
-    def __init__(self, clock=time.perf_counter, **kwargs) -> None:
+    def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._clock = clock
-        self._costs = CostModel()
         self._head = self._pending_head = None
         self._head_path = ''
         for name, (default, descriptor) in PARAMETERS.items():
@@ -239,10 +195,8 @@ class WtaPrunerNode(Node):
         self._markers = self.create_publisher(MarkerArray, MARKER_TOPIC, forecast_qos(depth))
         self._processing_time = self.create_publisher(Float64, PROCESSING_TIME_TOPIC, 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        # Raw: the message is timed from its bytes, deserialising included.
-        self._input = self.create_subscription(ForecastArray, INPUT_TOPIC,
-                                               self.process_serialized, forecast_qos(depth),
-                                               raw=True)
+        self._input = self.create_subscription(ForecastArray, INPUT_TOPIC, self._on_forecasts,
+                                               forecast_qos(depth))
         self.create_timer(self.get_parameter('diagnostics_period_s').value,
                           self._publish_diagnostics)
         self.get_logger().info(
@@ -258,10 +212,10 @@ class WtaPrunerNode(Node):
         # A new em_head_path is loaded here, so a bad file is refused with its reason.
         self._pending_head = self._head
         for parameter in parameters:
-            if parameter.name == 'selection' and parameter.value not in SELECTIONS:
+            if parameter.name == 'selection' and parameter.value not in METHODS:
                 return SetParametersResult(
                     successful=False,
-                    reason=f'selection must be one of {", ".join(SELECTIONS)}; '
+                    reason=f'selection must be one of {", ".join(METHODS)}; '
                            f'got {parameter.value!r}')
             if parameter.name == 'em_head_path' and parameter.value != self._head_path:
                 try:
@@ -275,27 +229,18 @@ class WtaPrunerNode(Node):
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
             nms_distance_m=value['nms_distance_m'],
-            merge_max_iterations=value['merge_max_iterations'], strict=value['strict'],
-            latency_budget_ms=value['latency_budget_ms'])
+            merge_max_iterations=value['merge_max_iterations'], strict=value['strict'])
         self._publish_markers = value['publish_markers']
         if value['em_head_path'] != self._head_path:
             self._head, self._head_path = self._pending_head, value['em_head_path']
 
-    def process_serialized(self, data: bytes) -> float:
-        """Prune one serialized ForecastArray and publish; return the processing time, ms."""
-        started = self._clock()
+    def _on_forecasts(self, msg: ForecastArray) -> None:
+        started = time.perf_counter()
         self._stats.received += 1
-        config = self._config
-        budget_s = config.latency_budget_ms / 1000.0
-        timing = Timing(self._clock, self._costs, started + budget_s if budget_s > 0 else None)
-        result = prune_forecast_array(deserialize_message(data, ForecastArray), config,
-                                      self._head, timing)
-        publishing = self._clock()
+        result = prune_forecast_array(msg, self._config, self._head)
         self._output.publish(result.output)
-        finished = self._clock()
-        observe_publish(timing, result, finished - publishing)
-        elapsed_ms = 1000.0 * (finished - started)
-        self._stats.record(result, elapsed_ms, config.latency_budget_ms)
+        elapsed_ms = 1000.0 * (time.perf_counter() - started)
+        self._stats.record(result, elapsed_ms)
         self._processing_time.publish(Float64(data=elapsed_ms))
         if result.rejections:
             listed = ', '.join(f'{agent_id or "<empty id>"} ({REASON_TEXT[reason]})'
@@ -307,19 +252,15 @@ class WtaPrunerNode(Node):
                 throttle_duration_sec=WARNING_THROTTLE_S)
         if self._publish_markers and self._markers.get_subscription_count() > 0:
             self._markers.publish(forecast_markers(result.output))
-        return elapsed_ms
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',
                                   hardware_id=self.get_fully_qualified_name())
         rejected = self._stats.rejected_since_report
-        late = self._stats.overruns_since_report
-        status.level = DiagnosticStatus.WARN if rejected or late else DiagnosticStatus.OK
-        problems = [f'{rejected} agents rejected'] if rejected else []
-        problems += [f'{late} messages over the latency budget'] if late else []
-        status.message = (', '.join(problems) + ' since last report' if problems
+        status.level = DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK
+        status.message = (f'{rejected} agents rejected since last report' if rejected
                           else f'{self._config.selection}, {self._config.num_modes} modes')
-        self._stats.rejected_since_report = self._stats.overruns_since_report = 0
+        self._stats.rejected_since_report = 0
         status.values = self._stats.report_values()
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
