@@ -120,7 +120,11 @@ def test_online_chain_tracks_forecaster_pruner(tmp_path, model_and_log, ros,
     finally:
         for process in (forecaster, pruner):
             process.terminate()
-            process.communicate(timeout=10)
+            try:
+                process.communicate(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()  # never leave a node behind on a test's domain
+                process.communicate()
     assert len(forecasts) == len(offline) == counts['forecast_messages']
     for online, expected in zip(forecasts, offline):
         assert online.header == expected.header
