@@ -3,7 +3,7 @@
 # or through launch/wta_pruner.launch.py.
 wta_pruner:
   ros__parameters:
-    # greedy | nms | merge
+    # greedy | nms | merge | auto (best that fits latency_budget_ms)
     selection: merge
     # M, modes kept per agent
     num_modes: 6
@@ -11,6 +11,9 @@ wta_pruner:
     nms_distance_m: 2.5
     # most K-means iterations per message for merge
     merge_max_iterations: 10
+    # deadline per message, received to published (ms); 0: none. Falls back
+    # merge -> nms -> greedy when the predicted cost does not fit
+    latency_budget_ms: 0.0
     # EM probability head from wta_pruner fit-em; empty: no rescoring
     em_head_path: ''
     # reject agents whose K/T does not fit the head (else: passed on unrescored)

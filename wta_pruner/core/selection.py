@@ -12,7 +12,7 @@ K input modes. No ROS import: the node is a thin adapter around :func:`select`.
 """
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -30,7 +30,9 @@ class Selection:
     ``source_indices`` (N, M) names the input mode each kept mode is, for greedy and
     NMS; for merge it is the input mode that seeded the cluster. ``assignment`` (N, K)
     is, for merge, the output mode (column of the result) every input mode was merged
-    into, and None otherwise. ``iterations`` counts the merge iterations (0 otherwise).
+    into, and None otherwise (also for a merge stopped before its first iteration).
+    ``iterations`` counts the merge iterations (0 otherwise); ``stopped`` is true when
+    ``should_stop`` ended the merge before it converged or ran out of iterations.
     """
 
     method: str
@@ -40,6 +42,7 @@ class Selection:
     source_indices: np.ndarray
     assignment: Optional[np.ndarray]
     iterations: int
+    stopped: bool = False
 
     @property
     def num_modes(self) -> int:
@@ -62,8 +65,19 @@ def order_by_probability(probabilities: np.ndarray) -> np.ndarray:
 
 
 def greedy_indices(probabilities: np.ndarray, num_modes: int) -> np.ndarray:
-    """Return the indices (N, M) of the M most probable modes of each agent."""
-    return order_by_probability(probabilities)[:, :num_modes]
+    """Return the indices (N, M) of the M most probable modes of each agent, in order."""
+    probabilities = np.asarray(probabilities)
+    if num_modes >= probabilities.shape[1]:
+        return order_by_probability(probabilities)
+    # M argmax passes, not a full stable sort of K: argmax takes the first maximum, so
+    # ties go to the lower index as in the stable order.
+    remaining = probabilities.astype(np.float64)
+    rows = np.arange(remaining.shape[0])
+    picks = np.empty((remaining.shape[0], num_modes), dtype=np.int64)
+    for slot in range(num_modes):
+        picks[:, slot] = choice = remaining.argmax(axis=1)
+        remaining[rows, choice] = -np.inf
+    return picks
 
 
 def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int,
@@ -74,52 +88,86 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     Modes are visited in decreasing probability. Each pick suppresses every mode whose
     final point lies strictly closer than ``distance_threshold`` to the pick's final
     point. When no unsuppressed mode is left, the remaining picks are the suppressed
-    modes in probability order, so M distinct modes come out whenever K >= M.
+    modes in probability order, so M distinct modes come out whenever K >= M. Picks are
+    in pick order; ties go to the lower index.
     """
     num_agents, num_input = probabilities.shape
-    order = order_by_probability(probabilities)
-    goals = _gather(positions[:, :, -1, :], order)
-    # Squared distances against the squared threshold: the same strict test, no sqrt.
-    dx = goals[:, :, None, 0] - goals[:, None, :, 0]
-    dy = goals[:, :, None, 1] - goals[:, None, :, 1]
-    close = dx * dx + dy * dy < distance_threshold * distance_threshold
+    weights = np.asarray(probabilities, dtype=np.float64)
+    goal_x, goal_y = (positions[:, :, -1, axis].astype(np.float64) for axis in (0, 1))
+    squared_threshold = distance_threshold * distance_threshold
     rows = np.arange(num_agents)
-    picked = np.zeros((num_agents, num_input), dtype=bool)
-    suppressed = np.zeros((num_agents, num_input), dtype=bool)
+    unpicked = np.ones((num_agents, num_input), dtype=bool)
+    free = np.ones((num_agents, num_input), dtype=bool)  # neither picked nor suppressed
     picks = np.empty((num_agents, num_modes), dtype=np.int64)
     for slot in range(num_modes):
-        free = ~picked & ~suppressed
-        candidates = np.where(free.any(axis=1, keepdims=True), free, ~picked)
-        # argmax of a boolean row is its first True: the most probable candidate.
-        choice = candidates.argmax(axis=1)
-        picks[:, slot] = choice
-        picked[rows, choice] = True
-        suppressed |= close[rows, choice]
-    return np.take_along_axis(order, picks, axis=1)
+        has_free = free.any(axis=1)
+        candidates = free if has_free.all() else np.where(has_free[:, None], free, unpicked)
+        # The most probable candidate (weights are >= 0), first of equals: no sort of K.
+        picks[:, slot] = choice = np.where(candidates, weights, -1.0).argmax(axis=1)
+        unpicked[rows, choice] = False
+        free[rows, choice] = False
+        # Only the M picks' distance rows are needed, not all K x K; squared distances
+        # against the squared threshold: the same strict test, no sqrt.
+        dx = goal_x - goal_x[rows, choice][:, None]
+        dy = goal_y - goal_y[rows, choice][:, None]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        free &= ~(dx < squared_threshold)
+    return picks
 
 
-def _assign_to_centres(final_points: np.ndarray, centre_finals: np.ndarray) -> tuple:
-    """Nearest centre (N, K) by final-waypoint distance, and squared distances (N, K, M)."""
-    dx = final_points[:, :, None, 0] - centre_finals[:, None, :, 0]
-    dy = final_points[:, :, None, 1] - centre_finals[:, None, :, 1]
-    squared = dx * dx + dy * dy
-    return squared.argmin(axis=2), squared
+def _assign_to_centres(final_x: np.ndarray, final_y: np.ndarray,
+                       centre_finals: np.ndarray) -> tuple:
+    """
+    Nearest centre (N, K) by final-waypoint distance, ties to the lower centre.
+
+    Also returns the squared distances, laid out (M, N, K): the minimum over centres is
+    then an elementwise pass, where an argmin over a short last axis is not.
+    """
+    squared = final_x - centre_finals[:, :, 0].T[:, :, None]
+    dy = final_y - centre_finals[:, :, 1].T[:, :, None]
+    squared *= squared
+    dy *= dy
+    squared += dy
+    # The first centre at the minimum distance, as argmin would pick it: each centre at
+    # the minimum scores M - m, and the best score is the lowest m. Minima and maxima
+    # over the first axis are elementwise passes; argmin and argmax over it are not.
+    num_centres = squared.shape[0]
+    scores = np.arange(num_centres, 0, -1, dtype=np.min_scalar_type(num_centres))[:, None, None]
+    at_minimum = (squared == squared.min(axis=0)).view(np.uint8)  # broadcasts to the dtype
+    nearest = num_centres - (at_minimum * scores).max(axis=0).astype(np.int64)
+    return nearest, squared
+
+
+def _cluster_index(assignment: np.ndarray, num_clusters: int) -> np.ndarray:
+    """Flat (agent, cluster) index of every mode, for bincount over all agents at once."""
+    offsets = np.arange(assignment.shape[0]) * num_clusters
+    return (assignment + offsets[:, None]).ravel()
+
+
+def _cluster_counts(assignment: np.ndarray, num_clusters: int) -> np.ndarray:
+    """Members per cluster (N, M)."""
+    return np.bincount(_cluster_index(assignment, num_clusters),
+                       minlength=assignment.shape[0] * num_clusters).reshape(-1, num_clusters)
 
 
 def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
                            num_clusters: int) -> np.ndarray:
     """
-    Give every empty cluster the mode farthest from its own centre.
+    Give every empty cluster the mode farthest from its own centre; distances (M, N, K).
 
     Only modes of clusters with more than one member move, so refilling one cluster
     never empties another. The mode moved is the farthest by final-waypoint distance,
     ties to the lowest index (the scikit-learn relocation rule).
     """
+    counts = _cluster_counts(assignment, num_clusters)
+    if counts.min() > 0:  # the usual case: nothing to refill, no copy
+        return assignment
     assignment = assignment.copy()
     num_agents = assignment.shape[0]
     rows = np.arange(num_agents)
-    counts = (assignment[:, :, None] == np.arange(num_clusters)).sum(axis=1)
-    own_distance = np.take_along_axis(distances, assignment[:, :, None], axis=2)[:, :, 0]
+    own_distance = np.take_along_axis(distances, assignment[None], axis=0)[0]
     for cluster in range(num_clusters):
         empty = counts[:, cluster] == 0
         if not empty.any():
@@ -136,20 +184,50 @@ def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
     return assignment
 
 
-def _cluster_weights(weights: np.ndarray, assignment: np.ndarray,
-                     num_clusters: int) -> tuple:
+def _cluster_final_means(weights: np.ndarray, assignment: np.ndarray,
+                         final_points: np.ndarray, num_clusters: int) -> np.ndarray:
     """
-    Per-cluster normalised member weights (N, K, M) and cluster masses (N, M).
+    Weighted mean final point of every cluster (N, M, 2), by bincount over all agents.
+
+    A cluster whose members all have zero weight averages them uniformly, as
+    :func:`_cluster_weights` does; no cluster is empty after the refill.
+    """
+    index = _cluster_index(assignment, num_clusters)
+    size = assignment.shape[0] * num_clusters
+    flat_weights = weights.ravel()
+    mass = np.bincount(index, flat_weights, minlength=size)
+    sums = [np.bincount(index, flat_weights * final_points[:, :, axis].ravel(), minlength=size)
+            for axis in (0, 1)]
+    massless = mass <= 0.0
+    if massless.any():
+        counts = np.bincount(index, minlength=size)
+        uniform = [np.bincount(index, final_points[:, :, axis].ravel(), minlength=size)
+                   for axis in (0, 1)]
+        sums = [np.where(massless, u, s) for u, s in zip(uniform, sums)]
+        mass = np.where(massless, counts, mass)
+    means = np.stack(sums, axis=-1) / np.where(mass > 0.0, mass, 1.0)[:, None]
+    return means.reshape(-1, num_clusters, 2)
+
+
+def _cluster_weights(weights: np.ndarray, assignment: np.ndarray, num_clusters: int,
+                     dtype=np.float64) -> tuple:
+    """
+    Per-cluster normalised member weights (N, K, M) in ``dtype`` and cluster masses (N, M).
 
     A non-empty cluster whose members all have zero weight averages them uniformly.
     """
-    membership = (assignment[:, :, None] == np.arange(num_clusters)).astype(np.float64)
-    member_weights = membership * weights[:, :, None]
-    mass = member_weights.sum(axis=1)
-    massless = (mass <= 0.0)[:, None, :]
-    member_weights = np.where(massless, membership, member_weights)
-    totals = member_weights.sum(axis=1, keepdims=True)
-    return member_weights / np.where(totals > 0.0, totals, 1.0), mass
+    index = _cluster_index(assignment, num_clusters)
+    size = assignment.shape[0] * num_clusters
+    mass = np.bincount(index, weights.ravel(), minlength=size)
+    counts = np.bincount(index, minlength=size)
+    own_mass, own_count = mass[index], counts[index]
+    massless = own_mass <= 0.0
+    own = np.where(massless, 1.0 / own_count,
+                   weights.ravel() / np.where(massless, 1.0, own_mass))
+    member_weights = np.zeros(assignment.shape + (num_clusters,), dtype=dtype)
+    np.put_along_axis(member_weights, assignment[:, :, None],
+                      own.reshape(assignment.shape)[:, :, None], axis=2)
+    return member_weights, mass.reshape(-1, num_clusters)
 
 
 def covariance_matrices(covariances: np.ndarray) -> tuple:
@@ -179,28 +257,38 @@ def _weighted_rows(member_weights: np.ndarray, values: np.ndarray) -> np.ndarray
 
 
 def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
-                                member_weights: np.ndarray,
-                                centres: np.ndarray) -> np.ndarray:
+                                member_weights: np.ndarray, centres: np.ndarray,
+                                assignment: np.ndarray) -> np.ndarray:
     """
     Covariance of each cluster's mixture: members' covariances plus their spread.
 
-    Sigma_m = sum_k w_km (Sigma_k + y_k y_k^T) - c_m c_m^T, per step; ``positions``
-    and ``centres`` in float64.
+    Sigma_m = sum_k w_km Sigma_k + sum_k w_km d_k d_k^T with d_k = y_k - c_m, per step.
+    Every mode belongs to one cluster, so its spread is taken about its own centre: one
+    (N, K, T) pass, like sum_k w_km y_k y_k^T - c_m c_m^T, but without that form's
+    cancellation, which float32 could not afford far from the origin. Computed in the
+    dtype of ``member_weights``; returned as [sigma_x, sigma_y, rho] in float64.
     """
-    xx, yy, xy = covariance_matrices(covariances)
-    x = positions[..., 0]
-    y = positions[..., 1]
-    cx = centres[..., 0]
-    cy = centres[..., 1]
-    merged_xx = _weighted_rows(member_weights, xx + x * x) - cx * cx
-    merged_yy = _weighted_rows(member_weights, yy + y * y) - cy * cy
-    merged_xy = _weighted_rows(member_weights, xy + x * y) - cx * cy
-    return covariance_parameters(merged_xx, merged_yy, merged_xy)
+    dtype = member_weights.dtype
+    # numpy is fast on whole contiguous arrays and about 4x slower per element on one
+    # channel of an interleaved one: square all channels at once ([sigma_x^2, sigma_y^2,
+    # rho^2]), overwrite the third, and sum the spread terms separately rather than
+    # adding them into ``terms`` channel by channel.
+    terms = np.square(covariances, dtype=dtype)
+    np.multiply(covariances[..., 0], covariances[..., 1], out=terms[..., 2])
+    terms[..., 2] *= covariances[..., 2]
+    spread = _gather(centres, assignment)
+    np.subtract(positions, spread, out=spread)
+    cross = spread[..., 0] * spread[..., 1]
+    np.square(spread, out=spread)
+    merged = _weighted_rows(member_weights, terms).astype(np.float64)
+    merged[..., :2] += _weighted_rows(member_weights, spread)
+    merged[..., 2] += _weighted_rows(member_weights, cross)
+    return covariance_parameters(merged[..., 0], merged[..., 1], merged[..., 2])
 
 
 def merge_modes(positions: np.ndarray, weights: np.ndarray,
                 covariances: Optional[np.ndarray], seed_indices: np.ndarray,
-                max_iterations: int) -> tuple:
+                max_iterations: int, should_stop: Optional[Callable[[], bool]] = None) -> tuple:
     """
     Probability-weighted K-means of the K modes into M = seed_indices.shape[1] modes.
 
@@ -210,34 +298,56 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     changes or after ``max_iterations`` iterations; the centres returned are always
     the weighted means of the returned assignment.
 
+    Anytime: ``should_stop`` (no arguments, true to stop) is asked before every
+    iteration, and a stop returns the current centres, a valid M-mode set. Stopped
+    before the first iteration, there is no assignment yet: the seeds come back as they
+    are, with their own weights and covariances (what NMS keeps), and assignment None.
+
     Only final points decide assignments, and a centre's final point is the weighted
     mean of its members' final points, so the iterations run on final points alone and
-    whole trajectories are averaged once, for the final assignment.
+    whole trajectories are averaged once, for the final assignment, in the dtype of
+    ``positions`` (float32 stays float32).
 
     Returns (centres (N, M, T, 2), masses (N, M), covariances (N, M, T, 3) or None,
-    assignment (N, K), iterations run).
+    assignment (N, K) or None, iterations run).
     """
     num_clusters = seed_indices.shape[1]
     final_points = positions[:, :, -1, :].astype(np.float64)
+    final_x, final_y = (np.ascontiguousarray(final_points[:, :, axis]) for axis in (0, 1))
     centre_finals = _gather(final_points, seed_indices)
     assignment = None
     iterations = 0
-    member_weights = mass = None
-    while iterations < max_iterations:
-        new_assignment, distances = _assign_to_centres(final_points, centre_finals)
+    # Agents whose assignment still changes. One that did not change is at a fixed
+    # point (same assignment, same centres) and stays there, so it drops out.
+    active = np.arange(positions.shape[0])
+    while iterations < max_iterations and not (should_stop is not None and should_stop()):
+        new_assignment, distances = _assign_to_centres(final_x[active], final_y[active],
+                                                       centre_finals[active])
         new_assignment = _refill_empty_clusters(new_assignment, distances, num_clusters)
-        if assignment is not None and np.array_equal(new_assignment, assignment):
-            break
-        assignment = new_assignment
-        member_weights, mass = _cluster_weights(weights, assignment, num_clusters)
-        centre_finals = _weighted_rows(member_weights, final_points)
+        if assignment is None:
+            assignment = new_assignment
+        else:
+            changed = (new_assignment != assignment[active]).any(axis=1)
+            if not changed.any():
+                break
+            active, new_assignment = active[changed], new_assignment[changed]
+            assignment[active] = new_assignment
+        centre_finals[active] = _cluster_final_means(weights[active], new_assignment,
+                                                     final_points[active], num_clusters)
         iterations += 1
-    positions64 = positions.astype(np.float64)
-    centres = _weighted_rows(member_weights, positions64)
+    if assignment is None:
+        seeds_covariances = _gather(covariances, seed_indices)
+        return (_gather(positions, seed_indices), _gather(weights, seed_indices),
+                None if seeds_covariances is None else seeds_covariances.astype(np.float64),
+                None, 0)
+    dtype = np.result_type(positions.dtype, np.float32)
+    member_weights, mass = _cluster_weights(weights, assignment, num_clusters, dtype)
+    positions = positions.astype(dtype, copy=False)
+    centres = _weighted_rows(member_weights, positions)
     merged_covariances = None
     if covariances is not None:
-        merged_covariances = _moment_matched_covariances(positions64, covariances,
-                                                         member_weights, centres)
+        merged_covariances = _moment_matched_covariances(positions, covariances,
+                                                         member_weights, centres, assignment)
     return centres, mass, merged_covariances, assignment, iterations
 
 
@@ -268,9 +378,22 @@ def _gather(array: Optional[np.ndarray], indices: np.ndarray) -> Optional[np.nda
     return array[np.arange(indices.shape[0])[:, None], indices]
 
 
+class _StopRecorder:
+    """Pass a ``should_stop`` through and remember whether it ended the merge."""
+
+    def __init__(self, should_stop: Callable[[], bool]) -> None:
+        self._should_stop = should_stop
+        self.stopped = False
+
+    def __call__(self) -> bool:
+        self.stopped = bool(self._should_stop())
+        return self.stopped
+
+
 def select(positions: np.ndarray, probabilities: np.ndarray,
            covariances: Optional[np.ndarray] = None, *, method: str, num_modes: int,
-           nms_distance: float = 2.5, merge_max_iterations: int = 10) -> Selection:
+           nms_distance: float = 2.5, merge_max_iterations: int = 10,
+           should_stop: Optional[Callable[[], bool]] = None) -> Selection:
     """
     Reduce every agent's K modes to M = min(num_modes, K) with the named method.
 
@@ -279,6 +402,8 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     The result is sorted by probability, renormalised over the kept modes, and carries
     the kept or merged covariances. An agent with K <= M passes through sorted and
     renormalised, whatever the method. Zero-sum weights count as uniform.
+
+    ``should_stop`` makes merge anytime (:func:`merge_modes`); other methods ignore it.
     """
     if method not in METHODS:
         raise ValueError(f'unknown selection method {method!r}; expected one of {METHODS}')
@@ -287,28 +412,26 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     _check_inputs(positions, probabilities, covariances, num_modes)
     weights = normalize_probabilities(probabilities)
     num_input = weights.shape[1]
-    assignment = None
-    iterations = 0
+    stop = None if should_stop is None else _StopRecorder(should_stop)
     if num_input <= num_modes:
         kept = order_by_probability(weights)
-        out_positions = _gather(positions, kept)
-        out_weights = np.take_along_axis(weights, kept, axis=1)
-        out_covariances = _gather(covariances, kept)
     elif method == GREEDY:
-        kept = greedy_indices(weights, num_modes)
-        out_positions = _gather(positions, kept)
-        out_weights = np.take_along_axis(weights, kept, axis=1)
-        out_covariances = _gather(covariances, kept)
+        kept = greedy_indices(weights, num_modes)  # already in the output order
     else:
         kept = nms_indices(positions, weights, num_modes, nms_distance)
         if method == NMS:
-            out_positions = _gather(positions, kept)
-            out_weights = np.take_along_axis(weights, kept, axis=1)
-            out_covariances = _gather(covariances, kept)
-        else:
-            out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
-                positions, weights, covariances, kept, merge_max_iterations)
-    # Sort the kept modes by probability and renormalise over them.
+            kept = np.take_along_axis(kept, order_by_probability(
+                np.take_along_axis(weights, kept, axis=1)), axis=1)
+    if num_input <= num_modes or method != MERGE:
+        # One gather of the kept modes, already sorted by probability.
+        return Selection(
+            method=method, positions=_gather(positions, kept),
+            probabilities=normalize_probabilities(np.take_along_axis(weights, kept, axis=1)),
+            covariances=_gather(covariances, kept), source_indices=kept, assignment=None,
+            iterations=0)
+    out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
+        positions, weights, covariances, kept, merge_max_iterations, stop)
+    # Sort the merged modes by probability and renormalise over them.
     order = order_by_probability(out_weights)
     out_weights = normalize_probabilities(np.take_along_axis(out_weights, order, axis=1))
     if assignment is not None:
@@ -322,4 +445,5 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
         source_indices=np.take_along_axis(kept, order, axis=1),
         assignment=assignment,
         iterations=iterations,
+        stopped=stop is not None and stop.stopped,
     )

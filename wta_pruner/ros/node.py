@@ -9,14 +9,18 @@ Topics (relative to the node, default name ``wta_pruner``):
 - ``~/output/markers`` (visualization_msgs/MarkerArray): a line strip per kept mode,
   opacity by probability; built only when ``publish_markers`` is true and somebody
   subscribes.
-- ``~/debug/processing_time_ms`` (std_msgs/Float64): received to published, per message.
-- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): counts and processing times.
+- ``~/debug/processing_time_ms`` (std_msgs/Float64): received to published, per message
+  (from the serialized message in, so deserialising counts).
+- ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): counts, budget fallbacks and
+  overruns, processing-time percentiles.
 
 QoS for forecasts in and out: reliable, volatile, keep-last ``qos_depth`` (1, as
 Autoware planners use).
 """
 
-from collections import Counter
+from collections import Counter, deque
+import gc
+import os
 import sys
 import time
 
@@ -30,13 +34,15 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import ColorRGBA, Float64
 from visualization_msgs.msg import Marker, MarkerArray
 
+from wta_pruner.core.budget import CostModel, SELECTIONS
 from wta_pruner.core.selection import METHODS
 from wta_pruner.core.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
-from wta_pruner.ros.pruning import prune_forecast_array, PruningConfig
+from wta_pruner.ros.pruning import observe_publish, prune_forecast_array, PruningConfig, Timing
 from wta_pruner_msgs.msg import ForecastArray
 
 NODE_NAME = 'wta_pruner'
@@ -48,6 +54,7 @@ DEFAULT_INPUT_TOPIC = f'/{NODE_NAME}/input/forecasts'
 DEFAULT_OUTPUT_TOPIC = f'/{NODE_NAME}/output/forecasts'
 DEFAULT_PROCESSING_TIME_TOPIC = f'/{NODE_NAME}/debug/processing_time_ms'
 WARNING_THROTTLE_S = 2.0
+PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
 
 
 def forecast_qos(depth: int) -> QoSProfile:
@@ -75,8 +82,9 @@ def _descriptor(description, type_, read_only=False, integer_range=None,
 PARAMETERS = {
     'selection': ('merge', _descriptor(
         'How each agent is pruned: greedy (top M by weight), nms (MTR non-maximum '
-        'suppression on final points), merge (probability-weighted K-means seeded by NMS).',
-        ParameterType.PARAMETER_STRING, choices=METHODS)),
+        'suppression on final points), merge (probability-weighted K-means seeded by NMS), '
+        'auto (the best of merge, nms, greedy whose predicted cost fits latency_budget_ms).',
+        ParameterType.PARAMETER_STRING, choices=SELECTIONS)),
     'num_modes': (6, _descriptor(
         'M, the modes kept per agent. Agents with K <= M pass through sorted.',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 1024))),
@@ -87,6 +95,11 @@ PARAMETERS = {
     'merge_max_iterations': (10, _descriptor(
         'Most K-means iterations per message for merge.',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 1000))),
+    'latency_budget_ms': (0.0, _descriptor(
+        'Deadline per message, received to published, ms; 0: none. Under a budget a '
+        'method whose predicted cost does not fit falls back (merge, nms, greedy) and '
+        'merge stops between iterations when time runs out.',
+        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 10000.0))),
     'em_head_path': ('', _descriptor(
         'Folder written by wta_pruner fit-em; empty: no rescoring. Validated on load.',
         ParameterType.PARAMETER_STRING)),
@@ -130,11 +143,24 @@ class PruningStats:
         self.rescored = 0
         self.not_rescored = 0
         self.times_ms = []
+        self.recent_ms = deque(maxlen=PERCENTILE_WINDOW)
         self.last_ms = float('nan')
+        self.applied = Counter()
+        self.fallbacks = 0
+        self.merges_stopped = 0
+        self.overruns = 0
+        self.overruns_since_report = 0
 
-    def record(self, result, elapsed_ms: float) -> None:
-        """Count one processed message."""
+    def record(self, result, elapsed_ms: float, budget_ms: float = 0.0) -> None:
+        """Count one processed message; ``budget_ms`` > 0 counts it late past that."""
         self.published += 1
+        self.applied.update(outcome.method for outcome in result.outcomes)
+        self.fallbacks += result.fallback
+        self.merges_stopped += result.stopped
+        late = budget_ms > 0 and elapsed_ms > budget_ms
+        self.overruns += late
+        self.overruns_since_report += late
+        self.recent_ms.append(elapsed_ms)
         self.agents_in += result.agents_in
         self.agents_out += result.agents_out
         self.rejected.update(reason for _, reason in result.rejections)
@@ -147,9 +173,13 @@ class PruningStats:
     def report_values(self) -> list:
         """Return key-value pairs for diagnostics and clear the per-report window."""
         window = np.array(self.times_ms)
+        recent = np.array(self.recent_ms)
 
         def summary(reduce):
             return f'{reduce(window):.3f}' if window.size else 'n/a'
+
+        def percentile(q):
+            return f'{np.percentile(recent, q):.3f}' if recent.size else 'n/a'
         values = {
             'messages_received': self.received,
             'messages_published': self.published,
@@ -162,7 +192,17 @@ class PruningStats:
             'processing_time_ms_mean': summary(np.mean),
             'processing_time_ms_max': summary(np.max),
             'processing_window_messages': len(self.times_ms),
+            'processing_time_ms_p50': percentile(50),
+            'processing_time_ms_p90': percentile(90),
+            'processing_time_ms_p99': percentile(99),
+            'processing_time_ms_recent_max': percentile(100),
+            'processing_recent_messages': len(self.recent_ms),
+            'budget_fallbacks': self.fallbacks,
+            'budget_merges_stopped': self.merges_stopped,
+            'budget_overruns': self.overruns,
         }
+        for method in METHODS:
+            values[f'applied_{method}'] = self.applied.get(method, 0)
         for reason in REJECTION_REASONS:
             values[f'rejected_{reason}'] = self.rejected.get(reason, 0)
         self.times_ms = []
@@ -170,10 +210,16 @@ class PruningStats:
 
 
 class WtaPrunerNode(Node):
-    """Subscribes to 64-mode forecasts, prunes each agent to M modes, republishes."""
+    """
+    Subscribes to 64-mode forecasts, prunes each agent to M modes, republishes.
 
-    def __init__(self, **kwargs) -> None:
+    ``clock`` (seconds) times every message and its budget; tests inject one.
+    """
+
+    def __init__(self, clock=time.perf_counter, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        self._processing_clock = clock
+        self._costs = CostModel()
         self._head = self._pending_head = None
         self._head_path = ''
         for name, (default, descriptor) in PARAMETERS.items():
@@ -195,8 +241,10 @@ class WtaPrunerNode(Node):
         self._markers = self.create_publisher(MarkerArray, MARKER_TOPIC, forecast_qos(depth))
         self._processing_time = self.create_publisher(Float64, PROCESSING_TIME_TOPIC, 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self._input = self.create_subscription(ForecastArray, INPUT_TOPIC, self._on_forecasts,
-                                               forecast_qos(depth))
+        # Raw: the message is timed from its bytes, deserialising included.
+        self._input = self.create_subscription(ForecastArray, INPUT_TOPIC,
+                                               self.process_serialized, forecast_qos(depth),
+                                               raw=True)
         self.create_timer(self.get_parameter('diagnostics_period_s').value,
                           self._publish_diagnostics)
         self.get_logger().info(
@@ -208,14 +256,20 @@ class WtaPrunerNode(Node):
         """Return the selection settings the next message will use."""
         return self._config
 
+    def budget_summary(self) -> dict:
+        """Return the methods applied and the budget's fallbacks and overruns so far."""
+        stats = self._stats
+        return {'applied': dict(stats.applied), 'fallbacks': stats.fallbacks,
+                'merges_stopped': stats.merges_stopped, 'overruns': stats.overruns}
+
     def _check_parameters(self, parameters) -> SetParametersResult:
         # A new em_head_path is loaded here, so a bad file is refused with its reason.
         self._pending_head = self._head
         for parameter in parameters:
-            if parameter.name == 'selection' and parameter.value not in METHODS:
+            if parameter.name == 'selection' and parameter.value not in SELECTIONS:
                 return SetParametersResult(
                     successful=False,
-                    reason=f'selection must be one of {", ".join(METHODS)}; '
+                    reason=f'selection must be one of {", ".join(SELECTIONS)}; '
                            f'got {parameter.value!r}')
             if parameter.name == 'em_head_path' and parameter.value != self._head_path:
                 try:
@@ -229,18 +283,28 @@ class WtaPrunerNode(Node):
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
             nms_distance_m=value['nms_distance_m'],
-            merge_max_iterations=value['merge_max_iterations'], strict=value['strict'])
+            merge_max_iterations=value['merge_max_iterations'], strict=value['strict'],
+            latency_budget_ms=value['latency_budget_ms'])
         self._publish_markers = value['publish_markers']
         if value['em_head_path'] != self._head_path:
             self._head, self._head_path = self._pending_head, value['em_head_path']
 
-    def _on_forecasts(self, msg: ForecastArray) -> None:
-        started = time.perf_counter()
+    def process_serialized(self, data: bytes) -> float:
+        """Prune one serialized ForecastArray and publish; return the processing time, ms."""
+        started = self._processing_clock()
         self._stats.received += 1
-        result = prune_forecast_array(msg, self._config, self._head)
+        config = self._config
+        budget_s = config.latency_budget_ms / 1000.0
+        timing = Timing(self._processing_clock, self._costs,
+                        started + budget_s if budget_s > 0 else None)
+        result = prune_forecast_array(deserialize_message(data, ForecastArray), config,
+                                      self._head, timing)
+        publishing = self._processing_clock()
         self._output.publish(result.output)
-        elapsed_ms = 1000.0 * (time.perf_counter() - started)
-        self._stats.record(result, elapsed_ms)
+        finished = self._processing_clock()
+        observe_publish(timing, result, finished - publishing)
+        elapsed_ms = 1000.0 * (finished - started)
+        self._stats.record(result, elapsed_ms, config.latency_budget_ms)
         self._processing_time.publish(Float64(data=elapsed_ms))
         if result.rejections:
             listed = ', '.join(f'{agent_id or "<empty id>"} ({REASON_TEXT[reason]})'
@@ -252,15 +316,19 @@ class WtaPrunerNode(Node):
                 throttle_duration_sec=WARNING_THROTTLE_S)
         if self._publish_markers and self._markers.get_subscription_count() > 0:
             self._markers.publish(forecast_markers(result.output))
+        return elapsed_ms
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',
                                   hardware_id=self.get_fully_qualified_name())
         rejected = self._stats.rejected_since_report
-        status.level = DiagnosticStatus.WARN if rejected else DiagnosticStatus.OK
-        status.message = (f'{rejected} agents rejected since last report' if rejected
+        late = self._stats.overruns_since_report
+        status.level = DiagnosticStatus.WARN if rejected or late else DiagnosticStatus.OK
+        problems = [f'{rejected} agents rejected'] if rejected else []
+        problems += [f'{late} messages over the latency budget'] if late else []
+        status.message = (', '.join(problems) + ' since last report' if problems
                           else f'{self._config.selection}, {self._config.num_modes} modes')
-        self._stats.rejected_since_report = 0
+        self._stats.rejected_since_report = self._stats.overruns_since_report = 0
         status.values = self._stats.report_values()
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
@@ -306,13 +374,42 @@ def spin_until_shutdown(node: Node, period_s: float = 0.1) -> None:
         executor.shutdown()
 
 
+def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 256 << 20) -> bool:
+    """
+    Make glibc keep freed memory for reuse instead of returning it to the kernel.
+
+    Every message allocates and frees arrays of up to megabytes. With glibc's defaults
+    many of them are fresh mmaps that page-fault on first touch: measured here, that
+    was about a third of the node's time on a 6.6 MB message. This raises the mmap and
+    trim thresholds for the whole process (so also for rclpy's buffers); the price is
+    resident memory kept at its high-water mark. Return false where it cannot be done.
+    """
+    import ctypes
+    import ctypes.util
+    mallopt_trim_threshold, mallopt_mmap_threshold = -1, -3  # M_TRIM_THRESHOLD, M_MMAP_...
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6')
+        return bool(libc.mallopt(mallopt_mmap_threshold, mmap_threshold)
+                    and libc.mallopt(mallopt_trim_threshold, trim_threshold))
+    except (OSError, AttributeError):  # not glibc
+        return False
+
+
 def main(args=None) -> int:
     """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
     exit_code = 0
+    keep_freed_memory()
+    # The EM head is a small MLP: a second torch thread gains nothing on it and competes
+    # with DDS for the cores. Read when torch is first imported (when a head is loaded).
+    os.environ.setdefault('OMP_NUM_THREADS', '1')
     rclpy.init(args=args)
     node = None
     try:
         node = WtaPrunerNode()
+        # Everything built so far (rclpy, numpy, torch with a head: over 100k objects)
+        # lives as long as the process: out of the collector's sight, a full collection
+        # no longer costs tens of milliseconds in the middle of a message.
+        gc.freeze()
         spin_until_shutdown(node)
     except ConfigurationError as error:
         print(f'wta_pruner_node: error: {error}', file=sys.stderr)

@@ -1,18 +1,29 @@
 """
 A ForecastArray in, a pruned ForecastArray out: validation, batching, selection.
 
-Agents are validated one by one (:mod:`wta_pruner.core.validation`); the valid ones
-are grouped by (K, T, has covariances) and each group goes through
-:func:`wta_pruner.core.selection.select` as one batch. The output keeps the input
-header and the input order of the agents that were not rejected.
+Agents are grouped by (K, T, has covariances) after a per-agent check of their
+declared sizes; the values of each group are checked in one pass over the stacked
+arrays (:mod:`wta_pruner.core.validation` names the reason of any agent that fails),
+and each group goes through :func:`wta_pruner.core.selection.select` as one batch.
+The output keeps the input header and the input order of the agents not rejected.
+
+Under a latency budget (a :class:`Timing` with a deadline) each batch runs the best
+method whose predicted cost fits the time left (:mod:`wta_pruner.core.budget`), merge
+stops between iterations when time runs out, and every batch's measured costs train
+the cost model, budget or not.
 """
 
 from dataclasses import dataclass, field
-from typing import List, Tuple
+import re
+import time
+from typing import List, Optional, Tuple
 
 import numpy as np
 
 from wta_pruner.core import selection as core_selection
+from wta_pruner.core.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
+                                    requested_method, STAGE_MERGE_ITERATION,
+                                    STAGE_MERGE_TAIL, STAGE_OUTPUT, STAGE_PUBLISH)
 from wta_pruner.core.validation import check_forecast, DUPLICATE_AGENT_ID, HEAD_MISMATCH
 from wta_pruner.ros.conversions import agent_forecast, float32_values
 from wta_pruner_msgs.msg import ForecastArray
@@ -22,11 +33,33 @@ from wta_pruner_msgs.msg import ForecastArray
 class PruningConfig:
     """Selection settings, as the node's parameters carry them."""
 
-    selection: str = core_selection.MERGE
+    selection: str = core_selection.MERGE  # greedy | nms | merge | auto
     num_modes: int = 6
     nms_distance_m: float = 2.5
     merge_max_iterations: int = 10
     strict: bool = False  # reject, rather than pass on unrescored, agents the head does not fit
+    latency_budget_ms: float = 0.0  # received to published; 0: no budget
+
+
+@dataclass
+class Timing:
+    """The clock, the cost model its measurements train, and the message's deadline."""
+
+    clock: Clock = time.perf_counter
+    costs: CostModel = field(default_factory=CostModel)
+    deadline_s: Optional[float] = None  # on ``clock``; None: no budget
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What ran on one batch of agents (one K, T, covariances group)."""
+
+    method: str
+    agents: int
+    iterations: int = 0
+    stopped: bool = False  # merge cut short by the deadline
+    fallback: bool = False  # the budget chose a cheaper method than requested
+    overrun: bool = False  # nothing fitted the time left: greedy, published late
 
 
 @dataclass
@@ -38,25 +71,85 @@ class PruneResult:
     agents_in: int = 0
     rescored: int = 0  # agents whose weights the EM head replaced
     not_rescored: int = 0  # agents passed on with their own weights: the head did not fit
+    outcomes: List[BatchOutcome] = field(default_factory=list)
 
     @property
     def agents_out(self) -> int:
         """Agents in the output message."""
         return len(self.output.agents)
 
+    @property
+    def fallback(self) -> bool:
+        """Return true when the budget made any batch fall back or overrun."""
+        return any(o.fallback or o.overrun for o in self.outcomes)
+
+    @property
+    def stopped(self) -> bool:
+        """Return true when the deadline cut any batch's merge short."""
+        return any(o.stopped for o in self.outcomes)
+
+
+def describe_method(outcome: BatchOutcome, nms_distance_m: float) -> str:
+    """
+    Format what ran on a batch: 'nms(2.5 m)', 'merge(4 it)', 'greedy'.
+
+    Budget tags follow the details: 'merge(2 it, budget)' (stopped by the deadline),
+    'nms(2.5 m, fallback)', 'greedy(fallback)', 'greedy(overrun)'.
+    """
+    details = {core_selection.NMS: [f'{nms_distance_m:g} m'],
+               core_selection.MERGE: [f'{outcome.iterations} it']}.get(outcome.method, [])
+    if outcome.stopped:
+        details.append('budget')
+    if outcome.overrun:
+        details.append('overrun')
+    elif outcome.fallback:
+        details.append('fallback')
+    return outcome.method + (f'({", ".join(details)})' if details else '')
+
 
 def describe_selection(config: PruningConfig, iterations: int, rescored: int = 0,
-                       not_rescored: int = 0) -> str:
-    """Format the output's ``selection`` string: rescoring, method and what it used."""
-    if config.selection == core_selection.NMS:
-        method = f'nms({config.nms_distance_m:g} m)'
-    elif config.selection == core_selection.MERGE:
-        method = f'merge({iterations} it)'
-    else:
-        method = config.selection
+                       not_rescored: int = 0, outcomes: Optional[List[BatchOutcome]] = None
+                       ) -> str:
+    """
+    Format the output's ``selection`` string: rescoring, method and what it used.
+
+    Batches with the same outcome share one entry (merge with the most iterations any
+    of them took); batches that differ, as under a budget, give entries joined by '; '.
+    Without ``outcomes`` the requested method is described with ``iterations``.
+    """
+    if not outcomes:
+        outcomes = [BatchOutcome(requested_method(config.selection), 0, iterations)]
+    entries = {}
+    for outcome in outcomes:
+        key = (outcome.method, outcome.stopped, outcome.fallback, outcome.overrun)
+        if key not in entries or outcome.iterations > entries[key].iterations:
+            entries[key] = outcome
+    method = '; '.join(describe_method(o, config.nms_distance_m) for o in entries.values())
     if rescored and not_rescored:
         return f'em(partial: {not_rescored} not rescored)+{method}'
     return f'em+{method}' if rescored else method
+
+
+_ENTRY = re.compile(r'(greedy|nms|merge)(?:\(([^()]*)\))?$')
+_RESCORING = re.compile(r'em(?:\(partial: \d+ not rescored\))?\+')
+
+
+def parse_selection(text: str) -> tuple:
+    """
+    Split a ``selection`` string into (rescoring prefix, [(method, [details]), ...]).
+
+    ValueError when ``text`` is not of the form :func:`describe_selection` writes.
+    """
+    prefix = _RESCORING.match(text)
+    rest = text[prefix.end():] if prefix else text
+    entries = []
+    for part in rest.split('; '):
+        match = _ENTRY.match(part)
+        if match is None:
+            raise ValueError(f'not a selection string: {text!r}')
+        details = [d for d in (match.group(2) or '').split(', ') if d]
+        entries.append((match.group(1), details))
+    return (prefix.group(0) if prefix else ''), entries
 
 
 def _agent_poses(agents) -> tuple:
@@ -66,14 +159,65 @@ def _agent_poses(agents) -> tuple:
     return current, np.array([heading_of(a.current_pose) for a in agents])
 
 
-def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None) -> PruneResult:
+def _sizes_fit(num_modes, num_steps, positions, covariances, probabilities) -> bool:
+    """Return true when the declared sizes fit the arrays, so only values remain to check."""
+    return (num_modes > 0 and num_steps > 0 and positions.size == num_modes * num_steps * 2
+            and covariances.size in (0, num_modes * num_steps * 3)
+            and probabilities.size == num_modes)
+
+
+def _valid_rows(positions: np.ndarray, covariances: Optional[np.ndarray],
+                probabilities: np.ndarray) -> np.ndarray:
+    """
+    Return which agents of a stacked group have valid values, in one pass per array.
+
+    The same tests as :func:`check_forecast`, written as strict bounds that NaN fails:
+    finite positions, 0 < sigma < inf and -1 < rho < 1, 0 <= p < inf.
+    """
+    num_agents = positions.shape[0]
+    valid = np.isfinite(positions.reshape(num_agents, -1)).all(axis=1)
+    if covariances is not None:
+        flat = covariances.reshape(num_agents, -1)
+        # Bounds tiled over the flat rows: one contiguous pass, not a loop over 3 channels.
+        lower = np.tile(np.array([0.0, 0.0, -1.0], np.float32), flat.shape[1] // 3)
+        upper = np.tile(np.array([np.inf, np.inf, 1.0], np.float32), flat.shape[1] // 3)
+        valid &= ((flat > lower) & (flat < upper)).all(axis=1)
+    valid &= ((probabilities >= 0) & (probabilities < np.inf)).all(axis=1)
+    return valid
+
+
+def selection_shape(num_input: int, num_steps: int, has_covariances: bool,
+                    num_kept: int) -> tuple:
+    """Return the cost model's shape key of a batch's selection: (K, T, covariances, M)."""
+    return (int(num_input), int(num_steps), bool(has_covariances), int(num_kept))
+
+
+def _output_values(agents: int, num_modes: int, num_steps: int, has_covariances: bool) -> int:
+    """Count the float values the output messages of a batch carry: the output cost's size."""
+    return agents * num_modes * (num_steps * (5 if has_covariances else 2) + 1)
+
+
+def _plan(config: PruningConfig, timing: Timing, shape: tuple, count: int,
+          reserve_s: float) -> Plan:
+    if timing.deadline_s is None:
+        return plan_selection(config.selection, None, None)
+    time_left = timing.deadline_s - timing.clock() - reserve_s
+    return plan_selection(config.selection, time_left,
+                          lambda method: timing.costs.method_cost(method, shape, count))
+
+
+def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None,
+                         timing: Optional[Timing] = None) -> PruneResult:
     """
     Prune every valid agent of ``msg`` to ``config.num_modes`` modes.
 
     With an EM ``head`` (:mod:`wta_pruner.core.em_head`), agents of a K and T the head
     fits are rescored before selection; the others keep their weights, or are rejected
-    as ``head_mismatch`` when ``config.strict``.
+    as ``head_mismatch`` when ``config.strict``. ``timing`` gives the clock, the cost
+    model to train and use, and the deadline (see the module docstring); without one,
+    a private model on ``time.perf_counter`` and no deadline.
     """
+    timing = timing or Timing()
     rejections = []
     groups = {}
     seen_ids = set()
@@ -83,24 +227,50 @@ def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None) -
         probabilities = float32_values(agent.probabilities)
         if agent.agent_id in seen_ids:
             reason = DUPLICATE_AGENT_ID
-        else:
+        elif not _sizes_fit(agent.num_modes, agent.num_steps, positions, covariances,
+                            probabilities):
             reason = check_forecast(agent.num_modes, agent.num_steps, positions, covariances,
                                     probabilities)
+        else:
+            reason = None
         seen_ids.add(agent.agent_id)
         if reason is not None:
-            rejections.append((agent.agent_id, reason))
+            rejections.append((index, reason))
             continue
         key = (agent.num_modes, agent.num_steps, covariances.size > 0)
         groups.setdefault(key, []).append((index, positions, covariances, probabilities))
 
-    kept = {}
-    iterations = rescored = not_rescored = 0
+    batches = []
     for (num_modes, num_steps, has_covariances), members in groups.items():
         positions = np.stack([m[1] for m in members]).reshape(-1, num_modes, num_steps, 2)
         probabilities = np.stack([m[3] for m in members])
         covariances = None
         if has_covariances:
             covariances = np.stack([m[2] for m in members]).reshape(-1, num_modes, num_steps, 3)
+        valid = _valid_rows(positions, covariances, probabilities)
+        if not valid.all():
+            for row in np.flatnonzero(~valid):
+                index, *arrays = members[row]
+                agent = msg.agents[index]
+                rejections.append((index, check_forecast(agent.num_modes, agent.num_steps,
+                                                         *arrays)))
+            members = [m for m, ok in zip(members, valid) if ok]
+            positions, probabilities = positions[valid], probabilities[valid]
+            covariances = None if covariances is None else covariances[valid]
+        if members:
+            batches.append(((num_modes, num_steps, has_covariances), members, positions,
+                            probabilities, covariances))
+    # Rejections in input order, as a per-agent pass gives them.
+    rejections = [(msg.agents[index].agent_id, reason) for index, reason in sorted(rejections)]
+
+    kept = {}
+    outcomes = []
+    rescored = not_rescored = 0
+    output_count = config.num_modes
+    remaining_values = sum(_output_values(len(b[1]), min(output_count, b[0][0]), b[0][1],
+                                          b[0][2]) for b in batches)
+    for (num_modes, num_steps, has_covariances), members, positions, probabilities, \
+            covariances in batches:
         if head is not None:
             from wta_pruner.core.em_head import check_fits, rescore
             if check_fits(head.config, num_modes, num_steps) is None:
@@ -109,23 +279,58 @@ def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None) -
                 rescored += len(members)
             elif config.strict:
                 rejections += [(msg.agents[m[0]].agent_id, HEAD_MISMATCH) for m in members]
+                remaining_values -= _output_values(len(members), min(output_count, num_modes),
+                                                   num_steps, has_covariances)
                 continue
             else:
                 not_rescored += len(members)
+        count = len(members)
+        kept_modes = min(output_count, num_modes)
+        shape = selection_shape(num_modes, num_steps, has_covariances, kept_modes)
+        # What must still follow this batch's selection: the output messages of this and
+        # the later batches, and publishing them.
+        reserve = sum(timing.costs.predict(stage, (), remaining_values) or 0.0
+                      for stage in (STAGE_OUTPUT, STAGE_PUBLISH))
+        plan = _plan(config, timing, shape, count, reserve)
+        monitor = None
+        if plan.method == core_selection.MERGE:
+            monitor = MergeMonitor(
+                timing.clock, timing.deadline_s,
+                timing.costs.predict(STAGE_MERGE_ITERATION, shape, count),
+                reserve + (timing.costs.predict(STAGE_MERGE_TAIL, shape, count) or 0.0))
+        started = timing.clock()
         result = core_selection.select(
-            positions, probabilities, covariances, method=config.selection,
+            positions, probabilities, covariances, method=plan.method,
             num_modes=config.num_modes, nms_distance=config.nms_distance_m,
-            merge_max_iterations=config.merge_max_iterations)
-        iterations = max(iterations, result.iterations)
+            merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
+        selected = timing.clock()
+        if num_modes > config.num_modes:  # K <= M passes through: no method's cost
+            if monitor is not None:
+                monitor.observe(timing.costs, shape, count, started, selected)
+            else:
+                timing.costs.observe(plan.method, shape, count, selected - started)
+        outcomes.append(BatchOutcome(plan.method, count, result.iterations, result.stopped,
+                                     plan.fallback, plan.overrun))
         for row, (index, *_rest) in enumerate(members):
             source = msg.agents[index]
             kept[index] = agent_forecast(
                 source.agent_id, source.agent_type, source.current_pose, source.time_step,
                 result.positions[row], result.probabilities[row],
                 None if result.covariances is None else result.covariances[row])
+        values = _output_values(count, kept_modes, num_steps, has_covariances)
+        timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)
+        remaining_values -= values
 
+    iterations = max((o.iterations for o in outcomes), default=0)
     output = ForecastArray(header=msg.header, agents=[kept[i] for i in sorted(kept)],
                            selection=describe_selection(config, iterations, rescored,
-                                                        not_rescored))
+                                                        not_rescored, outcomes))
     return PruneResult(output=output, rejections=rejections, agents_in=len(msg.agents),
-                       rescored=rescored, not_rescored=not_rescored)
+                       rescored=rescored, not_rescored=not_rescored, outcomes=outcomes)
+
+
+def observe_publish(timing: Timing, result: PruneResult, seconds: float) -> None:
+    """Teach the cost model what publishing ``result.output`` took (serialise and send)."""
+    values = sum(len(a.positions) + len(a.covariances) + len(a.probabilities)
+                 for a in result.output.agents)
+    timing.costs.observe(STAGE_PUBLISH, (), values, seconds)

@@ -1,0 +1,181 @@
+"""
+Pruning under a latency budget: measured costs, predictions, and the fallback chain.
+
+A planner on a fixed cycle is better served by a less precise answer on time than by
+the best answer late. The pruner therefore learns what each stage of its own work
+costs (:class:`CostModel`, from running measurements per stage, batch shape and batch
+size), and before each batch picks the best method whose predicted cost fits the time
+left (:func:`plan_selection`): merge, else NMS, else greedy. Merging is anytime: a
+:class:`MergeMonitor` is its ``should_stop``, so a merge that runs short of time stops
+between iterations with a valid M-mode set.
+
+Times are seconds on an injectable clock (any callable returning seconds; the node
+uses ``time.perf_counter``), so tests are deterministic. Plain Python and numpy, no ROS.
+"""
+
+from collections import deque
+from dataclasses import dataclass
+import math
+from typing import Callable, Dict, Hashable, Optional
+
+from wta_pruner.core.selection import GREEDY, MERGE, METHODS, NMS
+
+AUTO = 'auto'
+SELECTIONS = METHODS + (AUTO,)
+PREFERENCE = (MERGE, NMS, GREEDY)  # best first: the fallback chain
+
+# Stages the cost model learns. A merge is its NMS seeds, iterations, and a tail: from
+# the last deadline check to the merged output (at most one partial iteration, the
+# check that found convergence, and the averaging of whole trajectories).
+STAGE_GREEDY = 'greedy'
+STAGE_NMS = 'nms'
+STAGE_MERGE_ITERATION = 'merge_iteration'
+STAGE_MERGE_TAIL = 'merge_tail'
+STAGE_OUTPUT = 'output'  # building the output messages of a batch
+STAGE_PUBLISH = 'publish'  # serialising and sending the whole output message
+
+Clock = Callable[[], float]
+
+
+class CostModel:
+    """
+    Running measurements of stage costs, and predictions from them.
+
+    A measurement is (stage, shape, count, seconds): ``shape`` is whatever fixes the
+    cost per item (for selection (K, T, covariances, M)), ``count`` the items of the
+    batch (agents, or output values). Counts are bucketed by powers of two, and each
+    (stage, shape, bucket) keeps the last ``window`` measurements. A prediction is the
+    ``quantile`` of its bucket, per item times the count; from a larger bucket when its
+    own is empty (a bigger batch costs at least as much), else scaled up linearly from
+    the nearest smaller one (which overestimates, as fixed overheads scale too). None
+    when the stage was never measured at this shape.
+    """
+
+    def __init__(self, window: int = 64, quantile: float = 0.9) -> None:
+        if window < 1 or not 0.0 <= quantile <= 1.0:
+            raise ValueError(f'need window >= 1 and 0 <= quantile <= 1, got {window}, '
+                             f'{quantile}')
+        self.window = window
+        self.quantile = quantile
+        self._buckets: Dict[tuple, Dict[int, deque]] = {}
+
+    def observe(self, stage: str, shape: Hashable, count: int, seconds: float) -> None:
+        """Record that ``stage`` took ``seconds`` on ``count`` items of ``shape``."""
+        if count < 1 or not math.isfinite(seconds):
+            return
+        buckets = self._buckets.setdefault((stage, shape), {})
+        bucket = buckets.setdefault(int(count).bit_length(), deque(maxlen=self.window))
+        bucket.append((int(count), max(float(seconds), 0.0)))
+
+    def measurements(self, stage: str, shape: Hashable) -> int:
+        """Return how many measurements of ``stage`` at ``shape`` are kept."""
+        return sum(len(b) for b in self._buckets.get((stage, shape), {}).values())
+
+    def predict(self, stage: str, shape: Hashable, count: int) -> Optional[float]:
+        """Predict the seconds of ``stage`` on ``count`` items of ``shape``; None if unknown."""
+        buckets = self._buckets.get((stage, shape))
+        if not buckets or count < 1:
+            return None
+        wanted = int(count).bit_length()
+        if wanted in buckets:
+            per_item = [seconds / n for n, seconds in buckets[wanted]]
+            return self._quantile(per_item) * count
+        larger = [b for b in buckets if b > wanted]
+        if larger:
+            return self._quantile([seconds for _, seconds in buckets[min(larger)]])
+        per_item = [seconds / n for n, seconds in buckets[max(buckets)]]
+        return self._quantile(per_item) * count
+
+    def method_cost(self, method: str, shape: Hashable, count: int) -> Optional[float]:
+        """
+        Predict the seconds of one selection method on a batch; None if never measured.
+
+        Merge counts its seeds (NMS), one iteration and its tail: the least a merge
+        that is allowed to start will do.
+        """
+        if method == MERGE:
+            parts = [self.predict(stage, shape, count) for stage in
+                     (STAGE_NMS, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL)]
+            return None if any(p is None for p in parts) else sum(parts)
+        return self.predict(method, shape, count)
+
+    def _quantile(self, values: list) -> float:
+        # The nearest-rank quantile: a measured value, never an interpolation.
+        ordered = sorted(values)
+        rank = max(int(math.ceil(self.quantile * len(ordered))), 1)
+        return ordered[min(rank, len(ordered)) - 1]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The method to run on a batch, and whether the budget forced it down the chain."""
+
+    method: str
+    fallback: bool = False  # a better method was requested (or, for auto, merge)
+    overrun: bool = False  # not even greedy was predicted to fit: published late
+
+
+def requested_method(selection: str) -> str:
+    """Return the method a ``selection`` parameter asks for: auto asks for the best."""
+    if selection not in SELECTIONS:
+        raise ValueError(f'selection must be one of {", ".join(SELECTIONS)}; got {selection!r}')
+    return PREFERENCE[0] if selection == AUTO else selection
+
+
+def plan_selection(selection: str, time_left_s: Optional[float],
+                   predict_cost: Callable[[str], Optional[float]]) -> Plan:
+    """
+    Choose the best method from the requested one down the chain whose cost fits.
+
+    ``selection`` is greedy, nms, merge or auto (which requests merge);
+    ``time_left_s`` is None for no budget (the requested method runs).
+    ``predict_cost(method)`` gives predicted seconds, or None for a method never
+    measured, which is taken to fit while any time is left, so that it gets measured
+    (a merge stays anytime). When nothing fits, greedy runs anyway: the message is
+    published late rather than not at all.
+    """
+    wanted = requested_method(selection)
+    if time_left_s is None:
+        return Plan(wanted)
+    for method in PREFERENCE[PREFERENCE.index(wanted):]:
+        cost = predict_cost(method)
+        if (time_left_s > 0 and cost is None) or (cost is not None and cost <= time_left_s):
+            return Plan(method, fallback=method != wanted)
+    return Plan(GREEDY, fallback=wanted != GREEDY, overrun=True)
+
+
+class MergeMonitor:
+    """
+    The ``should_stop`` of an anytime merge: checks a deadline, records when it is asked.
+
+    Asked before every iteration, it says stop when ``clock() + iteration_s + reserve_s``
+    would pass ``deadline_s`` (the next iteration, and what must still follow it, would
+    not fit). With ``deadline_s`` None it never stops and only records. The recorded
+    check times split a merge's measured cost into seeds, iterations and tail
+    (:meth:`observe`).
+    """
+
+    def __init__(self, clock: Clock, deadline_s: Optional[float] = None,
+                 iteration_s: Optional[float] = None, reserve_s: float = 0.0) -> None:
+        self._clock = clock
+        self._limit = None if deadline_s is None else (
+            deadline_s - (iteration_s or 0.0) - reserve_s)
+        self.checks = []
+        self.stopped = False
+
+    def __call__(self) -> bool:
+        """Return true to stop the merge before its next iteration."""
+        now = self._clock()
+        self.checks.append(now)
+        self.stopped = self._limit is not None and now > self._limit
+        return self.stopped
+
+    def observe(self, costs: CostModel, shape: Hashable, count: int, started_s: float,
+                finished_s: float) -> None:
+        """Teach ``costs`` the seeds, per-iteration and tail costs of the merge just run."""
+        if not self.checks:
+            return
+        costs.observe(STAGE_NMS, shape, count, self.checks[0] - started_s)
+        for before, after in zip(self.checks, self.checks[1:]):
+            costs.observe(STAGE_MERGE_ITERATION, shape, count, after - before)
+        costs.observe(STAGE_MERGE_TAIL, shape, count, finished_s - self.checks[-1])
