@@ -14,8 +14,6 @@ import sys
 
 import numpy as np
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Header
 
@@ -24,7 +22,7 @@ from wta_pruner.ros.conversions import (agent_forecast, agent_state_positions,
                                         duration_from_ns, pose_from_xy_heading, stamp_to_ns)
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.node import (ConfigurationError, DEFAULT_INPUT_TOPIC, forecast_qos,
-                                 spin_until_shutdown)
+                                 run_node)
 from wta_pruner_msgs.msg import AgentStateArray, ForecastArray
 
 STEP_TOLERANCE = 0.25  # fraction of the model step two observations may be off by
@@ -113,22 +111,7 @@ class ForecasterNode(Node):
 
 def main(args=None) -> int:
     """Entry point of ``ros2 run wta_pruner forecaster_node``."""
-    rclpy.init(args=args)
-    node = None
-    exit_code = 0
-    try:
-        node = ForecasterNode()
-        spin_until_shutdown(node)
-    except ConfigurationError as error:
-        print(f'forecaster_node: error: {error}', file=sys.stderr)
-        exit_code = 1
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return exit_code
+    return run_node(ForecasterNode, 'forecaster_node', args)
 
 
 if __name__ == '__main__':

@@ -395,24 +395,25 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 256 
         return False
 
 
-def main(args=None) -> int:
-    """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
+def run_node(make_node, program: str, args=None) -> int:
+    """
+    Init rclpy, build the node with ``make_node()``, spin it until shutdown, clean up.
+
+    A :class:`ConfigurationError` while building becomes a one-line error and exit
+    status 1; SIGINT and SIGTERM end the process with status 0.
+    """
     exit_code = 0
-    keep_freed_memory()
-    # The EM head is a small MLP: a second torch thread gains nothing on it and competes
-    # with DDS for the cores. Read when torch is first imported (when a head is loaded).
-    os.environ.setdefault('OMP_NUM_THREADS', '1')
     rclpy.init(args=args)
     node = None
     try:
-        node = WtaPrunerNode()
-        # Everything built so far (rclpy, numpy, torch with a head: over 100k objects)
+        node = make_node()
+        # Everything built so far (rclpy, numpy, torch with a model: over 100k objects)
         # lives as long as the process: out of the collector's sight, a full collection
         # no longer costs tens of milliseconds in the middle of a message.
         gc.freeze()
         spin_until_shutdown(node)
     except ConfigurationError as error:
-        print(f'wta_pruner_node: error: {error}', file=sys.stderr)
+        print(f'{program}: error: {error}', file=sys.stderr)
         exit_code = 1
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -421,6 +422,15 @@ def main(args=None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return exit_code
+
+
+def main(args=None) -> int:
+    """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
+    keep_freed_memory()
+    # The EM head is a small MLP: a second torch thread gains nothing on it and competes
+    # with DDS for the cores. Read when torch is first imported (when a head is loaded).
+    os.environ.setdefault('OMP_NUM_THREADS', '1')
+    return run_node(WtaPrunerNode, 'wta_pruner_node', args)
 
 
 if __name__ == '__main__':
