@@ -29,7 +29,6 @@ import gc
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import threading
@@ -472,7 +471,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
     from rclpy.node import Node
     from rclpy.parameter_client import AsyncParameterClient
     from wta_pruner.cli.demo import (isolated_ros_environment, node_executable, set_parameters,
-                                     start_node)
+                                     start_node, stop_node)
     from wta_pruner.ros.node import NODE_NAME
     env = isolated_ros_environment()
     parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5}
@@ -531,12 +530,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
+        stop_node(process)
     return result
 
 

@@ -61,6 +61,16 @@ def start_node(parameters: dict, env: dict) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True)
 
 
+def stop_node(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
+    """Stop a node process with SIGTERM, and kill it if it has not ended in time."""
+    process.terminate()
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
 def set_parameters(client: AsyncParameterClient, values: dict, timeout_s: float = 10.0):
     """Set parameters on the remote node; raise RuntimeError when refused."""
     future = client.set_parameters([Parameter(name, value=value)
@@ -135,11 +145,7 @@ def run_demo(args) -> int:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
+        stop_node(process)
     if process.returncode not in (0, -15):
         print(process.stdout.read(), file=sys.stderr)
 
