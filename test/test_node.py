@@ -209,3 +209,25 @@ def test_markers_are_line_strips_shaded_by_probability(ros, ros_context):
     alphas = [m.color.a for m in first_agent]
     assert alphas == sorted(alphas, reverse=True) and alphas[0] == pytest.approx(1.0)
     assert len(first_agent[0].points) == msg.agents[0].num_steps + 1
+
+
+def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_context):
+    from rclpy.serialization import serialize_message
+    ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter('diagnostics_period_s', value=0.2)]))
+    outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
+    diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
+    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    ros.wait_for_publishers()
+    valid = serialize_message(forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map'))
+    publisher.publish(valid[:40])  # cut inside the first agent: not a ForecastArray
+    time.sleep(0.3)
+    publish_and_receive(ros, publisher, outputs, forecast_frame_to_msg(
+        simulate(SMALL).forecasts[3], 'map'))
+    assert len(outputs) == 1
+
+    def counted():
+        values = {kv.key: kv.value for d in diagnostics for s in d.status for kv in s.values}
+        return values.get('messages_malformed') == '1' and values.get('messages_published') == '1'
+    ros.wait_for(counted, what='the malformed message on diagnostics')

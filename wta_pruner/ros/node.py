@@ -135,6 +135,7 @@ class PruningStats:
 
     def __init__(self) -> None:
         self.received = 0
+        self.malformed = 0
         self.published = 0
         self.agents_in = 0
         self.agents_out = 0
@@ -182,6 +183,7 @@ class PruningStats:
             return f'{np.percentile(recent, q):.3f}' if recent.size else 'n/a'
         values = {
             'messages_received': self.received,
+            'messages_malformed': self.malformed,
             'messages_published': self.published,
             'agents_received': self.agents_in,
             'agents_published': self.agents_out,
@@ -293,12 +295,20 @@ class WtaPrunerNode(Node):
         """Prune one serialized ForecastArray and publish; return the processing time, ms."""
         started = self._processing_clock()
         self._stats.received += 1
+        try:
+            msg = deserialize_message(data, ForecastArray)
+        except Exception as error:  # rclpy raises plain exceptions on bad CDR
+            self._stats.malformed += 1
+            self.get_logger().warning(
+                f'dropped a message that is not a ForecastArray ({len(data)} bytes: '
+                f'{str(error).splitlines()[0] if str(error) else type(error).__name__})',
+                throttle_duration_sec=WARNING_THROTTLE_S)
+            return float('nan')
         config = self._config
         budget_s = config.latency_budget_ms / 1000.0
         timing = Timing(self._processing_clock, self._costs,
                         started + budget_s if budget_s > 0 else None)
-        result = prune_forecast_array(deserialize_message(data, ForecastArray), config,
-                                      self._head, timing)
+        result = prune_forecast_array(msg, config, self._head, timing)
         publishing = self._processing_clock()
         self._output.publish(result.output)
         finished = self._processing_clock()
