@@ -85,6 +85,31 @@ class RosHarness:
             msg_type, topic, received.append, transport_qos(depth)))
         return received
 
+    def pruner_input_publisher(self, depth=1, what='the pruner'):
+        """Publish on the pruner's input topic, once the pruner subscribes to it."""
+        from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, forecast_qos
+        from wta_pruner_msgs.msg import ForecastArray
+        publisher = self.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
+                                               forecast_qos(depth))
+        self.wait_for(lambda: publisher.get_subscription_count() > 0, what=what)
+        return publisher
+
+    def set_parameters(self, values, node_name='wta_pruner'):
+        """Set parameters of a node over its parameter service; return the results."""
+        from rclpy.parameter import Parameter
+        from rclpy.parameter_client import AsyncParameterClient
+        client = AsyncParameterClient(self.node, node_name)
+        assert client.wait_for_services(timeout_sec=20.0)
+        future = client.set_parameters([Parameter(n, value=v) for n, v in values.items()])
+        self.wait_for(future.done, what='set_parameters answer')
+        return future.result().results
+
+    @staticmethod
+    def diagnostic_values(arrays):
+        """Merge the key-value pairs of received DiagnosticArrays, later ones winning."""
+        return {kv.key: kv.value for array in arrays for status in array.status
+                for kv in status.values}
+
     def wait_for_publishers(self, timeout_s=20.0):
         """Wait until every collecting subscription has matched a publisher."""
         self.wait_for(lambda: all(s.get_publisher_count() > 0 for s in self.subscriptions),

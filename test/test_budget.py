@@ -17,8 +17,7 @@ from wta_pruner.core.selection import (merge_modes, nms_indices, normalize_proba
                                        select)
 from wta_pruner.core.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
-from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, forecast_qos,
-                                 WtaPrunerNode)
+from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.pruning import (parse_selection, prune_forecast_array, PruningConfig,
                                     selection_shape, Timing)
 from wta_pruner_msgs.msg import ForecastArray
@@ -236,8 +235,7 @@ def test_budget_smaller_than_greedy_still_publishes_and_counts_overruns(ros, ros
         Parameter('diagnostics_period_s', value=0.1)]))
     outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
     diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
-    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
-    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    publisher = ros.pruner_input_publisher()
     ros.wait_for_publishers()
     msg = forecast_frame_to_msg(simulate(SimulationConfig(seed=2, duration_s=10.0))
                                 .forecasts[3], 'map')
@@ -248,7 +246,7 @@ def test_budget_smaller_than_greedy_still_publishes_and_counts_overruns(ros, ros
     assert_valid_output(outputs[-1], msg)
 
     def reported():
-        values = {kv.key: kv.value for d in diagnostics for s in d.status for kv in s.values}
+        values = ros.diagnostic_values(diagnostics)
         return values.get('budget_overruns') == '2' and values
     ros.wait_for(reported, what='the overruns on diagnostics')
     values = reported()
@@ -264,9 +262,7 @@ def test_real_node_with_a_budget_and_auto_answers_every_input(ros, installed_exe
     try:
         outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
-        publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
-                                              forecast_qos(1))
-        ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the node')
+        publisher = ros.pruner_input_publisher(what='the node')
         ros.wait_for_publishers()
         inputs = []
         for seed in range(8):
@@ -279,8 +275,7 @@ def test_real_node_with_a_budget_and_auto_answers_every_input(ros, installed_exe
             ros.wait_for(lambda: len(outputs) >= len(inputs), what='an output')
 
         def reported():
-            values = {kv.key: kv.value for d in diagnostics for s in d.status
-                      for kv in s.values}
+            values = ros.diagnostic_values(diagnostics)
             return values.get('messages_published') == str(len(inputs)) and values
         ros.wait_for(reported, what='diagnostics of every message')
         values = reported()

@@ -6,7 +6,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from rclpy.parameter_client import AsyncParameterClient
 import torch
 
 from wta_pruner.core.em import entropy, responsibilities, trajectory_log_likelihood
@@ -16,8 +15,7 @@ from wta_pruner.core.em_head import (HeadConfig, HeadError, load_head, Probabili
 from wta_pruner.core.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.log_data import load_forecasts_with_truth
-from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, forecast_qos, \
-    WtaPrunerNode
+from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -162,14 +160,6 @@ def test_head_file_round_trip_and_refusals(simulated_head, tmp_path):
         load_head(str(broken))
 
 
-def set_remote(ros, values):
-    client = AsyncParameterClient(ros.node, 'wta_pruner')
-    assert client.wait_for_services(timeout_sec=20.0)
-    future = client.set_parameters([Parameter(n, value=v) for n, v in values.items()])
-    ros.wait_for(future.done, what='set_parameters')
-    return future.result().results
-
-
 def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_context,
                                                        tmp_path):
     head, _, path, _ = simulated_head
@@ -178,8 +168,7 @@ def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_
         Parameter('diagnostics_period_s', value=0.2)]))
     outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
     diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
-    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
-    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    publisher = ros.pruner_input_publisher()
     ros.wait_for_publishers()
     frame = simulate(SIM).forecasts[2]
     msg = forecast_frame_to_msg(frame, 'map')
@@ -208,15 +197,15 @@ def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_
     assert passed.selection == 'greedy' and len(passed.agents) == len(short.agents)
 
     def counted():
-        values = {kv.key: kv.value for d in diagnostics for s in d.status for kv in s.values}
+        values = ros.diagnostic_values(diagnostics)
         return values.get('agents_not_rescored_head_mismatch') == str(len(short.agents))
     ros.wait_for(counted, what='the misfit count on diagnostics')
 
-    assert all(r.successful for r in set_remote(ros, {'strict': True}))
+    assert all(r.successful for r in ros.set_parameters({'strict': True}))
     assert len(send(short).agents) == 0
-    (refused,) = set_remote(ros, {'em_head_path': str(tmp_path / 'nothing')})
+    (refused,) = ros.set_parameters({'em_head_path': str(tmp_path / 'nothing')})
     assert not refused.successful and 'not an EM head' in refused.reason
-    assert all(r.successful for r in set_remote(ros, {'em_head_path': ''}))
+    assert all(r.successful for r in ros.set_parameters({'em_head_path': ''}))
     assert send(msg).selection == 'greedy'
 
 

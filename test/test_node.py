@@ -8,7 +8,6 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from rclpy.parameter_client import AsyncParameterClient
 from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.core.simulation import simulate, SimulationConfig
@@ -16,8 +15,7 @@ from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_v
                                         forecast_frame_to_msg, pose_from_xy_heading)
 from wta_pruner.ros.log_data import read_forecasts
 from wta_pruner.ros.mcap_log import LogReader
-from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, forecast_qos,
-                                 WtaPrunerNode)
+from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -40,14 +38,6 @@ def stop(process):
         process.kill()
         output, _ = process.communicate()
     return output
-
-
-def set_remote(harness, values, node_name='wta_pruner'):
-    client = AsyncParameterClient(harness.node, node_name)
-    assert client.wait_for_services(timeout_sec=20.0)
-    future = client.set_parameters([Parameter(n, value=v) for n, v in values.items()])
-    harness.wait_for(future.done, what='set_parameters answer')
-    return future.result().results
 
 
 def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, installed_executable):
@@ -93,14 +83,13 @@ def publish_and_receive(ros, publisher, outputs, msg):
 def test_runtime_parameter_changes_apply_to_the_next_message(ros, ros_context):
     pruner = ros.add_node(WtaPrunerNode(context=ros_context))
     outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
-    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
-    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    publisher = ros.pruner_input_publisher()
     msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
 
     first = publish_and_receive(ros, publisher, outputs, msg)
     assert first.agents[0].num_modes == 6 and first.selection.startswith('merge(')
 
-    results = set_remote(ros, {'num_modes': 3, 'selection': 'greedy'})
+    results = ros.set_parameters({'num_modes': 3, 'selection': 'greedy'})
     assert all(r.successful for r in results)
     second = publish_and_receive(ros, publisher, outputs, msg)
     assert second.agents[0].num_modes == 3 and second.selection == 'greedy'
@@ -113,10 +102,10 @@ def test_runtime_parameter_changes_apply_to_the_next_message(ros, ros_context):
         'selection': 'top5', 'num_modes': 0, 'nms_distance_m': -1.0, 'qos_depth': 5,
     }
     for name, value in refused.items():
-        (result,) = set_remote(ros, {name: value})
+        (result,) = ros.set_parameters({name: value})
         assert not result.successful, name
         assert result.reason, name
-    (result,) = set_remote(ros, {'selection': 'top5'})
+    (result,) = ros.set_parameters({'selection': 'top5'})
     assert 'greedy, nms, merge' in result.reason
     assert pruner.config.num_modes == 3 and pruner.config.selection == 'greedy'
 
@@ -161,15 +150,12 @@ def test_bad_agents_are_dropped_counted_and_logged(ros, installed_executable):
     try:
         outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
-        publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
-                                              forecast_qos(1))
-        ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the node')
+        publisher = ros.pruner_input_publisher(what='the node')
         ros.wait_for_publishers()
         output = publish_and_receive(ros, publisher, outputs, bad_input_message())
 
         def counted():
-            values = {kv.key: kv.value for d in diagnostics for s in d.status
-                      for kv in s.values}
+            values = ros.diagnostic_values(diagnostics)
             return values.get('agents_rejected') == '9' and values
         ros.wait_for(counted, what='diagnostics with the rejections')
         values = counted()
@@ -193,8 +179,7 @@ def test_markers_are_line_strips_shaded_by_probability(ros, ros_context):
     ros.add_node(WtaPrunerNode(context=ros_context))
     markers = ros.collect(MarkerArray, '/wta_pruner/output/markers')
     outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
-    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
-    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    publisher = ros.pruner_input_publisher()
     ros.wait_for_publishers()
     msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
     publish_and_receive(ros, publisher, outputs, msg)
@@ -217,8 +202,7 @@ def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_conte
         Parameter('diagnostics_period_s', value=0.2)]))
     outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
     diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
-    publisher = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(1))
-    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    publisher = ros.pruner_input_publisher()
     ros.wait_for_publishers()
     valid = serialize_message(forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map'))
     publisher.publish(valid[:40])  # cut inside the first agent: not a ForecastArray
@@ -228,6 +212,6 @@ def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_conte
     assert len(outputs) == 1
 
     def counted():
-        values = {kv.key: kv.value for d in diagnostics for s in d.status for kv in s.values}
+        values = ros.diagnostic_values(diagnostics)
         return values.get('messages_malformed') == '1' and values.get('messages_published') == '1'
     ros.wait_for(counted, what='the malformed message on diagnostics')

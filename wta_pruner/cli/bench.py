@@ -467,11 +467,10 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
                    budget_run: dict, log) -> dict:
     """Run the installed node as a process; publish into it; receive its outputs here."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter_client import AsyncParameterClient
     from wta_pruner.cli.demo import (isolated_ros_environment, node_executable, set_parameters,
-                                     start_node, stop_node)
+                                     spin_in_background, start_node, stop_node)
     from wta_pruner.ros.node import NODE_NAME
     env = isolated_ros_environment()
     parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5}
@@ -480,10 +479,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
     process = start_node(parameters, env)
     rclpy.init()
     node = Node('wta_pruner_bench')
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    executor = spin_in_background(node)
     result = {'executable': node_executable(), 'domain_id': env['ROS_DOMAIN_ID'],
               'parameters': parameters, 'runs': []}
     try:

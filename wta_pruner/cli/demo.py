@@ -61,6 +61,14 @@ def start_node(parameters: dict, env: dict) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True)
 
 
+def spin_in_background(node: Node) -> SingleThreadedExecutor:
+    """Spin ``node`` in a daemon thread; shut the returned executor down to stop."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    return executor
+
+
 def stop_node(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
     """Stop a node process with SIGTERM, and kill it if it has not ended in time."""
     process.terminate()
@@ -123,10 +131,7 @@ def run_demo(args) -> int:
                           'publish_markers': 'true'}, env)
     rclpy.init()
     node = Node('wta_pruner_demo')
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    executor = spin_in_background(node)
     reader = LogReader(log_path)
     expected = reader.message_counts.get(DEFAULT_INPUT_TOPIC, 0)
     outputs = {}

@@ -7,6 +7,7 @@ Commands around the reference forecaster: train it, forecast logs, show the WTA 
 - ``eth-ucy``: all of it for the five leave-one-scene-out ETH/UCY splits.
 """
 
+import argparse
 import json
 import os
 import sys
@@ -208,12 +209,13 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
             log = os.path.join(scene_dir, f'test_forecasts_{name}.mcap')
             if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
                 print(f'== {scene}: training the {modes}-mode model', file=out)
-                train(_Namespace(eth_ucy=args.data, scene=scene, out=model_dir, history=8,
-                                 future=12, step=0.4, modes=modes, hidden=args.hidden,
-                                 agent_type=2, epochs=args.epochs, seed=args.seed), out)
+                train(argparse.Namespace(
+                    eth_ucy=args.data, scene=scene, out=model_dir, history=8, future=12,
+                    step=0.4, modes=modes, hidden=args.hidden, agent_type=2,
+                    epochs=args.epochs, seed=args.seed), out)
             if not os.path.isfile(log) or args.retrain:
-                forecast(_Namespace(model=model_dir, eth_ucy=args.data, scene=scene,
-                                    part='test', out=log, tracks=None), out)
+                forecast(argparse.Namespace(model=model_dir, eth_ucy=args.data, scene=scene,
+                                            part='test', out=log, tracks=None), out)
             logs[name] = log
         reports[scene] = wta_report_of_logs([logs['wta']], args.modes, args.nms_distance)
         direct = wta_report_of_logs([logs['direct']], args.modes, args.nms_distance)
@@ -251,13 +253,14 @@ def em_experiment(args, scene: str, scene_dir: str, logs: dict, out) -> dict:
     val_log = os.path.join(scene_dir, 'val_forecasts_wta.mcap')
     head_dir = os.path.join(scene_dir, 'em_head')
     if not os.path.isfile(val_log) or args.retrain:
-        forecast(_Namespace(model=os.path.join(scene_dir, 'model_wta'), eth_ucy=args.data,
-                            scene=scene, part='val', out=val_log, tracks=None), out)
+        forecast(argparse.Namespace(model=os.path.join(scene_dir, 'model_wta'),
+                                    eth_ucy=args.data, scene=scene, part='val', out=val_log,
+                                    tracks=None), out)
     if not os.path.isfile(os.path.join(head_dir, 'head.json')) or args.retrain:
-        run_fit_em(_Namespace(logs=[val_log], out=head_dir, modes=args.modes,
-                              nms_distance=args.nms_distance, sigma=1.0,
-                              temperatures=list(args.temperatures), val_fraction=0.2,
-                              hidden=64, epochs=30, seed=args.seed), out)
+        run_fit_em(argparse.Namespace(logs=[val_log], out=head_dir, modes=args.modes,
+                                      nms_distance=args.nms_distance, sigma=1.0,
+                                      temperatures=list(args.temperatures), val_fraction=0.2,
+                                      hidden=64, epochs=30, seed=args.seed), out)
     return evaluate_logs([logs['wta']], head=head_dir, direct_paths=[logs['direct']],
                          num_modes=args.modes, nms_distance=args.nms_distance)
 
@@ -283,11 +286,6 @@ def format_scene_average(results: dict) -> str:
     text.insert(1, '  '.join('-' * w for w in widths))
     text.append(f'mean over {len(results)} scenes ({", ".join(results)}) of the per-scene means')
     return '\n'.join(text)
-
-
-class _Namespace:
-    def __init__(self, **values):
-        self.__dict__.update(values)
 
 
 def add_commands(sub) -> None:
