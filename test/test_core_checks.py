@@ -125,3 +125,18 @@ def test_simulated_ground_truth_follows_from_tracks_and_merge_beats_greedy():
                                         valid).min_fde)
     # The failure the project exists for: top-M by weight misses likely futures.
     assert np.mean(np.concatenate(fde['merge'])) < 0.8 * np.mean(np.concatenate(fde['greedy']))
+
+
+def test_batched_value_checks_agree_with_the_per_agent_check():
+    rng = np.random.default_rng(7)
+    positions = rng.normal(size=(6, 4, 3, 2)).astype(np.float32)
+    covariances = np.tile(np.float32([1.0, 0.5, 0.2]), (6, 4, 3, 1))
+    probabilities = rng.uniform(size=(6, 4)).astype(np.float32)
+    positions[1, 2, 0, 1] = np.nan
+    covariances[2, 0, 1, 0] = 0.0
+    covariances[3, 3, 2, 2] = -1.0
+    probabilities[4, 1] = np.inf
+    batched = validation.valid_value_rows(positions, covariances, probabilities)
+    single = [validation.check_forecast(4, 3, positions[i].ravel(), covariances[i].ravel(),
+                                        probabilities[i]) is None for i in range(6)]
+    assert batched.tolist() == single == [True, False, False, False, False, True]

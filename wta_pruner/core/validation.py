@@ -40,15 +40,9 @@ REASON_TEXT = {
 }
 
 
-def check_forecast(num_modes: int, num_steps: int, positions: np.ndarray,
-                   covariances: np.ndarray, probabilities: np.ndarray) -> Optional[str]:
-    """
-    Return why a forecast with these declared sizes and flat arrays is invalid, or None.
-
-    ``positions``, ``covariances`` and ``probabilities`` are the flat float arrays of
-    the message (covariances may be empty). All-zero probabilities are valid: the
-    selection core treats them as uniform.
-    """
+def check_sizes(num_modes: int, num_steps: int, positions: np.ndarray,
+                covariances: np.ndarray, probabilities: np.ndarray) -> Optional[str]:
+    """Return why the declared sizes do not fit the flat arrays, or None."""
     if num_modes == 0:
         return ZERO_MODES
     if num_steps == 0:
@@ -59,6 +53,21 @@ def check_forecast(num_modes: int, num_steps: int, positions: np.ndarray,
         return COVARIANCES_LENGTH
     if probabilities.size != num_modes:
         return PROBABILITIES_LENGTH
+    return None
+
+
+def check_forecast(num_modes: int, num_steps: int, positions: np.ndarray,
+                   covariances: np.ndarray, probabilities: np.ndarray) -> Optional[str]:
+    """
+    Return why a forecast with these declared sizes and flat arrays is invalid, or None.
+
+    ``positions``, ``covariances`` and ``probabilities`` are the flat float arrays of
+    the message (covariances may be empty). All-zero probabilities are valid: the
+    selection core treats them as uniform.
+    """
+    reason = check_sizes(num_modes, num_steps, positions, covariances, probabilities)
+    if reason is not None:
+        return reason
     if not np.isfinite(positions).all():
         return NON_FINITE_POSITIONS
     if covariances.size:
@@ -69,3 +78,23 @@ def check_forecast(num_modes: int, num_steps: int, positions: np.ndarray,
     if not (np.isfinite(probabilities).all() and (probabilities >= 0).all()):
         return INVALID_PROBABILITIES
     return None
+
+
+def valid_value_rows(positions: np.ndarray, covariances: Optional[np.ndarray],
+                     probabilities: np.ndarray) -> np.ndarray:
+    """
+    Return which agents (rows) of stacked arrays pass the value checks, one pass per array.
+
+    The tests of :func:`check_forecast` after the sizes, written as strict bounds that
+    NaN fails: finite positions, 0 < sigma < inf and -1 < rho < 1, 0 <= p < inf.
+    """
+    num_agents = positions.shape[0]
+    valid = np.isfinite(positions.reshape(num_agents, -1)).all(axis=1)
+    if covariances is not None:
+        flat = covariances.reshape(num_agents, -1)
+        # Bounds tiled over the flat rows: one contiguous pass, not a loop over 3 channels.
+        lower = np.tile(np.array([0.0, 0.0, -1.0], np.float32), flat.shape[1] // 3)
+        upper = np.tile(np.array([np.inf, np.inf, 1.0], np.float32), flat.shape[1] // 3)
+        valid &= ((flat > lower) & (flat < upper)).all(axis=1)
+    valid &= ((probabilities >= 0) & (probabilities < np.inf)).all(axis=1)
+    return valid

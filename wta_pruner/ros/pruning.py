@@ -24,7 +24,8 @@ from wta_pruner.core import selection as core_selection
 from wta_pruner.core.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
                                     requested_method, STAGE_MERGE_ITERATION,
                                     STAGE_MERGE_TAIL, STAGE_OUTPUT, STAGE_PUBLISH)
-from wta_pruner.core.validation import check_forecast, DUPLICATE_AGENT_ID, HEAD_MISMATCH
+from wta_pruner.core.validation import (check_forecast, check_sizes, DUPLICATE_AGENT_ID,
+                                        HEAD_MISMATCH, valid_value_rows)
 from wta_pruner.ros.conversions import agent_forecast, float32_values
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -159,33 +160,6 @@ def _agent_poses(agents) -> tuple:
     return current, np.array([heading_of(a.current_pose) for a in agents])
 
 
-def _sizes_fit(num_modes, num_steps, positions, covariances, probabilities) -> bool:
-    """Return true when the declared sizes fit the arrays, so only values remain to check."""
-    return (num_modes > 0 and num_steps > 0 and positions.size == num_modes * num_steps * 2
-            and covariances.size in (0, num_modes * num_steps * 3)
-            and probabilities.size == num_modes)
-
-
-def _valid_rows(positions: np.ndarray, covariances: Optional[np.ndarray],
-                probabilities: np.ndarray) -> np.ndarray:
-    """
-    Return which agents of a stacked group have valid values, in one pass per array.
-
-    The same tests as :func:`check_forecast`, written as strict bounds that NaN fails:
-    finite positions, 0 < sigma < inf and -1 < rho < 1, 0 <= p < inf.
-    """
-    num_agents = positions.shape[0]
-    valid = np.isfinite(positions.reshape(num_agents, -1)).all(axis=1)
-    if covariances is not None:
-        flat = covariances.reshape(num_agents, -1)
-        # Bounds tiled over the flat rows: one contiguous pass, not a loop over 3 channels.
-        lower = np.tile(np.array([0.0, 0.0, -1.0], np.float32), flat.shape[1] // 3)
-        upper = np.tile(np.array([np.inf, np.inf, 1.0], np.float32), flat.shape[1] // 3)
-        valid &= ((flat > lower) & (flat < upper)).all(axis=1)
-    valid &= ((probabilities >= 0) & (probabilities < np.inf)).all(axis=1)
-    return valid
-
-
 def selection_shape(num_input: int, num_steps: int, has_covariances: bool,
                     num_kept: int) -> tuple:
     """Return the cost model's shape key of a batch's selection: (K, T, covariances, M)."""
@@ -227,12 +201,9 @@ def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None,
         probabilities = float32_values(agent.probabilities)
         if agent.agent_id in seen_ids:
             reason = DUPLICATE_AGENT_ID
-        elif not _sizes_fit(agent.num_modes, agent.num_steps, positions, covariances,
-                            probabilities):
-            reason = check_forecast(agent.num_modes, agent.num_steps, positions, covariances,
-                                    probabilities)
-        else:
-            reason = None
+        else:  # values are checked per batch below
+            reason = check_sizes(agent.num_modes, agent.num_steps, positions, covariances,
+                                 probabilities)
         seen_ids.add(agent.agent_id)
         if reason is not None:
             rejections.append((index, reason))
@@ -247,7 +218,7 @@ def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None,
         covariances = None
         if has_covariances:
             covariances = np.stack([m[2] for m in members]).reshape(-1, num_modes, num_steps, 3)
-        valid = _valid_rows(positions, covariances, probabilities)
+        valid = valid_value_rows(positions, covariances, probabilities)
         if not valid.all():
             for row in np.flatnonzero(~valid):
                 index, *arrays = members[row]
