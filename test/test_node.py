@@ -44,8 +44,10 @@ def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, install
     log = str(tmp_path / 'in.mcap')
     write_simulated_log(log, SMALL)
     inputs = [msg for _, msg in read_forecasts(LogReader(log))]
+    # Depth 10: a stall of the loaded CI machine must not turn into a keep-last-1 drop;
+    # the exact one-output-per-input count below is what this test is about.
     node = start_node_process(installed_executable('wta_pruner_node'), 'selection:=nms',
-                              'num_modes:=5')
+                              'num_modes:=5', 'qos_depth:=10')
     try:
         outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         ros.wait_for_publishers()
