@@ -61,36 +61,68 @@ def sample_steps(num_steps: int) -> np.ndarray:
     return np.unique(np.linspace(0, num_steps - 1, TRAJECTORY_SAMPLES).round().astype(int))
 
 
+def _ranks(probabilities: np.ndarray) -> np.ndarray:
+    """Rank (N, K) of every mode by decreasing weight, ties to the lower index: 0 is first."""
+    order = np.argsort(-probabilities, axis=1, kind='stable')
+    ranks = np.empty_like(order)
+    np.put_along_axis(ranks, order, np.arange(order.shape[1])[None, :], axis=1)
+    return ranks
+
+
+def kernel_densities(finals: np.ndarray, weights: np.ndarray, radii) -> np.ndarray:
+    """
+    Return sum_j w_j exp(-|f_i - f_j|^2 / (2 r^2)) for every mode i and radius r: (N, K, R).
+
+    ``finals`` (N, K, 2) and ``weights`` (N, K). The K x K kernel is built once per radius
+    in float32, in place, and the weighted sum over j is one batched matrix product.
+    """
+    finals = np.asarray(finals, dtype=np.float32)
+    squared = finals[:, :, None, 0] - finals[:, None, :, 0]
+    dy = finals[:, :, None, 1] - finals[:, None, :, 1]
+    squared *= squared
+    dy *= dy
+    squared += dy
+    column = np.asarray(weights, dtype=np.float32)[:, :, None]
+    kernel = dy  # reused as the buffer of every radius
+    density = np.empty(finals.shape[:2] + (len(radii),), dtype=np.float32)
+    for index, radius in enumerate(radii):
+        np.multiply(squared, np.float32(-0.5 / (radius * radius)), out=kernel)
+        # exp is several times slower where its result would be subnormal; below
+        # exp(-80) ~ 2e-35 nothing adds to a density anyway.
+        np.maximum(kernel, np.float32(-80.0), out=kernel)
+        np.exp(kernel, out=kernel)
+        density[:, :, index] = np.matmul(kernel, column)[..., 0]
+    return density
+
+
 def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.ndarray,
                   headings: np.ndarray, config: HeadConfig) -> np.ndarray:
     """
-    Build the (N, K, F) per-mode features of forecasts (N, K, T, 2).
+    Build the (N, K, F) per-mode features of forecasts (N, K, T, 2), in float32.
 
     ``current`` (N, 2) and ``headings`` (N,) are the agents' poses (current_pose).
     """
     num_agents, num_modes = probabilities.shape
-    c, s = np.cos(headings), np.sin(headings)
+    # float32 throughout, as the message carries positions: float64 would double the cost.
+    c, s = np.cos(headings).astype(np.float32), np.sin(headings).astype(np.float32)
     steps = sample_steps(positions.shape[2])
-    centred = positions[:, :, steps, :] - current[:, None, None, :]
+    centred = positions[:, :, steps, :] - np.asarray(current, dtype=np.float32)[:, None, None, :]
     local_x = c[:, None, None] * centred[..., 0] + s[:, None, None] * centred[..., 1]
     local_y = -s[:, None, None] * centred[..., 0] + c[:, None, None] * centred[..., 1]
-    trajectory = np.stack([local_x, local_y], -1) / config.position_scale
-    trajectory = np.pad(trajectory, ((0, 0), (0, 0), (0, TRAJECTORY_SAMPLES - len(steps)),
-                                     (0, 0)))
+    features = np.zeros((num_agents, num_modes, config.num_features), dtype=np.float32)
+    trajectory = features[:, :, :2 * TRAJECTORY_SAMPLES].reshape(
+        num_agents, num_modes, TRAJECTORY_SAMPLES, 2)  # fewer steps than samples: zeros
+    trajectory[:, :, :len(steps), 0] = local_x / config.position_scale
+    trajectory[:, :, :len(steps), 1] = local_y / config.position_scale
     logs = log_weights(probabilities)
-    centred_logs = logs - logs.mean(axis=1, keepdims=True)
-    rank = np.argsort(np.argsort(-probabilities, axis=1, kind='stable'), axis=1) / num_modes
-    finals = positions[:, :, -1, :]
-    dx = finals[:, :, None, 0] - finals[:, None, :, 0]
-    dy = finals[:, :, None, 1] - finals[:, None, :, 1]
-    squared = dx * dx + dy * dy
+    column = 2 * TRAJECTORY_SAMPLES
+    features[:, :, column] = logs - logs.mean(axis=1, keepdims=True)
+    features[:, :, column + 1] = _ranks(probabilities) / num_modes
     # Weight near each mode, in units of a uniform mode's weight (about 1 when alone).
-    weights = np.exp(logs) * num_modes
-    density = [(np.exp(-squared / (2.0 * r * r)) * weights[:, None, :]).sum(axis=2)
-               for r in config.density_radii_m]
-    columns = [trajectory.reshape(num_agents, num_modes, -1), centred_logs[..., None],
-               rank[..., None]] + [d[..., None] for d in density]
-    return np.concatenate(columns, axis=-1).astype(np.float32)
+    features[:, :, column + 2:] = kernel_densities(positions[:, :, -1, :],
+                                                   np.exp(logs) * num_modes,
+                                                   config.density_radii_m)
+    return features
 
 
 class ProbabilityHead(nn.Module):
