@@ -24,6 +24,7 @@ import os
 import sys
 import time
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 import numpy as np
@@ -35,14 +36,16 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from std_msgs.msg import ColorRGBA, Float64
+from std_msgs.msg import ColorRGBA, Float64, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.core.budget import CostModel, SELECTIONS
 from wta_pruner.core.selection import METHODS
 from wta_pruner.core.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
-from wta_pruner.ros.pruning import observe_publish, prune_forecast_array, PruningConfig, Timing
+from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
+from wta_pruner.ros.pruning import (CdrOutput, MessageOutput, observe_publish,
+                                    prune_forecast_array, PruningConfig, Timing)
 from wta_pruner_msgs.msg import ForecastArray
 
 NODE_NAME = 'wta_pruner'
@@ -295,9 +298,14 @@ class WtaPrunerNode(Node):
         """Prune one serialized ForecastArray and publish; return the processing time, ms."""
         started = self._processing_clock()
         self._stats.received += 1
+        # Little-endian CDR (what rmw_fastrtps writes) is read into numpy views and the
+        # output written back as bytes: rclpy's conversion of every field to and from
+        # Python objects cost more than the pruning. Anything else goes through rclpy.
+        fast = is_little_endian_cdr(data)
         try:
-            msg = deserialize_message(data, ForecastArray)
-        except Exception as error:  # rclpy raises plain exceptions on bad CDR
+            msg = decode_forecast_array(data) if fast else deserialize_message(data,
+                                                                               ForecastArray)
+        except Exception as error:  # CdrError, or rclpy's plain exceptions on bad CDR
             self._stats.malformed += 1
             self.get_logger().warning(
                 f'dropped a message that is not a ForecastArray ({len(data)} bytes: '
@@ -308,9 +316,10 @@ class WtaPrunerNode(Node):
         budget_s = config.latency_budget_ms / 1000.0
         timing = Timing(self._processing_clock, self._costs,
                         started + budget_s if budget_s > 0 else None)
-        result = prune_forecast_array(msg, config, self._head, timing)
+        result = prune_forecast_array(msg, config, self._head, timing,
+                                      CdrOutput if fast else MessageOutput)
         publishing = self._processing_clock()
-        self._output.publish(result.output)
+        self._output.publish(result.output.data if fast else result.output)
         finished = self._processing_clock()
         observe_publish(timing, result, finished - publishing)
         elapsed_ms = 1000.0 * (finished - started)
@@ -345,9 +354,17 @@ class WtaPrunerNode(Node):
         self._diagnostics.publish(array)
 
 
-def forecast_markers(msg: ForecastArray, line_width_m: float = 0.15) -> MarkerArray:
-    """Draw a DELETEALL, then a line strip per kept mode, opacity by probability."""
-    markers = [Marker(header=msg.header, action=Marker.DELETEALL)]
+def forecast_markers(msg, line_width_m: float = 0.15) -> MarkerArray:
+    """
+    Draw a DELETEALL, then a line strip per kept mode, opacity by probability.
+
+    ``msg`` is a ForecastArray or an :class:`~wta_pruner.ros.forecast_cdr.EncodedForecastArray`.
+    """
+    header = msg.header
+    if not isinstance(header, Header):
+        header = Header(stamp=Time(sec=header.stamp.sec, nanosec=header.stamp.nanosec),
+                        frame_id=header.frame_id)
+    markers = [Marker(header=header, action=Marker.DELETEALL)]
     for agent in msg.agents:
         positions = float32_values(agent.positions).reshape(agent.num_modes, agent.num_steps, 2)
         probabilities = float32_values(agent.probabilities)
@@ -356,7 +373,7 @@ def forecast_markers(msg: ForecastArray, line_width_m: float = 0.15) -> MarkerAr
         for mode, (path, probability) in enumerate(
                 zip(positions.tolist(), probabilities.tolist())):
             shade = probability / top if top > 0 else 1.0
-            marker = Marker(header=msg.header, ns=agent.agent_id, id=mode,
+            marker = Marker(header=header, ns=agent.agent_id, id=mode,
                             type=Marker.LINE_STRIP, action=Marker.ADD)
             marker.pose.orientation.w = 1.0
             marker.scale.x = line_width_m

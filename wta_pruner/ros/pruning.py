@@ -27,6 +27,7 @@ from wta_pruner.core.budget import (Clock, CostModel, MergeMonitor, Plan, plan_s
 from wta_pruner.core.validation import (check_forecast, check_sizes, DUPLICATE_AGENT_ID,
                                         HEAD_MISMATCH, valid_value_rows)
 from wta_pruner.ros.conversions import agent_forecast, float32_values
+from wta_pruner.ros.forecast_cdr import EncodedForecastArray, OutputAgent
 from wta_pruner_msgs.msg import ForecastArray
 
 
@@ -67,7 +68,7 @@ class BatchOutcome:
 class PruneResult:
     """The output message and what happened to each input agent."""
 
-    output: ForecastArray
+    output: object  # a ForecastArray, or what the ``output`` builder makes
     rejections: List[Tuple[str, str]] = field(default_factory=list)  # (agent_id, reason)
     agents_in: int = 0
     rescored: int = 0  # agents whose weights the EM head replaced
@@ -180,10 +181,38 @@ def _plan(config: PruningConfig, timing: Timing, shape: tuple, count: int,
                           lambda method: timing.costs.method_cost(method, shape, count))
 
 
-def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None,
-                         timing: Optional[Timing] = None) -> PruneResult:
+class MessageOutput:
+    """Build the output as rclpy messages: AgentForecast agents in a ForecastArray."""
+
+    @staticmethod
+    def agent(source, positions: np.ndarray, probabilities: np.ndarray,
+              covariances: Optional[np.ndarray]):
+        """Build one output agent from its input agent and the kept arrays."""
+        return agent_forecast(source.agent_id, source.agent_type, source.current_pose,
+                              source.time_step, positions, probabilities, covariances)
+
+    @staticmethod
+    def array(header, agents: list, selection: str):
+        """Build the output message."""
+        return ForecastArray(header=header, agents=agents, selection=selection)
+
+
+class CdrOutput:
+    """Build the output as arrays that encode straight to CDR (:mod:`.forecast_cdr`)."""
+
+    agent = OutputAgent
+    array = EncodedForecastArray
+
+
+def prune_forecast_array(msg, config: PruningConfig, head=None,
+                         timing: Optional[Timing] = None, output=MessageOutput) -> PruneResult:
     """
     Prune every valid agent of ``msg`` to ``config.num_modes`` modes.
+
+    ``msg`` is a ForecastArray, or anything with its fields (a
+    :class:`~wta_pruner.ros.forecast_cdr.DecodedForecastArray`); ``output`` builds the
+    result: :class:`MessageOutput` (a ForecastArray) or :class:`CdrOutput` (an
+    :class:`~wta_pruner.ros.forecast_cdr.EncodedForecastArray`, for publishing raw).
 
     With an EM ``head`` (:mod:`wta_pruner.core.em_head`), agents of a K and T the head
     fits are rescored before selection; the others keep their weights, or are rejected
@@ -284,19 +313,18 @@ def prune_forecast_array(msg: ForecastArray, config: PruningConfig, head=None,
                                      plan.fallback, plan.overrun))
         for row, (index, *_rest) in enumerate(members):
             source = msg.agents[index]
-            kept[index] = agent_forecast(
-                source.agent_id, source.agent_type, source.current_pose, source.time_step,
-                result.positions[row], result.probabilities[row],
+            kept[index] = output.agent(
+                source, result.positions[row], result.probabilities[row],
                 None if result.covariances is None else result.covariances[row])
         values = _output_values(count, kept_modes, num_steps, has_covariances)
         timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)
         remaining_values -= values
 
     iterations = max((o.iterations for o in outcomes), default=0)
-    output = ForecastArray(header=msg.header, agents=[kept[i] for i in sorted(kept)],
-                           selection=describe_selection(config, iterations, rescored,
-                                                        not_rescored, outcomes))
-    return PruneResult(output=output, rejections=rejections, agents_in=len(msg.agents),
+    pruned = output.array(msg.header, [kept[i] for i in sorted(kept)],
+                          describe_selection(config, iterations, rescored, not_rescored,
+                                             outcomes))
+    return PruneResult(output=pruned, rejections=rejections, agents_in=len(msg.agents),
                        rescored=rescored, not_rescored=not_rescored, outcomes=outcomes)
 
 

@@ -1,0 +1,236 @@
+"""
+ForecastArray straight between CDR bytes and numpy, for the node's hot path.
+
+rclpy turns a 6.6 MB ForecastArray into Python objects field by field, and a pruned
+one back the same way: measured here, that is more time than the pruning itself.
+This module reads the little-endian CDR (XCDR1) that rmw_fastrtps writes into numpy
+views of the received bytes (one Python step per agent, none per mode or value), and
+writes the output in the same encoding from the selected arrays.
+
+The layout follows ``msg_schemas/msg/*.msg``; ``test/test_forecast_cdr.py`` checks it
+field by field against rclpy's own serializer, so a change to the messages that this
+module does not follow fails there. Bytes in any other encapsulation are not this
+module's: :func:`is_little_endian_cdr` tells the node to use rclpy for them.
+"""
+
+from collections import namedtuple
+import struct
+from typing import List, Optional
+
+import numpy as np
+
+CDR_LE = b'\x00\x01'  # encapsulation kind of plain little-endian CDR, as rmw_fastrtps writes
+_HEADER_BYTES = 4  # encapsulation kind (2) and options (2); alignment counts from after it
+
+Time = namedtuple('Time', 'sec nanosec')
+Header = namedtuple('Header', 'stamp frame_id')
+Point = namedtuple('Point', 'x y z')
+Quaternion = namedtuple('Quaternion', 'x y z w')
+Pose = namedtuple('Pose', 'position orientation')
+Duration = namedtuple('Duration', 'sec nanosec')
+
+
+class CdrError(ValueError):
+    """Bytes that are not a well-formed little-endian CDR ForecastArray."""
+
+
+class DecodedAgent:
+    """One AgentForecast: its fields as the message names them, arrays as float32 views."""
+
+    __slots__ = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_steps',
+                 'time_step', 'positions', 'covariances', 'probabilities')
+
+    def __init__(self, agent_id: str, agent_type: int, current_pose: Pose, num_modes: int,
+                 num_steps: int, time_step: Duration, positions: np.ndarray,
+                 covariances: np.ndarray, probabilities: np.ndarray) -> None:
+        self.agent_id = agent_id
+        self.agent_type = agent_type
+        self.current_pose = current_pose
+        self.num_modes = num_modes
+        self.num_steps = num_steps
+        self.time_step = time_step
+        self.positions = positions
+        self.covariances = covariances
+        self.probabilities = probabilities
+
+
+class DecodedForecastArray:
+    """A ForecastArray read from CDR: header, agents (:class:`DecodedAgent`), selection."""
+
+    __slots__ = ('header', 'agents', 'selection')
+
+    def __init__(self, header: Header, agents: List[DecodedAgent], selection: str) -> None:
+        self.header = header
+        self.agents = agents
+        self.selection = selection
+
+
+def is_little_endian_cdr(data: bytes) -> bool:
+    """Return true for bytes in the encapsulation this module reads."""
+    return data[:2] == CDR_LE
+
+
+_UINT32 = struct.Struct('<I')
+_TIME = struct.Struct('<iI')
+_POSE = struct.Struct('<7d')
+_SIZES_AND_STEP = struct.Struct('<IIiI')
+
+
+class _Reader:
+    """Sequential reads with CDR alignment and bounds checks."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.offset = _HEADER_BYTES
+        self.size = len(data)
+
+    def align(self, alignment: int) -> None:
+        self.offset += -(self.offset - _HEADER_BYTES) % alignment
+
+    def unpack(self, layout: struct.Struct, alignment: int) -> tuple:
+        self.align(alignment)
+        end = self.offset + layout.size
+        if end > self.size:
+            raise CdrError(f'message ends at byte {self.size}, inside a field at '
+                           f'{self.offset}')
+        values = layout.unpack_from(self.data, self.offset)
+        self.offset = end
+        return values
+
+    def count(self, item_bytes: int) -> int:
+        (count,) = self.unpack(_UINT32, 4)
+        if count * item_bytes > self.size - self.offset:
+            raise CdrError(f'a sequence of {count} items at byte {self.offset} runs past the '
+                           f'end of the {self.size}-byte message')
+        return count
+
+    def string(self) -> str:
+        length = self.count(1)
+        start, self.offset = self.offset, self.offset + length
+        if length == 0:
+            return ''
+        if self.data[self.offset - 1] != 0:
+            raise CdrError(f'string at byte {start} is not NUL-terminated')
+        try:
+            return self.data[start:self.offset - 1].decode('utf-8')
+        except UnicodeDecodeError as error:
+            raise CdrError(f'string at byte {start} is not UTF-8 ({error.reason})') from None
+
+    def uint8(self) -> int:
+        if self.offset >= self.size:
+            raise CdrError(f'message ends at byte {self.size}, inside a field')
+        value = self.data[self.offset]
+        self.offset += 1
+        return value
+
+    def float32s(self) -> np.ndarray:
+        count = self.count(4)  # the count is 4-aligned, and so are the floats after it
+        values = np.frombuffer(self.data, dtype='<f4', count=count, offset=self.offset)
+        self.offset += 4 * count
+        return values
+
+
+def decode_forecast_array(data: bytes) -> DecodedForecastArray:
+    """Read a little-endian CDR ForecastArray; CdrError with where it went wrong if bad."""
+    if not is_little_endian_cdr(data):
+        raise CdrError(f'encapsulation {bytes(data[:2]).hex()} is not little-endian CDR')
+    reader = _Reader(data)
+    stamp = Time(*reader.unpack(_TIME, 4))
+    header = Header(stamp, reader.string())
+    agents = []
+    for _ in range(reader.count(1)):
+        agent_id = reader.string()
+        agent_type = reader.uint8()
+        values = reader.unpack(_POSE, 8)
+        pose = Pose(Point(*values[:3]), Quaternion(*values[3:]))
+        num_modes, num_steps, step_sec, step_nanosec = reader.unpack(_SIZES_AND_STEP, 4)
+        agents.append(DecodedAgent(agent_id, agent_type, pose, num_modes, num_steps,
+                                   Duration(step_sec, step_nanosec), reader.float32s(),
+                                   reader.float32s(), reader.float32s()))
+    return DecodedForecastArray(header, agents, reader.string())
+
+
+class OutputAgent:
+    """A pruned AgentForecast to encode: the source agent's fields and the kept arrays."""
+
+    __slots__ = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_steps',
+                 'time_step', 'positions', 'covariances', 'probabilities')
+
+    def __init__(self, source, positions: np.ndarray, probabilities: np.ndarray,
+                 covariances: Optional[np.ndarray]) -> None:
+        self.agent_id = source.agent_id
+        self.agent_type = int(source.agent_type)
+        self.current_pose = source.current_pose
+        self.time_step = source.time_step
+        self.num_modes, self.num_steps = positions.shape[:2]
+        self.positions = np.ascontiguousarray(positions, dtype='<f4').ravel()
+        self.covariances = (np.zeros(0, '<f4') if covariances is None
+                            else np.ascontiguousarray(covariances, dtype='<f4').ravel())
+        self.probabilities = np.ascontiguousarray(probabilities, dtype='<f4').ravel()
+
+
+class EncodedForecastArray:
+    """An output ForecastArray as arrays (header, agents, selection) and its CDR bytes."""
+
+    __slots__ = ('header', 'agents', 'selection', '_data')
+
+    def __init__(self, header, agents: List[OutputAgent], selection: str) -> None:
+        self.header = header
+        self.agents = agents
+        self.selection = selection
+        self._data = None
+
+    @property
+    def data(self) -> bytes:
+        """Return the little-endian CDR serialization, as rclpy would publish it."""
+        if self._data is None:
+            self._data = encode_forecast_array(self.header, self.agents, self.selection)
+        return self._data
+
+
+class _Writer:
+    """Chunks of a CDR stream, with the alignment padding between them."""
+
+    def __init__(self) -> None:
+        self.chunks = [CDR_LE + b'\x00\x00']
+        self.offset = 0  # from after the encapsulation header
+
+    def put(self, data: bytes, alignment: int = 1) -> None:
+        padding = -self.offset % alignment
+        if padding:
+            self.chunks.append(b'\x00' * padding)
+        self.chunks.append(data)
+        self.offset += padding + len(data)
+
+    def string(self, text: str) -> None:
+        encoded = text.encode('utf-8') + b'\x00'
+        self.put(_UINT32.pack(len(encoded)), 4)
+        self.put(encoded)
+
+    def float32s(self, values: np.ndarray) -> None:
+        self.put(_UINT32.pack(values.size), 4)
+        self.put(values.tobytes())
+
+
+def _pose_values(pose) -> tuple:
+    p, q = pose.position, pose.orientation
+    return (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+
+
+def encode_forecast_array(header, agents, selection: str) -> bytes:
+    """Write a ForecastArray as little-endian CDR from a header and :class:`OutputAgent`."""
+    writer = _Writer()
+    writer.put(_TIME.pack(header.stamp.sec, header.stamp.nanosec), 4)
+    writer.string(header.frame_id)
+    writer.put(_UINT32.pack(len(agents)), 4)
+    for agent in agents:
+        writer.string(agent.agent_id)
+        writer.put(bytes((agent.agent_type,)))
+        writer.put(_POSE.pack(*_pose_values(agent.current_pose)), 8)
+        writer.put(_SIZES_AND_STEP.pack(agent.num_modes, agent.num_steps, agent.time_step.sec,
+                                        agent.time_step.nanosec), 4)
+        writer.float32s(agent.positions)
+        writer.float32s(agent.covariances)
+        writer.float32s(agent.probabilities)
+    writer.string(selection)
+    return b''.join(writer.chunks)
