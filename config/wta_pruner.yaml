@@ -20,7 +20,10 @@ wta_pruner:
     strict: false
     # publish ~/output/markers (built only while somebody subscribes)
     publish_markers: true
-    # keep-last depth of the forecast topics (read only)
+    # keep-last depth of the forecast and marker publications (read only)
     qos_depth: 1
+    # keep-last depth of the forecast subscription: inputs that may wait while one
+    # is pruned; overwritten ones count as messages_skipped (read only)
+    input_queue_depth: 3
     # /diagnostics period, seconds (read only)
     diagnostics_period_s: 1.0

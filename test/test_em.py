@@ -263,7 +263,7 @@ def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ro
     ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
         Parameter('em_head_path', value=head_path), Parameter('selection', value='nms'),
         Parameter('num_modes', value=5), Parameter('nms_distance_m', value=1.0),
-        Parameter('qos_depth', value=50)]))
+        Parameter('qos_depth', value=50), Parameter('input_queue_depth', value=50)]))
     recorded = str(tmp_path / 'node_output.mcap')
     reader = LogReader(log)
     expected = reader.message_counts[DEFAULT_INPUT_TOPIC]

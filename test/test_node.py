@@ -7,6 +7,7 @@ from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
+from rclpy.duration import Duration as RclpyDuration
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -44,10 +45,10 @@ def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, install
     log = str(tmp_path / 'in.mcap')
     write_simulated_log(log, SMALL)
     inputs = [msg for _, msg in read_forecasts(LogReader(log))]
-    # Depth 10: a stall of the loaded CI machine must not turn into a keep-last-1 drop;
+    # Depth 10: a stall of the loaded CI machine must not turn into a keep-last drop;
     # the exact one-output-per-input count below is what this test is about.
     node = start_node_process(installed_executable('wta_pruner_node'), 'selection:=nms',
-                              'num_modes:=5', 'qos_depth:=10')
+                              'num_modes:=5', 'qos_depth:=10', 'input_queue_depth:=10')
     try:
         outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         ros.wait_for_publishers()
@@ -196,6 +197,37 @@ def test_markers_are_line_strips_shaded_by_probability(ros, ros_context):
     alphas = [m.color.a for m in first_agent]
     assert alphas == sorted(alphas, reverse=True) and alphas[0] == pytest.approx(1.0)
     assert len(first_agent[0].points) == msg.agents[0].num_steps + 1
+
+
+def test_inputs_overwritten_in_the_input_queue_are_counted(ros, ros_context):
+    from rclpy.executors import SingleThreadedExecutor
+    # The node is spun here, by hand: inputs queue up while it does not spin.
+    node = WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter('input_queue_depth', value=2), Parameter('selection', value='greedy')])
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    try:
+        publisher = ros.pruner_input_publisher(depth=10)
+        msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
+
+        def deliver(count):
+            for _ in range(count):
+                publisher.publish(msg)
+            # Acknowledged: in the node's input queue (keep-last 2), not yet taken.
+            assert publisher.wait_for_all_acked(RclpyDuration(seconds=10))
+            for _ in range(count + 1):
+                executor.spin_once(timeout_sec=0.2)
+        deliver(1)
+        assert node.message_counts() == {'received': 1, 'skipped': 0, 'malformed': 0,
+                                         'published': 1}
+        deliver(5)  # the queue keeps the last 2 of 5: 3 never reach the node
+        assert node.message_counts() == {'received': 3, 'skipped': 3, 'malformed': 0,
+                                         'published': 3}
+        deliver(2)
+        assert node.message_counts()['skipped'] == 3
+    finally:
+        executor.shutdown()
+        node.destroy_node()
 
 
 def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_context):

@@ -430,8 +430,22 @@ class _Pipeline:
         self.publisher.publish(self.message)
         return stamp
 
+    def _node_counts(self) -> tuple:
+        """Return the node's (messages_received, messages_published) after a fresh report."""
+        with self.lock:
+            self.diagnostics.clear()
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            with self.lock:
+                if 'messages_received' in self.diagnostics:
+                    return (int(self.diagnostics['messages_received']),
+                            int(self.diagnostics['messages_published']))
+            time.sleep(0.05)
+        return None, None
+
     def run(self, rate_hz: float, seconds: float, settle_s: float = 1.5) -> dict:
-        """Publish at ``rate_hz`` for ``seconds``; count what came back."""
+        """Publish at ``rate_hz`` for ``seconds``; count what came back, and where not."""
+        received_before, published_before = self._node_counts()
         with self.lock:
             self.received.clear()
             self.selections.clear()
@@ -457,9 +471,15 @@ class _Pipeline:
             latencies = [(self.received[s] - s) / 1e6 for s in sent if s in self.received]
             processing = list(self.processing_ms)
             selections = dict(self.selections)
+        received_after, published_after = self._node_counts()
+        node_in = node_out = None
+        if received_before is not None and received_after is not None:
+            node_in = received_after - received_before
+            node_out = published_after - published_before
         return {'rate_hz': rate_hz, 'achieved_hz': (count - 1) / elapsed if count > 1 else None,
                 'sent': len(sent), 'received': len(latencies),
-                'drops': len(sent) - len(latencies), 'e2e_ms': _percentiles(latencies),
+                'drops': len(sent) - len(latencies), 'node_received': node_in,
+                'node_published': node_out, 'e2e_ms': _percentiles(latencies),
                 'node_ms': _percentiles(processing), 'selections': selections}
 
 
@@ -626,8 +646,10 @@ def format_tables(report: dict) -> str:
         parameters = ', '.join(f'{k}={v}' for k, v in pipeline['parameters'].items()
                                if k != 'em_head_path')
         lines.append(f'pipeline: 64 agents, K=64, T=80 with covariances; node process with the '
-                     f'EM head, {parameters}; e2e = input header stamp to planner-side receipt')
-        header = (f'{"rate Hz":>7} {"achieved":>8} {"sent":>5} {"recv":>5} {"drops":>5} '
+                     f'EM head, {parameters}; e2e = input header stamp to planner-side receipt; '
+                     'node in / out = messages the node took / published (its diagnostics)')
+        header = (f'{"rate Hz":>7} {"achieved":>8} {"sent":>5} {"node in":>7} {"out":>5} '
+                  f'{"recv":>5} {"drops":>5} '
                   f'{"e2e p50":>8} {"e2e p99":>8} {"node p50":>8} {"node p99":>8} '
                   f'{"RSS MB":>7} {"peak MB":>7}')
         lines += [header, '-' * len(header)]
@@ -638,7 +660,9 @@ def format_tables(report: dict) -> str:
             def number(value, width, digits=1):
                 return f'{value:>{width}.{digits}f}' if value is not None else f'{"-":>{width}}'
             lines.append(f'{run["rate_hz"]:>7.0f} {number(run["achieved_hz"], 8)} '
-                         f'{run["sent"]:>5} {run["received"]:>5} {run["drops"]:>5} '
+                         f'{run["sent"]:>5} {number(run.get("node_received"), 7, 0)} '
+                         f'{number(run.get("node_published"), 5, 0)} '
+                         f'{run["received"]:>5} {run["drops"]:>5} '
                          f'{number(run["e2e_ms"]["p50"], 8)} {number(run["e2e_ms"]["p99"], 8)} '
                          f'{number(run["node_ms"]["p50"], 8)} '
                          f'{number(run["node_ms"]["p99"], 8)} {number(run["rss_mb"], 7, 0)} '

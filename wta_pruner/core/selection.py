@@ -54,6 +54,8 @@ def normalize_probabilities(probabilities: np.ndarray) -> np.ndarray:
     """Scale each row to sum to 1; a row of zeros becomes uniform."""
     p = np.asarray(probabilities, dtype=np.float64)
     total = p.sum(axis=-1, keepdims=True)
+    if total.size and total.min() > 0.0:  # the usual case, without the masked passes
+        return p / total
     uniform = np.full_like(p, 1.0 / max(p.shape[-1], 1))
     with np.errstate(invalid='ignore', divide='ignore'):
         return np.where(total > 0.0, p / np.where(total > 0.0, total, 1.0), uniform)
@@ -80,8 +82,14 @@ def greedy_indices(probabilities: np.ndarray, num_modes: int) -> np.ndarray:
     return picks
 
 
+def final_points(positions: np.ndarray) -> tuple:
+    """Return the final waypoints' x and y (N, K) as contiguous float64 arrays."""
+    finals = positions[:, :, -1, :].astype(np.float64)
+    return np.ascontiguousarray(finals[:, :, 0]), np.ascontiguousarray(finals[:, :, 1])
+
+
 def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int,
-                distance_threshold: float) -> np.ndarray:
+                distance_threshold: float, finals: Optional[tuple] = None) -> np.ndarray:
     """
     Pick (N, M) indices by non-maximum suppression on final waypoints (MTR semantics).
 
@@ -89,11 +97,12 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     final point lies strictly closer than ``distance_threshold`` to the pick's final
     point. When no unsuppressed mode is left, the remaining picks are the suppressed
     modes in probability order, so M distinct modes come out whenever K >= M. Picks are
-    in pick order; ties go to the lower index.
+    in pick order; ties go to the lower index. ``finals`` is :func:`final_points` of
+    ``positions``, when the caller has it already.
     """
     num_agents, num_input = probabilities.shape
     weights = np.asarray(probabilities, dtype=np.float64)
-    goal_x, goal_y = (positions[:, :, -1, axis].astype(np.float64) for axis in (0, 1))
+    goal_x, goal_y = final_points(positions) if finals is None else finals
     squared_threshold = distance_threshold * distance_threshold
     rows = np.arange(num_agents)
     unpicked = np.ones((num_agents, num_input), dtype=bool)
@@ -184,8 +193,8 @@ def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
     return assignment
 
 
-def _cluster_final_means(weights: np.ndarray, assignment: np.ndarray,
-                         final_points: np.ndarray, num_clusters: int) -> np.ndarray:
+def _cluster_final_means(weights: np.ndarray, assignment: np.ndarray, final_x: np.ndarray,
+                         final_y: np.ndarray, num_clusters: int) -> np.ndarray:
     """
     Weighted mean final point of every cluster (N, M, 2), by bincount over all agents.
 
@@ -196,13 +205,13 @@ def _cluster_final_means(weights: np.ndarray, assignment: np.ndarray,
     size = assignment.shape[0] * num_clusters
     flat_weights = weights.ravel()
     mass = np.bincount(index, flat_weights, minlength=size)
-    sums = [np.bincount(index, flat_weights * final_points[:, :, axis].ravel(), minlength=size)
-            for axis in (0, 1)]
+    sums = [np.bincount(index, flat_weights * values.ravel(), minlength=size)
+            for values in (final_x, final_y)]
     massless = mass <= 0.0
     if massless.any():
         counts = np.bincount(index, minlength=size)
-        uniform = [np.bincount(index, final_points[:, :, axis].ravel(), minlength=size)
-                   for axis in (0, 1)]
+        uniform = [np.bincount(index, values.ravel(), minlength=size)
+                   for values in (final_x, final_y)]
         sums = [np.where(massless, u, s) for u, s in zip(uniform, sums)]
         mass = np.where(massless, counts, mass)
     means = np.stack(sums, axis=-1) / np.where(mass > 0.0, mass, 1.0)[:, None]
@@ -240,12 +249,16 @@ def covariance_matrices(covariances: np.ndarray) -> tuple:
 
 def covariance_parameters(xx: np.ndarray, yy: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Inverse of :func:`covariance_matrices`: (..., 3) as [sigma_x, sigma_y, rho]."""
-    sigma_x = np.sqrt(np.maximum(xx, 0.0))
-    sigma_y = np.sqrt(np.maximum(yy, 0.0))
+    out = np.empty(np.shape(xx) + (3,), dtype=np.result_type(xx, yy, xy, np.float32))
+    sigma_x, sigma_y, rho = out[..., 0], out[..., 1], out[..., 2]
+    for sigma, variance in ((sigma_x, xx), (sigma_y, yy)):
+        np.maximum(variance, 0.0, out=sigma)
+        np.sqrt(sigma, out=sigma)
     scale = sigma_x * sigma_y
-    with np.errstate(invalid='ignore', divide='ignore'):
-        rho = np.where(scale > 0.0, xy / np.where(scale > 0.0, scale, 1.0), 0.0)
-    return np.stack([sigma_x, sigma_y, np.clip(rho, -1.0, 1.0)], axis=-1)
+    rho[...] = 0.0  # where a sigma is zero
+    np.divide(xy, scale, out=rho, where=scale > 0.0)
+    np.clip(rho, -1.0, 1.0, out=rho)
+    return out
 
 
 def _weighted_rows(member_weights: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -288,7 +301,8 @@ def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
 
 def merge_modes(positions: np.ndarray, weights: np.ndarray,
                 covariances: Optional[np.ndarray], seed_indices: np.ndarray,
-                max_iterations: int, should_stop: Optional[Callable[[], bool]] = None) -> tuple:
+                max_iterations: int, should_stop: Optional[Callable[[], bool]] = None,
+                finals: Optional[tuple] = None) -> tuple:
     """
     Probability-weighted K-means of the K modes into M = seed_indices.shape[1] modes.
 
@@ -312,16 +326,17 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     assignment (N, K) or None, iterations run).
     """
     num_clusters = seed_indices.shape[1]
-    final_points = positions[:, :, -1, :].astype(np.float64)
-    final_x, final_y = (np.ascontiguousarray(final_points[:, :, axis]) for axis in (0, 1))
-    centre_finals = _gather(final_points, seed_indices)
+    final_x, final_y = final_points(positions) if finals is None else finals
+    rows = np.arange(positions.shape[0])[:, None]
+    centre_finals = np.stack([final_x[rows, seed_indices], final_y[rows, seed_indices]], -1)
     assignment = None
     iterations = 0
     # Agents whose assignment still changes. One that did not change is at a fixed
     # point (same assignment, same centres) and stays there, so it drops out.
     active = np.arange(positions.shape[0])
+    active_x, active_y, active_weights = final_x, final_y, weights
     while iterations < max_iterations and not (should_stop is not None and should_stop()):
-        new_assignment, distances = _assign_to_centres(final_x[active], final_y[active],
+        new_assignment, distances = _assign_to_centres(active_x, active_y,
                                                        centre_finals[active])
         new_assignment = _refill_empty_clusters(new_assignment, distances, num_clusters)
         if assignment is None:
@@ -330,10 +345,13 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
             changed = (new_assignment != assignment[active]).any(axis=1)
             if not changed.any():
                 break
-            active, new_assignment = active[changed], new_assignment[changed]
+            if not changed.all():
+                active, new_assignment = active[changed], new_assignment[changed]
+                active_x, active_y = active_x[changed], active_y[changed]
+                active_weights = active_weights[changed]
             assignment[active] = new_assignment
-        centre_finals[active] = _cluster_final_means(weights[active], new_assignment,
-                                                     final_points[active], num_clusters)
+        centre_finals[active] = _cluster_final_means(active_weights, new_assignment, active_x,
+                                                     active_y, num_clusters)
         iterations += 1
     if assignment is None:
         seeds_covariances = _gather(covariances, seed_indices)
@@ -418,10 +436,13 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     elif method == GREEDY:
         kept = greedy_indices(weights, num_modes)  # already in the output order
     else:
-        kept = nms_indices(positions, weights, num_modes, nms_distance)
-        if method == NMS:
-            kept = np.take_along_axis(kept, order_by_probability(
-                np.take_along_axis(weights, kept, axis=1)), axis=1)
+        finals = final_points(positions)
+        kept = nms_indices(positions, weights, num_modes, nms_distance, finals)
+        kept_weights = np.take_along_axis(weights, kept, axis=1)
+        # Picks come in decreasing weight unless NMS ran out of free modes and filled
+        # from the suppressed ones: sort only then.
+        if method == NMS and (kept_weights[:, 1:] > kept_weights[:, :-1]).any():
+            kept = np.take_along_axis(kept, order_by_probability(kept_weights), axis=1)
     if num_input <= num_modes or method != MERGE:
         # One gather of the kept modes, already sorted by probability.
         return Selection(
@@ -430,7 +451,7 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
             covariances=_gather(covariances, kept), source_indices=kept, assignment=None,
             iterations=0)
     out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
-        positions, weights, covariances, kept, merge_max_iterations, stop)
+        positions, weights, covariances, kept, merge_max_iterations, stop, finals)
     # Sort the merged modes by probability and renormalise over them.
     order = order_by_probability(out_weights)
     out_weights = normalize_probabilities(np.take_along_axis(out_weights, order, axis=1))

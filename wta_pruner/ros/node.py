@@ -14,8 +14,11 @@ Topics (relative to the node, default name ``wta_pruner``):
 - ``/diagnostics`` (diagnostic_msgs/DiagnosticArray): counts, budget fallbacks and
   overruns, processing-time percentiles.
 
-QoS for forecasts in and out: reliable, volatile, keep-last ``qos_depth`` (1, as
-Autoware planners use).
+QoS for forecasts in and out: reliable, volatile, keep-last. Out, depth ``qos_depth``
+(1, as Autoware planners use); in, depth ``input_queue_depth`` (3): a 6.6 MB message
+takes tens of milliseconds on the default transport, and two of them can land while
+one is being pruned. What the input queue still overwrites is not silent: a gap in
+the publisher's sequence numbers is counted (``messages_skipped``) and logged.
 """
 
 from collections import Counter, deque
@@ -113,7 +116,11 @@ PARAMETERS = {
         'Publish ~/output/markers (only built while somebody subscribes).',
         ParameterType.PARAMETER_BOOL)),
     'qos_depth': (1, _descriptor(
-        'Keep-last depth of the forecast subscription and publication.',
+        'Keep-last depth of the forecast and marker publications.',
+        ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
+    'input_queue_depth': (3, _descriptor(
+        'Keep-last depth of the forecast subscription: inputs that may wait while one is '
+        'pruned. Overwritten inputs are counted as messages_skipped.',
         ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
     'diagnostics_period_s': (1.0, _descriptor(
         'Period of the /diagnostics report, seconds.',
@@ -138,6 +145,8 @@ class PruningStats:
 
     def __init__(self) -> None:
         self.received = 0
+        self.skipped = 0  # never taken: overwritten in the input queue (sequence gaps)
+        self.skipped_since_report = 0
         self.malformed = 0
         self.published = 0
         self.agents_in = 0
@@ -186,6 +195,7 @@ class PruningStats:
             return f'{np.percentile(recent, q):.3f}' if recent.size else 'n/a'
         values = {
             'messages_received': self.received,
+            'messages_skipped': self.skipped,
             'messages_malformed': self.malformed,
             'messages_published': self.published,
             'agents_received': self.agents_in,
@@ -247,9 +257,10 @@ class WtaPrunerNode(Node):
         self._processing_time = self.create_publisher(Float64, PROCESSING_TIME_TOPIC, 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         # Raw: the message is timed from its bytes, deserialising included.
-        self._input = self.create_subscription(ForecastArray, INPUT_TOPIC,
-                                               self.process_serialized, forecast_qos(depth),
-                                               raw=True)
+        self._last_sequence = None
+        self._input = self.create_subscription(
+            ForecastArray, INPUT_TOPIC, self._on_input,
+            forecast_qos(self.get_parameter('input_queue_depth').value), raw=True)
         self.create_timer(self.get_parameter('diagnostics_period_s').value,
                           self._publish_diagnostics)
         self.get_logger().info(
@@ -260,6 +271,12 @@ class WtaPrunerNode(Node):
     def config(self) -> PruningConfig:
         """Return the selection settings the next message will use."""
         return self._config
+
+    def message_counts(self) -> dict:
+        """Return the input messages received, skipped in the queue, malformed; published."""
+        stats = self._stats
+        return {'received': stats.received, 'skipped': stats.skipped,
+                'malformed': stats.malformed, 'published': stats.published}
 
     def budget_summary(self) -> dict:
         """Return the methods applied and the budget's fallbacks and overruns so far."""
@@ -293,6 +310,28 @@ class WtaPrunerNode(Node):
         self._publish_markers = value['publish_markers']
         if value['em_head_path'] != self._head_path:
             self._head, self._head_path = self._pending_head, value['em_head_path']
+
+    def _on_input(self, data: bytes, info: dict) -> None:
+        self._count_skipped(info.get('publication_sequence_number'))
+        self.process_serialized(data)
+
+    def _count_skipped(self, sequence) -> None:
+        """Count the inputs a gap in the publisher's sequence numbers says were never taken."""
+        previous, self._last_sequence = self._last_sequence, sequence
+        # Sequence numbers are per publisher and the info does not say whose: count gaps
+        # only while there is one. A lower number is a new publisher: start again.
+        if sequence is None or previous is None or sequence <= previous + 1:
+            return
+        if self._input.get_publisher_count() != 1:
+            return
+        missed = sequence - previous - 1
+        self._stats.skipped += missed
+        self._stats.skipped_since_report += missed
+        self.get_logger().warning(
+            f'{missed} input message(s) overwritten in the input queue before they could be '
+            f'pruned (input_queue_depth '
+            f'{self.get_parameter("input_queue_depth").value}); {self._stats.skipped} so far',
+            throttle_duration_sec=WARNING_THROTTLE_S)
 
     def process_serialized(self, data: bytes) -> float:
         """Prune one serialized ForecastArray and publish; return the processing time, ms."""
@@ -342,12 +381,16 @@ class WtaPrunerNode(Node):
                                   hardware_id=self.get_fully_qualified_name())
         rejected = self._stats.rejected_since_report
         late = self._stats.overruns_since_report
-        status.level = DiagnosticStatus.WARN if rejected or late else DiagnosticStatus.OK
+        skipped = self._stats.skipped_since_report
+        status.level = (DiagnosticStatus.WARN if rejected or late or skipped
+                        else DiagnosticStatus.OK)
         problems = [f'{rejected} agents rejected'] if rejected else []
         problems += [f'{late} messages over the latency budget'] if late else []
+        problems += [f'{skipped} input messages skipped'] if skipped else []
         status.message = (', '.join(problems) + ' since last report' if problems
                           else f'{self._config.selection}, {self._config.num_modes} modes')
         self._stats.rejected_since_report = self._stats.overruns_since_report = 0
+        self._stats.skipped_since_report = 0
         status.values = self._stats.report_values()
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
