@@ -180,14 +180,23 @@ def _time_once(function) -> float:
     return time.perf_counter() - started
 
 
-def _interleaved(functions: dict, repeats: int, min_seconds: float) -> dict:
-    """Time each function in turn, ``repeats`` rounds at least; median seconds of each."""
+def _interleaved(functions: dict, repeats: int, min_seconds: float, burst: int = 0) -> dict:
+    """
+    Time each function in turn, ``repeats`` rounds at least; median seconds of each.
+
+    ``burst`` 0: one call per function per round, so each runs after the others have
+    used the caches and the allocator (as a kernel in the node runs after decoding).
+    ``burst`` n: per round and function, one untimed call, then n timed ones in a row,
+    each on what the previous left warm (as timeit measures).
+    """
     times = {name: [] for name in functions}
     started = time.perf_counter()
     rounds = 0
     while rounds < repeats or (time.perf_counter() - started < min_seconds and rounds < 200):
         for name, function in functions.items():
-            times[name].append(_time_once(function))
+            if burst:
+                function()
+            times[name] += [_time_once(function) for _ in range(max(burst, 1))]
         rounds += 1
     return {name: float(np.median(values)) for name, values in times.items()} | {
         'repeats': rounds}
@@ -256,6 +265,8 @@ def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, s
                 iterations = batched().iterations if kernel == MERGE else None
                 timed = _interleaved({'batched': batched, 'per_agent': per_agent,
                                       'floor': floor}, repeats, min_seconds)
+                warm = _interleaved({'batched': batched, 'per_agent': per_agent},
+                                    repeats, min_seconds, burst=3)
                 row = {'kernel': kernel, 'num_agents': num_agents, 'num_steps': num_steps,
                        'batched_ms': 1e3 * timed['batched'],
                        'per_agent_ms': 1e3 * timed['per_agent'],
@@ -263,11 +274,14 @@ def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, s
                        'speedup': timed['per_agent'] / timed['batched'],
                        'over_floor': timed['batched'] / timed['floor'],
                        'repeats': timed['repeats'], 'same_result': agree,
+                       'batched_warm_ms': 1e3 * warm['batched'],
+                       'per_agent_warm_ms': 1e3 * warm['per_agent'],
+                       'speedup_warm': warm['per_agent'] / warm['batched'],
                        'merge_iterations': iterations}
                 rows.append(row)
                 log(f'  {kernel:>6} T={num_steps:<3d} N={num_agents:<4d} '
                     f'{row["batched_ms"]:9.3f} ms  per-agent {row["per_agent_ms"]:9.3f} ms  '
-                    f'x{row["speedup"]:.1f}')
+                    f'x{row["speedup"]:.1f} (warm x{row["speedup_warm"]:.1f})')
     return rows
 
 
@@ -393,6 +407,7 @@ class _Pipeline:
                                                forecast_qos(10))
         self.lock = threading.Lock()
         self.received = {}  # input stamp (ns) -> receipt (ns)
+        self.outputs_total = 0
         self.selections = {}
         self.processing_ms = []
         self.diagnostics = {}
@@ -407,6 +422,7 @@ class _Pipeline:
         arrived = time.time_ns()
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
         with self.lock:
+            self.outputs_total += 1
             self.received[stamp] = arrived
             self.selections[msg.selection] = self.selections.get(msg.selection, 0) + 1
 
@@ -429,6 +445,20 @@ class _Pipeline:
         self.message.header.stamp = time_from_ns(stamp)
         self.publisher.publish(self.message)
         return stamp
+
+    def drain(self, quiet_s: float = 1.0, timeout_s: float = 30.0) -> float:
+        """Wait until no output has come for ``quiet_s``: a backlog from an overload is gone."""
+        started = quiet_since = time.monotonic()
+        last = None
+        while time.monotonic() - started < timeout_s:
+            with self.lock:
+                count = self.outputs_total
+            if count != last:
+                last, quiet_since = count, time.monotonic()
+            elif time.monotonic() - quiet_since >= quiet_s:
+                break
+            time.sleep(0.05)
+        return time.monotonic() - started
 
     def _node_counts(self) -> tuple:
         """Return the node's (messages_received, messages_published) after a fresh report."""
@@ -527,6 +557,8 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
             highest = rate
         result['highest_rate_without_drops_hz'] = highest
         if budget_run:
+            # The sweep ends on an overload: let its backlog drain before the next run.
+            result['drained_s'] = pipeline.drain()
             client = AsyncParameterClient(node, NODE_NAME)
             if not client.wait_for_services(timeout_sec=10.0):
                 raise RuntimeError('no parameter services on the node')
@@ -614,16 +646,20 @@ def format_tables(report: dict) -> str:
     lines.append(f'DDS transport: {report["transport"]}')
     if report['kernels']:
         lines.append('')
-        lines.append(f'kernels: K={NUM_INPUT}, M={NUM_KEPT}, with covariances; median ms of '
-                     'interleaved repeats')
+        lines.append(f'kernels: K={NUM_INPUT}, M={NUM_KEPT}, with covariances; median ms. '
+                     'Interleaved: batched, per-agent and copy one call each in turn, each '
+                     'after the others; warm: 3 calls in a row after an untimed one')
         header = (f'{"kernel":<7} {"T":>3} {"N":>4} {"batched ms":>11} {"per-agent ms":>13} '
-                  f'{"speedup":>8} {"copy ms":>9} {"x copy":>8} {"same":>5}')
+                  f'{"speedup":>8} {"copy ms":>9} {"x copy":>8} {"warm ms":>9} '
+                  f'{"warm per-agent":>15} {"warm speedup":>13} {"same":>5}')
         lines += [header, '-' * len(header)]
     for row in report['kernels']:
         lines.append(f'{row["kernel"]:<7} {row["num_steps"]:>3} {row["num_agents"]:>4} '
                      f'{row["batched_ms"]:>11.3f} {row["per_agent_ms"]:>13.3f} '
                      f'{row["speedup"]:>7.1f}x {row["copy_floor_ms"]:>9.3f} '
-                     f'{row["over_floor"]:>8.1f} {"yes" if row["same_result"] else "NO":>5}')
+                     f'{row["over_floor"]:>8.1f} {row["batched_warm_ms"]:>9.3f} '
+                     f'{row["per_agent_warm_ms"]:>15.3f} {row["speedup_warm"]:>12.1f}x '
+                     f'{"yes" if row["same_result"] else "NO":>5}')
     if report.get('node'):
         lines.append('')
         lines.append('node: N=64, K=64, T=80 with covariances (6.6 MB); ms per message, '
@@ -696,7 +732,7 @@ def run_bench(args) -> int:
     if not args.skip_kernels:
         log('kernels')
         report['kernels'] = bench_kernels(
-            (1, 16) if quick else (1, 16, 64, 256), (12,) if quick else (12, 80),
+            (1, 16) if quick else tuple(args.agents), (12,) if quick else tuple(args.steps),
             repeats=2 if quick else 5, min_seconds=0.0 if quick else 0.3, seed=args.seed,
             log=log)
     with tempfile.TemporaryDirectory() as folder:
@@ -748,6 +784,10 @@ def add_bench_command(sub) -> None:
                         help='a few small cases and a short pipeline: checks that it runs')
     parser.add_argument('--out', default='out/bench/bench.json', help='JSON file to write')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--agents', type=int, nargs='+', default=[1, 16, 64, 256],
+                        help='agent counts N of the kernel part')
+    parser.add_argument('--steps', type=int, nargs='+', default=[12, 80],
+                        help='forecast steps T of the kernel part')
     parser.add_argument('--node-messages', type=int, default=100,
                         help='messages per node variant')
     parser.add_argument('--node-pause-ms', type=float, default=50.0,

@@ -73,7 +73,7 @@ def greedy_indices(probabilities: np.ndarray, num_modes: int) -> np.ndarray:
         return order_by_probability(probabilities)
     # M argmax passes, not a full stable sort of K: argmax takes the first maximum, so
     # ties go to the lower index as in the stable order.
-    remaining = probabilities.astype(np.float64)
+    remaining = probabilities.astype(np.result_type(probabilities.dtype, np.float32))
     rows = np.arange(remaining.shape[0])
     picks = np.empty((remaining.shape[0], num_modes), dtype=np.int64)
     for slot in range(num_modes):
@@ -248,17 +248,20 @@ def covariance_matrices(covariances: np.ndarray) -> tuple:
 
 
 def covariance_parameters(xx: np.ndarray, yy: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`covariance_matrices`: (..., 3) as [sigma_x, sigma_y, rho]."""
-    out = np.empty(np.shape(xx) + (3,), dtype=np.result_type(xx, yy, xy, np.float32))
-    sigma_x, sigma_y, rho = out[..., 0], out[..., 1], out[..., 2]
-    for sigma, variance in ((sigma_x, xx), (sigma_y, yy)):
-        np.maximum(variance, 0.0, out=sigma)
-        np.sqrt(sigma, out=sigma)
+    """
+    Inverse of :func:`covariance_matrices`: (..., 3) as [sigma_x, sigma_y, rho].
+
+    In the dtype of the inputs. Each channel is computed whole and contiguous and
+    interleaved once at the end: numpy is several times slower per element writing
+    into one channel of an interleaved array.
+    """
+    sigma_x = np.sqrt(np.maximum(xx, 0.0))
+    sigma_y = np.sqrt(np.maximum(yy, 0.0))
     scale = sigma_x * sigma_y
-    rho[...] = 0.0  # where a sigma is zero
+    rho = np.zeros_like(scale)  # where a sigma is zero
     np.divide(xy, scale, out=rho, where=scale > 0.0)
     np.clip(rho, -1.0, 1.0, out=rho)
-    return out
+    return np.stack([sigma_x, sigma_y, rho], axis=-1)
 
 
 def _weighted_rows(member_weights: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -279,13 +282,13 @@ def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
     Every mode belongs to one cluster, so its spread is taken about its own centre: one
     (N, K, T) pass, like sum_k w_km y_k y_k^T - c_m c_m^T, but without that form's
     cancellation, which float32 could not afford far from the origin. Computed in the
-    dtype of ``member_weights``; returned as [sigma_x, sigma_y, rho] in float64.
+    dtype of ``member_weights`` and returned in it as [sigma_x, sigma_y, rho].
     """
     dtype = member_weights.dtype
-    # numpy is fast on whole contiguous arrays and about 4x slower per element on one
-    # channel of an interleaved one: square all channels at once ([sigma_x^2, sigma_y^2,
-    # rho^2]), overwrite the third, and sum the spread terms separately rather than
-    # adding them into ``terms`` channel by channel.
+    # numpy is fast on whole contiguous arrays and several times slower per element on
+    # one channel of an interleaved one: square all channels at once ([sigma_x^2,
+    # sigma_y^2, rho^2]), overwrite the third, and keep the spread terms apart, adding
+    # them channel by channel only on the small (N, M, T) results, in one dtype.
     terms = np.square(covariances, dtype=dtype)
     np.multiply(covariances[..., 0], covariances[..., 1], out=terms[..., 2])
     terms[..., 2] *= covariances[..., 2]
@@ -293,10 +296,11 @@ def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
     np.subtract(positions, spread, out=spread)
     cross = spread[..., 0] * spread[..., 1]
     np.square(spread, out=spread)
-    merged = _weighted_rows(member_weights, terms).astype(np.float64)
-    merged[..., :2] += _weighted_rows(member_weights, spread)
-    merged[..., 2] += _weighted_rows(member_weights, cross)
-    return covariance_parameters(merged[..., 0], merged[..., 1], merged[..., 2])
+    own = _weighted_rows(member_weights, terms)
+    spread = _weighted_rows(member_weights, spread)
+    cross = _weighted_rows(member_weights, cross)
+    return covariance_parameters(own[..., 0] + spread[..., 0], own[..., 1] + spread[..., 1],
+                                 own[..., 2] + cross)
 
 
 def merge_modes(positions: np.ndarray, weights: np.ndarray,
@@ -428,17 +432,19 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     positions = np.asarray(positions)
     probabilities = np.asarray(probabilities)
     _check_inputs(positions, probabilities, covariances, num_modes)
-    weights = normalize_probabilities(probabilities)
-    num_input = weights.shape[1]
+    num_input = probabilities.shape[1]
     stop = None if should_stop is None else _StopRecorder(should_stop)
+    # Picks depend only on the order of the weights and their ties, which scaling a row
+    # does not change (a zero row and its uniform version tie everywhere alike): only
+    # merge, which averages with them, needs the weights normalised.
     if num_input <= num_modes:
-        kept = order_by_probability(weights)
+        kept = order_by_probability(probabilities)
     elif method == GREEDY:
-        kept = greedy_indices(weights, num_modes)  # already in the output order
+        kept = greedy_indices(probabilities, num_modes)  # already in the output order
     else:
         finals = final_points(positions)
-        kept = nms_indices(positions, weights, num_modes, nms_distance, finals)
-        kept_weights = np.take_along_axis(weights, kept, axis=1)
+        kept = nms_indices(positions, probabilities, num_modes, nms_distance, finals)
+        kept_weights = np.take_along_axis(probabilities, kept, axis=1)
         # Picks come in decreasing weight unless NMS ran out of free modes and filled
         # from the suppressed ones: sort only then.
         if method == NMS and (kept_weights[:, 1:] > kept_weights[:, :-1]).any():
@@ -447,11 +453,13 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
         # One gather of the kept modes, already sorted by probability.
         return Selection(
             method=method, positions=_gather(positions, kept),
-            probabilities=normalize_probabilities(np.take_along_axis(weights, kept, axis=1)),
+            probabilities=normalize_probabilities(
+                np.take_along_axis(probabilities, kept, axis=1)),
             covariances=_gather(covariances, kept), source_indices=kept, assignment=None,
             iterations=0)
     out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
-        positions, weights, covariances, kept, merge_max_iterations, stop, finals)
+        positions, normalize_probabilities(probabilities), covariances, kept,
+        merge_max_iterations, stop, finals)
     # Sort the merged modes by probability and renormalise over them.
     order = order_by_probability(out_weights)
     out_weights = normalize_probabilities(np.take_along_axis(out_weights, order, axis=1))
