@@ -88,6 +88,10 @@ def final_points(positions: np.ndarray) -> tuple:
     return np.ascontiguousarray(finals[:, :, 0]), np.ascontiguousarray(finals[:, :, 1])
 
 
+_SUPPRESSED = -1.0  # NMS scores: below every weight, above every picked mode
+_PICKED = -2.0
+
+
 def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int,
                 distance_threshold: float, finals: Optional[tuple] = None) -> np.ndarray:
     """
@@ -105,16 +109,18 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     goal_x, goal_y = final_points(positions) if finals is None else finals
     squared_threshold = distance_threshold * distance_threshold
     rows = np.arange(num_agents)
-    unpicked = np.ones((num_agents, num_input), dtype=bool)
-    free = np.ones((num_agents, num_input), dtype=bool)  # neither picked nor suppressed
+    # One score per mode: its weight while free (>= 0), _SUPPRESSED, then _PICKED. The
+    # most probable free mode is then one argmax, first of equals, with no mask rebuilt
+    # per slot; an agent without a free mode shows as a negative score and falls back.
+    score = weights.copy()
     picks = np.empty((num_agents, num_modes), dtype=np.int64)
     for slot in range(num_modes):
-        has_free = free.any(axis=1)
-        candidates = free if has_free.all() else np.where(has_free[:, None], free, unpicked)
-        # The most probable candidate (weights are >= 0), first of equals: no sort of K.
-        picks[:, slot] = choice = np.where(candidates, weights, -1.0).argmax(axis=1)
-        unpicked[rows, choice] = False
-        free[rows, choice] = False
+        choice = score.argmax(axis=1)
+        exhausted = score[rows, choice] < 0.0
+        if exhausted.any():  # the most probable of the suppressed, unpicked modes
+            choice[exhausted] = np.where(score[exhausted] > _PICKED, weights[exhausted],
+                                         -1.0).argmax(axis=1)
+        picks[:, slot] = choice
         # Only the M picks' distance rows are needed, not all K x K; squared distances
         # against the squared threshold: the same strict test, no sqrt.
         dx = goal_x - goal_x[rows, choice][:, None]
@@ -122,7 +128,9 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
         dx *= dx
         dy *= dy
         dx += dy
-        free &= ~(dx < squared_threshold)
+        # Free modes within the threshold become suppressed; picked ones stay picked.
+        np.minimum(score, _SUPPRESSED, out=score, where=dx < squared_threshold)
+        score[rows, choice] = _PICKED
     return picks
 
 
