@@ -7,7 +7,8 @@ the other, so that ratios within a run are comparable on a noisy machine:
 1. Kernels: greedy, NMS, merge and EM-head rescoring on N agents (1, 16, 64, 256),
    K = 64, T (12, 80), with covariances, against a plain per-agent implementation of
    the same algorithm (here, checked to give the same answer) and against a memory
-   copy of the same input bytes. Each repeat times the three in turn.
+   copy of the same input bytes. Each repeat times the three in turn; a second
+   pass times each in a burst of calls, warm, as timeit would.
 2. Node: the node's own processing time per message (serialized message in to
    published, :meth:`WtaPrunerNode.process_serialized`, in this process) beside the
    bare ROS cost of the same message: deserialize, convert every array with
@@ -17,8 +18,10 @@ the other, so that ratios within a run are comparable on a noisy machine:
 3. Pipeline: the installed node started as ``ros2 run`` would, a publisher here at
    10 Hz and then at rising rates until one drops a message, 64 agents, with the EM
    head; end-to-end latency from the input header stamp to the receipt of the output
-   by a planner-side subscriber here, and the node's resident memory; then 20 Hz with
-   ``auto`` under a budget, set on the running node.
+   by a planner-side subscriber here, and the node's resident memory; then a long run
+   at 20 Hz (``--sustain-seconds``), and 20 Hz with ``auto`` under a budget, set on the
+   running node. Where a message was lost shows in the node's own counts: taken by
+   the node or not, published or not.
 
 Everything stays on this machine, on a ROS domain of its own: DDS discovery on
 localhost, or with ``--transport large-shm`` shared memory only. The synthetic
@@ -33,6 +36,7 @@ import sys
 import tempfile
 import threading
 import time
+from typing import Optional
 
 import numpy as np
 
@@ -514,7 +518,7 @@ class _Pipeline:
 
 
 def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int, head: str,
-                   budget_run: dict, log) -> dict:
+                   budget_run: dict, log, sustain: Optional[tuple] = None) -> dict:
     """Run the installed node as a process; publish into it; receive its outputs here."""
     import rclpy
     from rclpy.node import Node
@@ -556,9 +560,18 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
                 break
             highest = rate
         result['highest_rate_without_drops_hz'] = highest
+        # The sweep ends on an overload: let its backlog drain before the next run.
+        result['drained_s'] = pipeline.drain()
+        if sustain:
+            rate, seconds = sustain
+            run = pipeline.run(rate, seconds)
+            run.update(_resident_mb(process.pid))
+            run['sustained'] = True
+            result['sustained_run'] = run
+            log(f'  sustained {rate:g} Hz for {seconds:g} s: sent {run["sent"]}, received '
+                f'{run["received"]}, node took {run["node_received"]}')
+            pipeline.drain()
         if budget_run:
-            # The sweep ends on an overload: let its backlog drain before the next run.
-            result['drained_s'] = pipeline.drain()
             client = AsyncParameterClient(node, NODE_NAME)
             if not client.wait_for_services(timeout_sec=10.0):
                 raise RuntimeError('no parameter services on the node')
@@ -690,6 +703,8 @@ def format_tables(report: dict) -> str:
                   f'{"RSS MB":>7} {"peak MB":>7}')
         lines += [header, '-' * len(header)]
         runs = list(pipeline['runs'])
+        if pipeline.get('sustained_run'):
+            runs.append(pipeline['sustained_run'])
         if pipeline.get('budget_run'):
             runs.append(pipeline['budget_run'])
         for run in runs:
@@ -704,7 +719,9 @@ def format_tables(report: dict) -> str:
                          f'{number(run["node_ms"]["p99"], 8)} {number(run["rss_mb"], 7, 0)} '
                          f'{number(run["peak_rss_mb"], 7, 0)}'
                          + (f'  {run["parameters"]}: {run["selections"]}'
-                            if 'parameters' in run else ''))
+                            if 'parameters' in run else '')
+                         + (f'  sustained, {run["sent"] / run["rate_hz"]:g} s'
+                            if run.get('sustained') else ''))
         tried = ', '.join(f'{run["rate_hz"]:g}' for run in pipeline['runs'])
         lines.append(f'highest rate with no drops: '
                      f'{pipeline["highest_rate_without_drops_hz"]} Hz (rates tried: {tried})')
@@ -760,7 +777,9 @@ def run_bench(args) -> int:
                 'parameters': {'selection': 'auto', 'latency_budget_ms': args.budget_ms}}
             report['pipeline'] = bench_pipeline(
                 rates, 1.0 if quick else args.first_seconds,
-                1.0 if quick else args.sweep_seconds, args.seed, head, budget_run, log)
+                1.0 if quick else args.sweep_seconds, args.seed, head, budget_run, log,
+                None if quick or not args.sustain_seconds else (args.sustain_hz,
+                                                                args.sustain_seconds))
     report['load_average_end'] = list(os.getloadavg())
     report['seconds'] = time.perf_counter() - started
     text = format_tables(report)
@@ -799,6 +818,10 @@ def add_bench_command(sub) -> None:
                         help='seconds at the first rate')
     parser.add_argument('--sweep-seconds', type=float, default=5.0,
                         help='seconds at each further rate')
+    parser.add_argument('--sustain-hz', type=float, default=20.0,
+                        help='rate of the long pipeline run, after the sweep')
+    parser.add_argument('--sustain-seconds', type=float, default=60.0,
+                        help='seconds of the long pipeline run; 0: none')
     parser.add_argument('--budget-ms', type=float, default=30.0,
                         help='latency_budget_ms of the pipeline auto run at 20 Hz')
     parser.add_argument('--node-budget-ms', type=float, default=15.0,
