@@ -4,6 +4,7 @@ import os
 import pathlib
 import subprocess
 import time
+from xml.etree import ElementTree
 
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 import pytest
@@ -25,6 +26,10 @@ def test_install_tree_has_what_ros2_run_needs():
     share = prefix / 'share' / 'wta_pruner'
     assert (share / 'package.xml').is_file()
     assert (share / 'config' / 'wta_pruner.yaml').is_file()
+    profile = ElementTree.parse(share / 'config' / 'fastdds_shm_large.xml').getroot()
+    namespace = {'dds': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    assert profile.find('.//dds:segment_size', namespace).text == str(64 << 20)
+    assert profile.find('.//dds:useBuiltinTransports', namespace).text == 'false'
     assert (share / 'launch' / 'wta_pruner.launch.py').is_file()
     messages = INSTALL / 'wta_pruner_msgs' / 'share' / 'wta_pruner_msgs' / 'msg'
     for name in ('AgentForecast', 'ForecastArray', 'AgentStateArray'):

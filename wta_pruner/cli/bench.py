@@ -595,33 +595,18 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
     return result
 
 
-# A Fast DDS profile for messages of megabytes: shared memory only (nothing leaves the
-# machine, not even discovery), with a 64 MB segment instead of the default 512 KB,
-# which a 6.6 MB message would cross in fragments, waiting on the reader.
-LARGE_SHM_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <transport_descriptors>
-    <transport_descriptor>
-      <transport_id>large_shm</transport_id>
-      <type>SHM</type>
-      <segment_size>67108864</segment_size>
-    </transport_descriptor>
-  </transport_descriptors>
-  <participant profile_name="large_shm" is_default_profile="true">
-    <rtps>
-      <userTransports><transport_id>large_shm</transport_id></userTransports>
-      <useBuiltinTransports>false</useBuiltinTransports>
-    </rtps>
-  </participant>
-</profiles>
-"""
+def use_large_shm_transport() -> str:
+    """
+    Point every later DDS participant, here and in child processes, at the shipped profile.
 
-
-def use_large_shm_transport(folder: str) -> str:
-    """Write the shared-memory profile and make every later DDS participant use it."""
-    path = os.path.join(folder, 'large_shm.xml')
-    with open(path, 'w', encoding='utf-8') as stream:
-        stream.write(LARGE_SHM_PROFILE)
+    ``config/fastdds_shm_large.xml``: shared memory only, so nothing leaves the machine,
+    with a 64 MB segment instead of 512 KB. Return the profile's path.
+    """
+    from ament_index_python.packages import get_package_share_directory
+    path = os.path.join(get_package_share_directory('wta_pruner'), 'config',
+                        'fastdds_shm_large.xml')
+    if not os.path.isfile(path):
+        raise RuntimeError(f'{path} missing: build with tools/dev.sh setup')
     # Read once per process, when its first participant is made; child processes too.
     os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = path
     os.environ['RMW_FASTRTPS_USE_QOS_FROM_XML'] = '0'
@@ -754,7 +739,7 @@ def run_bench(args) -> int:
             log=log)
     with tempfile.TemporaryDirectory() as folder:
         if args.transport == 'large-shm':
-            use_large_shm_transport(folder)
+            report['transport_profile'] = use_large_shm_transport()
         head = os.path.join(folder, 'head')
         make_head(head, 80)
         gc.freeze()
@@ -827,8 +812,8 @@ def add_bench_command(sub) -> None:
     parser.add_argument('--node-budget-ms', type=float, default=15.0,
                         help='latency_budget_ms of the node part auto variant')
     parser.add_argument('--transport', choices=('default', 'large-shm'), default='default',
-                        help='DDS transport: as shipped, or shared memory only with a 64 MB '
-                        'segment (a Fast DDS profile, for this process and the node)')
+                        help='DDS transport: Fast DDS defaults, or config/fastdds_shm_large.xml '
+                        '(shared memory only, 64 MB segment) for this process and the node')
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
     parser.add_argument('--skip-node', action='store_true', help='no node part')
     parser.add_argument('--skip-pipeline', action='store_true', help='no pipeline part')
