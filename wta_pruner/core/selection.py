@@ -74,11 +74,12 @@ def greedy_indices(probabilities: np.ndarray, num_modes: int) -> np.ndarray:
     # M argmax passes, not a full stable sort of K: argmax takes the first maximum, so
     # ties go to the lower index as in the stable order.
     remaining = probabilities.astype(np.result_type(probabilities.dtype, np.float32))
-    rows = np.arange(remaining.shape[0])
+    flat = remaining.ravel()
+    offsets = np.arange(remaining.shape[0]) * remaining.shape[1]
     picks = np.empty((remaining.shape[0], num_modes), dtype=np.int64)
     for slot in range(num_modes):
         picks[:, slot] = choice = remaining.argmax(axis=1)
-        remaining[rows, choice] = -np.inf
+        flat[choice + offsets] = -np.inf
     return picks
 
 
@@ -108,29 +109,33 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     weights = np.asarray(probabilities, dtype=np.float64)
     goal_x, goal_y = final_points(positions) if finals is None else finals
     squared_threshold = distance_threshold * distance_threshold
-    rows = np.arange(num_agents)
     # One score per mode: its weight while free (>= 0), _SUPPRESSED, then _PICKED. The
     # most probable free mode is then one argmax, first of equals, with no mask rebuilt
     # per slot; an agent without a free mode shows as a negative score and falls back.
     score = weights.copy()
+    flat_score, flat_x, flat_y = score.ravel(), goal_x.ravel(), goal_y.ravel()
+    offsets = np.arange(num_agents) * num_input
+    dx, dy = np.empty_like(goal_x), np.empty_like(goal_y)
     picks = np.empty((num_agents, num_modes), dtype=np.int64)
     for slot in range(num_modes):
         choice = score.argmax(axis=1)
-        exhausted = score[rows, choice] < 0.0
+        flat_choice = choice + offsets
+        exhausted = flat_score[flat_choice] < 0.0
         if exhausted.any():  # the most probable of the suppressed, unpicked modes
             choice[exhausted] = np.where(score[exhausted] > _PICKED, weights[exhausted],
                                          -1.0).argmax(axis=1)
+            flat_choice = choice + offsets
         picks[:, slot] = choice
         # Only the M picks' distance rows are needed, not all K x K; squared distances
         # against the squared threshold: the same strict test, no sqrt.
-        dx = goal_x - goal_x[rows, choice][:, None]
-        dy = goal_y - goal_y[rows, choice][:, None]
+        np.subtract(goal_x, flat_x[flat_choice][:, None], out=dx)
+        np.subtract(goal_y, flat_y[flat_choice][:, None], out=dy)
         dx *= dx
         dy *= dy
         dx += dy
         # Free modes within the threshold become suppressed; picked ones stay picked.
         np.minimum(score, _SUPPRESSED, out=score, where=dx < squared_threshold)
-        score[rows, choice] = _PICKED
+        flat_score[flat_choice] = _PICKED
     return picks
 
 
@@ -404,8 +409,22 @@ def _gather(array: Optional[np.ndarray], indices: np.ndarray) -> Optional[np.nda
     """Rows ``indices`` (N, M) along axis 1 of ``array`` (N, K, ...): (N, M, ...)."""
     if array is None:
         return None
-    # Basic-slice copies per (agent, mode); take_along_axis would index every element.
-    return array[np.arange(indices.shape[0])[:, None], indices]
+    # One take of whole rows of the (N * K, ...) array by flat index: a block copy per
+    # (agent, mode), several times faster than fancy indexing on two axes.
+    num_agents, num_input = array.shape[:2]
+    flat = array.reshape((num_agents * num_input,) + array.shape[2:])
+    return flat.take(_flat_index(indices, num_input), axis=0).reshape(
+        indices.shape + array.shape[2:])
+
+
+def _flat_index(indices: np.ndarray, num_input: int) -> np.ndarray:
+    """Flat positions, in a raveled (N, K) array, of the (N, M) column ``indices``."""
+    return (indices + (np.arange(indices.shape[0]) * num_input)[:, None]).ravel()
+
+
+def _take_columns(array: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """Return ``np.take_along_axis(array, indices, axis=1)`` for 2-D arrays, faster."""
+    return array.ravel().take(_flat_index(indices, array.shape[1])).reshape(indices.shape)
 
 
 class _StopRecorder:
@@ -452,17 +471,16 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     else:
         finals = final_points(positions)
         kept = nms_indices(positions, probabilities, num_modes, nms_distance, finals)
-        kept_weights = np.take_along_axis(probabilities, kept, axis=1)
+        kept_weights = _take_columns(probabilities, kept)
         # Picks come in decreasing weight unless NMS ran out of free modes and filled
         # from the suppressed ones: sort only then.
         if method == NMS and (kept_weights[:, 1:] > kept_weights[:, :-1]).any():
-            kept = np.take_along_axis(kept, order_by_probability(kept_weights), axis=1)
+            kept = _take_columns(kept, order_by_probability(kept_weights))
     if num_input <= num_modes or method != MERGE:
         # One gather of the kept modes, already sorted by probability.
         return Selection(
             method=method, positions=_gather(positions, kept),
-            probabilities=normalize_probabilities(
-                np.take_along_axis(probabilities, kept, axis=1)),
+            probabilities=normalize_probabilities(_take_columns(probabilities, kept)),
             covariances=_gather(covariances, kept), source_indices=kept, assignment=None,
             iterations=0)
     out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
@@ -470,16 +488,16 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
         merge_max_iterations, stop, finals)
     # Sort the merged modes by probability and renormalise over them.
     order = order_by_probability(out_weights)
-    out_weights = normalize_probabilities(np.take_along_axis(out_weights, order, axis=1))
+    out_weights = normalize_probabilities(_take_columns(out_weights, order))
     if assignment is not None:
         rank = np.argsort(order, axis=1)
-        assignment = np.take_along_axis(rank, assignment, axis=1)
+        assignment = _take_columns(rank, assignment)
     return Selection(
         method=method,
         positions=_gather(out_positions, order).astype(positions.dtype, copy=False),
         probabilities=out_weights,
         covariances=None if out_covariances is None else _gather(out_covariances, order),
-        source_indices=np.take_along_axis(kept, order, axis=1),
+        source_indices=_take_columns(kept, order),
         assignment=assignment,
         iterations=iterations,
         stopped=stop is not None and stop.stopped,
