@@ -113,7 +113,9 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     # most probable free mode is then one argmax, first of equals, with no mask rebuilt
     # per slot; an agent without a free mode shows as a negative score and falls back.
     score = weights.copy()
-    flat_score, flat_x, flat_y = score.ravel(), goal_x.ravel(), goal_y.ravel()
+    unpicked = weights.copy()  # weights, and -1 once picked: where the fallback looks
+    flat_score, flat_unpicked = score.ravel(), unpicked.ravel()
+    flat_x, flat_y = goal_x.ravel(), goal_y.ravel()
     offsets = np.arange(num_agents) * num_input
     dx, dy = np.empty_like(goal_x), np.empty_like(goal_y)
     picks = np.empty((num_agents, num_modes), dtype=np.int64)
@@ -121,9 +123,8 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
         choice = score.argmax(axis=1)
         flat_choice = choice + offsets
         exhausted = flat_score[flat_choice] < 0.0
-        if exhausted.any():  # the most probable of the suppressed, unpicked modes
-            choice[exhausted] = np.where(score[exhausted] > _PICKED, weights[exhausted],
-                                         -1.0).argmax(axis=1)
+        if exhausted.any():  # no free mode left: the most probable unpicked one
+            choice = np.where(exhausted, unpicked.argmax(axis=1), choice)
             flat_choice = choice + offsets
         picks[:, slot] = choice
         # Only the M picks' distance rows are needed, not all K x K; squared distances
@@ -134,8 +135,10 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
         dy *= dy
         dx += dy
         # Free modes within the threshold become suppressed; picked ones stay picked.
-        np.minimum(score, _SUPPRESSED, out=score, where=dx < squared_threshold)
+        # (putmask: a ufunc's where= runs branchy, several times slower on mixed masks.)
+        np.putmask(score, (dx < squared_threshold) & (score > _SUPPRESSED), _SUPPRESSED)
         flat_score[flat_choice] = _PICKED
+        flat_unpicked[flat_choice] = -1.0
     return picks
 
 
@@ -401,20 +404,28 @@ def _check_inputs(positions, probabilities, covariances, num_modes) -> None:
                          f'T={num_steps}')
     if num_modes < 1:
         raise ValueError(f'num_modes must be at least 1, got {num_modes}')
-    if np.any(probabilities < 0) or not np.all(np.isfinite(probabilities)):
+    # A NaN fails both comparisons: min and max propagate it.
+    if probabilities.size and not (probabilities.min() >= 0
+                                   and probabilities.max() < np.inf):
         raise ValueError('probabilities must be finite and non-negative')
 
 
-def _gather(array: Optional[np.ndarray], indices: np.ndarray) -> Optional[np.ndarray]:
-    """Rows ``indices`` (N, M) along axis 1 of ``array`` (N, K, ...): (N, M, ...)."""
+def _gather(array: Optional[np.ndarray], indices: np.ndarray,
+            flat_indices: Optional[np.ndarray] = None) -> Optional[np.ndarray]:
+    """
+    Rows ``indices`` (N, M) along axis 1 of ``array`` (N, K, ...): (N, M, ...).
+
+    ``flat_indices`` is :func:`_flat_index` of ``indices``, when the caller has it.
+    """
     if array is None:
         return None
     # One take of whole rows of the (N * K, ...) array by flat index: a block copy per
     # (agent, mode), several times faster than fancy indexing on two axes.
     num_agents, num_input = array.shape[:2]
-    flat = array.reshape((num_agents * num_input,) + array.shape[2:])
-    return flat.take(_flat_index(indices, num_input), axis=0).reshape(
-        indices.shape + array.shape[2:])
+    if flat_indices is None:
+        flat_indices = _flat_index(indices, num_input)
+    rows = array.reshape((num_agents * num_input,) + array.shape[2:])
+    return rows.take(flat_indices, axis=0).reshape(indices.shape + array.shape[2:])
 
 
 def _flat_index(indices: np.ndarray, num_input: int) -> np.ndarray:
@@ -478,11 +489,13 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
             kept = _take_columns(kept, order_by_probability(kept_weights))
     if num_input <= num_modes or method != MERGE:
         # One gather of the kept modes, already sorted by probability.
+        flat = _flat_index(kept, num_input)
         return Selection(
-            method=method, positions=_gather(positions, kept),
-            probabilities=normalize_probabilities(_take_columns(probabilities, kept)),
-            covariances=_gather(covariances, kept), source_indices=kept, assignment=None,
-            iterations=0)
+            method=method, positions=_gather(positions, kept, flat),
+            probabilities=normalize_probabilities(
+                probabilities.ravel().take(flat).reshape(kept.shape)),
+            covariances=_gather(covariances, kept, flat), source_indices=kept,
+            assignment=None, iterations=0)
     out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
         positions, normalize_probabilities(probabilities), covariances, kept,
         merge_max_iterations, stop, finals)
