@@ -3,7 +3,7 @@
   Fast DDS profile for wta_pruner pipelines on one machine (forecaster, pruner and
   planners in processes of the same host). A 64-agent ForecastArray with K = 64,
   T = 80 and covariances is 6.6 MB: through the default 512 KB shared-memory segment it
-  crosses in fragments, about 40 ms each, and at 20 Hz a sustained stream loses
+  crosses in fragments, about 40 ms a message, and at 20 Hz a sustained stream loses
   messages (wta_pruner bench, README "Performance"). Here: shared memory only, with a
   64 MB segment. The segment belongs to the sending process, so every process of the
   pipeline sets

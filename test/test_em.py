@@ -126,6 +126,13 @@ def test_head_features_match_a_direct_computation_per_mode():
                 expected = (8 * weights[agent] * np.exp(-squared / (2 * radius ** 2))).sum()
                 assert row[14 + column] == pytest.approx(expected, rel=1e-5, abs=1e-30)
     assert features[0, 1, 14] == pytest.approx(8 * weights[0, 1], rel=1e-6)  # only itself
+    # Map coordinates (a UTM northing): the same features, to float32 rounding.
+    offset = np.array([4.0e5, 5.0e6])
+    shifted = head_features(positions + offset, probabilities, current + offset, headings,
+                            config)
+    np.testing.assert_allclose(shifted, features, atol=2e-3)
+    with pytest.raises(ValueError, match='density_radii_m'):
+        HeadConfig(density_radii_m=(0.0, 1.0))
 
 
 def test_kernel_densities_are_symmetric_sums_over_random_cases():

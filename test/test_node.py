@@ -230,6 +230,40 @@ def test_inputs_overwritten_in_the_input_queue_are_counted(ros, ros_context):
         node.destroy_node()
 
 
+def test_a_second_publisher_does_not_count_as_skipped_inputs(ros, ros_context):
+    from rclpy.executors import SingleThreadedExecutor
+    from wta_pruner.ros.node import forecast_qos
+    node = WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter('input_queue_depth', value=50), Parameter('selection', value='greedy')])
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
+
+    def spin_until(predicate):
+        ros.wait_for(lambda: executor.spin_once(timeout_sec=0.05) or predicate(),
+                     what='the node')
+    try:
+        first = ros.pruner_input_publisher(depth=50)
+        for _ in range(5):  # sequence numbers 1..5
+            first.publish(msg)
+        spin_until(lambda: node.message_counts()['received'] == 5)
+        second = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
+                                           forecast_qos(50))
+        spin_until(lambda: node.count_publishers(DEFAULT_INPUT_TOPIC) == 2)
+        first.publish(msg)  # 6
+        second.publish(msg)  # its own 1
+        spin_until(lambda: node.message_counts()['received'] == 7)
+        ros.node.destroy_publisher(second)
+        spin_until(lambda: node.count_publishers(DEFAULT_INPUT_TOPIC) == 1)
+        for _ in range(3):  # the first's 7, 8, 9 after the second's 1: no gap is a loss
+            first.publish(msg)
+        spin_until(lambda: node.message_counts()['received'] == 10)
+        assert node.message_counts()['skipped'] == 0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
 def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_context):
     from rclpy.serialization import serialize_message
     ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[

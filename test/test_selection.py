@@ -211,3 +211,25 @@ def test_invalid_arguments_raise_clear_errors(bad, message):
     arguments.update(bad)
     with pytest.raises(ValueError, match=message):
         select(**arguments)
+
+
+def test_selection_is_the_same_for_any_layout_and_numeric_type_of_weights():
+    rng = np.random.default_rng(21)
+    positions, probabilities, covariances = random_batch(rng, num_agents=6)
+    counts = rng.integers(0, 5, probabilities.shape)  # small integers: exact in every type
+    for method in ('greedy', 'nms', 'merge'):
+        for num_modes in (3, probabilities.shape[1] + 1):  # pruned, and passed through
+            expected = select(positions, counts.astype(np.float64), covariances,
+                              method=method, num_modes=num_modes)
+            for weights in (np.asfortranarray(counts.astype(np.float64)), counts.T.copy().T,
+                            counts.astype(np.uint8), counts.astype(np.int64),
+                            counts.astype(np.float16)):
+                got = select(positions, weights, covariances, method=method,
+                             num_modes=num_modes)
+                np.testing.assert_array_equal(got.source_indices, expected.source_indices)
+                np.testing.assert_allclose(got.probabilities, expected.probabilities)
+    flags = counts > 2
+    expected = select(positions, flags.astype(np.float64), covariances, method='nms',
+                      num_modes=3)
+    got = select(positions, flags, covariances, method='nms', num_modes=3)
+    np.testing.assert_array_equal(got.source_indices, expected.source_indices)

@@ -46,6 +46,11 @@ class HeadConfig:
     format_version: int = FORMAT_VERSION
     training: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        """Refuse settings the features cannot be built with."""
+        if not self.density_radii_m or min(self.density_radii_m) <= 0:
+            raise ValueError(f'density_radii_m must be positive, got {self.density_radii_m}')
+
     @property
     def num_features(self) -> int:
         """Features per mode."""
@@ -103,10 +108,12 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
     ``current`` (N, 2) and ``headings`` (N,) are the agents' poses (current_pose).
     """
     num_agents, num_modes = probabilities.shape
-    # float32 throughout, as the message carries positions: float64 would double the cost.
+    # The few sampled steps are centred in float64 (map coordinates far from the origin
+    # would lose millimetres to metres in float32), then everything is float32.
     c, s = np.cos(headings).astype(np.float32), np.sin(headings).astype(np.float32)
     steps = sample_steps(positions.shape[2])
-    centred = positions[:, :, steps, :] - np.asarray(current, dtype=np.float32)[:, None, None, :]
+    centred = (positions[:, :, steps, :] - np.asarray(current, dtype=np.float64)[:, None, None, :]
+               ).astype(np.float32)
     local_x = c[:, None, None] * centred[..., 0] + s[:, None, None] * centred[..., 1]
     local_y = -s[:, None, None] * centred[..., 0] + c[:, None, None] * centred[..., 1]
     features = np.zeros((num_agents, num_modes, config.num_features), dtype=np.float32)
@@ -119,8 +126,10 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
     features[:, :, column] = logs - logs.mean(axis=1, keepdims=True)
     features[:, :, column + 1] = _ranks(probabilities) / num_modes
     # Weight near each mode, in units of a uniform mode's weight (about 1 when alone).
-    features[:, :, column + 2:] = kernel_densities(positions[:, :, -1, :],
-                                                   np.exp(logs) * num_modes,
+    # Distances do not change with the origin: final points about the agent, in float64
+    # first, so that the float32 kernels keep their precision far from the map origin.
+    finals = positions[:, :, -1, :] - np.asarray(current, dtype=np.float64)[:, None, :]
+    features[:, :, column + 2:] = kernel_densities(finals, np.exp(logs) * num_modes,
                                                    config.density_radii_m)
     return features
 

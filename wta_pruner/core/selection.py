@@ -73,7 +73,9 @@ def greedy_indices(probabilities: np.ndarray, num_modes: int) -> np.ndarray:
         return order_by_probability(probabilities)
     # M argmax passes, not a full stable sort of K: argmax takes the first maximum, so
     # ties go to the lower index as in the stable order.
-    remaining = probabilities.astype(np.result_type(probabilities.dtype, np.float32))
+    # A C-ordered copy, so that the flat view below writes into it.
+    remaining = np.array(probabilities, dtype=np.result_type(probabilities.dtype, np.float32),
+                         order='C')
     flat = remaining.ravel()
     offsets = np.arange(remaining.shape[0]) * remaining.shape[1]
     picks = np.empty((remaining.shape[0], num_modes), dtype=np.int64)
@@ -375,8 +377,9 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
         iterations += 1
     if assignment is None:
         seeds_covariances = _gather(covariances, seed_indices)
+        dtype = np.result_type(positions.dtype, np.float32)  # as merged covariances have
         return (_gather(positions, seed_indices), _gather(weights, seed_indices),
-                None if seeds_covariances is None else seeds_covariances.astype(np.float64),
+                None if seeds_covariances is None else seeds_covariances.astype(dtype),
                 None, 0)
     dtype = np.result_type(positions.dtype, np.float32)
     member_weights, mass = _cluster_weights(weights, assignment, num_clusters, dtype)
@@ -468,7 +471,9 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     if method not in METHODS:
         raise ValueError(f'unknown selection method {method!r}; expected one of {METHODS}')
     positions = np.asarray(positions)
-    probabilities = np.asarray(probabilities)
+    # Floats (bool and unsigned weights cannot be negated for sorting), C-ordered.
+    probabilities = np.ascontiguousarray(
+        probabilities, dtype=np.result_type(np.asarray(probabilities).dtype, np.float32))
     _check_inputs(positions, probabilities, covariances, num_modes)
     num_input = probabilities.shape[1]
     stop = None if should_stop is None else _StopRecorder(should_stop)

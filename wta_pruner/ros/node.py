@@ -17,8 +17,11 @@ Topics (relative to the node, default name ``wta_pruner``):
 QoS for forecasts in and out: reliable, volatile, keep-last. Out, depth ``qos_depth``
 (1, as Autoware planners use); in, depth ``input_queue_depth`` (3): a 6.6 MB message
 takes tens of milliseconds on the default transport, and two of them can land while
-one is being pruned. What the input queue still overwrites is not silent: a gap in
-the publisher's sequence numbers is counted (``messages_skipped``) and logged.
+one is being pruned. Inputs lost before the node took them are not silent: a gap in
+the publisher's sequence numbers is counted (``messages_skipped``) and logged, whether
+the node's queue overwrote them or the publisher's history or the transport dropped
+them (the gap does not say which). Counted while one publisher is matched; an RMW that
+reports no sequence numbers counts nothing.
 """
 
 from collections import Counter, deque
@@ -120,7 +123,7 @@ PARAMETERS = {
         ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
     'input_queue_depth': (3, _descriptor(
         'Keep-last depth of the forecast subscription: inputs that may wait while one is '
-        'pruned. Overwritten inputs are counted as messages_skipped.',
+        'pruned. Inputs lost before the node took them count as messages_skipped.',
         ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
     'diagnostics_period_s': (1.0, _descriptor(
         'Period of the /diagnostics report, seconds.',
@@ -145,7 +148,7 @@ class PruningStats:
 
     def __init__(self) -> None:
         self.received = 0
-        self.skipped = 0  # never taken: overwritten in the input queue (sequence gaps)
+        self.skipped = 0  # never taken: lost before the node (publisher sequence gaps)
         self.skipped_since_report = 0
         self.malformed = 0
         self.published = 0
@@ -317,20 +320,23 @@ class WtaPrunerNode(Node):
 
     def _count_skipped(self, sequence) -> None:
         """Count the inputs a gap in the publisher's sequence numbers says were never taken."""
-        previous, self._last_sequence = self._last_sequence, sequence
         # Sequence numbers are per publisher and the info does not say whose: count gaps
-        # only while there is one. A lower number is a new publisher: start again.
-        if sequence is None or previous is None or sequence <= previous + 1:
-            return
+        # only while there is one, and forget the last number whenever there is not (the
+        # next one may be another publisher's). A lower number is a new publisher.
         if self._input.get_publisher_count() != 1:
+            self._last_sequence = None
+            return
+        previous, self._last_sequence = self._last_sequence, sequence
+        if sequence is None or previous is None or sequence <= previous + 1:
             return
         missed = sequence - previous - 1
         self._stats.skipped += missed
         self._stats.skipped_since_report += missed
         self.get_logger().warning(
-            f'{missed} input message(s) overwritten in the input queue before they could be '
-            f'pruned (input_queue_depth '
-            f'{self.get_parameter("input_queue_depth").value}); {self._stats.skipped} so far',
+            f'{missed} input message(s) lost before the node took them ({self._stats.skipped} '
+            'so far): overwritten in the input queue (input_queue_depth '
+            f'{self.get_parameter("input_queue_depth").value}) or dropped on the way, '
+            "from the publisher's history or the transport",
             throttle_duration_sec=WARNING_THROTTLE_S)
 
     def process_serialized(self, data: bytes) -> float:
