@@ -233,3 +233,14 @@ def test_selection_is_the_same_for_any_layout_and_numeric_type_of_weights():
                       num_modes=3)
     got = select(positions, flags, covariances, method='nms', num_modes=3)
     np.testing.assert_array_equal(got.source_indices, expected.source_indices)
+
+
+def test_merged_covariances_have_one_dtype_however_early_the_merge_stops():
+    rng = np.random.default_rng(22)
+    positions, probabilities, covariances = random_batch(rng, num_agents=3)
+    for dtype in (np.float32, np.float64):
+        full, stopped = (select(positions.astype(dtype), probabilities, covariances.astype(dtype),
+                                method='merge', num_modes=4, should_stop=stop)
+                         for stop in (None, lambda: True))
+        assert stopped.iterations == 0 and full.iterations > 0
+        assert stopped.covariances.dtype == full.covariances.dtype == dtype
