@@ -518,7 +518,8 @@ class _Pipeline:
 
 
 def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int, head: str,
-                   budget_run: dict, log, sustain: Optional[tuple] = None) -> dict:
+                   budget_run: dict, log, sustain: Optional[tuple] = None,
+                   node_parameters: Optional[dict] = None) -> dict:
     """Run the installed node as a process; publish into it; receive its outputs here."""
     import rclpy
     from rclpy.node import Node
@@ -528,6 +529,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
     from wta_pruner.ros.node import NODE_NAME
     env = isolated_ros_environment()
     parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5}
+    parameters.update(node_parameters or {})
     if head:
         parameters['em_head_path'] = head
     process = start_node(parameters, env)
@@ -764,7 +766,10 @@ def run_bench(args) -> int:
                 rates, 1.0 if quick else args.first_seconds,
                 1.0 if quick else args.sweep_seconds, args.seed, head, budget_run, log,
                 None if quick or not args.sustain_seconds else (args.sustain_hz,
-                                                                args.sustain_seconds))
+                                                                args.sustain_seconds),
+                {name: value for name, value in (('input_queue_depth', args.input_queue_depth),
+                                                 ('qos_depth', args.output_depth))
+                 if value is not None})
     report['load_average_end'] = list(os.getloadavg())
     report['seconds'] = time.perf_counter() - started
     text = format_tables(report)
@@ -807,6 +812,10 @@ def add_bench_command(sub) -> None:
                         help='rate of the long pipeline run, after the sweep')
     parser.add_argument('--sustain-seconds', type=float, default=60.0,
                         help='seconds of the long pipeline run; 0: none')
+    parser.add_argument('--input-queue-depth', type=int, default=None,
+                        help="the pipeline node's input_queue_depth (default: the node's)")
+    parser.add_argument('--output-depth', type=int, default=None,
+                        help="the pipeline node's qos_depth, its outputs' (default: the node's)")
     parser.add_argument('--budget-ms', type=float, default=30.0,
                         help='latency_budget_ms of the pipeline auto run at 20 Hz')
     parser.add_argument('--node-budget-ms', type=float, default=15.0,
