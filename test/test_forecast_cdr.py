@@ -134,3 +134,14 @@ def test_pruning_decoded_bytes_publishes_what_pruning_the_message_does():
         assert by_bytes.rejections == by_message.rejections
         assert len(by_message.output.agents) == 3
         assert deserialize_message(by_bytes.output.data, ForecastArray) == by_message.output
+
+
+def test_a_string_ends_at_its_first_nul_as_rclpy_reads_it():
+    msg = ForecastArray(selection='nms')
+    msg.agents = [AgentForecast(agent_id='abc')]
+    data = serialize_message(msg)
+    # A foreign writer's 'a\0c': same length, a NUL inside.
+    patched = data.replace(b'\x04\x00\x00\x00abc\x00', b'\x04\x00\x00\x00a\x00c\x00')
+    assert patched != data
+    assert decode_forecast_array(patched).agents[0].agent_id == 'a'
+    assert deserialize_message(patched, ForecastArray).agents[0].agent_id == 'a'

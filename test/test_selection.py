@@ -244,3 +244,11 @@ def test_merged_covariances_have_one_dtype_however_early_the_merge_stops():
                          for stop in (None, lambda: True))
         assert stopped.iterations == 0 and full.iterations > 0
         assert stopped.covariances.dtype == full.covariances.dtype == dtype
+
+
+@pytest.mark.parametrize('method', ['greedy', 'nms', 'merge'])
+def test_no_agents_give_an_empty_selection(method):
+    result = select(np.zeros((0, 8, 3, 2)), np.zeros((0, 8)), np.ones((0, 8, 3, 3)),
+                    method=method, num_modes=3)
+    assert result.positions.shape == (0, 3, 3, 2) and result.probabilities.shape == (0, 3)
+    assert result.covariances.shape == (0, 3, 3, 3)

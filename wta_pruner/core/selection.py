@@ -189,7 +189,7 @@ def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
     ties to the lowest index (the scikit-learn relocation rule).
     """
     counts = _cluster_counts(assignment, num_clusters)
-    if counts.min() > 0:  # the usual case: nothing to refill, no copy
+    if counts.size == 0 or counts.min() > 0:  # the usual case: nothing to refill, no copy
         return assignment
     assignment = assignment.copy()
     num_agents = assignment.shape[0]
@@ -285,7 +285,7 @@ def covariance_parameters(xx: np.ndarray, yy: np.ndarray, xy: np.ndarray) -> np.
 def _weighted_rows(member_weights: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Sum_k w_km values_k for values (N, K, ...): (N, M, ...), one batched BLAS matmul."""
     num_agents, num_input = values.shape[:2]
-    flat = values.reshape(num_agents, num_input, -1)
+    flat = values.reshape(num_agents, num_input, int(np.prod(values.shape[2:])))  # N may be 0
     merged = np.matmul(member_weights.transpose(0, 2, 1), flat)
     return merged.reshape((num_agents, member_weights.shape[2]) + values.shape[2:])
 

@@ -111,8 +111,12 @@ class _Reader:
             return ''
         if self.data[self.offset - 1] != 0:
             raise CdrError(f'string at byte {start} is not NUL-terminated')
+        text = self.data[start:self.offset - 1]
+        cut = text.find(b'\x00')
+        if cut >= 0:  # as rclpy reads it: a C string ends at its first NUL
+            text = text[:cut]
         try:
-            return self.data[start:self.offset - 1].decode('utf-8')
+            return text.decode('utf-8')
         except UnicodeDecodeError as error:
             raise CdrError(f'string at byte {start} is not UTF-8 ({error.reason})') from None
 
