@@ -276,7 +276,7 @@ class WtaPrunerNode(Node):
         return self._config
 
     def message_counts(self) -> dict:
-        """Return the input messages received, skipped in the queue, malformed; published."""
+        """Return the input messages received, lost before the node, malformed; published."""
         stats = self._stats
         return {'received': stats.received, 'skipped': stats.skipped,
                 'malformed': stats.malformed, 'published': stats.published}
