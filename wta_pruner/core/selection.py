@@ -167,15 +167,19 @@ def _assign_to_centres(final_x: np.ndarray, final_y: np.ndarray,
     return nearest, squared
 
 
-def _cluster_index(assignment: np.ndarray, num_clusters: int) -> np.ndarray:
-    """Flat (agent, cluster) index of every mode, for bincount over all agents at once."""
-    offsets = np.arange(assignment.shape[0]) * num_clusters
-    return (assignment + offsets[:, None]).ravel()
+def _flat_index(indices: np.ndarray, row_length: int) -> np.ndarray:
+    """
+    Flat positions, in a raveled (N, ``row_length``) array, of the (N, M) ``indices``.
+
+    For gathers by one take, and for bincount over all agents at once (an assignment's
+    flat (agent, cluster) index).
+    """
+    return (indices + (np.arange(indices.shape[0]) * row_length)[:, None]).ravel()
 
 
 def _cluster_counts(assignment: np.ndarray, num_clusters: int) -> np.ndarray:
     """Members per cluster (N, M)."""
-    return np.bincount(_cluster_index(assignment, num_clusters),
+    return np.bincount(_flat_index(assignment, num_clusters),
                        minlength=assignment.shape[0] * num_clusters).reshape(-1, num_clusters)
 
 
@@ -219,7 +223,7 @@ def _cluster_final_means(weights: np.ndarray, assignment: np.ndarray, final_x: n
     A cluster whose members all have zero weight averages them uniformly, as
     :func:`_cluster_weights` does; no cluster is empty after the refill.
     """
-    index = _cluster_index(assignment, num_clusters)
+    index = _flat_index(assignment, num_clusters)
     size = assignment.shape[0] * num_clusters
     flat_weights = weights.ravel()
     mass = np.bincount(index, flat_weights, minlength=size)
@@ -243,7 +247,7 @@ def _cluster_weights(weights: np.ndarray, assignment: np.ndarray, num_clusters: 
 
     A non-empty cluster whose members all have zero weight averages them uniformly.
     """
-    index = _cluster_index(assignment, num_clusters)
+    index = _flat_index(assignment, num_clusters)
     size = assignment.shape[0] * num_clusters
     mass = np.bincount(index, weights.ravel(), minlength=size)
     counts = np.bincount(index, minlength=size)
@@ -418,6 +422,8 @@ def _gather(array: Optional[np.ndarray], indices: np.ndarray,
     """
     Rows ``indices`` (N, M) along axis 1 of ``array`` (N, K, ...): (N, M, ...).
 
+    For a 2-D ``array`` this is ``np.take_along_axis(array, indices, axis=1)``, faster.
+
     ``flat_indices`` is :func:`_flat_index` of ``indices``, when the caller has it.
     """
     if array is None:
@@ -429,16 +435,6 @@ def _gather(array: Optional[np.ndarray], indices: np.ndarray,
         flat_indices = _flat_index(indices, num_input)
     rows = array.reshape((num_agents * num_input,) + array.shape[2:])
     return rows.take(flat_indices, axis=0).reshape(indices.shape + array.shape[2:])
-
-
-def _flat_index(indices: np.ndarray, num_input: int) -> np.ndarray:
-    """Flat positions, in a raveled (N, K) array, of the (N, M) column ``indices``."""
-    return (indices + (np.arange(indices.shape[0]) * num_input)[:, None]).ravel()
-
-
-def _take_columns(array: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """Return ``np.take_along_axis(array, indices, axis=1)`` for 2-D arrays, faster."""
-    return array.ravel().take(_flat_index(indices, array.shape[1])).reshape(indices.shape)
 
 
 class _StopRecorder:
@@ -487,18 +483,17 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     else:
         finals = final_points(positions)
         kept = nms_indices(positions, probabilities, num_modes, nms_distance, finals)
-        kept_weights = _take_columns(probabilities, kept)
+        kept_weights = _gather(probabilities, kept)
         # Picks come in decreasing weight unless NMS ran out of free modes and filled
         # from the suppressed ones: sort only then.
         if method == NMS and (kept_weights[:, 1:] > kept_weights[:, :-1]).any():
-            kept = _take_columns(kept, order_by_probability(kept_weights))
+            kept = _gather(kept, order_by_probability(kept_weights))
     if num_input <= num_modes or method != MERGE:
         # One gather of the kept modes, already sorted by probability.
         flat = _flat_index(kept, num_input)
         return Selection(
             method=method, positions=_gather(positions, kept, flat),
-            probabilities=normalize_probabilities(
-                probabilities.ravel().take(flat).reshape(kept.shape)),
+            probabilities=normalize_probabilities(_gather(probabilities, kept, flat)),
             covariances=_gather(covariances, kept, flat), source_indices=kept,
             assignment=None, iterations=0)
     out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
@@ -506,16 +501,16 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
         merge_max_iterations, stop, finals)
     # Sort the merged modes by probability and renormalise over them.
     order = order_by_probability(out_weights)
-    out_weights = normalize_probabilities(_take_columns(out_weights, order))
+    out_weights = normalize_probabilities(_gather(out_weights, order))
     if assignment is not None:
         rank = np.argsort(order, axis=1)
-        assignment = _take_columns(rank, assignment)
+        assignment = _gather(rank, assignment)
     return Selection(
         method=method,
         positions=_gather(out_positions, order).astype(positions.dtype, copy=False),
         probabilities=out_weights,
         covariances=None if out_covariances is None else _gather(out_covariances, order),
-        source_indices=_take_columns(kept, order),
+        source_indices=_gather(kept, order),
         assignment=assignment,
         iterations=iterations,
         stopped=stop is not None and stop.stopped,
