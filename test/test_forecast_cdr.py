@@ -8,7 +8,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from wta_pruner.cli.bench import forecast_message
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
-from wta_pruner.ros.forecast_cdr import (CdrError, decode_forecast_array,
+from wta_pruner.ros.forecast_cdr import (AGENT_FIELDS, CdrError, decode_forecast_array,
                                          encode_forecast_array, is_little_endian_cdr,
                                          OutputAgent)
 from wta_pruner.ros.pruning import (CdrOutput, MessageOutput, prune_forecast_array,
@@ -52,6 +52,7 @@ def test_the_message_fields_are_the_ones_the_codec_reads_in_order():
         'num_modes': 'uint32', 'num_steps': 'uint32',
         'time_step': 'builtin_interfaces/Duration', 'positions': 'sequence<float>',
         'covariances': 'sequence<float>', 'probabilities': 'sequence<float>'}
+    assert tuple(AgentForecast.get_fields_and_field_types()) == AGENT_FIELDS
 
 
 def test_decoding_rclpy_bytes_gives_every_field_over_random_messages():

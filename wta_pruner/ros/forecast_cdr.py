@@ -30,6 +30,11 @@ Pose = namedtuple('Pose', 'position orientation')
 Duration = namedtuple('Duration', 'sec nanosec')
 
 
+# AgentForecast's fields in message order: the attributes of the agents read and written.
+AGENT_FIELDS = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_steps',
+                'time_step', 'positions', 'covariances', 'probabilities')
+
+
 class CdrError(ValueError):
     """Bytes that are not a well-formed little-endian CDR ForecastArray."""
 
@@ -37,8 +42,7 @@ class CdrError(ValueError):
 class DecodedAgent:
     """One AgentForecast: its fields as the message names them, arrays as float32 views."""
 
-    __slots__ = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_steps',
-                 'time_step', 'positions', 'covariances', 'probabilities')
+    __slots__ = AGENT_FIELDS
 
     def __init__(self, agent_id: str, agent_type: int, current_pose: Pose, num_modes: int,
                  num_steps: int, time_step: Duration, positions: np.ndarray,
@@ -157,8 +161,7 @@ def decode_forecast_array(data: bytes) -> DecodedForecastArray:
 class OutputAgent:
     """A pruned AgentForecast to encode: the source agent's fields and the kept arrays."""
 
-    __slots__ = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_steps',
-                 'time_step', 'positions', 'covariances', 'probabilities')
+    __slots__ = AGENT_FIELDS
 
     def __init__(self, source, positions: np.ndarray, probabilities: np.ndarray,
                  covariances: Optional[np.ndarray]) -> None:
