@@ -126,10 +126,10 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
     features[:, :, column] = logs - logs.mean(axis=1, keepdims=True)
     features[:, :, column + 1] = _ranks(probabilities) / num_modes
     # Weight near each mode, in units of a uniform mode's weight (about 1 when alone).
-    # Distances do not change with the origin: final points about the agent, in float64
-    # first, so that the float32 kernels keep their precision far from the map origin.
-    finals = positions[:, :, -1, :] - np.asarray(current, dtype=np.float64)[:, None, :]
-    features[:, :, column + 2:] = kernel_densities(finals, np.exp(logs) * num_modes,
+    # Distances do not change with the origin: the final points about the agent (the last
+    # sampled step is always the final one), as centred above, keep their precision.
+    features[:, :, column + 2:] = kernel_densities(centred[:, :, -1, :],
+                                                   np.exp(logs) * num_modes,
                                                    config.density_radii_m)
     return features
 
