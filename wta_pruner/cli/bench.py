@@ -466,16 +466,18 @@ class _Pipeline:
 
     def _node_counts(self) -> tuple:
         """Return the node's (messages_received, messages_published) after a fresh report."""
+        from wta_pruner.ros.transport import poll_until
         with self.lock:
             self.diagnostics.clear()
-        deadline = time.monotonic() + 3.0
-        while time.monotonic() < deadline:
+
+        def reported():
             with self.lock:
-                if 'messages_received' in self.diagnostics:
-                    return (int(self.diagnostics['messages_received']),
-                            int(self.diagnostics['messages_published']))
-            time.sleep(0.05)
-        return None, None
+                return 'messages_received' in self.diagnostics
+        if not poll_until(reported, 3.0, 0.05):
+            return None, None
+        with self.lock:
+            return (int(self.diagnostics['messages_received']),
+                    int(self.diagnostics['messages_published']))
 
     def run(self, rate_hz: float, seconds: float, settle_s: float = 1.5) -> dict:
         """Publish at ``rate_hz`` for ``seconds``; count what came back, and where not."""
