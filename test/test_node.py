@@ -1,5 +1,6 @@
 """The node over real DDS on loopback: replay round trip, parameters, bad input, markers."""
 
+import contextlib
 import subprocess
 import time
 
@@ -199,14 +200,24 @@ def test_markers_are_line_strips_shaded_by_probability(ros, ros_context):
     assert len(first_agent[0].points) == msg.agents[0].num_steps + 1
 
 
-def test_inputs_overwritten_in_the_input_queue_are_counted(ros, ros_context):
+@contextlib.contextmanager
+def hand_spun_node(context, input_queue_depth):
+    """Yield a greedy pruner and its executor, spun only by the test: inputs queue up."""
     from rclpy.executors import SingleThreadedExecutor
-    # The node is spun here, by hand: inputs queue up while it does not spin.
-    node = WtaPrunerNode(context=ros_context, parameter_overrides=[
-        Parameter('input_queue_depth', value=2), Parameter('selection', value='greedy')])
-    executor = SingleThreadedExecutor(context=ros_context)
+    node = WtaPrunerNode(context=context, parameter_overrides=[
+        Parameter('input_queue_depth', value=input_queue_depth),
+        Parameter('selection', value='greedy')])
+    executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
+def test_inputs_overwritten_in_the_input_queue_are_counted(ros, ros_context):
+    with hand_spun_node(ros_context, input_queue_depth=2) as (node, executor):
         publisher = ros.pruner_input_publisher(depth=10)
         msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
 
@@ -225,24 +236,15 @@ def test_inputs_overwritten_in_the_input_queue_are_counted(ros, ros_context):
                                          'published': 3}
         deliver(2)
         assert node.message_counts()['skipped'] == 3
-    finally:
-        executor.shutdown()
-        node.destroy_node()
 
 
 def test_a_second_publisher_does_not_count_as_skipped_inputs(ros, ros_context):
-    from rclpy.executors import SingleThreadedExecutor
     from wta_pruner.ros.node import forecast_qos
-    node = WtaPrunerNode(context=ros_context, parameter_overrides=[
-        Parameter('input_queue_depth', value=50), Parameter('selection', value='greedy')])
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(node)
     msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
-
-    def spin_until(predicate):
-        ros.wait_for(lambda: executor.spin_once(timeout_sec=0.05) or predicate(),
-                     what='the node')
-    try:
+    with hand_spun_node(ros_context, input_queue_depth=50) as (node, executor):
+        def spin_until(predicate):
+            ros.wait_for(lambda: executor.spin_once(timeout_sec=0.05) or predicate(),
+                         what='the node')
         first = ros.pruner_input_publisher(depth=50)
         for _ in range(5):  # sequence numbers 1..5
             first.publish(msg)
@@ -259,9 +261,6 @@ def test_a_second_publisher_does_not_count_as_skipped_inputs(ros, ros_context):
             first.publish(msg)
         spin_until(lambda: node.message_counts()['received'] == 10)
         assert node.message_counts()['skipped'] == 0
-    finally:
-        executor.shutdown()
-        node.destroy_node()
 
 
 def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_context):
