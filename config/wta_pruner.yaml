@@ -16,8 +16,14 @@ wta_pruner:
     latency_budget_ms: 0.0
     # EM probability head from wta_pruner fit-em; empty: no rescoring
     em_head_path: ''
-    # reject agents whose K/T does not fit the head (else: passed on unrescored)
+    # reject agents whose K, T or time step does not fit the head (else: passed
+    # on unrescored)
     strict: false
+    # per-message limits; agents beyond them are rejected and counted
+    max_agents: 256
+    max_input_modes: 256
+    # K * T of one agent
+    max_mode_steps: 16384
     # publish ~/output/markers (built only while somebody subscribes)
     publish_markers: true
     # keep-last depth of the forecast and marker publications (read only)

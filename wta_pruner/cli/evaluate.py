@@ -27,6 +27,7 @@ Choices this command makes:
   K or T leaves those agents out of the EM rows and the count is reported.
 """
 
+from collections import Counter
 from dataclasses import dataclass, field
 import json
 import math
@@ -158,7 +159,10 @@ def _batches_with_truth(path: str, index: int, counts: dict):
     tracks = load_tracks(reader)
     for _, msg in read_forecasts(reader):
         counts['messages'] += 1
-        for batch in forecast_batches(msg):
+        invalid = Counter()
+        batches = forecast_batches(msg, invalid)
+        counts['skipped_invalid'] = counts.get('skipped_invalid', 0) + sum(invalid.values())
+        for batch in batches:
             truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
                                           batch.positions.shape[2])
             keep = valid.any(axis=1)
@@ -413,7 +417,9 @@ def format_evaluation(result: dict) -> str:
         f'within 2 m of the truth',
         f'{counts["agents"]} agent forecasts on {counts["tracks"]} tracks from '
         f'{counts["logs"]} log(s), {counts["messages"]} messages; '
-        f'{counts["skipped_no_truth"]} forecasts without a ground-truth future skipped; '
+        f'{counts["skipped_no_truth"]} forecasts without a ground-truth future skipped'
+        + (f', {counts["skipped_invalid"]} invalid ones (the node would reject them)'
+           if counts.get('skipped_invalid') else '') + '; '
         f'[{level} % bootstrap CI over tracks, {settings["bootstrap_resamples"]} resamples, '
         f'seed {settings["bootstrap_seed"]}]',
     ]

@@ -41,8 +41,8 @@ def run_fit_em(args, out=sys.stdout) -> dict:
     train, val = split_by_track(data, args.val_fraction, args.seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
-          f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth or '
-          f'another K/T)', file=out)
+          f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth, '
+          f'another K/T or invalid values)', file=out)
     config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
                         hidden=args.hidden, sigma_m=args.sigma)
     head, report = fit_head(train, val, config, temperatures=args.temperatures,

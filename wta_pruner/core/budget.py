@@ -13,7 +13,7 @@ Times are seconds on an injectable clock (any callable returning seconds; the no
 uses ``time.perf_counter``), so tests are deterministic. Plain Python and numpy, no ROS.
 """
 
-from collections import deque
+from collections import deque, OrderedDict
 from dataclasses import dataclass
 import math
 from typing import Callable, Dict, Hashable, Optional
@@ -49,21 +49,34 @@ class CostModel:
     own is empty (a bigger batch costs at least as much), else scaled up linearly from
     the nearest smaller one (which overestimates, as fixed overheads scale too). None
     when the stage was never measured at this shape.
+
+    At most ``max_keys`` (stage, shape) pairs are kept: the one least recently measured
+    goes first, so a stream of ever new shapes cannot grow the model without bound.
     """
 
-    def __init__(self, window: int = 64, quantile: float = 0.9) -> None:
-        if window < 1 or not 0.0 <= quantile <= 1.0:
-            raise ValueError(f'need window >= 1 and 0 <= quantile <= 1, got {window}, '
-                             f'{quantile}')
+    def __init__(self, window: int = 64, quantile: float = 0.9, max_keys: int = 256) -> None:
+        if window < 1 or not 0.0 <= quantile <= 1.0 or max_keys < 1:
+            raise ValueError(f'need window >= 1, 0 <= quantile <= 1 and max_keys >= 1, got '
+                             f'{window}, {quantile}, {max_keys}')
         self.window = window
         self.quantile = quantile
-        self._buckets: Dict[tuple, Dict[int, deque]] = {}
+        self.max_keys = max_keys
+        self._buckets: Dict[tuple, Dict[int, deque]] = OrderedDict()
+
+    def __len__(self) -> int:
+        """Return how many (stage, shape) pairs the model keeps measurements of."""
+        return len(self._buckets)
 
     def observe(self, stage: str, shape: Hashable, count: int, seconds: float) -> None:
         """Record that ``stage`` took ``seconds`` on ``count`` items of ``shape``."""
         if count < 1 or not math.isfinite(seconds):
             return
-        buckets = self._buckets.setdefault((stage, shape), {})
+        key = (stage, shape)
+        if key in self._buckets:
+            self._buckets.move_to_end(key)
+        elif len(self._buckets) >= self.max_keys:
+            self._buckets.popitem(last=False)
+        buckets = self._buckets.setdefault(key, {})
         bucket = buckets.setdefault(int(count).bit_length(), deque(maxlen=self.window))
         bucket.append((int(count), max(float(seconds), 0.0)))
 

@@ -14,8 +14,11 @@ responsibilities w (:mod:`wta_pruner.core.em`). Torch on the CPU; no ROS.
 
 from dataclasses import asdict, dataclass, field
 import hashlib
+import io
 import json
+import math
 import os
+import stat
 from typing import Optional
 
 import numpy as np
@@ -27,6 +30,18 @@ from wta_pruner.core.em import log_weights
 FORMAT_VERSION = 1
 FEATURE_SET = 'local-trajectory+log-weight+rank+density-v1'
 TRAJECTORY_SAMPLES = 6
+# A zero weight is legal input (a float32 softmax gives it) and its log is -inf; the
+# features take log-weights from this floor up, so that centring them stays finite.
+LOG_WEIGHT_FLOOR = -69.0  # log(1e-30)
+# How far a forecast's time step may be from the head's and still fit it, seconds.
+STEP_TOLERANCE_S = 1e-3
+# Sizes a head folder's files may have: the largest head (hidden 4096) is well under.
+MAX_CONFIG_BYTES = 1 << 20
+MAX_WEIGHTS_BYTES = 64 << 20
+MAX_HIDDEN = 4096
+MAX_MODES = 4096
+MAX_STEPS = 100_000
+MAX_RADII = 16
 
 
 @dataclass
@@ -47,14 +62,39 @@ class HeadConfig:
     training: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        """Refuse settings the features cannot be built with."""
-        if not self.density_radii_m or min(self.density_radii_m) <= 0:
-            raise ValueError(f'density_radii_m must be positive, got {self.density_radii_m}')
+        """Refuse every setting the head cannot be built or run with (ValueError)."""
+        for name, largest in (('num_modes', MAX_MODES), ('num_steps', MAX_STEPS),
+                              ('hidden', MAX_HIDDEN), ('format_version', None)):
+            value = getattr(self, name)
+            if (isinstance(value, bool) or not isinstance(value, int) or value < 1
+                    or (largest is not None and value > largest)):
+                raise ValueError(f'{name} must be an integer in 1..{largest or "inf"}, '
+                                 f'got {value!r}')
+        for name in ('step_s', 'position_scale', 'temperature', 'sigma_m'):
+            if not _positive_finite(getattr(self, name)):
+                raise ValueError(f'{name} must be a finite number > 0, got '
+                                 f'{getattr(self, name)!r}')
+        radii = self.density_radii_m
+        if (not isinstance(radii, (tuple, list)) or not 1 <= len(radii) <= MAX_RADII
+                or not all(_positive_finite(r) for r in radii)):
+            raise ValueError(f'density_radii_m must be 1..{MAX_RADII} finite numbers > 0, '
+                             f'got {radii!r}')
+        self.density_radii_m = tuple(float(r) for r in radii)
+        for name in ('feature_set', 'data_hash'):
+            if not isinstance(getattr(self, name), str):
+                raise ValueError(f'{name} must be a string, got {getattr(self, name)!r}')
+        if not isinstance(self.training, dict):
+            raise ValueError(f'training must be a mapping, got {self.training!r}')
 
     @property
     def num_features(self) -> int:
         """Features per mode."""
         return 2 * TRAJECTORY_SAMPLES + 2 + len(self.density_radii_m)
+
+
+def _positive_finite(value) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value) and value > 0)
 
 
 class HeadError(ValueError):
@@ -122,8 +162,9 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
     trajectory[:, :, :len(steps), 0] = local_x / config.position_scale
     trajectory[:, :, :len(steps), 1] = local_y / config.position_scale
     logs = log_weights(probabilities)
+    floored = np.maximum(logs, LOG_WEIGHT_FLOOR)
     column = 2 * TRAJECTORY_SAMPLES
-    features[:, :, column] = logs - logs.mean(axis=1, keepdims=True)
+    features[:, :, column] = floored - floored.mean(axis=1, keepdims=True)
     features[:, :, column + 1] = _ranks(probabilities) / num_modes
     # Weight near each mode, in units of a uniform mode's weight (about 1 when alone).
     # Distances do not change with the origin: the final points about the agent (the last
@@ -152,11 +193,25 @@ class ProbabilityHead(nn.Module):
         return log_probabilities + self.mlp(features)[..., 0]
 
 
-def check_fits(config: HeadConfig, num_modes: int, num_steps: int) -> Optional[str]:
-    """Return why forecasts of this K and T do not fit the head, or None."""
+def fits(config: HeadConfig, num_modes: int, num_steps: int, step_s) -> np.ndarray:
+    """
+    Return which forecasts fit the head: its K and T, and its time step within tolerance.
+
+    ``step_s`` is a scalar or an array of time steps, seconds; the result has its shape.
+    """
+    step_s = np.asarray(step_s, dtype=np.float64)
+    same_shape = num_modes == config.num_modes and num_steps == config.num_steps
+    return same_shape & (np.abs(step_s - config.step_s) <= STEP_TOLERANCE_S)
+
+
+def check_fits(config: HeadConfig, num_modes: int, num_steps: int,
+               step_s: Optional[float] = None) -> Optional[str]:
+    """Return why forecasts of this K, T (and time step) do not fit the head, or None."""
     if num_modes != config.num_modes or num_steps != config.num_steps:
         return (f'head is for K={config.num_modes}, T={config.num_steps}; forecast has '
                 f'K={num_modes}, T={num_steps}')
+    if step_s is not None and not fits(config, num_modes, num_steps, step_s):
+        return (f'head is for time step {config.step_s:g} s; forecast has {step_s:g} s')
     return None
 
 
@@ -183,6 +238,39 @@ def _sha256(path: str) -> str:
         return hashlib.sha256(stream.read()).hexdigest()
 
 
+def read_bounded(path: str, max_bytes: int, chunk_bytes: int = 1 << 20) -> bytes:
+    """
+    Read a regular file of at most ``max_bytes``, in chunks; HeadError with why not.
+
+    A link to a device, a FIFO or a folder is refused before anything is read, and a
+    file that grows past the limit while it is read is refused too.
+    """
+    try:
+        # O_NONBLOCK: opening a FIFO must not wait for a writer (it is refused below).
+        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as error:
+        raise HeadError(f'{path}: cannot open ({error.strerror or error})') from None
+    try:
+        status = os.fstat(descriptor)
+        if not stat.S_ISREG(status.st_mode):
+            raise HeadError(f'{path}: not a regular file')
+        if status.st_size > max_bytes:
+            raise HeadError(f'{path}: {status.st_size} bytes, more than the {max_bytes} a '
+                            'head file may have')
+        chunks, size = [], 0
+        while size <= max_bytes:
+            chunk = os.read(descriptor, chunk_bytes)
+            if not chunk:
+                return b''.join(chunks)
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as error:
+        raise HeadError(f'{path}: cannot read ({error.strerror or error})') from None
+    finally:
+        os.close(descriptor)
+    raise HeadError(f'{path}: more than the {max_bytes} bytes a head file may have')
+
+
 def save_head(head: ProbabilityHead, path: str) -> None:
     """Write the head as a folder: weights (tensors only) and a JSON config with hash."""
     os.makedirs(path, exist_ok=True)
@@ -194,33 +282,46 @@ def save_head(head: ProbabilityHead, path: str) -> None:
 
 
 def load_head(path: str) -> ProbabilityHead:
-    """Load a head folder without executing code from it; HeadError with one line if bad."""
+    """
+    Load and validate a head folder without executing code from it.
+
+    Every number of head.json is checked (finite, in range), every weight must be
+    finite, and both files are read in bounded chunks (regular files only). Any
+    failure is a HeadError with one line.
+    """
     config_path = os.path.join(path, 'head.json')
     weights = os.path.join(path, 'weights.pt')
     for required in (config_path, weights):
-        if not os.path.isfile(required):
+        if not os.path.lexists(required):
             raise HeadError(f'{path}: not an EM head (missing {os.path.basename(required)})')
     try:
-        with open(config_path, encoding='utf-8') as stream:
-            record = json.load(stream)
-        values = record['config']
-        values['density_radii_m'] = tuple(values['density_radii_m'])
+        record = json.loads(read_bounded(config_path, MAX_CONFIG_BYTES).decode('utf-8'))
+        values = dict(record['config'])
         config = HeadConfig(**values)
-    except (ValueError, KeyError, TypeError) as error:
-        raise HeadError(f'{config_path}: corrupt head config ({error})') from None
+    except HeadError:
+        raise
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
+        raise HeadError(f'{config_path}: corrupt head config ({_one_line(error)})') from None
     if config.format_version != FORMAT_VERSION or config.feature_set != FEATURE_SET:
         raise HeadError(f'{config_path}: head format {config.format_version} / '
                         f'{config.feature_set}; this build reads {FORMAT_VERSION} / '
                         f'{FEATURE_SET}')
-    if _sha256(weights) != record.get('weights_sha256'):
+    data = read_bounded(weights, MAX_WEIGHTS_BYTES)
+    if hashlib.sha256(data).hexdigest() != record.get('weights_sha256'):
         raise HeadError(f'{weights}: contents do not match the hash in head.json')
     try:
-        state = torch.load(weights, map_location='cpu', weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location='cpu', weights_only=True)
         head = ProbabilityHead(config)
         head.load_state_dict(state)
     except Exception as error:  # unpickling refusals and shape mismatches alike
-        text = str(error).strip().splitlines()
-        raise HeadError(f'{weights}: cannot load ({type(error).__name__}'
-                        f'{": " + text[0] if text else ""})') from None
+        raise HeadError(f'{weights}: cannot load ({_one_line(error)})') from None
+    for name, tensor in head.state_dict().items():
+        if not torch.isfinite(tensor).all():
+            raise HeadError(f'{weights}: {name} has NaN or infinite values')
     head.eval()
     return head
+
+
+def _one_line(error: Exception) -> str:
+    text = str(error).strip().splitlines()
+    return f'{type(error).__name__}{": " + text[0] if text else ""}'

@@ -393,6 +393,17 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     if covariances is not None:
         merged_covariances = _moment_matched_covariances(positions, covariances,
                                                          member_weights, centres, assignment)
+        overflowed = ~np.isfinite(merged_covariances).all(axis=(1, 2, 3))
+        if dtype != np.float64 and overflowed.any():
+            # Squares of huge sigmas or spreads overflow float32 (sigma 1e20 is valid
+            # input): those agents again in float64, the result in float64 for all.
+            wide_weights, _ = _cluster_weights(weights[overflowed], assignment[overflowed],
+                                               num_clusters, np.float64)
+            wide_positions = positions[overflowed].astype(np.float64)
+            merged_covariances = merged_covariances.astype(np.float64)
+            merged_covariances[overflowed] = _moment_matched_covariances(
+                wide_positions, covariances[overflowed].astype(np.float64), wide_weights,
+                _weighted_rows(wide_weights, wide_positions), assignment[overflowed])
     return centres, mass, merged_covariances, assignment, iterations
 
 

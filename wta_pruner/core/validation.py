@@ -18,13 +18,26 @@ NON_FINITE_POSITIONS = 'non_finite_positions'
 INVALID_COVARIANCES = 'invalid_covariances'
 INVALID_PROBABILITIES = 'invalid_probabilities'
 DUPLICATE_AGENT_ID = 'duplicate_agent_id'
+INVALID_POSE = 'invalid_current_pose'
+TOO_MANY_AGENTS = 'too_many_agents'
+TOO_MANY_MODES = 'too_many_modes'
+TOO_MANY_POINTS = 'too_many_points'
 HEAD_MISMATCH = 'head_mismatch'
+NON_FINITE_OUTPUT = 'non_finite_output'
+PROCESSING_FAILED = 'processing_failed'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
-    HEAD_MISMATCH,
+    INVALID_POSE, TOO_MANY_AGENTS, TOO_MANY_MODES, TOO_MANY_POINTS, HEAD_MISMATCH,
+    NON_FINITE_OUTPUT, PROCESSING_FAILED,
 )
+
+# |x|, |y|, |z| of a current_pose: far beyond any map (UTM northings are < 1e7 m), near
+# enough that differences and squares stay finite in float32 after centring.
+MAX_POSE_COORDINATE_M = 1e8
+# A quaternion is homogeneous for the heading; only its finiteness and scale matter.
+MAX_QUATERNION_COMPONENT = 1e6
 
 REASON_TEXT = {
     ZERO_MODES: 'num_modes is 0',
@@ -36,8 +49,58 @@ REASON_TEXT = {
     INVALID_COVARIANCES: 'covariances need finite sigma > 0 and -1 < rho < 1',
     INVALID_PROBABILITIES: 'probabilities must be finite and >= 0',
     DUPLICATE_AGENT_ID: 'agent_id already used by an earlier agent of the message',
-    HEAD_MISMATCH: 'K or T does not fit the EM head (strict mode)',
+    INVALID_POSE: f'current_pose is not finite or beyond {MAX_POSE_COORDINATE_M:g} m',
+    TOO_MANY_AGENTS: 'more agents in the message than max_agents',
+    TOO_MANY_MODES: 'num_modes is more than max_input_modes',
+    TOO_MANY_POINTS: 'num_modes * num_steps is more than max_mode_steps',
+    HEAD_MISMATCH: 'K, T or time step does not fit the EM head (strict mode)',
+    NON_FINITE_OUTPUT: 'the pruned forecast is not finite in float32 (values too large)',
+    PROCESSING_FAILED: 'pruning raised an unexpected error (logged)',
 }
+
+
+def check_limits(index: int, num_modes: int, num_steps: int, max_agents: int,
+                 max_modes: int, max_mode_steps: int) -> Optional[str]:
+    """
+    Return why agent ``index`` of a message is beyond the per-message limits, or None.
+
+    The limits bound the work one message can cause before any array is read.
+    """
+    if index >= max_agents:
+        return TOO_MANY_AGENTS
+    if num_modes > max_modes:
+        return TOO_MANY_MODES
+    if num_modes * num_steps > max_mode_steps:
+        return TOO_MANY_POINTS
+    return None
+
+
+def valid_poses(poses: np.ndarray) -> np.ndarray:
+    """
+    Return which (N, 7) poses [x, y, z, qx, qy, qz, qw] are usable: (N,) bool.
+
+    Finite, positions within :data:`MAX_POSE_COORDINATE_M`, quaternion components
+    within :data:`MAX_QUATERNION_COMPONENT` (a zero quaternion reads as heading 0).
+    """
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 7)
+    with np.errstate(invalid='ignore'):
+        position_ok = (np.abs(poses[:, :3]) <= MAX_POSE_COORDINATE_M).all(axis=1)
+        orientation_ok = (np.abs(poses[:, 3:]) <= MAX_QUATERNION_COMPONENT).all(axis=1)
+    return position_ok & orientation_ok  # NaN fails both comparisons
+
+
+def finite_rows(*arrays: Optional[np.ndarray]) -> np.ndarray:
+    """Return which rows (axis 0) of every given array are finite in float32: (N,) bool."""
+    valid = None
+    for array in arrays:
+        if array is None:
+            continue
+        array = np.asarray(array)
+        with np.errstate(over='ignore', invalid='ignore'):
+            ok = np.isfinite(array.astype(np.float32, copy=False)).all(
+                axis=tuple(range(1, array.ndim)))
+        valid = ok if valid is None else valid & ok
+    return valid
 
 
 def check_sizes(num_modes: int, num_steps: int, positions: np.ndarray,

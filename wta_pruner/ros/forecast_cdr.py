@@ -109,20 +109,15 @@ class _Reader:
         return count
 
     def string(self) -> str:
+        # As rclpy reads a string: a missing NUL terminator is tolerated, the text ends
+        # at its first NUL (a C string), and bytes that are not UTF-8 become U+FFFD.
         length = self.count(1)
         start, self.offset = self.offset, self.offset + length
-        if length == 0:
-            return ''
-        if self.data[self.offset - 1] != 0:
-            raise CdrError(f'string at byte {start} is not NUL-terminated')
-        text = self.data[start:self.offset - 1]
+        text = self.data[start:self.offset]
         cut = text.find(b'\x00')
-        if cut >= 0:  # as rclpy reads it: a C string ends at its first NUL
+        if cut >= 0:
             text = text[:cut]
-        try:
-            return text.decode('utf-8')
-        except UnicodeDecodeError as error:
-            raise CdrError(f'string at byte {start} is not UTF-8 ({error.reason})') from None
+        return bytes(text).decode('utf-8', errors='replace')
 
     def uint8(self) -> int:
         if self.offset >= self.size:

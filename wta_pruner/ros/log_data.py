@@ -5,12 +5,15 @@ One reader for every tool that consumes logs: ground-truth futures follow from t
 log alone, from its ``AgentStateArray`` track topic.
 """
 
+from collections import Counter
 from dataclasses import dataclass
 from typing import Iterator, List, Optional
 
 import numpy as np
 
 from wta_pruner.core.tracks import TrackHistory
+from wta_pruner.core.validation import (check_forecast, check_sizes, INVALID_POSE,
+                                        valid_poses, valid_value_rows)
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
                                         stamp_to_ns)
 from wta_pruner.ros.mcap_log import LogError, LogReader
@@ -65,10 +68,22 @@ class ForecastBatch:
     covariances: Optional[np.ndarray] = None  # (N, M, T, 3) when every agent has them
 
 
-def forecast_batches(msg) -> List[ForecastBatch]:
-    """Split a ForecastArray into batches of agents with equal (M, T, time step, covs)."""
+def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBatch]:
+    """
+    Split a ForecastArray into batches of agents with equal (M, T, time step, covs).
+
+    Agents that the node would reject (the checks of :mod:`wta_pruner.core.validation`:
+    sizes, values, current_pose) are left out and counted by reason in ``rejected``.
+    """
+    rejected = Counter() if rejected is None else rejected
     groups = {}
     for agent in msg.agents:
+        reason = check_sizes(agent.num_modes, agent.num_steps, float32_values(agent.positions),
+                             float32_values(agent.covariances),
+                             float32_values(agent.probabilities))
+        if reason is not None:
+            rejected[reason] += 1
+            continue
         key = (agent.num_modes, agent.num_steps, stamp_to_ns(agent.time_step),
                len(agent.covariances) > 0)
         groups.setdefault(key, []).append(agent)
@@ -78,17 +93,33 @@ def forecast_batches(msg) -> List[ForecastBatch]:
         covariances = None
         if has_covariances:
             covariances = np.stack([float32_values(a.covariances) for a in agents]).reshape(
-                len(agents), num_modes, num_steps, 3).astype(np.float64)
+                len(agents), num_modes, num_steps, 3)
+        positions = np.stack([float32_values(a.positions) for a in agents]).reshape(
+            len(agents), num_modes, num_steps, 2)
+        probabilities = np.stack([float32_values(a.probabilities) for a in agents])
+        poses = np.array([(a.current_pose.position.x, a.current_pose.position.y,
+                           a.current_pose.position.z, a.current_pose.orientation.x,
+                           a.current_pose.orientation.y, a.current_pose.orientation.z,
+                           a.current_pose.orientation.w) for a in agents], dtype=np.float64)
+        values_ok = valid_value_rows(positions, covariances, probabilities)
+        poses_ok = valid_poses(poses)
+        for row in np.flatnonzero(~(values_ok & poses_ok)):
+            agent = agents[row]
+            reason = INVALID_POSE if values_ok[row] else check_forecast(
+                num_modes, num_steps, float32_values(agent.positions),
+                float32_values(agent.covariances), float32_values(agent.probabilities))
+            rejected[reason] += 1
+        keep = values_ok & poses_ok
+        if not keep.any():
+            continue
+        agents = [a for a, ok in zip(agents, keep) if ok]
         batches.append(ForecastBatch(
             stamp_ns=stamp, step_ns=step_ns, agent_ids=[a.agent_id for a in agents],
-            positions=np.stack([float32_values(a.positions) for a in agents]).reshape(
-                len(agents), num_modes, num_steps, 2).astype(np.float64),
-            probabilities=np.stack([float32_values(a.probabilities) for a in agents]).astype(
-                np.float64),
-            current=np.array([[a.current_pose.position.x, a.current_pose.position.y]
-                              for a in agents]),
+            positions=positions[keep].astype(np.float64),
+            probabilities=probabilities[keep].astype(np.float64),
+            current=poses[keep, :2],
             headings=np.array([heading_of(a.current_pose) for a in agents]),
-            covariances=covariances))
+            covariances=None if covariances is None else covariances[keep].astype(np.float64)))
     return batches
 
 
@@ -103,16 +134,18 @@ def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
     Read every agent forecast of the logs that has ground truth, as one HeadData.
 
     Only forecasts of the most common (K, T, step) are kept (a head is for one K and T);
-    returns (HeadData, number of forecasts skipped for another shape or no truth).
+    returns (HeadData, number of forecasts skipped for another shape, no truth or invalid
+    values).
     """
     from wta_pruner.core.em_fit import HeadData
     chunks = {}
+    invalid = Counter()
     skipped = 0
     for path in paths:
         reader = LogReader(path)
         tracks = load_tracks(reader)
         for _, msg in read_forecasts(reader, topic):
-            for batch in forecast_batches(msg):
+            for batch in forecast_batches(msg, invalid):
                 truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
                                               batch.positions.shape[2])
                 keep = valid.any(axis=1)
@@ -121,6 +154,7 @@ def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
                     continue
                 key = batch.positions.shape[1:3] + (batch.step_ns,)
                 chunks.setdefault(key, []).append((batch, keep, truth[keep], valid[keep]))
+    skipped += sum(invalid.values())
     if not chunks:
         raise LogError(f'no forecasts with ground truth in {", ".join(paths)}')
     key = max(chunks, key=lambda k: sum(int(c[1].sum()) for c in chunks[k]))

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 import os
 from typing import Iterable, Iterator, Optional
 
-from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from rclpy.serialization import deserialize_message, serialize_message
@@ -25,6 +24,12 @@ _INFINITE = {'sec': 9223372036, 'nsec': 854775807}
 
 class LogError(Exception):
     """A log that cannot be read or written; the message is one line for the user."""
+
+
+# The mcap library raises what its parsers meet on damaged bytes: its own McapError,
+# but also zstandard.ZstdError, lz4 errors, struct.error, KeyError, ValueError, EOFError
+# and more. Every exception while parsing a file is a damaged file.
+_PARSE_ERRORS = Exception
 
 
 def qos_profiles_yaml(reliable: bool = True, depth: int = 1, transient_local: bool = False) -> str:
@@ -139,11 +144,15 @@ class LogReader:
                 reader = make_reader(stream)
                 header = reader.get_header()
                 summary = reader.get_summary()
-        except (McapError, ValueError, KeyError, EOFError, OSError) as error:
+            if summary is not None:
+                self._read_summary(summary)
+        except _PARSE_ERRORS as error:
             raise LogError(f'{path}: not a readable MCAP file ({self._describe(error)})') from None
         if summary is None:
             raise LogError(f'{path}: MCAP file has no summary (truncated or still being written)')
         self.profile = header.profile
+
+    def _read_summary(self, summary) -> None:
         self._channels = {}
         for channel in summary.channels.values():
             schema = summary.schemas.get(channel.schema_id)
@@ -182,7 +191,7 @@ class LogReader:
                         continue
                     yield LogMessage(channel.topic, self._channels[channel.topic], message.data,
                                      message.log_time, message.publish_time)
-        except (McapError, ValueError, KeyError, EOFError, OSError) as error:
+        except _PARSE_ERRORS as error:
             raise LogError(f'{self.path}: corrupt MCAP data ({self._describe(error)})') from None
 
     def decoded(self, topics: Optional[Iterable[str]] = None) -> Iterator[tuple]:

@@ -29,6 +29,7 @@ import gc
 import os
 import sys
 import time
+import traceback
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -113,8 +114,17 @@ PARAMETERS = {
         'Folder written by wta_pruner fit-em; empty: no rescoring. Validated on load.',
         ParameterType.PARAMETER_STRING)),
     'strict': (False, _descriptor(
-        'Reject agents whose K or T does not fit the EM head, instead of passing them on '
-        'with their own weights.', ParameterType.PARAMETER_BOOL)),
+        'Reject agents whose K, T or time step does not fit the EM head, instead of passing '
+        'them on with their own weights.', ParameterType.PARAMETER_BOOL)),
+    'max_agents': (256, _descriptor(
+        'Agents pruned per message; the ones after these are rejected (too_many_agents).',
+        ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
+    'max_input_modes': (256, _descriptor(
+        'Largest K an agent may have; more is rejected (too_many_modes).',
+        ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
+    'max_mode_steps': (16384, _descriptor(
+        'Largest K * T an agent may have; more is rejected (too_many_points).',
+        ParameterType.PARAMETER_INTEGER, integer_range=(1, 10000000))),
     'publish_markers': (True, _descriptor(
         'Publish ~/output/markers (only built while somebody subscribes).',
         ParameterType.PARAMETER_BOOL)),
@@ -143,6 +153,11 @@ def load_em_head(path: str):
     return load_head(path)
 
 
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return f'{type(error).__name__}: {text[0]}' if text else type(error).__name__
+
+
 class PruningStats:
     """Counters and processing times since start, and since the last report."""
 
@@ -158,6 +173,10 @@ class PruningStats:
         self.rejected_since_report = 0
         self.rescored = 0
         self.not_rescored = 0
+        self.rescore_failed = 0
+        self.failed = 0  # messages an unexpected error kept from being answered
+        self.exceptions = Counter()  # by type name, survived anywhere in the node
+        self.exceptions_since_report = 0
         self.times_ms = []
         self.recent_ms = deque(maxlen=PERCENTILE_WINDOW)
         self.last_ms = float('nan')
@@ -183,6 +202,7 @@ class PruningStats:
         self.rejected_since_report += len(result.rejections)
         self.rescored += result.rescored
         self.not_rescored += result.not_rescored
+        self.rescore_failed += result.rescore_failed
         self.times_ms.append(elapsed_ms)
         self.last_ms = elapsed_ms
 
@@ -201,11 +221,14 @@ class PruningStats:
             'messages_skipped': self.skipped,
             'messages_malformed': self.malformed,
             'messages_published': self.published,
+            'messages_failed': self.failed,
             'agents_received': self.agents_in,
             'agents_published': self.agents_out,
             'agents_rejected': sum(self.rejected.values()),
             'agents_rescored': self.rescored,
             'agents_not_rescored_head_mismatch': self.not_rescored,
+            'agents_not_rescored_head_failed': self.rescore_failed,
+            'exceptions': sum(self.exceptions.values()),
             'processing_time_ms_last': f'{self.last_ms:.3f}',
             'processing_time_ms_mean': summary(np.mean),
             'processing_time_ms_max': summary(np.max),
@@ -223,6 +246,8 @@ class PruningStats:
             values[f'applied_{method}'] = self.applied.get(method, 0)
         for reason in REJECTION_REASONS:
             values[f'rejected_{reason}'] = self.rejected.get(reason, 0)
+        for name, count in sorted(self.exceptions.items()):
+            values[f'exceptions_{name}'] = count
         self.times_ms = []
         return [KeyValue(key=key, value=str(value)) for key, value in values.items()]
 
@@ -240,6 +265,8 @@ class WtaPrunerNode(Node):
         self._costs = CostModel()
         self._head = self._pending_head = None
         self._head_path = ''
+        self._stats = PruningStats()
+        self._traced = set()  # exception types whose traceback was logged
         for name, (default, descriptor) in PARAMETERS.items():
             try:
                 self.declare_parameter(name, default, descriptor)
@@ -249,10 +276,9 @@ class WtaPrunerNode(Node):
         verdict = self._check_parameters([self.get_parameter(name) for name in PARAMETERS])
         if not verdict.successful:
             raise ConfigurationError(verdict.reason)
-        self._apply_parameters([])
+        self._configure()
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
-        self._stats = PruningStats()
 
         depth = self.get_parameter('qos_depth').value
         self._output = self.create_publisher(ForecastArray, OUTPUT_TOPIC, forecast_qos(depth))
@@ -287,7 +313,30 @@ class WtaPrunerNode(Node):
         return {'applied': dict(stats.applied), 'fallbacks': stats.fallbacks,
                 'merges_stopped': stats.merges_stopped, 'overruns': stats.overruns}
 
+    def record_error(self, where: str, error: BaseException) -> None:
+        """Count an error the node survived by type, and log it (traceback once per type)."""
+        name = type(error).__name__
+        self._stats.exceptions[name] += 1
+        self._stats.exceptions_since_report += 1
+        if name not in self._traced:
+            self._traced.add(name)
+            self.get_logger().error(
+                f'{where}: survived {_first_line(error)}\n'
+                + ''.join(traceback.format_exception(type(error), error, error.__traceback__)))
+        else:
+            self.get_logger().error(f'{where}: survived {_first_line(error)} '
+                                    f'({self._stats.exceptions[name]} so far)',
+                                    throttle_duration_sec=WARNING_THROTTLE_S)
+
     def _check_parameters(self, parameters) -> SetParametersResult:
+        try:
+            return self._verdict(parameters)
+        except Exception as error:  # an answer, never a dead parameter service
+            self.record_error('parameter check', error)
+            return SetParametersResult(successful=False,
+                                       reason=f'could not check: {_first_line(error)}')
+
+    def _verdict(self, parameters) -> SetParametersResult:
         # A new em_head_path is loaded here, so a bad file is refused with its reason.
         self._pending_head = self._head
         for parameter in parameters:
@@ -301,21 +350,35 @@ class WtaPrunerNode(Node):
                     self._pending_head = load_em_head(parameter.value)
                 except ValueError as error:  # HeadError: missing, corrupt or tampered
                     return SetParametersResult(successful=False, reason=str(error))
+                except Exception as error:  # torch or the OS: refused all the same
+                    return SetParametersResult(
+                        successful=False,
+                        reason=f'{parameter.value}: cannot load ({_first_line(error)})')
         return SetParametersResult(successful=True)
 
-    def _apply_parameters(self, _parameters) -> None:
+    def _apply_parameters(self, parameters) -> None:
+        try:
+            self._configure()
+        except Exception as error:  # keeps the previous configuration
+            self.record_error('parameter update', error)
+
+    def _configure(self) -> None:
         value = {name: self.get_parameter(name).value for name in PARAMETERS}
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
             nms_distance_m=value['nms_distance_m'],
             merge_max_iterations=value['merge_max_iterations'], strict=value['strict'],
-            latency_budget_ms=value['latency_budget_ms'])
+            latency_budget_ms=value['latency_budget_ms'], max_agents=value['max_agents'],
+            max_input_modes=value['max_input_modes'], max_mode_steps=value['max_mode_steps'])
         self._publish_markers = value['publish_markers']
         if value['em_head_path'] != self._head_path:
             self._head, self._head_path = self._pending_head, value['em_head_path']
 
     def _on_input(self, data: bytes, info: dict) -> None:
-        self._count_skipped(info.get('publication_sequence_number'))
+        try:
+            self._count_skipped(info.get('publication_sequence_number'))
+        except Exception as error:
+            self.record_error('input sequence check', error)
         self.process_serialized(data)
 
     def _count_skipped(self, sequence) -> None:
@@ -340,7 +403,23 @@ class WtaPrunerNode(Node):
             throttle_duration_sec=WARNING_THROTTLE_S)
 
     def process_serialized(self, data: bytes) -> float:
-        """Prune one serialized ForecastArray and publish; return the processing time, ms."""
+        """
+        Prune one serialized ForecastArray and publish; return the processing time, ms.
+
+        Never raises: an error that the pruning's own fallbacks did not absorb is
+        counted (``messages_failed``, ``exceptions_<type>``) and logged; NaN is returned.
+        """
+        try:
+            # Huge but valid values overflow float32 on the way; the results are checked
+            # for finiteness (and recomputed or dropped), so numpy's warnings are noise.
+            with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
+                return self._process_serialized(data)
+        except Exception as error:
+            self._stats.failed += 1
+            self.record_error('forecast callback', error)
+            return float('nan')
+
+    def _process_serialized(self, data: bytes) -> float:
         started = self._processing_clock()
         self._stats.received += 1
         # Little-endian CDR (what rmw_fastrtps writes) is read into numpy views and the
@@ -367,6 +446,9 @@ class WtaPrunerNode(Node):
         self._output.publish(result.output.data if fast else result.output)
         finished = self._processing_clock()
         observe_publish(timing, result, finished - publishing)
+        for stage, error in result.errors:
+            answer = 'own weights' if stage == 'rescore' else 'greedy'
+            self.record_error(f'{stage} (answered with {answer})', error)
         elapsed_ms = 1000.0 * (finished - started)
         self._stats.record(result, elapsed_ms, config.latency_budget_ms)
         self._processing_time.publish(Float64(data=elapsed_ms))
@@ -383,20 +465,28 @@ class WtaPrunerNode(Node):
         return elapsed_ms
 
     def _publish_diagnostics(self) -> None:
+        try:
+            self._report()
+        except Exception as error:
+            self.record_error('diagnostics', error)
+
+    def _report(self) -> None:
         status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',
                                   hardware_id=self.get_fully_qualified_name())
         rejected = self._stats.rejected_since_report
         late = self._stats.overruns_since_report
         skipped = self._stats.skipped_since_report
-        status.level = (DiagnosticStatus.WARN if rejected or late or skipped
+        errors = self._stats.exceptions_since_report
+        status.level = (DiagnosticStatus.WARN if rejected or late or skipped or errors
                         else DiagnosticStatus.OK)
-        problems = [f'{rejected} agents rejected'] if rejected else []
+        problems = [f'{errors} errors survived'] if errors else []
+        problems += [f'{rejected} agents rejected'] if rejected else []
         problems += [f'{late} messages over the latency budget'] if late else []
         problems += [f'{skipped} input messages skipped'] if skipped else []
         status.message = (', '.join(problems) + ' since last report' if problems
                           else f'{self._config.selection}, {self._config.num_modes} modes')
         self._stats.rejected_since_report = self._stats.overruns_since_report = 0
-        self._stats.skipped_since_report = 0
+        self._stats.skipped_since_report = self._stats.exceptions_since_report = 0
         status.values = self._stats.report_values()
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()

@@ -24,8 +24,10 @@ from wta_pruner.core import selection as core_selection
 from wta_pruner.core.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
                                     requested_method, STAGE_MERGE_ITERATION,
                                     STAGE_MERGE_TAIL, STAGE_OUTPUT, STAGE_PUBLISH)
-from wta_pruner.core.validation import (check_forecast, check_sizes, DUPLICATE_AGENT_ID,
-                                        HEAD_MISMATCH, valid_value_rows)
+from wta_pruner.core.validation import (check_forecast, check_limits, check_sizes,
+                                        DUPLICATE_AGENT_ID, finite_rows, HEAD_MISMATCH,
+                                        INVALID_POSE, NON_FINITE_OUTPUT, PROCESSING_FAILED,
+                                        valid_poses, valid_value_rows)
 from wta_pruner.ros.conversions import agent_forecast, float32_values
 from wta_pruner.ros.forecast_cdr import EncodedForecastArray, OutputAgent
 from wta_pruner_msgs.msg import ForecastArray
@@ -41,6 +43,10 @@ class PruningConfig:
     merge_max_iterations: int = 10
     strict: bool = False  # reject, rather than pass on unrescored, agents the head does not fit
     latency_budget_ms: float = 0.0  # received to published; 0: no budget
+    # Per-message limits: the work one message can cause is bounded by them.
+    max_agents: int = 256
+    max_input_modes: int = 256
+    max_mode_steps: int = 16384  # K * T of one agent
 
 
 @dataclass
@@ -62,6 +68,7 @@ class BatchOutcome:
     stopped: bool = False  # merge cut short by the deadline
     fallback: bool = False  # the budget chose a cheaper method than requested
     overrun: bool = False  # nothing fitted the time left: greedy, published late
+    error: bool = False  # the planned method raised: greedy instead
 
 
 @dataclass
@@ -73,7 +80,10 @@ class PruneResult:
     agents_in: int = 0
     rescored: int = 0  # agents whose weights the EM head replaced
     not_rescored: int = 0  # agents passed on with their own weights: the head did not fit
+    rescore_failed: int = 0  # agents passed on with their own weights: rescoring failed
     outcomes: List[BatchOutcome] = field(default_factory=list)
+    # (stage, exception) of every unexpected error that was survived: 'rescore', 'select'.
+    errors: List[Tuple[str, BaseException]] = field(default_factory=list)
 
     @property
     def agents_out(self) -> int:
@@ -102,7 +112,9 @@ def describe_method(outcome: BatchOutcome, nms_distance_m: float) -> str:
                core_selection.MERGE: [f'{outcome.iterations} it']}.get(outcome.method, [])
     if outcome.stopped:
         details.append('budget')
-    if outcome.overrun:
+    if outcome.error:
+        details.append('error')
+    elif outcome.overrun:
         details.append('overrun')
     elif outcome.fallback:
         details.append('fallback')
@@ -123,7 +135,8 @@ def describe_selection(config: PruningConfig, iterations: int, rescored: int = 0
         outcomes = [BatchOutcome(requested_method(config.selection), 0, iterations)]
     entries = {}
     for outcome in outcomes:
-        key = (outcome.method, outcome.stopped, outcome.fallback, outcome.overrun)
+        key = (outcome.method, outcome.stopped, outcome.fallback, outcome.overrun,
+               outcome.error)
         if key not in entries or outcome.iterations > entries[key].iterations:
             entries[key] = outcome
     method = '; '.join(describe_method(o, config.nms_distance_m) for o in entries.values())
@@ -154,11 +167,19 @@ def parse_selection(text: str) -> tuple:
     return (prefix.group(0) if prefix else ''), entries
 
 
-def _agent_poses(agents) -> tuple:
-    from wta_pruner.ros.conversions import heading_of
-    current = np.array([[a.current_pose.position.x, a.current_pose.position.y]
-                        for a in agents])
-    return current, np.array([heading_of(a.current_pose) for a in agents])
+def _pose_values(agent) -> tuple:
+    p, q = agent.current_pose.position, agent.current_pose.orientation
+    return (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+
+
+def _headings(poses: np.ndarray) -> np.ndarray:
+    """Yaw (N,) of (N, 7) poses [x, y, z, qx, qy, qz, qw], as ``heading_of`` gives it."""
+    qx, qy, qz, qw = poses[:, 3], poses[:, 4], poses[:, 5], poses[:, 6]
+    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def _step_seconds(agent) -> float:
+    return agent.time_step.sec + 1e-9 * agent.time_step.nanosec
 
 
 def selection_shape(num_input: int, num_steps: int, has_covariances: bool,
@@ -214,31 +235,40 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
     result: :class:`MessageOutput` (a ForecastArray) or :class:`CdrOutput` (an
     :class:`~wta_pruner.ros.forecast_cdr.EncodedForecastArray`, for publishing raw).
 
-    With an EM ``head`` (:mod:`wta_pruner.core.em_head`), agents of a K and T the head
-    fits are rescored before selection; the others keep their weights, or are rejected
-    as ``head_mismatch`` when ``config.strict``. ``timing`` gives the clock, the cost
-    model to train and use, and the deadline (see the module docstring); without one,
-    a private model on ``time.perf_counter`` and no deadline.
+    With an EM ``head`` (:mod:`wta_pruner.core.em_head`), agents of a K, T and time step
+    the head fits are rescored before selection; the others keep their weights, or are
+    rejected as ``head_mismatch`` when ``config.strict``. ``timing`` gives the clock,
+    the cost model to train and use, and the deadline (see the module docstring);
+    without one, a private model on ``time.perf_counter`` and no deadline.
+
+    Nothing raised while rescoring or selecting a batch escapes: rescoring that fails
+    leaves the agents their own weights, a method that fails is replaced by greedy, and
+    an agent whose result is not finite in float32 is rejected (``non_finite_output``);
+    each such error is in ``errors``.
     """
     timing = timing or Timing()
     rejections = []
+    errors = []
     groups = {}
     seen_ids = set()
     for index, agent in enumerate(msg.agents):
-        positions = float32_values(agent.positions)
-        covariances = float32_values(agent.covariances)
-        probabilities = float32_values(agent.probabilities)
-        if agent.agent_id in seen_ids:
+        reason = check_limits(index, agent.num_modes, agent.num_steps, config.max_agents,
+                              config.max_input_modes, config.max_mode_steps)
+        if reason is None and agent.agent_id in seen_ids:
             reason = DUPLICATE_AGENT_ID
-        else:  # values are checked per batch below
+        seen_ids.add(agent.agent_id)
+        if reason is None:  # values are checked per batch below
+            positions = float32_values(agent.positions)
+            covariances = float32_values(agent.covariances)
+            probabilities = float32_values(agent.probabilities)
             reason = check_sizes(agent.num_modes, agent.num_steps, positions, covariances,
                                  probabilities)
-        seen_ids.add(agent.agent_id)
         if reason is not None:
             rejections.append((index, reason))
             continue
         key = (agent.num_modes, agent.num_steps, covariances.size > 0)
-        groups.setdefault(key, []).append((index, positions, covariances, probabilities))
+        groups.setdefault(key, []).append((index, positions, covariances, probabilities,
+                                           _pose_values(agent), _step_seconds(agent)))
 
     batches = []
     for (num_modes, num_steps, has_covariances), members in groups.items():
@@ -247,43 +277,55 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
         covariances = None
         if has_covariances:
             covariances = np.stack([m[2] for m in members]).reshape(-1, num_modes, num_steps, 3)
+        poses = np.array([m[4] for m in members], dtype=np.float64)
+        steps = np.array([m[5] for m in members], dtype=np.float64)
         valid = valid_value_rows(positions, covariances, probabilities)
-        if not valid.all():
-            for row in np.flatnonzero(~valid):
-                index, *arrays = members[row]
+        pose_ok = valid_poses(poses)
+        if not (valid & pose_ok).all():
+            for row in np.flatnonzero(~(valid & pose_ok)):
+                index, *arrays = members[row][:4]
                 agent = msg.agents[index]
-                rejections.append((index, check_forecast(agent.num_modes, agent.num_steps,
-                                                         *arrays)))
+                reason = (check_forecast(agent.num_modes, agent.num_steps, *arrays)
+                          if not valid[row] else INVALID_POSE)
+                rejections.append((index, reason))
+            valid &= pose_ok
             members = [m for m, ok in zip(members, valid) if ok]
             positions, probabilities = positions[valid], probabilities[valid]
             covariances = None if covariances is None else covariances[valid]
+            poses, steps = poses[valid], steps[valid]
         if members:
             batches.append(((num_modes, num_steps, has_covariances), members, positions,
-                            probabilities, covariances))
-    # Rejections in input order, as a per-agent pass gives them.
-    rejections = [(msg.agents[index].agent_id, reason) for index, reason in sorted(rejections)]
+                            probabilities, covariances, poses, steps))
 
     kept = {}
     outcomes = []
-    rescored = not_rescored = 0
+    rescored = not_rescored = rescore_failed = 0
     output_count = config.num_modes
     remaining_values = sum(_output_values(len(b[1]), min(output_count, b[0][0]), b[0][1],
                                           b[0][2]) for b in batches)
     for (num_modes, num_steps, has_covariances), members, positions, probabilities, \
-            covariances in batches:
+            covariances, poses, steps in batches:
         if head is not None:
-            from wta_pruner.core.em_head import check_fits, rescore
-            if check_fits(head.config, num_modes, num_steps) is None:
-                current, headings = _agent_poses([msg.agents[m[0]] for m in members])
-                probabilities = rescore(head, positions, probabilities, current, headings)
-                rescored += len(members)
-            elif config.strict:
-                rejections += [(msg.agents[m[0]].agent_id, HEAD_MISMATCH) for m in members]
-                remaining_values -= _output_values(len(members), min(output_count, num_modes),
-                                                   num_steps, has_covariances)
-                continue
-            else:
-                not_rescored += len(members)
+            from wta_pruner.core.em_head import fits
+            fitting = fits(head.config, num_modes, num_steps, steps)
+            if config.strict and not fitting.all():
+                rejections += [(members[row][0], HEAD_MISMATCH)
+                               for row in np.flatnonzero(~fitting)]
+                remaining_values -= _output_values(int((~fitting).sum()),
+                                                   min(output_count, num_modes), num_steps,
+                                                   has_covariances)
+                members = [m for m, ok in zip(members, fitting) if ok]
+                positions, probabilities = positions[fitting], probabilities[fitting]
+                covariances = None if covariances is None else covariances[fitting]
+                poses, fitting = poses[fitting], fitting[fitting]
+                if not members:
+                    continue
+            not_rescored += int((~fitting).sum())
+            if fitting.any():
+                probabilities, done = _rescored(head, positions, probabilities, poses,
+                                                fitting, errors)
+                rescored += int(done.sum())
+                rescore_failed += int((fitting & ~done).sum())
         count = len(members)
         kept_modes = min(output_count, num_modes)
         shape = selection_shape(num_modes, num_steps, has_covariances, kept_modes)
@@ -299,33 +341,82 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
                 timing.costs.predict(STAGE_MERGE_ITERATION, shape, count),
                 reserve + (timing.costs.predict(STAGE_MERGE_TAIL, shape, count) or 0.0))
         started = timing.clock()
-        result = core_selection.select(
-            positions, probabilities, covariances, method=plan.method,
-            num_modes=config.num_modes, nms_distance=config.nms_distance_m,
-            merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
+        failed = False
+        try:
+            result = core_selection.select(
+                positions, probabilities, covariances, method=plan.method,
+                num_modes=config.num_modes, nms_distance=config.nms_distance_m,
+                merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
+        except Exception as error:  # a bug must cost this batch its method, not the node
+            errors.append(('select', error))
+            failed = True
+            try:
+                result = core_selection.select(positions, probabilities, covariances,
+                                               method=core_selection.GREEDY,
+                                               num_modes=config.num_modes)
+            except Exception as second:
+                errors.append(('select', second))
+                rejections += [(m[0], PROCESSING_FAILED) for m in members]
+                remaining_values -= _output_values(count, kept_modes, num_steps,
+                                                   has_covariances)
+                continue
         selected = timing.clock()
-        if num_modes > config.num_modes:  # K <= M passes through: no method's cost
+        if num_modes > config.num_modes and not failed:  # K <= M: no method's cost
             if monitor is not None:
                 monitor.observe(timing.costs, shape, count, started, selected)
             else:
                 timing.costs.observe(plan.method, shape, count, selected - started)
-        outcomes.append(BatchOutcome(plan.method, count, result.iterations, result.stopped,
-                                     plan.fallback, plan.overrun))
-        for row, (index, *_rest) in enumerate(members):
-            source = msg.agents[index]
-            kept[index] = output.agent(
+        outcomes.append(BatchOutcome(
+            core_selection.GREEDY if failed else plan.method, count, result.iterations,
+            result.stopped, plan.fallback or failed, plan.overrun, failed))
+        # Nothing non-finite is published: huge but valid inputs can overflow float32.
+        finite = finite_rows(result.positions, result.probabilities, result.covariances)
+        for row, member in enumerate(members):
+            if not finite[row]:
+                rejections.append((member[0], NON_FINITE_OUTPUT))
+                continue
+            source = msg.agents[member[0]]
+            kept[member[0]] = output.agent(
                 source, result.positions[row], result.probabilities[row],
                 None if result.covariances is None else result.covariances[row])
         values = _output_values(count, kept_modes, num_steps, has_covariances)
         timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)
         remaining_values -= values
 
+    # Rejections in input order, as a per-agent pass gives them.
+    rejections = [(msg.agents[index].agent_id, reason) for index, reason in sorted(rejections)]
     iterations = max((o.iterations for o in outcomes), default=0)
     pruned = output.array(msg.header, [kept[i] for i in sorted(kept)],
-                          describe_selection(config, iterations, rescored, not_rescored,
-                                             outcomes))
+                          describe_selection(config, iterations, rescored,
+                                             not_rescored + rescore_failed, outcomes))
     return PruneResult(output=pruned, rejections=rejections, agents_in=len(msg.agents),
-                       rescored=rescored, not_rescored=not_rescored, outcomes=outcomes)
+                       rescored=rescored, not_rescored=not_rescored,
+                       rescore_failed=rescore_failed, outcomes=outcomes, errors=errors)
+
+
+def _rescored(head, positions: np.ndarray, probabilities: np.ndarray, poses: np.ndarray,
+              fitting: np.ndarray, errors: list) -> tuple:
+    """
+    Return the weights with the ``fitting`` rows rescored, and which rows were (N,) bool.
+
+    A row whose new weights are not finite keeps its own, as do all rows when the head
+    raises (the error goes to ``errors``).
+    """
+    from wta_pruner.core.em_head import rescore
+    done = np.zeros(len(fitting), dtype=bool)
+    try:
+        new = rescore(head, positions[fitting], probabilities[fitting], poses[fitting, :2],
+                      _headings(poses[fitting]))
+    except Exception as error:  # a bug in the head must cost the agents their rescoring only
+        errors.append(('rescore', error))
+        return probabilities, done
+    with np.errstate(invalid='ignore'):
+        usable = np.isfinite(new).all(axis=1) & (new.sum(axis=1) > 0)
+    rows = np.flatnonzero(fitting)[usable]
+    weights = probabilities.astype(np.float64)
+    weights[rows] = new[usable]
+    done[rows] = True
+    return weights, done
 
 
 def observe_publish(timing: Timing, result: PruneResult, seconds: float) -> None:
