@@ -21,7 +21,7 @@ wta_pruner:
     strict: false
     # per-message limits; agents beyond them are rejected and counted
     max_agents: 256
-    max_input_modes: 256
+    max_input_modes: 128
     # K * T of one agent
     max_mode_steps: 16384
     # publish ~/output/markers (built only while somebody subscribes)

@@ -19,7 +19,7 @@ from wta_pruner.core.em_head import (HeadConfig, HeadError, load_head, Probabili
 from wta_pruner.ros import pruning
 from wta_pruner.ros.conversions import float32_field, float32_values, heading_of
 from wta_pruner.ros.forecast_cdr import decode_forecast_array
-from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
+from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array, PruningConfig
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 
@@ -197,7 +197,7 @@ def test_head_files_that_are_special_or_huge_are_refused(tmp_path):
 
 
 def test_a_head_that_cannot_be_read_stops_the_node_with_one_line(tmp_path, ros_domain,
-                                                                  installed_executable):
+                                                                 installed_executable):
     random_head(tmp_path / 'good')
     link = tmp_path / 'link'
     link.mkdir()

@@ -380,6 +380,69 @@ def bench_node(variants: dict, messages: int, seed: int, log, pause_s: float = 0
     return rows
 
 
+def worst_case_message(num_agents: int, num_modes: int, num_steps: int, seed: int) -> bytes:
+    """CDR bytes of the largest message the per-message limits let through, covariances on."""
+    from wta_pruner.ros.forecast_cdr import (Duration, encode_forecast_array, Header, OutputAgent,
+                                             Point, Pose, Quaternion, Time)
+    positions, probabilities, covariances, current, headings = synthetic_forecasts(
+        np.random.default_rng(seed), num_agents, num_modes=num_modes, num_steps=num_steps)
+
+    class Source:
+        agent_type = 1
+        time_step = Duration(0, int(STEP_S * 1e9))
+
+    agents = []
+    for index in range(num_agents):
+        source = Source()
+        source.agent_id = f'agent_{index}'
+        source.current_pose = Pose(Point(*current[index], 0.0),
+                                   Quaternion(0.0, 0.0, np.sin(headings[index] / 2),
+                                              np.cos(headings[index] / 2)))
+        agents.append(OutputAgent(source, positions[index], probabilities[index],
+                                  covariances[index]))
+    return encode_forecast_array(Header(Time(0, 0), 'map'), agents, '')
+
+
+def bench_worst_case(messages: int, seed: int, log) -> dict:
+    """
+    Time the node on the worst message its default limits accept, per method and M.
+
+    max_agents agents of K = max_input_modes modes and T = max_mode_steps / K steps;
+    M = 6 and M = K - 1 (NMS and merge cost grows with M * K). Peak RSS of this process.
+    """
+    import resource
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+    from wta_pruner.ros.node import PARAMETERS, WtaPrunerNode
+    num_agents, num_modes = PARAMETERS['max_agents'][0], PARAMETERS['max_input_modes'][0]
+    num_steps = PARAMETERS['max_mode_steps'][0] // num_modes
+    data = worst_case_message(num_agents, num_modes, num_steps, seed)
+    rows = []
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        for selection in (GREEDY, NMS, MERGE):
+            for kept in (NUM_KEPT, num_modes - 1):
+                node = WtaPrunerNode(context=context, parameter_overrides=[
+                    Parameter('selection', value=selection), Parameter('num_modes', value=kept)])
+                try:
+                    times = [node.process_serialized(data) for _ in range(messages)]
+                    assert node.message_counts()['published'] == messages
+                finally:
+                    node.destroy_node()
+                rows.append({'selection': selection, 'num_modes': kept,
+                             'max_ms': max(times), 'median_ms': float(np.median(times)),
+                             'peak_rss_mb': resource.getrusage(
+                                 resource.RUSAGE_SELF).ru_maxrss / 1024})
+                log(f'  {selection:>6} M={kept:<4} max {max(times):.0f} ms')
+    finally:
+        context.try_shutdown()
+    return {'agents': num_agents, 'modes': num_modes, 'steps': num_steps,
+            'message_mb': len(data) / 1e6, 'messages': messages, 'rows': rows}
+
+
 def _resident_mb(pid: int) -> dict:
     values = {}
     try:
@@ -678,6 +741,18 @@ def format_tables(report: dict) -> str:
             lines.append(f'{row["variant"]:<15} {node["p50"]:>9.2f} {node["p99"]:>9.2f} '
                          f'{node["max"]:>9.2f} {bare["p50"]:>9.2f} {bare["p99"]:>9.2f} '
                          f'{bare["max"]:>9.2f} {row["p99_ratio"]:>10.2f}{budget}')
+    worst = report.get('worst_case')
+    if worst:
+        lines.append('')
+        lines.append(f'worst case within the default limits: {worst["agents"]} agents, '
+                     f'K={worst["modes"]}, T={worst["steps"]} with covariances '
+                     f'({worst["message_mb"]:.1f} MB); node ms per message, serialized in to '
+                     f'published, over {worst["messages"]} messages; peak RSS of the process')
+        header = f'{"selection":<9} {"M":>4} {"median ms":>10} {"max ms":>8} {"peak MB":>8}'
+        lines += [header, '-' * len(header)]
+        for row in worst['rows']:
+            lines.append(f'{row["selection"]:<9} {row["num_modes"]:>4} {row["median_ms"]:>10.0f} '
+                         f'{row["max_ms"]:>8.0f} {row["peak_rss_mb"]:>8.0f}')
     pipeline = report.get('pipeline')
     if pipeline:
         lines.append('')
@@ -758,6 +833,9 @@ def run_bench(args) -> int:
                                         args.seed, log,
                                         0.0 if quick else args.node_pause_ms / 1000.0)
             report['node_pause_ms'] = 0.0 if quick else args.node_pause_ms
+        if args.worst_case:
+            log('worst case within the limits')
+            report['worst_case'] = bench_worst_case(1 if quick else 3, args.seed, log)
         if not args.skip_pipeline:
             log('pipeline')
             rates = (10.0,) if quick else tuple(args.rates)
@@ -825,6 +903,8 @@ def add_bench_command(sub) -> None:
     parser.add_argument('--transport', choices=('default', 'large-shm'), default='default',
                         help='DDS transport: Fast DDS defaults, or config/fastdds_shm_large.xml '
                         '(shared memory only, 64 MB segment) for this process and the node')
+    parser.add_argument('--worst-case', action='store_true',
+                        help='also time the worst message the default limits accept')
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
     parser.add_argument('--skip-node', action='store_true', help='no node part')
     parser.add_argument('--skip-pipeline', action='store_true', help='no pipeline part')

@@ -119,7 +119,7 @@ PARAMETERS = {
     'max_agents': (256, _descriptor(
         'Agents pruned per message; the ones after these are rejected (too_many_agents).',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
-    'max_input_modes': (256, _descriptor(
+    'max_input_modes': (128, _descriptor(
         'Largest K an agent may have; more is rejected (too_many_modes).',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
     'max_mode_steps': (16384, _descriptor(

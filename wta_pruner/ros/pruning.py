@@ -45,7 +45,7 @@ class PruningConfig:
     latency_budget_ms: float = 0.0  # received to published; 0: no budget
     # Per-message limits: the work one message can cause is bounded by them.
     max_agents: int = 256
-    max_input_modes: int = 256
+    max_input_modes: int = 128
     max_mode_steps: int = 16384  # K * T of one agent
 
 

@@ -1,0 +1,244 @@
+"""
+Seeded, bounded fuzzing of everything that takes bytes or values from outside.
+
+The node's processing over random legal and borderline messages, the CDR reader
+against rclpy, and damaged logs through every command that reads logs.
+"""
+
+import contextlib
+import io
+
+from hypothesis import given, HealthCheck, settings, strategies as st
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message, serialize_message
+from test_forecast_cdr import random_message
+from test_robustness import assert_planner_ready, CapturedNode
+import torch
+
+from wta_pruner.cli.main import main
+from wta_pruner.core.em_head import HeadConfig, ProbabilityHead, save_head
+from wta_pruner.core.simulation import SimulationConfig
+from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
+from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
+from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner_msgs.msg import ForecastArray
+
+HEAD_MODES, HEAD_STEPS, HEAD_STEP_S = 8, 4, 0.5
+
+
+@pytest.fixture(scope='module')
+def head_folder(tmp_path_factory):
+    torch.manual_seed(3)
+    head = ProbabilityHead(HeadConfig(num_modes=HEAD_MODES, num_steps=HEAD_STEPS,
+                                      step_s=HEAD_STEP_S))
+    for parameter in head.parameters():
+        torch.nn.init.normal_(parameter, std=0.5)
+    folder = str(tmp_path_factory.mktemp('fuzz') / 'head')
+    save_head(head, folder)
+    return folder
+
+
+@st.composite
+def legal_agents(draw, index):
+    """One legal agent forecast, often of the head's shape, with borderline values."""
+    fits_head = draw(st.booleans())
+    modes = HEAD_MODES if fits_head else draw(st.integers(1, 12))
+    steps = HEAD_STEPS if fits_head else draw(st.integers(1, 6))
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    scale = draw(st.sampled_from([1e-3, 1.0, 1e3, 1e20]))
+    origin = draw(st.sampled_from([0.0, 5e6, -1e7]))  # map coordinates (UTM northings)
+    positions = origin + scale * np.cumsum(rng.normal(size=(modes, steps, 2)), axis=1)
+    weights = draw(st.sampled_from(['dirichlet', 'zeros', 'some zeros', 'tiny', 'huge',
+                                    'equal']))
+    probabilities = {
+        'dirichlet': lambda: rng.dirichlet(np.ones(modes)),
+        'zeros': lambda: np.zeros(modes),
+        'some zeros': lambda: rng.random(modes) * (rng.random(modes) < 0.5),
+        'tiny': lambda: rng.random(modes) * 1e-38,
+        'huge': lambda: rng.random(modes) * 1e30,
+        'equal': lambda: np.ones(modes),
+    }[weights]()
+    covariances = None
+    if draw(st.booleans()):
+        sigma = draw(st.sampled_from([1e-6, 1.0, 1e20]))
+        covariances = np.stack([sigma * rng.uniform(0.5, 2.0, (modes, steps)),
+                                sigma * rng.uniform(0.5, 2.0, (modes, steps)),
+                                rng.uniform(-0.99, 0.99, (modes, steps))], axis=-1)
+    step_ns = int(1e9 * (HEAD_STEP_S if draw(st.booleans()) else 0.1))
+    pose = pose_from_xy_heading(origin + rng.normal(), origin + rng.normal(),
+                                rng.uniform(-4.0, 4.0))
+    return agent_forecast(f'agent_{index}', draw(st.integers(0, 3)), pose,
+                          duration_from_ns(step_ns), positions, probabilities, covariances)
+
+
+@st.composite
+def legal_messages(draw):
+    count = draw(st.integers(0, 5))
+    msg = ForecastArray(agents=[draw(legal_agents(index)) for index in range(count)])
+    msg.header.frame_id = 'map'
+    return msg
+
+
+@pytest.mark.parametrize('with_head', [False, True])
+def test_the_node_answers_every_legal_message_with_planner_ready_modes(ros_context, head_folder,
+                                                                       with_head):
+    parameters = {'em_head_path': head_folder} if with_head else {}
+    node = CapturedNode(ros_context, **parameters)
+    try:
+        @settings(max_examples=120, deadline=None, derandomize=True, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(msg=legal_messages(), selection=st.sampled_from(['greedy', 'nms', 'merge']),
+               num_modes=st.integers(1, 10))
+        def check(msg, selection, num_modes):
+            assert all(r.successful for r in node.node.set_parameters([
+                Parameter('selection', value=selection), Parameter('num_modes', value=num_modes)]))
+            output = node.prune(msg)
+            assert_planner_ready(output)
+            assert [a.agent_id for a in output.agents] == [a.agent_id for a in msg.agents]
+            for sent, kept in zip(msg.agents, output.agents):
+                assert kept.num_modes == min(num_modes, sent.num_modes)
+            assert node.diagnostics()['exceptions'] == '0'
+        check()
+        values = node.diagnostics()
+        assert values['agents_rejected'] == '0' and values['messages_failed'] == '0'
+        if with_head:
+            assert int(values['agents_rescored']) > 0
+    finally:
+        node.node.destroy_node()
+
+
+def mutations(data: bytes, rng: np.random.Generator, count: int):
+    """Yield damaged copies: flipped bytes, absurd or small counts, cuts and extensions."""
+    for index in range(count):
+        damaged = bytearray(data)
+        kind = index % 4
+        if kind == 0:
+            for _ in range(rng.integers(1, 4)):
+                damaged[rng.integers(2, len(damaged))] = rng.integers(0, 256)
+        elif kind == 1:  # a count or length field: small, zero or huge
+            offset = 4 + 4 * rng.integers(0, (len(damaged) - 8) // 4)
+            value = int(rng.choice([0, 1, 2, 3, 5, 255, 2 ** 31, 2 ** 32 - 1]))
+            damaged[offset:offset + 4] = value.to_bytes(4, 'little')
+        elif kind == 2:
+            damaged = damaged[:rng.integers(0, len(damaged))]
+        else:
+            damaged += bytes(rng.integers(0, 256, rng.integers(1, 9), dtype=np.uint8))
+        yield bytes(damaged)
+
+
+def same_message(ours, theirs) -> bool:
+    if (ours.header.stamp != (theirs.header.stamp.sec, theirs.header.stamp.nanosec)
+            or ours.header.frame_id != theirs.header.frame_id
+            or ours.selection != theirs.selection or len(ours.agents) != len(theirs.agents)):
+        return False
+    for got, sent in zip(ours.agents, theirs.agents):
+        p, q = sent.current_pose.position, sent.current_pose.orientation
+        if ((got.agent_id, got.agent_type, got.num_modes, got.num_steps, got.time_step)
+                != (sent.agent_id, sent.agent_type, sent.num_modes, sent.num_steps,
+                    (sent.time_step.sec, sent.time_step.nanosec))):
+            return False
+        if got.current_pose != ((p.x, p.y, p.z), (q.x, q.y, q.z, q.w)) and not any(
+                np.isnan([p.x, p.y, p.z, q.x, q.y, q.z, q.w])):
+            return False
+        for name in ('positions', 'covariances', 'probabilities'):
+            theirs_values = np.frombuffer(getattr(sent, name), dtype=np.float32)
+            if getattr(got, name).tobytes() != theirs_values.tobytes():
+                return False
+    return True
+
+
+@contextlib.contextmanager
+def c_stderr(captured: list):
+    """Capture what C code writes to file descriptor 2 into ``captured``."""
+    import os
+    import tempfile
+    with tempfile.TemporaryFile() as sink:
+        saved = os.dup(2)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            captured.append(sink.read().decode(errors='replace'))
+
+
+def test_the_cdr_reader_agrees_with_rclpy_on_damaged_bytes():
+    rng = np.random.default_rng(11)
+    outcomes = {'both read': 0, 'both refuse': 0, 'rclpy reads a sequence past the end': 0}
+    for _ in range(40):
+        msg = random_message(rng, max_agents=4)
+        for damaged in mutations(serialize_message(msg), rng, 50):
+            if damaged[:2] != b'\x00\x01':
+                continue  # another encapsulation: the node hands it to rclpy
+            warnings = []
+            with c_stderr(warnings):
+                try:
+                    theirs = deserialize_message(damaged, ForecastArray)
+                except Exception:
+                    theirs = None
+            try:
+                ours = decode_forecast_array(damaged)
+            except CdrError as error:
+                if theirs is not None and 'sequence size exceeds remaining buffer' in warnings[0]:
+                    # rclpy's generated code ignores a nested message's failure on a count
+                    # past the end and reads on from there: a garbled message. Refused here.
+                    outcomes['rclpy reads a sequence past the end'] += 1
+                    continue
+                assert theirs is None, f'rclpy reads what we refuse ({error}): {damaged!r}'
+                outcomes['both refuse'] += 1
+                continue
+            assert theirs is not None, f'we read what rclpy refuses: {damaged!r}'
+            assert same_message(ours, theirs), damaged
+            outcomes['both read'] += 1
+    assert outcomes['both read'] > 200 and outcomes['both refuse'] > 200, outcomes
+
+
+@pytest.fixture(scope='module')
+def small_log(tmp_path_factory):
+    path = str(tmp_path_factory.mktemp('logs') / 'small.mcap')
+    write_simulated_log(path, SimulationConfig(seed=1, duration_s=6.0))
+    return path
+
+
+LOG_COMMANDS = {
+    'evaluate': ['--bootstrap', '5'],
+    'wta-report': [],
+    'fit-em': ['--epochs', '1', '--temperatures', '1', '--out', '{tmp}/head'],
+    'replay': ['--rate', '100'],
+}
+
+
+def test_damaged_logs_give_one_line_through_every_command(small_log, tmp_path, ros_domain):
+    data = open(small_log, 'rb').read()
+    rng = np.random.default_rng(5)
+    codes = {command: {0: 0, 2: 0} for command in LOG_COMMANDS}
+    for index in range(30):
+        damaged = bytearray(data)
+        if index % 3 == 0:
+            for _ in range(rng.integers(1, 8)):
+                damaged[rng.integers(0, len(damaged))] = rng.integers(0, 256)
+        elif index % 3 == 1:
+            start = int(rng.integers(0, len(damaged) - 64))
+            damaged[start:start + 64] = bytes(rng.integers(0, 256, 64, dtype=np.uint8))
+        else:
+            damaged = damaged[:rng.integers(0, len(damaged))]
+        path = tmp_path / f'damaged_{index}.mcap'
+        path.write_bytes(bytes(damaged))
+        for command, options in LOG_COMMANDS.items():
+            errors = io.StringIO()
+            with contextlib.redirect_stderr(errors), contextlib.redirect_stdout(io.StringIO()):
+                code = main([command, str(path)] + [o.format(tmp=tmp_path) for o in options])
+            text = errors.getvalue()
+            assert code in (0, 2), (command, index, text)
+            assert 'Traceback' not in text, (command, index, text)
+            if code == 2:
+                assert [line for line in text.splitlines() if 'error:' in line] == [
+                    line for line in text.splitlines() if line.startswith(
+                        f'wta_pruner {command}: error: ')] != [], (command, index, text)
+            codes[command][code] += 1
+    for command, counts in codes.items():
+        assert counts[2] >= 10, (command, counts)  # most damage is found and named
