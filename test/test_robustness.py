@@ -395,3 +395,37 @@ def test_pruning_bytes_with_limits_matches_pruning_the_message():
     assert by_bytes.rejections == by_message.rejections == [
         ('agent_4', 'too_many_agents'), ('agent_5', 'too_many_agents')]
     assert deserialize_message(by_bytes.output.data, ForecastArray) == by_message.output
+
+
+def test_the_node_process_survives_borderline_input_over_dds(ros, tmp_path,
+                                                             installed_executable):
+    from test_node import publish_and_receive, start_node_process, stop
+    random_head(tmp_path / 'head')
+    process = start_node_process(installed_executable('wta_pruner_node'),
+                                 f'em_head_path:={tmp_path / "head"}', 'selection:=merge',
+                                 'diagnostics_period_s:=0.2')
+    try:
+        outputs = ros.collect(ForecastArray, '/wta_pruner/output/forecasts')
+        diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+        publisher = ros.pruner_input_publisher(what='the node')
+        ros.wait_for_publishers()
+        msg = forecast_message(5, STEPS, seed=7)
+        zeros = float32_values(msg.agents[0].probabilities).copy()
+        zeros[1::2] = 0.0
+        msg.agents[0].probabilities = float32_field(zeros)
+        msg.agents[1].current_pose.position.x = float('nan')
+        msg.agents[2].current_pose.orientation.w = 1e300
+        covariances = float32_values(msg.agents[3].covariances).reshape(-1, 3).copy()
+        covariances[:, :2] = 1e20
+        msg.agents[3].covariances = float32_field(covariances)
+        output = publish_and_receive(ros, publisher, outputs, msg)
+        assert [a.agent_id for a in output.agents] == ['agent_0', 'agent_3', 'agent_4']
+        assert output.selection.startswith('em+merge(')
+        assert_planner_ready(output)
+        assert process.poll() is None
+        ros.wait_for(lambda: ros.diagnostic_values(diagnostics).get(
+            'rejected_invalid_current_pose') == '2', what='the rejections on diagnostics')
+        assert ros.diagnostic_values(diagnostics)['exceptions'] == '0'
+    finally:
+        log_text = stop(process)
+    assert 'Traceback' not in log_text
