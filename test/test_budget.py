@@ -10,12 +10,12 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 
 from wta_pruner.cli.bench import forecast_message
-from wta_pruner.core.budget import (AUTO, CostModel, MergeMonitor, Plan, plan_selection,
+from wta_pruner.pruner.budget import (AUTO, CostModel, MergeMonitor, Plan, plan_selection,
                                     STAGE_GREEDY, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL,
                                     STAGE_NMS)
-from wta_pruner.core.selection import (merge_modes, nms_indices, normalize_probabilities,
-                                       select)
-from wta_pruner.core.simulation import simulate, SimulationConfig
+from wta_pruner.pruner.selection import merge_modes, nms_indices, select
+from wta_pruner.pruner.weights import normalize_probabilities
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.pruning import (parse_selection, prune_forecast_array, PruningConfig,

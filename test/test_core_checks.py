@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from wta_pruner.core import validation
-from wta_pruner.core.metrics import displacement_errors, evaluate
-from wta_pruner.core.selection import select
-from wta_pruner.core.simulation import simulate, SimulationConfig
-from wta_pruner.core.tracks import TrackHistory
+from wta_pruner.pruner import validation
+from wta_pruner.workbench.metrics import displacement_errors, evaluate
+from wta_pruner.pruner.selection import select
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.workbench.tracks import TrackHistory
 
 
 def arrays(num_modes=2, num_steps=3, covariances=True):

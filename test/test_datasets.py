@@ -6,7 +6,7 @@ import pathlib
 import numpy as np
 import pytest
 
-from wta_pruner.core.datasets import (concat_windows, ETH_UCY_SCENES, eth_ucy_split,
+from wta_pruner.workbench.datasets import (concat_windows, ETH_UCY_SCENES, eth_ucy_split,
                                       make_windows, read_csv_tracks, read_eth_ucy,
                                       resample_track, split_tracks, Track, Windows)
 

@@ -8,12 +8,12 @@ import pytest
 from rclpy.parameter import Parameter
 import torch
 
-from wta_pruner.core.em import entropy, responsibilities, trajectory_log_likelihood
-from wta_pruner.core.em_fit import fit_head, split_by_track
-from wta_pruner.core.em_head import (head_features, HeadConfig, HeadError, kernel_densities,
+from wta_pruner.workbench.em import entropy, responsibilities, trajectory_log_likelihood
+from wta_pruner.workbench.em_fit import fit_head, split_by_track
+from wta_pruner.pruner.em_head import (head_features, HeadConfig, HeadError, kernel_densities,
                                      load_head, ProbabilityHead, rescore, save_head,
                                      TRAJECTORY_SAMPLES)
-from wta_pruner.core.simulation import simulate, SimulationConfig
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.log_data import load_forecasts_with_truth
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
@@ -178,7 +178,7 @@ def test_a_short_fit_lowers_the_validation_nll(simulated_head):
 
 def test_the_fit_lowers_the_validation_soft_cross_entropy(simulated_head):
     head, report, _, log = simulated_head
-    from wta_pruner.core.em_head import soft_cross_entropy
+    from wta_pruner.pruner.em_head import soft_cross_entropy
     data, _ = load_forecasts_with_truth([log])
     _, val = split_by_track(data, 0.3, seed=0)
     targets = torch.from_numpy(responsibilities(

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from wta_pruner.core import evaluation
-from wta_pruner.core.metrics import displacement_errors
+from wta_pruner.workbench import evaluation
+from wta_pruner.workbench.metrics import displacement_errors
 
 FAR = 100.0
 
@@ -272,7 +272,7 @@ def test_table_row_has_means_cis_and_medians():
 
 def test_truth_headings_and_speeds_for_the_waymo_frame():
     from wta_pruner.cli.evaluate import agent_speeds, truth_headings
-    from wta_pruner.core.tracks import TrackHistory
+    from wta_pruner.workbench.tracks import TrackHistory
     step_ns = 200_000_000
     current = np.array([[0.0, 0.0], [5.0, 5.0], [0.0, 0.0]])
     truth = np.zeros((3, 4, 2))
@@ -296,8 +296,8 @@ def test_truth_headings_and_speeds_for_the_waymo_frame():
 @pytest.fixture(scope='module')
 def simulated(tmp_path_factory):
     """Write a short simulated log, an identity EM head and a head for the wrong K."""
-    from wta_pruner.core.em_head import HeadConfig, ProbabilityHead, save_head
-    from wta_pruner.core.simulation import SimulationConfig
+    from wta_pruner.pruner.em_head import HeadConfig, ProbabilityHead, save_head
+    from wta_pruner.workbench.simulation import SimulationConfig
     from wta_pruner.ros.simulated_log import write_simulated_log
     root = tmp_path_factory.mktemp('evaluation')
     log = str(root / 'sim.mcap')

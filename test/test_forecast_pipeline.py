@@ -8,8 +8,8 @@ from mcap_ros2.decoder import DecoderFactory
 import numpy as np
 import pytest
 
-from wta_pruner.core.datasets import Track
-from wta_pruner.core.forecaster import ForecasterConfig, save_model, train_forecaster
+from wta_pruner.workbench.datasets import Track
+from wta_pruner.workbench.forecaster import ForecasterConfig, save_model, train_forecaster
 from wta_pruner.ros.conversions import float32_values, stamp_to_ns
 from wta_pruner.ros.forecast_log import write_forecast_log
 from wta_pruner.ros.log_data import load_tracks, read_forecasts
@@ -39,7 +39,7 @@ def walking_tracks(count=12, seed=0, steps=40, step=0.4):
 
 @pytest.fixture(scope='module')
 def model_and_log(tmp_path_factory):
-    from wta_pruner.core.datasets import make_windows
+    from wta_pruner.workbench.datasets import make_windows
     tracks = walking_tracks()
     windows = make_windows(tracks, 8, 12)
     model = train_forecaster((windows.history, windows.future),
@@ -172,7 +172,7 @@ def test_commands_train_and_forecast_from_csv(tmp_path, installed_executable):
 @pytest.mark.skipif(not ETH_UCY.is_dir(), reason=f'ETH/UCY data not found at {ETH_UCY}')
 def test_real_eth_split_trains_and_shows_redundant_modes(tmp_path):
     from wta_pruner.cli.forecasting import wta_report_of_logs
-    from wta_pruner.core.datasets import eth_ucy_split, make_windows
+    from wta_pruner.workbench.datasets import eth_ucy_split, make_windows
     parts = eth_ucy_split(str(ETH_UCY), 'eth')
     train = make_windows(parts['train'], 8, 12)
     val = make_windows(parts['val'], 8, 12)

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from wta_pruner.core.datasets import Track
-from wta_pruner.core.forecaster import (CheckpointError, ForecasterConfig, load_model,
+from wta_pruner.workbench.datasets import Track
+from wta_pruner.workbench.forecaster import (CheckpointError, ForecasterConfig, load_model,
                                         local_frames, predict, save_model, to_local, to_world,
                                         train_forecaster, wta_loss)
-from wta_pruner.core.scenes import scene_grid
+from wta_pruner.workbench.scenes import scene_grid
 
 
 def vehicle_windows(count, seed, history=20, future=30, step=0.1):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
-from wta_pruner.core.simulation import simulate, SimulationConfig
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros import schemas
 from wta_pruner.ros.conversions import (float32_values, forecast_frame_to_msg, heading_of,
                                         track_frame_to_msg)

@@ -12,7 +12,7 @@ from rclpy.duration import Duration as RclpyDuration
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import Marker, MarkerArray
 
-from wta_pruner.core.simulation import simulate, SimulationConfig
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_values,
                                         forecast_frame_to_msg, pose_from_xy_heading)
 from wta_pruner.ros.log_data import read_forecasts

@@ -12,9 +12,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 import torch
 
 from wta_pruner.cli.bench import forecast_message
-from wta_pruner.core import selection as core_selection
-from wta_pruner.core.budget import CostModel
-from wta_pruner.core.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
+from wta_pruner.pruner import selection as core_selection
+from wta_pruner.pruner.budget import CostModel
+from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
                                      rescore, save_head)
 from wta_pruner.ros import pruning
 from wta_pruner.ros.conversions import float32_field, float32_values, heading_of
@@ -315,7 +315,7 @@ def test_errors_inside_pruning_are_survived_counted_and_answered(captured, tmp_p
 
     def broken_rescore(*args, **kwargs):
         raise FloatingPointError('a bug in the head')
-    monkeypatch.setattr('wta_pruner.core.em_head.rescore', broken_rescore)
+    monkeypatch.setattr('wta_pruner.pruner.em_head.rescore', broken_rescore)
     output = node.prune(msg)
     assert output.selection == 'greedy(error)'  # no agent rescored: no em+
     greedy = real_select(

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from wta_pruner.core.selection import (covariance_matrices, greedy_indices, merge_modes,
+from wta_pruner.pruner.selection import (covariance_matrices, greedy_indices, merge_modes,
                                        nms_indices, normalize_probabilities, select)
 
 

@@ -2,13 +2,13 @@
 The paper's 2D toy example (its Figure 3): what each fit does, for fixed seeds.
 
 Tolerances are stated next to each criterion, with the range measured over seeds 0-19 in
-brackets; the module docstring of :mod:`wta_pruner.core.toy` explains the setup.
+brackets; the module docstring of :mod:`wta_pruner.workbench.toy` explains the setup.
 """
 
 import numpy as np
 import pytest
 
-from wta_pruner.core import toy
+from wta_pruner.workbench import toy
 
 SEEDS = [0, 1]
 

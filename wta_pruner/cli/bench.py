@@ -40,7 +40,7 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.core.selection import GREEDY, MERGE, NMS, select
+from wta_pruner.pruner.selection import GREEDY, MERGE, NMS, select
 
 KERNELS = (GREEDY, NMS, MERGE, 'em')
 NUM_INPUT = 64
@@ -225,7 +225,7 @@ def _agree(batched, reference) -> bool:
 
 def make_head(folder: str, num_steps: int):
     """Build an untrained EM head for K = 64 and ``num_steps`` and save it in ``folder``."""
-    from wta_pruner.core.em_head import HeadConfig, ProbabilityHead, save_head
+    from wta_pruner.pruner.em_head import HeadConfig, ProbabilityHead, save_head
     head = ProbabilityHead(HeadConfig(num_modes=NUM_INPUT, num_steps=num_steps,
                                       step_s=STEP_S))
     head.eval()
@@ -236,7 +236,7 @@ def make_head(folder: str, num_steps: int):
 def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, seed: int,
                   log) -> list:
     """Time the kernels against their per-agent references and a copy of the same bytes."""
-    from wta_pruner.core.em_head import rescore
+    from wta_pruner.pruner.em_head import rescore
     rows = []
     for num_steps in step_counts:
         with tempfile.TemporaryDirectory() as folder:

@@ -27,8 +27,8 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 
 from wta_pruner.cli.report import evaluate_log, format_table, plot_examples
-from wta_pruner.core.selection import METHODS
-from wta_pruner.core.simulation import SimulationConfig
+from wta_pruner.pruner.selection import METHODS
+from wta_pruner.workbench.simulation import SimulationConfig
 from wta_pruner.ros.log_data import FORECAST_TYPE, load_tracks
 from wta_pruner.ros.mcap_log import LogReader, LogWriter
 from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,

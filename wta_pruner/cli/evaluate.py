@@ -8,7 +8,7 @@ same after rescoring the K weights with it; ``--direct`` adds a model trained fo
 modes, its modes as they are. Each row gives brier-minFDE_M, minADE_M, minFDE_M, the
 miss rate, the NLL of the truth under the kept modes' GMM (mean and median) and under
 the top-1 mode, and the weight within the miss threshold, with 95 % bootstrap CIs over
-tracks (:mod:`wta_pruner.core.evaluation`).
+tracks (:mod:`wta_pruner.workbench.evaluation`).
 
 Choices this command makes:
 
@@ -21,7 +21,7 @@ Choices this command makes:
   step, from the last two valid points of [current, truth...]; the forecast's
   current heading when they are less than 0.1 m apart.
 - Merge seeding ``nms`` seeds merging with the NMS picks at the NMS threshold (as
-  :func:`wta_pruner.core.selection.select` does); ``greedy`` with the top-M modes (NMS
+  :func:`wta_pruner.pruner.selection.select` does); ``greedy`` with the top-M modes (NMS
   at 0 m).
 - EM rows cover the agents the head could rescore; a head that does not fit a batch's
   K or T leaves those agents out of the EM rows and the count is reported.
@@ -37,9 +37,10 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.core.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS, COLUMNS,
+from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS, COLUMNS,
                                         MISS_RATE_DEFINITIONS, MISS_RATES, table_row)
-from wta_pruner.core.selection import normalize_probabilities, select
+from wta_pruner.pruner.selection import select
+from wta_pruner.pruner.weights import normalize_probabilities
 
 METHODS = (('greedy', 'greedy'), ('nms', 'NMS'), ('merge', 'merging'))
 MERGE_SEEDINGS = ('nms', 'greedy')
@@ -207,7 +208,7 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     num_modes = int(num_modes)
     head_path = None
     if isinstance(head, (str, os.PathLike)):
-        from wta_pruner.core.em_head import load_head
+        from wta_pruner.pruner.em_head import load_head
         head_path = os.fspath(head)
         head = load_head(head_path)
     rows = {label: _Row() for _, label in METHODS}
@@ -236,7 +237,7 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
                        'headings': truth_headings(current, truth, valid, headings)}
             rescored_weights = None
             if head is not None:
-                from wta_pruner.core.em_head import HeadError, rescore
+                from wta_pruner.pruner.em_head import HeadError, rescore
                 try:
                     rescored_weights = rescore(head, positions, weights, current, headings)
                 except HeadError as error:
@@ -354,10 +355,10 @@ def evaluate_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     """
     Score greedy, NMS and merging (and +EM, direct-M) at M modes on logs; return the rows.
 
-    ``head``: None, a loaded :class:`~wta_pruner.core.em_head.ProbabilityHead` or a head
+    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a head
     folder. ``direct_paths``: logs of a model trained for M modes. The result has
     ``rows`` (one dict per method: ``method``, ``agents``, ``tracks``, {mean, low, high}
-    per column of :data:`wta_pruner.core.evaluation.COLUMN_KEYS`, ``nll_median``,
+    per column of :data:`wta_pruner.workbench.evaluation.COLUMN_KEYS`, ``nll_median``,
     ``nll_top1_median``), ``settings``, ``counts`` and ``notices``.
     """
     collected = collect_logs(paths, head=head, direct_paths=direct_paths, num_modes=num_modes,

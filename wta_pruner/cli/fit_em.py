@@ -10,8 +10,8 @@ and after rescoring are printed, with a plain warning when the head does not hel
 import sys
 
 
-from wta_pruner.core.metrics import evaluate
-from wta_pruner.core.selection import select
+from wta_pruner.workbench.metrics import evaluate
+from wta_pruner.pruner.selection import select
 
 VALIDATION_METHODS = ('greedy', 'nms')
 
@@ -19,7 +19,7 @@ VALIDATION_METHODS = ('greedy', 'nms')
 def selection_scores(data, probabilities, num_modes: int, nms_distance: float,
                      sigma_m: float) -> dict:
     """Return NLL of the top-M mixture and brier-minFDE_M of greedy and NMS."""
-    from wta_pruner.core.em_fit import selected_nll
+    from wta_pruner.workbench.em_fit import selected_nll
     scores = {}
     for method in VALIDATION_METHODS:
         kept = select(data.positions, probabilities, data.covariances, method=method,
@@ -33,8 +33,8 @@ def selection_scores(data, probabilities, num_modes: int, nms_distance: float,
 
 def run_fit_em(args, out=sys.stdout) -> dict:
     """Fit, save and report; returns the summary."""
-    from wta_pruner.core.em_fit import fit_head, split_by_track
-    from wta_pruner.core.em_head import HeadConfig, rescore, save_head
+    from wta_pruner.workbench.em_fit import fit_head, split_by_track
+    from wta_pruner.pruner.em_head import HeadConfig, rescore, save_head
     from wta_pruner.ros.log_data import load_forecasts_with_truth
 
     data, skipped = load_forecasts_with_truth(args.logs)
@@ -75,7 +75,7 @@ def run_fit_em(args, out=sys.stdout) -> dict:
 
 def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
-    from wta_pruner.core.em_fit import DEFAULT_TEMPERATURES
+    from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
     parser.add_argument('--out', required=True, help='head folder to write')

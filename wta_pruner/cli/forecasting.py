@@ -14,10 +14,11 @@ import sys
 
 import numpy as np
 
-from wta_pruner.core import datasets
-from wta_pruner.core.analysis import wta_diagnostics
-from wta_pruner.core.metrics import evaluate
-from wta_pruner.core.selection import normalize_probabilities, select
+from wta_pruner.workbench import datasets
+from wta_pruner.workbench.analysis import wta_diagnostics
+from wta_pruner.workbench.metrics import evaluate
+from wta_pruner.pruner.selection import select
+from wta_pruner.pruner.weights import normalize_probabilities
 
 REPORT_METHODS = ('greedy', 'nms', 'merge')
 
@@ -57,7 +58,7 @@ def windows_of(tracks, config):
 
 def train(args, out=sys.stdout) -> dict:
     """Train and save a forecaster; returns the training summary."""
-    from wta_pruner.core.forecaster import ForecasterConfig, save_model, train_forecaster
+    from wta_pruner.workbench.forecaster import ForecasterConfig, save_model, train_forecaster
     parts = split_parts(args)
     config = ForecasterConfig(history_steps=args.history, future_steps=args.future,
                               step_s=args.step, num_modes=args.modes, hidden=args.hidden,
@@ -86,7 +87,7 @@ def train(args, out=sys.stdout) -> dict:
 
 def forecast(args, out=sys.stdout) -> dict:
     """Forecast tracks into a log."""
-    from wta_pruner.core.forecaster import load_model
+    from wta_pruner.workbench.forecaster import load_model
     from wta_pruner.ros.forecast_log import write_forecast_log
     model = load_model(args.model)
     if args.eth_ucy:
@@ -267,7 +268,7 @@ def em_experiment(args, scene: str, scene_dir: str, logs: dict, out) -> dict:
 
 def format_scene_average(results: dict) -> str:
     """Average each row's column means over scenes (the ETH/UCY convention)."""
-    from wta_pruner.core.evaluation import COLUMNS
+    from wta_pruner.workbench.evaluation import COLUMNS
     first = next(iter(results.values()))
     methods = [row['method'] for row in first['rows']]
     m = first['settings']['num_modes']

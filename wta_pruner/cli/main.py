@@ -41,7 +41,7 @@ def _init_ros(ros_args):
 def cmd_simulate(args) -> int:
     """Write the deterministic demo log."""
     from wta_pruner.ros.simulated_log import write_simulated_log
-    from wta_pruner.core.simulation import SimulationConfig
+    from wta_pruner.workbench.simulation import SimulationConfig
     config = SimulationConfig(seed=args.seed, duration_s=args.duration)
     summary = write_simulated_log(args.out, config, forecast_topic=args.forecast_topic,
                                   track_topic=args.track_topic)
@@ -129,7 +129,7 @@ def cmd_demo(args) -> int:
 
 def cmd_toy(args) -> int:
     """Run the paper's 2D example (its Figure 3) and write the six-panel figure."""
-    from wta_pruner.core.toy import NUM_MERGED, plot_toy, run_toy, WEIGHTS
+    from wta_pruner.workbench.toy import NUM_MERGED, plot_toy, run_toy, WEIGHTS
     result = run_toy(args.seed)
     plot_toy(result, args.out)
 

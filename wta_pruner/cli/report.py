@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 
-from wta_pruner.core.metrics import evaluate
-from wta_pruner.core.selection import normalize_probabilities
+from wta_pruner.workbench.metrics import evaluate
+from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.ros.log_data import forecast_batches, read_forecasts
 
 

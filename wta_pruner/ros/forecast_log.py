@@ -10,9 +10,9 @@ with a gap, so each scene keeps its own clock and ground truth follows from the 
 import numpy as np
 from std_msgs.msg import Header
 
-from wta_pruner.core.forecaster import local_frames, predict
-from wta_pruner.core.scenes import scene_grid
-from wta_pruner.core.simulation import BASE_TIME_NS
+from wta_pruner.workbench.forecaster import local_frames, predict
+from wta_pruner.workbench.scenes import scene_grid
+from wta_pruner.workbench.simulation import BASE_TIME_NS
 from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns, float32_field,
                                         pose_from_xy_heading, time_from_ns, uint8_field)
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC

@@ -17,7 +17,7 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 from std_msgs.msg import Header
 
-from wta_pruner.core.forecaster import CheckpointError, load_model, local_frames, predict
+from wta_pruner.workbench.forecaster import CheckpointError, load_model, local_frames, predict
 from wta_pruner.ros.conversions import (agent_forecast, agent_state_positions,
                                         duration_from_ns, pose_from_xy_heading, stamp_to_ns)
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC

@@ -11,8 +11,8 @@ from typing import Iterator, List, Optional
 
 import numpy as np
 
-from wta_pruner.core.tracks import TrackHistory
-from wta_pruner.core.validation import (check_forecast, check_sizes, INVALID_POSE,
+from wta_pruner.workbench.tracks import TrackHistory
+from wta_pruner.pruner.validation import (check_forecast, check_sizes, INVALID_POSE,
                                         valid_poses, valid_value_rows)
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
                                         stamp_to_ns)
@@ -72,7 +72,7 @@ def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBa
     """
     Split a ForecastArray into batches of agents with equal (M, T, time step, covs).
 
-    Agents that the node would reject (the checks of :mod:`wta_pruner.core.validation`:
+    Agents that the node would reject (the checks of :mod:`wta_pruner.pruner.validation`:
     sizes, values, current_pose) are left out and counted by reason in ``rejected``.
     """
     rejected = Counter() if rejected is None else rejected
@@ -137,7 +137,7 @@ def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
     returns (HeadData, number of forecasts skipped for another shape, no truth or invalid
     values).
     """
-    from wta_pruner.core.em_fit import HeadData
+    from wta_pruner.workbench.em_fit import HeadData
     chunks = {}
     invalid = Counter()
     skipped = 0

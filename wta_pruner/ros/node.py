@@ -46,9 +46,9 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import ColorRGBA, Float64, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from wta_pruner.core.budget import CostModel, SELECTIONS
-from wta_pruner.core.selection import METHODS
-from wta_pruner.core.validation import REASON_TEXT, REJECTION_REASONS
+from wta_pruner.pruner.budget import CostModel, SELECTIONS
+from wta_pruner.pruner.selection import METHODS
+from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
 from wta_pruner.ros.pruning import (CdrOutput, MessageOutput, observe_publish,
@@ -149,7 +149,7 @@ def load_em_head(path: str):
     """Load the EM head of ``em_head_path``; None for an empty path. HeadError if bad."""
     if not path:
         return None
-    from wta_pruner.core.em_head import load_head  # torch only when a head is used
+    from wta_pruner.pruner.em_head import load_head  # torch only when a head is used
     return load_head(path)
 
 

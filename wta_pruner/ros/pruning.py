@@ -3,12 +3,12 @@ A ForecastArray in, a pruned ForecastArray out: validation, batching, selection.
 
 Agents are grouped by (K, T, has covariances) after a per-agent check of their
 declared sizes; the values of each group are checked in one pass over the stacked
-arrays (:mod:`wta_pruner.core.validation` names the reason of any agent that fails),
-and each group goes through :func:`wta_pruner.core.selection.select` as one batch.
+arrays (:mod:`wta_pruner.pruner.validation` names the reason of any agent that fails),
+and each group goes through :func:`wta_pruner.pruner.selection.select` as one batch.
 The output keeps the input header and the input order of the agents not rejected.
 
 Under a latency budget (a :class:`Timing` with a deadline) each batch runs the best
-method whose predicted cost fits the time left (:mod:`wta_pruner.core.budget`), merge
+method whose predicted cost fits the time left (:mod:`wta_pruner.pruner.budget`), merge
 stops between iterations when time runs out, and every batch's measured costs train
 the cost model, budget or not.
 """
@@ -20,11 +20,11 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
-from wta_pruner.core import selection as core_selection
-from wta_pruner.core.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
+from wta_pruner.pruner import selection as core_selection
+from wta_pruner.pruner.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
                                     requested_method, STAGE_MERGE_ITERATION,
                                     STAGE_MERGE_TAIL, STAGE_OUTPUT, STAGE_PUBLISH)
-from wta_pruner.core.validation import (check_forecast, check_limits, check_sizes,
+from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
                                         DUPLICATE_AGENT_ID, finite_rows, HEAD_MISMATCH,
                                         INVALID_POSE, NON_FINITE_OUTPUT, PROCESSING_FAILED,
                                         valid_poses, valid_value_rows)
@@ -235,7 +235,7 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
     result: :class:`MessageOutput` (a ForecastArray) or :class:`CdrOutput` (an
     :class:`~wta_pruner.ros.forecast_cdr.EncodedForecastArray`, for publishing raw).
 
-    With an EM ``head`` (:mod:`wta_pruner.core.em_head`), agents of a K, T and time step
+    With an EM ``head`` (:mod:`wta_pruner.pruner.em_head`), agents of a K, T and time step
     the head fits are rescored before selection; the others keep their weights, or are
     rejected as ``head_mismatch`` when ``config.strict``. ``timing`` gives the clock,
     the cost model to train and use, and the deadline (see the module docstring);
@@ -306,7 +306,7 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
     for (num_modes, num_steps, has_covariances), members, positions, probabilities, \
             covariances, poses, steps in batches:
         if head is not None:
-            from wta_pruner.core.em_head import fits
+            from wta_pruner.pruner.em_head import fits
             fitting = fits(head.config, num_modes, num_steps, steps)
             if config.strict and not fitting.all():
                 rejections += [(members[row][0], HEAD_MISMATCH)
@@ -402,7 +402,7 @@ def _rescored(head, positions: np.ndarray, probabilities: np.ndarray, poses: np.
     A row whose new weights are not finite keeps its own, as do all rows when the head
     raises (the error goes to ``errors``).
     """
-    from wta_pruner.core.em_head import rescore
+    from wta_pruner.pruner.em_head import rescore
     done = np.zeros(len(fitting), dtype=bool)
     try:
         new = rescore(head, positions[fitting], probabilities[fitting], poses[fitting, :2],

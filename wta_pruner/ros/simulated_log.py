@@ -1,8 +1,8 @@
-"""The demo log: :mod:`wta_pruner.core.simulation` written as a rosbag2-style MCAP file."""
+"""The demo log: :mod:`wta_pruner.workbench.simulation` written as a rosbag2-style MCAP file."""
 
 import heapq
 
-from wta_pruner.core.simulation import simulate, SimulationConfig
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import forecast_frame_to_msg, track_frame_to_msg
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.mcap_log import LogWriter

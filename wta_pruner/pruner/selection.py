@@ -16,6 +16,8 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from wta_pruner.pruner.weights import normalize_probabilities
+
 GREEDY = 'greedy'
 NMS = 'nms'
 MERGE = 'merge'
@@ -48,17 +50,6 @@ class Selection:
     def num_modes(self) -> int:
         """M, the number of kept modes per agent."""
         return self.probabilities.shape[1]
-
-
-def normalize_probabilities(probabilities: np.ndarray) -> np.ndarray:
-    """Scale each row to sum to 1; a row of zeros becomes uniform."""
-    p = np.asarray(probabilities, dtype=np.float64)
-    total = p.sum(axis=-1, keepdims=True)
-    if total.size and total.min() > 0.0:  # the usual case, without the masked passes
-        return p / total
-    uniform = np.full_like(p, 1.0 / max(p.shape[-1], 1))
-    with np.errstate(invalid='ignore', divide='ignore'):
-        return np.where(total > 0.0, p / np.where(total > 0.0, total, 1.0), uniform)
 
 
 def order_by_probability(probabilities: np.ndarray) -> np.ndarray:

@@ -16,6 +16,8 @@ from typing import Optional
 
 import numpy as np
 
+from wta_pruner.pruner.weights import log_weights, logsumexp
+
 LOG_TWO_PI = float(np.log(2.0 * np.pi))
 
 
@@ -43,23 +45,6 @@ def trajectory_log_likelihood(positions: np.ndarray, covariances: Optional[np.nd
     per_step = -(0.5 * quadratic + np.log(sigma_x) + np.log(sigma_y)
                  + 0.5 * np.log(one_minus) + LOG_TWO_PI)
     return (per_step * valid[:, None, :]).sum(axis=-1)
-
-
-def logsumexp(values: np.ndarray, axis: int = -1, keepdims: bool = False) -> np.ndarray:
-    """Return log(sum(exp(values))) along ``axis`` without overflow or underflow."""
-    peak = np.max(values, axis=axis, keepdims=True)
-    peak = np.where(np.isfinite(peak), peak, 0.0)
-    total = np.log(np.sum(np.exp(values - peak), axis=axis, keepdims=True)) + peak
-    return total if keepdims else np.squeeze(total, axis=axis)
-
-
-def log_weights(probabilities: np.ndarray) -> np.ndarray:
-    """Log of weights normalised per row; all-zero rows count as uniform."""
-    p = np.asarray(probabilities, dtype=np.float64)
-    total = p.sum(axis=-1, keepdims=True)
-    p = np.where(total > 0, p / np.where(total > 0, total, 1.0), 1.0 / p.shape[-1])
-    with np.errstate(divide='ignore'):
-        return np.log(p)
 
 
 def responsibilities(positions: np.ndarray, probabilities: np.ndarray,

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import math
 from typing import Callable, Dict, Hashable, Optional
 
-from wta_pruner.core.selection import GREEDY, MERGE, METHODS, NMS
+from wta_pruner.pruner.selection import GREEDY, MERGE, METHODS, NMS
 
 AUTO = 'auto'
 SELECTIONS = METHODS + (AUTO,)

@@ -61,8 +61,8 @@ from typing import Optional
 import numpy as np
 import torch
 
-from wta_pruner.core.em import responsibilities
-from wta_pruner.core.selection import select
+from wta_pruner.workbench.em import responsibilities
+from wta_pruner.pruner.selection import select
 
 MEANS = np.array([[0.0, 0.0], [8.0, 0.0], [1.0, 7.5]])
 COVARIANCES = np.array([
@@ -252,7 +252,7 @@ def em_weights(samples: np.ndarray, means: np.ndarray, weights: np.ndarray,
     """
     Return the weights (K,) after one EM step with fixed means and isotropic ``sigma``.
 
-    The E-step is the project's own (:func:`wta_pruner.core.em.responsibilities`, in log
+    The E-step is the project's own (:func:`wta_pruner.workbench.em.responsibilities`, in log
     space) with each sample as a one-step ground truth; the new weights are the mean
     responsibilities over the samples.
     """
@@ -267,7 +267,7 @@ def merge_modes(means: np.ndarray, weights: np.ndarray, num_merged: int = NUM_ME
     """
     Merge K modes into ``num_merged`` by probability-weighted K-means on the modes.
 
-    This is the pruner's own merge (:func:`wta_pruner.core.selection.select`) on
+    This is the pruner's own merge (:func:`wta_pruner.pruner.selection.select`) on
     one-step "trajectories": NMS seeds at ``radius``, each mode to its nearest centre, a
     centre the weight-averaged mean of its members and its weight their total mass.
     """

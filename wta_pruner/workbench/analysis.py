@@ -9,7 +9,7 @@ of the true final point carry. Final points are taken at each agent's last valid
 
 import numpy as np
 
-from wta_pruner.core.selection import normalize_probabilities
+from wta_pruner.pruner.weights import normalize_probabilities
 
 
 def last_valid_points(modes: np.ndarray, ground_truth: np.ndarray, valid: np.ndarray) -> tuple:

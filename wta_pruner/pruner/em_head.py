@@ -9,7 +9,7 @@ log p_k + d_k: the head is equivariant to the order of the modes, never moves a
 trajectory, and gives back the original weights when its correction is zero.
 
 It is trained with the soft cross-entropy -sum_k w_k log p'_k against the E-step
-responsibilities w (:mod:`wta_pruner.core.em`). Torch on the CPU; no ROS.
+responsibilities w (:mod:`wta_pruner.workbench.em`). Torch on the CPU; no ROS.
 """
 
 from dataclasses import asdict, dataclass, field
@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from wta_pruner.core.em import log_weights
+from wta_pruner.pruner.weights import log_weights
 
 FORMAT_VERSION = 1
 FEATURE_SET = 'local-trajectory+log-weight+rank+density-v1'

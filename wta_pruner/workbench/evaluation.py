@@ -1,7 +1,7 @@
 """
 Evaluation of kept modes against the ground truth: the columns of the paper's tables.
 
-Shapes, as in :mod:`wta_pruner.core.metrics`: ``modes`` (N, M, T, 2), ``probabilities``
+Shapes, as in :mod:`wta_pruner.workbench.metrics`: ``modes`` (N, M, T, 2), ``probabilities``
 (N, M) (any non-negative scale; normalised here over the M kept modes, all-zero rows
 count as uniform), ``covariances`` None or (N, M, T, 3) as [sigma_x, sigma_y, rho],
 ``truth`` (N, T, 2), ``valid`` (N, T) bool. Steps that are not valid are ignored; an
@@ -9,7 +9,7 @@ agent without a valid step gets NaN in every column and is left out of the summa
 
 Columns (per agent):
 
-- ``brier_min_fde``, ``min_ade``, ``min_fde``: :func:`wta_pruner.core.metrics.evaluate`.
+- ``brier_min_fde``, ``min_ade``, ``min_fde``: :func:`wta_pruner.workbench.metrics.evaluate`.
 - ``miss``: 1.0 / 0.0 by one of :data:`MISS_RATES` (:func:`miss`).
 - ``nll``: -log sum_m p_m prod_t N(y_t | mu_mt, S_mt) over the valid steps, the
   trajectory-level mixture of the kept modes (nats per trajectory); ``nll_top1``: the
@@ -25,9 +25,9 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.core.em import log_weights, logsumexp, trajectory_log_likelihood
-from wta_pruner.core.metrics import displacement_errors, evaluate, MISS_THRESHOLD_M
-from wta_pruner.core.selection import normalize_probabilities
+from wta_pruner.pruner.weights import log_weights, logsumexp, normalize_probabilities
+from wta_pruner.workbench.em import trajectory_log_likelihood
+from wta_pruner.workbench.metrics import displacement_errors, evaluate, MISS_THRESHOLD_M
 
 ARGOVERSE = 'argoverse'
 NUSCENES = 'nuscenes'

@@ -1,7 +1,7 @@
 """
 Tracks of one scene on a common time grid, and the forecast instants they allow.
 
-A scene's tracks (uniformly sampled, see :mod:`wta_pruner.core.datasets`) become one
+A scene's tracks (uniformly sampled, see :mod:`wta_pruner.workbench.datasets`) become one
 dense (agents, grid steps, 2) array with NaN where an agent is not observed. From it
 come the observed states at every grid step and every (agent, step) that has a full
 history of H consecutive observations ending there: the forecast instants.

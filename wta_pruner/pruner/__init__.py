@@ -1,0 +1,8 @@
+"""
+The online pruner: everything the node runs on a message, as plain arrays, no ROS.
+
+:mod:`.methods` registers the selection methods, :mod:`.selection` holds their kernels,
+:mod:`.validation` the input checks, :mod:`.em_head` the EM probability head's inference,
+:mod:`.budget` the latency budget, and :mod:`.pipeline` puts them together:
+``prune(batch, config, ...)``, one message's agents in, the kept modes out.
+"""
