@@ -18,8 +18,9 @@ from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
-from wta_pruner.ros.pruning import (parse_selection, prune_forecast_array, PruningConfig,
-                                    selection_shape, Timing)
+from wta_pruner.pruner.pipeline import (parse_selection, PruningConfig, selection_shape,
+                                        Timing)
+from wta_pruner.ros.pruning import prune_forecast_array
 from wta_pruner_msgs.msg import ForecastArray
 
 DIAGNOSTIC_KEYS = ('budget_fallbacks', 'budget_overruns', 'budget_merges_stopped',

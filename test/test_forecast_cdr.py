@@ -11,8 +11,8 @@ from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_fr
 from wta_pruner.ros.forecast_cdr import (AGENT_FIELDS, CdrError, decode_forecast_array,
                                          encode_forecast_array, is_little_endian_cdr,
                                          OutputAgent)
-from wta_pruner.ros.pruning import (CdrOutput, MessageOutput, prune_forecast_array,
-                                    PruningConfig)
+from wta_pruner.pruner.pipeline import PruningConfig
+from wta_pruner.ros.pruning import CdrOutput, MessageOutput, prune_forecast_array
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 
 

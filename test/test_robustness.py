@@ -16,11 +16,12 @@ from wta_pruner.pruner import selection as core_selection
 from wta_pruner.pruner.budget import CostModel
 from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
                                      rescore, save_head)
-from wta_pruner.ros import pruning
 from wta_pruner.ros.conversions import float32_field, float32_values, heading_of
 from wta_pruner.ros.forecast_cdr import decode_forecast_array
 from wta_pruner.ros.node import WtaPrunerNode
-from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array, PruningConfig
+from wta_pruner.pruner import pipeline
+from wta_pruner.pruner.pipeline import PruningConfig
+from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 
 STEPS = 12  # forecast_message: K = 64, time step 0.1 s
@@ -271,7 +272,7 @@ def test_the_cost_model_keeps_a_bounded_number_of_shapes():
     assert costs.predict('greedy', (0,), 1) == 0.002
     assert costs.predict('greedy', (3999,), 1) == 0.001
     assert costs.predict('greedy', (5,), 1) is None
-    timing = pruning.Timing()
+    timing = pipeline.Timing()
     for steps in range(1, 400):  # distinct (K, T) shapes, as over DDS
         prune_forecast_array(forecast_message(1, steps, seed=steps), PruningConfig(),
                              timing=timing)
@@ -327,7 +328,7 @@ def test_errors_inside_pruning_are_survived_counted_and_answered(captured, tmp_p
 
     def broken_everything(*args, **kwargs):
         raise KeyError('a bug before the batches')
-    monkeypatch.setattr(pruning, 'check_limits', broken_everything)
+    monkeypatch.setattr(pipeline, 'check_limits', broken_everything)
     before = len(node.published)
     assert np.isnan(node.node.process_serialized(serialize_message(msg)))
     assert len(node.published) == before

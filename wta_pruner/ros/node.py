@@ -51,8 +51,9 @@ from wta_pruner.pruner.selection import METHODS
 from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
+from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.ros.pruning import (CdrOutput, MessageOutput, observe_publish,
-                                    prune_forecast_array, PruningConfig, Timing)
+                                    prune_forecast_array)
 from wta_pruner_msgs.msg import ForecastArray
 
 NODE_NAME = 'wta_pruner'

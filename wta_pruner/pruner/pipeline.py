@@ -1,0 +1,418 @@
+"""
+The pruning pipeline, as arrays: one message's agents in, the kept modes out.
+
+:class:`AgentBatch` is what a decoder makes of one message: per agent its id, declared
+K and T, time step, current pose and flat arrays. :func:`prune` validates them (sizes
+per agent; values, poses and limits in one pass per group of agents with the same K, T
+and covariances), rescores every group with the EM head where it fits, plans each
+group's method under the latency budget, and selects. Kept agents go to ``emit`` in
+input order within each group (or into the result); the output order is the input
+order of the agents not rejected.
+
+Under a latency budget (a :class:`Timing` with a deadline) each batch runs the best
+method whose predicted cost fits the time left (:mod:`wta_pruner.pruner.budget`), merge
+stops between iterations when time runs out, and every batch's measured costs train
+the cost model, budget or not. No ROS: the node's adapter
+(:mod:`wta_pruner.ros.pruning`) decodes into an :class:`AgentBatch` and encodes what
+``emit`` receives.
+"""
+
+from dataclasses import dataclass, field
+import re
+import time
+from typing import Callable, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from wta_pruner.pruner import selection as core_selection
+from wta_pruner.pruner.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
+                                      requested_method, STAGE_MERGE_ITERATION,
+                                      STAGE_MERGE_TAIL, STAGE_OUTPUT, STAGE_PUBLISH)
+from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
+                                          DUPLICATE_AGENT_ID, finite_rows, HEAD_MISMATCH,
+                                          INVALID_POSE, NON_FINITE_OUTPUT, PROCESSING_FAILED,
+                                          valid_poses, valid_value_rows)
+
+
+@dataclass(frozen=True)
+class PruningConfig:
+    """Selection settings, as the node's parameters carry them."""
+
+    selection: str = core_selection.MERGE  # greedy | nms | merge | auto
+    num_modes: int = 6
+    nms_distance_m: float = 2.5
+    merge_max_iterations: int = 10
+    strict: bool = False  # reject, rather than pass on unrescored, agents the head does not fit
+    latency_budget_ms: float = 0.0  # received to published; 0: no budget
+    # Per-message limits: the work one message can cause is bounded by them.
+    max_agents: int = 256
+    max_input_modes: int = 128
+    max_mode_steps: int = 16384  # K * T of one agent
+
+
+@dataclass
+class Timing:
+    """The clock, the cost model its measurements train, and the message's deadline."""
+
+    clock: Clock = time.perf_counter
+    costs: CostModel = field(default_factory=CostModel)
+    deadline_s: Optional[float] = None  # on ``clock``; None: no budget
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What ran on one batch of agents (one K, T, covariances group)."""
+
+    method: str
+    agents: int
+    iterations: int = 0
+    stopped: bool = False  # merge cut short by the deadline
+    fallback: bool = False  # the budget chose a cheaper method than requested
+    overrun: bool = False  # nothing fitted the time left: greedy, published late
+    error: bool = False  # the planned method raised: greedy instead
+
+
+@dataclass
+class PruneResult:
+    """What happened to each input agent, and the output's ``selection`` text."""
+
+    selection: str = ''
+    rejections: List[Tuple[str, str]] = field(default_factory=list)  # (agent_id, reason)
+    agents_in: int = 0
+    agents_out: int = 0
+    kept: dict = field(default_factory=dict)  # index -> (positions, probabilities, covs)
+    rescored: int = 0  # agents whose weights the EM head replaced
+    not_rescored: int = 0  # agents passed on with their own weights: the head did not fit
+    rescore_failed: int = 0  # agents passed on with their own weights: rescoring failed
+    outcomes: List[BatchOutcome] = field(default_factory=list)
+    # (stage, exception) of every unexpected error that was survived: 'rescore', 'select'.
+    errors: List[Tuple[str, BaseException]] = field(default_factory=list)
+    output: object = None  # what an adapter built from ``kept`` (a message, its bytes)
+
+    @property
+    def fallback(self) -> bool:
+        """Return true when the budget made any batch fall back or overrun."""
+        return any(o.fallback or o.overrun for o in self.outcomes)
+
+    @property
+    def stopped(self) -> bool:
+        """Return true when the deadline cut any batch's merge short."""
+        return any(o.stopped for o in self.outcomes)
+
+
+@dataclass
+class AgentBatch:
+    """
+    One message's agent forecasts as arrays; ragged: each agent has its own K and T.
+
+    Sequences of N: ``agent_ids``, declared ``num_modes`` K and ``num_steps`` T, and the
+    flat float arrays ``positions`` (K*T*2), ``covariances`` (empty or K*T*3) and
+    ``probabilities`` (K), unchecked; arrays ``step_s`` (N,) (time steps, seconds) and
+    ``poses`` (N, 7) (current_pose as [x, y, z, qx, qy, qz, qw]).
+    """
+
+    agent_ids: Sequence[str]
+    num_modes: Sequence[int]
+    num_steps: Sequence[int]
+    step_s: np.ndarray
+    poses: np.ndarray
+    positions: Sequence[np.ndarray]
+    covariances: Sequence[np.ndarray]
+    probabilities: Sequence[np.ndarray]
+
+    def __len__(self) -> int:
+        """Return N, the number of agents."""
+        return len(self.agent_ids)
+
+
+Emit = Callable[[int, np.ndarray, np.ndarray, Optional[np.ndarray]], None]
+
+
+def describe_method(outcome: BatchOutcome, nms_distance_m: float) -> str:
+    """
+    Format what ran on a batch: 'nms(2.5 m)', 'merge(4 it)', 'greedy'.
+
+    Budget tags follow the details: 'merge(2 it, budget)' (stopped by the deadline),
+    'nms(2.5 m, fallback)', 'greedy(fallback)', 'greedy(overrun)'.
+    """
+    details = {core_selection.NMS: [f'{nms_distance_m:g} m'],
+               core_selection.MERGE: [f'{outcome.iterations} it']}.get(outcome.method, [])
+    if outcome.stopped:
+        details.append('budget')
+    if outcome.error:
+        details.append('error')
+    elif outcome.overrun:
+        details.append('overrun')
+    elif outcome.fallback:
+        details.append('fallback')
+    return outcome.method + (f'({", ".join(details)})' if details else '')
+
+
+def describe_selection(config: PruningConfig, iterations: int, rescored: int = 0,
+                       not_rescored: int = 0, outcomes: Optional[List[BatchOutcome]] = None
+                       ) -> str:
+    """
+    Format the output's ``selection`` string: rescoring, method and what it used.
+
+    Batches with the same outcome share one entry (merge with the most iterations any
+    of them took); batches that differ, as under a budget, give entries joined by '; '.
+    Without ``outcomes`` the requested method is described with ``iterations``.
+    """
+    if not outcomes:
+        outcomes = [BatchOutcome(requested_method(config.selection), 0, iterations)]
+    entries = {}
+    for outcome in outcomes:
+        key = (outcome.method, outcome.stopped, outcome.fallback, outcome.overrun,
+               outcome.error)
+        if key not in entries or outcome.iterations > entries[key].iterations:
+            entries[key] = outcome
+    method = '; '.join(describe_method(o, config.nms_distance_m) for o in entries.values())
+    if rescored and not_rescored:
+        return f'em(partial: {not_rescored} not rescored)+{method}'
+    return f'em+{method}' if rescored else method
+
+
+_ENTRY = re.compile(r'(greedy|nms|merge)(?:\(([^()]*)\))?$')
+_RESCORING = re.compile(r'em(?:\(partial: \d+ not rescored\))?\+')
+
+
+def parse_selection(text: str) -> tuple:
+    """
+    Split a ``selection`` string into (rescoring prefix, [(method, [details]), ...]).
+
+    ValueError when ``text`` is not of the form :func:`describe_selection` writes.
+    """
+    prefix = _RESCORING.match(text)
+    rest = text[prefix.end():] if prefix else text
+    entries = []
+    for part in rest.split('; '):
+        match = _ENTRY.match(part)
+        if match is None:
+            raise ValueError(f'not a selection string: {text!r}')
+        details = [d for d in (match.group(2) or '').split(', ') if d]
+        entries.append((match.group(1), details))
+    return (prefix.group(0) if prefix else ''), entries
+
+
+def _headings(poses: np.ndarray) -> np.ndarray:
+    """Yaw (N,) of (N, 7) poses [x, y, z, qx, qy, qz, qw], as ``heading_of`` gives it."""
+    qx, qy, qz, qw = poses[:, 3], poses[:, 4], poses[:, 5], poses[:, 6]
+    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def selection_shape(num_input: int, num_steps: int, has_covariances: bool,
+                    num_kept: int) -> tuple:
+    """Return the cost model's shape key of a batch's selection: (K, T, covariances, M)."""
+    return (int(num_input), int(num_steps), bool(has_covariances), int(num_kept))
+
+
+def _output_values(agents: int, num_modes: int, num_steps: int, has_covariances: bool) -> int:
+    """Count the float values the output messages of a batch carry: the output cost's size."""
+    return agents * num_modes * (num_steps * (5 if has_covariances else 2) + 1)
+
+
+def _plan(config: PruningConfig, timing: Timing, shape: tuple, count: int,
+          reserve_s: float) -> Plan:
+    if timing.deadline_s is None:
+        return plan_selection(config.selection, None, None)
+    time_left = timing.deadline_s - timing.clock() - reserve_s
+    return plan_selection(config.selection, time_left,
+                          lambda method: timing.costs.method_cost(method, shape, count))
+
+
+def prune(batch: AgentBatch, config: PruningConfig, head=None,
+          timing: Optional[Timing] = None, emit: Optional[Emit] = None) -> PruneResult:
+    """
+    Prune every valid agent of ``batch`` to ``config.num_modes`` modes.
+
+    Each kept agent goes to ``emit(index, positions (M, T, 2), probabilities (M,),
+    covariances (M, T, 3) or None)``, timed as the output stage of the budget; without
+    ``emit`` the kept arrays are in ``result.kept`` by input index.
+
+    With an EM ``head`` (:mod:`wta_pruner.pruner.em_head`), agents of a K, T and time step
+    the head fits are rescored before selection; the others keep their weights, or are
+    rejected as ``head_mismatch`` when ``config.strict``. ``timing`` gives the clock,
+    the cost model to train and use, and the deadline (see the module docstring);
+    without one, a private model on ``time.perf_counter`` and no deadline.
+
+    Nothing raised while rescoring or selecting a batch escapes: rescoring that fails
+    leaves the agents their own weights, a method that fails is replaced by greedy, and
+    an agent whose result is not finite in float32 is rejected (``non_finite_output``);
+    each such error is in ``errors``.
+    """
+    timing = timing or Timing()
+    result = PruneResult(agents_in=len(batch))
+    if emit is None:
+        def emit(index, positions, probabilities, covariances):
+            result.kept[index] = (positions, probabilities, covariances)
+    rejections = []
+    errors = []
+    groups = {}
+    seen_ids = set()
+    for index, agent_id in enumerate(batch.agent_ids):
+        num_modes, num_steps = int(batch.num_modes[index]), int(batch.num_steps[index])
+        reason = check_limits(index, num_modes, num_steps, config.max_agents,
+                              config.max_input_modes, config.max_mode_steps)
+        if reason is None and agent_id in seen_ids:
+            reason = DUPLICATE_AGENT_ID
+        seen_ids.add(agent_id)
+        if reason is None:  # values are checked per batch below
+            positions = batch.positions[index]
+            covariances = batch.covariances[index]
+            probabilities = batch.probabilities[index]
+            reason = check_sizes(num_modes, num_steps, positions, covariances, probabilities)
+        if reason is not None:
+            rejections.append((index, reason))
+            continue
+        key = (num_modes, num_steps, covariances.size > 0)
+        groups.setdefault(key, []).append((index, positions, covariances, probabilities))
+
+    batches = []
+    for (num_modes, num_steps, has_covariances), members in groups.items():
+        positions = np.stack([m[1] for m in members]).reshape(-1, num_modes, num_steps, 2)
+        probabilities = np.stack([m[3] for m in members])
+        covariances = None
+        if has_covariances:
+            covariances = np.stack([m[2] for m in members]).reshape(-1, num_modes, num_steps, 3)
+        rows = [m[0] for m in members]
+        poses = np.asarray(batch.poses, dtype=np.float64).reshape(-1, 7)[rows]
+        steps = np.asarray(batch.step_s, dtype=np.float64)[rows]
+        valid = valid_value_rows(positions, covariances, probabilities)
+        pose_ok = valid_poses(poses)
+        if not (valid & pose_ok).all():
+            for row in np.flatnonzero(~(valid & pose_ok)):
+                index, *arrays = members[row]
+                reason = (check_forecast(num_modes, num_steps, *arrays)
+                          if not valid[row] else INVALID_POSE)
+                rejections.append((index, reason))
+            valid &= pose_ok
+            members = [m for m, ok in zip(members, valid) if ok]
+            positions, probabilities = positions[valid], probabilities[valid]
+            covariances = None if covariances is None else covariances[valid]
+            poses, steps = poses[valid], steps[valid]
+        if members:
+            batches.append(((num_modes, num_steps, has_covariances), members, positions,
+                            probabilities, covariances, poses, steps))
+
+    kept = 0
+    outcomes = []
+    rescored = not_rescored = rescore_failed = 0
+    output_count = config.num_modes
+    remaining_values = sum(_output_values(len(b[1]), min(output_count, b[0][0]), b[0][1],
+                                          b[0][2]) for b in batches)
+    for (num_modes, num_steps, has_covariances), members, positions, probabilities, \
+            covariances, poses, steps in batches:
+        if head is not None:
+            from wta_pruner.pruner.em_head import fits
+            fitting = fits(head.config, num_modes, num_steps, steps)
+            if config.strict and not fitting.all():
+                rejections += [(members[row][0], HEAD_MISMATCH)
+                               for row in np.flatnonzero(~fitting)]
+                remaining_values -= _output_values(int((~fitting).sum()),
+                                                   min(output_count, num_modes), num_steps,
+                                                   has_covariances)
+                members = [m for m, ok in zip(members, fitting) if ok]
+                positions, probabilities = positions[fitting], probabilities[fitting]
+                covariances = None if covariances is None else covariances[fitting]
+                poses, fitting = poses[fitting], fitting[fitting]
+                if not members:
+                    continue
+            not_rescored += int((~fitting).sum())
+            if fitting.any():
+                probabilities, done = _rescored(head, positions, probabilities, poses,
+                                                fitting, errors)
+                rescored += int(done.sum())
+                rescore_failed += int((fitting & ~done).sum())
+        count = len(members)
+        kept_modes = min(output_count, num_modes)
+        shape = selection_shape(num_modes, num_steps, has_covariances, kept_modes)
+        # What must still follow this batch's selection: the output messages of this and
+        # the later batches, and publishing them.
+        reserve = sum(timing.costs.predict(stage, (), remaining_values) or 0.0
+                      for stage in (STAGE_OUTPUT, STAGE_PUBLISH))
+        plan = _plan(config, timing, shape, count, reserve)
+        monitor = None
+        if plan.method == core_selection.MERGE:
+            monitor = MergeMonitor(
+                timing.clock, timing.deadline_s,
+                timing.costs.predict(STAGE_MERGE_ITERATION, shape, count),
+                reserve + (timing.costs.predict(STAGE_MERGE_TAIL, shape, count) or 0.0))
+        started = timing.clock()
+        failed = False
+        try:
+            selected_modes = core_selection.select(
+                positions, probabilities, covariances, method=plan.method,
+                num_modes=config.num_modes, nms_distance=config.nms_distance_m,
+                merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
+        except Exception as error:  # a bug must cost this batch its method, not the node
+            errors.append(('select', error))
+            failed = True
+            try:
+                selected_modes = core_selection.select(positions, probabilities, covariances,
+                                               method=core_selection.GREEDY,
+                                               num_modes=config.num_modes)
+            except Exception as second:
+                errors.append(('select', second))
+                rejections += [(m[0], PROCESSING_FAILED) for m in members]
+                remaining_values -= _output_values(count, kept_modes, num_steps,
+                                                   has_covariances)
+                continue
+        selected = timing.clock()
+        if num_modes > config.num_modes and not failed:  # K <= M: no method's cost
+            if monitor is not None:
+                monitor.observe(timing.costs, shape, count, started, selected)
+            else:
+                timing.costs.observe(plan.method, shape, count, selected - started)
+        outcomes.append(BatchOutcome(
+            core_selection.GREEDY if failed else plan.method, count, selected_modes.iterations,
+            selected_modes.stopped, plan.fallback or failed, plan.overrun, failed))
+        # Nothing non-finite is published: huge but valid inputs can overflow float32.
+        finite = finite_rows(selected_modes.positions, selected_modes.probabilities,
+                             selected_modes.covariances)
+        for row, member in enumerate(members):
+            if not finite[row]:
+                rejections.append((member[0], NON_FINITE_OUTPUT))
+                continue
+            emit(member[0], selected_modes.positions[row], selected_modes.probabilities[row],
+                 None if selected_modes.covariances is None
+                 else selected_modes.covariances[row])
+            kept += 1
+        values = _output_values(count, kept_modes, num_steps, has_covariances)
+        timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)
+        remaining_values -= values
+
+    # Rejections in input order, as a per-agent pass gives them.
+    result.rejections = [(batch.agent_ids[index], reason)
+                         for index, reason in sorted(rejections)]
+    iterations = max((o.iterations for o in outcomes), default=0)
+    result.selection = describe_selection(config, iterations, rescored,
+                                          not_rescored + rescore_failed, outcomes)
+    result.agents_out = kept
+    result.rescored, result.not_rescored = rescored, not_rescored
+    result.rescore_failed, result.outcomes, result.errors = rescore_failed, outcomes, errors
+    return result
+
+
+def _rescored(head, positions: np.ndarray, probabilities: np.ndarray, poses: np.ndarray,
+              fitting: np.ndarray, errors: list) -> tuple:
+    """
+    Return the weights with the ``fitting`` rows rescored, and which rows were (N,) bool.
+
+    A row whose new weights are not finite keeps its own, as do all rows when the head
+    raises (the error goes to ``errors``).
+    """
+    from wta_pruner.pruner.em_head import rescore
+    done = np.zeros(len(fitting), dtype=bool)
+    try:
+        new = rescore(head, positions[fitting], probabilities[fitting], poses[fitting, :2],
+                      _headings(poses[fitting]))
+    except Exception as error:  # a bug in the head must cost the agents their rescoring only
+        errors.append(('rescore', error))
+        return probabilities, done
+    with np.errstate(invalid='ignore'):
+        usable = np.isfinite(new).all(axis=1) & (new.sum(axis=1) > 0)
+    rows = np.flatnonzero(fitting)[usable]
+    weights = probabilities.astype(np.float64)
+    weights[rows] = new[usable]
+    done[rows] = True
+    return weights, done
