@@ -9,18 +9,18 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 
-from wta_pruner.cli.bench import forecast_message
 from wta_pruner.pruner.budget import (AUTO, CostModel, MergeMonitor, Plan, plan_selection,
-                                    STAGE_GREEDY, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL,
-                                    STAGE_NMS)
-from wta_pruner.pruner.selection import merge_modes, nms_indices, select
+                                      STAGE_GREEDY, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL,
+                                      STAGE_NMS)
+from wta_pruner.pruner.methods import select
+from wta_pruner.pruner.pipeline import parse_selection, PruningConfig, selection_shape, Timing
+from wta_pruner.pruner.selection import merge_modes, nms_indices
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
-from wta_pruner.pruner.pipeline import (parse_selection, PruningConfig, selection_shape,
-                                        Timing)
 from wta_pruner.ros.pruning import prune_forecast_array
+from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 DIAGNOSTIC_KEYS = ('budget_fallbacks', 'budget_overruns', 'budget_merges_stopped',

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from wta_pruner.pruner import validation
+from wta_pruner.pruner.methods import select
 from wta_pruner.workbench.metrics import displacement_errors, evaluate
-from wta_pruner.pruner.selection import select
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.workbench.tracks import TrackHistory
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from wta_pruner.workbench.datasets import (concat_windows, ETH_UCY_SCENES, eth_ucy_split,
-                                      make_windows, read_csv_tracks, read_eth_ucy,
-                                      resample_track, split_tracks, Track, Windows)
+                                           make_windows, read_csv_tracks, read_eth_ucy,
+                                           resample_track, split_tracks, Track, Windows)
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 ETH_UCY = ROOT.parent / 'shared' / 'data' / 'eth_ucy'

@@ -8,16 +8,16 @@ import pytest
 from rclpy.parameter import Parameter
 import torch
 
-from wta_pruner.workbench.em import entropy, responsibilities, trajectory_log_likelihood
-from wta_pruner.workbench.em_fit import fit_head, split_by_track
 from wta_pruner.pruner.em_head import (head_features, HeadConfig, HeadError, kernel_densities,
-                                     load_head, ProbabilityHead, rescore, save_head,
-                                     TRAJECTORY_SAMPLES)
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
+                                       load_head, ProbabilityHead, rescore, save_head,
+                                       TRAJECTORY_SAMPLES)
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.log_data import load_forecasts_with_truth
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench.em import entropy, responsibilities, trajectory_log_likelihood
+from wta_pruner.workbench.em_fit import fit_head, split_by_track
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 SIM = SimulationConfig(seed=1, duration_s=60.0)

@@ -6,13 +6,12 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
-from wta_pruner.cli.bench import forecast_message
+from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.forecast_cdr import (AGENT_FIELDS, CdrError, decode_forecast_array,
-                                         encode_forecast_array, is_little_endian_cdr,
-                                         OutputAgent)
-from wta_pruner.pruner.pipeline import PruningConfig
+                                         encode_forecast_array, is_little_endian_cdr, OutputAgent)
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, prune_forecast_array
+from wta_pruner.ros.simulated_log import forecast_message
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 
 

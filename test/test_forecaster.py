@@ -8,8 +8,8 @@ import torch
 
 from wta_pruner.workbench.datasets import Track
 from wta_pruner.workbench.forecaster import (CheckpointError, ForecasterConfig, load_model,
-                                        local_frames, predict, save_model, to_local, to_world,
-                                        train_forecaster, wta_loss)
+                                             local_frames, predict, save_model, to_local, to_world,
+                                             train_forecaster, wta_loss)
 from wta_pruner.workbench.scenes import scene_grid
 
 

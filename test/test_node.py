@@ -12,13 +12,13 @@ from rclpy.duration import Duration as RclpyDuration
 from rclpy.parameter import Parameter
 from visualization_msgs.msg import Marker, MarkerArray
 
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_values,
                                         forecast_frame_to_msg, pose_from_xy_heading)
 from wta_pruner.ros.log_data import read_forecasts
 from wta_pruner.ros.mcap_log import LogReader
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 SMALL = SimulationConfig(seed=2, duration_s=10.0)

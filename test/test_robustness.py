@@ -11,17 +11,17 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 import torch
 
-from wta_pruner.cli.bench import forecast_message
-from wta_pruner.pruner import selection as core_selection
+from wta_pruner.pruner import methods as registry
+from wta_pruner.pruner import pipeline
 from wta_pruner.pruner.budget import CostModel
-from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
-                                     rescore, save_head)
+from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead, rescore,
+                                       save_head)
+from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros.conversions import float32_field, float32_values, heading_of
 from wta_pruner.ros.forecast_cdr import decode_forecast_array
 from wta_pruner.ros.node import WtaPrunerNode
-from wta_pruner.pruner import pipeline
-from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array
+from wta_pruner.ros.simulated_log import forecast_message
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 
 STEPS = 12  # forecast_message: K = 64, time step 0.1 s
@@ -255,8 +255,8 @@ def test_merged_covariances_overflowing_float32_are_computed_in_float64():
     positions = rng.normal(size=(2, 8, 3, 2)).astype(np.float32)
     covariances = np.tile(np.float32([1e20, 2e20, 0.1]), (2, 8, 3, 1))
     covariances[1] = [0.5, 0.5, 0.0]
-    result = core_selection.select(positions, rng.random((2, 8)), covariances,
-                                   method='merge', num_modes=2)
+    result = registry.select(positions, rng.random((2, 8)), covariances, method='merge',
+                             num_modes=2)
     assert np.isfinite(result.covariances).all()
     np.testing.assert_allclose(result.covariances[0, :, :, 0], 1e20, rtol=1e-3)
     np.testing.assert_allclose(result.covariances[0, :, :, 2], 0.1, atol=1e-3)
@@ -303,13 +303,13 @@ def test_errors_inside_pruning_are_survived_counted_and_answered(captured, tmp_p
     random_head(tmp_path / 'head')
     node = captured(em_head_path=str(tmp_path / 'head'), selection='merge', num_modes=3)
     msg = forecast_message(3, STEPS, seed=5)
-    real_select = core_selection.select
+    real_select = registry.select
 
     def broken_merge(*args, method, **kwargs):
         if method == 'merge':
             raise RuntimeError('a bug in merge')
         return real_select(*args, method=method, **kwargs)
-    monkeypatch.setattr(core_selection, 'select', broken_merge)
+    monkeypatch.setattr(registry, 'select', broken_merge)
     output = node.prune(msg)
     assert output.selection == 'em+greedy(error)' and len(output.agents) == 3
     assert_planner_ready(output)

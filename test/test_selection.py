@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
+from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.selection import (covariance_matrices, greedy_indices, merge_modes,
-                                       nms_indices, normalize_probabilities, select)
+                                         nms_indices)
+from wta_pruner.pruner.weights import normalize_probabilities
 
 
 def straight_modes(finals, num_steps=4):

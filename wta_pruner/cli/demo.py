@@ -12,85 +12,28 @@ The main job: the node, started as ``ros2 run`` would, prunes a replayed demo lo
 """
 
 import os
-import random
-import subprocess
 import sys
-import threading
 import time
 
-from ament_index_python.packages import get_package_prefix
 import numpy as np
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 
 from wta_pruner.cli.report import evaluate_log, format_table, plot_examples
-from wta_pruner.pruner.selection import METHODS
-from wta_pruner.workbench.simulation import SimulationConfig
+from wta_pruner.pruner import methods as registry
 from wta_pruner.ros.log_data import FORECAST_TYPE, load_tracks
 from wta_pruner.ros.mcap_log import LogReader, LogWriter
 from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
                                  DEFAULT_PROCESSING_TIME_TOPIC, NODE_NAME)
+from wta_pruner.ros.processes import (isolated_ros_environment, node_executable,
+                                      set_parameters, spin_in_background, start_node,
+                                      stop_node)
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.ros.transport import LogPlayer, TopicRecorder
+from wta_pruner.workbench.simulation import SimulationConfig
 
 READY_TIMEOUT_S = 20.0
-
-
-def node_executable() -> str:
-    """Where ``ros2 run wta_pruner wta_pruner_node`` finds the node."""
-    return os.path.join(get_package_prefix('wta_pruner'), 'lib', 'wta_pruner',
-                        'wta_pruner_node')
-
-
-def isolated_ros_environment() -> dict:
-    """Put DDS on loopback and on a domain of its own unless given; return the env."""
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 100)))
-    return dict(os.environ)
-
-
-def start_node(parameters: dict, env: dict) -> subprocess.Popen:
-    """Start the node process with ``--ros-args -p name:=value`` for each parameter."""
-    command = [node_executable(), '--ros-args']
-    for name, value in parameters.items():
-        command += ['-p', f'{name}:={value}']
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
-
-
-def spin_in_background(node: Node) -> SingleThreadedExecutor:
-    """Spin ``node`` in a daemon thread; shut the returned executor down to stop."""
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
-    return executor
-
-
-def stop_node(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
-    """Stop a node process with SIGTERM, and kill it if it has not ended in time."""
-    process.terminate()
-    try:
-        process.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
-
-
-def set_parameters(client: AsyncParameterClient, values: dict, timeout_s: float = 10.0):
-    """Set parameters on the remote node; raise RuntimeError when refused."""
-    future = client.set_parameters([Parameter(name, value=value)
-                                    for name, value in values.items()])
-    deadline = time.monotonic() + timeout_s
-    while not future.done() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    if not future.done():
-        raise RuntimeError(f'no answer from the node setting {values}')
-    for result in future.result().results:
-        if not result.successful:
-            raise RuntimeError(f'node refused {values}: {result.reason}')
 
 
 def record_one_method(node: Node, reader: LogReader, out_path: str, rate: float,
@@ -126,7 +69,7 @@ def run_demo(args) -> int:
     env = isolated_ros_environment()
     print(f'node: {node_executable()} (ROS_DOMAIN_ID={env["ROS_DOMAIN_ID"]}, '
           f'discovery on localhost)')
-    process = start_node({'selection': METHODS[0], 'num_modes': args.modes,
+    process = start_node({'selection': registry.names()[0], 'num_modes': args.modes,
                           'nms_distance_m': float(args.nms_distance),
                           'publish_markers': 'true'}, env)
     rclpy.init()
@@ -139,7 +82,7 @@ def run_demo(args) -> int:
         client = AsyncParameterClient(node, NODE_NAME)
         if not client.wait_for_services(timeout_sec=READY_TIMEOUT_S):
             raise RuntimeError('the node did not start (no parameter services)')
-        for method in METHODS:
+        for method in registry.names():
             set_parameters(client, {'selection': method})
             path = os.path.join(out_dir, f'output_{method}.mcap')
             counts = record_one_method(node, reader, path, args.rate, expected)

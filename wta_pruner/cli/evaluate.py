@@ -37,12 +37,12 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS, COLUMNS,
-                                        MISS_RATE_DEFINITIONS, MISS_RATES, table_row)
-from wta_pruner.pruner.selection import select
+from wta_pruner.pruner import methods as registry
+from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
+from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS, COLUMNS,
+                                             MISS_RATE_DEFINITIONS, MISS_RATES, table_row)
 
-METHODS = (('greedy', 'greedy'), ('nms', 'NMS'), ('merge', 'merging'))
 MERGE_SEEDINGS = ('nms', 'greedy')
 EM_SUFFIX = '+EM'
 MIN_HEADING_BASELINE_M = 0.1
@@ -194,9 +194,12 @@ def _example_candidate(example: Optional[dict], score: np.ndarray, positions, we
 
 def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
                  nms_distance: float = 1.0, miss_rate: str = 'argoverse', sigma_m: float = 1.0,
-                 merge_max_iterations: int = 10, merge_seeding: str = 'nms') -> Collected:
+                 merge_max_iterations: int = 10, merge_seeding: str = 'nms',
+                 methods=None) -> Collected:
     """
     Read the logs and score every selection per agent; see :func:`evaluate_logs`.
+
+    ``methods``: names of registered selection methods, all of them by default.
 
     ValueError for invalid settings or logs without any forecast that has ground truth;
     :class:`wta_pruner.ros.mcap_log.LogError` for unreadable logs.
@@ -211,9 +214,10 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
         from wta_pruner.pruner.em_head import load_head
         head_path = os.fspath(head)
         head = load_head(head_path)
-    rows = {label: _Row() for _, label in METHODS}
+    methods = registry.methods() if methods is None else tuple(map(registry.get, methods))
+    rows = {method.label: _Row() for method in methods}
     if head is not None:
-        rows.update({label + EM_SUFFIX: _Row() for _, label in METHODS})
+        rows.update({method.label + EM_SUFFIX: _Row() for method in methods})
     counts = {'logs': len(paths), 'messages': 0, 'forecasts': 0, 'skipped_no_truth': 0,
               'agents': 0, 'tracks': 0, 'rescored': 0, 'not_rescored': 0}
     notices = []
@@ -222,6 +226,8 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     example = None
     groups_seen = set()
     seed_distance = nms_distance if merge_seeding == 'nms' else 0.0
+    greedy = registry.get(registry.GREEDY).label
+    merging = registry.get(registry.MERGE).label
     for index, path in enumerate(paths):
         for tracks, batch, keep, truth, valid, groups in _batches_with_truth(path, index, counts):
             positions, weights = batch.positions[keep], batch.probabilities[keep]
@@ -251,26 +257,28 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
             if rescored_weights is not None:
                 _add_rank_weights(rank_weights['after'], rescored_weights)
             min_fde = {}
-            for method, label in METHODS:
-                distance = seed_distance if method == 'merge' else nms_distance
+            for method in methods:
+                label = method.label
+                distance = seed_distance if method.seeded else nms_distance
                 for suffix, these in (('', weights), (EM_SUFFIX, rescored_weights)):
                     if these is None:
                         continue
-                    kept = select(positions, these, covariances, method=method,
+                    kept = select(positions, these, covariances, method=method.name,
                                   num_modes=num_modes, nms_distance=distance,
                                   merge_max_iterations=merge_max_iterations)
                     metrics = _metrics(kept, truth, valid, context)
                     rows[label + suffix].add(metrics, groups,
                                              rescored_flags if not suffix else None)
                     min_fde[label + suffix] = metrics['min_fde']
-            if rescored_weights is not None:
-                score = min_fde['greedy'] - min_fde['greedy' + EM_SUFFIX] + 1e-3 * np.abs(
-                    rescored_weights - normalised).sum(axis=1)
-            else:
-                score = min_fde['greedy'] - min_fde['merging']
-            example = _example_candidate(example, score, positions, normalised,
-                                         rescored_weights, truth, valid, current, groups,
-                                         batch.stamp_ns)
+            # The example figure's agent: where the head (or merging) helps greedy most.
+            better = greedy + EM_SUFFIX if rescored_weights is not None else merging
+            if greedy in min_fde and better in min_fde:
+                score = min_fde[greedy] - min_fde[better]
+                if rescored_weights is not None:
+                    score = score + 1e-3 * np.abs(rescored_weights - normalised).sum(axis=1)
+                example = _example_candidate(example, score, positions, normalised,
+                                             rescored_weights, truth, valid, current, groups,
+                                             batch.stamp_ns)
     if counts['agents'] == 0:
         raise ValueError(f'no agent forecasts with a ground-truth future in '
                          f'{", ".join(paths)} ({counts["messages"]} forecast messages, '
@@ -282,8 +290,8 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
                            f'they are left out of the +EM rows')
         if counts['rescored'] == 0:
             notices.append('EM head could rescore no agent: no +EM rows')
-            for _, label in METHODS:
-                rows.pop(label + EM_SUFFIX)
+            for method in methods:
+                rows.pop(method.label + EM_SUFFIX)
         elif counts['not_rescored']:
             notices.append(f'+EM rows cover {counts["rescored"]} of {counts["agents"]} agents')
     if direct_paths:
@@ -314,7 +322,7 @@ def _collect_direct(paths, num_modes, miss_rate, sigma_m, rows, counts, notices)
             num_input = positions.shape[1]
             modes_seen.add(num_input)
             groups_seen.update(groups.tolist())
-            kept = select(positions, weights, covariances, method='greedy',
+            kept = select(positions, weights, covariances, method=registry.GREEDY,
                           num_modes=num_input)
             context = {'miss_rate': miss_rate, 'sigma_m': sigma_m,
                        'step_s': batch.step_ns * 1e-9,
@@ -351,7 +359,7 @@ def summarise(collected: Collected, num_resamples: int = 1000, seed: int = 0,
 def evaluate_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
                   nms_distance: float = 1.0, miss_rate: str = 'argoverse', sigma_m: float = 1.0,
                   merge_max_iterations: int = 10, merge_seeding: str = 'nms',
-                  num_resamples: int = 1000, seed: int = 0) -> dict:
+                  num_resamples: int = 1000, seed: int = 0, methods=None) -> dict:
     """
     Score greedy, NMS and merging (and +EM, direct-M) at M modes on logs; return the rows.
 
@@ -364,7 +372,7 @@ def evaluate_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     collected = collect_logs(paths, head=head, direct_paths=direct_paths, num_modes=num_modes,
                              nms_distance=nms_distance, miss_rate=miss_rate, sigma_m=sigma_m,
                              merge_max_iterations=merge_max_iterations,
-                             merge_seeding=merge_seeding)
+                             merge_seeding=merge_seeding, methods=methods)
     return summarise(collected, num_resamples, seed)
 
 
@@ -465,7 +473,10 @@ def write_figures(collected: Collected, directory: str) -> list:
     paths = []
 
     figure, axes = plt.subplots(1, 2, figsize=(9.0, 3.8), sharey=True)
-    for ax, label in zip(axes, ('greedy', 'NMS')):
+    for ax, label in zip(axes, (registry.get(registry.GREEDY).label,
+                                registry.get(registry.NMS).label)):
+        if label not in collected.rows:
+            continue
         columns, _, rescored = collected.rows[label].arrays()
         before = columns['min_fde']
         if has_em:
@@ -545,7 +556,7 @@ def run_evaluate(args, out=None) -> dict:
                              num_modes=args.modes, nms_distance=args.nms_distance,
                              miss_rate=args.miss_rate, sigma_m=args.sigma,
                              merge_max_iterations=args.merge_iterations,
-                             merge_seeding=args.merge_seeding)
+                             merge_seeding=args.merge_seeding, methods=args.methods)
     result = summarise(collected, args.bootstrap, args.seed)
     if args.figures:
         result['figures'] = write_figures(collected, args.figures)
@@ -563,7 +574,8 @@ def run_evaluate(args, out=None) -> dict:
 def add_evaluate_command(sub) -> None:
     """Register ``evaluate`` on the ``wta_pruner`` subcommand parser ``sub``."""
     parser = sub.add_parser(
-        'evaluate', help='score greedy / NMS / merging (and +EM, direct-M) on logs',
+        'evaluate', help=f'score {" / ".join(m.label for m in registry.methods())} (and +EM, '
+        'direct-M) on logs',
         description='The table of the paper from logs with ground truth: brier-minFDE, minADE, '
         'minFDE, miss rate, NLL (top-M, top-1) and the weight within 2 m of the truth, '
         'with bootstrap CIs over tracks.')
@@ -573,6 +585,8 @@ def add_evaluate_command(sub) -> None:
     parser.add_argument('--direct', nargs='+', metavar='LOG',
                         help='logs of a model trained for M modes (scored as they are)')
     parser.add_argument('--modes', type=int, default=5, help='M, modes kept per agent')
+    parser.add_argument('--methods', nargs='+', choices=registry.names(),
+                        help='selection methods to score (default: all)')
     parser.add_argument('--nms-distance', type=float, default=1.0,
                         help='NMS threshold on final-point distance, metres')
     parser.add_argument('--merge-seeding', choices=MERGE_SEEDINGS, default='nms',

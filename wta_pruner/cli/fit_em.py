@@ -10,10 +10,10 @@ and after rescoring are printed, with a plain warning when the head does not hel
 import sys
 
 
+from wta_pruner.pruner.methods import GREEDY, NMS, select
 from wta_pruner.workbench.metrics import evaluate
-from wta_pruner.pruner.selection import select
 
-VALIDATION_METHODS = ('greedy', 'nms')
+VALIDATION_METHODS = (GREEDY, NMS)  # what the head is for: rescoring, then picking
 
 
 def selection_scores(data, probabilities, num_modes: int, nms_distance: float,

@@ -14,13 +14,12 @@ import sys
 
 import numpy as np
 
+from wta_pruner.pruner import methods as registry
+from wta_pruner.pruner.methods import select
+from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.workbench import datasets
 from wta_pruner.workbench.analysis import wta_diagnostics
 from wta_pruner.workbench.metrics import evaluate
-from wta_pruner.pruner.selection import select
-from wta_pruner.pruner.weights import normalize_probabilities
-
-REPORT_METHODS = ('greedy', 'nms', 'merge')
 
 
 class UsageError(ValueError):
@@ -115,7 +114,7 @@ def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> 
     from wta_pruner.ros.log_data import forecast_batches, load_tracks, read_forecasts
     from wta_pruner.ros.mcap_log import LogReader
     rows = {name: {'min_ade': [], 'min_fde': [], 'brier_min_fde': [], 'miss': []}
-            for name in ('oracle',) + REPORT_METHODS}
+            for name in ('oracle',) + registry.names()}
     redundant, mass = [], []
     agents = 0
     for path in paths:
@@ -132,7 +131,7 @@ def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> 
                 truth, valid = truth[keep], valid[keep]
                 agents += int(keep.sum())
                 results = {'oracle': (positions, normalize_probabilities(weights))}
-                for method in REPORT_METHODS:
+                for method in registry.names():
                     kept = select(positions, weights, method=method, num_modes=num_modes,
                                   nms_distance=nms_distance)
                     results[method] = (kept.positions, kept.probabilities)
@@ -156,7 +155,7 @@ def format_wta_reports(reports: dict) -> str:
     header = ['scene', 'agents', 'K=64 ADE/FDE']
     first = next(iter(reports.values()))
     m = first['modes_kept']
-    header += [f'{name} M={m} ADE/FDE' for name in REPORT_METHODS]
+    header += [f'{name} M={m} ADE/FDE' for name in registry.names()]
     direct = 'direct' in first
     if direct:
         header.append(f'direct M={m} ADE/FDE')
@@ -164,7 +163,7 @@ def format_wta_reports(reports: dict) -> str:
     lines = [header]
     for scene, report in reports.items():
         line = [scene, str(report['agents'])]
-        for name in ('oracle',) + REPORT_METHODS + (('direct',) if direct else ()):
+        for name in ('oracle',) + registry.names() + (('direct',) if direct else ()):
             line.append(f'{report[name]["min_ade"]:.2f}/{report[name]["min_fde"]:.2f}')
         line += [f'{report["redundant_modes_within_1m"]:.1f}',
                  f'{report["weight_mass_within_2m_of_truth"]:.3f}']

@@ -5,9 +5,10 @@ A planner on a fixed cycle is better served by a less precise answer on time tha
 the best answer late. The pruner therefore learns what each stage of its own work
 costs (:class:`CostModel`, from running measurements per stage, batch shape and batch
 size), and before each batch picks the best method whose predicted cost fits the time
-left (:func:`plan_selection`): merge, else NMS, else greedy. Merging is anytime: a
-:class:`MergeMonitor` is its ``should_stop``, so a merge that runs short of time stops
-between iterations with a valid M-mode set.
+left (:func:`plan_selection`), down the registry's chain by rank
+(:func:`wta_pruner.pruner.methods.preference`: merge, else NMS, else greedy). An anytime
+method (merge) has a :class:`MergeMonitor` as its ``should_stop``, so a merge that runs
+short of time stops between iterations with a valid M-mode set.
 
 Times are seconds on an injectable clock (any callable returning seconds; the node
 uses ``time.perf_counter``), so tests are deterministic. Plain Python and numpy, no ROS.
@@ -18,19 +19,11 @@ from dataclasses import dataclass
 import math
 from typing import Callable, Dict, Hashable, Optional
 
-from wta_pruner.pruner.selection import GREEDY, MERGE, METHODS, NMS
+from wta_pruner.pruner import methods as registry
+from wta_pruner.pruner.methods import (AUTO, STAGE_GREEDY, STAGE_MERGE_ITERATION,  # noqa: F401
+                                       STAGE_MERGE_TAIL, STAGE_NMS)
 
-AUTO = 'auto'
-SELECTIONS = METHODS + (AUTO,)
-PREFERENCE = (MERGE, NMS, GREEDY)  # best first: the fallback chain
-
-# Stages the cost model learns. A merge is its NMS seeds, iterations, and a tail: from
-# the last deadline check to the merged output (at most one partial iteration, the
-# check that found convergence, and the averaging of whole trajectories).
-STAGE_GREEDY = 'greedy'
-STAGE_NMS = 'nms'
-STAGE_MERGE_ITERATION = 'merge_iteration'
-STAGE_MERGE_TAIL = 'merge_tail'
+# Stages the cost model learns besides the methods' own (``Method.cost_stages``).
 STAGE_OUTPUT = 'output'  # building the output messages of a batch
 STAGE_PUBLISH = 'publish'  # serialising and sending the whole output message
 
@@ -103,14 +96,12 @@ class CostModel:
         """
         Predict the seconds of one selection method on a batch; None if never measured.
 
-        Merge counts its seeds (NMS), one iteration and its tail: the least a merge
-        that is allowed to start will do.
+        The sum over the method's ``cost_stages``: for merge its seeds (NMS), one
+        iteration and its tail, the least a merge that is allowed to start will do.
         """
-        if method == MERGE:
-            parts = [self.predict(stage, shape, count) for stage in
-                     (STAGE_NMS, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL)]
-            return None if any(p is None for p in parts) else sum(parts)
-        return self.predict(method, shape, count)
+        parts = [self.predict(stage, shape, count)
+                 for stage in registry.get(method).cost_stages]
+        return None if any(p is None for p in parts) else sum(parts)
 
     def _quantile(self, values: list) -> float:
         # The nearest-rank quantile: a measured value, never an interpolation.
@@ -124,15 +115,16 @@ class Plan:
     """The method to run on a batch, and whether the budget forced it down the chain."""
 
     method: str
-    fallback: bool = False  # a better method was requested (or, for auto, merge)
-    overrun: bool = False  # not even greedy was predicted to fit: published late
+    fallback: bool = False  # a better method was requested (or, for auto, the best)
+    overrun: bool = False  # not even the last of the chain was predicted to fit: late
 
 
 def requested_method(selection: str) -> str:
     """Return the method a ``selection`` parameter asks for: auto asks for the best."""
-    if selection not in SELECTIONS:
-        raise ValueError(f'selection must be one of {", ".join(SELECTIONS)}; got {selection!r}')
-    return PREFERENCE[0] if selection == AUTO else selection
+    choices = registry.selections()
+    if selection not in choices:
+        raise ValueError(f'selection must be one of {", ".join(choices)}; got {selection!r}')
+    return registry.preference()[0] if selection == AUTO else selection
 
 
 def plan_selection(selection: str, time_left_s: Optional[float],
@@ -140,21 +132,22 @@ def plan_selection(selection: str, time_left_s: Optional[float],
     """
     Choose the best method from the requested one down the chain whose cost fits.
 
-    ``selection`` is greedy, nms, merge or auto (which requests merge);
+    ``selection`` is a registered method or auto (which requests the best);
     ``time_left_s`` is None for no budget (the requested method runs).
     ``predict_cost(method)`` gives predicted seconds, or None for a method never
     measured, which is taken to fit while any time is left, so that it gets measured
-    (a merge stays anytime). When nothing fits, greedy runs anyway: the message is
-    published late rather than not at all.
+    (a merge stays anytime). When nothing fits, the last of the chain (greedy) runs
+    anyway: the message is published late rather than not at all.
     """
     wanted = requested_method(selection)
     if time_left_s is None:
         return Plan(wanted)
-    for method in PREFERENCE[PREFERENCE.index(wanted):]:
+    chain = registry.preference()
+    for method in chain[chain.index(wanted):]:
         cost = predict_cost(method)
         if (time_left_s > 0 and cost is None) or (cost is not None and cost <= time_left_s):
             return Plan(method, fallback=method != wanted)
-    return Plan(GREEDY, fallback=wanted != GREEDY, overrun=True)
+    return Plan(chain[-1], fallback=wanted != chain[-1], overrun=True)
 
 
 class MergeMonitor:
@@ -184,11 +177,13 @@ class MergeMonitor:
         return self.stopped
 
     def observe(self, costs: CostModel, shape: Hashable, count: int, started_s: float,
-                finished_s: float) -> None:
+                finished_s: float,
+                stages: tuple = (STAGE_NMS, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL)) -> None:
         """Teach ``costs`` the seeds, per-iteration and tail costs of the merge just run."""
         if not self.checks:
             return
-        costs.observe(STAGE_NMS, shape, count, self.checks[0] - started_s)
+        seeds, iteration, tail = stages
+        costs.observe(seeds, shape, count, self.checks[0] - started_s)
         for before, after in zip(self.checks, self.checks[1:]):
-            costs.observe(STAGE_MERGE_ITERATION, shape, count, after - before)
-        costs.observe(STAGE_MERGE_TAIL, shape, count, finished_s - self.checks[-1])
+            costs.observe(iteration, shape, count, after - before)
+        costs.observe(tail, shape, count, finished_s - self.checks[-1])

@@ -24,10 +24,10 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from wta_pruner.pruner import selection as core_selection
+from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
-                                      requested_method, STAGE_MERGE_ITERATION,
-                                      STAGE_MERGE_TAIL, STAGE_OUTPUT, STAGE_PUBLISH)
+                                      requested_method, STAGE_OUTPUT, STAGE_PUBLISH)
+from wta_pruner.pruner.selection import SelectionSettings
 from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
                                           DUPLICATE_AGENT_ID, finite_rows, HEAD_MISMATCH,
                                           INVALID_POSE, NON_FINITE_OUTPUT, PROCESSING_FAILED,
@@ -38,7 +38,7 @@ from wta_pruner.pruner.validation import (check_forecast, check_limits, check_si
 class PruningConfig:
     """Selection settings, as the node's parameters carry them."""
 
-    selection: str = core_selection.MERGE  # greedy | nms | merge | auto
+    selection: str = registry.MERGE  # a registered method, or auto
     num_modes: int = 6
     nms_distance_m: float = 2.5
     merge_max_iterations: int = 10
@@ -135,8 +135,8 @@ def describe_method(outcome: BatchOutcome, nms_distance_m: float) -> str:
     Budget tags follow the details: 'merge(2 it, budget)' (stopped by the deadline),
     'nms(2.5 m, fallback)', 'greedy(fallback)', 'greedy(overrun)'.
     """
-    details = {core_selection.NMS: [f'{nms_distance_m:g} m'],
-               core_selection.MERGE: [f'{outcome.iterations} it']}.get(outcome.method, [])
+    details = list(registry.get(outcome.method).details(
+        SelectionSettings(nms_distance=nms_distance_m), outcome.iterations))
     if outcome.stopped:
         details.append('budget')
     if outcome.error:
@@ -172,7 +172,6 @@ def describe_selection(config: PruningConfig, iterations: int, rescored: int = 0
     return f'em+{method}' if rescored else method
 
 
-_ENTRY = re.compile(r'(greedy|nms|merge)(?:\(([^()]*)\))?$')
 _RESCORING = re.compile(r'em(?:\(partial: \d+ not rescored\))?\+')
 
 
@@ -185,8 +184,10 @@ def parse_selection(text: str) -> tuple:
     prefix = _RESCORING.match(text)
     rest = text[prefix.end():] if prefix else text
     entries = []
+    entry = re.compile('(' + '|'.join(map(re.escape, registry.names()))
+                       + r')(?:\(([^()]*)\))?$')
     for part in rest.split('; '):
-        match = _ENTRY.match(part)
+        match = entry.match(part)
         if match is None:
             raise ValueError(f'not a selection string: {text!r}')
         details = [d for d in (match.group(2) or '').split(', ') if d]
@@ -331,16 +332,18 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         reserve = sum(timing.costs.predict(stage, (), remaining_values) or 0.0
                       for stage in (STAGE_OUTPUT, STAGE_PUBLISH))
         plan = _plan(config, timing, shape, count, reserve)
+        method = registry.get(plan.method)
         monitor = None
-        if plan.method == core_selection.MERGE:
+        if method.anytime:
+            _, iteration_stage, tail_stage = method.cost_stages
             monitor = MergeMonitor(
                 timing.clock, timing.deadline_s,
-                timing.costs.predict(STAGE_MERGE_ITERATION, shape, count),
-                reserve + (timing.costs.predict(STAGE_MERGE_TAIL, shape, count) or 0.0))
+                timing.costs.predict(iteration_stage, shape, count),
+                reserve + (timing.costs.predict(tail_stage, shape, count) or 0.0))
         started = timing.clock()
         failed = False
         try:
-            selected_modes = core_selection.select(
+            selected_modes = registry.select(
                 positions, probabilities, covariances, method=plan.method,
                 num_modes=config.num_modes, nms_distance=config.nms_distance_m,
                 merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
@@ -348,9 +351,9 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
             errors.append(('select', error))
             failed = True
             try:
-                selected_modes = core_selection.select(positions, probabilities, covariances,
-                                               method=core_selection.GREEDY,
-                                               num_modes=config.num_modes)
+                selected_modes = registry.select(positions, probabilities, covariances,
+                                                 method=registry.GREEDY,
+                                                 num_modes=config.num_modes)
             except Exception as second:
                 errors.append(('select', second))
                 rejections += [(m[0], PROCESSING_FAILED) for m in members]
@@ -360,11 +363,12 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         selected = timing.clock()
         if num_modes > config.num_modes and not failed:  # K <= M: no method's cost
             if monitor is not None:
-                monitor.observe(timing.costs, shape, count, started, selected)
+                monitor.observe(timing.costs, shape, count, started, selected,
+                                method.cost_stages)
             else:
-                timing.costs.observe(plan.method, shape, count, selected - started)
+                timing.costs.observe(method.cost_stages[0], shape, count, selected - started)
         outcomes.append(BatchOutcome(
-            core_selection.GREEDY if failed else plan.method, count, selected_modes.iterations,
+            registry.GREEDY if failed else plan.method, count, selected_modes.iterations,
             selected_modes.stopped, plan.fallback or failed, plan.overrun, failed))
         # Nothing non-finite is published: huge but valid inputs can overflow float32.
         finite = finite_rows(selected_modes.positions, selected_modes.probabilities,

@@ -8,7 +8,7 @@ Every function works on a batch of agents that share K (modes) and T (steps):
 - ``covariances``: None, or (N, K, T, 3) float as [sigma_x, sigma_y, rho] per step.
 
 Loops run over the M output modes or over merge iterations, never over agents or the
-K input modes. No ROS import: the node is a thin adapter around :func:`select`.
+K input modes. The methods are registered, and called, in :mod:`wta_pruner.pruner.methods`.
 """
 
 from dataclasses import dataclass
@@ -17,11 +17,6 @@ from typing import Callable, Optional
 import numpy as np
 
 from wta_pruner.pruner.weights import normalize_probabilities
-
-GREEDY = 'greedy'
-NMS = 'nms'
-MERGE = 'merge'
-METHODS = (GREEDY, NMS, MERGE)
 
 
 @dataclass(frozen=True)
@@ -451,56 +446,72 @@ class _StopRecorder:
         return self.stopped
 
 
-def select(positions: np.ndarray, probabilities: np.ndarray,
-           covariances: Optional[np.ndarray] = None, *, method: str, num_modes: int,
-           nms_distance: float = 2.5, merge_max_iterations: int = 10,
-           should_stop: Optional[Callable[[], bool]] = None) -> Selection:
-    """
-    Reduce every agent's K modes to M = min(num_modes, K) with the named method.
+@dataclass(frozen=True)
+class SelectionSettings:
+    """The settings a selection method may read: NMS threshold, merge iteration cap."""
 
-    greedy keeps the M most probable modes; nms the NMS picks (:func:`nms_indices`);
-    merge the weighted K-means clusters seeded with the NMS picks (same threshold).
-    The result is sorted by probability, renormalised over the kept modes, and carries
-    the kept or merged covariances. An agent with K <= M passes through sorted and
-    renormalised, whatever the method. Zero-sum weights count as uniform.
+    nms_distance: float = 2.5
+    merge_max_iterations: int = 10
 
-    ``should_stop`` makes merge anytime (:func:`merge_modes`); other methods ignore it.
+
+def prepare_inputs(positions, probabilities, covariances, num_modes) -> tuple:
     """
-    if method not in METHODS:
-        raise ValueError(f'unknown selection method {method!r}; expected one of {METHODS}')
+    Check shapes and weights (ValueError); return positions and C-ordered float weights.
+
+    Floats, as bool and unsigned weights cannot be negated for sorting.
+    """
     positions = np.asarray(positions)
-    # Floats (bool and unsigned weights cannot be negated for sorting), C-ordered.
     probabilities = np.ascontiguousarray(
         probabilities, dtype=np.result_type(np.asarray(probabilities).dtype, np.float32))
     _check_inputs(positions, probabilities, covariances, num_modes)
-    num_input = probabilities.shape[1]
+    return positions, probabilities
+
+
+def keep_modes(method: str, positions: np.ndarray, probabilities: np.ndarray,
+               covariances: Optional[np.ndarray], kept: np.ndarray) -> Selection:
+    """Return the :class:`Selection` of input modes ``kept`` (N, M), in output order."""
+    # One gather of the kept modes, already sorted by probability.
+    flat = _flat_index(kept, probabilities.shape[1])
+    return Selection(
+        method=method, positions=_gather(positions, kept, flat),
+        probabilities=normalize_probabilities(_gather(probabilities, kept, flat)),
+        covariances=_gather(covariances, kept, flat), source_indices=kept,
+        assignment=None, iterations=0)
+
+
+# The methods. Each takes checked inputs with K > M and returns the M kept modes sorted
+# by probability, renormalised. Picks depend only on the order of the weights and their
+# ties, which scaling a row does not change (a zero row and its uniform version tie
+# everywhere alike): only merge, which averages with them, normalises the weights.
+
+def greedy_selection(positions, probabilities, covariances, num_modes: int,
+                     settings: SelectionSettings, should_stop=None) -> Selection:
+    """Keep the M most probable modes (ties to the lower index)."""
+    kept = greedy_indices(probabilities, num_modes)  # already in the output order
+    return keep_modes('greedy', positions, probabilities, covariances, kept)
+
+
+def nms_selection(positions, probabilities, covariances, num_modes: int,
+                  settings: SelectionSettings, should_stop=None) -> Selection:
+    """Keep the NMS picks (:func:`nms_indices`) at ``settings.nms_distance``."""
+    kept = nms_indices(positions, probabilities, num_modes, settings.nms_distance)
+    kept_weights = _gather(probabilities, kept)
+    # Picks come in decreasing weight unless NMS ran out of free modes and filled from
+    # the suppressed ones: sort only then.
+    if (kept_weights[:, 1:] > kept_weights[:, :-1]).any():
+        kept = _gather(kept, order_by_probability(kept_weights))
+    return keep_modes('nms', positions, probabilities, covariances, kept)
+
+
+def merge_selection(positions, probabilities, covariances, num_modes: int,
+                    settings: SelectionSettings, should_stop=None) -> Selection:
+    """Merge into weighted K-means clusters (:func:`merge_modes`) seeded by NMS picks."""
     stop = None if should_stop is None else _StopRecorder(should_stop)
-    # Picks depend only on the order of the weights and their ties, which scaling a row
-    # does not change (a zero row and its uniform version tie everywhere alike): only
-    # merge, which averages with them, needs the weights normalised.
-    if num_input <= num_modes:
-        kept = order_by_probability(probabilities)
-    elif method == GREEDY:
-        kept = greedy_indices(probabilities, num_modes)  # already in the output order
-    else:
-        finals = final_points(positions)
-        kept = nms_indices(positions, probabilities, num_modes, nms_distance, finals)
-        kept_weights = _gather(probabilities, kept)
-        # Picks come in decreasing weight unless NMS ran out of free modes and filled
-        # from the suppressed ones: sort only then.
-        if method == NMS and (kept_weights[:, 1:] > kept_weights[:, :-1]).any():
-            kept = _gather(kept, order_by_probability(kept_weights))
-    if num_input <= num_modes or method != MERGE:
-        # One gather of the kept modes, already sorted by probability.
-        flat = _flat_index(kept, num_input)
-        return Selection(
-            method=method, positions=_gather(positions, kept, flat),
-            probabilities=normalize_probabilities(_gather(probabilities, kept, flat)),
-            covariances=_gather(covariances, kept, flat), source_indices=kept,
-            assignment=None, iterations=0)
+    finals = final_points(positions)
+    kept = nms_indices(positions, probabilities, num_modes, settings.nms_distance, finals)
     out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
         positions, normalize_probabilities(probabilities), covariances, kept,
-        merge_max_iterations, stop, finals)
+        settings.merge_max_iterations, stop, finals)
     # Sort the merged modes by probability and renormalise over them.
     order = order_by_probability(out_weights)
     out_weights = normalize_probabilities(_gather(out_weights, order))
@@ -508,7 +519,7 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
         rank = np.argsort(order, axis=1)
         assignment = _gather(rank, assignment)
     return Selection(
-        method=method,
+        method='merge',
         positions=_gather(out_positions, order).astype(positions.dtype, copy=False),
         probabilities=out_weights,
         covariances=None if out_covariances is None else _gather(out_covariances, order),

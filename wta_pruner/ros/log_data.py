@@ -11,12 +11,12 @@ from typing import Iterator, List, Optional
 
 import numpy as np
 
-from wta_pruner.workbench.tracks import TrackHistory
-from wta_pruner.pruner.validation import (check_forecast, check_sizes, INVALID_POSE,
-                                        valid_poses, valid_value_rows)
+from wta_pruner.pruner.validation import (check_forecast, check_sizes, INVALID_POSE, valid_poses,
+                                          valid_value_rows)
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
                                         stamp_to_ns)
 from wta_pruner.ros.mcap_log import LogError, LogReader
+from wta_pruner.workbench.tracks import TrackHistory
 
 FORECAST_TYPE = 'wta_pruner_msgs/msg/ForecastArray'
 TRACK_TYPE = 'wta_pruner_msgs/msg/AgentStateArray'

@@ -46,14 +46,13 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import ColorRGBA, Float64, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from wta_pruner.pruner.budget import CostModel, SELECTIONS
-from wta_pruner.pruner.selection import METHODS
+from wta_pruner.pruner import methods as registry
+from wta_pruner.pruner.budget import CostModel
+from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
-from wta_pruner.pruner.pipeline import PruningConfig, Timing
-from wta_pruner.ros.pruning import (CdrOutput, MessageOutput, observe_publish,
-                                    prune_forecast_array)
+from wta_pruner.ros.pruning import CdrOutput, MessageOutput, observe_publish, prune_forecast_array
 from wta_pruner_msgs.msg import ForecastArray
 
 NODE_NAME = 'wta_pruner'
@@ -88,14 +87,25 @@ def _descriptor(description, type_, read_only=False, integer_range=None,
     return descriptor
 
 
-# name: (default, descriptor). Ranges are enforced by rclpy; the set-parameters
-# callback checks what a range cannot express.
-PARAMETERS = {
-    'selection': ('merge', _descriptor(
-        'How each agent is pruned: greedy (top M by weight), nms (MTR non-maximum '
-        'suppression on final points), merge (probability-weighted K-means seeded by NMS), '
-        'auto (the best of merge, nms, greedy whose predicted cost fits latency_budget_ms).',
-        ParameterType.PARAMETER_STRING, choices=SELECTIONS)),
+def parameter_table() -> dict:
+    """
+    Return the node's parameters, name: (default, descriptor).
+
+    Ranges are enforced by rclpy; the set-parameters callback checks what a range cannot
+    express. The selection methods are the registry's, as they stand when called.
+    """
+    methods = registry.methods()
+    chain = ', '.join(registry.preference())
+    return {
+        'selection': (registry.MERGE, _descriptor(
+            'How each agent is pruned: '
+            + ', '.join(f'{m.name} ({m.description})' for m in methods)
+            + f', auto (the best of {chain} whose predicted cost fits latency_budget_ms).',
+            ParameterType.PARAMETER_STRING, choices=registry.selections())),
+        **_OTHER_PARAMETERS}
+
+
+_OTHER_PARAMETERS = {
     'num_modes': (6, _descriptor(
         'M, the modes kept per agent. Agents with K <= M pass through sorted.',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 1024))),
@@ -140,6 +150,7 @@ PARAMETERS = {
         'Period of the /diagnostics report, seconds.',
         ParameterType.PARAMETER_DOUBLE, read_only=True, float_range=(0.05, 60.0))),
 }
+PARAMETERS = parameter_table()  # the built-in methods' table, for defaults and docs
 
 
 class ConfigurationError(Exception):
@@ -243,7 +254,7 @@ class PruningStats:
             'budget_merges_stopped': self.merges_stopped,
             'budget_overruns': self.overruns,
         }
-        for method in METHODS:
+        for method in registry.names():
             values[f'applied_{method}'] = self.applied.get(method, 0)
         for reason in REJECTION_REASONS:
             values[f'rejected_{reason}'] = self.rejected.get(reason, 0)
@@ -268,7 +279,7 @@ class WtaPrunerNode(Node):
         self._head_path = ''
         self._stats = PruningStats()
         self._traced = set()  # exception types whose traceback was logged
-        for name, (default, descriptor) in PARAMETERS.items():
+        for name, (default, descriptor) in parameter_table().items():
             try:
                 self.declare_parameter(name, default, descriptor)
             except ParameterException as error:
@@ -341,10 +352,10 @@ class WtaPrunerNode(Node):
         # A new em_head_path is loaded here, so a bad file is refused with its reason.
         self._pending_head = self._head
         for parameter in parameters:
-            if parameter.name == 'selection' and parameter.value not in SELECTIONS:
+            if parameter.name == 'selection' and parameter.value not in registry.selections():
                 return SetParametersResult(
                     successful=False,
-                    reason=f'selection must be one of {", ".join(SELECTIONS)}; '
+                    reason=f'selection must be one of {", ".join(registry.selections())}; '
                            f'got {parameter.value!r}')
             if parameter.name == 'em_head_path' and parameter.value != self._head_path:
                 try:

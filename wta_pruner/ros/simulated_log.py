@@ -1,12 +1,23 @@
-"""The demo log: :mod:`wta_pruner.workbench.simulation` written as a rosbag2-style MCAP file."""
+"""
+Simulated data as ROS messages: the demo log, and synthetic ForecastArrays.
+
+The demo log is :mod:`wta_pruner.workbench.simulation` written as a rosbag2-style MCAP
+file; :func:`forecast_message` wraps :mod:`wta_pruner.workbench.synthetic` forecasts.
+"""
 
 import heapq
 
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
-from wta_pruner.ros.conversions import forecast_frame_to_msg, track_frame_to_msg
+import numpy as np
+
+from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns,
+                                        forecast_frame_to_msg, pose_from_xy_heading,
+                                        time_from_ns, track_frame_to_msg)
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.mcap_log import LogWriter
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
+from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.workbench.synthetic import STEP_S, synthetic_forecasts
+from wta_pruner_msgs.msg import ForecastArray
 
 
 def write_simulated_log(path: str, config: SimulationConfig = SimulationConfig(),
@@ -34,3 +45,17 @@ def write_simulated_log(path: str, config: SimulationConfig = SimulationConfig()
     return (f'wrote {path}: {len(sim.forecasts)} forecast messages ({agents} agent forecasts, '
             f'K=64, T={config.num_steps}) on {forecast_topic}, {len(sim.tracks)} track '
             f'messages on {track_topic}, seed {config.seed}')
+
+
+def forecast_message(num_agents: int, num_steps: int, seed: int, stamp_ns: int = 0):
+    """Build a ForecastArray of synthetic forecasts with covariances (K = 64, 0.1 s)."""
+    positions, probabilities, covariances, current, headings = synthetic_forecasts(
+        np.random.default_rng(seed), num_agents, num_steps=num_steps)
+    step = duration_from_ns(int(STEP_S * 1e9))
+    agents = [agent_forecast(f'agent_{i}', 1, pose_from_xy_heading(*current[i], headings[i]),
+                             step, positions[i], probabilities[i], covariances[i])
+              for i in range(num_agents)]
+    msg = ForecastArray(agents=agents, selection='')
+    msg.header.frame_id = 'map'
+    msg.header.stamp = time_from_ns(stamp_ns)
+    return msg

@@ -20,11 +20,11 @@ from typing import Optional
 import numpy as np
 import torch
 
+from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHead,
+                                       soft_cross_entropy)
+from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
 from wta_pruner.workbench.em import entropy, trajectory_log_likelihood
-from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHead,
-                                     soft_cross_entropy)
-from wta_pruner.pruner.selection import select
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
 

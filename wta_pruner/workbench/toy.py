@@ -61,8 +61,8 @@ from typing import Optional
 import numpy as np
 import torch
 
+from wta_pruner.pruner.methods import select
 from wta_pruner.workbench.em import responsibilities
-from wta_pruner.pruner.selection import select
 
 MEANS = np.array([[0.0, 0.0], [8.0, 0.0], [1.0, 7.5]])
 COVARIANCES = np.array([

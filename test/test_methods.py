@@ -1,0 +1,98 @@
+"""The method registry is the only list of methods: a registered toy method is everywhere."""
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+
+from test_robustness import CapturedNode
+from wta_pruner.pruner import methods as registry
+from wta_pruner.pruner.budget import CostModel, plan_selection, requested_method
+from wta_pruner.pruner.pipeline import AgentBatch, parse_selection, prune, PruningConfig
+from wta_pruner.pruner.selection import keep_modes
+from wta_pruner.workbench.synthetic import synthetic_forecasts
+
+
+def first_modes(positions, probabilities, covariances, num_modes, settings, should_stop=None):
+    """Keep the first M modes by index, then sort them by weight: a toy method."""
+    kept = np.tile(np.arange(num_modes), (probabilities.shape[0], 1))
+    order = np.argsort(-np.take_along_axis(probabilities, kept, axis=1), axis=1,
+                       kind='stable')
+    return keep_modes('first', positions, probabilities, covariances,
+                      np.take_along_axis(kept, order, axis=1))
+
+
+@pytest.fixture
+def toy_method():
+    method = registry.register(registry.Method(
+        name='first', label='first-M', description='the first M modes by index',
+        run=first_modes, cost_stages=('first',), rank=0.5,
+        details=lambda settings, iterations: ['by index']))
+    yield method
+    registry.unregister('first')
+
+
+def test_a_registered_method_runs_through_select_and_the_pipeline(toy_method):
+    positions, probabilities, covariances, current, headings = synthetic_forecasts(
+        np.random.default_rng(0), 3, num_modes=8, num_steps=4)
+    kept = registry.select(positions, probabilities, covariances, method='first', num_modes=3)
+    assert set(kept.source_indices[0]) == {0, 1, 2}
+    assert 'first' in registry.names() and 'first' in registry.selections()
+    # The pure-array pipeline, no ROS: the method, its details, its cost stage measured.
+    batch = AgentBatch(
+        agent_ids=['a', 'b', 'c'], num_modes=[8] * 3, num_steps=[4] * 3,
+        step_s=np.full(3, 0.1), poses=np.tile([0, 0, 0, 0, 0, 0, 1.0], (3, 1)),
+        positions=[p.ravel() for p in positions.astype(np.float32)],
+        covariances=[c.ravel() for c in covariances.astype(np.float32)],
+        probabilities=list(probabilities.astype(np.float32)))
+    from wta_pruner.pruner.pipeline import Timing
+    timing = Timing()
+    result = prune(batch, PruningConfig(selection='first', num_modes=3), timing=timing)
+    assert result.selection == 'first(by index)' and result.agents_out == 3
+    assert parse_selection(result.selection) == ('', [('first', ['by index'])])
+    assert timing.costs.measurements('first', (8, 4, True, 3)) == 1
+    np.testing.assert_allclose(result.kept[0][1], kept.probabilities[0], rtol=1e-6)
+
+
+def test_the_budget_chain_and_auto_follow_the_ranks(toy_method):
+    assert registry.preference() == ('merge', 'nms', 'first', 'greedy')
+    assert requested_method('first') == 'first'
+    costs = CostModel()
+    costs.observe('first', 'shape', 1, 0.002)
+    assert costs.method_cost('first', 'shape', 1) == 0.002
+    # NMS does not fit, the toy does: it is the fallback before greedy.
+    cost = {'merge': 0.010, 'nms': 0.005, 'first': 0.002, 'greedy': 0.001}
+    plan = plan_selection('nms', 0.003, cost.get)
+    assert (plan.method, plan.fallback) == ('first', True)
+
+
+def test_the_node_accepts_and_describes_a_registered_method(toy_method, ros_context):
+    node = CapturedNode(ros_context)
+    try:
+        assert 'first (the first M modes by index)' in node.node.describe_parameter(
+            'selection').description
+        (result,) = node.node.set_parameters([Parameter('selection', value='first')])
+        assert result.successful
+        from wta_pruner.ros.simulated_log import forecast_message
+        output = node.prune(forecast_message(2, 5, seed=1))
+        assert output.selection == 'first(by index)'
+        assert node.diagnostics()['applied_first'] == '1'
+        (refused,) = node.node.set_parameters([Parameter('selection', value='second')])
+        assert not refused.successful and 'greedy, nms, merge, first, auto' in refused.reason
+    finally:
+        node.node.destroy_node()
+
+
+def test_the_command_line_and_the_evaluation_rows_list_a_registered_method(
+        toy_method, tmp_path):
+    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.cli.main import build_parser
+    from wta_pruner.ros.simulated_log import write_simulated_log
+    from wta_pruner.workbench.simulation import SimulationConfig
+    args = build_parser().parse_args(['evaluate', 'x.mcap', '--methods', 'first', 'nms'])
+    assert args.methods == ['first', 'nms']
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(['evaluate', 'x.mcap', '--methods', 'second'])
+    log = str(tmp_path / 'sim.mcap')
+    write_simulated_log(log, SimulationConfig(seed=1, duration_s=8.0))
+    rows = [row['method'] for row in evaluate_logs([log], num_resamples=10)['rows']]
+    assert rows == ['greedy', 'NMS', 'merging', 'first-M']

@@ -1,0 +1,133 @@
+"""The ``bench`` command: run the parts, print the tables, write the JSON."""
+
+import gc
+import json
+import os
+import sys
+import tempfile
+import time
+
+from wta_pruner.bench.kernels import bench_kernels, make_head
+from wta_pruner.bench.node import bench_node, bench_worst_case
+from wta_pruner.bench.pipeline import bench_pipeline, use_large_shm_transport
+from wta_pruner.bench.report import format_tables, machine_info
+from wta_pruner.bench.settings import GREEDY, MERGE, NMS
+
+
+def run_bench(args) -> int:
+    """Run the bench; print the tables, write the JSON; return the exit status."""
+    def log(text):
+        print(text, file=sys.stderr, flush=True)
+    from wta_pruner.ros.processes import isolated_ros_environment
+    from wta_pruner.ros.node import keep_freed_memory
+    isolated_ros_environment()  # before any ROS context: loopback, a domain of its own
+    # As the node's own process does (wta_pruner.ros.node.main), so that the node part
+    # here measures the node: allocator thresholds, one torch thread, a frozen heap. The
+    # bare ROS cost is measured in the same process, with the same settings.
+    allocator_tuned = keep_freed_memory()
+    import torch
+    torch.set_num_threads(1)
+    quick = args.quick
+    report = {'command': ' '.join(['wta_pruner'] + sys.argv[1:]),
+              'machine': machine_info(), 'quick': quick, 'allocator_tuned': allocator_tuned,
+              'transport': args.transport, 'kernels': []}
+    started = time.perf_counter()
+    if not args.skip_kernels:
+        log('kernels')
+        report['kernels'] = bench_kernels(
+            (1, 16) if quick else tuple(args.agents), (12,) if quick else tuple(args.steps),
+            repeats=2 if quick else 5, min_seconds=0.0 if quick else 0.3, seed=args.seed,
+            log=log)
+    with tempfile.TemporaryDirectory() as folder:
+        if args.transport == 'large-shm':
+            report['transport_profile'] = use_large_shm_transport()
+        head = os.path.join(folder, 'head')
+        make_head(head, 80)
+        gc.freeze()
+        if not args.skip_node:
+            log('node')
+            variants = {GREEDY: {'selection': GREEDY}, NMS: {'selection': NMS},
+                        MERGE: {'selection': MERGE},
+                        'em+merge': {'selection': MERGE, 'em_head_path': head},
+                        f'auto, {args.node_budget_ms:g} ms': {
+                            'selection': 'auto', 'latency_budget_ms': args.node_budget_ms}}
+            report['node'] = bench_node(variants, 8 if quick else args.node_messages,
+                                        args.seed, log,
+                                        0.0 if quick else args.node_pause_ms / 1000.0)
+            report['node_pause_ms'] = 0.0 if quick else args.node_pause_ms
+        if args.worst_case:
+            log('worst case within the limits')
+            report['worst_case'] = bench_worst_case(1 if quick else 3, args.seed, log)
+        if not args.skip_pipeline:
+            log('pipeline')
+            rates = (10.0,) if quick else tuple(args.rates)
+            budget_run = None if quick else {
+                'rate_hz': 20.0, 'seconds': args.sweep_seconds,
+                'parameters': {'selection': 'auto', 'latency_budget_ms': args.budget_ms}}
+            report['pipeline'] = bench_pipeline(
+                rates, 1.0 if quick else args.first_seconds,
+                1.0 if quick else args.sweep_seconds, args.seed, head, budget_run, log,
+                None if quick or not args.sustain_seconds else (args.sustain_hz,
+                                                                args.sustain_seconds),
+                {name: value for name, value in (('input_queue_depth', args.input_queue_depth),
+                                                 ('qos_depth', args.output_depth))
+                 if value is not None})
+    report['load_average_end'] = list(os.getloadavg())
+    report['seconds'] = time.perf_counter() - started
+    text = format_tables(report)
+    print(text)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, 'w', encoding='utf-8') as stream:
+            json.dump(report | {'table': text}, stream, indent=2)
+        print(f'\nwrote {args.out} ({report["seconds"]:.0f} s)')
+    return 0
+
+
+def add_bench_command(sub) -> None:
+    """Register ``bench`` on the ``wta_pruner`` subcommand parser ``sub``."""
+    parser = sub.add_parser(
+        'bench', help='time the kernels, the node and a loopback pipeline; write JSON',
+        description='Kernels against per-agent implementations and a memory copy, the '
+        'node against the bare ROS cost of the same message, and the installed node in a '
+        'loopback pipeline at rising rates. One run, so ratios are comparable.')
+    parser.add_argument('--quick', action='store_true',
+                        help='a few small cases and a short pipeline: checks that it runs')
+    parser.add_argument('--out', default='out/bench/bench.json', help='JSON file to write')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--agents', type=int, nargs='+', default=[1, 16, 64, 256],
+                        help='agent counts N of the kernel part')
+    parser.add_argument('--steps', type=int, nargs='+', default=[12, 80],
+                        help='forecast steps T of the kernel part')
+    parser.add_argument('--node-messages', type=int, default=100,
+                        help='messages per node variant')
+    parser.add_argument('--node-pause-ms', type=float, default=50.0,
+                        help='idle before each timed message of the node part, as at 20 Hz')
+    parser.add_argument('--rates', type=float, nargs='+',
+                        default=[10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 80.0, 100.0],
+                        help='pipeline rates, Hz: the first, then up to the first drop')
+    parser.add_argument('--first-seconds', type=float, default=10.0,
+                        help='seconds at the first rate')
+    parser.add_argument('--sweep-seconds', type=float, default=5.0,
+                        help='seconds at each further rate')
+    parser.add_argument('--sustain-hz', type=float, default=20.0,
+                        help='rate of the long pipeline run, after the sweep')
+    parser.add_argument('--sustain-seconds', type=float, default=60.0,
+                        help='seconds of the long pipeline run; 0: none')
+    parser.add_argument('--input-queue-depth', type=int, default=None,
+                        help="the pipeline node's input_queue_depth (default: the node's)")
+    parser.add_argument('--output-depth', type=int, default=None,
+                        help="the pipeline node's qos_depth, its outputs' (default: the node's)")
+    parser.add_argument('--budget-ms', type=float, default=30.0,
+                        help='latency_budget_ms of the pipeline auto run at 20 Hz')
+    parser.add_argument('--node-budget-ms', type=float, default=15.0,
+                        help='latency_budget_ms of the node part auto variant')
+    parser.add_argument('--transport', choices=('default', 'large-shm'), default='default',
+                        help='DDS transport: Fast DDS defaults, or config/fastdds_shm_large.xml '
+                        '(shared memory only, 64 MB segment) for this process and the node')
+    parser.add_argument('--worst-case', action='store_true',
+                        help='also time the worst message the default limits accept')
+    parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
+    parser.add_argument('--skip-node', action='store_true', help='no node part')
+    parser.add_argument('--skip-pipeline', action='store_true', help='no pipeline part')
+    parser.set_defaults(func=run_bench)
