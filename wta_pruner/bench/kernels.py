@@ -6,8 +6,8 @@ import time
 import numpy as np
 
 from wta_pruner.bench.reference import reference_select
-from wta_pruner.bench.settings import (KERNELS, MERGE, MERGE_ITERATIONS, NMS_DISTANCE_M,
-                                       NUM_INPUT, NUM_KEPT, STEP_S)
+from wta_pruner.bench.settings import (KERNELS, MERGE, MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_INPUT,
+                                       NUM_KEPT, STEP_S)
 from wta_pruner.pruner.methods import select
 from wta_pruner.workbench.synthetic import synthetic_forecasts
 

@@ -26,9 +26,8 @@ from wta_pruner.ros.log_data import FORECAST_TYPE, load_tracks
 from wta_pruner.ros.mcap_log import LogReader, LogWriter
 from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
                                  DEFAULT_PROCESSING_TIME_TOPIC, NODE_NAME)
-from wta_pruner.ros.processes import (isolated_ros_environment, node_executable,
-                                      set_parameters, spin_in_background, start_node,
-                                      stop_node)
+from wta_pruner.ros.processes import (isolated_ros_environment, node_executable, set_parameters,
+                                      spin_in_background, start_node, stop_node)
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.ros.transport import LogPlayer, TopicRecorder
 from wta_pruner.workbench.simulation import SimulationConfig

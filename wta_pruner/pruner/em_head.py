@@ -13,18 +13,16 @@ responsibilities w (:mod:`wta_pruner.workbench.em`). Torch on the CPU; no ROS.
 """
 
 from dataclasses import asdict, dataclass, field
-import hashlib
-import io
-import json
 import math
 import os
-import stat
 from typing import Optional
 
 import numpy as np
 import torch
 from torch import nn
 
+from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, one_line,
+                                          save_checkpoint, WEIGHTS_FILE)
 from wta_pruner.pruner.weights import log_weights
 
 FORMAT_VERSION = 1
@@ -35,9 +33,8 @@ TRAJECTORY_SAMPLES = 6
 LOG_WEIGHT_FLOOR = -69.0  # log(1e-30)
 # How far a forecast's time step may be from the head's and still fit it, seconds.
 STEP_TOLERANCE_S = 1e-3
-# Sizes a head folder's files may have: the largest head (hidden 4096) is well under.
-MAX_CONFIG_BYTES = 1 << 20
-MAX_WEIGHTS_BYTES = 64 << 20
+CONFIG_FILE = 'head.json'
+# The checkpoint's size limits (64 MiB of weights) hold the largest head (hidden 4096).
 MAX_HIDDEN = 4096
 MAX_MODES = 4096
 MAX_STEPS = 100_000
@@ -97,7 +94,7 @@ def _positive_finite(value) -> bool:
             and math.isfinite(value) and value > 0)
 
 
-class HeadError(ValueError):
+class HeadError(CheckpointError):
     """A head file that is missing, corrupt, tampered with, or does not fit a forecast."""
 
 
@@ -233,52 +230,9 @@ def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Ten
     return -(targets * torch.log_softmax(logits, dim=1)).sum(dim=1).mean()
 
 
-def _sha256(path: str) -> str:
-    with open(path, 'rb') as stream:
-        return hashlib.sha256(stream.read()).hexdigest()
-
-
-def read_bounded(path: str, max_bytes: int, chunk_bytes: int = 1 << 20) -> bytes:
-    """
-    Read a regular file of at most ``max_bytes``, in chunks; HeadError with why not.
-
-    A link to a device, a FIFO or a folder is refused before anything is read, and a
-    file that grows past the limit while it is read is refused too.
-    """
-    try:
-        # O_NONBLOCK: opening a FIFO must not wait for a writer (it is refused below).
-        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
-    except OSError as error:
-        raise HeadError(f'{path}: cannot open ({error.strerror or error})') from None
-    try:
-        status = os.fstat(descriptor)
-        if not stat.S_ISREG(status.st_mode):
-            raise HeadError(f'{path}: not a regular file')
-        if status.st_size > max_bytes:
-            raise HeadError(f'{path}: {status.st_size} bytes, more than the {max_bytes} a '
-                            'head file may have')
-        chunks, size = [], 0
-        while size <= max_bytes:
-            chunk = os.read(descriptor, chunk_bytes)
-            if not chunk:
-                return b''.join(chunks)
-            chunks.append(chunk)
-            size += len(chunk)
-    except OSError as error:
-        raise HeadError(f'{path}: cannot read ({error.strerror or error})') from None
-    finally:
-        os.close(descriptor)
-    raise HeadError(f'{path}: more than the {max_bytes} bytes a head file may have')
-
-
 def save_head(head: ProbabilityHead, path: str) -> None:
-    """Write the head as a folder: weights (tensors only) and a JSON config with hash."""
-    os.makedirs(path, exist_ok=True)
-    weights = os.path.join(path, 'weights.pt')
-    torch.save(head.state_dict(), weights)
-    record = {'config': asdict(head.config), 'weights_sha256': _sha256(weights)}
-    with open(os.path.join(path, 'head.json'), 'w', encoding='utf-8') as stream:
-        json.dump(record, stream, indent=2)
+    """Write the head as a checkpoint folder (:mod:`.checkpoint`): head.json, weights.pt."""
+    save_checkpoint(path, CONFIG_FILE, asdict(head.config), head.state_dict())
 
 
 def load_head(path: str) -> ProbabilityHead:
@@ -286,42 +240,29 @@ def load_head(path: str) -> ProbabilityHead:
     Load and validate a head folder without executing code from it.
 
     Every number of head.json is checked (finite, in range), every weight must be
-    finite, and both files are read in bounded chunks (regular files only). Any
-    failure is a HeadError with one line.
+    finite, and both files are read in bounded chunks (regular files only,
+    :func:`wta_pruner.pruner.checkpoint.load_checkpoint`). Any failure is a HeadError
+    with one line.
     """
-    config_path = os.path.join(path, 'head.json')
-    weights = os.path.join(path, 'weights.pt')
-    for required in (config_path, weights):
-        if not os.path.lexists(required):
-            raise HeadError(f'{path}: not an EM head (missing {os.path.basename(required)})')
+    config_path = os.path.join(path, CONFIG_FILE)
+
+    def make_config(record: dict) -> HeadConfig:
+        try:
+            config = HeadConfig(**record['config'])
+        except (ValueError, TypeError) as error:
+            raise HeadError(f'{config_path}: corrupt head config ({one_line(error)})'
+                            ) from None
+        if config.format_version != FORMAT_VERSION or config.feature_set != FEATURE_SET:
+            raise HeadError(f'{config_path}: head format {config.format_version} / '
+                            f'{config.feature_set}; this build reads {FORMAT_VERSION} / '
+                            f'{FEATURE_SET}')
+        return config
+    config, state = load_checkpoint(path, CONFIG_FILE, 'an EM head', make_config, HeadError)
+    head = ProbabilityHead(config)
     try:
-        record = json.loads(read_bounded(config_path, MAX_CONFIG_BYTES).decode('utf-8'))
-        values = dict(record['config'])
-        config = HeadConfig(**values)
-    except HeadError:
-        raise
-    except (ValueError, KeyError, TypeError, AttributeError, RecursionError) as error:
-        raise HeadError(f'{config_path}: corrupt head config ({_one_line(error)})') from None
-    if config.format_version != FORMAT_VERSION or config.feature_set != FEATURE_SET:
-        raise HeadError(f'{config_path}: head format {config.format_version} / '
-                        f'{config.feature_set}; this build reads {FORMAT_VERSION} / '
-                        f'{FEATURE_SET}')
-    data = read_bounded(weights, MAX_WEIGHTS_BYTES)
-    if hashlib.sha256(data).hexdigest() != record.get('weights_sha256'):
-        raise HeadError(f'{weights}: contents do not match the hash in head.json')
-    try:
-        state = torch.load(io.BytesIO(data), map_location='cpu', weights_only=True)
-        head = ProbabilityHead(config)
         head.load_state_dict(state)
-    except Exception as error:  # unpickling refusals and shape mismatches alike
-        raise HeadError(f'{weights}: cannot load ({_one_line(error)})') from None
-    for name, tensor in head.state_dict().items():
-        if not torch.isfinite(tensor).all():
-            raise HeadError(f'{weights}: {name} has NaN or infinite values')
+    except (RuntimeError, TypeError, KeyError) as error:  # shapes or keys do not fit
+        raise HeadError(f'{os.path.join(path, WEIGHTS_FILE)}: does not fit its config '
+                        f'({one_line(error)})') from None
     head.eval()
     return head
-
-
-def _one_line(error: Exception) -> str:
-    text = str(error).strip().splitlines()
-    return f'{type(error).__name__}{": " + text[0] if text else ""}'

@@ -9,9 +9,8 @@ import heapq
 
 import numpy as np
 
-from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns,
-                                        forecast_frame_to_msg, pose_from_xy_heading,
-                                        time_from_ns, track_frame_to_msg)
+from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns, forecast_frame_to_msg,
+                                        pose_from_xy_heading, time_from_ns, track_frame_to_msg)
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.mcap_log import LogWriter
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC

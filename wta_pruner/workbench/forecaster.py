@@ -15,8 +15,6 @@ plus the cross-entropy of the logits on the winner's index. Torch on the CPU; no
 """
 
 from dataclasses import asdict, dataclass
-import hashlib
-import json
 import math
 import os
 import sys
@@ -27,9 +25,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, save_checkpoint,
+                                          WEIGHTS_FILE)
+
 FORMAT_VERSION = 1
 CONFIG_FILE = 'config.json'
-WEIGHTS_FILE = 'weights.pt'
 LOG_SIGMA_RANGE = (-5.0, 3.0)
 RHO_LIMIT = 0.9
 ALIVE_WARNING_FRACTION = 0.25
@@ -320,58 +320,31 @@ def predict(model: WtaForecaster, history: np.ndarray) -> tuple:
     return positions, covariances, probabilities
 
 
-def _sha256(path: str) -> str:
-    digest = hashlib.sha256()
-    with open(path, 'rb') as stream:
-        for block in iter(lambda: stream.read(1 << 20), b''):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-class CheckpointError(ValueError):
-    """A model folder that is missing, incomplete, tampered with or of another format."""
-
-
 def save_model(model: WtaForecaster, directory: str, extra: Optional[dict] = None) -> None:
-    """Write ``weights.pt`` (tensors only) and ``config.json`` with the weights' hash."""
-    os.makedirs(directory, exist_ok=True)
-    weights = os.path.join(directory, WEIGHTS_FILE)
-    torch.save(model.state_dict(), weights)
-    record = {'config': asdict(model.config), 'weights_sha256': _sha256(weights)}
-    record.update(extra or {})
-    with open(os.path.join(directory, CONFIG_FILE), 'w', encoding='utf-8') as stream:
-        json.dump(record, stream, indent=2)
+    """Write the model as a checkpoint folder: ``config.json`` and ``weights.pt``."""
+    save_checkpoint(directory, CONFIG_FILE, asdict(model.config), model.state_dict(), extra)
 
 
 def load_model(directory: str) -> WtaForecaster:
     """Load a model folder without executing code from it; CheckpointError if unsafe."""
     config_path = os.path.join(directory, CONFIG_FILE)
-    weights = os.path.join(directory, WEIGHTS_FILE)
-    for path in (config_path, weights):
-        if not os.path.isfile(path):
-            raise CheckpointError(f'{directory}: missing {os.path.basename(path)}')
-    try:
-        with open(config_path, encoding='utf-8') as stream:
-            record = json.load(stream)
-        config = ForecasterConfig(**record['config'])
-    except (ValueError, KeyError, TypeError) as error:
-        raise CheckpointError(f'{config_path}: not a forecaster config ({error})') from None
-    if config.format_version != FORMAT_VERSION:
-        raise CheckpointError(f'{config_path}: format version {config.format_version}, '
-                              f'this build reads {FORMAT_VERSION}')
-    if _sha256(weights) != record.get('weights_sha256'):
-        raise CheckpointError(f'{weights}: contents do not match the hash in {CONFIG_FILE} '
-                              '(modified or from another model)')
-    try:
-        state = torch.load(weights, map_location='cpu', weights_only=True)
-    except Exception as error:  # weights_only refuses pickled code: UnpicklingError
-        raise CheckpointError(f'{weights}: refused to load ({type(error).__name__}: '
-                              f'{str(error).splitlines()[0] if str(error) else ""})') from None
+
+    def make_config(record: dict) -> ForecasterConfig:
+        try:
+            config = ForecasterConfig(**record['config'])
+        except (ValueError, KeyError, TypeError) as error:
+            raise CheckpointError(f'{config_path}: not a forecaster config ({error})'
+                                  ) from None
+        if config.format_version != FORMAT_VERSION:
+            raise CheckpointError(f'{config_path}: format version {config.format_version}, '
+                                  f'this build reads {FORMAT_VERSION}')
+        return config
+    config, state = load_checkpoint(directory, CONFIG_FILE, 'a forecaster model', make_config)
     model = WtaForecaster(config)
     try:
         model.load_state_dict(state)
     except (RuntimeError, TypeError, AttributeError) as error:
-        raise CheckpointError(f'{weights}: does not fit its config ({error})'.splitlines()[0]
-                              ) from None
+        raise CheckpointError(f'{directory}/{WEIGHTS_FILE}: does not fit its config '
+                              f'({error})'.splitlines()[0]) from None
     model.eval()
     return model
