@@ -5,7 +5,7 @@ import pytest
 
 from wta_pruner.pruner import validation
 from wta_pruner.pruner.methods import select
-from wta_pruner.workbench.metrics import displacement_errors, evaluate
+from wta_pruner.workbench.evaluation import displacement_errors, evaluate
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.workbench.tracks import TrackHistory
 

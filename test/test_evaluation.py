@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from wta_pruner.workbench import evaluation
-from wta_pruner.workbench.metrics import displacement_errors
+from wta_pruner.workbench.evaluation import displacement_errors
 
 FAR = 100.0
 
@@ -271,7 +271,7 @@ def test_table_row_has_means_cis_and_medians():
 
 
 def test_truth_headings_and_speeds_for_the_waymo_frame():
-    from wta_pruner.cli.evaluate import agent_speeds, truth_headings
+    from wta_pruner.workbench.evaluation import agent_speeds, truth_headings
     from wta_pruner.workbench.tracks import TrackHistory
     step_ns = 200_000_000
     current = np.array([[0.0, 0.0], [5.0, 5.0], [0.0, 0.0]])

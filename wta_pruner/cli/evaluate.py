@@ -40,12 +40,12 @@ import numpy as np
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS, COLUMNS,
-                                             MISS_RATE_DEFINITIONS, MISS_RATES, table_row)
+from wta_pruner.workbench.evaluation import (agent_metrics, agent_speeds, check_miss_rate,
+                                             COLUMN_KEYS, COLUMNS, MISS_RATE_DEFINITIONS,
+                                             MISS_RATES, table_row, truth_headings)
 
 MERGE_SEEDINGS = ('nms', 'greedy')
 EM_SUFFIX = '+EM'
-MIN_HEADING_BASELINE_M = 0.1
 RANKS_SHOWN = 10
 
 
@@ -102,44 +102,6 @@ def _check_settings(paths, num_modes, nms_distance, miss_rate, sigma_m, merge_ma
     if merge_seeding not in MERGE_SEEDINGS:
         raise ValueError(f'unknown merge seeding {merge_seeding!r}; expected one of '
                          f'{", ".join(MERGE_SEEDINGS)}')
-
-
-def agent_speeds(tracks, agent_ids, stamp_ns: int, step_ns: int, current: np.ndarray,
-                 truth: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """
-    Return each agent's speed (N,) in m/s at ``stamp_ns``.
-
-    The distance from the track position one step (``step_ns``) earlier to ``current``,
-    over that step; where the track has no observation then, the distance from
-    ``current`` to the first valid future position over its time.
-    """
-    step_s = step_ns * 1e-9
-    before, seen = tracks.futures(agent_ids, stamp_ns - 2 * step_ns, step_ns, 1)
-    observed = np.linalg.norm(current - before[:, 0], axis=1) / step_s
-    first = np.argmax(valid, axis=1)
-    rows = np.arange(len(first))
-    ahead = np.linalg.norm(truth[rows, first] - current, axis=1) / ((first + 1) * step_s)
-    return np.where(seen[:, 0], observed, ahead)
-
-
-def truth_headings(current: np.ndarray, truth: np.ndarray, valid: np.ndarray,
-                   fallback: np.ndarray) -> np.ndarray:
-    """
-    Return the ground-truth heading (N,) at each agent's last valid step.
-
-    From the last valid point and the valid point before it (the current position when
-    there is none); ``fallback`` where those are less than 0.1 m apart.
-    """
-    num_agents, num_steps = valid.shape
-    steps = np.arange(num_steps)
-    last = num_steps - 1 - np.argmax(valid[:, ::-1], axis=1)
-    earlier = valid & (steps[None, :] < last[:, None])
-    previous = np.max(np.where(earlier, steps[None, :], -1), axis=1)
-    rows = np.arange(num_agents)
-    start = np.where((previous >= 0)[:, None], truth[rows, np.maximum(previous, 0)], current)
-    delta = truth[rows, last] - start
-    moved = np.linalg.norm(delta, axis=1) >= MIN_HEADING_BASELINE_M
-    return np.where(moved, np.arctan2(delta[:, 1], delta[:, 0]), fallback)
 
 
 def _sorted_top(weights: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ import sys
 
 
 from wta_pruner.pruner.methods import GREEDY, NMS, select
-from wta_pruner.workbench.metrics import evaluate
+from wta_pruner.workbench.evaluation import evaluate
 
 VALIDATION_METHODS = (GREEDY, NMS)  # what the head is for: rescoring, then picking
 

@@ -18,8 +18,7 @@ from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.workbench import datasets
-from wta_pruner.workbench.analysis import wta_diagnostics
-from wta_pruner.workbench.metrics import evaluate
+from wta_pruner.workbench.evaluation import evaluate, wta_diagnostics
 
 
 class UsageError(ValueError):

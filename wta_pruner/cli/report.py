@@ -6,7 +6,7 @@ import numpy as np
 
 from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.ros.log_data import forecast_batches, read_forecasts
-from wta_pruner.workbench.metrics import evaluate
+from wta_pruner.workbench.evaluation import evaluate
 
 
 def evaluate_log(reader, tracks, label: str, topic=None) -> dict:

@@ -1,7 +1,10 @@
 """
 Evaluation of kept modes against the ground truth: the columns of the paper's tables.
 
-Shapes, as in :mod:`wta_pruner.workbench.metrics`: ``modes`` (N, M, T, 2), ``probabilities``
+The one evaluation module of the workbench: metrics, the WTA diagnostics, the
+ground-truth speed and heading the Waymo miss rate needs, bootstrap intervals, rows.
+
+Shapes: ``modes`` (N, M, T, 2), ``probabilities``
 (N, M) (any non-negative scale; normalised here over the M kept modes, all-zero rows
 count as uniform), ``covariances`` None or (N, M, T, 3) as [sigma_x, sigma_y, rho],
 ``truth`` (N, T, 2), ``valid`` (N, T) bool. Steps that are not valid are ignored; an
@@ -9,7 +12,7 @@ agent without a valid step gets NaN in every column and is left out of the summa
 
 Columns (per agent):
 
-- ``brier_min_fde``, ``min_ade``, ``min_fde``: :func:`wta_pruner.workbench.metrics.evaluate`.
+- ``brier_min_fde``, ``min_ade``, ``min_fde``: :func:`evaluate`.
 - ``miss``: 1.0 / 0.0 by one of :data:`MISS_RATES` (:func:`miss`).
 - ``nll``: -log sum_m p_m prod_t N(y_t | mu_mt, S_mt) over the valid steps, the
   trajectory-level mixture of the kept modes (nats per trajectory); ``nll_top1``: the
@@ -21,13 +24,13 @@ Summaries: :func:`bootstrap_ci` resamples tracks (groups of agents), not agents,
 :func:`table_row` gives a method's row (mean and CI per column, median NLL). Numpy only.
 """
 
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 
 from wta_pruner.pruner.weights import log_weights, logsumexp, normalize_probabilities
 from wta_pruner.workbench.em import trajectory_log_likelihood
-from wta_pruner.workbench.metrics import displacement_errors, evaluate, MISS_THRESHOLD_M
 
 ARGOVERSE = 'argoverse'
 NUSCENES = 'nuscenes'
@@ -61,6 +64,9 @@ COLUMNS = (
 )
 COLUMN_KEYS = tuple(key for key, _ in COLUMNS)
 
+MISS_THRESHOLD_M = 2.0
+MIN_HEADING_BASELINE_M = 0.1  # truth_headings: closer points give no heading
+
 # Cap on the (resamples x tracks) draw matrix held at once by bootstrap_ci.
 _BOOTSTRAP_CELLS = 4_000_000
 
@@ -71,6 +77,145 @@ def last_valid_step(valid: np.ndarray) -> tuple:
     has_valid = valid.any(axis=1)
     last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)
     return last, has_valid
+
+
+@dataclass(frozen=True)
+class AgentMetrics:
+    """Per-agent metrics (N,) of one selection against the ground truth."""
+
+    min_ade: np.ndarray
+    min_fde: np.ndarray
+    brier_min_fde: np.ndarray
+    miss: np.ndarray
+
+    def means(self) -> dict:
+        """Mean of each metric over the agents that have a valid step."""
+        keep = np.isfinite(self.min_fde)
+        if not keep.any():
+            return {name: float('nan') for name in ('min_ade', 'min_fde', 'brier_min_fde',
+                                                    'miss_rate')}
+        return {
+            'min_ade': float(self.min_ade[keep].mean()),
+            'min_fde': float(self.min_fde[keep].mean()),
+            'brier_min_fde': float(self.brier_min_fde[keep].mean()),
+            'miss_rate': float(self.miss[keep].mean()),
+        }
+
+
+def displacement_errors(modes: np.ndarray, ground_truth: np.ndarray,
+                        valid: np.ndarray) -> tuple:
+    """
+    Average and final displacement (N, M) of every mode over the valid steps.
+
+    The final displacement is taken at each agent's last valid step.
+    """
+    distances = np.linalg.norm(modes - ground_truth[:, None, :, :], axis=-1)
+    mask = valid[:, None, :].astype(np.float64)
+    counts = mask.sum(axis=-1)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        ade = (distances * mask).sum(axis=-1) / counts
+    last, has_valid = last_valid_step(valid)
+    fde = np.take_along_axis(distances, last[:, None, None], axis=2)[:, :, 0]
+    ade = np.where(has_valid[:, None], ade, np.nan)
+    fde = np.where(has_valid[:, None], fde, np.nan)
+    return ade, fde
+
+
+def evaluate(modes: np.ndarray, probabilities: np.ndarray, ground_truth: np.ndarray,
+             valid: np.ndarray, miss_threshold: float = MISS_THRESHOLD_M) -> AgentMetrics:
+    """minADE_M, minFDE_M, brier-minFDE_M and miss (minFDE_M > threshold) per agent."""
+    ade, fde = displacement_errors(modes, ground_truth, valid)
+    has_valid = valid.any(axis=1)
+    best = np.argmin(np.where(np.isfinite(fde), fde, np.inf), axis=1)
+    min_fde = np.take_along_axis(fde, best[:, None], axis=1)[:, 0]
+    best_probability = np.take_along_axis(probabilities, best[:, None], axis=1)[:, 0]
+    min_ade = np.where(has_valid, np.nanmin(np.where(has_valid[:, None], ade, 0.0), axis=1),
+                       np.nan)
+    return AgentMetrics(
+        min_ade=min_ade,
+        min_fde=min_fde,
+        brier_min_fde=min_fde + (1.0 - best_probability) ** 2,
+        miss=np.where(has_valid, min_fde > miss_threshold, False),
+    )
+
+
+def last_valid_points(modes: np.ndarray, ground_truth: np.ndarray, valid: np.ndarray) -> tuple:
+    """Return the modes' (N, K, 2) and the truth's (N, 2) points at the last valid step."""
+    last, _ = last_valid_step(valid)
+    rows = np.arange(len(last))
+    return modes[rows, :, last], ground_truth[rows, last]
+
+
+def redundant_modes(final_points: np.ndarray, probabilities: np.ndarray,
+                    radius_m: float) -> np.ndarray:
+    """Count per agent (N,) the modes ending within ``radius_m`` of a higher-weighted one."""
+    dx = final_points[:, :, None, 0] - final_points[:, None, :, 0]
+    dy = final_points[:, :, None, 1] - final_points[:, None, :, 1]
+    near = dx * dx + dy * dy < radius_m * radius_m
+    # Mode k is redundant if some mode j outranks it (higher weight, or equal and lower
+    # index) and ends near it.
+    p = probabilities
+    index = np.arange(p.shape[1])
+    outranks = (p[:, None, :] > p[:, :, None]) | (
+        (p[:, None, :] == p[:, :, None]) & (index[None, None, :] < index[None, :, None]))
+    return (near & outranks).any(axis=2).sum(axis=1)
+
+
+def mass_near_truth(final_points: np.ndarray, truth: np.ndarray, probabilities: np.ndarray,
+                    radius_m: float) -> np.ndarray:
+    """Return per agent (N,) the weight of the modes ending within ``radius_m`` of the truth."""
+    distance = np.linalg.norm(final_points - truth[:, None, :], axis=-1)
+    return (normalize_probabilities(probabilities) * (distance < radius_m)).sum(axis=1)
+
+
+def wta_diagnostics(modes: np.ndarray, probabilities: np.ndarray, ground_truth: np.ndarray,
+                    valid: np.ndarray, redundant_radius_m: float = 1.0,
+                    truth_radius_m: float = 2.0) -> dict:
+    """Per-agent redundancy and mass near the truth, for agents with a valid step."""
+    keep = valid.any(axis=1)
+    finals, truth = last_valid_points(modes[keep], ground_truth[keep], valid[keep])
+    return {
+        'redundant_modes': redundant_modes(finals, probabilities[keep], redundant_radius_m),
+        'mass_near_truth': mass_near_truth(finals, truth, probabilities[keep], truth_radius_m),
+    }
+
+
+def agent_speeds(tracks, agent_ids, stamp_ns: int, step_ns: int, current: np.ndarray,
+                 truth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """
+    Return each agent's speed (N,) in m/s at ``stamp_ns``.
+
+    The distance from the track position one step (``step_ns``) earlier to ``current``,
+    over that step; where the track has no observation then, the distance from
+    ``current`` to the first valid future position over its time.
+    """
+    step_s = step_ns * 1e-9
+    before, seen = tracks.futures(agent_ids, stamp_ns - 2 * step_ns, step_ns, 1)
+    observed = np.linalg.norm(current - before[:, 0], axis=1) / step_s
+    first = np.argmax(valid, axis=1)
+    rows = np.arange(len(first))
+    ahead = np.linalg.norm(truth[rows, first] - current, axis=1) / ((first + 1) * step_s)
+    return np.where(seen[:, 0], observed, ahead)
+
+
+def truth_headings(current: np.ndarray, truth: np.ndarray, valid: np.ndarray,
+                   fallback: np.ndarray) -> np.ndarray:
+    """
+    Return the ground-truth heading (N,) at each agent's last valid step.
+
+    From the last valid point and the valid point before it (the current position when
+    there is none); ``fallback`` where those are less than 0.1 m apart.
+    """
+    num_agents, num_steps = valid.shape
+    steps = np.arange(num_steps)
+    last, _ = last_valid_step(valid)
+    earlier = valid & (steps[None, :] < last[:, None])
+    previous = np.max(np.where(earlier, steps[None, :], -1), axis=1)
+    rows = np.arange(num_agents)
+    start = np.where((previous >= 0)[:, None], truth[rows, np.maximum(previous, 0)], current)
+    delta = truth[rows, last] - start
+    moved = np.linalg.norm(delta, axis=1) >= MIN_HEADING_BASELINE_M
+    return np.where(moved, np.arctan2(delta[:, 1], delta[:, 0]), fallback)
 
 
 def _as_float_flags(flags: np.ndarray, has_valid: np.ndarray) -> np.ndarray:
