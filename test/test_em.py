@@ -12,11 +12,11 @@ from wta_pruner.pruner.em_head import (head_features, HeadConfig, HeadError, ker
                                        load_head, ProbabilityHead, rescore, save_head,
                                        TRAJECTORY_SAMPLES)
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
-from wta_pruner.ros.log_data import load_forecasts_with_truth
+from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.workbench.em import entropy, responsibilities, trajectory_log_likelihood
-from wta_pruner.workbench.em_fit import fit_head, split_by_track
+from wta_pruner.workbench.em_fit import fit_head, head_data, split_by_track
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -156,7 +156,7 @@ def simulated_head(tmp_path_factory):
     folder = tmp_path_factory.mktemp('em')
     log = str(folder / 'sim.mcap')
     write_simulated_log(log, SIM)
-    data, _ = load_forecasts_with_truth([log])
+    data, _ = head_data(logs_with_truth([log]))
     train, val = split_by_track(data, 0.3, seed=0)
     config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
     head, report = fit_head(train, val, config, temperatures=(1.0, 10.0), epochs=15,
@@ -179,7 +179,7 @@ def test_a_short_fit_lowers_the_validation_nll(simulated_head):
 def test_the_fit_lowers_the_validation_soft_cross_entropy(simulated_head):
     head, report, _, log = simulated_head
     from wta_pruner.pruner.em_head import soft_cross_entropy
-    data, _ = load_forecasts_with_truth([log])
+    data, _ = head_data(logs_with_truth([log]))
     _, val = split_by_track(data, 0.3, seed=0)
     targets = torch.from_numpy(responsibilities(
         val.positions, val.probabilities, val.covariances, val.truth, val.valid,

@@ -27,7 +27,6 @@ Choices this command makes:
   K or T leaves those agents out of the EM rows and the count is reported.
 """
 
-from collections import Counter
 from dataclasses import dataclass, field
 import json
 import math
@@ -40,9 +39,10 @@ import numpy as np
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.workbench.evaluation import (agent_metrics, agent_speeds, check_miss_rate,
-                                             COLUMN_KEYS, COLUMNS, MISS_RATE_DEFINITIONS,
-                                             MISS_RATES, table_row, truth_headings)
+from wta_pruner.ros.log_data import logs_with_truth
+from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS, COLUMNS,
+                                             MISS_RATE_DEFINITIONS, MISS_RATES, table_row,
+                                             truth_headings)
 
 MERGE_SEEDINGS = ('nms', 'greedy')
 EM_SUFFIX = '+EM'
@@ -114,27 +114,12 @@ def _add_rank_weights(store: list, weights: np.ndarray) -> None:
     store[1] += weights.shape[0]
 
 
-def _batches_with_truth(path: str, index: int, counts: dict):
-    """Yield (tracks, batch, keep, truth, valid, groups) of one log's forecasts."""
-    from wta_pruner.ros.log_data import forecast_batches, load_tracks, read_forecasts
-    from wta_pruner.ros.mcap_log import LogReader
-    reader = LogReader(path)
-    tracks = load_tracks(reader)
-    for _, msg in read_forecasts(reader):
-        counts['messages'] += 1
-        invalid = Counter()
-        batches = forecast_batches(msg, invalid)
-        counts['skipped_invalid'] = counts.get('skipped_invalid', 0) + sum(invalid.values())
-        for batch in batches:
-            truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
-                                          batch.positions.shape[2])
-            keep = valid.any(axis=1)
-            counts['forecasts'] += keep.size
-            counts['skipped_no_truth'] += int((~keep).sum())
-            if not keep.any():
-                continue
-            groups = np.array([f'{index}:{agent_id}' for agent_id in batch.agent_ids])[keep]
-            yield tracks, batch, keep, truth[keep], valid[keep], groups
+def _context(batch, miss_rate: str, sigma_m: float) -> dict:
+    """Return one batch's metric settings: the Waymo miss rate needs speeds, headings."""
+    return {'miss_rate': miss_rate, 'sigma_m': sigma_m, 'step_s': batch.step_ns * 1e-9,
+            'speeds': batch.speeds(),
+            'headings': truth_headings(batch.current, batch.truth, batch.valid,
+                                       batch.headings)}
 
 
 def _metrics(selection, truth, valid, context: dict) -> dict:
@@ -190,57 +175,51 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     seed_distance = nms_distance if merge_seeding == 'nms' else 0.0
     greedy = registry.get(registry.GREEDY).label
     merging = registry.get(registry.MERGE).label
-    for index, path in enumerate(paths):
-        for tracks, batch, keep, truth, valid, groups in _batches_with_truth(path, index, counts):
-            positions, weights = batch.positions[keep], batch.probabilities[keep]
-            covariances = None if batch.covariances is None else batch.covariances[keep]
-            current, headings = batch.current[keep], batch.headings[keep]
-            ids = [agent_id for agent_id, kept in zip(batch.agent_ids, keep) if kept]
-            counts['agents'] += len(groups)
-            groups_seen.update(groups.tolist())
-            step_s = batch.step_ns * 1e-9
-            context = {'miss_rate': miss_rate, 'sigma_m': sigma_m, 'step_s': step_s,
-                       'speeds': agent_speeds(tracks, ids, batch.stamp_ns, batch.step_ns,
-                                              current, truth, valid),
-                       'headings': truth_headings(current, truth, valid, headings)}
-            rescored_weights = None
-            if head is not None:
-                from wta_pruner.pruner.em_head import HeadError, rescore
-                try:
-                    rescored_weights = rescore(head, positions, weights, current, headings)
-                except HeadError as error:
-                    counts['not_rescored'] += len(groups)
-                    head_problems[str(error)] = head_problems.get(str(error), 0) + len(groups)
-                else:
-                    counts['rescored'] += len(groups)
-            rescored_flags = np.full(len(groups), rescored_weights is not None)
-            normalised = normalize_probabilities(weights)
-            _add_rank_weights(rank_weights['before'], normalised)
+    for batch in logs_with_truth(paths, counts=counts):
+        positions, weights, covariances = batch.positions, batch.probabilities, batch.covariances
+        current, headings, truth, valid = batch.current, batch.headings, batch.truth, batch.valid
+        groups = batch.groups
+        counts['agents'] += len(groups)
+        groups_seen.update(groups.tolist())
+        context = _context(batch, miss_rate, sigma_m)
+        rescored_weights = None
+        if head is not None:
+            from wta_pruner.pruner.em_head import HeadError, rescore
+            try:
+                rescored_weights = rescore(head, positions, weights, current, headings)
+            except HeadError as error:
+                counts['not_rescored'] += len(groups)
+                head_problems[str(error)] = head_problems.get(str(error), 0) + len(groups)
+            else:
+                counts['rescored'] += len(groups)
+        rescored_flags = np.full(len(groups), rescored_weights is not None)
+        normalised = normalize_probabilities(weights)
+        _add_rank_weights(rank_weights['before'], normalised)
+        if rescored_weights is not None:
+            _add_rank_weights(rank_weights['after'], rescored_weights)
+        min_fde = {}
+        for method in methods:
+            label = method.label
+            distance = seed_distance if method.seeded else nms_distance
+            for suffix, these in (('', weights), (EM_SUFFIX, rescored_weights)):
+                if these is None:
+                    continue
+                kept = select(positions, these, covariances, method=method.name,
+                              num_modes=num_modes, nms_distance=distance,
+                              merge_max_iterations=merge_max_iterations)
+                metrics = _metrics(kept, truth, valid, context)
+                rows[label + suffix].add(metrics, groups,
+                                         rescored_flags if not suffix else None)
+                min_fde[label + suffix] = metrics['min_fde']
+        # The example figure's agent: where the head (or merging) helps greedy most.
+        better = greedy + EM_SUFFIX if rescored_weights is not None else merging
+        if greedy in min_fde and better in min_fde:
+            score = min_fde[greedy] - min_fde[better]
             if rescored_weights is not None:
-                _add_rank_weights(rank_weights['after'], rescored_weights)
-            min_fde = {}
-            for method in methods:
-                label = method.label
-                distance = seed_distance if method.seeded else nms_distance
-                for suffix, these in (('', weights), (EM_SUFFIX, rescored_weights)):
-                    if these is None:
-                        continue
-                    kept = select(positions, these, covariances, method=method.name,
-                                  num_modes=num_modes, nms_distance=distance,
-                                  merge_max_iterations=merge_max_iterations)
-                    metrics = _metrics(kept, truth, valid, context)
-                    rows[label + suffix].add(metrics, groups,
-                                             rescored_flags if not suffix else None)
-                    min_fde[label + suffix] = metrics['min_fde']
-            # The example figure's agent: where the head (or merging) helps greedy most.
-            better = greedy + EM_SUFFIX if rescored_weights is not None else merging
-            if greedy in min_fde and better in min_fde:
-                score = min_fde[greedy] - min_fde[better]
-                if rescored_weights is not None:
-                    score = score + 1e-3 * np.abs(rescored_weights - normalised).sum(axis=1)
-                example = _example_candidate(example, score, positions, normalised,
-                                             rescored_weights, truth, valid, current, groups,
-                                             batch.stamp_ns)
+                score = score + 1e-3 * np.abs(rescored_weights - normalised).sum(axis=1)
+            example = _example_candidate(example, score, positions, normalised,
+                                         rescored_weights, truth, valid, current, groups,
+                                         batch.stamp_ns)
     if counts['agents'] == 0:
         raise ValueError(f'no agent forecasts with a ground-truth future in '
                          f'{", ".join(paths)} ({counts["messages"]} forecast messages, '
@@ -274,24 +253,14 @@ def _collect_direct(paths, num_modes, miss_rate, sigma_m, rows, counts, notices)
     direct_counts = {'messages': 0, 'forecasts': 0, 'skipped_no_truth': 0}
     modes_seen = set()
     groups_seen = set()
-    for index, path in enumerate(paths):
-        for tracks, batch, keep, truth, valid, groups in _batches_with_truth(
-                path, f'direct{index}', direct_counts):
-            positions, weights = batch.positions[keep], batch.probabilities[keep]
-            covariances = None if batch.covariances is None else batch.covariances[keep]
-            current, headings = batch.current[keep], batch.headings[keep]
-            ids = [agent_id for agent_id, kept in zip(batch.agent_ids, keep) if kept]
-            num_input = positions.shape[1]
-            modes_seen.add(num_input)
-            groups_seen.update(groups.tolist())
-            kept = select(positions, weights, covariances, method=registry.GREEDY,
-                          num_modes=num_input)
-            context = {'miss_rate': miss_rate, 'sigma_m': sigma_m,
-                       'step_s': batch.step_ns * 1e-9,
-                       'speeds': agent_speeds(tracks, ids, batch.stamp_ns, batch.step_ns,
-                                              current, truth, valid),
-                       'headings': truth_headings(current, truth, valid, headings)}
-            row.add(_metrics(kept, truth, valid, context), groups)
+    for batch in logs_with_truth(paths, counts=direct_counts, prefix='direct'):
+        num_input = batch.positions.shape[1]
+        modes_seen.add(num_input)
+        groups_seen.update(batch.groups.tolist())
+        kept = select(batch.positions, batch.probabilities, batch.covariances,
+                      method=registry.GREEDY, num_modes=num_input)
+        row.add(_metrics(kept, batch.truth, batch.valid, _context(batch, miss_rate, sigma_m)),
+                batch.groups)
     if not row.groups:
         raise ValueError(f'no agent forecasts with a ground-truth future in the --direct logs '
                          f'{", ".join(paths)}')

@@ -33,11 +33,17 @@ def selection_scores(data, probabilities, num_modes: int, nms_distance: float,
 
 def run_fit_em(args, out=sys.stdout) -> dict:
     """Fit, save and report; returns the summary."""
-    from wta_pruner.workbench.em_fit import fit_head, split_by_track
     from wta_pruner.pruner.em_head import HeadConfig, rescore, save_head
-    from wta_pruner.ros.log_data import load_forecasts_with_truth
+    from wta_pruner.ros.log_data import logs_with_truth
+    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.workbench.em_fit import fit_head, head_data, split_by_track
 
-    data, skipped = load_forecasts_with_truth(args.logs)
+    counts = {}
+    try:
+        data, left_out = head_data(logs_with_truth(args.logs, counts=counts))
+    except ValueError:
+        raise LogError(f'no forecasts with ground truth in {", ".join(args.logs)}') from None
+    skipped = left_out + counts['skipped_no_truth'] + counts['skipped_invalid']
     train, val = split_by_track(data, args.val_fraction, args.seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '

@@ -110,37 +110,27 @@ def _mean(values) -> float:
 
 def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
     """Oracle, greedy / NMS / merge at M, redundancy and mass near the truth, from logs."""
-    from wta_pruner.ros.log_data import forecast_batches, load_tracks, read_forecasts
-    from wta_pruner.ros.mcap_log import LogReader
+    from wta_pruner.ros.log_data import logs_with_truth
     rows = {name: {'min_ade': [], 'min_fde': [], 'brier_min_fde': [], 'miss': []}
             for name in ('oracle',) + registry.names()}
     redundant, mass = [], []
     agents = 0
-    for path in paths:
-        reader = LogReader(path)
-        tracks = load_tracks(reader)
-        for _, msg in read_forecasts(reader):
-            for batch in forecast_batches(msg):
-                truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
-                                              batch.positions.shape[2])
-                keep = valid.any(axis=1)
-                if not keep.any():
-                    continue
-                positions, weights = batch.positions[keep], batch.probabilities[keep]
-                truth, valid = truth[keep], valid[keep]
-                agents += int(keep.sum())
-                results = {'oracle': (positions, normalize_probabilities(weights))}
-                for method in registry.names():
-                    kept = select(positions, weights, method=method, num_modes=num_modes,
-                                  nms_distance=nms_distance)
-                    results[method] = (kept.positions, kept.probabilities)
-                for name, (modes, probabilities) in results.items():
-                    metrics = evaluate(modes, probabilities, truth, valid)
-                    for metric in rows[name]:
-                        rows[name][metric].append(getattr(metrics, metric))
-                diagnostics = wta_diagnostics(positions, weights, truth, valid)
-                redundant.append(diagnostics['redundant_modes'])
-                mass.append(diagnostics['mass_near_truth'])
+    for batch in logs_with_truth(paths):
+        positions, weights = batch.positions, batch.probabilities
+        truth, valid = batch.truth, batch.valid
+        agents += len(batch.agent_ids)
+        results = {'oracle': (positions, normalize_probabilities(weights))}
+        for method in registry.names():
+            kept = select(positions, weights, method=method, num_modes=num_modes,
+                          nms_distance=nms_distance)
+            results[method] = (kept.positions, kept.probabilities)
+        for name, (modes, probabilities) in results.items():
+            metrics = evaluate(modes, probabilities, truth, valid)
+            for metric in rows[name]:
+                rows[name][metric].append(getattr(metrics, metric))
+        diagnostics = wta_diagnostics(positions, weights, truth, valid)
+        redundant.append(diagnostics['redundant_modes'])
+        mass.append(diagnostics['mass_near_truth'])
     report = {'agents': agents, 'modes_kept': num_modes, 'nms_distance_m': nms_distance,
               'redundant_modes_within_1m': _mean(redundant),
               'weight_mass_within_2m_of_truth': _mean(mass)}

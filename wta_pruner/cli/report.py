@@ -5,33 +5,27 @@ import math
 import numpy as np
 
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.ros.log_data import forecast_batches, read_forecasts
+from wta_pruner.ros.log_data import batches_with_truth, forecast_batches, read_forecasts
 from wta_pruner.workbench.evaluation import evaluate
 
 
 def evaluate_log(reader, tracks, label: str, topic=None) -> dict:
-    """Mean metrics over every agent forecast of the log's forecast topic."""
+    """Mean metrics over every agent forecast of the log's forecast topic with a truth."""
     per_agent = {'min_ade': [], 'min_fde': [], 'brier_min_fde': [], 'miss': []}
     modes = set()
-    messages = agents = 0
-    for _, msg in read_forecasts(reader, topic):
-        messages += 1
-        for batch in forecast_batches(msg):
-            truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
-                                          batch.positions.shape[2])
-            metrics = evaluate(batch.positions, normalize_probabilities(batch.probabilities),
-                               truth, valid)
-            for name in per_agent:
-                per_agent[name].append(getattr(metrics, name))
-            modes.add(batch.positions.shape[1])
-            agents += len(batch.agent_ids)
-    row = {'method': label, 'messages': messages, 'agents': agents,
+    counts = {}
+    for batch in batches_with_truth(reader, tracks, topic, counts):
+        metrics = evaluate(batch.positions, normalize_probabilities(batch.probabilities),
+                           batch.truth, batch.valid)
+        for name in per_agent:
+            per_agent[name].append(getattr(metrics, name))
+        modes.add(batch.positions.shape[1])
+    row = {'method': label, 'messages': counts['messages'], 'agents': counts['forecasts'],
            'modes': '/'.join(str(m) for m in sorted(modes)) or '-'}
     for name, values in per_agent.items():
         joined = np.concatenate(values) if values else np.zeros(0)
-        finite = joined[np.isfinite(joined.astype(float))] if joined.size else joined
         row['miss_rate' if name == 'miss' else name] = (
-            float(np.mean(finite)) if finite.size else float('nan'))
+            float(np.mean(joined)) if joined.size else float('nan'))
     return row
 
 

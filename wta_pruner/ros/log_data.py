@@ -1,8 +1,10 @@
 """
 What tools read out of logs: track histories, forecasts as arrays, ground truth.
 
-One reader for every tool that consumes logs: ground-truth futures follow from the
-log alone, from its ``AgentStateArray`` track topic.
+One log-evaluation pipeline for every tool that scores logs (demo, wta-report, fit-em,
+evaluate): :func:`batches_with_truth` / :func:`logs_with_truth`, logs in, batches of
+arrays with their ground truth out (:class:`~wta_pruner.workbench.evaluation.TruthBatch`).
+Ground-truth futures follow from the log alone, from its ``AgentStateArray`` track topic.
 """
 
 from collections import Counter
@@ -16,6 +18,7 @@ from wta_pruner.pruner.validation import (check_forecast, check_sizes, INVALID_P
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
                                         stamp_to_ns)
 from wta_pruner.ros.mcap_log import LogError, LogReader
+from wta_pruner.workbench.evaluation import TruthBatch
 from wta_pruner.workbench.tracks import TrackHistory
 
 FORECAST_TYPE = 'wta_pruner_msgs/msg/ForecastArray'
@@ -129,47 +132,49 @@ def read_forecasts(reader: LogReader, topic: Optional[str] = None) -> Iterator[t
     yield from reader.decoded([topic])
 
 
-def load_forecasts_with_truth(paths, topic: Optional[str] = None) -> tuple:
+def batches_with_truth(reader: LogReader, tracks: Optional[TrackHistory] = None,
+                       topic: Optional[str] = None, counts: Optional[dict] = None,
+                       group: str = '') -> Iterator[TruthBatch]:
     """
-    Read every agent forecast of the logs that has ground truth, as one HeadData.
+    Yield the log's forecasts that have ground truth, batch by batch, as arrays.
 
-    Only forecasts of the most common (K, T, step) are kept (a head is for one K and T);
-    returns (HeadData, number of forecasts skipped for another shape, no truth or invalid
-    values).
+    The one log-evaluation reader: ForecastArrays of the log's forecast topic (or
+    ``topic``) are split by :func:`forecast_batches` (agents the node would reject left
+    out), and the ground truth comes from ``tracks``, by default the log's own track
+    topic. Agents without a valid future step are left out. ``counts`` (a dict) gets
+    ``messages``, ``forecasts`` (agents read), ``skipped_no_truth`` and
+    ``skipped_invalid`` added; track ids are ``f'{group}:{agent_id}'``.
     """
-    from wta_pruner.workbench.em_fit import HeadData
-    chunks = {}
-    invalid = Counter()
-    skipped = 0
-    for path in paths:
-        reader = LogReader(path)
-        tracks = load_tracks(reader)
-        for _, msg in read_forecasts(reader, topic):
-            for batch in forecast_batches(msg, invalid):
-                truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
-                                              batch.positions.shape[2])
-                keep = valid.any(axis=1)
-                skipped += int((~keep).sum())
-                if not keep.any():
-                    continue
-                key = batch.positions.shape[1:3] + (batch.step_ns,)
-                chunks.setdefault(key, []).append((batch, keep, truth[keep], valid[keep]))
-    skipped += sum(invalid.values())
-    if not chunks:
-        raise LogError(f'no forecasts with ground truth in {", ".join(paths)}')
-    key = max(chunks, key=lambda k: sum(int(c[1].sum()) for c in chunks[k]))
-    skipped += sum(int(c[1].sum()) for k, v in chunks.items() if k != key for c in v)
-    parts = chunks[key]
-    with_covariances = all(batch.covariances is not None for batch, *_ in parts)
+    tracks = load_tracks(reader) if tracks is None else tracks
+    counts = {} if counts is None else counts
+    for key in ('messages', 'forecasts', 'skipped_no_truth', 'skipped_invalid'):
+        counts.setdefault(key, 0)
+    for _, msg in read_forecasts(reader, topic):
+        counts['messages'] += 1
+        invalid = Counter()
+        batches = forecast_batches(msg, invalid)
+        counts['skipped_invalid'] += sum(invalid.values())
+        for batch in batches:
+            truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
+                                          batch.positions.shape[2])
+            keep = valid.any(axis=1)
+            counts['forecasts'] += keep.size
+            counts['skipped_no_truth'] += int((~keep).sum())
+            if not keep.any():
+                continue
+            ids = [agent_id for agent_id, kept in zip(batch.agent_ids, keep) if kept]
+            yield TruthBatch(
+                stamp_ns=batch.stamp_ns, step_ns=batch.step_ns, agent_ids=ids,
+                groups=np.array([f'{group}:{agent_id}' for agent_id in ids]),
+                positions=batch.positions[keep], probabilities=batch.probabilities[keep],
+                covariances=None if batch.covariances is None else batch.covariances[keep],
+                current=batch.current[keep], headings=batch.headings[keep],
+                truth=truth[keep], valid=valid[keep], tracks=tracks)
 
-    def stack(name):
-        return np.concatenate([getattr(batch, name)[keep] for batch, keep, *_ in parts])
 
-    data = HeadData(
-        positions=stack('positions'), probabilities=stack('probabilities'),
-        covariances=stack('covariances') if with_covariances else None,
-        truth=np.concatenate([p[2] for p in parts]), valid=np.concatenate([p[3] for p in parts]),
-        current=stack('current'), headings=stack('headings'),
-        groups=np.concatenate([np.asarray(batch.agent_ids)[keep] for batch, keep, *_ in parts]),
-        step_s=key[2] * 1e-9)
-    return data, skipped
+def logs_with_truth(paths, topic: Optional[str] = None, counts: Optional[dict] = None,
+                    prefix: str = '') -> Iterator[TruthBatch]:
+    """:func:`batches_with_truth` of each log in turn; track ids ``f'{prefix}{index}:id'``."""
+    for index, path in enumerate(paths):
+        yield from batches_with_truth(LogReader(path), topic=topic, counts=counts,
+                                      group=f'{prefix}{index}')

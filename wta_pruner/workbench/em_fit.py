@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import hashlib
 import sys
 import time
-from typing import Optional
+from typing import Iterable, Optional
 
 import numpy as np
 import torch
@@ -59,6 +59,37 @@ class HeadData:
         for array in (self.positions, self.probabilities, self.truth, self.valid):
             sha.update(np.ascontiguousarray(array).tobytes())
         return sha.hexdigest()
+
+
+def head_data(batches: Iterable) -> tuple:
+    """
+    Stack batches with ground truth (:class:`~wta_pruner.workbench.evaluation.TruthBatch`).
+
+    Only forecasts of the most common (K, T, step) are kept (a head is for one K and T);
+    returns (HeadData, number of forecasts left out for another shape). Groups are the
+    agent ids, as the splits by track use them. ValueError when there is none.
+    """
+    chunks = {}
+    for batch in batches:
+        key = batch.positions.shape[1:3] + (batch.step_ns,)
+        chunks.setdefault(key, []).append(batch)
+    if not chunks:
+        raise ValueError('no forecasts with ground truth')
+    key = max(chunks, key=lambda k: sum(len(b.agent_ids) for b in chunks[k]))
+    left_out = sum(len(b.agent_ids) for k, parts in chunks.items() if k != key for b in parts)
+    parts = chunks[key]
+    with_covariances = all(batch.covariances is not None for batch in parts)
+
+    def stack(name):
+        return np.concatenate([getattr(batch, name) for batch in parts])
+    data = HeadData(
+        positions=stack('positions'), probabilities=stack('probabilities'),
+        covariances=stack('covariances') if with_covariances else None,
+        truth=stack('truth'), valid=stack('valid'), current=stack('current'),
+        headings=stack('headings'),
+        groups=np.concatenate([np.asarray(batch.agent_ids) for batch in parts]),
+        step_s=key[2] * 1e-9)
+    return data, left_out
 
 
 def split_by_track(data: HeadData, val_fraction: float, seed: int) -> tuple:

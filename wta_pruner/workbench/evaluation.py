@@ -71,6 +71,36 @@ MIN_HEADING_BASELINE_M = 0.1  # truth_headings: closer points give no heading
 _BOOTSTRAP_CELLS = 4_000_000
 
 
+@dataclass
+class TruthBatch:
+    """
+    Agent forecasts of one instant with their ground truth: what evaluation reads.
+
+    Every agent has at least one valid future step. ``groups`` (N,) are track ids
+    (the bootstrap's unit), unique across the logs read together; ``tracks`` is the
+    :class:`~wta_pruner.workbench.tracks.TrackHistory` the truth came from (speeds
+    need the observation before the forecast).
+    """
+
+    stamp_ns: int
+    step_ns: int
+    agent_ids: list
+    groups: np.ndarray
+    positions: np.ndarray  # (N, K, T, 2)
+    probabilities: np.ndarray  # (N, K)
+    covariances: Optional[np.ndarray]  # (N, K, T, 3)
+    current: np.ndarray  # (N, 2)
+    headings: np.ndarray  # (N,) yaw of current_pose
+    truth: np.ndarray  # (N, T, 2)
+    valid: np.ndarray  # (N, T) bool
+    tracks: object
+
+    def speeds(self) -> np.ndarray:
+        """Return each agent's speed (N,) at the forecast stamp (:func:`agent_speeds`)."""
+        return agent_speeds(self.tracks, self.agent_ids, self.stamp_ns, self.step_ns,
+                            self.current, self.truth, self.valid)
+
+
 def last_valid_step(valid: np.ndarray) -> tuple:
     """Return each agent's last valid step index (N,) and whether it has one (N,)."""
     valid = np.asarray(valid, dtype=bool)
