@@ -31,8 +31,12 @@ def selection_scores(data, probabilities, num_modes: int, nms_distance: float,
     return scores
 
 
-def run_fit_em(args, out=sys.stdout) -> dict:
-    """Fit, save and report; returns the summary."""
+def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
+                sigma: float = 1.0, temperatures=None, val_fraction: float = 0.2,
+                hidden: int = 64, epochs: int = 30, seed: int = 0, out=sys.stdout) -> dict:
+    """Fit the head on ``logs``, save it to ``out_dir``, report; returns the summary."""
+    from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES
+    temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     from wta_pruner.pruner.em_head import HeadConfig, rescore, save_head
     from wta_pruner.ros.log_data import logs_with_truth
     from wta_pruner.ros.mcap_log import LogError
@@ -40,30 +44,30 @@ def run_fit_em(args, out=sys.stdout) -> dict:
 
     counts = {}
     try:
-        data, left_out = head_data(logs_with_truth(args.logs, counts=counts))
+        data, left_out = head_data(logs_with_truth(logs, counts=counts))
     except ValueError:
-        raise LogError(f'no forecasts with ground truth in {", ".join(args.logs)}') from None
+        raise LogError(f'no forecasts with ground truth in {", ".join(logs)}') from None
     skipped = left_out + counts['skipped_no_truth'] + counts['skipped_invalid']
-    train, val = split_by_track(data, args.val_fraction, args.seed)
+    train, val = split_by_track(data, val_fraction, seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
           f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth, '
           f'another K/T or invalid values)', file=out)
     config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
-                        hidden=args.hidden, sigma_m=args.sigma)
-    head, report = fit_head(train, val, config, temperatures=args.temperatures,
-                            epochs=args.epochs, seed=args.seed, selection_modes=args.modes,
-                            nms_distance=args.nms_distance)
-    save_head(head, args.out)
-    before = selection_scores(val, val.probabilities, args.modes, args.nms_distance,
-                              args.sigma)
+                        hidden=hidden, sigma_m=sigma)
+    head, report = fit_head(train, val, config, temperatures=temperatures,
+                            epochs=epochs, seed=seed, selection_modes=modes,
+                            nms_distance=nms_distance)
+    save_head(head, out_dir)
+    before = selection_scores(val, val.probabilities, modes, nms_distance,
+                              sigma)
     new = rescore(head, val.positions, val.probabilities, val.current, val.headings)
-    after = selection_scores(val, new, args.modes, args.nms_distance, args.sigma)
+    after = selection_scores(val, new, modes, nms_distance, sigma)
     print(f'temperature {report.temperature:g} (responsibility entropy '
-          f'{report.entropy_nats:.2f} nats); validation NLL under the NMS top-{args.modes} '
+          f'{report.entropy_nats:.2f} nats); validation NLL under the NMS top-{modes} '
           f'{report.val_nll_before:.3f} -> {report.val_nll_after:.3f}; '
-          f'{report.seconds:.0f} s; saved {args.out}', file=out)
-    print(f'validation, M={args.modes}, NMS {args.nms_distance:g} m:   NLL before -> after   '
+          f'{report.seconds:.0f} s; saved {out_dir}', file=out)
+    print(f'validation, M={modes}, NMS {nms_distance:g} m:   NLL before -> after   '
           'brier-minFDE before -> after', file=out)
     improved = True
     for method in VALIDATION_METHODS:
@@ -77,6 +81,13 @@ def run_fit_em(args, out=sys.stdout) -> dict:
               file=sys.stderr)
     return {'temperature': report.temperature, 'entropy_nats': report.entropy_nats,
             'before': before, 'after': after, 'improved': improved}
+
+
+def run_fit_em(args, out=sys.stdout) -> dict:
+    """Run ``fit-em``."""
+    return fit_em_logs(args.logs, args.out, args.modes, args.nms_distance, args.sigma,
+                       args.temperatures, args.val_fraction, args.hidden, args.epochs,
+                       args.seed, out)
 
 
 def add_fit_em_command(sub) -> None:

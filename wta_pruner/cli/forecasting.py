@@ -7,18 +7,16 @@ Commands around the reference forecaster: train it, forecast logs, show the WTA 
 - ``eth-ucy``: all of it for the five leave-one-scene-out ETH/UCY splits.
 """
 
-import argparse
 import json
 import os
 import sys
+from typing import Optional
 
 import numpy as np
 
 from wta_pruner.pruner import methods as registry
-from wta_pruner.pruner.methods import select
-from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.workbench import datasets
-from wta_pruner.workbench.evaluation import evaluate, wta_diagnostics
+from wta_pruner.workbench import scoring
 
 
 class UsageError(ValueError):
@@ -36,16 +34,17 @@ def read_tracks(paths, step_s: float) -> list:
     return tracks
 
 
-def split_parts(args) -> dict:
-    """Train/val/test tracks from ``--eth-ucy ROOT --scene S`` or ``--tracks`` files."""
-    if args.eth_ucy:
-        if not args.scene:
+def split_parts(eth_ucy: Optional[str] = None, scene: Optional[str] = None,
+                tracks: Optional[list] = None, step_s: float = 0.4, split: str = 'time',
+                seed: int = 0) -> dict:
+    """Train/val/test tracks of an ETH/UCY split (``eth_ucy``, ``scene``) or track files."""
+    if eth_ucy:
+        if not scene:
             raise UsageError('--eth-ucy needs --scene')
-        return datasets.eth_ucy_split(args.eth_ucy, args.scene)
-    if not args.tracks:
+        return datasets.eth_ucy_split(eth_ucy, scene)
+    if not tracks:
         raise UsageError('give --tracks FILE... or --eth-ucy ROOT --scene NAME')
-    tracks = read_tracks(args.tracks, args.step)
-    return datasets.split_tracks(tracks, by=args.split, seed=args.seed)
+    return datasets.split_tracks(read_tracks(tracks, step_s), by=split, seed=seed)
 
 
 def windows_of(tracks, config):
@@ -54,39 +53,59 @@ def windows_of(tracks, config):
     return windows.history, windows.future
 
 
-def train(args, out=sys.stdout) -> dict:
-    """Train and save a forecaster; returns the training summary."""
+def train_model(parts: dict, out_dir: str, history: int = 8, future: int = 12,
+                step_s: float = 0.4, modes: int = 64, hidden: int = 256, agent_type: int = 2,
+                epochs: int = 60, seed: int = 0, out=sys.stdout) -> dict:
+    """Train a forecaster on ``parts`` (train, val), save it; return the training summary."""
     from wta_pruner.workbench.forecaster import ForecasterConfig, save_model, train_forecaster
-    parts = split_parts(args)
-    config = ForecasterConfig(history_steps=args.history, future_steps=args.future,
-                              step_s=args.step, num_modes=args.modes, hidden=args.hidden,
-                              agent_type=args.agent_type)
+    config = ForecasterConfig(history_steps=history, future_steps=future, step_s=step_s,
+                              num_modes=modes, hidden=hidden, agent_type=agent_type)
     train_windows = windows_of(parts['train'], config)
     val_windows = windows_of(parts['val'], config)
     print(f'training {config.num_modes}-mode WTA forecaster on {len(train_windows[0])} '
           f'windows, validating on {len(val_windows[0])}', file=out)
     model, config, report = train_forecaster(train_windows, val_windows, config,
-                                             epochs=args.epochs, seed=args.seed)
+                                             epochs=epochs, seed=seed)
     summary = {
         'train_windows': int(len(train_windows[0])), 'val_windows': int(len(val_windows[0])),
         'epochs_run': report.epochs_run, 'best_epoch': report.best_epoch,
         'best_val_loss': float(min(report.val_loss)), 'alive_modes': report.alive_modes,
         'win_counts': report.win_counts, 'seconds': round(report.seconds, 1),
-        'seed': args.seed,
+        'seed': seed,
     }
-    save_model(model, args.out, {'training': summary})
+    save_model(model, out_dir, {'training': summary})
     print(f'{report.alive_modes} of {config.num_modes} modes win on validation; best epoch '
           f'{report.best_epoch} of {report.epochs_run}; {report.seconds:.0f} s; saved '
-          f'{args.out}', file=out)
+          f'{out_dir}', file=out)
     if report.warning:
         print(f'warning: {report.warning}', file=sys.stderr)
     return summary
 
 
-def forecast(args, out=sys.stdout) -> dict:
-    """Forecast tracks into a log."""
-    from wta_pruner.workbench.forecaster import load_model
+def train(args, out=sys.stdout) -> dict:
+    """Run ``train-forecaster``."""
+    parts = split_parts(args.eth_ucy, args.scene, args.tracks, args.step, args.split,
+                        args.seed)
+    return train_model(parts, args.out, args.history, args.future, args.step, args.modes,
+                       args.hidden, args.agent_type, args.epochs, args.seed, out)
+
+
+def forecast_tracks(model_dir: str, tracks: list, out_path: str, out=sys.stdout,
+                    model=None) -> dict:
+    """Forecast ``tracks`` with the model of ``model_dir`` into a log; return its counts."""
     from wta_pruner.ros.forecast_log import write_forecast_log
+    from wta_pruner.workbench.forecaster import load_model
+    model = load_model(model_dir) if model is None else model
+    counts = write_forecast_log(out_path, model, tracks)
+    print(f'wrote {out_path}: {counts["forecast_messages"]} forecast messages '
+          f'({counts["agent_forecasts"]} agent forecasts, K={model.config.num_modes}) and '
+          f'{counts["track_messages"]} track messages from {counts["scenes"]} scenes', file=out)
+    return counts
+
+
+def forecast(args, out=sys.stdout) -> dict:
+    """Run ``forecast``: the tracks of a split part or of files, into a log."""
+    from wta_pruner.workbench.forecaster import load_model
     model = load_model(args.model)
     if args.eth_ucy:
         if not args.scene:
@@ -96,47 +115,13 @@ def forecast(args, out=sys.stdout) -> dict:
         tracks = read_tracks(args.tracks, model.config.step_s)
     else:
         raise UsageError('give --tracks FILE... or --eth-ucy ROOT --scene NAME')
-    counts = write_forecast_log(args.out, model, tracks)
-    print(f'wrote {args.out}: {counts["forecast_messages"]} forecast messages '
-          f'({counts["agent_forecasts"]} agent forecasts, K={model.config.num_modes}) and '
-          f'{counts["track_messages"]} track messages from {counts["scenes"]} scenes', file=out)
-    return counts
-
-
-def _mean(values) -> float:
-    values = np.concatenate(values) if values else np.zeros(0)
-    return float(np.mean(values)) if values.size else float('nan')
+    return forecast_tracks(args.model, tracks, args.out, out, model)
 
 
 def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
-    """Oracle, greedy / NMS / merge at M, redundancy and mass near the truth, from logs."""
+    """Oracle, every method at M, redundancy and mass near the truth, from logs."""
     from wta_pruner.ros.log_data import logs_with_truth
-    rows = {name: {'min_ade': [], 'min_fde': [], 'brier_min_fde': [], 'miss': []}
-            for name in ('oracle',) + registry.names()}
-    redundant, mass = [], []
-    agents = 0
-    for batch in logs_with_truth(paths):
-        positions, weights = batch.positions, batch.probabilities
-        truth, valid = batch.truth, batch.valid
-        agents += len(batch.agent_ids)
-        results = {'oracle': (positions, normalize_probabilities(weights))}
-        for method in registry.names():
-            kept = select(positions, weights, method=method, num_modes=num_modes,
-                          nms_distance=nms_distance)
-            results[method] = (kept.positions, kept.probabilities)
-        for name, (modes, probabilities) in results.items():
-            metrics = evaluate(modes, probabilities, truth, valid)
-            for metric in rows[name]:
-                rows[name][metric].append(getattr(metrics, metric))
-        diagnostics = wta_diagnostics(positions, weights, truth, valid)
-        redundant.append(diagnostics['redundant_modes'])
-        mass.append(diagnostics['mass_near_truth'])
-    report = {'agents': agents, 'modes_kept': num_modes, 'nms_distance_m': nms_distance,
-              'redundant_modes_within_1m': _mean(redundant),
-              'weight_mass_within_2m_of_truth': _mean(mass)}
-    for name, values in rows.items():
-        report[name] = {('miss_rate' if k == 'miss' else k): _mean(v) for k, v in values.items()}
-    return report
+    return scoring.wta_report(logs_with_truth(paths), num_modes, nms_distance)
 
 
 def format_wta_reports(reports: dict) -> str:
@@ -192,25 +177,24 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
     em_results = {}
     for scene in args.scenes:
         scene_dir = os.path.join(args.out, scene)
+        parts = datasets.eth_ucy_split(args.data, scene)
         logs = {}
         for name, modes in (('wta', 64), ('direct', args.modes)):
             model_dir = os.path.join(scene_dir, f'model_{name}')
             log = os.path.join(scene_dir, f'test_forecasts_{name}.mcap')
             if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
                 print(f'== {scene}: training the {modes}-mode model', file=out)
-                train(argparse.Namespace(
-                    eth_ucy=args.data, scene=scene, out=model_dir, history=8, future=12,
-                    step=0.4, modes=modes, hidden=args.hidden, agent_type=2,
-                    epochs=args.epochs, seed=args.seed), out)
+                train_model(parts, model_dir, history=8, future=12, step_s=0.4, modes=modes,
+                            hidden=args.hidden, agent_type=2, epochs=args.epochs,
+                            seed=args.seed, out=out)
             if not os.path.isfile(log) or args.retrain:
-                forecast(argparse.Namespace(model=model_dir, eth_ucy=args.data, scene=scene,
-                                            part='test', out=log, tracks=None), out)
+                forecast_tracks(model_dir, parts['test'], log, out)
             logs[name] = log
         reports[scene] = wta_report_of_logs([logs['wta']], args.modes, args.nms_distance)
         direct = wta_report_of_logs([logs['direct']], args.modes, args.nms_distance)
         reports[scene]['direct'] = direct['oracle']
         if args.em:
-            em_results[scene] = em_experiment(args, scene, scene_dir, logs, out)
+            em_results[scene] = em_experiment(args, parts, scene_dir, logs, out)
     print(format_wta_reports(reports), file=out)
     path = os.path.join(args.out, 'wta_failure.json')
     with open(path, 'w', encoding='utf-8') as stream:
@@ -230,7 +214,7 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
     return reports
 
 
-def em_experiment(args, scene: str, scene_dir: str, logs: dict, out) -> dict:
+def em_experiment(args, parts: dict, scene_dir: str, logs: dict, out) -> dict:
     """
     Fit the EM head on held-out forecasts of the split's val part; evaluate on the test.
 
@@ -238,18 +222,15 @@ def em_experiment(args, scene: str, scene_dir: str, logs: dict, out) -> dict:
     forecasts of the val part are forecasts it did not train on.
     """
     from wta_pruner.cli.evaluate import evaluate_logs
-    from wta_pruner.cli.fit_em import run_fit_em
+    from wta_pruner.cli.fit_em import fit_em_logs
     val_log = os.path.join(scene_dir, 'val_forecasts_wta.mcap')
     head_dir = os.path.join(scene_dir, 'em_head')
     if not os.path.isfile(val_log) or args.retrain:
-        forecast(argparse.Namespace(model=os.path.join(scene_dir, 'model_wta'),
-                                    eth_ucy=args.data, scene=scene, part='val', out=val_log,
-                                    tracks=None), out)
+        forecast_tracks(os.path.join(scene_dir, 'model_wta'), parts['val'], val_log, out)
     if not os.path.isfile(os.path.join(head_dir, 'head.json')) or args.retrain:
-        run_fit_em(argparse.Namespace(logs=[val_log], out=head_dir, modes=args.modes,
-                                      nms_distance=args.nms_distance, sigma=1.0,
-                                      temperatures=list(args.temperatures), val_fraction=0.2,
-                                      hidden=64, epochs=30, seed=args.seed), out)
+        fit_em_logs([val_log], head_dir, modes=args.modes, nms_distance=args.nms_distance,
+                    sigma=1.0, temperatures=list(args.temperatures), val_fraction=0.2,
+                    hidden=64, epochs=30, seed=args.seed, out=out)
     return evaluate_logs([logs['wta']], head=head_dir, direct_paths=[logs['direct']],
                          num_modes=args.modes, nms_distance=args.nms_distance)
 
