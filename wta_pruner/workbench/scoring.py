@@ -27,9 +27,9 @@ import numpy as np
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS, evaluate,
-                                             MISS_RATE_DEFINITIONS, table_row, TruthBatch,
-                                             truth_headings, wta_diagnostics)
+from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS,
+                                             evaluate, MISS_RATE_DEFINITIONS, table_row,
+                                             truth_headings, TruthBatch, wta_diagnostics)
 
 MERGE_SEEDINGS = ('nms', 'greedy')
 EM_SUFFIX = '+EM'
