@@ -20,7 +20,7 @@ import rclpy
 from rclpy.node import Node
 from rclpy.parameter_client import AsyncParameterClient
 
-from wta_pruner.cli.report import evaluate_log, format_table, plot_examples
+from wta_pruner.cli.report import evaluate_log, format_demo_table, plot_examples
 from wta_pruner.pruner import methods as registry
 from wta_pruner.ros.log_data import FORECAST_TYPE, load_tracks
 from wta_pruner.ros.mcap_log import LogReader, LogWriter
@@ -107,7 +107,7 @@ def run_demo(args) -> int:
                    node_ms_p99=float(np.percentile(times, 99)) if times else float('nan'))
         rows.append(row)
     print()
-    print(format_table(rows))
+    print(format_demo_table(rows))
     png = os.path.join(out_dir, 'demo.png')
     plot_examples(png, reader, {m: LogReader(p) for m, p in outputs.items()}, tracks)
     print(f'\nwrote {png}')

@@ -20,6 +20,7 @@ import sys
 
 import numpy as np
 
+from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
 from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.workbench.evaluation import COLUMNS, MISS_RATES
@@ -113,12 +114,7 @@ def format_evaluation(result: dict) -> str:
             if key == 'nll':
                 line.append(_number(row['nll_median'], 3))
         lines.append(line)
-    widths = [max(len(text) for text in column) for column in zip(header, *lines)]
-
-    def join(cells):
-        return '  '.join(c.ljust(w) if i == 0 else c.rjust(w)
-                         for i, (c, w) in enumerate(zip(cells, widths)))
-    out = [join(header), '  '.join('-' * w for w in widths)] + [join(line) for line in lines]
+    out = [format_table(header, lines)]
     seeding = (f'NMS picks at {settings["nms_distance_m"]:g} m'
                if settings['merge_seeding'] == 'nms' else 'the top-M modes')
     level = round(100 * settings['ci_level'])

@@ -10,6 +10,7 @@ and after rescoring are printed, with a plain warning when the head does not hel
 import sys
 
 
+from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner.methods import GREEDY, NMS, select
 from wta_pruner.workbench.evaluation import evaluate
 
@@ -67,14 +68,16 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
           f'{report.entropy_nats:.2f} nats); validation NLL under the NMS top-{modes} '
           f'{report.val_nll_before:.3f} -> {report.val_nll_after:.3f}; '
           f'{report.seconds:.0f} s; saved {out_dir}', file=out)
-    print(f'validation, M={modes}, NMS {nms_distance:g} m:   NLL before -> after   '
-          'brier-minFDE before -> after', file=out)
-    improved = True
-    for method in VALIDATION_METHODS:
-        b, a = before[method], after[method]
-        print(f'  {method:>6}: {b["nll"]:9.3f} -> {a["nll"]:9.3f}   {b["brier_min_fde"]:8.3f} -> '
-              f'{a["brier_min_fde"]:8.3f}', file=out)
-        improved &= a['nll'] < b['nll'] and a['brier_min_fde'] < b['brier_min_fde']
+    print(f'validation, M={modes}, NMS {nms_distance:g} m:', file=out)
+    print(format_table(('method', 'NLL before', 'NLL after', 'brier-minFDE before',
+                        'brier-minFDE after'),
+                       [(method, *(f'{scores[method][key]:.3f}'
+                                   for key in ('nll', 'brier_min_fde')
+                                   for scores in (before, after)))
+                        for method in VALIDATION_METHODS]), file=out)
+    improved = all(after[m]['nll'] < before[m]['nll']
+                   and after[m]['brier_min_fde'] < before[m]['brier_min_fde']
+                   for m in VALIDATION_METHODS)
     if not improved:
         print('warning: the head does not improve both NLL and brier-minFDE of greedy and NMS '
               "on validation; check that the logs were not the forecaster's training data",

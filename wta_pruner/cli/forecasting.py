@@ -14,6 +14,7 @@ from typing import Optional
 
 import numpy as np
 
+from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
 from wta_pruner.workbench import datasets
 from wta_pruner.workbench import scoring
@@ -142,10 +143,7 @@ def format_wta_reports(reports: dict) -> str:
         line += [f'{report["redundant_modes_within_1m"]:.1f}',
                  f'{report["weight_mass_within_2m_of_truth"]:.3f}']
         lines.append(line)
-    widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
-    text = ['  '.join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
-                      enumerate(zip(line, widths))) for line in lines]
-    text.insert(1, '  '.join('-' * w for w in widths))
+    text = [format_table(lines[0], lines[1:])]
     note = (f'NMS threshold {first["nms_distance_m"]:g} m (also seeds merge); redundant: '
             'modes ending within 1 m of a higher-weighted mode (of 64); mass: weight of the '
             'modes ending within 2 m of the true final point.')
@@ -250,10 +248,7 @@ def format_scene_average(results: dict) -> str:
                       if len(result['rows']) > index]
             line.append(f'{np.nanmean(values):.3f}')
         lines.append(line)
-    widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
-    text = ['  '.join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in
-                      enumerate(zip(line, widths))) for line in lines]
-    text.insert(1, '  '.join('-' * w for w in widths))
+    text = [format_table(lines[0], lines[1:])]
     text.append(f'mean over {len(results)} scenes ({", ".join(results)}) of the per-scene means')
     return '\n'.join(text)
 

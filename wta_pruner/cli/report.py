@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 
+from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.ros.log_data import batches_with_truth, forecast_batches, read_forecasts
 from wta_pruner.workbench.evaluation import evaluate
@@ -29,7 +30,7 @@ def evaluate_log(reader, tracks, label: str, topic=None) -> dict:
     return row
 
 
-def format_table(rows: list) -> str:
+def format_demo_table(rows: list) -> str:
     """Format a fixed-width table, one row per method."""
     header = ('method', 'messages', 'agents', 'modes', 'minADE m', 'minFDE m',
               'brier-minFDE', 'miss rate', 'node p50 ms', 'node p99 ms')
@@ -47,13 +48,7 @@ def format_table(rows: list) -> str:
                       cell(row['min_ade']), cell(row['min_fde']), cell(row['brier_min_fde']),
                       cell(row['miss_rate']), cell(row.get('node_ms_p50', float('nan')), 2),
                       cell(row.get('node_ms_p99', float('nan')), 2)))
-    widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(header)]
-    out = ['  '.join(h.rjust(w) if i else h.ljust(w) for i, (h, w) in enumerate(
-        zip(header, widths)))]
-    out.append('  '.join('-' * w for w in widths))
-    for line in lines:
-        out.append('  '.join(c.rjust(w) if i else c.ljust(w)
-                             for i, (c, w) in enumerate(zip(line, widths))))
+    out = [format_table(header, lines)]
     out.append('minADE/minFDE over the kept modes, miss = minFDE > 2 m, brier-minFDE = '
                'minFDE + (1 - p)^2; node ms = received to published, from '
                '~/debug/processing_time_ms.')
