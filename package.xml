@@ -5,25 +5,38 @@
   <version>0.1.0</version>
   <description>
     Prunes the 64-mode forecasts of winner-take-all trained motion forecasters to the few
-    modes a planner can afford: greedy, NMS or probability-weighted merging.
+    modes a planner can afford: greedy, NMS or probability-weighted merging, with an
+    optional one-step-EM probability head.
   </description>
   <maintainer email="dev@wta-pruner.invalid">wta_pruner developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every key below is a ROS package of Jazzy or a key of rosdep/python.yaml in
+       ros/rosdistro; test/test_dependencies.py holds the imports against this list. -->
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
-  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
-  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>wta_pruner_msgs</exec_depend>
+  <!-- launch/wta_pruner.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- The EM head and the reference forecaster. -->
+  <exec_depend>python3-torch</exec_depend>
+  <!-- MCAP logs: mcap-ros2-support (pip) brings mcap. -->
+  <exec_depend>mcap-ros2-support</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
+  <test_depend>python3-yaml</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
