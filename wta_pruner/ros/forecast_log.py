@@ -16,8 +16,7 @@ from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.mcap_log import LogWriter
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
 from wta_pruner.workbench.forecaster import local_frames, predict
-from wta_pruner.workbench.scenes import scene_grid
-from wta_pruner.workbench.simulation import BASE_TIME_NS
+from wta_pruner.workbench.scenes import LOG_START_NS, scene_grid
 from wta_pruner_msgs.msg import AgentStateArray, ForecastArray
 
 SCENE_GAP_S = 10.0
@@ -53,7 +52,7 @@ def write_forecast_log(path: str, model, tracks, frame_id: str = 'map',
     step_ns = int(round(config.step_s * 1e9))
     time_step = duration_from_ns(step_ns)
     counts = {'scenes': 0, 'forecast_messages': 0, 'agent_forecasts': 0, 'track_messages': 0}
-    offset_ns = BASE_TIME_NS
+    offset_ns = LOG_START_NS
     with LogWriter(path) as writer:
         for scene, scene_tracks in sorted(_group_by_scene(tracks).items()):
             grid = scene_grid(scene_tracks, config.step_s)

@@ -19,6 +19,8 @@ from typing import List
 
 import numpy as np
 
+from wta_pruner.workbench.scenes import LOG_START_NS
+
 STRAIGHT, LEFT, RIGHT, STOP = range(4)
 BEHAVIOUR_NAMES = ('straight', 'left', 'right', 'stop')
 # Modes per behaviour of the WTA-like forecaster (sums to 64): turns spread more, so
@@ -30,7 +32,6 @@ LEFT_RADIUS_M = 10.5
 RIGHT_RADIUS_M = 5.25
 STOP_LINE_M = 7.0  # distance before the junction centre
 VEHICLE_TYPE = 1
-BASE_TIME_NS = 1_700_000_000 * 10 ** 9
 
 
 @dataclass(frozen=True)
@@ -217,7 +218,7 @@ def simulate(config: SimulationConfig = SimulationConfig()) -> Simulation:
     for column, t in enumerate(track_times):
         rows = np.flatnonzero(alive[:, column])
         sim.tracks.append(TrackFrame(
-            stamp_ns=BASE_TIME_NS + int(round(t * 1e9)), agent_ids=ids[rows].tolist(),
+            stamp_ns=LOG_START_NS + int(round(t * 1e9)), agent_ids=ids[rows].tolist(),
             agent_types=np.full(rows.size, VEHICLE_TYPE, dtype=np.uint8),
             positions=world[rows, column].astype(np.float32),
             velocities=velocity[rows, column].astype(np.float32),
@@ -271,7 +272,7 @@ def _forecast_frame(config, rng, modes, rows, ids, column, horizon, arclength, s
     probabilities = shares * np.exp(config.weight_noise * rng.standard_normal(shares.shape))
     probabilities /= probabilities.sum(axis=1, keepdims=True)
     return ForecastFrame(
-        stamp_ns=BASE_TIME_NS + int(round(now_s * 1e9)),
+        stamp_ns=LOG_START_NS + int(round(now_s * 1e9)),
         step_ns=int(round(config.forecast_step_s * 1e9)),
         agent_ids=ids[rows].tolist(),
         agent_types=np.full(rows.size, VEHICLE_TYPE, dtype=np.uint8),
