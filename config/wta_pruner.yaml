@@ -9,6 +9,13 @@ wta_pruner:
     num_modes: 6
     # NMS threshold on final-waypoint distance (m); also seeds merge
     nms_distance_m: 2.5
+    # per agent_type overrides (m); negative: nms_distance_m
+    nms_distance_unknown_m: -1.0
+    nms_distance_vehicle_m: -1.0
+    nms_distance_pedestrian_m: -1.0
+    nms_distance_cyclist_m: -1.0
+    # drop kept modes below this renormalised probability (never the top one); 0: off
+    min_probability: 0.0
     # most K-means iterations per message for merge
     merge_max_iterations: 10
     # deadline per message, received to published (ms); 0: none. Falls back

@@ -48,6 +48,21 @@ class PruningConfig:
     max_agents: int = 256
     max_input_modes: int = 128
     max_mode_steps: int = 16384  # K * T of one agent
+    # NMS (and merge-seeding) distance per agent_type UNKNOWN, VEHICLE, PEDESTRIAN,
+    # CYCLIST (other types count as UNKNOWN); a negative entry uses nms_distance_m.
+    class_nms_distance_m: Tuple[float, float, float, float] = (-1.0, -1.0, -1.0, -1.0)
+    # Kept modes whose renormalised probability is below this are dropped (never the
+    # most probable one) and the rest renormalised again; 0: off.
+    min_probability: float = 0.0
+
+    def nms_distances(self, agent_types) -> object:
+        """Return the NMS distance of agents of these types: one float, or one per agent."""
+        table = np.array([self.nms_distance_m if d < 0 else d
+                          for d in self.class_nms_distance_m], dtype=np.float64)
+        if (table == self.nms_distance_m).all():
+            return self.nms_distance_m
+        types = np.asarray(agent_types, dtype=np.int64)
+        return table[np.where((types >= 0) & (types < len(table)), types, 0)]
 
 
 @dataclass
@@ -87,6 +102,7 @@ class PruneResult:
     outcomes: List[BatchOutcome] = field(default_factory=list)
     # (stage, exception) of every unexpected error that was survived: 'rescore', 'select'.
     errors: List[Tuple[str, BaseException]] = field(default_factory=list)
+    modes_below_floor: int = 0  # kept modes dropped by min_probability
     output: object = None  # what an adapter built from ``kept`` (a message, its bytes)
 
     @property
@@ -108,7 +124,8 @@ class AgentBatch:
     Sequences of N: ``agent_ids``, declared ``num_modes`` K and ``num_steps`` T, and the
     flat float arrays ``positions`` (K*T*2), ``covariances`` (empty or K*T*3) and
     ``probabilities`` (K), unchecked; arrays ``step_s`` (N,) (time steps, seconds) and
-    ``poses`` (N, 7) (current_pose as [x, y, z, qx, qy, qz, qw]).
+    ``poses`` (N, 7) (current_pose as [x, y, z, qx, qy, qz, qw]); ``agent_types`` (N,)
+    (AgentForecast constants; None: all UNKNOWN).
     """
 
     agent_ids: Sequence[str]
@@ -119,24 +136,44 @@ class AgentBatch:
     positions: Sequence[np.ndarray]
     covariances: Sequence[np.ndarray]
     probabilities: Sequence[np.ndarray]
+    agent_types: Optional[Sequence[int]] = None
 
     def __len__(self) -> int:
         """Return N, the number of agents."""
         return len(self.agent_ids)
 
 
-Emit = Callable[[int, np.ndarray, np.ndarray, Optional[np.ndarray]], None]
+# emit(index, positions (M, T, 2), probabilities (M,), covariances (M, T, 3) or None,
+# sources (M,): the input mode each kept mode is, or None for merged modes)
+Emit = Callable[[int, np.ndarray, np.ndarray, Optional[np.ndarray], Optional[np.ndarray]],
+                None]
 
 
-def describe_method(outcome: BatchOutcome, nms_distance_m: float) -> str:
+def _above_floor(probabilities: np.ndarray, floor: float) -> np.ndarray:
+    """
+    Count per agent (N,) the kept modes at or above ``floor``: a prefix, never empty.
+
+    ``probabilities`` (N, M) are sorted in decreasing order and sum to 1 per row.
+    """
+    if floor <= 0:
+        return np.full(len(probabilities), probabilities.shape[1], dtype=np.int64)
+    return np.maximum((probabilities >= floor).sum(axis=1), 1)
+
+
+def describe_method(outcome: BatchOutcome, nms_distance_m: float,
+                    per_class: bool = False) -> str:
     """
     Format what ran on a batch: 'nms(2.5 m)', 'merge(4 it)', 'greedy'.
 
     Budget tags follow the details: 'merge(2 it, budget)' (stopped by the deadline),
-    'nms(2.5 m, fallback)', 'greedy(fallback)', 'greedy(overrun)'.
+    'nms(2.5 m, fallback)', 'greedy(fallback)', 'greedy(overrun)'; ``per_class``:
+    'nms(2.5 m, per class)' (the distance by agent type, 2.5 m the default).
     """
-    details = list(registry.get(outcome.method).details(
-        SelectionSettings(nms_distance=nms_distance_m), outcome.iterations))
+    method = registry.get(outcome.method)
+    details = list(method.details(SelectionSettings(nms_distance=nms_distance_m),
+                                  outcome.iterations))
+    if per_class and (method.seeded or method.name == registry.NMS):
+        details.append('per class')
     if outcome.stopped:
         details.append('budget')
     if outcome.error:
@@ -166,7 +203,9 @@ def describe_selection(config: PruningConfig, iterations: int, rescored: int = 0
                outcome.error)
         if key not in entries or outcome.iterations > entries[key].iterations:
             entries[key] = outcome
-    method = '; '.join(describe_method(o, config.nms_distance_m) for o in entries.values())
+    per_class = not np.isscalar(config.nms_distances(()))
+    method = '; '.join(describe_method(o, config.nms_distance_m, per_class)
+                       for o in entries.values())
     if rescored and not_rescored:
         return f'em(partial: {not_rescored} not rescored)+{method}'
     return f'em+{method}' if rescored else method
@@ -244,8 +283,8 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     timing = timing or Timing()
     result = PruneResult(agents_in=len(batch))
     if emit is None:
-        def emit(index, positions, probabilities, covariances):
-            result.kept[index] = (positions, probabilities, covariances)
+        def emit(index, positions, probabilities, covariances, sources):
+            result.kept[index] = (positions, probabilities, covariances, sources)
     rejections = []
     errors = []
     groups = {}
@@ -278,6 +317,8 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         rows = [m[0] for m in members]
         poses = np.asarray(batch.poses, dtype=np.float64).reshape(-1, 7)[rows]
         steps = np.asarray(batch.step_s, dtype=np.float64)[rows]
+        types = (np.zeros(len(rows), np.int64) if batch.agent_types is None
+                 else np.asarray(batch.agent_types, dtype=np.int64)[rows])
         valid = valid_value_rows(positions, covariances, probabilities)
         pose_ok = valid_poses(poses)
         if not (valid & pose_ok).all():
@@ -290,19 +331,19 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
             members = [m for m, ok in zip(members, valid) if ok]
             positions, probabilities = positions[valid], probabilities[valid]
             covariances = None if covariances is None else covariances[valid]
-            poses, steps = poses[valid], steps[valid]
+            poses, steps, types = poses[valid], steps[valid], types[valid]
         if members:
             batches.append(((num_modes, num_steps, has_covariances), members, positions,
-                            probabilities, covariances, poses, steps))
+                            probabilities, covariances, poses, steps, types))
 
-    kept = 0
+    kept = below_floor = 0
     outcomes = []
     rescored = not_rescored = rescore_failed = 0
     output_count = config.num_modes
     remaining_values = sum(_output_values(len(b[1]), min(output_count, b[0][0]), b[0][1],
                                           b[0][2]) for b in batches)
     for (num_modes, num_steps, has_covariances), members, positions, probabilities, \
-            covariances, poses, steps in batches:
+            covariances, poses, steps, types in batches:
         if head is not None:
             from wta_pruner.pruner.em_head import fits
             fitting = fits(head.config, num_modes, num_steps, steps)
@@ -315,7 +356,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
                 members = [m for m, ok in zip(members, fitting) if ok]
                 positions, probabilities = positions[fitting], probabilities[fitting]
                 covariances = None if covariances is None else covariances[fitting]
-                poses, fitting = poses[fitting], fitting[fitting]
+                poses, types, fitting = poses[fitting], types[fitting], fitting[fitting]
                 if not members:
                     continue
             not_rescored += int((~fitting).sum())
@@ -345,7 +386,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         try:
             selected_modes = registry.select(
                 positions, probabilities, covariances, method=plan.method,
-                num_modes=config.num_modes, nms_distance=config.nms_distance_m,
+                num_modes=config.num_modes, nms_distance=config.nms_distances(types),
                 merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
         except Exception as error:  # a bug must cost this batch its method, not the node
             errors.append(('select', error))
@@ -373,13 +414,25 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         # Nothing non-finite is published: huge but valid inputs can overflow float32.
         finite = finite_rows(selected_modes.positions, selected_modes.probabilities,
                              selected_modes.covariances)
+        counts = _above_floor(selected_modes.probabilities, config.min_probability)
+        below_floor += int((selected_modes.probabilities.shape[1] - counts)[finite].sum())
+        # Greedy and NMS keep input modes: their indices go out, for what the input
+        # carried per mode (path orientations). Merged modes are new, unless the merge
+        # stopped before its first iteration (then they are the seeds).
+        sources = (selected_modes.source_indices if selected_modes.assignment is None
+                   else None)
         for row, member in enumerate(members):
             if not finite[row]:
                 rejections.append((member[0], NON_FINITE_OUTPUT))
                 continue
-            emit(member[0], selected_modes.positions[row], selected_modes.probabilities[row],
+            keep = counts[row]
+            probabilities_kept = selected_modes.probabilities[row, :keep]
+            if keep < selected_modes.probabilities.shape[1]:
+                probabilities_kept = probabilities_kept / probabilities_kept.sum()
+            emit(member[0], selected_modes.positions[row, :keep], probabilities_kept,
                  None if selected_modes.covariances is None
-                 else selected_modes.covariances[row])
+                 else selected_modes.covariances[row, :keep],
+                 None if sources is None else sources[row, :keep])
             kept += 1
         values = _output_values(count, kept_modes, num_steps, has_covariances)
         timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)
@@ -392,6 +445,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     result.selection = describe_selection(config, iterations, rescored,
                                           not_rescored + rescore_failed, outcomes)
     result.agents_out = kept
+    result.modes_below_floor = below_floor
     result.rescored, result.not_rescored = rescored, not_rescored
     result.rescore_failed, result.outcomes, result.errors = rescore_failed, outcomes, errors
     return result

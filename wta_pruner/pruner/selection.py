@@ -82,7 +82,7 @@ _PICKED = -2.0
 
 
 def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int,
-                distance_threshold: float, finals: Optional[tuple] = None) -> np.ndarray:
+                distance_threshold, finals: Optional[tuple] = None) -> np.ndarray:
     """
     Pick (N, M) indices by non-maximum suppression on final waypoints (MTR semantics).
 
@@ -90,13 +90,16 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     final point lies strictly closer than ``distance_threshold`` to the pick's final
     point. When no unsuppressed mode is left, the remaining picks are the suppressed
     modes in probability order, so M distinct modes come out whenever K >= M. Picks are
-    in pick order; ties go to the lower index. ``finals`` is :func:`final_points` of
+    in pick order; ties go to the lower index. ``distance_threshold`` is one distance,
+    or one per agent (N,) (per-class thresholds). ``finals`` is :func:`final_points` of
     ``positions``, when the caller has it already.
     """
     num_agents, num_input = probabilities.shape
     weights = np.asarray(probabilities, dtype=np.float64)
     goal_x, goal_y = final_points(positions) if finals is None else finals
-    squared_threshold = distance_threshold * distance_threshold
+    threshold = np.asarray(distance_threshold, dtype=np.float64)
+    squared_threshold = (threshold * threshold).reshape(-1, 1) if threshold.ndim else (
+        float(threshold) ** 2)
     # One score per mode: its weight while free (>= 0), _SUPPRESSED, then _PICKED. The
     # most probable free mode is then one argmax, first of equals, with no mask rebuilt
     # per slot; an agent without a free mode shows as a negative score and falls back.
@@ -448,9 +451,13 @@ class _StopRecorder:
 
 @dataclass(frozen=True)
 class SelectionSettings:
-    """The settings a selection method may read: NMS threshold, merge iteration cap."""
+    """
+    The settings a selection method may read: NMS threshold, merge iteration cap.
 
-    nms_distance: float = 2.5
+    ``nms_distance`` is one distance in metres, or one per agent (N,).
+    """
+
+    nms_distance: object = 2.5
     merge_max_iterations: int = 10
 
 

@@ -159,7 +159,8 @@ class OutputAgent:
     __slots__ = AGENT_FIELDS
 
     def __init__(self, source, positions: np.ndarray, probabilities: np.ndarray,
-                 covariances: Optional[np.ndarray]) -> None:
+                 covariances: Optional[np.ndarray], sources: Optional[np.ndarray] = None
+                 ) -> None:
         self.agent_id = source.agent_id
         self.agent_type = int(source.agent_type)
         self.current_pose = source.current_pose

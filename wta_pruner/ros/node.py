@@ -87,6 +87,10 @@ def _descriptor(description, type_, read_only=False, integer_range=None,
     return descriptor
 
 
+# AgentForecast.agent_type order: UNKNOWN, VEHICLE, PEDESTRIAN, CYCLIST.
+CLASS_NAMES = ('unknown', 'vehicle', 'pedestrian', 'cyclist')
+
+
 def parameter_table() -> dict:
     """
     Return the node's parameters, name: (default, descriptor).
@@ -113,6 +117,16 @@ _OTHER_PARAMETERS = {
         'NMS threshold on final-waypoint distance, metres; a mode strictly closer than '
         'this to a kept one is suppressed. Also seeds merge.',
         ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 1000.0))),
+    **{f'nms_distance_{name}_m': (-1.0, _descriptor(
+        f'NMS (and merge-seeding) distance for agent_type {name.upper()}, metres; '
+        'negative: nms_distance_m.'
+        + (' Other agent_type values count as unknown.' if name == 'unknown' else ''),
+        ParameterType.PARAMETER_DOUBLE, float_range=(-1.0, 1000.0)))
+       for name in CLASS_NAMES},
+    'min_probability': (0.0, _descriptor(
+        'Drop kept modes whose renormalised probability is below this (never the most '
+        'probable one) and renormalise again; 0: off.',
+        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 1.0))),
     'merge_max_iterations': (10, _descriptor(
         'Most K-means iterations per message for merge.',
         ParameterType.PARAMETER_INTEGER, integer_range=(1, 1000))),
@@ -186,6 +200,7 @@ class PruningStats:
         self.rescored = 0
         self.not_rescored = 0
         self.rescore_failed = 0
+        self.below_floor = 0  # kept modes dropped by min_probability
         self.failed = 0  # messages an unexpected error kept from being answered
         self.exceptions = Counter()  # by type name, survived anywhere in the node
         self.exceptions_since_report = 0
@@ -215,6 +230,7 @@ class PruningStats:
         self.rescored += result.rescored
         self.not_rescored += result.not_rescored
         self.rescore_failed += result.rescore_failed
+        self.below_floor += result.modes_below_floor
         self.times_ms.append(elapsed_ms)
         self.last_ms = elapsed_ms
 
@@ -240,6 +256,7 @@ class PruningStats:
             'agents_rescored': self.rescored,
             'agents_not_rescored_head_mismatch': self.not_rescored,
             'agents_not_rescored_head_failed': self.rescore_failed,
+            'modes_below_probability_floor': self.below_floor,
             'exceptions': sum(self.exceptions.values()),
             'processing_time_ms_last': f'{self.last_ms:.3f}',
             'processing_time_ms_mean': summary(np.mean),
@@ -381,7 +398,9 @@ class WtaPrunerNode(Node):
             nms_distance_m=value['nms_distance_m'],
             merge_max_iterations=value['merge_max_iterations'], strict=value['strict'],
             latency_budget_ms=value['latency_budget_ms'], max_agents=value['max_agents'],
-            max_input_modes=value['max_input_modes'], max_mode_steps=value['max_mode_steps'])
+            max_input_modes=value['max_input_modes'], max_mode_steps=value['max_mode_steps'],
+            class_nms_distance_m=tuple(value[f'nms_distance_{name}_m'] for name in CLASS_NAMES),
+            min_probability=value['min_probability'])
         self._publish_markers = value['publish_markers']
         if value['em_head_path'] != self._head_path:
             self._head, self._head_path = self._pending_head, value['em_head_path']

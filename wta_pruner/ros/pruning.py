@@ -24,7 +24,7 @@ class MessageOutput:
 
     @staticmethod
     def agent(source, positions: np.ndarray, probabilities: np.ndarray,
-              covariances: Optional[np.ndarray]):
+              covariances: Optional[np.ndarray], sources: Optional[np.ndarray] = None):
         """Build one output agent from its input agent and the kept arrays."""
         return agent_forecast(source.agent_id, source.agent_type, source.current_pose,
                               source.time_step, positions, probabilities, covariances)
@@ -57,7 +57,8 @@ def agent_batch(msg) -> AgentBatch:
                         dtype=np.float64),
         poses=poses, positions=[float32_values(a.positions) for a in agents],
         covariances=[float32_values(a.covariances) for a in agents],
-        probabilities=[float32_values(a.probabilities) for a in agents])
+        probabilities=[float32_values(a.probabilities) for a in agents],
+        agent_types=[a.agent_type for a in agents])
 
 
 def prune_forecast_array(msg, config: PruningConfig, head=None,
@@ -72,8 +73,9 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
     """
     agents = {}
 
-    def emit(index, positions, probabilities, covariances):
-        agents[index] = output.agent(msg.agents[index], positions, probabilities, covariances)
+    def emit(index, positions, probabilities, covariances, sources):
+        agents[index] = output.agent(msg.agents[index], positions, probabilities, covariances,
+                                     sources)
     result = prune(agent_batch(msg), config, head, timing, emit)
     result.output = output.array(msg.header, [agents[i] for i in sorted(agents)],
                                  result.selection)
