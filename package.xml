@@ -22,9 +22,13 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>wta_pruner_msgs</exec_depend>
-  <!-- launch/wta_pruner.launch.py -->
+  <!-- PredictedObjects in and out (input_type / output_type); released for Jazzy, and
+       imported only when a node is asked for it, so the package runs without it. -->
+  <exec_depend>autoware_perception_msgs</exec_depend>
+  <!-- launch/wta_pruner.launch.py, launch/wta_pruner_managed.launch.py -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <!-- The EM head and the reference forecaster. -->
   <exec_depend>python3-torch</exec_depend>

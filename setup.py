@@ -26,6 +26,7 @@ setup(
     entry_points={
         'console_scripts': [
             'wta_pruner_node = wta_pruner.ros.node:main',
+            'wta_pruner_lifecycle_node = wta_pruner.ros.lifecycle_node:main',
             'forecaster_node = wta_pruner.ros.forecaster_node:main',
             'wta_pruner = wta_pruner.cli.main:main',
         ],

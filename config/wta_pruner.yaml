@@ -33,6 +33,11 @@ wta_pruner:
     max_mode_steps: 16384
     # publish ~/output/markers (built only while somebody subscribes)
     publish_markers: true
+    # forecast_array (wta_pruner_msgs/ForecastArray on ~/input/forecasts) or
+    # predicted_objects (autoware_perception_msgs/PredictedObjects on ~/input/objects)
+    input_type: forecast_array
+    # forecast_array (~/output/forecasts) or predicted_objects (~/output/objects)
+    output_type: forecast_array
     # keep-last depth of the forecast and marker publications (read only)
     qos_depth: 1
     # keep-last depth of the forecast subscription: inputs that may wait while one

@@ -20,7 +20,7 @@ def test_install_tree_has_what_ros2_run_needs():
     prefix = INSTALL / 'wta_pruner'
     marker = prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'wta_pruner'
     assert marker.is_file()
-    for executable in ('wta_pruner_node', 'wta_pruner'):
+    for executable in ('wta_pruner_node', 'wta_pruner_lifecycle_node', 'wta_pruner'):
         path = prefix / 'lib' / 'wta_pruner' / executable
         assert path.is_file() and os.access(path, os.X_OK), path
     share = prefix / 'share' / 'wta_pruner'
@@ -31,6 +31,7 @@ def test_install_tree_has_what_ros2_run_needs():
     assert profile.find('.//dds:segment_size', namespace).text == str(64 << 20)
     assert profile.find('.//dds:useBuiltinTransports', namespace).text == 'false'
     assert (share / 'launch' / 'wta_pruner.launch.py').is_file()
+    assert (share / 'launch' / 'wta_pruner_managed.launch.py').is_file()
     messages = INSTALL / 'wta_pruner_msgs' / 'share' / 'wta_pruner_msgs' / 'msg'
     for name in ('AgentForecast', 'ForecastArray', 'AgentStateArray'):
         assert (messages / f'{name}.msg').is_file()

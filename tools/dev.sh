@@ -4,6 +4,7 @@
 #
 #   tools/dev.sh demo [wta_pruner demo options]   build if needed, run the main job
 #   tools/dev.sh test [pytest options]            build if needed, run the whole suite
+#                                                 (with the test-only fixture packages)
 #   tools/dev.sh setup                            only install and build
 #   tools/dev.sh shell CMD...                     run CMD inside the built environment
 #
@@ -68,12 +69,32 @@ setup() {
     build
 }
 
+build_test_fixtures() {
+    # Test-only message packages (test/fixtures/: autoware_perception_msgs from its
+    # published field lists), built beside install/ and never into it: the tests find
+    # them, nothing that wta_pruner installs does.
+    log "colcon build (test fixtures: autoware_perception_msgs)"
+    (cd "$root" && colcon --log-base log build --base-paths test/fixtures \
+        --build-base test_build --install-base test_install \
+        --event-handlers console_direct- \
+        --cmake-args -DPython3_EXECUTABLE="$VIRTUAL_ENV/bin/python" -DBUILD_TESTING=OFF \
+        > "$root/log/colcon-build-test-fixtures.txt" 2>&1) || {
+        tail -n 40 "$root/log/colcon-build-test-fixtures.txt" >&2
+        log "fixture build failed, full log in log/colcon-build-test-fixtures.txt"
+        exit 1
+    }
+    set +u
+    # shellcheck disable=SC1091
+    source "$root/test_install/local_setup.bash"
+    set -u
+}
+
 cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
     setup) setup ;;
     demo) setup; exec wta_pruner demo "$@" ;;
-    test) setup; cd "$root"; exec python -m pytest "$@" ;;
+    test) setup; build_test_fixtures; cd "$root"; exec python -m pytest "$@" ;;
     shell) setup; exec "$@" ;;
     *) sed -n '2,10p' "$0" >&2; exit 2 ;;
 esac

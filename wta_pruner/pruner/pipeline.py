@@ -103,6 +103,7 @@ class PruneResult:
     # (stage, exception) of every unexpected error that was survived: 'rescore', 'select'.
     errors: List[Tuple[str, BaseException]] = field(default_factory=list)
     modes_below_floor: int = 0  # kept modes dropped by min_probability
+    values_out: int = 0  # float values of the kept modes: the size of the output
     output: object = None  # what an adapter built from ``kept`` (a message, its bytes)
 
     @property
@@ -437,6 +438,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         values = _output_values(count, kept_modes, num_steps, has_covariances)
         timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)
         remaining_values -= values
+        result.values_out += values
 
     # Rejections in input order, as a per-agent pass gives them.
     result.rejections = [(batch.agent_ids[index], reason)

@@ -63,8 +63,35 @@ PROCESSING_TIME_TOPIC = '~/debug/processing_time_ms'
 DEFAULT_INPUT_TOPIC = f'/{NODE_NAME}/input/forecasts'
 DEFAULT_OUTPUT_TOPIC = f'/{NODE_NAME}/output/forecasts'
 DEFAULT_PROCESSING_TIME_TOPIC = f'/{NODE_NAME}/debug/processing_time_ms'
+FORECAST_ARRAY = 'forecast_array'
+PREDICTED_OBJECTS = 'predicted_objects'
 WARNING_THROTTLE_S = 2.0
 PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
+
+
+class Interface:
+    """A message type the node can take or publish, and its topics (Autoware's names)."""
+
+    def __init__(self, name: str, message_class, input_topic: str, output_topic: str):
+        self.name, self._message_class = name, message_class
+        self.input_topic, self.output_topic = input_topic, output_topic
+
+    def message_class(self):
+        """Return the message class; RuntimeError when its package is not installed."""
+        return self._message_class()
+
+
+def _predicted_objects():
+    from wta_pruner.ros import autoware
+    autoware.require()
+    return autoware.PredictedObjects
+
+
+INTERFACES = {
+    FORECAST_ARRAY: Interface(FORECAST_ARRAY, lambda: ForecastArray, INPUT_TOPIC, OUTPUT_TOPIC),
+    PREDICTED_OBJECTS: Interface(PREDICTED_OBJECTS, _predicted_objects, '~/input/objects',
+                                 '~/output/objects'),
+}
 
 
 def forecast_qos(depth: int) -> QoSProfile:
@@ -153,6 +180,15 @@ _OTHER_PARAMETERS = {
     'publish_markers': (True, _descriptor(
         'Publish ~/output/markers (only built while somebody subscribes).',
         ParameterType.PARAMETER_BOOL)),
+    'input_type': (FORECAST_ARRAY, _descriptor(
+        'What the node subscribes to: forecast_array (wta_pruner_msgs/ForecastArray on '
+        '~/input/forecasts) or predicted_objects (autoware_perception_msgs/PredictedObjects '
+        'on ~/input/objects).', ParameterType.PARAMETER_STRING, read_only=True,
+        choices=tuple(INTERFACES))),
+    'output_type': (FORECAST_ARRAY, _descriptor(
+        'What the node publishes: forecast_array (on ~/output/forecasts) or '
+        'predicted_objects (on ~/output/objects).', ParameterType.PARAMETER_STRING,
+        read_only=True, choices=tuple(INTERFACES))),
     'qos_depth': (1, _descriptor(
         'Keep-last depth of the forecast and marker publications.',
         ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
@@ -281,49 +317,93 @@ class PruningStats:
         return [KeyValue(key=key, value=str(value)) for key, value in values.items()]
 
 
-class WtaPrunerNode(Node):
+class PrunerNodeCore:
     """
-    Subscribes to 64-mode forecasts, prunes each agent to M modes, republishes.
+    The pruner's node behaviour, shared by the plain and the managed (lifecycle) node.
 
-    ``clock`` (seconds) times every message and its budget; tests inject one.
+    A subclass is also an rclpy Node: it calls :meth:`_init_core` once, then
+    :meth:`_setup_parameters` (declare, check, configure; a ConfigurationError if a
+    value cannot be used), :meth:`_create_outputs` and :meth:`_create_input`.
     """
 
-    def __init__(self, clock=time.perf_counter, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+    def _init_core(self, clock) -> None:
         self._processing_clock = clock
         self._costs = CostModel()
         self._head = self._pending_head = None
         self._head_path = ''
         self._stats = PruningStats()
         self._traced = set()  # exception types whose traceback was logged
+        self._input = self._output = self._markers = None
+        self._processing_time = self._diagnostics = self._timer = None
+        self._callbacks = False
+
+    def _setup_parameters(self) -> None:
         for name, (default, descriptor) in parameter_table().items():
+            if self.has_parameter(name):  # a managed node configured again
+                continue
             try:
                 self.declare_parameter(name, default, descriptor)
             except ParameterException as error:
                 raise ConfigurationError(f'parameter {name}: {error}'.splitlines()[0]) from None
         # Values from a params file or the command line skip the set callback: check them.
+        self._head_path = ''
         verdict = self._check_parameters([self.get_parameter(name) for name in PARAMETERS])
         if not verdict.successful:
             raise ConfigurationError(verdict.reason)
+        self._head = None
         self._configure()
-        self.add_on_set_parameters_callback(self._check_parameters)
-        self.add_post_set_parameters_callback(self._apply_parameters)
+        if not self._callbacks:
+            self.add_on_set_parameters_callback(self._check_parameters)
+            self.add_post_set_parameters_callback(self._apply_parameters)
+            self._callbacks = True
 
+    def _create_outputs(self, create_publisher) -> None:
+        """Create the output publishers with ``create_publisher`` (plain or lifecycle)."""
         depth = self.get_parameter('qos_depth').value
-        self._output = self.create_publisher(ForecastArray, OUTPUT_TOPIC, forecast_qos(depth))
-        self._markers = self.create_publisher(MarkerArray, MARKER_TOPIC, forecast_qos(depth))
-        self._processing_time = self.create_publisher(Float64, PROCESSING_TIME_TOPIC, 10)
+        interface = INTERFACES[self.get_parameter('output_type').value]
+        self._output_builder = self._builder()
+        self._output = create_publisher(interface.message_class(), interface.output_topic,
+                                        forecast_qos(depth))
+        self._markers = create_publisher(MarkerArray, MARKER_TOPIC, forecast_qos(depth))
+        self._processing_time = create_publisher(Float64, PROCESSING_TIME_TOPIC, 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._timer = self.create_timer(self.get_parameter('diagnostics_period_s').value,
+                                        self._publish_diagnostics)
+
+    def _create_input(self) -> None:
+        interface = INTERFACES[self.get_parameter('input_type').value]
+        self._input_class = interface.message_class()
         # Raw: the message is timed from its bytes, deserialising included.
         self._last_sequence = None
         self._input = self.create_subscription(
-            ForecastArray, INPUT_TOPIC, self._on_input,
+            self._input_class, interface.input_topic, self._on_input,
             forecast_qos(self.get_parameter('input_queue_depth').value), raw=True)
-        self.create_timer(self.get_parameter('diagnostics_period_s').value,
-                          self._publish_diagnostics)
-        self.get_logger().info(
-            f'pruning {self._input.topic_name} -> {self._output.topic_name} with '
-            f'{self._config}')
+
+    def _destroy_input(self) -> None:
+        if self._input is not None:
+            self.destroy_subscription(self._input)
+            self._input = None
+
+    def _destroy_outputs(self) -> None:
+        for publisher in (self._output, self._markers, self._processing_time,
+                          self._diagnostics):
+            if publisher is not None:
+                self.destroy_publisher(publisher)
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+        self._output = self._markers = self._processing_time = None
+        self._diagnostics = self._timer = None
+
+    def _builder(self):
+        """Return the output builder for the output type (and the input's encoding)."""
+        if self.get_parameter('output_type').value == PREDICTED_OBJECTS:
+            from wta_pruner.ros.autoware import AutowareOutput
+            return AutowareOutput()
+        return None  # ForecastArray: CDR bytes or messages, chosen per message
+
+    def _describe(self) -> str:
+        return (f'pruning {self._input.topic_name if self._input else "(no input)"} -> '
+                f'{self._output.topic_name} with {self._config}')
 
     @property
     def config(self) -> PruningConfig:
@@ -374,6 +454,16 @@ class WtaPrunerNode(Node):
                     successful=False,
                     reason=f'selection must be one of {", ".join(registry.selections())}; '
                            f'got {parameter.value!r}')
+            if parameter.name in ('input_type', 'output_type'):
+                if parameter.value not in INTERFACES:
+                    return SetParametersResult(
+                        successful=False, reason=f'{parameter.name} must be one of '
+                        f'{", ".join(INTERFACES)}; got {parameter.value!r}')
+                try:
+                    INTERFACES[parameter.value].message_class()
+                except RuntimeError as error:
+                    return SetParametersResult(successful=False,
+                                               reason=f'{parameter.name}: {error}')
             if parameter.name == 'em_head_path' and parameter.value != self._head_path:
                 try:
                     self._pending_head = load_em_head(parameter.value)
@@ -456,14 +546,20 @@ class WtaPrunerNode(Node):
         # Little-endian CDR (what rmw_fastrtps writes) is read into numpy views and the
         # output written back as bytes: rclpy's conversion of every field to and from
         # Python objects cost more than the pruning. Anything else goes through rclpy.
-        fast = is_little_endian_cdr(data)
+        # PredictedObjects always go through rclpy (and are read per pose).
+        native = self._input_class is ForecastArray
+        fast = native and is_little_endian_cdr(data)
         try:
-            msg = decode_forecast_array(data) if fast else deserialize_message(data,
-                                                                               ForecastArray)
+            msg = decode_forecast_array(data) if fast else deserialize_message(
+                data, self._input_class)
+            if not native:
+                from wta_pruner.ros.autoware import decode_predicted_objects
+                msg = decode_predicted_objects(msg)
         except Exception as error:  # CdrError, or rclpy's plain exceptions on bad CDR
             self._stats.malformed += 1
             self.get_logger().warning(
-                f'dropped a message that is not a ForecastArray ({len(data)} bytes: '
+                f'dropped a message that is not a {self._input_class.__name__} '
+                f'({len(data)} bytes: '
                 f'{str(error).splitlines()[0] if str(error) else type(error).__name__})',
                 throttle_duration_sec=WARNING_THROTTLE_S)
             return float('nan')
@@ -471,10 +567,10 @@ class WtaPrunerNode(Node):
         budget_s = config.latency_budget_ms / 1000.0
         timing = Timing(self._processing_clock, self._costs,
                         started + budget_s if budget_s > 0 else None)
-        result = prune_forecast_array(msg, config, self._head, timing,
-                                      CdrOutput if fast else MessageOutput)
+        output = self._output_builder or (CdrOutput if fast else MessageOutput)
+        result = prune_forecast_array(msg, config, self._head, timing, output)
         publishing = self._processing_clock()
-        self._output.publish(result.output.data if fast else result.output)
+        self._output.publish(result.output.data if output is CdrOutput else result.output)
         finished = self._processing_clock()
         observe_publish(timing, result, finished - publishing)
         for stage, error in result.errors:
@@ -491,7 +587,8 @@ class WtaPrunerNode(Node):
                 f'dropped {len(result.rejections)} of {result.agents_in} agents: {listed}'
                 + (f' and {more} more' if more > 0 else ''),
                 throttle_duration_sec=WARNING_THROTTLE_S)
-        if self._publish_markers and self._markers.get_subscription_count() > 0:
+        if (self._publish_markers and self._output_builder is None
+                and self._markers.get_subscription_count() > 0):
             self._markers.publish(forecast_markers(result.output))
         return elapsed_ms
 
@@ -522,6 +619,22 @@ class WtaPrunerNode(Node):
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(array)
+
+
+class WtaPrunerNode(PrunerNodeCore, Node):
+    """
+    Subscribes to 64-mode forecasts, prunes each agent to M modes, republishes.
+
+    ``clock`` (seconds) times every message and its budget; tests inject one.
+    """
+
+    def __init__(self, clock=time.perf_counter, **kwargs) -> None:
+        Node.__init__(self, NODE_NAME, **kwargs)
+        self._init_core(clock)
+        self._setup_parameters()
+        self._create_outputs(self.create_publisher)
+        self._create_input()
+        self.get_logger().info(self._describe())
 
 
 def forecast_markers(msg, line_width_m: float = 0.15) -> MarkerArray:
@@ -621,12 +734,17 @@ def run_node(make_node, program: str, args=None) -> int:
     return exit_code
 
 
-def main(args=None) -> int:
-    """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
+def prepare_process() -> None:
+    """Set up the node's process: allocator thresholds, one torch thread."""
     keep_freed_memory()
     # The EM head is a small MLP: a second torch thread gains nothing on it and competes
     # with DDS for the cores. Read when torch is first imported (when a head is loaded).
     os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+
+def main(args=None) -> int:
+    """Entry point of ``ros2 run wta_pruner wta_pruner_node``."""
+    prepare_process()
     return run_node(WtaPrunerNode, 'wta_pruner_node', args)
 
 

@@ -84,6 +84,4 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
 
 def observe_publish(timing: Timing, result: PruneResult, seconds: float) -> None:
     """Teach the cost model what publishing ``result.output`` took (serialise and send)."""
-    values = sum(len(a.positions) + len(a.covariances) + len(a.probabilities)
-                 for a in result.output.agents)
-    timing.costs.observe(STAGE_PUBLISH, (), values, seconds)
+    timing.costs.observe(STAGE_PUBLISH, (), result.values_out, seconds)
