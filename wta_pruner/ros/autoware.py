@@ -37,10 +37,11 @@ import hashlib
 import math
 from typing import Optional
 
+from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Pose
 import numpy as np
 
-from wta_pruner.ros.forecast_cdr import DecodedAgent, DecodedForecastArray, Duration
+from wta_pruner.ros.forecast_cdr import DecodedAgent, DecodedForecastArray
 
 try:
     from autoware_perception_msgs.msg import (ObjectClassification, PredictedObject,
@@ -119,11 +120,10 @@ def decode_predicted_objects(msg) -> DecodedForecastArray:
         paths = obj.kinematics.predicted_paths
         poses = [pose for path in paths for pose in path.path]
         steps = len(paths[0].path) if paths else 0
-        time_step = paths[0].time_step if paths else Duration(0, 0)
         agent = ObjectAgent(
             uuid_to_agent_id(obj.object_id), agent_type_of(obj.classification),
             obj.kinematics.initial_pose_with_covariance.pose, len(paths), steps,
-            Duration(time_step.sec, time_step.nanosec),
+            paths[0].time_step if paths else Duration(),
             np.array([(p.position.x, p.position.y) for p in poses], np.float32).reshape(-1),
             np.zeros(0, np.float32),
             np.array([path.confidence for path in paths], np.float32))

@@ -335,7 +335,7 @@ class PrunerNodeCore:
         self._traced = set()  # exception types whose traceback was logged
         self._input = self._output = self._markers = None
         self._processing_time = self._diagnostics = self._timer = None
-        self._callbacks = False
+        self._parameter_callbacks_added = False
 
     def _setup_parameters(self) -> None:
         for name, (default, descriptor) in parameter_table().items():
@@ -352,10 +352,10 @@ class PrunerNodeCore:
             raise ConfigurationError(verdict.reason)
         self._head = None
         self._configure()
-        if not self._callbacks:
+        if not self._parameter_callbacks_added:
             self.add_on_set_parameters_callback(self._check_parameters)
             self.add_post_set_parameters_callback(self._apply_parameters)
-            self._callbacks = True
+            self._parameter_callbacks_added = True
 
     def _create_outputs(self, create_publisher) -> None:
         """Create the output publishers with ``create_publisher`` (plain or lifecycle)."""

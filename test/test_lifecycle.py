@@ -1,0 +1,117 @@
+"""The managed node, driven through change_state and get_state as a lifecycle manager does."""
+
+import time
+
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.parameter import Parameter
+
+from wta_pruner.ros.lifecycle_node import WtaPrunerLifecycleNode
+from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC
+from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner_msgs.msg import ForecastArray
+
+
+class Manager:
+    """A lifecycle manager's view: the node's two services, called and waited on."""
+
+    def __init__(self, ros, node_name='wta_pruner'):
+        self.ros = ros
+        self.change = ros.node.create_client(ChangeState, f'/{node_name}/change_state')
+        self.get = ros.node.create_client(GetState, f'/{node_name}/get_state')
+        assert self.change.wait_for_service(timeout_sec=20.0)
+        assert self.get.wait_for_service(timeout_sec=20.0)
+
+    def _call(self, client, request):
+        future = client.call_async(request)
+        self.ros.wait_for(future.done, what=f'{client.srv_name} answer')
+        return future.result()
+
+    def state(self) -> int:
+        return self._call(self.get, GetState.Request()).current_state.id
+
+    def transition(self, transition_id: int) -> bool:
+        request = ChangeState.Request()
+        request.transition.id = transition_id
+        return self._call(self.change, request).success
+
+
+def test_the_managed_node_through_its_transitions(ros, ros_context, tmp_path):
+    node = ros.add_node(WtaPrunerLifecycleNode(context=ros_context, parameter_overrides=[
+        Parameter('selection', value='greedy'), Parameter('num_modes', value=3),
+        Parameter('diagnostics_period_s', value=0.2)]))
+    manager = Manager(ros)
+    outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
+    publisher = ros.node.create_publisher(ForecastArray, '/wta_pruner/input/forecasts', 10)
+    msg = forecast_message(2, 6, seed=1)
+
+    def input_subscribed():
+        return publisher.get_subscription_count() > 0
+
+    assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED
+    assert ros.node.count_publishers(DEFAULT_OUTPUT_TOPIC) == 0
+
+    # configure: parameters and publishers, no input yet.
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == State.PRIMARY_STATE_INACTIVE
+    assert node.config.num_modes == 3
+    ros.wait_for(lambda: ros.node.count_publishers(DEFAULT_OUTPUT_TOPIC) == 1,
+                 what='the output publisher')
+    time.sleep(0.3)
+    assert not input_subscribed()
+
+    # activate: subscribed and publishing.
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    assert manager.state() == State.PRIMARY_STATE_ACTIVE
+    ros.wait_for(input_subscribed, what='the input subscription')
+    publisher.publish(msg)
+    ros.wait_for(lambda: len(outputs) == 1, what='an output while active')
+    assert outputs[0].selection == 'greedy' and outputs[0].agents[0].num_modes == 3
+
+    # deactivate: nothing taken or published; the counts are kept.
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    assert manager.state() == State.PRIMARY_STATE_INACTIVE
+    ros.wait_for(lambda: not input_subscribed(), what='the input unsubscribed')
+    publisher.publish(msg)
+    time.sleep(0.5)
+    assert len(outputs) == 1
+    assert node.message_counts() == {'received': 1, 'skipped': 0, 'malformed': 0,
+                                     'published': 1}
+    # A parameter changed while inactive applies when active again.
+    assert all(r.successful for r in node.set_parameters([Parameter('num_modes', value=2)]))
+
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    ros.wait_for(input_subscribed, what='the input subscription again')
+    publisher.publish(msg)
+    ros.wait_for(lambda: len(outputs) == 2, what='an output after reactivation')
+    assert outputs[1].agents[0].num_modes == 2
+    assert node.message_counts()['published'] == 2  # carried on, not reset
+
+    # cleanup: everything released, back to unconfigured.
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    assert manager.transition(Transition.TRANSITION_CLEANUP)
+    assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED
+    ros.wait_for(lambda: ros.node.count_publishers(DEFAULT_OUTPUT_TOPIC) == 0,
+                 what='the output publisher released')
+    assert not input_subscribed()
+
+    # configure loads the head again: one damaged since it was set fails the transition,
+    # and the node stays unconfigured.
+    from test_robustness import random_head
+    random_head(tmp_path / 'head', num_steps=6)
+    (result,) = node.set_parameters([Parameter('em_head_path', value=str(tmp_path / 'head'))])
+    assert result.successful
+    weights = tmp_path / 'head' / 'weights.pt'
+    weights.write_bytes(weights.read_bytes()[:-8])
+    assert not manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED
+    assert ros.node.count_publishers(DEFAULT_OUTPUT_TOPIC) == 0
+    assert node.set_parameters([Parameter('em_head_path', value='')])[0].successful
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.state() == State.PRIMARY_STATE_INACTIVE
+
+    # shutdown from inactive: finalized, nothing left.
+    assert manager.transition(Transition.TRANSITION_INACTIVE_SHUTDOWN)
+    assert manager.state() == State.PRIMARY_STATE_FINALIZED
+    ros.wait_for(lambda: ros.node.count_publishers(DEFAULT_OUTPUT_TOPIC) == 0,
+                 what='everything released at shutdown')
