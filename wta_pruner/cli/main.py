@@ -213,6 +213,8 @@ def _exit_status(result) -> int:
 
 def main(argv=None) -> int:
     """Entry point of the ``wta_pruner`` command."""
+    from wta_pruner.workbench.reproducible import pin_math_libraries
+    pin_math_libraries()  # before torch first computes: reproducible training
     argv = list(sys.argv[1:] if argv is None else argv)
     ros_args = []
     if '--ros-args' in argv:

@@ -25,6 +25,7 @@ from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHea
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
 from wta_pruner.workbench.em import entropy, trajectory_log_likelihood
+from wta_pruner.workbench.reproducible import deterministic_training
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
 
@@ -132,7 +133,13 @@ class FitReport:
 
 def _train_one(config, features, log_p, targets, val_features, val_log_p, score,
                epochs, batch_size, learning_rate, patience, seed):
-    torch.manual_seed(seed)
+    with deterministic_training(seed):
+        return _train_one_seeded(config, features, log_p, targets, val_features, val_log_p,
+                                 score, epochs, batch_size, learning_rate, patience, seed)
+
+
+def _train_one_seeded(config, features, log_p, targets, val_features, val_log_p, score,
+                      epochs, batch_size, learning_rate, patience, seed):
     rng = np.random.default_rng(seed)
     head = ProbabilityHead(config)
     optimiser = torch.optim.Adam(head.parameters(), lr=learning_rate)

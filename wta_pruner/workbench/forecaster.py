@@ -27,6 +27,7 @@ from torch import nn
 
 from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, save_checkpoint,
                                           WEIGHTS_FILE)
+from wta_pruner.workbench.reproducible import deterministic_training
 
 FORMAT_VERSION = 1
 CONFIG_FILE = 'config.json'
@@ -237,11 +238,19 @@ def train_forecaster(train, val, config: ForecasterConfig, epochs: int = 60,
 
     ``train`` and ``val`` are pairs of world arrays (W, H, 2) and (W, T, 2). The input
     and output scales are measured on ``train`` and stored in the returned config.
-    Deterministic for a seed on a given machine. Returns (model, config, report).
+    The same weights for a seed, whatever else runs on the machine
+    (:func:`wta_pruner.workbench.reproducible.deterministic_training`). Returns (model,
+    config, report).
     """
     if len(train[0]) == 0 or len(val[0]) == 0:
         raise ValueError('need at least one training and one validation window')
-    torch.manual_seed(seed)
+    with deterministic_training(seed):
+        return _train_forecaster(train, val, config, epochs, batch_size, learning_rate,
+                                 patience, seed, progress)
+
+
+def _train_forecaster(train, val, config, epochs, batch_size, learning_rate, patience, seed,
+                      progress) -> tuple:
     rng = np.random.default_rng(seed)
     input_scale, output_scale = measure_scales(*train)
     config = ForecasterConfig(**{**asdict(config), 'input_scale': input_scale,
