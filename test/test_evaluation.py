@@ -427,3 +427,21 @@ def test_invalid_settings_and_logs_without_forecasts(simulated):
         writer.channel('/forecasts', FORECAST_TYPE)
     with pytest.raises(ValueError, match='no agent forecasts with a ground-truth future'):
         evaluate_logs([empty])
+
+
+def test_overlapping_intervals_and_few_tracks_are_named():
+    from wta_pruner.workbench.scoring import overlapping_rows, seed_spread, spread
+    rows = [{'method': 'a', 'brier_min_fde': {'mean': 1.0, 'low': 0.9, 'high': 1.1}},
+            {'method': 'b', 'brier_min_fde': {'mean': 1.15, 'low': 1.05, 'high': 1.25}},
+            {'method': 'c', 'brier_min_fde': {'mean': 2.0, 'low': 1.9, 'high': 2.1}},
+            {'method': 'd', 'brier_min_fde': {'mean': 1.3, 'low': 1.25, 'high': 1.4}}]
+    assert overlapping_rows(rows, 'brier_min_fde') == [('a', 'b'), ('b', 'd')]
+    assert spread([1.0, 3.0, float('nan'), 2.0]) == {'mean': 2.0, 'min': 1.0, 'max': 3.0}
+    by_seed = {seed: {scene: {'rows': [{'method': 'm', 'brier_min_fde': {
+        'mean': value, 'low': value - 0.1, 'high': value + 0.3}}]}
+        for scene, value in (('x', 1.0 + seed), ('y', 2.0 + 2 * seed))} for seed in (0, 1)}
+    table = seed_spread(by_seed)
+    assert table['m']['x'] == pytest.approx({'mean': 1.5, 'min': 1.0, 'max': 2.0,
+                                             'ci_half_width': 0.2})
+    assert table['m']['average']['mean'] == pytest.approx(2.25)  # (1.5 + 3) / 2 per seed
+    assert (table['m']['average']['min'], table['m']['average']['max']) == (1.5, 3.0)

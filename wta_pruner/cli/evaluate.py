@@ -141,7 +141,7 @@ def format_evaluation(result: dict) -> str:
         out.append(f'direct: {counts["direct_agents"]} agent forecasts on '
                    f'{counts["direct_tracks"]} tracks from {len(settings["direct_logs"])} '
                    f'log(s)')
-    out += [f'note: {notice}' for notice in result['notices']]
+    out += [f'note: {notice}' for notice in result['notices'] + result.get('caveats', [])]
     return '\n'.join(out)
 
 

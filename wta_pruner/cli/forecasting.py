@@ -163,28 +163,57 @@ def wta_report(args, out=sys.stdout) -> dict:
     return report
 
 
+def seed_folder(root: str, seed: int) -> str:
+    """Return where one seed's models, logs and JSON go: seed 0 in ``root`` itself."""
+    return root if seed == 0 else os.path.join(root, f'seed_{seed}')
+
+
 def eth_ucy_experiment(args, out=sys.stdout) -> dict:
     """
-    Train, forecast and report every leave-one-scene-out split; reuse trained models.
+    Run :func:`eth_ucy_seed` for every seed of ``args.seeds``; with more than one, the spread.
+
+    Returns {seed: (wta reports, EM results)}.
+    """
+    runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out)
+            for seed in args.seeds}
+    if len(runs) > 1:
+        summary = {'seeds': list(runs),
+                   'wta_failure': scoring.seed_spread_wta({s: r[0] for s, r in runs.items()}),
+                   'em': (scoring.seed_spread({s: r[1] for s, r in runs.items()})
+                          if all(r[1] for r in runs.values()) else None)}
+        print(f'\n== spread over seeds {", ".join(map(str, runs))}', file=out)
+        print(format_seed_spread(summary), file=out)
+        path = os.path.join(args.out, 'seed_spread.json')
+        from wta_pruner.cli.evaluate import json_ready
+        with open(path, 'w', encoding='utf-8') as stream:
+            json.dump(json_ready(summary), stream, indent=2)
+        print(f'wrote {path}', file=out)
+    return runs
+
+
+def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout) -> tuple:
+    """
+    Train, forecast and report every leave-one-scene-out split for one seed.
 
     Per scene: the 64-mode WTA model and the paper's reference row, the same network
     trained directly for M modes, both on the split's train part with early stopping
-    on its val part, then forecasting the test scene.
+    on its val part, then forecasting the test scene; with EM, the head fitted on the
+    val part's forecasts. Trained models and logs in ``folder`` are reused.
     """
     reports = {}
     em_results = {}
     for scene in args.scenes:
-        scene_dir = os.path.join(args.out, scene)
+        scene_dir = os.path.join(folder, scene)
         parts = datasets.eth_ucy_split(args.data, scene)
         logs = {}
         for name, modes in (('wta', 64), ('direct', args.modes)):
             model_dir = os.path.join(scene_dir, f'model_{name}')
             log = os.path.join(scene_dir, f'test_forecasts_{name}.mcap')
             if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
-                print(f'== {scene}: training the {modes}-mode model', file=out)
+                print(f'== {scene}, seed {seed}: training the {modes}-mode model', file=out)
                 train_model(parts, model_dir, history=8, future=12, step_s=0.4, modes=modes,
                             hidden=args.hidden, agent_type=2, epochs=args.epochs,
-                            seed=args.seed, out=out)
+                            seed=seed, out=out)
             if not os.path.isfile(log) or args.retrain:
                 forecast_tracks(model_dir, parts['test'], log, out)
             logs[name] = log
@@ -192,27 +221,27 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
         direct = wta_report_of_logs([logs['direct']], args.modes, args.nms_distance)
         reports[scene]['direct'] = direct['oracle']
         if args.em:
-            em_results[scene] = em_experiment(args, parts, scene_dir, logs, out)
+            em_results[scene] = em_experiment(args, parts, scene_dir, logs, seed, out)
     print(format_wta_reports(reports), file=out)
-    path = os.path.join(args.out, 'wta_failure.json')
+    path = os.path.join(folder, 'wta_failure.json')
     with open(path, 'w', encoding='utf-8') as stream:
         json.dump(reports, stream, indent=2)
     print(f'wrote {path}', file=out)
     if em_results:
         from wta_pruner.cli.evaluate import format_evaluation, json_ready
         for scene, result in em_results.items():
-            print(f'\n== {scene}', file=out)
+            print(f'\n== {scene}, seed {seed}', file=out)
             print(format_evaluation(result), file=out)
-        print('\n== average over scenes', file=out)
+        print(f'\n== average over scenes, seed {seed}', file=out)
         print(format_scene_average(em_results), file=out)
-        path = os.path.join(args.out, 'em_results.json')
+        path = os.path.join(folder, 'em_results.json')
         with open(path, 'w', encoding='utf-8') as stream:
             json.dump(json_ready(em_results), stream, indent=2)
         print(f'wrote {path}', file=out)
-    return reports
+    return reports, em_results
 
 
-def em_experiment(args, parts: dict, scene_dir: str, logs: dict, out) -> dict:
+def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out) -> dict:
     """
     Fit the EM head on held-out forecasts of the split's val part; evaluate on the test.
 
@@ -228,9 +257,38 @@ def em_experiment(args, parts: dict, scene_dir: str, logs: dict, out) -> dict:
     if not os.path.isfile(os.path.join(head_dir, 'head.json')) or args.retrain:
         fit_em_logs([val_log], head_dir, modes=args.modes, nms_distance=args.nms_distance,
                     sigma=1.0, temperatures=list(args.temperatures), val_fraction=0.2,
-                    hidden=64, epochs=30, seed=args.seed, out=out)
+                    hidden=64, epochs=30, seed=seed, out=out)
     return evaluate_logs([logs['wta']], head=head_dir, direct_paths=[logs['direct']],
                          num_modes=args.modes, nms_distance=args.nms_distance)
+
+
+def format_seed_spread(summary: dict) -> str:
+    """Format the spread over seeds: mean [min, max] over seeds, and the bootstrap CI."""
+    seeds = len(summary['seeds'])
+    text = []
+    wta = summary['wta_failure']
+    methods = list(next(iter(wta.values())))
+    rows = []
+    for scene, by_method in wta.items():
+        rows.append([scene] + [
+            f'{by_method[m]["min_fde"]["mean"]:.2f} [{by_method[m]["min_fde"]["min"]:.2f}, '
+            f'{by_method[m]["min_fde"]["max"]:.2f}]' for m in methods])
+    text.append(f'minFDE at M (K=64 for the oracle), mean [min, max] over {seeds} seeds')
+    text.append(format_table(['scene'] + methods, rows))
+    em = summary.get('em')
+    if em:
+        scenes = list(next(iter(em.values())))
+        rows = []
+        for method, by_scene in em.items():
+            rows.append([method] + [
+                f'{c["mean"]:.3f} [{c["min"]:.3f}, {c["max"]:.3f}] +-{c["ci_half_width"]:.2f}'
+                for c in (by_scene[scene] for scene in scenes)])
+        text.append('')
+        text.append(f'brier-minFDE_M: mean [min, max] over {seeds} seeds of forecaster and head '
+                    '+- the mean half-width of the per-seed 95 % bootstrap CI over tracks; '
+                    '"average" is the mean over scenes')
+        text.append(format_table(['method'] + scenes, rows))
+    return '\n'.join(text)
 
 
 def format_scene_average(results: dict) -> str:
@@ -303,7 +361,10 @@ def add_commands(sub) -> None:
     experiment.add_argument('--nms-distance', type=float, default=1.0, help='metres')
     experiment.add_argument('--hidden', type=int, default=256)
     experiment.add_argument('--epochs', type=int, default=60)
-    experiment.add_argument('--seed', type=int, default=0)
+    experiment.add_argument('--seeds', type=int, nargs='+', default=[0],
+                            help='training seeds of the forecasters and heads, run in turn; '
+                            'with more than one, the spread over them (seed 0 in --out, '
+                            'seed s in --out/seed_s)')
     experiment.add_argument('--retrain', action='store_true', help='ignore saved models')
     experiment.add_argument('--no-em', dest='em', action='store_false',
                             help='skip fitting and evaluating the EM head')

@@ -32,6 +32,7 @@ from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COL
                                              truth_headings, TruthBatch, wta_diagnostics)
 
 MERGE_SEEDINGS = ('nms', 'greedy')
+FEW_TRACKS = 30  # fewer tracks than this: a note that the intervals cannot say much
 EM_SUFFIX = '+EM'
 RANKS_SHOWN = 10
 
@@ -269,8 +270,28 @@ def summarise(collected: Collected, num_resamples: int = 1000, seed: int = 0,
     settings = dict(collected.settings)
     settings.update({'bootstrap_resamples': int(num_resamples), 'bootstrap_seed': int(seed),
                      'ci_level': float(level), 'ci_unit': 'track'})
+    # What the data cannot support, apart from what went wrong (notices).
+    caveats = []
+    tracks = collected.counts.get('tracks', 0)
+    if tracks < FEW_TRACKS:
+        caveats.append(f'only {tracks} tracks: the intervals are wide, and a difference '
+                       'between rows says little')
+    pairs = overlapping_rows(rows, 'brier_min_fde')
+    if pairs:
+        caveats.append(f'brier-minFDE intervals overlap for {len(pairs)} pair(s) of rows, '
+                       'which these data cannot rank (intervals per row, not paired): '
+                       + ', '.join(f'{a} ~ {b}' for a, b in pairs))
     return {'settings': settings, 'counts': dict(collected.counts),
-            'notices': list(collected.notices), 'rows': rows}
+            'notices': list(collected.notices), 'caveats': caveats, 'rows': rows}
+
+
+def overlapping_rows(rows: list, key: str) -> list:
+    """Return the pairs of row names whose confidence intervals of ``key`` overlap."""
+    spans = [(row['method'], row[key]['low'], row[key]['high']) for row in rows
+             if key in row and np.isfinite(row[key]['low'])]
+    return [(a, b) for index, (a, low_a, high_a) in enumerate(spans)
+            for b, low_b, high_b in spans[index + 1:]
+            if low_a <= high_b and low_b <= high_a]
 
 
 def _mean(values) -> float:
@@ -312,3 +333,54 @@ def wta_report(batches: Iterable[TruthBatch], num_modes: int = 5,
     for name, values in rows.items():
         report[name] = {('miss_rate' if k == 'miss' else k): _mean(v) for k, v in values.items()}
     return report
+
+
+def spread(values) -> dict:
+    """Return the mean, min and max of values over seeds, NaN-free."""
+    values = np.asarray([v for v in values if v is not None and np.isfinite(v)], float)
+    if not values.size:
+        return {'mean': float('nan'), 'min': float('nan'), 'max': float('nan')}
+    return {'mean': float(values.mean()), 'min': float(values.min()),
+            'max': float(values.max())}
+
+
+def seed_spread(results_by_seed: dict, key: str = 'brier_min_fde') -> dict:
+    """
+    Spread over seeds of evaluation results {seed: {scene: summarise() result}}.
+
+    Returns {method: {scene or 'average': {mean, min, max, ci_half_width}}}: the mean,
+    min and max over seeds of each seed's mean (for 'average', of each seed's mean over
+    scenes), beside the mean half-width of the per-seed bootstrap CI.
+    """
+    first = next(iter(results_by_seed.values()))
+    scenes = list(first)
+    methods = [row['method'] for row in first[scenes[0]]['rows']]
+    table = {}
+    for method in methods:
+        cells, averages, widths = {}, [], []
+        for scene in scenes:
+            rows = [next(r for r in result[scene]['rows'] if r['method'] == method)[key]
+                    for result in results_by_seed.values()]
+            cells[scene] = spread([r['mean'] for r in rows])
+            cells[scene]['ci_half_width'] = float(np.mean([(r['high'] - r['low']) / 2
+                                                           for r in rows]))
+            widths.append(cells[scene]['ci_half_width'])
+        for result in results_by_seed.values():
+            averages.append(np.mean([next(r for r in result[scene]['rows']
+                                          if r['method'] == method)[key]['mean']
+                                     for scene in scenes]))
+        cells['average'] = spread(averages)
+        cells['average']['ci_half_width'] = float(np.mean(widths))
+        table[method] = cells
+    return table
+
+
+def seed_spread_wta(reports_by_seed: dict) -> dict:
+    """Spread over seeds of WTA reports {seed: {scene: wta_report()}}: per scene and method."""
+    first = next(iter(reports_by_seed.values()))
+    methods = ('oracle',) + registry.names() + ('direct',)
+    return {scene: {method: {metric: spread([reports[scene][method][metric]
+                                             for reports in reports_by_seed.values()])
+                             for metric in ('min_ade', 'min_fde')}
+                    for method in methods if method in first[scene]}
+            for scene in first}
