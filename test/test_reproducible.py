@@ -66,7 +66,7 @@ def weights_hash(folder, config_file):
 
 
 def test_forecaster_and_head_training_are_bitwise_reproducible(tmp_path,
-                                                                installed_executable):
+                                                               installed_executable):
     command = installed_executable('wta_pruner')
     tracks = tmp_path / 'tracks.csv'
     tracks_csv(tracks)
@@ -77,8 +77,8 @@ def test_forecaster_and_head_training_are_bitwise_reproducible(tmp_path,
         model, head = tmp_path / f'model {name}', tmp_path / f'head {name}'
         with beside(*companions):
             run([command, 'train-forecaster', '--tracks', str(tracks), '--out', str(model),
-                 '--split', 'agent', '--history', '8', '--future', '12', '--step', '0.4', '--modes', '16',
-                 '--hidden', '64', '--epochs', '3', '--seed', '0'], environment)
+                 '--split', 'agent', '--history', '8', '--future', '12', '--step', '0.4',
+                 '--modes', '16', '--hidden', '64', '--epochs', '3', '--seed', '0'], environment)
             run([command, 'fit-em', log, '--out', str(head), '--epochs', '4',
                  '--temperatures', '1', '3', '--seed', '0'], environment)
         hashes[name] = (weights_hash(model, 'config.json'), weights_hash(head, 'head.json'))
@@ -86,8 +86,8 @@ def test_forecaster_and_head_training_are_bitwise_reproducible(tmp_path,
     # And the seed matters: another seed, another model.
     other = tmp_path / 'model seed 1'
     run([command, 'train-forecaster', '--tracks', str(tracks), '--out', str(other),
-         '--split', 'agent', '--history', '8', '--future', '12', '--step', '0.4', '--modes', '16',
-         '--hidden', '64', '--epochs', '3', '--seed', '1'], {})
+         '--split', 'agent', '--history', '8', '--future', '12', '--step', '0.4',
+         '--modes', '16', '--hidden', '64', '--epochs', '3', '--seed', '1'], {})
     assert weights_hash(other, 'config.json') != hashes['alone'][0]
 
 
