@@ -445,3 +445,31 @@ def test_overlapping_intervals_and_few_tracks_are_named():
                                              'ci_half_width': 0.2})
     assert table['m']['average']['mean'] == pytest.approx(2.25)  # (1.5 + 3) / 2 per seed
     assert (table['m']['average']['min'], table['m']['average']['max']) == (1.5, 3.0)
+
+
+def test_expected_calibration_error_on_cases_of_known_calibration():
+    from wta_pruner.workbench.evaluation import (calibration_counts, ece_ci,
+                                                 expected_calibration_error, reliability)
+    # Two kept modes ending at x = 0 and x = 10; the truth ends at one of them.
+    modes = np.zeros((10, 2, 1, 2))
+    modes[:, 1, 0, 0] = 10.0
+    truth = np.zeros((10, 1, 2))
+    truth[7:, 0, 0] = 10.0  # the first mode is right 7 times in 10
+    valid = np.ones((10, 1), bool)
+    calibrated = calibration_counts(modes, np.tile([0.7, 0.3], (10, 1)), truth, valid)
+    assert expected_calibration_error(calibrated) == pytest.approx(0.0, abs=1e-12)
+    table = reliability(calibrated)
+    assert table['count'][7] == 10 and table['count'][3] == 10
+    assert table['hit_rate'][7] == pytest.approx(0.7) and table['hit_rate'][3] == (
+        pytest.approx(0.3))
+    # Overconfident: 0.9 / 0.1 for a 0.7 / 0.3 world: |0.7 - 0.9| on both bins.
+    overconfident = calibration_counts(modes, np.tile([0.9, 0.1], (10, 1)), truth, valid)
+    assert expected_calibration_error(overconfident) == pytest.approx(0.2)
+    # Weights of any scale are normalised over the kept modes first.
+    scaled = calibration_counts(modes, np.tile([9.0, 1.0], (10, 1)), truth, valid)
+    np.testing.assert_allclose(scaled, overconfident)
+    # No valid step: nothing counted.
+    assert calibration_counts(modes, np.tile([0.5, 0.5], (10, 1)), truth,
+                              np.zeros((10, 1), bool)).sum() == 0.0
+    value, low, high = ece_ci(overconfident, np.arange(10) // 2, num_resamples=200)
+    assert value == pytest.approx(0.2) and low <= value <= high

@@ -23,9 +23,12 @@ import numpy as np
 from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
 from wta_pruner.ros.log_data import logs_with_truth
-from wta_pruner.workbench.evaluation import COLUMNS, MISS_RATES
+from wta_pruner.workbench.evaluation import (expected_calibration_error, MISS_RATES,
+                                             reliability, TABLE_COLUMNS)
 from wta_pruner.workbench.scoring import (check_settings, Collected, EM_SUFFIX, MERGE_SEEDINGS,
                                           RANKS_SHOWN, score_batches, summarise)
+
+ASPECT_LIMIT = 4.0  # the example figure keeps equal axes up to this extent ratio
 
 
 def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
@@ -102,14 +105,14 @@ def format_evaluation(result: dict) -> str:
     settings, counts = result['settings'], result['counts']
     m = settings['num_modes']
     header = ['method', 'agents', 'tracks']
-    for key, title in COLUMNS:
+    for key, title in TABLE_COLUMNS:
         header.append(title.format(m=m))
         if key == 'nll':
             header.append(f'NLL top-{m} median')
     lines = []
     for row in result['rows']:
         line = [row['method'], str(row['agents']), str(row['tracks'])]
-        for key, _ in COLUMNS:
+        for key, _ in TABLE_COLUMNS:
             line.append(format_cell(row[key]))
             if key == 'nll':
                 line.append(_number(row['nll_median'], 3))
@@ -163,7 +166,9 @@ def write_figures(collected: Collected, directory: str) -> list:
     (a) ``minfde_cdf.png``: the minFDE_M CDF of greedy and NMS, before and (with a head)
     after the EM step, over the agents the head rescored; (b) ``weight_by_rank.png``:
     the mean weight of the top-10 of the K modes by rank, before and after; (c)
-    ``example_agent.png``: one agent's K modes shaded by weight, before and after.
+    ``example_agent.png``: one agent's K modes shaded by weight, before and after, in
+    its own frame; (d) ``reliability.png``: per method, the hit rate of the kept modes
+    against their probability, per bin, before and after (with the ECE).
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -229,16 +234,24 @@ def write_figures(collected: Collected, directory: str) -> list:
         figure, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.4),
                                     squeeze=False)
         cmap = plt.get_cmap('viridis')
+        # In the agent's frame (x along its heading): at vehicle speeds the modes spread
+        # over metres across and a hundred metres along, which equal axes would flatten.
+        modes, truth = (to_agent_frame(points, example['current'], example['heading'])
+                        for points in (example['positions'], example['truth']))
+        along, across = np.ptp(modes[..., 0]), np.ptp(modes[..., 1])
         for ax, (name, weights) in zip(axes[0], panels):
             shade = weights / max(float(weights.max()), 1e-12)
             for index in np.argsort(weights):  # the heaviest modes drawn last, on top
-                mode = example['positions'][index]
+                mode = modes[index]
                 ax.plot(mode[:, 0], mode[:, 1], color=cmap(shade[index]),
                         alpha=0.2 + 0.8 * shade[index], lw=0.6 + 2.4 * shade[index])
-            ax.plot(example['truth'][:, 0], example['truth'][:, 1], 'k--', lw=1.5,
-                    label='ground truth')
-            ax.plot(*example['current'], 'ko', ms=4)
-            ax.set_aspect('equal', adjustable='datalim')
+            ax.plot(truth[:, 0], truth[:, 1], 'k--', lw=1.5, label='ground truth')
+            ax.plot(0.0, 0.0, 'ko', ms=4)
+            if max(along, across) <= ASPECT_LIMIT * max(min(along, across), 1e-3):
+                ax.set_aspect('equal', adjustable='datalim')
+            ax.set_xlabel('along the heading (m)')
+            ax.set_ylabel('across (m)' + ('' if ax.get_aspect() == 1.0 else
+                                          ', stretched'))
             ax.set_title(f'{name}: top weight {weights.max():.3f}', fontsize=9)
             ax.legend(fontsize=8, loc='best')
         figure.suptitle(f'(c) track {example["track"]} at t = {example["stamp_ns"] * 1e-9:.1f} s: '
@@ -248,7 +261,39 @@ def write_figures(collected: Collected, directory: str) -> list:
         paths.append(os.path.join(directory, 'example_agent.png'))
         figure.savefig(paths[-1], dpi=90)
         plt.close(figure)
+
+    panels = [label for label in collected.rows if not label.endswith(EM_SUFFIX)
+              and not label.startswith('direct')]
+    figure, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.6),
+                                squeeze=False, sharey=True)
+    for ax, label in zip(axes[0], panels):
+        for name, style in ((label, 'o-'), (label + EM_SUFFIX, 's--')):
+            if name not in collected.rows or not collected.rows[name].calibration:
+                continue
+            counts = np.concatenate(collected.rows[name].calibration)
+            table = reliability(counts)
+            ax.plot(table['mean_probability'], table['hit_rate'], style, ms=4,
+                    label=f'{name} (ECE {expected_calibration_error(counts):.3f})')
+        ax.plot([0, 1], [0, 1], color='0.6', lw=0.8)
+        ax.set_xlabel('mode probability (bin mean)')
+        ax.set_title(label, fontsize=9)
+        ax.legend(fontsize=7, loc='upper left')
+    axes[0][0].set_ylabel('how often it is the closest kept mode')
+    figure.suptitle(f'(d) reliability of the kept modes\' probabilities, M = {m}',
+                    fontsize=10)
+    figure.tight_layout()
+    paths.append(os.path.join(directory, 'reliability.png'))
+    figure.savefig(paths[-1], dpi=90)
+    plt.close(figure)
     return paths
+
+
+def to_agent_frame(points: np.ndarray, origin, heading: float) -> np.ndarray:
+    """Rotate world points (..., 2) into the frame at ``origin`` with x along ``heading``."""
+    c, s = np.cos(heading), np.sin(heading)
+    shifted = np.asarray(points, dtype=np.float64) - np.asarray(origin, dtype=np.float64)
+    return np.stack([c * shifted[..., 0] + s * shifted[..., 1],
+                     -s * shifted[..., 0] + c * shifted[..., 1]], axis=-1)
 
 
 def run_evaluate(args, out=None) -> dict:

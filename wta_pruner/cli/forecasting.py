@@ -293,15 +293,15 @@ def format_seed_spread(summary: dict) -> str:
 
 def format_scene_average(results: dict) -> str:
     """Average each row's column means over scenes (the ETH/UCY convention)."""
-    from wta_pruner.workbench.evaluation import COLUMNS
+    from wta_pruner.workbench.evaluation import TABLE_COLUMNS
     first = next(iter(results.values()))
     methods = [row['method'] for row in first['rows']]
     m = first['settings']['num_modes']
-    header = ['method'] + [title.format(m=m) for _, title in COLUMNS]
+    header = ['method'] + [title.format(m=m) for _, title in TABLE_COLUMNS]
     lines = [header]
     for index, method in enumerate(methods):
         line = [method]
-        for key, _ in COLUMNS:
+        for key, _ in TABLE_COLUMNS:
             values = [result['rows'][index][key]['mean'] for result in results.values()
                       if len(result['rows']) > index]
             line.append(f'{np.nanmean(values):.3f}')

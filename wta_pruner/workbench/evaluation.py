@@ -63,6 +63,11 @@ COLUMNS = (
     ('mass_within', 'mass <2 m'),
 )
 COLUMN_KEYS = tuple(key for key, _ in COLUMNS)
+# Columns of a whole row, not means of per-agent values: the calibration of the kept
+# modes' probabilities (:func:`expected_calibration_error`).
+SET_COLUMNS = (('ece', 'ECE'),)
+TABLE_COLUMNS = COLUMNS + SET_COLUMNS
+CALIBRATION_BINS = 10
 
 MISS_THRESHOLD_M = 2.0
 MIN_HEADING_BASELINE_M = 0.1  # truth_headings: closer points give no heading
@@ -412,6 +417,75 @@ def agent_metrics(modes: np.ndarray, probabilities: np.ndarray,
         'nll_top1': top1_nll(modes, weights, covariances, truth, valid, sigma_m),
         'mass_within': probability_concentration(modes, weights, truth, valid),
     }
+
+
+def calibration_counts(modes: np.ndarray, probabilities: np.ndarray, truth: np.ndarray,
+                       valid: np.ndarray, bins: int = CALIBRATION_BINS) -> np.ndarray:
+    """
+    Return per agent and probability bin (N, B, 3): kept modes, their summed p, hits.
+
+    Each kept mode's probability p (normalised over the kept modes) falls in one of
+    ``bins`` equal bins of [0, 1]; its outcome is 1 for the kept mode closest to the
+    truth at the last valid step (ties to the first), else 0. Agents without a valid
+    step count nothing.
+    """
+    weights = normalize_probabilities(probabilities)
+    _, fde = displacement_errors(modes, truth, valid)
+    has_valid = np.asarray(valid, dtype=bool).any(axis=1)
+    best = np.argmin(np.where(np.isfinite(fde), fde, np.inf), axis=1)
+    hits = np.zeros(weights.shape)
+    np.put_along_axis(hits, best[:, None], 1.0, axis=1)
+    index = np.minimum((weights * bins).astype(np.int64), bins - 1)
+    counts = np.zeros((weights.shape[0], bins, 3))
+    rows = np.repeat(np.arange(weights.shape[0]), weights.shape[1])
+    for channel, values in enumerate((np.ones_like(weights), weights, hits)):
+        np.add.at(counts[:, :, channel], (rows, index.ravel()), values.ravel())
+    counts[~has_valid] = 0.0
+    return counts
+
+
+def expected_calibration_error(counts: np.ndarray) -> float:
+    """
+    Return the ECE of summed calibration counts (..., B, 3), as Guo et al. define it.
+
+    sum_b (n_b / n) |mean(hits in b) - mean(p in b)| = sum_b |hits_b - p_b| / n.
+    """
+    totals = np.asarray(counts, dtype=np.float64).reshape(-1, counts.shape[-2], 3).sum(axis=0)
+    n = totals[:, 0].sum()
+    return float(np.abs(totals[:, 2] - totals[:, 1]).sum() / n) if n > 0 else float('nan')
+
+
+def ece_ci(counts: np.ndarray, groups: np.ndarray, num_resamples: int = 1000, seed: int = 0,
+           level: float = 0.95) -> tuple:
+    """
+    Return (ECE, low, high): the ECE of every agent's counts and its bootstrap CI.
+
+    As :func:`bootstrap_ci`: tracks (``groups``) are resampled, with their counts summed.
+    """
+    counts = np.asarray(counts, dtype=np.float64)
+    value = expected_calibration_error(counts)
+    if not np.isfinite(value):
+        return value, value, value
+    _, inverse = np.unique(np.asarray(groups), return_inverse=True)
+    sums = np.zeros((inverse.max() + 1,) + counts.shape[1:])
+    np.add.at(sums, inverse, counts)
+    draws = np.random.default_rng(seed).multinomial(
+        len(sums), np.full(len(sums), 1.0 / len(sums)), size=num_resamples)
+    resampled = np.einsum('rg,gbc->rbc', draws.astype(np.float64), sums)
+    errors = np.abs(resampled[..., 2] - resampled[..., 1]).sum(axis=1) / resampled[
+        ..., 0].sum(axis=1)
+    tail = 0.5 * (1.0 - level)
+    low, high = np.quantile(errors, [tail, 1.0 - tail])
+    return value, float(min(low, value)), float(max(high, value))
+
+
+def reliability(counts: np.ndarray) -> dict:
+    """Return per bin the mean probability, the hit rate and the count, of summed counts."""
+    totals = np.asarray(counts, dtype=np.float64).reshape(-1, counts.shape[-2], 3).sum(axis=0)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        return {'mean_probability': (totals[:, 1] / totals[:, 0]).tolist(),
+                'hit_rate': (totals[:, 2] / totals[:, 0]).tolist(),
+                'count': totals[:, 0].astype(int).tolist()}
 
 
 def bootstrap_ci(values: np.ndarray, groups: np.ndarray, num_resamples: int = 1000,

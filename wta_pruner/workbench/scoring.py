@@ -27,9 +27,11 @@ import numpy as np
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.workbench.evaluation import (agent_metrics, check_miss_rate, COLUMN_KEYS,
-                                             evaluate, MISS_RATE_DEFINITIONS, table_row,
-                                             truth_headings, TruthBatch, wta_diagnostics)
+from wta_pruner.workbench.evaluation import (agent_metrics, CALIBRATION_BINS,
+                                             calibration_counts, check_miss_rate, COLUMN_KEYS,
+                                             ece_ci, evaluate, MISS_RATE_DEFINITIONS,
+                                             reliability, table_row, truth_headings,
+                                             TruthBatch, wta_diagnostics)
 
 MERGE_SEEDINGS = ('nms', 'greedy')
 FEW_TRACKS = 30  # fewer tracks than this: a note that the intervals cannot say much
@@ -44,11 +46,13 @@ class _Row:
     columns: dict = field(default_factory=lambda: {key: [] for key in COLUMN_KEYS})
     groups: list = field(default_factory=list)
     rescored: list = field(default_factory=list)  # for base rows: agent rescored by the head
+    calibration: list = field(default_factory=list)  # (N, B, 3) counts per batch
 
     def add(self, metrics: dict, groups, rescored=None) -> None:
         """Append one batch."""
         for key in COLUMN_KEYS:
             self.columns[key].append(metrics[key])
+        self.calibration.append(metrics['calibration'])
         self.groups.append(np.asarray(groups))
         if rescored is not None:
             self.rescored.append(np.asarray(rescored, dtype=bool))
@@ -110,12 +114,16 @@ def _context(batch, miss_rate: str, sigma_m: float) -> dict:
 
 
 def _metrics(selection, truth, valid, context: dict) -> dict:
-    return agent_metrics(selection.positions, selection.probabilities, selection.covariances,
-                         truth, valid, **context)
+    metrics = agent_metrics(selection.positions, selection.probabilities,
+                            selection.covariances, truth, valid, **context)
+    metrics['calibration'] = calibration_counts(selection.positions, selection.probabilities,
+                                                truth, valid)
+    return metrics
 
 
 def _example_candidate(example: Optional[dict], score: np.ndarray, positions, weights,
-                       rescored_weights, truth, valid, current, groups, stamp_ns) -> dict:
+                       rescored_weights, truth, valid, current, groups, stamp_ns,
+                       headings) -> dict:
     """Keep the agent with the highest ``score`` seen so far, for the example figure."""
     best = int(np.argmax(score))
     if example is not None and not score[best] > example['score']:
@@ -123,7 +131,8 @@ def _example_candidate(example: Optional[dict], score: np.ndarray, positions, we
     return {'score': float(score[best]), 'track': str(groups[best]), 'stamp_ns': int(stamp_ns),
             'positions': positions[best], 'weights': weights[best],
             'rescored': None if rescored_weights is None else rescored_weights[best],
-            'truth': truth[best][valid[best]], 'current': current[best]}
+            'truth': truth[best][valid[best]], 'current': current[best],
+            'heading': float(headings[best])}
 
 
 def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
@@ -205,7 +214,7 @@ def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
                 score = score + 1e-3 * np.abs(rescored_weights - normalised).sum(axis=1)
             example = _example_candidate(example, score, positions, normalised,
                                          rescored_weights, truth, valid, current, groups,
-                                         batch.stamp_ns)
+                                         batch.stamp_ns, headings)
     if counts['agents'] == 0:
         raise ValueError(f'no agent forecasts with a ground-truth future in '
                          f'{source} ({counts.get("messages", 0)} forecast messages, '
@@ -267,6 +276,11 @@ def summarise(collected: Collected, num_resamples: int = 1000, seed: int = 0,
     for label, row in collected.rows.items():
         columns, groups, _ = row.arrays()
         rows.append(table_row(columns, groups, label, num_resamples, seed, level))
+        counts = np.concatenate(row.calibration) if row.calibration else np.zeros(
+            (0, CALIBRATION_BINS, 3))
+        ece, low, high = ece_ci(counts, groups, num_resamples, seed, level)
+        rows[-1]['ece'] = {'mean': ece, 'low': low, 'high': high}
+        rows[-1]['reliability'] = reliability(counts)
     settings = dict(collected.settings)
     settings.update({'bootstrap_resamples': int(num_resamples), 'bootstrap_seed': int(seed),
                      'ci_level': float(level), 'ci_unit': 'track'})
