@@ -279,7 +279,7 @@ def write_figures(collected: Collected, directory: str) -> list:
         ax.set_title(label, fontsize=9)
         ax.legend(fontsize=7, loc='upper left')
     axes[0][0].set_ylabel('how often it is the closest kept mode')
-    figure.suptitle(f'(d) reliability of the kept modes\' probabilities, M = {m}',
+    figure.suptitle(f"(d) reliability of the kept modes' probabilities, M = {m}",
                     fontsize=10)
     figure.tight_layout()
     paths.append(os.path.join(directory, 'reliability.png'))
