@@ -212,6 +212,38 @@ def check_fits(config: HeadConfig, num_modes: int, num_steps: int,
     return None
 
 
+def validated_for(config: HeadConfig) -> Optional[dict]:
+    """Return what the head was chosen for ({methods, num_modes, nms_distance_m}), or None."""
+    record = config.training.get('validated_for') if isinstance(config.training, dict) else None
+    return record if isinstance(record, dict) else None
+
+
+def validation_mismatch(config: HeadConfig, method: str, num_modes: int, nms_distance_m,
+                        uses_distance: bool) -> Optional[str]:
+    """
+    Return how running the head with this selection differs from what it was fitted for.
+
+    None when ``method``, ``num_modes`` and (for a method that uses it, ``uses_distance``)
+    the NMS distance are ones the head was validated for (``fit-em --methods``).
+    ``nms_distance_m`` is one distance, or None for distances per class.
+    """
+    record = validated_for(config)
+    if record is None:
+        return 'the head records no selection it was validated for (fit-em --methods)'
+    problems = []
+    if method not in record.get('methods', ()):
+        problems.append(f'selection {method} (validated for '
+                        f'{", ".join(record.get("methods", ())) or "none"})')
+    if num_modes != record.get('num_modes'):
+        problems.append(f'num_modes {num_modes} (validated for {record.get("num_modes")})')
+    if uses_distance and (nms_distance_m is None or abs(
+            nms_distance_m - record.get('nms_distance_m', float('nan'))) > 1e-9):
+        distance = 'per class' if nms_distance_m is None else f'{nms_distance_m:g} m'
+        problems.append(f'NMS distance {distance} (validated for '
+                        f'{record.get("nms_distance_m"):g} m)')
+    return '; '.join(problems) or None
+
+
 def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndarray,
             current: np.ndarray, headings: np.ndarray) -> np.ndarray:
     """Return the head's weights (N, K), rows summing to 1; HeadError if K or T differ."""

@@ -47,7 +47,7 @@ from std_msgs.msg import ColorRGBA, Float64, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.pruner import methods as registry
-from wta_pruner.pruner.budget import CostModel
+from wta_pruner.pruner.budget import CostModel, requested_method
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
@@ -333,6 +333,7 @@ class PrunerNodeCore:
         self._head_path = ''
         self._stats = PruningStats()
         self._traced = set()  # exception types whose traceback was logged
+        self._head_mismatch = None  # how the head runs outside what it was validated for
         self._input = self._output = self._markers = None
         self._processing_time = self._diagnostics = self._timer = None
         self._parameter_callbacks_added = False
@@ -494,6 +495,23 @@ class PrunerNodeCore:
         self._publish_markers = value['publish_markers']
         if value['em_head_path'] != self._head_path:
             self._head, self._head_path = self._pending_head, value['em_head_path']
+        self._check_head_validation()
+
+    def _check_head_validation(self) -> None:
+        """Note (and log once) when the head runs with a selection it was not fitted for."""
+        mismatch = None
+        if self._head is not None:
+            from wta_pruner.pruner.em_head import validation_mismatch
+            method = registry.get(requested_method(self._config.selection))
+            distance = self._config.nms_distances(())
+            mismatch = validation_mismatch(
+                self._head.config, method.name, self._config.num_modes,
+                distance if np.isscalar(distance) else None,
+                method.seeded or method.name == registry.NMS)
+        if mismatch and mismatch != self._head_mismatch:
+            self.get_logger().warning(f'the EM head runs outside what it was validated for: '
+                                      f'{mismatch}')
+        self._head_mismatch = mismatch
 
     def _on_input(self, data: bytes, info: dict) -> None:
         try:
@@ -598,6 +616,17 @@ class PrunerNodeCore:
         except Exception as error:
             self.record_error('diagnostics', error)
 
+    def _head_values(self, mismatch) -> list:
+        if self._head is None:
+            return []
+        from wta_pruner.pruner.em_head import validated_for
+        record = validated_for(self._head.config)
+        text = ('nothing' if record is None else
+                f'{", ".join(record.get("methods", ()))}; M={record.get("num_modes")}; '
+                f'{record.get("nms_distance_m")} m')
+        return [KeyValue(key='em_head_validated_for', value=text),
+                KeyValue(key='em_head_mismatch', value=mismatch or '')]
+
     def _report(self) -> None:
         status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',
                                   hardware_id=self.get_fully_qualified_name())
@@ -605,17 +634,20 @@ class PrunerNodeCore:
         late = self._stats.overruns_since_report
         skipped = self._stats.skipped_since_report
         errors = self._stats.exceptions_since_report
+        mismatch = self._head_mismatch
         status.level = (DiagnosticStatus.WARN if rejected or late or skipped or errors
-                        else DiagnosticStatus.OK)
+                        or mismatch else DiagnosticStatus.OK)
         problems = [f'{errors} errors survived'] if errors else []
         problems += [f'{rejected} agents rejected'] if rejected else []
         problems += [f'{late} messages over the latency budget'] if late else []
         problems += [f'{skipped} input messages skipped'] if skipped else []
         status.message = (', '.join(problems) + ' since last report' if problems
                           else f'{self._config.selection}, {self._config.num_modes} modes')
+        if mismatch:
+            status.message += f'; EM head not validated for this selection: {mismatch}'
         self._stats.rejected_since_report = self._stats.overruns_since_report = 0
         self._stats.skipped_since_report = self._stats.exceptions_since_report = 0
-        status.values = self._stats.report_values()
+        status.values = self._stats.report_values() + self._head_values(mismatch)
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(array)

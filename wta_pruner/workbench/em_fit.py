@@ -25,6 +25,7 @@ from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHea
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
 from wta_pruner.workbench.em import entropy, trajectory_log_likelihood
+from wta_pruner.workbench.evaluation import evaluate
 from wta_pruner.workbench.reproducible import deterministic_training
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
@@ -129,6 +130,7 @@ class FitReport:
     by_temperature: dict
     epochs: int
     seconds: float
+    chosen: str = ''  # with methods: 'identity' or 'temperature T'
 
 
 def _train_one(config, features, log_p, targets, val_features, val_log_p, score,
@@ -165,18 +167,68 @@ def _train_one_seeded(config, features, log_p, targets, val_features, val_log_p,
     return head, best[0], epoch
 
 
+def selection_scores(data: HeadData, probabilities: np.ndarray, methods, num_modes: int,
+                     nms_distance: float) -> dict:
+    """Return brier-minFDE_M per method {name: float} of ``probabilities`` on ``data``."""
+    scores = {}
+    for method in methods:
+        kept = select(data.positions, probabilities, data.covariances, method=method,
+                      num_modes=num_modes, nms_distance=nms_distance)
+        scores[method] = evaluate(kept.positions, kept.probabilities, data.truth,
+                                  data.valid).means()['brier_min_fde']
+    return scores
+
+
+def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: int,
+                         nms_distance: float) -> tuple:
+    """
+    Choose the head candidate a planner is best served by, never one worse than none.
+
+    ``candidates`` are (name, head); a head of None is the identity (the weights as
+    they are) and is always first. A candidate is admissible when, for every method of
+    ``methods``, its brier-minFDE_M on ``val`` is not worse than the identity's; the
+    admissible one with the lowest mean over the methods wins, ties to the earlier (the
+    identity). Returns (index of the chosen candidate, [{name, brier per method}]).
+    """
+    from wta_pruner.pruner.em_head import rescore
+    if not candidates or candidates[0][1] is not None:
+        raise ValueError('the identity (name, None) must be the first candidate')
+    table = []
+    for name, head in candidates:
+        probabilities = val.probabilities if head is None else rescore(
+            head, val.positions, val.probabilities, val.current, val.headings)
+        table.append({'name': name, 'brier_min_fde': selection_scores(
+            val, probabilities, methods, num_modes, nms_distance)})
+    baseline = table[0]['brier_min_fde']
+    best = 0
+    for index, row in enumerate(table[1:], start=1):
+        scores = row['brier_min_fde']
+        admissible = all(scores[m] <= baseline[m] for m in methods)
+        if admissible and np.mean([scores[m] for m in methods]) < np.mean(
+                [table[best]['brier_min_fde'][m] for m in methods]):
+            best = index
+    return best, table
+
+
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              temperatures=DEFAULT_TEMPERATURES, epochs: int = 30, batch_size: int = 256,
              learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
              selection_modes: int = 5, nms_distance: float = 1.0,
-             criterion: str = 'selected', progress=sys.stderr) -> tuple:
+             criterion: str = 'selected', progress=sys.stderr, methods=None) -> tuple:
     """
     Fit the head; return (head, report). The config gets the chosen temperature.
 
     ``config.position_scale`` is measured on ``train`` (RMS of the local final points).
     The validation score (``criterion``) is ``'selected'``, the NLL under the
     ``selection_modes`` modes that NMS at ``nms_distance`` keeps (:func:`selected_nll`),
-    or ``'mixture'``, the NLL under all K modes.
+    or ``'mixture'``, the NLL under all K modes; it stops each temperature's training
+    and, without ``methods``, chooses the temperature.
+
+    With ``methods`` (the selection methods the head will serve, at ``selection_modes``
+    and ``nms_distance``), the head is chosen for them instead
+    (:func:`choose_for_selection`): among the identity and every temperature's head, by
+    those methods' brier-minFDE_M on ``val``, never one worse than no head. The head's
+    ``training`` records what it was validated for and the scores before and after.
     """
     if criterion not in ('selected', 'mixture'):
         raise ValueError(f"criterion must be 'selected' or 'mixture', got {criterion!r}")
@@ -205,6 +257,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                             config.sigma_m)
     before = score(val_log_p.numpy())
     results = {}
+    heads = {}
     best = None
     for temperature in temperatures:
         joint = log_p.numpy() + loglik / temperature
@@ -221,16 +274,42 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                            f'{results[float(temperature)]["entropy_nats"]:.2f} nats, '
                            f'validation NLL {val_nll:.3f} (before {before:.3f}), '
                            f'{ran} epochs\n')
+        heads[float(temperature)] = head
         if best is None or val_nll < best[1]:
             best = (head, val_nll, float(temperature))
     head, val_nll, temperature = best
-    head.config.training = {'criterion': criterion,
-                            'by_temperature': {str(k): v for k, v in results.items()},
-                            'val_nll_before': before, 'val_nll_after': val_nll,
-                            'train_forecasts': len(train), 'val_forecasts': len(val)}
+    training = {'criterion': criterion,
+                'by_temperature': {str(k): v for k, v in results.items()},
+                'val_nll_before': before, 'val_nll_after': val_nll,
+                'train_forecasts': len(train), 'val_forecasts': len(val)}
+    if methods:
+        methods = list(methods)
+        candidates = [('identity', None)] + [
+            (f'temperature {t:g}', heads[t]) for t in sorted(heads)]
+        chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
+                                             nms_distance)
+        name, head = candidates[chosen]
+        if head is None:  # no candidate helps every method: the weights as they are
+            head = ProbabilityHead(replace(config, temperature=1.0))
+        else:
+            temperature = head.config.temperature
+        val_nll = score(torch.log_softmax(head(val_features, val_log_p), dim=1).detach()
+                        .numpy())
+        training.update(
+            val_nll_after=val_nll, chosen=name, candidates=table,
+            validated_for={'methods': methods, 'num_modes': int(selection_modes),
+                           'nms_distance_m': float(nms_distance)},
+            validation={m: {'brier_min_fde_before': table[0]['brier_min_fde'][m],
+                            'brier_min_fde_after': table[chosen]['brier_min_fde'][m]}
+                        for m in methods})
+        if progress is not None:
+            progress.write(f'chosen for {", ".join(methods)} at M={selection_modes}: '
+                           f'{name}\n')
+    head.config.training = training
     report = FitReport(temperature=temperature,
                        entropy_nats=results[temperature]['entropy_nats'],
                        val_nll_before=before, val_nll_after=val_nll, by_temperature=results,
                        epochs=results[temperature]['epochs'],
-                       seconds=time.monotonic() - started)
+                       seconds=time.monotonic() - started,
+                       chosen=training.get('chosen', f'temperature {temperature:g}'))
     return head, report

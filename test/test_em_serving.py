@@ -1,0 +1,111 @@
+"""A head chosen for the selection it serves: never worse than none, and says what it is for."""
+
+from diagnostic_msgs.msg import DiagnosticArray
+import pytest
+from rclpy.parameter import Parameter
+from test_robustness import CapturedNode
+import torch
+
+from wta_pruner.pruner.em_head import (HeadConfig, ProbabilityHead, rescore, save_head,
+                                       validation_mismatch)
+from wta_pruner.ros.log_data import logs_with_truth
+from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench.em_fit import (choose_for_selection, fit_head, head_data,
+                                         selection_scores, split_by_track)
+from wta_pruner.workbench.simulation import SimulationConfig
+
+SIM = SimulationConfig(seed=1, duration_s=40.0)
+
+
+@pytest.fixture(scope='module')
+def data(tmp_path_factory):
+    log = str(tmp_path_factory.mktemp('serving') / 'sim.mcap')
+    write_simulated_log(log, SIM)
+    all_data, _ = head_data(logs_with_truth([log]))
+    return split_by_track(all_data, 0.3, seed=0)
+
+
+def harmful_head(config):
+    torch.manual_seed(0)
+    head = ProbabilityHead(config)
+    for parameter in head.parameters():
+        torch.nn.init.normal_(parameter, std=2.0)
+    return head
+
+
+def test_the_identity_wins_when_no_candidate_helps(data):
+    _, val = data
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    candidates = [('identity', None), ('harmful', harmful_head(config))]
+    chosen, table = choose_for_selection(val, candidates, ['greedy', 'nms'], 5, 1.0)
+    assert chosen == 0
+    assert all(table[1]['brier_min_fde'][m] > table[0]['brier_min_fde'][m]
+               for m in ('greedy', 'nms'))
+    with pytest.raises(ValueError, match='identity'):
+        choose_for_selection(val, candidates[1:], ['nms'], 5, 1.0)
+
+
+def test_a_head_fitted_for_its_methods_is_never_worse_on_validation(data, tmp_path):
+    train, val = data
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    head, report = fit_head(train, val, config, temperatures=(1.0, 10.0), epochs=6,
+                            methods=['greedy', 'nms'], selection_modes=5, nms_distance=1.0,
+                            progress=None)
+    record = head.config.training
+    assert record['validated_for'] == {'methods': ['greedy', 'nms'], 'num_modes': 5,
+                                       'nms_distance_m': 1.0}
+    assert [row['name'] for row in record['candidates']] == [
+        'identity', 'temperature 1', 'temperature 10']
+    assert record['chosen'] == report.chosen
+    after = selection_scores(val, rescore(head, val.positions, val.probabilities, val.current,
+                                          val.headings), ['greedy', 'nms'], 5, 1.0)
+    before = selection_scores(val, val.probabilities, ['greedy', 'nms'], 5, 1.0)
+    for method in ('greedy', 'nms'):
+        assert after[method] <= before[method] + 1e-9
+        assert record['validation'][method]['brier_min_fde_after'] == pytest.approx(
+            after[method], rel=1e-6)
+        assert record['validation'][method]['brier_min_fde_before'] == pytest.approx(
+            before[method], rel=1e-9)
+    save_head(head, str(tmp_path / 'head'))  # the record survives the file's checks
+
+
+def test_validation_mismatch_names_method_modes_and_distance():
+    config = HeadConfig(training={'validated_for': {'methods': ['nms'], 'num_modes': 5,
+                                                    'nms_distance_m': 1.0}})
+    assert validation_mismatch(config, 'nms', 5, 1.0, True) is None
+    assert validation_mismatch(config, 'greedy', 5, 2.5, False) == (
+        'selection greedy (validated for nms)')
+    assert 'num_modes 6' in validation_mismatch(config, 'nms', 6, 1.0, True)
+    assert 'NMS distance 2.5 m' in validation_mismatch(config, 'nms', 5, 2.5, True)
+    assert 'per class' in validation_mismatch(config, 'nms', 5, None, True)
+    assert 'records no selection' in validation_mismatch(HeadConfig(), 'nms', 5, 1.0, True)
+
+
+def test_the_node_warns_once_when_it_runs_a_head_outside_its_validation(ros, ros_context,
+                                                                        tmp_path):
+    config = HeadConfig(num_modes=64, num_steps=12, step_s=0.1, training={
+        'validated_for': {'methods': ['nms'], 'num_modes': 5, 'nms_distance_m': 1.0}})
+    save_head(ProbabilityHead(config), str(tmp_path / 'head'))
+    node = CapturedNode(ros_context, em_head_path=str(tmp_path / 'head'), selection='nms',
+                        num_modes=5, nms_distance_m=1.0, diagnostics_period_s=0.1)
+    ros.add_node(node.node)
+    diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+    try:
+        assert node.node._head_mismatch is None
+        assert all(r.successful for r in node.node.set_parameters(
+            [Parameter('selection', value='greedy')]))
+        assert node.node._head_mismatch == 'selection greedy (validated for nms)'
+
+        def warned():
+            return [s for d in diagnostics for s in d.status if 'not validated' in s.message]
+        ros.wait_for(warned, what='the mismatch on diagnostics')
+        status = warned()[-1]
+        assert status.level == status.WARN
+        values = {kv.key: kv.value for kv in status.values}
+        assert values['em_head_validated_for'] == 'nms; M=5; 1.0 m'
+        assert values['em_head_mismatch'] == 'selection greedy (validated for nms)'
+        node.node.set_parameters([Parameter('selection', value='nms')])
+        assert node.node._head_mismatch is None
+    finally:
+        ros.executor.remove_node(node.node)
+        node.node.destroy_node()
