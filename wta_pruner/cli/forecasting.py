@@ -20,6 +20,10 @@ from wta_pruner.workbench import datasets
 from wta_pruner.workbench import scoring
 
 
+FITTED_FOR = ('greedy', 'nms')  # the methods the heads and finetunes are chosen for
+FINETUNED_SUFFIX = '+FT'
+
+
 class UsageError(ValueError):
     """Command-line arguments that do not fit together."""
 
@@ -89,6 +93,38 @@ def train(args, out=sys.stdout) -> dict:
                         args.seed)
     return train_model(parts, args.out, args.history, args.future, args.step, args.modes,
                        args.hidden, args.agent_type, args.epochs, args.seed, out)
+
+
+def finetune(args, out=sys.stdout) -> dict:
+    """Run ``finetune-forecaster``: the paper's one-step EM inside a saved model."""
+    from wta_pruner.workbench.forecaster import load_model
+    model = load_model(args.model)
+    parts = split_parts(args.eth_ucy, args.scene, args.tracks, model.config.step_s,
+                        args.split, args.seed)
+    return finetune_model(model, parts, args.out, args.methods, args.modes, args.nms_distance,
+                          args.temperatures, args.em_hidden, args.epochs, args.seed, out)
+
+
+def finetune_model(model, parts: dict, out_dir: str, methods, modes: int = 5,
+                   nms_distance: float = 1.0, temperatures=(1.0, 3.0, 10.0),
+                   em_hidden: int = 64, epochs: int = 10, seed: int = 0,
+                   out=sys.stdout) -> dict:
+    """Finetune ``model``'s EM head on ``parts`` for ``methods``; save; return the record."""
+    from wta_pruner.workbench.finetune import finetune_for_selection
+    from wta_pruner.workbench.forecaster import save_model
+    train_windows = windows_of(parts['train'], model.config)
+    val_windows = windows_of(parts['val'], model.config)
+    print(f'finetuning the EM head of the {model.config.num_modes}-mode model on '
+          f'{len(train_windows[0])} windows, choosing on {len(val_windows[0])}', file=out)
+    tuned, record = finetune_for_selection(model, train_windows, val_windows, methods, modes,
+                                           nms_distance, temperatures, em_hidden, epochs,
+                                           seed)
+    save_model(tuned, out_dir, {'finetune': record})
+    print(format_table(['candidate'] + list(methods),
+                       [[row['name']] + [f'{row["brier_min_fde"][m]:.3f}' for m in methods]
+                        for row in record['candidates']]), file=out)
+    print(f'chosen: {record["chosen"]}; saved {out_dir}', file=out)
+    return record
 
 
 def forecast_tracks(model_dir: str, tracks: list, out_path: str, out=sys.stdout,
@@ -257,9 +293,28 @@ def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out)
     if not os.path.isfile(os.path.join(head_dir, 'head.json')) or args.retrain:
         fit_em_logs([val_log], head_dir, modes=args.modes, nms_distance=args.nms_distance,
                     sigma=1.0, temperatures=list(args.temperatures), val_fraction=0.2,
-                    hidden=64, epochs=30, seed=seed, out=out)
-    return evaluate_logs([logs['wta']], head=head_dir, direct_paths=[logs['direct']],
-                         num_modes=args.modes, nms_distance=args.nms_distance)
+                    hidden=64, epochs=30, seed=seed, out=out, methods=FITTED_FOR)
+    result = evaluate_logs([logs['wta']], head=head_dir, direct_paths=[logs['direct']],
+                           num_modes=args.modes, nms_distance=args.nms_distance)
+    if args.finetune:
+        # The paper's own EM step beside the node's: finetuned inside the forecaster on
+        # the train part, chosen on val, forecasting the same test scene.
+        from wta_pruner.workbench.forecaster import load_model
+        tuned_dir = os.path.join(scene_dir, 'model_wta_finetuned')
+        tuned_log = os.path.join(scene_dir, 'test_forecasts_wta_finetuned.mcap')
+        if not os.path.isfile(os.path.join(tuned_dir, 'config.json')) or args.retrain:
+            finetune_model(load_model(os.path.join(scene_dir, 'model_wta')), parts, tuned_dir,
+                           methods=FITTED_FOR, modes=args.modes,
+                           nms_distance=args.nms_distance, seed=seed, out=out)
+        if not os.path.isfile(tuned_log) or args.retrain:
+            forecast_tracks(tuned_dir, parts['test'], tuned_log, out)
+        tuned = evaluate_logs([tuned_log], num_modes=args.modes,
+                              nms_distance=args.nms_distance)
+        direct = [row for row in result['rows'] if row['method'].startswith('direct')]
+        result['rows'] = [row for row in result['rows'] if row not in direct] + [
+            dict(row, method=row['method'] + FINETUNED_SUFFIX) for row in tuned['rows']
+        ] + direct
+    return result
 
 
 def format_seed_spread(summary: dict) -> str:
@@ -337,6 +392,24 @@ def add_commands(sub) -> None:
     training.add_argument('--seed', type=int, default=0)
     training.set_defaults(func=train)
 
+    tuning = sub.add_parser('finetune-forecaster',
+                            help="the paper's one-step EM: finetune a probability head inside "
+                            'a saved model, trajectories frozen')
+    track_source(tuning)
+    tuning.add_argument('--model', required=True, help='folder from train-forecaster')
+    tuning.add_argument('--out', required=True, help='model folder to write')
+    tuning.add_argument('--split', choices=('time', 'agent'), default='time',
+                        help='with --tracks: how to hold out validation data')
+    tuning.add_argument('--methods', nargs='+', choices=registry.names(),
+                        default=['greedy', 'nms'], help='the selection methods it will serve')
+    tuning.add_argument('--modes', type=int, default=5, help='M it will serve')
+    tuning.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    tuning.add_argument('--temperatures', type=float, nargs='+', default=[1.0, 3.0, 10.0])
+    tuning.add_argument('--em-hidden', type=int, default=64)
+    tuning.add_argument('--epochs', type=int, default=10)
+    tuning.add_argument('--seed', type=int, default=0)
+    tuning.set_defaults(func=finetune)
+
     forecasting = sub.add_parser('forecast', help="write a log of the model's forecasts")
     track_source(forecasting)
     forecasting.add_argument('--model', required=True, help='folder from train-forecaster')
@@ -368,6 +441,8 @@ def add_commands(sub) -> None:
     experiment.add_argument('--retrain', action='store_true', help='ignore saved models')
     experiment.add_argument('--no-em', dest='em', action='store_false',
                             help='skip fitting and evaluating the EM head')
+    experiment.add_argument('--no-finetune', dest='finetune', action='store_false',
+                            help="skip the paper's finetune of the forecaster beside the head")
     experiment.add_argument('--temperatures', type=float, nargs='+',
                             default=[1.0, 3.0, 10.0, 30.0], help='E-step temperature grid')
     experiment.set_defaults(func=eth_ucy_experiment)

@@ -199,6 +199,17 @@ def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: in
             head, val.positions, val.probabilities, val.current, val.headings)
         table.append({'name': name, 'brier_min_fde': selection_scores(
             val, probabilities, methods, num_modes, nms_distance)})
+    return pick_admissible(table, methods), table
+
+
+def pick_admissible(table: list, methods) -> int:
+    """
+    Return the index of the row of ``table`` to keep: never worse than row 0 (no head).
+
+    Rows are {name, brier_min_fde: {method: score}}; a row is admissible when, for every
+    method, its score is not worse than row 0's; the admissible one with the lowest
+    mean over the methods wins, ties to the earlier.
+    """
     baseline = table[0]['brier_min_fde']
     best = 0
     for index, row in enumerate(table[1:], start=1):
@@ -207,7 +218,7 @@ def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: in
         if admissible and np.mean([scores[m] for m in methods]) < np.mean(
                 [table[best]['brier_min_fde'][m] for m in methods]):
             best = index
-    return best, table
+    return best
 
 
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,

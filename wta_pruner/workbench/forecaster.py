@@ -48,6 +48,10 @@ class ForecasterConfig:
     input_scale: float = 1.0
     output_scale: float = 1.0
     agent_type: int = 2
+    # The paper's one-step EM: a two-layer perceptron on the body's features adding a
+    # correction to the mode logits, finetuned with the E-step responsibilities
+    # (:mod:`wta_pruner.workbench.finetune`); 0: none.
+    em_hidden: int = 0
     format_version: int = FORMAT_VERSION
 
 
@@ -129,13 +133,28 @@ class WtaForecaster(nn.Module):
             bias[:, :, :2] = anchors[:, None, :] * growth[None, :, None]
             self.head.bias[:k * t * 5] = bias.reshape(-1)
             self.head.bias[k * t * 5:] = 0.0
+        self.em_head = None
+        if config.em_hidden:
+            self.add_em_head(config.em_hidden)
+
+    def add_em_head(self, hidden: int) -> None:
+        """Add the EM probability head, at zero correction (the model's own weights)."""
+        self.config.em_hidden = int(hidden)
+        self.em_head = nn.Sequential(nn.Linear(self.config.hidden, hidden), nn.ReLU(),
+                                     nn.Linear(hidden, self.config.num_modes))
+        with torch.no_grad():
+            self.em_head[2].weight.zero_()
+            self.em_head[2].bias.zero_()
 
     def forward(self, features: torch.Tensor) -> tuple:
         """Map features (B, F) to residual means, log sigmas, rho (all normalised), logits."""
         k, t = self.config.num_modes, self.config.future_steps
-        out = self.head(self.body(features))
+        hidden = self.body(features)
+        out = self.head(hidden)
         trajectories = out[:, :k * t * 5].reshape(-1, k, t, 5)
         logits = out[:, k * t * 5:]
+        if self.em_head is not None:
+            logits = logits + self.em_head(hidden)
         log_sigma = trajectories[..., 2:4].clamp(*LOG_SIGMA_RANGE)
         rho = RHO_LIMIT * torch.tanh(trajectories[..., 4])
         return trajectories[..., :2], log_sigma, rho, logits

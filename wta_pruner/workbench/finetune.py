@@ -1,0 +1,106 @@
+"""
+The paper's one-step EM: finetune a probability head inside the forecaster.
+
+"A two-layer perceptron head is added to the mode probability head for one-step EM,
+which is finetuned over training data": the forecaster's body, trajectories and
+covariances stay frozen; a two-layer MLP on the body's features adds a correction to
+the mode logits (:meth:`WtaForecaster.add_em_head`), trained with the soft
+cross-entropy against the E-step responsibilities w_k of the model's own Gaussians on
+the training windows (temperature dividing the log-likelihood, as in
+:mod:`wta_pruner.workbench.em`). Which temperature, if any, is kept is chosen as for
+the message-only head: by the served methods' brier-minFDE_M on the validation
+windows, never worse than no head (:func:`wta_pruner.workbench.em_fit.pick_admissible`).
+
+Unlike the node's head this one sees the forecaster's internal features, which a
+ForecastArray does not carry: the comparison says what the message-only restriction
+costs.
+"""
+
+import copy
+
+import numpy as np
+import torch
+
+from wta_pruner.pruner.weights import logsumexp
+from wta_pruner.workbench.em_fit import HeadData, pick_admissible, selection_scores
+from wta_pruner.workbench.forecaster import gaussian_nll, predict, prepare, WtaForecaster
+from wta_pruner.workbench.reproducible import deterministic_training
+
+DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0)
+
+
+def _frozen_outputs(model: WtaForecaster, windows) -> tuple:
+    """Body features (W, hidden), log-weights (W, K), trajectory log-likelihoods (W, K)."""
+    data = prepare(*windows, model.config)
+    with torch.no_grad():
+        hidden = model.body(data.features)
+        means, log_sigma, rho, logits = model(data.features)
+        # Of the residual target under each mode's Gaussian, per trajectory (nats).
+        loglik = -gaussian_nll(data.targets[:, None], means, log_sigma, rho).sum(-1)
+    base = logits if model.em_head is None else logits - model.em_head(hidden)
+    return hidden, torch.log_softmax(base, dim=1), loglik
+
+
+def head_data_of_windows(model: WtaForecaster, windows) -> HeadData:
+    """The model's forecasts of (history, future) windows with their truth, as HeadData."""
+    history, future = windows
+    positions, covariances, probabilities = predict(model, history)
+    heading = np.arctan2(*(history[:, -1] - history[:, -2])[:, ::-1].T)
+    return HeadData(positions=positions, probabilities=probabilities, covariances=covariances,
+                    truth=future, valid=np.ones(future.shape[:2], bool),
+                    current=history[:, -1], headings=heading,
+                    groups=np.arange(len(history)).astype(str), step_s=model.config.step_s)
+
+
+def finetune_em(model: WtaForecaster, train_windows, temperature: float = 1.0,
+                hidden: int = 64, epochs: int = 10, batch_size: int = 512,
+                learning_rate: float = 1e-3, seed: int = 0) -> WtaForecaster:
+    """Return a copy of ``model`` with an EM head finetuned at ``temperature``."""
+    tuned = copy.deepcopy(model)
+    tuned.add_em_head(hidden)
+    with deterministic_training(seed):
+        features, log_p, loglik = _frozen_outputs(model, train_windows)
+        joint = log_p + loglik / temperature
+        targets = torch.exp(joint - torch.from_numpy(
+            logsumexp(joint.numpy(), axis=1, keepdims=True)))
+        optimiser = torch.optim.Adam(tuned.em_head.parameters(), lr=learning_rate)
+        rng = np.random.default_rng(seed)
+        for _ in range(epochs):
+            order = torch.as_tensor(rng.permutation(len(features)))
+            for start in range(0, len(order), batch_size):
+                index = order[start:start + batch_size]
+                logits = log_p[index] + tuned.em_head(features[index])
+                loss = -(targets[index] * torch.log_softmax(logits, dim=1)).sum(1).mean()
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+    tuned.eval()
+    return tuned
+
+
+def finetune_for_selection(model: WtaForecaster, train_windows, val_windows, methods,
+                           num_modes: int = 5, nms_distance: float = 1.0,
+                           temperatures=DEFAULT_TEMPERATURES, hidden: int = 64,
+                           epochs: int = 10, seed: int = 0) -> tuple:
+    """
+    Finetune at every temperature, keep what serves ``methods`` best on validation.
+
+    Returns (model, record): the model (the input one when no finetune helped every
+    method) and what was chosen, with every candidate's validation scores.
+    """
+    val = head_data_of_windows(model, val_windows)
+    candidates = [('identity', model)]
+    for temperature in temperatures:
+        candidates.append((f'temperature {temperature:g}',
+                           finetune_em(model, train_windows, temperature, hidden, epochs,
+                                       seed=seed)))
+    table = [{'name': name, 'brier_min_fde': selection_scores(
+        val, predict(tuned, val_windows[0])[2], methods, num_modes, nms_distance)}
+        for name, tuned in candidates]
+    chosen = pick_admissible(table, methods)
+    record = {'chosen': candidates[chosen][0], 'candidates': table,
+              'validated_for': {'methods': list(methods), 'num_modes': int(num_modes),
+                                'nms_distance_m': float(nms_distance)},
+              'temperatures': [float(t) for t in temperatures], 'em_hidden': int(hidden),
+              'epochs': int(epochs)}
+    return candidates[chosen][1], record
