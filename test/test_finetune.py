@@ -1,9 +1,9 @@
 """The paper's one-step EM inside the forecaster: trajectories frozen, weights finetuned."""
 
 import numpy as np
+from test_forecaster import pedestrian_windows
 import torch
 
-from test_forecaster import pedestrian_windows
 from wta_pruner.workbench.finetune import finetune_em, finetune_for_selection
 from wta_pruner.workbench.forecaster import (ForecasterConfig, load_model, predict, save_model,
                                              train_forecaster)

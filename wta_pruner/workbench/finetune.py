@@ -42,7 +42,7 @@ def _frozen_outputs(model: WtaForecaster, windows) -> tuple:
 
 
 def head_data_of_windows(model: WtaForecaster, windows) -> HeadData:
-    """The model's forecasts of (history, future) windows with their truth, as HeadData."""
+    """Return the model's forecasts of (history, future) windows and their truth."""
     history, future = windows
     positions, covariances, probabilities = predict(model, history)
     heading = np.arctan2(*(history[:, -1] - history[:, -2])[:, ::-1].T)
