@@ -19,8 +19,10 @@ from wta_pruner.pruner import methods as registry
 from wta_pruner.workbench import datasets
 from wta_pruner.workbench import scoring
 
-
 FITTED_FOR = ('greedy', 'nms')  # the methods the heads and finetunes are chosen for
+# Windows and agent type of the experiments' forecasters.
+ETH_UCY_SHAPE = {'history': 8, 'future': 12, 'step_s': 0.4, 'agent_type': 2}
+HIGHWAY_SHAPE = {'history': 20, 'future': 30, 'step_s': 0.1, 'agent_type': 1}
 FINETUNED_SUFFIX = '+FT'
 
 
@@ -210,7 +212,22 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
 
     Returns {seed: (wta reports, EM results)}.
     """
-    runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out)
+    splits = {scene: (lambda scene=scene: datasets.eth_ucy_split(args.data, scene))
+              for scene in args.scenes}
+    return run_seeds(args, splits, ETH_UCY_SHAPE, out)
+
+
+def highway_experiment(args, out=sys.stdout) -> dict:
+    """The same experiment on synthetic highway vehicles (:mod:`.highway`), by time split."""
+    from wta_pruner.workbench.highway import highway_tracks
+    splits = {'highway': lambda: datasets.split_tracks(
+        highway_tracks(seed=args.data_seed, duration_s=args.duration), by='time')}
+    return run_seeds(args, splits, HIGHWAY_SHAPE, out)
+
+
+def run_seeds(args, splits: dict, shape: dict, out=sys.stdout) -> dict:
+    """Run :func:`eth_ucy_seed` for every seed; with more than one, print the spread."""
+    runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out, splits, shape)
             for seed in args.seeds}
     if len(runs) > 1:
         summary = {'seeds': list(runs),
@@ -227,29 +244,30 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
     return runs
 
 
-def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout) -> tuple:
+def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
+                 shape=None) -> tuple:
     """
-    Train, forecast and report every leave-one-scene-out split for one seed.
+    Train, forecast and report every split (``splits``: scene -> parts maker) for one seed.
 
     Per scene: the 64-mode WTA model and the paper's reference row, the same network
     trained directly for M modes, both on the split's train part with early stopping
     on its val part, then forecasting the test scene; with EM, the head fitted on the
     val part's forecasts. Trained models and logs in ``folder`` are reused.
     """
+    shape = shape or ETH_UCY_SHAPE
     reports = {}
     em_results = {}
-    for scene in args.scenes:
+    for scene, make_parts in splits.items():
         scene_dir = os.path.join(folder, scene)
-        parts = datasets.eth_ucy_split(args.data, scene)
+        parts = make_parts()
         logs = {}
         for name, modes in (('wta', 64), ('direct', args.modes)):
             model_dir = os.path.join(scene_dir, f'model_{name}')
             log = os.path.join(scene_dir, f'test_forecasts_{name}.mcap')
             if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
                 print(f'== {scene}, seed {seed}: training the {modes}-mode model', file=out)
-                train_model(parts, model_dir, history=8, future=12, step_s=0.4, modes=modes,
-                            hidden=args.hidden, agent_type=2, epochs=args.epochs,
-                            seed=seed, out=out)
+                train_model(parts, model_dir, modes=modes, hidden=args.hidden,
+                            epochs=args.epochs, seed=seed, out=out, **shape)
             if not os.path.isfile(log) or args.retrain:
                 forecast_tracks(model_dir, parts['test'], log, out)
             logs[name] = log
@@ -366,6 +384,25 @@ def format_scene_average(results: dict) -> str:
     return '\n'.join(text)
 
 
+def shared_experiment_options(parser) -> None:
+    """Register the options the eth-ucy and highway experiments share."""
+    parser.add_argument('--modes', type=int, default=5, help='M')
+    parser.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    parser.add_argument('--hidden', type=int, default=256)
+    parser.add_argument('--epochs', type=int, default=60)
+    parser.add_argument('--seeds', type=int, nargs='+', default=[0],
+                        help='training seeds of the forecasters and heads, run in turn; '
+                        'with more than one, the spread over them (seed 0 in --out, '
+                        'seed s in --out/seed_s)')
+    parser.add_argument('--retrain', action='store_true', help='ignore saved models')
+    parser.add_argument('--no-em', dest='em', action='store_false',
+                        help='skip fitting and evaluating the EM head')
+    parser.add_argument('--no-finetune', dest='finetune', action='store_false',
+                        help="skip the paper's finetune of the forecaster beside the head")
+    parser.add_argument('--temperatures', type=float, nargs='+',
+                        default=[1.0, 3.0, 10.0, 30.0], help='E-step temperature grid')
+
+
 def add_commands(sub) -> None:
     """Register the forecaster commands on the ``wta_pruner`` parser."""
     def track_source(parser):
@@ -430,19 +467,13 @@ def add_commands(sub) -> None:
     experiment.add_argument('--out', default='out/eth_ucy', help='models, logs and JSON')
     experiment.add_argument('--scenes', nargs='+', choices=datasets.ETH_UCY_SCENES,
                             default=list(datasets.ETH_UCY_SCENES))
-    experiment.add_argument('--modes', type=int, default=5, help='M')
-    experiment.add_argument('--nms-distance', type=float, default=1.0, help='metres')
-    experiment.add_argument('--hidden', type=int, default=256)
-    experiment.add_argument('--epochs', type=int, default=60)
-    experiment.add_argument('--seeds', type=int, nargs='+', default=[0],
-                            help='training seeds of the forecasters and heads, run in turn; '
-                            'with more than one, the spread over them (seed 0 in --out, '
-                            'seed s in --out/seed_s)')
-    experiment.add_argument('--retrain', action='store_true', help='ignore saved models')
-    experiment.add_argument('--no-em', dest='em', action='store_false',
-                            help='skip fitting and evaluating the EM head')
-    experiment.add_argument('--no-finetune', dest='finetune', action='store_false',
-                            help="skip the paper's finetune of the forecaster beside the head")
-    experiment.add_argument('--temperatures', type=float, nargs='+',
-                            default=[1.0, 3.0, 10.0, 30.0], help='E-step temperature grid')
+    shared_experiment_options(experiment)
     experiment.set_defaults(func=eth_ucy_experiment)
+
+    highway = sub.add_parser('highway', help='the eth-ucy experiment on synthetic highway '
+                             'vehicles (lane changes at 25-36 m/s, 10 Hz, split by time)')
+    highway.add_argument('--out', default='out/highway', help='models, logs and JSON')
+    highway.add_argument('--data-seed', type=int, default=0, help='seed of the traffic')
+    highway.add_argument('--duration', type=float, default=600.0, help='seconds of traffic')
+    shared_experiment_options(highway)
+    highway.set_defaults(func=highway_experiment)
