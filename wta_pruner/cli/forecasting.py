@@ -218,7 +218,7 @@ def eth_ucy_experiment(args, out=sys.stdout) -> dict:
 
 
 def highway_experiment(args, out=sys.stdout) -> dict:
-    """The same experiment on synthetic highway vehicles (:mod:`.highway`), by time split."""
+    """Run the experiment on synthetic highway vehicles (:mod:`.highway`), split by time."""
     from wta_pruner.workbench.highway import highway_tracks
     splits = {'highway': lambda: datasets.split_tracks(
         highway_tracks(seed=args.data_seed, duration_s=args.duration), by='time')}
