@@ -1,6 +1,5 @@
 """PredictedObjects in and out: the conversions both ways, bounds, and a live planner."""
 
-import subprocess
 import time
 
 import numpy as np
@@ -8,7 +7,7 @@ import pytest
 from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 
-from test_node import start_node_process, stop
+from test_node import replay, start_node_process, stop
 from test_robustness import CapturedNode
 from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros import autoware
@@ -224,11 +223,8 @@ def test_a_planner_receives_pruned_predicted_objects_from_a_replayed_log(
     try:
         received = ros.collect(PredictedObjects, '/wta_pruner/output/objects')
         ros.wait_for_publishers()
-        replay = subprocess.run(
-            [installed_executable('wta_pruner'), 'replay', log, '--rate', '2',
-             '--remap', '/prediction/objects_64:=/wta_pruner/input/objects',
-             '--wait-for-subscribers', '20'], capture_output=True, text=True, timeout=120)
-        assert replay.returncode == 0, replay.stderr
+        replay(installed_executable, log,
+               '--remap', '/prediction/objects_64:=/wta_pruner/input/objects')
         ros.wait_for(lambda: len(received) >= len(messages), what='every pruned message')
         time.sleep(0.3)
     finally:

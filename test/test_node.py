@@ -32,6 +32,15 @@ def start_node_process(executable, *parameters):
                             text=True)
 
 
+def replay(installed_executable, log, *options):
+    """Replay ``log`` into the running graph with ``wta_pruner replay``; return its output."""
+    run = subprocess.run([installed_executable('wta_pruner'), 'replay', log, '--rate', '2',
+                          '--wait-for-subscribers', '20', *options],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    return run.stdout
+
+
 def stop(process):
     process.terminate()
     try:
@@ -53,12 +62,8 @@ def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, install
     try:
         outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         ros.wait_for_publishers()
-        replay = subprocess.run(
-            [installed_executable('wta_pruner'), 'replay', log, '--rate', '2',
-             '--topics', DEFAULT_INPUT_TOPIC, '--wait-for-subscribers', '20'],
-            capture_output=True, text=True, timeout=120)
-        assert replay.returncode == 0, replay.stderr
-        assert f'{len(inputs):8d}  {DEFAULT_INPUT_TOPIC}' in replay.stdout
+        replayed = replay(installed_executable, log, '--topics', DEFAULT_INPUT_TOPIC)
+        assert f'{len(inputs):8d}  {DEFAULT_INPUT_TOPIC}' in replayed
         ros.wait_for(lambda: len(outputs) >= len(inputs), what='all outputs')
         time.sleep(0.3)
     finally:

@@ -44,20 +44,27 @@ activate() {
     export MPLBACKEND=Agg
 }
 
-build() {
-    log "colcon build (wta_pruner_msgs, wta_pruner)"
-    (cd "$root" && colcon --log-base log build --base-paths . msg_schemas \
-        --symlink-install --event-handlers console_direct- \
+colcon_build() {
+    # colcon_build LABEL LOG_FILE SETUP_SCRIPT COLCON_ARGS...: build, then source it.
+    local label=$1 log_file=$2 setup_script=$3
+    shift 3
+    log "colcon build ($label)"
+    (cd "$root" && colcon --log-base log build "$@" --event-handlers console_direct- \
         --cmake-args -DPython3_EXECUTABLE="$VIRTUAL_ENV/bin/python" -DBUILD_TESTING=OFF \
-        > "$root/log/colcon-build.txt" 2>&1) || {
-        tail -n 40 "$root/log/colcon-build.txt" >&2
-        log "colcon build failed, full log in log/colcon-build.txt"
+        > "$root/log/$log_file" 2>&1) || {
+        tail -n 40 "$root/log/$log_file" >&2
+        log "colcon build failed, full log in log/$log_file"
         exit 1
     }
     set +u
-    # shellcheck disable=SC1091
-    source "$root/install/local_setup.bash"
+    # shellcheck disable=SC1090
+    source "$root/$setup_script"
     set -u
+}
+
+build() {
+    colcon_build 'wta_pruner_msgs, wta_pruner' colcon-build.txt install/local_setup.bash \
+        --base-paths . msg_schemas --symlink-install
     # What `ros2 run wta_pruner <exe>` would find; ros2cli is not on PyPI.
     export PATH="$root/install/wta_pruner/lib/wta_pruner:$PATH"
 }
@@ -73,20 +80,9 @@ build_test_fixtures() {
     # Test-only message packages (test/fixtures/: autoware_perception_msgs from its
     # published field lists), built beside install/ and never into it: the tests find
     # them, nothing that wta_pruner installs does.
-    log "colcon build (test fixtures: autoware_perception_msgs)"
-    (cd "$root" && colcon --log-base log build --base-paths test/fixtures \
-        --build-base test_build --install-base test_install \
-        --event-handlers console_direct- \
-        --cmake-args -DPython3_EXECUTABLE="$VIRTUAL_ENV/bin/python" -DBUILD_TESTING=OFF \
-        > "$root/log/colcon-build-test-fixtures.txt" 2>&1) || {
-        tail -n 40 "$root/log/colcon-build-test-fixtures.txt" >&2
-        log "fixture build failed, full log in log/colcon-build-test-fixtures.txt"
-        exit 1
-    }
-    set +u
-    # shellcheck disable=SC1091
-    source "$root/test_install/local_setup.bash"
-    set -u
+    colcon_build 'test fixtures: autoware_perception_msgs' colcon-build-test-fixtures.txt \
+        test_install/local_setup.bash --base-paths test/fixtures --build-base test_build \
+        --install-base test_install
 }
 
 cmd=${1:-}
