@@ -104,12 +104,18 @@ def test_the_agents_read_from_predicted_objects_carry_their_fields():
                                       np.array([p.confidence for p in paths], np.float32))
         assert agent.time_step == paths[0].time_step
         assert agent.covariances.size == 0
-    # Paths of different lengths: the object is rejected, the others pruned.
-    msg.objects[1].kinematics.predicted_paths[2].path.pop()
+    # Paths of different lengths, even when the poses add up to K * T: rejected.
+    paths = msg.objects[1].kinematics.predicted_paths
+    paths[2].path.pop()
+    paths[3].path.append(paths[3].path[-1])
+    # A NaN among what is carried through as it came (a pose's z, the twist): rejected.
+    msg.objects[0].kinematics.predicted_paths[0].path[1].position.z = float('nan')
+    msg.objects[2].kinematics.initial_twist_with_covariance.twist.angular.z = float('inf')
     result = prune_forecast_array(autoware.decode_predicted_objects(msg),
                                   PruningConfig(num_modes=3), output=MessageOutput)
-    assert [reason for _, reason in result.rejections] == ['positions_length_mismatch']
-    assert len(result.output.agents) == len(msg.objects) - 1
+    assert [reason for _, reason in result.rejections] == [
+        'non_finite_object', 'ragged_paths', 'non_finite_object']
+    assert len(result.output.agents) == len(msg.objects) - 3
 
 
 def test_a_forecast_array_becomes_predicted_objects_and_back():
@@ -127,6 +133,9 @@ def test_a_forecast_array_becomes_predicted_objects_and_back():
     assert bytes(objects.objects[0].object_id.uuid).hex() == msg.agents[0].agent_id
     assert back.agents[0].agent_id == msg.agents[0].agent_id  # 32 hex digits: both ways
     assert len(back.agents[1].agent_id) == 32  # 'agent_1' is hashed: one way
+    # Ids that differ only in case stay different objects.
+    assert autoware.agent_id_to_uuid_bytes('AB' * 16) != autoware.agent_id_to_uuid_bytes(
+        'ab' * 16)
     for agent, obj, again, labels in zip(native.agents, objects.objects, back.agents,
                                          (0, 1, 7, 6)):
         assert [(c.label, c.probability) for c in obj.classification] == [(labels, 1.0)]

@@ -109,3 +109,22 @@ def test_the_node_warns_once_when_it_runs_a_head_outside_its_validation(ros, ros
     finally:
         ros.executor.remove_node(node.node)
         node.node.destroy_node()
+
+
+def test_a_malformed_validation_record_is_refused_on_load(tmp_path):
+    from wta_pruner.pruner.em_head import HeadError, load_head
+    for record in ({'methods': ['nms'], 'num_modes': 5},  # no distance
+                   {'methods': 'nms', 'num_modes': 5, 'nms_distance_m': 1.0},
+                   {'methods': ['nms'], 'num_modes': 5, 'nms_distance_m': 'far'},
+                   {'methods': ['nms'], 'num_modes': True, 'nms_distance_m': 1.0}):
+        with pytest.raises(ValueError, match='validated_for'):
+            HeadConfig(training={'validated_for': record})
+    # Tampered in the file (the hash covers the weights only): refused with the reason.
+    import json
+    save_head(ProbabilityHead(HeadConfig()), str(tmp_path / 'head'))
+    path = tmp_path / 'head' / 'head.json'
+    saved = json.loads(path.read_text())
+    saved['config']['training'] = {'validated_for': {'methods': ['nms'], 'num_modes': 5}}
+    path.write_text(json.dumps(saved))
+    with pytest.raises(HeadError, match='validated_for'):
+        load_head(str(tmp_path / 'head'))

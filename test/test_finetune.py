@@ -37,6 +37,16 @@ def test_the_finetune_leaves_trajectories_and_the_model_unchanged(tmp_path):
     np.testing.assert_array_equal(predict(loaded, val[0])[2], tuned_probabilities)
 
 
+def test_the_finetune_is_the_same_for_a_seed_whatever_ran_before():
+    model, train, _ = small_model()
+    first = finetune_em(model, train, temperature=3.0, hidden=16, epochs=1, seed=0)
+    torch.manual_seed(123)  # the global generator in another state
+    torch.rand(7)
+    second = finetune_em(model, train, temperature=3.0, hidden=16, epochs=1, seed=0)
+    assert all(torch.equal(a, b) for a, b in zip(first.state_dict().values(),
+                                                 second.state_dict().values()))
+
+
 def test_the_chosen_finetune_is_never_worse_than_none_on_validation():
     model, train, val = small_model()
     tuned, record = finetune_for_selection(model, train, val, ['greedy', 'nms'], num_modes=3,

@@ -115,3 +115,21 @@ def test_the_managed_node_through_its_transitions(ros, ros_context, tmp_path):
     assert manager.state() == State.PRIMARY_STATE_FINALIZED
     ros.wait_for(lambda: ros.node.count_publishers(DEFAULT_OUTPUT_TOPIC) == 0,
                  what='everything released at shutdown')
+
+
+def test_a_transition_id_that_does_not_exist_in_the_state_does_not_end_the_process(
+        ros, installed_executable):
+    from test_node import start_node_process, stop
+    process = start_node_process(installed_executable('wta_pruner_lifecycle_node'))
+    try:
+        manager = Manager(ros)
+        request = ChangeState.Request()
+        request.transition.id = Transition.TRANSITION_ACTIVATE  # not from unconfigured
+        manager.change.call_async(request)  # rclpy raises in its service callback
+        time.sleep(1.0)
+        assert process.poll() is None
+        assert manager.transition(Transition.TRANSITION_CONFIGURE)
+        assert manager.state() == State.PRIMARY_STATE_INACTIVE
+    finally:
+        log_text = stop(process)
+    assert 'survived' in log_text and 'Traceback' in log_text  # logged once, with its trace

@@ -430,3 +430,17 @@ def test_the_node_process_survives_borderline_input_over_dds(ros, tmp_path,
     finally:
         log_text = stop(process)
     assert 'Traceback' not in log_text
+
+
+def test_merged_covariances_are_valid_covariances_at_the_extremes():
+    # Two far modes of tiny sigma merged into one: rho would round to 1. Two equal modes
+    # of sigma 1e-23: the variance underflows float32 to 0.
+    positions = np.array([[[[0.0, 0.0]], [[40.0, 40.0]]],
+                          [[[0.0, 0.0]], [[0.0, 0.0]]]], np.float32)
+    covariances = np.array([[[[1e-3, 1e-3, 0.0]], [[1e-3, 1e-3, 0.0]]],
+                            [[[1e-23, 1e-23, 0.0]], [[1e-23, 1e-23, 0.0]]]], np.float32)
+    result = registry.select(positions, np.full((2, 2), 0.5), covariances, method='merge',
+                             num_modes=1)
+    published = result.covariances.astype(np.float32)
+    assert (published[..., :2] > 0).all() and (np.abs(published[..., 2]) < 1).all()
+    assert published[0, 0, 0, 2] == pytest.approx(1.0, abs=1e-5)

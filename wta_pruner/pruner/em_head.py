@@ -82,6 +82,17 @@ class HeadConfig:
                 raise ValueError(f'{name} must be a string, got {getattr(self, name)!r}')
         if not isinstance(self.training, dict):
             raise ValueError(f'training must be a mapping, got {self.training!r}')
+        record = self.training.get('validated_for')
+        if record is not None and not (
+                isinstance(record, dict) and isinstance(record.get('methods'), list)
+                and all(isinstance(m, str) for m in record['methods'])
+                and isinstance(record.get('num_modes'), int)
+                and not isinstance(record.get('num_modes'), bool) and record['num_modes'] >= 1
+                and isinstance(record.get('nms_distance_m'), (int, float))
+                and not isinstance(record['nms_distance_m'], bool)
+                and _positive_finite(record['nms_distance_m'] + 1.0)):
+            raise ValueError('training.validated_for must hold methods (names), num_modes '
+                             f'(>= 1) and nms_distance_m (>= 0), got {record!r}')
 
     @property
     def num_features(self) -> int:

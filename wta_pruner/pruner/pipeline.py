@@ -126,7 +126,9 @@ class AgentBatch:
     flat float arrays ``positions`` (K*T*2), ``covariances`` (empty or K*T*3) and
     ``probabilities`` (K), unchecked; arrays ``step_s`` (N,) (time steps, seconds) and
     ``poses`` (N, 7) (current_pose as [x, y, z, qx, qy, qz, qw]); ``agent_types`` (N,)
-    (AgentForecast constants; None: all UNKNOWN).
+    (AgentForecast constants; None: all UNKNOWN); ``rejections`` (N,) a reason of
+    :mod:`wta_pruner.pruner.validation` per agent that its decoder already rejects, or
+    None.
     """
 
     agent_ids: Sequence[str]
@@ -138,6 +140,7 @@ class AgentBatch:
     covariances: Sequence[np.ndarray]
     probabilities: Sequence[np.ndarray]
     agent_types: Optional[Sequence[int]] = None
+    rejections: Optional[Sequence[Optional[str]]] = None  # reasons a decoder found, or None
 
     def __len__(self) -> int:
         """Return N, the number of agents."""
@@ -235,10 +238,16 @@ def parse_selection(text: str) -> tuple:
     return (prefix.group(0) if prefix else ''), entries
 
 
-def _headings(poses: np.ndarray) -> np.ndarray:
-    """Yaw (N,) of (N, 7) poses [x, y, z, qx, qy, qz, qw], as ``heading_of`` gives it."""
-    qx, qy, qz, qw = poses[:, 3], poses[:, 4], poses[:, 5], poses[:, 6]
+def yaw(quaternions: np.ndarray) -> np.ndarray:
+    """Return the heading about z of quaternions (..., 4) as [x, y, z, w], radians."""
+    q = np.asarray(quaternions, dtype=np.float64)
+    qx, qy, qz, qw = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def _headings(poses: np.ndarray) -> np.ndarray:
+    """Yaw (N,) of (N, 7) poses [x, y, z, qx, qy, qz, qw]."""
+    return yaw(poses[:, 3:7])
 
 
 def selection_shape(num_input: int, num_steps: int, has_covariances: bool,
@@ -294,6 +303,8 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         num_modes, num_steps = int(batch.num_modes[index]), int(batch.num_steps[index])
         reason = check_limits(index, num_modes, num_steps, config.max_agents,
                               config.max_input_modes, config.max_mode_steps)
+        if reason is None and batch.rejections is not None:
+            reason = batch.rejections[index]  # what the decoder already found wrong
         if reason is None and agent_id in seen_ids:
             reason = DUPLICATE_AGENT_ID
         seen_ids.add(agent_id)
@@ -411,7 +422,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
                 timing.costs.observe(method.cost_stages[0], shape, count, selected - started)
         outcomes.append(BatchOutcome(
             registry.GREEDY if failed else plan.method, count, selected_modes.iterations,
-            selected_modes.stopped, plan.fallback or failed, plan.overrun, failed))
+            selected_modes.stopped, plan.fallback, plan.overrun, failed))
         # Nothing non-finite is published: huge but valid inputs can overflow float32.
         finite = finite_rows(selected_modes.positions, selected_modes.probabilities,
                              selected_modes.covariances)
@@ -430,10 +441,15 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
             probabilities_kept = selected_modes.probabilities[row, :keep]
             if keep < selected_modes.probabilities.shape[1]:
                 probabilities_kept = probabilities_kept / probabilities_kept.sum()
-            emit(member[0], selected_modes.positions[row, :keep], probabilities_kept,
-                 None if selected_modes.covariances is None
-                 else selected_modes.covariances[row, :keep],
-                 None if sources is None else sources[row, :keep])
+            try:
+                emit(member[0], selected_modes.positions[row, :keep], probabilities_kept,
+                     None if selected_modes.covariances is None
+                     else selected_modes.covariances[row, :keep],
+                     None if sources is None else sources[row, :keep])
+            except Exception as error:  # the output builder's bug costs this agent only
+                errors.append(('output', error))
+                rejections.append((member[0], PROCESSING_FAILED))
+                continue
             kept += 1
         values = _output_values(count, kept_modes, num_steps, has_covariances)
         timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)

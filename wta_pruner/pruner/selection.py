@@ -77,6 +77,10 @@ def final_points(positions: np.ndarray) -> tuple:
     return np.ascontiguousarray(finals[:, :, 0]), np.ascontiguousarray(finals[:, :, 1])
 
 
+# Bounds of a merged covariance (sigma > 0, -1 < rho < 1 in float32, as inputs must be).
+SIGMA_FLOOR = 1e-18  # metres; its square is still a normal float32
+RHO_LIMIT = 1.0 - 1e-6  # the largest |rho| published, < 1 in float32
+
 _SUPPRESSED = -1.0  # NMS scores: below every weight, above every picked mode
 _PICKED = -2.0
 
@@ -262,16 +266,18 @@ def covariance_parameters(xx: np.ndarray, yy: np.ndarray, xy: np.ndarray) -> np.
     """
     Inverse of :func:`covariance_matrices`: (..., 3) as [sigma_x, sigma_y, rho].
 
-    In the dtype of the inputs. Each channel is computed whole and contiguous and
-    interleaved once at the end: numpy is several times slower per element writing
-    into one channel of an interleaved array.
+    In the dtype of the inputs. The result is a valid covariance as the messages define
+    it: sigma at least :data:`SIGMA_FLOOR` (a variance can underflow to 0) and |rho| at
+    most :data:`RHO_LIMIT` (modes far apart give correlations that round to +-1). Each
+    channel is computed whole and contiguous and interleaved once at the end: numpy is
+    several times slower per element writing into one channel of an interleaved array.
     """
-    sigma_x = np.sqrt(np.maximum(xx, 0.0))
-    sigma_y = np.sqrt(np.maximum(yy, 0.0))
+    sigma_x = np.sqrt(np.maximum(xx, SIGMA_FLOOR * SIGMA_FLOOR))
+    sigma_y = np.sqrt(np.maximum(yy, SIGMA_FLOOR * SIGMA_FLOOR))
     scale = sigma_x * sigma_y
-    rho = np.zeros_like(scale)  # where a sigma is zero
+    rho = np.zeros_like(scale)  # where the product of the sigmas underflows
     np.divide(xy, scale, out=rho, where=scale > 0.0)
-    np.clip(rho, -1.0, 1.0, out=rho)
+    np.clip(rho, -RHO_LIMIT, RHO_LIMIT, out=rho)
     return np.stack([sigma_x, sigma_y, rho], axis=-1)
 
 

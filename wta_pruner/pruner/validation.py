@@ -25,12 +25,14 @@ TOO_MANY_POINTS = 'too_many_points'
 HEAD_MISMATCH = 'head_mismatch'
 NON_FINITE_OUTPUT = 'non_finite_output'
 PROCESSING_FAILED = 'processing_failed'
+RAGGED_PATHS = 'ragged_paths'
+NON_FINITE_OBJECT = 'non_finite_object'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
     INVALID_POSE, TOO_MANY_AGENTS, TOO_MANY_MODES, TOO_MANY_POINTS, HEAD_MISMATCH,
-    NON_FINITE_OUTPUT, PROCESSING_FAILED,
+    NON_FINITE_OUTPUT, PROCESSING_FAILED, RAGGED_PATHS, NON_FINITE_OBJECT,
 )
 
 # |x|, |y|, |z| of a current_pose: far beyond any map (UTM northings are < 1e7 m), near
@@ -56,6 +58,9 @@ REASON_TEXT = {
     HEAD_MISMATCH: 'K, T or time step does not fit the EM head (strict mode)',
     NON_FINITE_OUTPUT: 'the pruned forecast is not finite in float32 (values too large)',
     PROCESSING_FAILED: 'pruning raised an unexpected error (logged)',
+    RAGGED_PATHS: 'the paths of one PredictedObject differ in length',
+    NON_FINITE_OBJECT: 'a PredictedObject value carried through (pose, twist, z, '
+                       'orientation, shape, probability) is not finite',
 }
 
 

@@ -18,8 +18,10 @@ project installs no copy of it. What maps to what:
   as positions; Autoware's paths usually start at the current pose), ``time_step``
   the agent's, ``confidence`` <-> probability (renormalised over the kept paths on
   output). Every path of an object must have as many poses (an object whose paths
-  differ in length is rejected, positions_length_mismatch) and the first path's time
-  step is the object's.
+  differ in length is rejected, ``ragged_paths``) and the first path's time step is
+  the object's. An object with a non-finite value among those published as they came
+  (pose z and orientations, twist, acceleration, covariances, shape, probabilities) is
+  rejected (``non_finite_object``): nothing non-finite is published.
 - Bounds: the released type bounds neither paths per object nor poses per path, so a
   K = 64 input comes in whole. Where an installed type does bound them (the older
   autoware_auto_perception_msgs had 10 paths of 100 poses), the output keeps the most
@@ -41,6 +43,7 @@ from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Pose
 import numpy as np
 
+from wta_pruner.pruner.validation import NON_FINITE_OBJECT, RAGGED_PATHS
 from wta_pruner.ros.forecast_cdr import DecodedAgent, DecodedForecastArray
 
 try:
@@ -85,12 +88,14 @@ def uuid_to_agent_id(uuid) -> str:
 
 
 def agent_id_to_uuid_bytes(agent_id: str) -> bytes:
-    """Return the UUID bytes of an agent id: its hex digits, or a hash of other ids."""
-    if len(agent_id) == 32:
-        try:
-            return bytes.fromhex(agent_id)
-        except ValueError:
-            pass
+    """
+    Return the UUID bytes of an agent id: its 32 lowercase hex digits, else a hash of it.
+
+    Only lowercase hex is read back (what :func:`uuid_to_agent_id` writes), so ids that
+    differ only in case stay different objects.
+    """
+    if len(agent_id) == 32 and all(c in '0123456789abcdef' for c in agent_id):
+        return bytes.fromhex(agent_id)
     return hashlib.sha256(agent_id.encode('utf-8')).digest()[:16]
 
 
@@ -105,7 +110,22 @@ def agent_type_of(classification) -> int:
 class ObjectAgent(DecodedAgent):
     """One PredictedObject read as an agent: the agent fields and the object it came from."""
 
-    __slots__ = ('source', 'orientations', 'heights')
+    __slots__ = ('source', 'orientations', 'heights', 'rejection')
+
+
+def _carried_values(obj) -> np.ndarray:
+    """Every number of an object that is published as it came: must all be finite."""
+    kinematics = obj.kinematics
+    twist = kinematics.initial_twist_with_covariance
+    accel = kinematics.initial_acceleration_with_covariance
+    vectors = (twist.twist.linear, twist.twist.angular, accel.accel.linear,
+               accel.accel.angular, obj.shape.dimensions)
+    return np.concatenate([
+        [obj.existence_probability], [c.probability for c in obj.classification],
+        np.asarray(kinematics.initial_pose_with_covariance.covariance, np.float64),
+        np.asarray(twist.covariance, np.float64), np.asarray(accel.covariance, np.float64),
+        [value for v in vectors for value in (v.x, v.y, v.z)],
+        [value for p in obj.shape.footprint.points for value in (p.x, p.y, p.z)]])
 
 
 def decode_predicted_objects(msg) -> DecodedForecastArray:
@@ -131,6 +151,12 @@ def decode_predicted_objects(msg) -> DecodedForecastArray:
         agent.orientations = np.array([(p.orientation.x, p.orientation.y, p.orientation.z,
                                         p.orientation.w) for p in poses], np.float64)
         agent.heights = np.array([p.position.z for p in poses], np.float64)
+        agent.rejection = None
+        if any(len(path.path) != steps for path in paths):
+            agent.rejection = RAGGED_PATHS
+        elif not (np.isfinite(agent.orientations).all() and np.isfinite(agent.heights).all()
+                  and np.isfinite(_carried_values(obj)).all()):
+            agent.rejection = NON_FINITE_OBJECT  # x, y and the pose: the usual checks
         agents.append(agent)
     return DecodedForecastArray(msg.header, agents, '')
 

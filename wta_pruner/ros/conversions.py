@@ -14,6 +14,8 @@ from builtin_interfaces.msg import Duration, Time
 from geometry_msgs.msg import Pose
 import numpy as np
 from std_msgs.msg import Header
+
+from wta_pruner.pruner.pipeline import yaw
 from wta_pruner_msgs.msg import AgentForecast, AgentStateArray, ForecastArray
 
 
@@ -63,9 +65,9 @@ def pose_from_xy_heading(x: float, y: float, heading: float) -> Pose:
 
 
 def heading_of(pose: Pose) -> float:
-    """Return the yaw of a pose's orientation, in radians."""
+    """Return the yaw of a pose's orientation, in radians (as the pipeline computes it)."""
     q = pose.orientation
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return float(yaw(np.array([q.x, q.y, q.z, q.w])))
 
 
 def agent_forecast(agent_id: str, agent_type: int, current_pose: Pose, time_step: Duration,

@@ -18,8 +18,7 @@ import time
 
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
-from wta_pruner.ros.node import (ConfigurationError, NODE_NAME, prepare_process,
-                                 PrunerNodeCore, run_node)
+from wta_pruner.ros.node import NODE_NAME, prepare_process, PrunerNodeCore, run_node
 
 
 class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
@@ -34,7 +33,7 @@ class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
         try:
             self._setup_parameters()
             self._create_outputs(self.create_lifecycle_publisher)
-        except (ConfigurationError, RuntimeError) as error:
+        except Exception as error:  # a ConfigurationError, or anything: stays unconfigured
             self.get_logger().error(f'configure failed: {error}')
             self._release()
             return TransitionCallbackReturn.FAILURE

@@ -237,6 +237,7 @@ class PruningStats:
         self.not_rescored = 0
         self.rescore_failed = 0
         self.below_floor = 0  # kept modes dropped by min_probability
+        self.truncated = 0  # PredictedObjects cut to the type's bounds
         self.failed = 0  # messages an unexpected error kept from being answered
         self.exceptions = Counter()  # by type name, survived anywhere in the node
         self.exceptions_since_report = 0
@@ -293,6 +294,7 @@ class PruningStats:
             'agents_not_rescored_head_mismatch': self.not_rescored,
             'agents_not_rescored_head_failed': self.rescore_failed,
             'modes_below_probability_floor': self.below_floor,
+            'outputs_cut_to_type_bounds': self.truncated,
             'exceptions': sum(self.exceptions.values()),
             'processing_time_ms_last': f'{self.last_ms:.3f}',
             'processing_time_ms_mean': summary(np.mean),
@@ -499,6 +501,12 @@ class PrunerNodeCore:
 
     def _check_head_validation(self) -> None:
         """Note (and log once) when the head runs with a selection it was not fitted for."""
+        try:
+            self._note_head_mismatch()
+        except Exception as error:  # the note must not cost the configuration
+            self.record_error('EM head validation check', error)
+
+    def _note_head_mismatch(self) -> None:
         mismatch = None
         if self._head is not None:
             from wta_pruner.pruner.em_head import validation_mismatch
@@ -596,6 +604,7 @@ class PrunerNodeCore:
             self.record_error(f'{stage} (answered with {answer})', error)
         elapsed_ms = 1000.0 * (finished - started)
         self._stats.record(result, elapsed_ms, config.latency_budget_ms)
+        self._stats.truncated = getattr(self._output_builder, 'truncated', 0)
         self._processing_time.publish(Float64(data=elapsed_ms))
         if result.rejections:
             listed = ', '.join(f'{agent_id or "<empty id>"} ({REASON_TEXT[reason]})'
@@ -706,12 +715,24 @@ def spin_until_shutdown(node: Node, period_s: float = 0.1) -> None:
     A plain ``rclpy.spin`` can block for good when the signal arrives while the node is
     still starting up (seen with a model being loaded): polling ``rclpy.ok`` between
     short waits ends the process within ``period_s`` either way.
+
+    An exception out of a callback that the node did not catch itself (rclpy's own
+    service callbacks raise some: a lifecycle transition id that does not exist in the
+    current state) is counted and logged, and spinning goes on.
     """
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     try:
         while node.context.ok():
-            executor.spin_once(timeout_sec=period_s)
+            try:
+                executor.spin_once(timeout_sec=period_s)
+            except (KeyboardInterrupt, ExternalShutdownException):
+                raise
+            except Exception as error:
+                if isinstance(node, PrunerNodeCore):
+                    node.record_error('callback', error)
+                else:
+                    node.get_logger().error(f'survived {_first_line(error)}')
     finally:
         executor.shutdown()
 

@@ -58,7 +58,8 @@ def agent_batch(msg) -> AgentBatch:
         poses=poses, positions=[float32_values(a.positions) for a in agents],
         covariances=[float32_values(a.covariances) for a in agents],
         probabilities=[float32_values(a.probabilities) for a in agents],
-        agent_types=[a.agent_type for a in agents])
+        agent_types=[a.agent_type for a in agents],
+        rejections=[getattr(a, 'rejection', None) for a in agents])
 
 
 def prune_forecast_array(msg, config: PruningConfig, head=None,

@@ -51,10 +51,20 @@ def responsibilities(positions: np.ndarray, probabilities: np.ndarray,
                      covariances: Optional[np.ndarray], truth: np.ndarray, valid: np.ndarray,
                      sigma_m: float = 1.0, temperature: float = 1.0) -> np.ndarray:
     """Return the E-step weights w (N, K), rows summing to 1; ``temperature`` > 0."""
+    return posterior(log_weights(probabilities), trajectory_log_likelihood(
+        positions, covariances, truth, valid, sigma_m), temperature)
+
+
+def posterior(log_probabilities: np.ndarray, log_likelihood: np.ndarray,
+              temperature: float = 1.0) -> np.ndarray:
+    """
+    Return the E-step weights (N, K) from log-weights and trajectory log-likelihoods.
+
+    w_k ~ p_k N_k^(1 / temperature), normalised in log space; ``temperature`` > 0.
+    """
     if temperature <= 0:
         raise ValueError(f'temperature must be > 0, got {temperature}')
-    log_joint = log_weights(probabilities) + trajectory_log_likelihood(
-        positions, covariances, truth, valid, sigma_m) / temperature
+    log_joint = np.asarray(log_probabilities) + np.asarray(log_likelihood) / temperature
     return np.exp(log_joint - logsumexp(log_joint, axis=1, keepdims=True))
 
 

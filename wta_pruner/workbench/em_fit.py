@@ -24,7 +24,7 @@ from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHea
                                        soft_cross_entropy)
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
-from wta_pruner.workbench.em import entropy, trajectory_log_likelihood
+from wta_pruner.workbench.em import entropy, posterior, trajectory_log_likelihood
 from wta_pruner.workbench.evaluation import evaluate
 from wta_pruner.workbench.reproducible import deterministic_training
 
@@ -271,8 +271,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     heads = {}
     best = None
     for temperature in temperatures:
-        joint = log_p.numpy() + loglik / temperature
-        targets = np.exp(joint - logsumexp(joint, axis=1, keepdims=True))
+        targets = posterior(log_p.numpy(), loglik, temperature)
         head, val_nll, ran = _train_one(
             replace(config, temperature=float(temperature)), features, log_p,
             torch.from_numpy(targets.astype(np.float32)), val_features, val_log_p,

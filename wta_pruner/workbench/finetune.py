@@ -21,7 +21,8 @@ import copy
 import numpy as np
 import torch
 
-from wta_pruner.pruner.weights import logsumexp
+from wta_pruner.pruner.em_head import soft_cross_entropy
+from wta_pruner.workbench.em import posterior
 from wta_pruner.workbench.em_fit import HeadData, pick_admissible, selection_scores
 from wta_pruner.workbench.forecaster import gaussian_nll, predict, prepare, WtaForecaster
 from wta_pruner.workbench.reproducible import deterministic_training
@@ -57,20 +58,19 @@ def finetune_em(model: WtaForecaster, train_windows, temperature: float = 1.0,
                 learning_rate: float = 1e-3, seed: int = 0) -> WtaForecaster:
     """Return a copy of ``model`` with an EM head finetuned at ``temperature``."""
     tuned = copy.deepcopy(model)
-    tuned.add_em_head(hidden)
-    with deterministic_training(seed):
+    with deterministic_training(seed):  # seeds the new head's first layer too
+        tuned.add_em_head(hidden)
         features, log_p, loglik = _frozen_outputs(model, train_windows)
-        joint = log_p + loglik / temperature
-        targets = torch.exp(joint - torch.from_numpy(
-            logsumexp(joint.numpy(), axis=1, keepdims=True)))
+        targets = torch.from_numpy(posterior(log_p.numpy(), loglik.numpy(), temperature)
+                                   .astype(np.float32))
         optimiser = torch.optim.Adam(tuned.em_head.parameters(), lr=learning_rate)
         rng = np.random.default_rng(seed)
         for _ in range(epochs):
             order = torch.as_tensor(rng.permutation(len(features)))
             for start in range(0, len(order), batch_size):
                 index = order[start:start + batch_size]
-                logits = log_p[index] + tuned.em_head(features[index])
-                loss = -(targets[index] * torch.log_softmax(logits, dim=1)).sum(1).mean()
+                loss = soft_cross_entropy(log_p[index] + tuned.em_head(features[index]),
+                                          targets[index])
                 optimiser.zero_grad()
                 loss.backward()
                 optimiser.step()
