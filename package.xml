@@ -30,6 +30,8 @@
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- The EM head's features, compiled: wta_pruner/pruner/head_features.py. -->
+  <exec_depend>python3-numba</exec_depend>
   <!-- The EM head and the reference forecaster. -->
   <exec_depend>python3-torch</exec_depend>
   <!-- MCAP logs: mcap-ros2-support (pip) brings mcap. -->

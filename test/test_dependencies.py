@@ -8,7 +8,8 @@ import xml.etree.ElementTree as ElementTree
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # Import name -> rosdep key, where they differ (rosdep/python.yaml of ros/rosdistro).
 ROSDEP_KEYS = {
-    'numpy': 'python3-numpy', 'torch': 'python3-torch', 'matplotlib': 'python3-matplotlib',
+    'numpy': 'python3-numpy', 'numba': 'python3-numba', 'torch': 'python3-torch',
+    'matplotlib': 'python3-matplotlib',
     'mcap': 'mcap-ros2-support', 'mcap_ros2': 'mcap-ros2-support', 'yaml': 'python3-yaml',
     'pytest': 'python3-pytest', 'hypothesis': 'python3-hypothesis',
 }

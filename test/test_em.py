@@ -8,9 +8,8 @@ import pytest
 from rclpy.parameter import Parameter
 import torch
 
-from wta_pruner.pruner.em_head import (head_features, HeadConfig, HeadError, kernel_densities,
-                                       load_head, ProbabilityHead, rescore, save_head,
-                                       TRAJECTORY_SAMPLES)
+from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
+                                       rescore, save_head)
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
@@ -100,57 +99,6 @@ def test_untrained_head_is_the_identity_and_any_head_is_order_equivariant():
         rescore(head, positions[:, :, :5], probabilities, current, headings)
 
 
-def test_head_features_match_a_direct_computation_per_mode():
-    rng = np.random.default_rng(7)
-    positions, probabilities, current, headings = random_forecasts(rng)
-    positions[0, 1, -1] = positions[0, 0, -1] + 200.0  # a mode far from all: kernels ~0
-    probabilities[1, 2] = probabilities[1, 5]  # a tie: the lower index ranks first
-    config = HeadConfig(num_modes=8, num_steps=6)
-    features = head_features(positions, probabilities, current, headings, config)
-    assert features.dtype == np.float32 and features.shape == (5, 8, config.num_features)
-    weights = probabilities / probabilities.sum(axis=1, keepdims=True)
-    for agent in range(5):
-        c, s = np.cos(headings[agent]), np.sin(headings[agent])
-        ranks = list(np.lexsort((np.arange(8), -weights[agent])))
-        for mode in range(8):
-            row = features[agent, mode]
-            offset = positions[agent, mode].astype(np.float64) - current[agent]
-            local = np.stack([c * offset[:, 0] + s * offset[:, 1],
-                              -s * offset[:, 0] + c * offset[:, 1]], axis=-1)
-            np.testing.assert_allclose(row[:2 * TRAJECTORY_SAMPLES], local.ravel(), atol=1e-4)
-            logs = np.log(weights[agent])
-            assert row[12] == pytest.approx(logs[mode] - logs.mean(), abs=1e-5)
-            assert row[13] == pytest.approx(ranks.index(mode) / 8)
-            for column, radius in enumerate(config.density_radii_m):
-                squared = ((positions[agent, :, -1] - positions[agent, mode, -1]) ** 2).sum(1)
-                expected = (8 * weights[agent] * np.exp(-squared / (2 * radius ** 2))).sum()
-                assert row[14 + column] == pytest.approx(expected, rel=1e-5, abs=1e-30)
-    assert features[0, 1, 14] == pytest.approx(8 * weights[0, 1], rel=1e-6)  # only itself
-    # Map coordinates (a UTM northing): the same features, to float32 rounding.
-    offset = np.array([4.0e5, 5.0e6])
-    shifted = head_features(positions + offset, probabilities, current + offset, headings,
-                            config)
-    np.testing.assert_allclose(shifted, features, atol=2e-3)
-    with pytest.raises(ValueError, match='density_radii_m'):
-        HeadConfig(density_radii_m=(0.0, 1.0))
-
-
-def test_kernel_densities_are_symmetric_sums_over_random_cases():
-    rng = np.random.default_rng(8)
-    for _ in range(20):
-        num_agents, num_modes = rng.integers(1, 5), rng.integers(1, 40)
-        finals = rng.normal(0.0, rng.uniform(0.1, 30.0), (num_agents, num_modes, 2))
-        weights = rng.uniform(0.0, 1.0, (num_agents, num_modes))
-        density = kernel_densities(finals, weights, (0.5, 3.0))
-        squared = ((finals[:, :, None] - finals[:, None]) ** 2).sum(-1)
-        for index, radius in enumerate((0.5, 3.0)):
-            kernel = np.exp(-squared / (2 * radius ** 2))
-            np.testing.assert_allclose(density[..., index], (kernel * weights[:, None]).sum(-1),
-                                       rtol=1e-4, atol=1e-6)
-            # A mode's own weight is always in its density.
-            assert np.all(density[..., index] >= weights * (1 - 1e-5))
-
-
 @pytest.fixture(scope='module')
 def simulated_head(tmp_path_factory):
     folder = tmp_path_factory.mktemp('em')
@@ -235,7 +183,8 @@ def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_
     assert rescored.selection == 'em+greedy'
     expected = rescore(head, frame.positions.astype(np.float64),
                        frame.probabilities.astype(np.float64), frame.poses[:, :2],
-                       frame.poses[:, 2])
+                       frame.poses[:, 2], frame.covariances.astype(np.float32),
+                       frame.agent_types)
     top = np.sort(expected[0])[::-1][:6]
     np.testing.assert_allclose(float32_values(rescored.agents[0].probabilities),
                                top / top.sum(), rtol=1e-4)

@@ -83,11 +83,13 @@ def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, s
             for kernel in KERNELS:
                 if kernel == 'em':
                     def batched():
-                        return rescore(head, positions, probabilities, current, headings)
+                        return rescore(head, positions, probabilities, current, headings,
+                                       covariances)
 
                     def per_agent():
                         return [rescore(head, positions[i:i + 1], probabilities[i:i + 1],
-                                        current[i:i + 1], headings[i:i + 1])
+                                        current[i:i + 1], headings[i:i + 1],
+                                        covariances[i:i + 1])
                                 for i in range(num_agents)]
                     agree = bool(np.allclose(batched(), np.concatenate(per_agent()),
                                              atol=1e-6))

@@ -2,14 +2,16 @@
 ``wta_pruner fit-em``: fit the one-step-EM probability head on logs with ground truth.
 
 The logs should hold forecasts the upstream model did not train on. The forecasts are
-split by track into train and validation; a head is trained for every temperature of
-the grid (early stopping on the validation NLL of the NMS top-M), and the one saved is
+split by track into train and validation; a head is trained for every feature set
+(``--features``), head size (``--hidden``) and temperature of the grid (early stopping
+on the validation NLL of the NMS top-M), and the one saved is
 chosen for the selection methods it will serve (``--methods``, at ``--modes`` and
 ``--nms-distance``): among those heads and the identity (no change to the weights), by
 those methods' validation brier-minFDE_M, never one worse than no head for any of
 them. head.json records what it was validated for, with the scores before and after.
 """
 
+import argparse
 import sys
 
 from wta_pruner.cli.tables import format_table
@@ -21,14 +23,14 @@ DEFAULT_METHODS = (GREEDY, NMS)  # what a head is for: rescoring, then picking
 
 def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 sigma: float = 1.0, temperatures=None, val_fraction: float = 0.2,
-                hidden: int = 64, epochs: int = 30, seed: int = 0, out=sys.stdout,
-                methods=DEFAULT_METHODS) -> dict:
+                hidden=(64,), epochs: int = 30, seed: int = 0, out=sys.stdout,
+                methods=DEFAULT_METHODS, feature_sets=('all',)) -> dict:
     """Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record."""
     from wta_pruner.pruner.em_head import HeadConfig, save_head
     from wta_pruner.ros.log_data import logs_with_truth
     from wta_pruner.ros.mcap_log import LogError
     from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, fit_head, head_data,
-                                             split_by_track)
+                                             parse_feature_set, split_by_track)
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     counts = {}
     try:
@@ -41,11 +43,14 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
           f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth, '
           f'another K/T or invalid values)', file=out)
+    hidden = [hidden] if isinstance(hidden, int) else list(hidden)
     config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
-                        hidden=hidden, sigma_m=sigma)
+                        hidden=hidden[0], sigma_m=sigma)
     head, report = fit_head(train, val, config, temperatures=temperatures,
                             epochs=epochs, seed=seed, selection_modes=modes,
-                            nms_distance=nms_distance, methods=list(methods))
+                            nms_distance=nms_distance, methods=list(methods),
+                            feature_sets=[parse_feature_set(f) for f in feature_sets],
+                            hidden_sizes=hidden)
     save_head(head, out_dir)
     training = head.config.training
     print(f'validation brier-minFDE_{modes} per candidate (NMS {nms_distance:g} m):', file=out)
@@ -66,11 +71,21 @@ def run_fit_em(args, out=sys.stdout) -> dict:
     """Run ``fit-em``."""
     return fit_em_logs(args.logs, args.out, args.modes, args.nms_distance, args.sigma,
                        args.temperatures, args.val_fraction, args.hidden, args.epochs,
-                       args.seed, out, args.methods)
+                       args.seed, out, args.methods, args.features)
+
+
+def _feature_set(text: str) -> str:
+    from wta_pruner.workbench.em_fit import parse_feature_set
+    try:
+        parse_feature_set(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return text
 
 
 def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
+    from wta_pruner.pruner.head_features import GROUPS
     from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
@@ -85,7 +100,12 @@ def add_fit_em_command(sub) -> None:
     parser.add_argument('--temperatures', type=float, nargs='+',
                         default=list(DEFAULT_TEMPERATURES))
     parser.add_argument('--val-fraction', type=float, default=0.2)
-    parser.add_argument('--hidden', type=int, default=64)
+    parser.add_argument('--hidden', type=int, nargs='+', default=[64],
+                        help='head sizes to try (hidden units)')
+    parser.add_argument('--features', nargs='+', default=['all'], type=_feature_set,
+                        metavar='SET',
+                        help='feature sets to try: all, or groups joined by + of '
+                             f'{", ".join(GROUPS)}')
     parser.add_argument('--epochs', type=int, default=30)
     parser.add_argument('--seed', type=int, default=0)
     parser.set_defaults(func=run_fit_em)

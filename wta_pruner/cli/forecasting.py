@@ -7,6 +7,7 @@ Commands around the reference forecaster: train it, forecast logs, show the WTA 
 - ``eth-ucy``: all of it for the five leave-one-scene-out ETH/UCY splits.
 """
 
+from dataclasses import replace
 import json
 import os
 import sys
@@ -257,6 +258,7 @@ def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
     shape = shape or ETH_UCY_SHAPE
     reports = {}
     em_results = {}
+    ablations = {}
     for scene, make_parts in splits.items():
         scene_dir = os.path.join(folder, scene)
         parts = make_parts()
@@ -276,6 +278,10 @@ def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
         reports[scene]['direct'] = direct['oracle']
         if args.em:
             em_results[scene] = em_experiment(args, parts, scene_dir, logs, seed, out)
+        if args.ablation:
+            ablations[scene] = ablation_experiment(args, scene_dir, logs, seed, out)
+            print(f'\n== ablation, {scene}, seed {seed}', file=out)
+            print(format_ablation(ablations[scene], args.modes), file=out)
     print(format_wta_reports(reports), file=out)
     path = os.path.join(folder, 'wta_failure.json')
     with open(path, 'w', encoding='utf-8') as stream:
@@ -292,7 +298,25 @@ def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
         with open(path, 'w', encoding='utf-8') as stream:
             json.dump(json_ready(em_results), stream, indent=2)
         print(f'wrote {path}', file=out)
+    if ablations:
+        average = average_ablations(ablations)
+        print(f'\n== ablation, average over {len(ablations)} scenes, seed {seed}', file=out)
+        print(format_ablation(average, args.modes), file=out)
+        path = os.path.join(folder, 'ablation.json')
+        with open(path, 'w', encoding='utf-8') as stream:
+            json.dump({'by_scene': ablations, 'average': average}, stream, indent=2)
+        print(f'wrote {path}', file=out)
     return reports, em_results
+
+
+def _loads(head_dir: str) -> bool:
+    """Return whether a head saved earlier is there and this build reads it."""
+    from wta_pruner.pruner.em_head import HeadError, load_head
+    try:
+        load_head(head_dir)
+    except HeadError:
+        return False
+    return True
 
 
 def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out) -> dict:
@@ -308,7 +332,7 @@ def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out)
     head_dir = os.path.join(scene_dir, 'em_head')
     if not os.path.isfile(val_log) or args.retrain:
         forecast_tracks(os.path.join(scene_dir, 'model_wta'), parts['val'], val_log, out)
-    if not os.path.isfile(os.path.join(head_dir, 'head.json')) or args.retrain:
+    if not _loads(head_dir) or args.retrain:
         fit_em_logs([val_log], head_dir, modes=args.modes, nms_distance=args.nms_distance,
                     sigma=1.0, temperatures=list(args.temperatures), val_fraction=0.2,
                     hidden=64, epochs=30, seed=seed, out=out, methods=FITTED_FOR)
@@ -333,6 +357,93 @@ def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out)
             dict(row, method=row['method'] + FINETUNED_SUFFIX) for row in tuned['rows']
         ] + direct
     return result
+
+
+# The ablation's feature sets: format 1's inputs, each other group added to them, all of
+# them, and all but the set features. agent_type is left out: one type in each dataset.
+ABLATION_FEATURE_SETS = (
+    'trajectory+weight+density', 'trajectory+weight+density+set',
+    'trajectory+weight+density+uncertainty', 'trajectory+weight+density+motion',
+    'all', 'trajectory+weight+density+uncertainty+motion+agent_type')
+ABLATION_METRICS = ('brier_min_fde', 'miss_rate', 'ece', 'nll')
+
+
+def ablation_experiment(args, scene_dir: str, logs: dict, seed: int, out) -> dict:
+    """
+    Fit one head per feature set and per E-step temperature; score each on the test log.
+
+    Each feature set's head is the best of the temperature grid by the validation NLL of
+    the NMS top-M (no identity candidate: the ablation shows what the features do, not
+    what the guard keeps). With all features, each temperature's head is a row too: the
+    targets. Returns {row label: {method: {metric: mean}}} for the +EM rows and the
+    methods without a head (row label 'no head').
+    """
+    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.pruner.em_head import HeadConfig, save_head
+    from wta_pruner.ros.log_data import logs_with_truth
+    from wta_pruner.workbench.em_fit import (feature_set_label, fit_head, head_data,
+                                             parse_feature_set, split_by_track)
+    data, _ = head_data(logs_with_truth([os.path.join(scene_dir, 'val_forecasts_wta.mcap')]))
+    train, val = split_by_track(data, 0.2, seed)
+    config = HeadConfig(num_modes=data.probabilities.shape[1],
+                        num_steps=data.positions.shape[2], step_s=data.step_s, hidden=64)
+    heads = {}
+    for text in ABLATION_FEATURE_SETS:
+        groups = parse_feature_set(text)
+        label = feature_set_label(groups)
+        temperatures = list(args.temperatures)
+        fitted = {}
+        for temperature in temperatures:
+            head, report = fit_head(train, val, replace(config, feature_groups=groups),
+                                    temperatures=[temperature], epochs=30, seed=seed,
+                                    selection_modes=args.modes, nms_distance=args.nms_distance,
+                                    progress=None)
+            fitted[temperature] = (report.val_nll_after, head)
+        best = min(fitted, key=lambda t: fitted[t][0])  # ties to the lower temperature
+        heads[label] = fitted[best][1]
+        print(f'ablation {label}: temperature {best:g} chosen on validation', file=out)
+        if groups == parse_feature_set('all'):
+            heads.update({f'all, temperature {t:g} only': fitted[t][1] for t in temperatures})
+    results = {}
+    for label, head in heads.items():
+        folder = os.path.join(scene_dir, 'ablation', label.replace(' ', '_').replace(',', ''))
+        save_head(head, folder)
+        result = evaluate_logs([logs['wta']], head=folder, num_modes=args.modes,
+                               nms_distance=args.nms_distance, methods=list(FITTED_FOR))
+        rows = {row['method']: {key: row[key]['mean'] for key in ABLATION_METRICS}
+                for row in result['rows']}
+        results.setdefault('no head', {m: v for m, v in rows.items()
+                                       if not m.endswith(scoring.EM_SUFFIX)})
+        results[label] = {m: v for m, v in rows.items() if m.endswith(scoring.EM_SUFFIX)}
+    return results
+
+
+def format_ablation(results: dict, modes: int) -> str:
+    """Format the ablation's rows: one per head, brier-minFDE_M, miss rate, ECE per method."""
+    labels = list(results)
+    methods = list(results['no head'])
+    header = ['head'] + [f'{m} {metric}' for m in methods
+                         for metric in ('brier', 'miss', 'ECE')]
+    lines = []
+    for label in labels:
+        line = [label]
+        for method in methods:
+            key = method if label == 'no head' else method + scoring.EM_SUFFIX
+            cell = results[label].get(key, {})
+            line += [f'{cell.get(m, float("nan")):.3f}'
+                     for m in ('brier_min_fde', 'miss_rate', 'ece')]
+        lines.append(line)
+    return (f'brier-minFDE_{modes}, miss rate and ECE of the kept modes, by head\n'
+            + format_table(header, lines))
+
+
+def average_ablations(by_scene: dict) -> dict:
+    """Average the ablation's numbers over scenes: {label: {method: {metric: mean}}}."""
+    first = next(iter(by_scene.values()))
+    return {label: {method: {metric: float(np.nanmean([
+        scene[label][method][metric] for scene in by_scene.values()]))
+        for metric in cells} for method, cells in rows.items()}
+        for label, rows in first.items()}
 
 
 def format_seed_spread(summary: dict) -> str:
@@ -401,6 +512,9 @@ def shared_experiment_options(parser) -> None:
                         help="skip the paper's finetune of the forecaster beside the head")
     parser.add_argument('--temperatures', type=float, nargs='+',
                         default=[1.0, 3.0, 10.0, 30.0], help='E-step temperature grid')
+    parser.add_argument('--ablation', action='store_true',
+                        help='also fit one head per feature set and per temperature and '
+                             'score each on the test part (ablation.json)')
 
 
 def add_commands(sub) -> None:

@@ -1,15 +1,18 @@
 """
 The one-step-EM probability head: new mode weights from what a forecast message carries.
 
-Per mode the head sees its trajectory in the agent's frame (a few steps, scaled), its
-original log-weight (centred per agent), its rank, and how much weight the modes ending
-near it carry (Gaussian kernels on final-point distance at a few radii). A two-layer MLP
-shared by all modes maps these to a correction d_k, and the new logits are
-log p_k + d_k: the head is equivariant to the order of the modes, never moves a
-trajectory, and gives back the original weights when its correction is zero.
+Per mode the head sees the features of :mod:`wta_pruner.pruner.head_features` (its
+trajectory in the agent's frame, its weight and rank, the weight near it and near it
+among heavier modes, its uncertainty, the agent's motion and type), the groups its
+config names. A two-layer MLP shared by all modes maps these to a correction d_k, and
+the new logits are log p_k + d_k: the head is equivariant to the order of the modes,
+never moves a trajectory, and gives back the original weights when its correction is
+zero.
 
-It is trained with the soft cross-entropy -sum_k w_k log p'_k against the E-step
-responsibilities w (:mod:`wta_pruner.workbench.em`). Torch on the CPU; no ROS.
+It is trained in torch with the soft cross-entropy -sum_k w_k log p'_k against the
+E-step responsibilities w (:mod:`wta_pruner.workbench.em`); the node runs the same
+weights in a compiled float32 forward pass (:func:`rescore`), to float32 precision the
+torch module's. No ROS.
 """
 
 from dataclasses import asdict, dataclass, field
@@ -23,14 +26,13 @@ from torch import nn
 
 from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, one_line,
                                           save_checkpoint, WEIGHTS_FILE)
+from wta_pruner.pruner.head_features import (group_columns, GROUPS, mlp_corrections,
+                                             mode_features)
 from wta_pruner.pruner.weights import log_weights
 
-FORMAT_VERSION = 1
-FEATURE_SET = 'local-trajectory+log-weight+rank+density-v1'
-TRAJECTORY_SAMPLES = 6
-# A zero weight is legal input (a float32 softmax gives it) and its log is -inf; the
-# features take log-weights from this floor up, so that centring them stays finite.
-LOG_WEIGHT_FLOOR = -69.0  # log(1e-30)
+# Format 2: the feature groups of :mod:`.head_features` (format 1 had Gaussian densities).
+FORMAT_VERSION = 2
+FEATURE_SET = 'message-features-v2'
 # How far a forecast's time step may be from the head's and still fit it, seconds.
 STEP_TOLERANCE_S = 1e-3
 CONFIG_FILE = 'head.json'
@@ -51,6 +53,7 @@ class HeadConfig:
     hidden: int = 64
     position_scale: float = 1.0
     density_radii_m: tuple = (0.5, 1.0, 2.0, 4.0)
+    feature_groups: tuple = GROUPS  # which groups of :mod:`.head_features` the head sees
     temperature: float = 1.0
     sigma_m: float = 1.0
     feature_set: str = FEATURE_SET
@@ -77,6 +80,11 @@ class HeadConfig:
             raise ValueError(f'density_radii_m must be 1..{MAX_RADII} finite numbers > 0, '
                              f'got {radii!r}')
         self.density_radii_m = tuple(float(r) for r in radii)
+        groups = self.feature_groups
+        if (not isinstance(groups, (tuple, list)) or not groups
+                or not all(isinstance(g, str) and g in GROUPS for g in groups)):
+            raise ValueError(f'feature_groups must name some of {GROUPS}, got {groups!r}')
+        self.feature_groups = tuple(g for g in GROUPS if g in groups)  # in layout order
         for name in ('feature_set', 'data_hash'):
             if not isinstance(getattr(self, name), str):
                 raise ValueError(f'{name} must be a string, got {getattr(self, name)!r}')
@@ -95,9 +103,14 @@ class HeadConfig:
                              f'(>= 1) and nms_distance_m (>= 0), got {record!r}')
 
     @property
+    def columns(self) -> np.ndarray:
+        """Columns of the full feature layout (:mod:`.head_features`) the head sees."""
+        return group_columns(self.feature_groups, len(self.density_radii_m))
+
+    @property
     def num_features(self) -> int:
         """Features per mode."""
-        return 2 * TRAJECTORY_SAMPLES + 2 + len(self.density_radii_m)
+        return len(self.columns)
 
 
 def _positive_finite(value) -> bool:
@@ -109,78 +122,21 @@ class HeadError(CheckpointError):
     """A head file that is missing, corrupt, tampered with, or does not fit a forecast."""
 
 
-def sample_steps(num_steps: int) -> np.ndarray:
-    """Return the step indices the head looks at: evenly spaced, always the last."""
-    return np.unique(np.linspace(0, num_steps - 1, TRAJECTORY_SAMPLES).round().astype(int))
-
-
-def _ranks(probabilities: np.ndarray) -> np.ndarray:
-    """Rank (N, K) of every mode by decreasing weight, ties to the lower index: 0 is first."""
-    order = np.argsort(-probabilities, axis=1, kind='stable')
-    ranks = np.empty_like(order)
-    np.put_along_axis(ranks, order, np.arange(order.shape[1])[None, :], axis=1)
-    return ranks
-
-
-def kernel_densities(finals: np.ndarray, weights: np.ndarray, radii) -> np.ndarray:
-    """
-    Return sum_j w_j exp(-|f_i - f_j|^2 / (2 r^2)) for every mode i and radius r: (N, K, R).
-
-    ``finals`` (N, K, 2) and ``weights`` (N, K). The K x K kernel is built once per radius
-    in float32, in place, and the weighted sum over j is one batched matrix product.
-    """
-    finals = np.asarray(finals, dtype=np.float32)
-    squared = finals[:, :, None, 0] - finals[:, None, :, 0]
-    dy = finals[:, :, None, 1] - finals[:, None, :, 1]
-    squared *= squared
-    dy *= dy
-    squared += dy
-    column = np.asarray(weights, dtype=np.float32)[:, :, None]
-    kernel = dy  # reused as the buffer of every radius
-    density = np.empty(finals.shape[:2] + (len(radii),), dtype=np.float32)
-    for index, radius in enumerate(radii):
-        np.multiply(squared, np.float32(-0.5 / (radius * radius)), out=kernel)
-        # exp is several times slower where its result would be subnormal; below
-        # exp(-80) ~ 2e-35 nothing adds to a density anyway.
-        np.maximum(kernel, np.float32(-80.0), out=kernel)
-        np.exp(kernel, out=kernel)
-        density[:, :, index] = np.matmul(kernel, column)[..., 0]
-    return density
-
-
 def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.ndarray,
-                  headings: np.ndarray, config: HeadConfig) -> np.ndarray:
+                  headings: np.ndarray, config: HeadConfig, covariances=None,
+                  agent_types=None) -> np.ndarray:
     """
-    Build the (N, K, F) per-mode features of forecasts (N, K, T, 2), in float32.
+    Build the (N, K, F) float32 features the head sees of forecasts (N, K, T, 2).
 
-    ``current`` (N, 2) and ``headings`` (N,) are the agents' poses (current_pose).
+    ``current`` (N, 2) and ``headings`` (N,) are the agents' poses (current_pose);
+    ``covariances`` (N, K, T, 3) or None; ``agent_types`` (N,) or None (all UNKNOWN).
     """
-    num_agents, num_modes = probabilities.shape
-    # The few sampled steps are centred in float64 (map coordinates far from the origin
-    # would lose millimetres to metres in float32), then everything is float32.
-    c, s = np.cos(headings).astype(np.float32), np.sin(headings).astype(np.float32)
-    steps = sample_steps(positions.shape[2])
-    centred = (positions[:, :, steps, :] - np.asarray(current, dtype=np.float64)[:, None, None, :]
-               ).astype(np.float32)
-    local_x = c[:, None, None] * centred[..., 0] + s[:, None, None] * centred[..., 1]
-    local_y = -s[:, None, None] * centred[..., 0] + c[:, None, None] * centred[..., 1]
-    features = np.zeros((num_agents, num_modes, config.num_features), dtype=np.float32)
-    trajectory = features[:, :, :2 * TRAJECTORY_SAMPLES].reshape(
-        num_agents, num_modes, TRAJECTORY_SAMPLES, 2)  # fewer steps than samples: zeros
-    trajectory[:, :, :len(steps), 0] = local_x / config.position_scale
-    trajectory[:, :, :len(steps), 1] = local_y / config.position_scale
-    logs = log_weights(probabilities)
-    floored = np.maximum(logs, LOG_WEIGHT_FLOOR)
-    column = 2 * TRAJECTORY_SAMPLES
-    features[:, :, column] = floored - floored.mean(axis=1, keepdims=True)
-    features[:, :, column + 1] = _ranks(probabilities) / num_modes
-    # Weight near each mode, in units of a uniform mode's weight (about 1 when alone).
-    # Distances do not change with the origin: the final points about the agent (the last
-    # sampled step is always the final one), as centred above, keep their precision.
-    features[:, :, column + 2:] = kernel_densities(centred[:, :, -1, :],
-                                                   np.exp(logs) * num_modes,
-                                                   config.density_radii_m)
-    return features
+    features = mode_features(positions, probabilities, current, headings,
+                             config.density_radii_m, config.position_scale, config.step_s,
+                             covariances, agent_types)
+    if len(config.feature_groups) == len(GROUPS):
+        return features
+    return np.ascontiguousarray(features[:, :, config.columns])
 
 
 class ProbabilityHead(nn.Module):
@@ -256,16 +212,28 @@ def validation_mismatch(config: HeadConfig, method: str, num_modes: int, nms_dis
 
 
 def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndarray,
-            current: np.ndarray, headings: np.ndarray) -> np.ndarray:
-    """Return the head's weights (N, K), rows summing to 1; HeadError if K or T differ."""
+            current: np.ndarray, headings: np.ndarray, covariances=None,
+            agent_types=None) -> np.ndarray:
+    """
+    Return the head's weights (N, K), rows summing to 1; HeadError if K or T differ.
+
+    The compiled forward pass (:func:`~wta_pruner.pruner.head_features.mlp_corrections`)
+    with the module's weights: the torch module's result to float32 precision.
+    """
     problem = check_fits(head.config, probabilities.shape[1], positions.shape[2])
     if problem:
         raise HeadError(problem)
-    features = torch.from_numpy(head_features(positions, probabilities, current, headings,
-                                              head.config))
-    logs = torch.from_numpy(log_weights(probabilities).astype(np.float32))
-    with torch.no_grad():
-        return torch.softmax(head(features, logs), dim=1).numpy().astype(np.float64)
+    features = head_features(positions, probabilities, current, headings, head.config,
+                             covariances, agent_types)
+    first, second = head.mlp[0], head.mlp[2]
+    corrections = mlp_corrections(features, first.weight.detach().numpy(),
+                                  first.bias.detach().numpy(),
+                                  second.weight.detach().numpy(),
+                                  float(second.bias.detach()[0]))
+    logits = log_weights(probabilities) + corrections
+    logits -= logits.max(axis=1, keepdims=True)
+    weights = np.exp(logits)
+    return weights / weights.sum(axis=1, keepdims=True)
 
 
 def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

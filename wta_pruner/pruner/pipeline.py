@@ -373,8 +373,8 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
                     continue
             not_rescored += int((~fitting).sum())
             if fitting.any():
-                probabilities, done = _rescored(head, positions, probabilities, poses,
-                                                fitting, errors)
+                probabilities, done = _rescored(head, positions, probabilities, covariances,
+                                                poses, types, fitting, errors)
                 rescored += int(done.sum())
                 rescore_failed += int((fitting & ~done).sum())
         count = len(members)
@@ -469,7 +469,8 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     return result
 
 
-def _rescored(head, positions: np.ndarray, probabilities: np.ndarray, poses: np.ndarray,
+def _rescored(head, positions: np.ndarray, probabilities: np.ndarray,
+              covariances: Optional[np.ndarray], poses: np.ndarray, types: np.ndarray,
               fitting: np.ndarray, errors: list) -> tuple:
     """
     Return the weights with the ``fitting`` rows rescored, and which rows were (N,) bool.
@@ -481,7 +482,8 @@ def _rescored(head, positions: np.ndarray, probabilities: np.ndarray, poses: np.
     done = np.zeros(len(fitting), dtype=bool)
     try:
         new = rescore(head, positions[fitting], probabilities[fitting], poses[fitting, :2],
-                      _headings(poses[fitting]))
+                      _headings(poses[fitting]),
+                      None if covariances is None else covariances[fitting], types[fitting])
     except Exception as error:  # a bug in the head must cost the agents their rescoring only
         errors.append(('rescore', error))
         return probabilities, done

@@ -69,6 +69,7 @@ class ForecastBatch:
     current: np.ndarray  # (N, 2)
     headings: np.ndarray  # (N,) yaw of current_pose
     covariances: Optional[np.ndarray] = None  # (N, M, T, 3) when every agent has them
+    agent_types: Optional[np.ndarray] = None  # (N,) AgentForecast constants
 
 
 def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBatch]:
@@ -122,7 +123,8 @@ def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBa
             probabilities=probabilities[keep].astype(np.float64),
             current=poses[keep, :2],
             headings=np.array([heading_of(a.current_pose) for a in agents]),
-            covariances=None if covariances is None else covariances[keep].astype(np.float64)))
+            covariances=None if covariances is None else covariances[keep].astype(np.float64),
+            agent_types=np.array([a.agent_type for a in agents], dtype=np.int64)))
     return batches
 
 
@@ -169,7 +171,8 @@ def batches_with_truth(reader: LogReader, tracks: Optional[TrackHistory] = None,
                 positions=batch.positions[keep], probabilities=batch.probabilities[keep],
                 covariances=None if batch.covariances is None else batch.covariances[keep],
                 current=batch.current[keep], headings=batch.headings[keep],
-                truth=truth[keep], valid=valid[keep], tracks=tracks)
+                truth=truth[keep], valid=valid[keep], tracks=tracks,
+                agent_types=None if batch.agent_types is None else batch.agent_types[keep])
 
 
 def logs_with_truth(paths, topic: Optional[str] = None, counts: Optional[dict] = None,

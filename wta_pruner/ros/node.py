@@ -212,7 +212,10 @@ def load_em_head(path: str):
     if not path:
         return None
     from wta_pruner.pruner.em_head import load_head  # torch only when a head is used
-    return load_head(path)
+    from wta_pruner.pruner.head_features import compile_kernels
+    head = load_head(path)
+    compile_kernels()  # here, not in the first message's latency
+    return head
 
 
 def _first_line(error: BaseException) -> str:

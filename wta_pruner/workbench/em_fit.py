@@ -22,6 +22,7 @@ import torch
 
 from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHead,
                                        soft_cross_entropy)
+from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
 from wta_pruner.workbench.em import entropy, posterior, trajectory_log_likelihood
@@ -44,6 +45,7 @@ class HeadData:
     headings: np.ndarray  # (N,)
     groups: np.ndarray  # (N,) track ids, for splits by track
     step_s: float = 0.0  # time between forecast steps
+    agent_types: Optional[np.ndarray] = None  # (N,) AgentForecast constants; None: UNKNOWN
 
     def __len__(self) -> int:
         """Count the agent forecasts."""
@@ -53,7 +55,19 @@ class HeadData:
         """Select rows."""
         return HeadData(*(None if value is None else value[rows] for value in (
             self.positions, self.probabilities, self.covariances, self.truth, self.valid,
-            self.current, self.headings, self.groups)), step_s=self.step_s)
+            self.current, self.headings, self.groups)), step_s=self.step_s,
+            agent_types=None if self.agent_types is None else self.agent_types[rows])
+
+    def features(self, config: HeadConfig) -> np.ndarray:
+        """Compute the head's features (N, K, F) of these forecasts."""
+        return head_features(self.positions, self.probabilities, self.current, self.headings,
+                             config, self.covariances, self.agent_types)
+
+    def rescored(self, head) -> np.ndarray:
+        """Return the head's weights (N, K) of these forecasts."""
+        from wta_pruner.pruner.em_head import rescore
+        return rescore(head, self.positions, self.probabilities, self.current, self.headings,
+                       self.covariances, self.agent_types)
 
     def digest(self) -> str:
         """Hash the data the head is trained on (positions, weights, truth)."""
@@ -81,6 +95,7 @@ def head_data(batches: Iterable) -> tuple:
     left_out = sum(len(b.agent_ids) for k, parts in chunks.items() if k != key for b in parts)
     parts = chunks[key]
     with_covariances = all(batch.covariances is not None for batch in parts)
+    with_types = all(batch.agent_types is not None for batch in parts)
 
     def stack(name):
         return np.concatenate([getattr(batch, name) for batch in parts])
@@ -90,7 +105,7 @@ def head_data(batches: Iterable) -> tuple:
         truth=stack('truth'), valid=stack('valid'), current=stack('current'),
         headings=stack('headings'),
         groups=np.concatenate([np.asarray(batch.agent_ids) for batch in parts]),
-        step_s=key[2] * 1e-9)
+        step_s=key[2] * 1e-9, agent_types=stack('agent_types') if with_types else None)
     return data, left_out
 
 
@@ -121,16 +136,16 @@ def selected_nll(data: HeadData, probabilities: np.ndarray, num_modes: int,
 
 @dataclass
 class FitReport:
-    """What the fit did: the temperature grid, the chosen one, and validation scores."""
+    """What the fit did: every candidate trained, the chosen one, and validation scores."""
 
     temperature: float
     entropy_nats: float
     val_nll_before: float
     val_nll_after: float
-    by_temperature: dict
+    by_candidate: dict
     epochs: int
     seconds: float
-    chosen: str = ''  # with methods: 'identity' or 'temperature T'
+    chosen: str = ''  # the chosen candidate's name: 'identity', 'temperature T', ...
 
 
 def _train_one(config, features, log_p, targets, val_features, val_log_p, score,
@@ -190,13 +205,11 @@ def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: in
     admissible one with the lowest mean over the methods wins, ties to the earlier (the
     identity). Returns (index of the chosen candidate, [{name, brier per method}]).
     """
-    from wta_pruner.pruner.em_head import rescore
     if not candidates or candidates[0][1] is not None:
         raise ValueError('the identity (name, None) must be the first candidate')
     table = []
     for name, head in candidates:
-        probabilities = val.probabilities if head is None else rescore(
-            head, val.positions, val.probabilities, val.current, val.headings)
+        probabilities = val.probabilities if head is None else val.rescored(head)
         table.append({'name': name, 'brier_min_fde': selection_scores(
             val, probabilities, methods, num_modes, nms_distance)})
     return pick_admissible(table, methods), table
@@ -221,23 +234,45 @@ def pick_admissible(table: list, methods) -> int:
     return best
 
 
+def feature_set_label(groups) -> str:
+    """Name a feature set: 'all', or its groups joined by '+'."""
+    groups = tuple(g for g in GROUPS if g in groups)
+    return 'all' if groups == GROUPS else '+'.join(groups)
+
+
+def parse_feature_set(text: str) -> tuple:
+    """Read a feature set: 'all', or group names joined by '+' or ','; ValueError if unknown."""
+    if text == 'all':
+        return GROUPS
+    groups = tuple(g for g in text.replace(',', '+').split('+') if g)
+    unknown = [g for g in groups if g not in GROUPS]
+    if unknown or not groups:
+        raise ValueError(f'unknown feature groups {unknown or text!r}; known: '
+                         f'{", ".join(GROUPS)} (or all)')
+    return tuple(g for g in GROUPS if g in groups)
+
+
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              temperatures=DEFAULT_TEMPERATURES, epochs: int = 30, batch_size: int = 256,
              learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
              selection_modes: int = 5, nms_distance: float = 1.0,
-             criterion: str = 'selected', progress=sys.stderr, methods=None) -> tuple:
+             criterion: str = 'selected', progress=sys.stderr, methods=None,
+             feature_sets=None, hidden_sizes=None) -> tuple:
     """
-    Fit the head; return (head, report). The config gets the chosen temperature.
+    Fit the head; return (head, report). The config gets the chosen settings.
 
     ``config.position_scale`` is measured on ``train`` (RMS of the local final points).
-    The validation score (``criterion``) is ``'selected'``, the NLL under the
+    A head is trained for every feature set of ``feature_sets`` (tuples of groups of
+    :mod:`wta_pruner.pruner.head_features`; default the config's), head size of
+    ``hidden_sizes`` (default the config's) and temperature of ``temperatures``. The
+    validation score (``criterion``) is ``'selected'``, the NLL under the
     ``selection_modes`` modes that NMS at ``nms_distance`` keeps (:func:`selected_nll`),
-    or ``'mixture'``, the NLL under all K modes; it stops each temperature's training
-    and, without ``methods``, chooses the temperature.
+    or ``'mixture'``, the NLL under all K modes; it stops each training and, without
+    ``methods``, chooses the head.
 
     With ``methods`` (the selection methods the head will serve, at ``selection_modes``
     and ``nms_distance``), the head is chosen for them instead
-    (:func:`choose_for_selection`): among the identity and every temperature's head, by
+    (:func:`choose_for_selection`): among the identity and every head trained, by
     those methods' brier-minFDE_M on ``val``, never one worse than no head. The head's
     ``training`` records what it was validated for and the scores before and after.
     """
@@ -249,17 +284,19 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     finals = train.positions[:, :, -1, :] - train.current[:, None, :]
     config = replace(config, position_scale=float(max(np.sqrt(np.mean(finals ** 2)), 1e-2)),
                      data_hash=train.digest())
-
-    def tensors(data):
-        features = torch.from_numpy(head_features(data.positions, data.probabilities,
-                                                  data.current, data.headings, config))
-        log_p = torch.from_numpy(log_weights(data.probabilities).astype(np.float32))
-        loglik = trajectory_log_likelihood(data.positions, data.covariances, data.truth,
-                                           data.valid, config.sigma_m)
-        return features, log_p, loglik
-
-    features, log_p, loglik = tensors(train)
-    val_features, val_log_p, val_loglik = tensors(val)
+    feature_sets = [config.feature_groups] if not feature_sets else [
+        tuple(g for g in GROUPS if g in groups) for groups in feature_sets]
+    hidden_sizes = [config.hidden] if not hidden_sizes else list(hidden_sizes)
+    # Every group's columns once; each feature set is a choice of columns.
+    everything = replace(config, feature_groups=GROUPS)
+    all_features = torch.from_numpy(train.features(everything))
+    all_val_features = torch.from_numpy(val.features(everything))
+    log_p = torch.from_numpy(log_weights(train.probabilities).astype(np.float32))
+    val_log_p = torch.from_numpy(log_weights(val.probabilities).astype(np.float32))
+    loglik = trajectory_log_likelihood(train.positions, train.covariances, train.truth,
+                                       train.valid, config.sigma_m)
+    val_loglik = trajectory_log_likelihood(val.positions, val.covariances, val.truth,
+                                           val.valid, config.sigma_m)
 
     def score(new_log_p):
         if criterion == 'mixture':
@@ -267,44 +304,50 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         return selected_nll(val, np.exp(new_log_p), selection_modes, nms_distance,
                             config.sigma_m)
     before = score(val_log_p.numpy())
+    targets = {float(t): posterior(log_p.numpy(), loglik, t) for t in temperatures}
+    several = len(feature_sets) > 1 or len(hidden_sizes) > 1
     results = {}
-    heads = {}
-    best = None
-    for temperature in temperatures:
-        targets = posterior(log_p.numpy(), loglik, temperature)
-        head, val_nll, ran = _train_one(
-            replace(config, temperature=float(temperature)), features, log_p,
-            torch.from_numpy(targets.astype(np.float32)), val_features, val_log_p,
-            score, epochs, batch_size, learning_rate, patience, seed)
-        results[float(temperature)] = {'val_nll': val_nll,
-                                       'entropy_nats': float(np.mean(entropy(targets))),
-                                       'epochs': ran}
-        if progress is not None:
-            progress.write(f'temperature {temperature:g}: responsibility entropy '
-                           f'{results[float(temperature)]["entropy_nats"]:.2f} nats, '
-                           f'validation NLL {val_nll:.3f} (before {before:.3f}), '
-                           f'{ran} epochs\n')
-        heads[float(temperature)] = head
-        if best is None or val_nll < best[1]:
-            best = (head, val_nll, float(temperature))
-    head, val_nll, temperature = best
-    training = {'criterion': criterion,
-                'by_temperature': {str(k): v for k, v in results.items()},
+    trained = []  # (name, head, validation score)
+    for groups in feature_sets:
+        columns = torch.as_tensor(replace(config, feature_groups=groups).columns)
+        features = all_features[:, :, columns].contiguous()
+        val_features = all_val_features[:, :, columns].contiguous()
+        for hidden in hidden_sizes:
+            for temperature, target in targets.items():
+                variant = replace(config, temperature=temperature, feature_groups=groups,
+                                  hidden=int(hidden))
+                head, val_nll, ran = _train_one(
+                    variant, features, log_p, torch.from_numpy(target.astype(np.float32)),
+                    val_features, val_log_p, score, epochs, batch_size, learning_rate,
+                    patience, seed)
+                name = f'temperature {temperature:g}'
+                if several:
+                    name = f'{feature_set_label(groups)}, hidden {hidden}, {name}'
+                results[name] = {'val_nll': val_nll,
+                                 'entropy_nats': float(np.mean(entropy(target))),
+                                 'epochs': ran, 'temperature': temperature,
+                                 'feature_groups': list(groups), 'hidden': int(hidden)}
+                if progress is not None:
+                    progress.write(f'{name}: responsibility entropy '
+                                   f'{results[name]["entropy_nats"]:.2f} nats, validation '
+                                   f'NLL {val_nll:.3f} (before {before:.3f}), {ran} epochs\n')
+                trained.append((name, head, val_nll))
+    name, head, val_nll = min(trained, key=lambda entry: entry[2])  # ties to the earlier
+    training = {'criterion': criterion, 'by_candidate': results,
                 'val_nll_before': before, 'val_nll_after': val_nll,
                 'train_forecasts': len(train), 'val_forecasts': len(val)}
     if methods:
         methods = list(methods)
-        candidates = [('identity', None)] + [
-            (f'temperature {t:g}', heads[t]) for t in sorted(heads)]
+        candidates = [('identity', None)] + [(n, h) for n, h, _ in trained]
         chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
                                              nms_distance)
         name, head = candidates[chosen]
         if head is None:  # no candidate helps every method: the weights as they are
             head = ProbabilityHead(replace(config, temperature=1.0))
-        else:
-            temperature = head.config.temperature
-        val_nll = score(torch.log_softmax(head(val_features, val_log_p), dim=1).detach()
-                        .numpy())
+        with torch.no_grad():
+            val_nll = score(torch.log_softmax(head(
+                all_val_features[:, :, torch.as_tensor(head.config.columns)], val_log_p),
+                dim=1).numpy())
         training.update(
             val_nll_after=val_nll, chosen=name, candidates=table,
             validated_for={'methods': methods, 'num_modes': int(selection_modes),
@@ -316,10 +359,10 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
             progress.write(f'chosen for {", ".join(methods)} at M={selection_modes}: '
                            f'{name}\n')
     head.config.training = training
-    report = FitReport(temperature=temperature,
-                       entropy_nats=results[temperature]['entropy_nats'],
-                       val_nll_before=before, val_nll_after=val_nll, by_temperature=results,
-                       epochs=results[temperature]['epochs'],
-                       seconds=time.monotonic() - started,
-                       chosen=training.get('chosen', f'temperature {temperature:g}'))
+    entry = results.get(name, {'entropy_nats': 0.0, 'epochs': 0})
+    report = FitReport(temperature=head.config.temperature,
+                       entropy_nats=entry['entropy_nats'],
+                       val_nll_before=before, val_nll_after=val_nll, by_candidate=results,
+                       epochs=entry['epochs'], seconds=time.monotonic() - started,
+                       chosen=name)
     return head, report

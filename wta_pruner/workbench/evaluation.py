@@ -99,6 +99,7 @@ class TruthBatch:
     truth: np.ndarray  # (N, T, 2)
     valid: np.ndarray  # (N, T) bool
     tracks: object
+    agent_types: Optional[np.ndarray] = None  # (N,) AgentForecast constants; None: UNKNOWN
 
     def speeds(self) -> np.ndarray:
         """Return each agent's speed (N,) at the forecast stamp (:func:`agent_speeds`)."""

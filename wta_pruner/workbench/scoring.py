@@ -181,7 +181,8 @@ def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
         if head is not None:
             from wta_pruner.pruner.em_head import HeadError, rescore
             try:
-                rescored_weights = rescore(head, positions, weights, current, headings)
+                rescored_weights = rescore(head, positions, weights, current, headings,
+                                           covariances, batch.agent_types)
             except HeadError as error:
                 counts['not_rescored'] += len(groups)
                 head_problems[str(error)] = head_problems.get(str(error), 0) + len(groups)

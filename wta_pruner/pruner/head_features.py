@@ -1,0 +1,300 @@
+"""
+What the EM head sees of each mode: message-only features, in one compiled pass.
+
+Everything comes from what a forecast message carries, per agent: the modes'
+positions and weights, their covariances when present, ``current_pose``, ``agent_type``
+and the time step. Columns come in groups (:data:`GROUPS`), in this order:
+
+- ``trajectory``: the mode at :data:`TRAJECTORY_SAMPLES` evenly spaced steps (always the
+  last) in the agent's frame (``current_pose``), divided by the head's position scale;
+- ``weight``: its log-weight centred over the agent's modes, and its rank / K;
+- ``density``: per radius r, the weight within r of its final point,
+  sum_j K w_j (1 - d_ij^2 / r^2)_+^2 (the biweight kernel: exactly zero beyond r, so
+  "within r" means what it says), in units of a uniform mode's weight;
+- ``set``: the same sum over the heavier modes only (those ranked before it), and the
+  final-point distance d to the nearest heavier mode as d / (d + scale) (1 for the top
+  mode): what greedy needs to stop keeping duplicates;
+- ``uncertainty``: whether the message has covariances, the log of sigma =
+  sqrt(sigma_x sigma_y) at the final step over the scale, and its growth
+  log(sigma_T / sigma_1) (zeros without covariances);
+- ``motion``: the agent's speed (the weighted mean first step of its modes from
+  ``current_pose``, over the time step) as log(1 + m/s), the direction of that velocity
+  in the agent's frame (sin, cos: how far the trajectory disagrees with the pose's
+  heading), the mode's first and last speeds as log(1 + m/s), and the direction of its
+  last step in the agent's frame (sin, cos);
+- ``agent_type``: one-hot UNKNOWN, VEHICLE, PEDESTRIAN, CYCLIST (others as UNKNOWN).
+
+The time step of a head is fixed (a head only runs on forecasts with its own, see
+:func:`wta_pruner.pruner.em_head.fits`), so it enters as the unit of the speeds rather
+than as a column. The kernel is compiled once by numba (cached on disk): one loop over
+agents, vectorised over modes, with no K x K temporaries. No ROS.
+"""
+
+import math
+
+import numba
+import numpy as np
+
+TRAJECTORY_SAMPLES = 6
+# A zero weight is legal input (a float32 softmax gives it) and its log is -inf; the
+# features take log-weights from this floor up, so that centring them stays finite.
+LOG_WEIGHT_FLOOR = -69.0  # log(1e-30)
+NUM_AGENT_TYPES = 4
+
+TRAJECTORY = 'trajectory'
+WEIGHT = 'weight'
+DENSITY = 'density'
+SET = 'set'
+UNCERTAINTY = 'uncertainty'
+MOTION = 'motion'
+AGENT_TYPE = 'agent_type'
+GROUPS = (TRAJECTORY, WEIGHT, DENSITY, SET, UNCERTAINTY, MOTION, AGENT_TYPE)
+# What a head of format 1 saw: the first four groups without the set features.
+FIRST_GROUPS = (TRAJECTORY, WEIGHT, DENSITY)
+
+_UNCERTAINTY_WIDTH = 3
+_MOTION_WIDTH = 7
+
+
+def group_widths(num_radii: int) -> dict:
+    """Return the number of columns of every group {name: width} for this many radii."""
+    return {TRAJECTORY: 2 * TRAJECTORY_SAMPLES, WEIGHT: 2, DENSITY: num_radii,
+            SET: num_radii + 1, UNCERTAINTY: _UNCERTAINTY_WIDTH, MOTION: _MOTION_WIDTH,
+            AGENT_TYPE: NUM_AGENT_TYPES}
+
+
+def group_columns(groups, num_radii: int) -> np.ndarray:
+    """Return the columns of the full layout that ``groups`` select, in layout order."""
+    unknown = set(groups) - set(GROUPS)
+    if unknown:
+        raise ValueError(f'unknown feature groups {sorted(unknown)}; known: {GROUPS}')
+    columns, start = [], 0
+    for name, width in group_widths(num_radii).items():
+        if name in groups:
+            columns.extend(range(start, start + width))
+        start += width
+    return np.asarray(columns, dtype=np.int64)
+
+
+def sample_steps(num_steps: int) -> np.ndarray:
+    """Return the step indices the head looks at: evenly spaced, always the last."""
+    return np.unique(np.linspace(0, num_steps - 1, TRAJECTORY_SAMPLES).round().astype(int))
+
+
+def mode_features(positions: np.ndarray, probabilities: np.ndarray, current: np.ndarray,
+                  headings: np.ndarray, radii_m, position_scale: float, step_s: float,
+                  covariances=None, agent_types=None) -> np.ndarray:
+    """
+    Return the full (N, K, F) float32 features of forecasts (N, K, T, 2) (all groups).
+
+    ``probabilities`` (N, K) need not be normalised (all-zero rows count as uniform);
+    ``current`` (N, 2) and ``headings`` (N,) are the agents' poses; ``covariances`` is
+    (N, K, T, 3) [sigma_x, sigma_y, rho] or None; ``agent_types`` (N,) or None (UNKNOWN).
+    Positions far from the origin (map coordinates) keep their precision: the offsets
+    from ``current`` are taken in float64.
+    """
+    positions = np.asarray(positions)
+    if positions.dtype not in (np.float32, np.float64):
+        positions = positions.astype(np.float64)
+    num_agents, num_modes, num_steps = positions.shape[:3]
+    if covariances is None:
+        covariances = np.zeros((0, 1, 1, 3), dtype=positions.dtype)
+    else:
+        covariances = np.asarray(covariances)
+        if covariances.dtype != positions.dtype:
+            covariances = covariances.astype(positions.dtype)
+    types = (np.zeros(num_agents, dtype=np.int64) if agent_types is None
+             else np.asarray(agent_types, dtype=np.int64).reshape(num_agents))
+    weights = normalised_weights(probabilities)
+    widths = group_widths(len(radii_m))
+    out = np.empty((num_agents, num_modes, sum(widths.values())), dtype=np.float32)
+    _features(np.ascontiguousarray(positions), weights,
+              np.ascontiguousarray(current, dtype=np.float64).reshape(num_agents, 2),
+              np.ascontiguousarray(headings, dtype=np.float64).reshape(num_agents),
+              np.ascontiguousarray(covariances), types, sample_steps(num_steps),
+              np.array([1.0 / (r * r) for r in radii_m], dtype=np.float32),
+              float(position_scale), out)
+    # The logarithms, vectorised over all modes at once (the kernel wrote their arguments).
+    logs = np.maximum(np.log(np.maximum(weights, 1e-300)), LOG_WEIGHT_FLOOR)
+    weight_column = 2 * TRAJECTORY_SAMPLES
+    out[:, :, weight_column] = logs - logs.mean(axis=1, keepdims=True)
+    motion = weight_column + sum(widths[g] for g in (WEIGHT, DENSITY, SET, UNCERTAINTY))
+    for column in (motion, motion + 3, motion + 4):
+        out[:, :, column] = np.log1p(out[:, :, column] / np.float32(step_s))
+    return out
+
+
+def compile_kernels() -> None:
+    """
+    Compile the kernel (or load it from numba's cache) for float32 and float64 input.
+
+    A node calls this when it loads a head, so that no message pays for compiling (a few
+    seconds the first time, then about a second to load).
+    """
+    for dtype in (np.float32, np.float64):
+        positions = np.zeros((1, 2, 2, 2), dtype=dtype)
+        mode_features(positions, np.ones((1, 2)), np.zeros((1, 2)), np.zeros(1), (1.0,), 1.0,
+                      0.1, np.ones((1, 2, 2, 3), dtype=dtype) * 0.5)
+
+
+def normalised_weights(probabilities: np.ndarray) -> np.ndarray:
+    """Return weights (N, K) normalised per row in float64; all-zero rows count as uniform."""
+    p = np.asarray(probabilities, dtype=np.float64)
+    total = p.sum(axis=-1, keepdims=True)
+    return np.where(total > 0, p / np.where(total > 0, total, 1.0), 1.0 / p.shape[-1])
+
+
+# Reassociation lets the sums over modes vectorise; no-NaN/no-inf are not assumed.
+_FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
+def _features(positions, weights, current, headings, covariances, agent_types, steps,
+              inverse_squared_radii, scale, out):  # pragma: no cover (compiled)
+    """
+    Fill ``out`` (N, K, F) but for the logarithms, whose arguments it holds.
+
+    The weight column and the speed columns are finished by :func:`mode_features`,
+    vectorised. The pairs of modes run in float32, branch-free over
+    all K modes in decreasing-weight ``order`` (N, K), so that they vectorise.
+    """
+    num_agents, num_modes, num_steps = positions.shape[0], positions.shape[1], \
+        positions.shape[2]
+    num_radii = inverse_squared_radii.shape[0]
+    has_covariances = covariances.shape[0] > 0
+    weight_column = 2 * TRAJECTORY_SAMPLES
+    density_column = weight_column + 2
+    set_column = density_column + num_radii
+    uncertainty_column = set_column + num_radii + 1
+    motion_column = uncertainty_column + _UNCERTAINTY_WIDTH
+    type_column = motion_column + _MOTION_WIDTH
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    log_scale = math.log(scale)
+    sorted_x = np.empty(num_modes, dtype=np.float32)
+    sorted_y = np.empty(num_modes, dtype=np.float32)
+    sorted_w = np.empty(num_modes, dtype=np.float32)
+    squared = np.empty(num_modes, dtype=np.float32)
+    ranks = np.empty(num_modes, dtype=np.int64)
+    order = np.empty(num_modes, dtype=np.int64)
+    last = num_steps - 1
+    for n in range(num_agents):
+        cos = math.cos(headings[n])
+        sin = math.sin(headings[n])
+        cx = current[n, 0]
+        cy = current[n, 1]
+        kind = agent_types[n] if 0 <= agent_types[n] < NUM_AGENT_TYPES else 0
+        # A mode's rank: the modes heavier than it, and those as heavy before it. K^2
+        # comparisons, vectorised, beat sorting 64 values.
+        for k in range(num_modes):
+            weight = weights[n, k]
+            count = 0
+            for j in range(num_modes):
+                count += (weights[n, j] > weight) | ((weights[n, j] == weight) & (j < k))
+            ranks[k] = count
+            order[count] = k
+        velocity_x = 0.0
+        velocity_y = 0.0
+        for k in range(num_modes):  # in memory order
+            i = ranks[k]
+            for index in range(TRAJECTORY_SAMPLES):
+                if index < steps.shape[0]:
+                    dx = positions[n, k, steps[index], 0] - cx
+                    dy = positions[n, k, steps[index], 1] - cy
+                    out[n, k, 2 * index] = (cos * dx + sin * dy) / scale
+                    out[n, k, 2 * index + 1] = (-sin * dx + cos * dy) / scale
+                else:  # fewer steps than samples
+                    out[n, k, 2 * index] = 0.0
+                    out[n, k, 2 * index + 1] = 0.0
+            dx = positions[n, k, last, 0] - cx
+            dy = positions[n, k, last, 1] - cy
+            sorted_x[i] = cos * dx + sin * dy
+            sorted_y[i] = -sin * dx + cos * dy
+            sorted_w[i] = weights[n, k] * num_modes
+            dx = positions[n, k, 0, 0] - cx
+            dy = positions[n, k, 0, 1] - cy
+            first_x = cos * dx + sin * dy
+            first_y = -sin * dx + cos * dy
+            velocity_x += weights[n, k] * first_x
+            velocity_y += weights[n, k] * first_y
+            out[n, k, weight_column + 1] = i / num_modes
+            if num_steps > 1:
+                dx = positions[n, k, last, 0] - positions[n, k, last - 1, 0]
+                dy = positions[n, k, last, 1] - positions[n, k, last - 1, 1]
+                end_x = cos * dx + sin * dy
+                end_y = -sin * dx + cos * dy
+            else:
+                end_x = first_x
+                end_y = first_y
+            end = math.sqrt(end_x * end_x + end_y * end_y)
+            out[n, k, motion_column + 3] = math.sqrt(first_x * first_x + first_y * first_y)
+            out[n, k, motion_column + 4] = end
+            out[n, k, motion_column + 5] = end_y / end if end > 0 else 0.0
+            out[n, k, motion_column + 6] = end_x / end if end > 0 else 1.0
+            out[n, k, uncertainty_column] = 1.0 if has_covariances else 0.0
+            if has_covariances:  # float64: a float32 sigma_x sigma_y can overflow
+                final_log = 0.5 * (math.log(float(covariances[n, k, last, 0]))
+                                   + math.log(float(covariances[n, k, last, 1])))
+                first_log = 0.5 * (math.log(float(covariances[n, k, 0, 0]))
+                                   + math.log(float(covariances[n, k, 0, 1])))
+                out[n, k, uncertainty_column + 1] = final_log - log_scale
+                out[n, k, uncertainty_column + 2] = final_log - first_log
+            else:
+                out[n, k, uncertainty_column + 1] = 0.0
+                out[n, k, uncertainty_column + 2] = 0.0
+            for index in range(NUM_AGENT_TYPES):
+                out[n, k, type_column + index] = 1.0 if index == kind else 0.0
+        speed = math.sqrt(velocity_x * velocity_x + velocity_y * velocity_y)
+        offset_sin = velocity_y / speed if speed > 0 else 0.0
+        offset_cos = velocity_x / speed if speed > 0 else 1.0
+        # Modes in decreasing weight: the heavier modes of the i-th are those before it.
+        # Whole loops over j (both orders of a pair) vectorise; one pass per pair does not.
+        for i in range(num_modes):
+            k = order[i]
+            out[n, k, motion_column] = speed
+            out[n, k, motion_column + 1] = offset_sin
+            out[n, k, motion_column + 2] = offset_cos
+            x = sorted_x[i]
+            y = sorted_y[i]
+            for j in range(num_modes):
+                squared[j] = (sorted_x[j] - x) ** 2 + (sorted_y[j] - y) ** 2
+            closest = np.float32(np.inf)
+            for j in range(i):
+                closest = min(closest, squared[j])
+            for r in range(num_radii):
+                c = inverse_squared_radii[r]
+                within = zero
+                for j in range(num_modes):
+                    t = one - squared[j] * c
+                    t = t if t > zero else zero
+                    within += sorted_w[j] * t * t
+                near_heavier = zero
+                for j in range(i):  # the heavier ones: a prefix
+                    t = one - squared[j] * c
+                    t = t if t > zero else zero
+                    near_heavier += sorted_w[j] * t * t
+                out[n, k, density_column + r] = within
+                out[n, k, set_column + r] = near_heavier
+            if i == 0:
+                out[n, k, set_column + num_radii] = 1.0
+            else:
+                distance = math.sqrt(closest)
+                out[n, k, set_column + num_radii] = distance / (distance + scale)
+
+
+def mlp_corrections(features: np.ndarray, first_weight: np.ndarray, first_bias: np.ndarray,
+                    second_weight: np.ndarray, second_bias: float) -> np.ndarray:
+    """
+    Return the two-layer MLP's output relu(x W1^T + b1) w2 + b2 per mode (N, K), float32.
+
+    ``features`` (N, K, F); ``first_weight`` (H, F) and ``first_bias`` (H,) as torch's
+    ``nn.Linear`` keeps them, ``second_weight`` (H,). Two float32 matrix products (BLAS):
+    the torch module's numbers to float32 rounding, without its per-call overhead.
+    """
+    rows = np.ascontiguousarray(features, dtype=np.float32).reshape(-1, features.shape[-1])
+    hidden = rows @ np.asarray(first_weight, dtype=np.float32).T
+    hidden += np.asarray(first_bias, dtype=np.float32)
+    np.maximum(hidden, np.float32(0.0), out=hidden)
+    out = hidden @ np.asarray(second_weight, dtype=np.float32).reshape(-1)
+    out += np.float32(second_bias)
+    return out.reshape(features.shape[:-1])
