@@ -132,7 +132,7 @@ def test_the_fit_lowers_the_validation_soft_cross_entropy(simulated_head):
     targets = torch.from_numpy(responsibilities(
         val.positions, val.probabilities, val.covariances, val.truth, val.valid,
         temperature=report.temperature))
-    new = rescore(head, val.positions, val.probabilities, val.current, val.headings)
+    new = val.rescored(head)
     before = soft_cross_entropy(torch.log(torch.from_numpy(val.probabilities)), targets)
     after = soft_cross_entropy(torch.log(torch.from_numpy(new)), targets)
     assert float(after) < float(before) - 0.01

@@ -1,17 +1,19 @@
 """A head chosen for the selection it serves: never worse than none, and says what it is for."""
 
 from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from test_robustness import CapturedNode
 import torch
 
-from wta_pruner.pruner.em_head import (HeadConfig, ProbabilityHead, rescore, save_head,
+from wta_pruner.pruner.em_head import (HeadConfig, load_head, ProbabilityHead, save_head,
                                        validation_mismatch)
 from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.em_fit import (choose_for_selection, fit_head, head_data,
-                                         selection_scores, split_by_track)
+from wta_pruner.workbench.em_fit import (choose_for_selection, feature_set_label, fit_head,
+                                         head_data, parse_feature_set, selection_scores,
+                                         split_by_track)
 from wta_pruner.workbench.simulation import SimulationConfig
 
 SIM = SimulationConfig(seed=1, duration_s=40.0)
@@ -57,8 +59,7 @@ def test_a_head_fitted_for_its_methods_is_never_worse_on_validation(data, tmp_pa
     assert [row['name'] for row in record['candidates']] == [
         'identity', 'temperature 1', 'temperature 10']
     assert record['chosen'] == report.chosen
-    after = selection_scores(val, rescore(head, val.positions, val.probabilities, val.current,
-                                          val.headings), ['greedy', 'nms'], 5, 1.0)
+    after = selection_scores(val, val.rescored(head), ['greedy', 'nms'], 5, 1.0)
     before = selection_scores(val, val.probabilities, ['greedy', 'nms'], 5, 1.0)
     for method in ('greedy', 'nms'):
         assert after[method] <= before[method] + 1e-9
@@ -67,6 +68,31 @@ def test_a_head_fitted_for_its_methods_is_never_worse_on_validation(data, tmp_pa
         assert record['validation'][method]['brier_min_fde_before'] == pytest.approx(
             before[method], rel=1e-9)
     save_head(head, str(tmp_path / 'head'))  # the record survives the file's checks
+
+
+def test_feature_sets_and_head_sizes_are_candidates_and_the_file_keeps_the_choice(data,
+                                                                                   tmp_path):
+    train, val = data
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    sets = [parse_feature_set('trajectory+weight'), parse_feature_set('all')]
+    head, report = fit_head(train, val, config, temperatures=(3.0,), epochs=3,
+                            methods=['nms'], selection_modes=5, nms_distance=1.0,
+                            progress=None, feature_sets=sets, hidden_sizes=[8, 16])
+    names = [row['name'] for row in head.config.training['candidates']]
+    assert names == ['identity'] + [f'{label}, hidden {h}, temperature 3'
+                                    for label in ('trajectory+weight', 'all') for h in (8, 16)]
+    if report.chosen != 'identity':
+        label, hidden, _ = report.chosen.split(', ')
+        assert head.config.feature_groups == parse_feature_set(label)
+        assert head.config.hidden == int(hidden.split()[1])
+    save_head(head, str(tmp_path / 'head'))
+    loaded = load_head(str(tmp_path / 'head'))
+    assert loaded.config.feature_groups == head.config.feature_groups
+    np.testing.assert_array_equal(loaded.config.columns, head.config.columns)
+    np.testing.assert_allclose(val.rescored(loaded), val.rescored(head), rtol=1e-6)
+    assert feature_set_label(parse_feature_set('weight,trajectory')) == 'trajectory+weight'
+    with pytest.raises(ValueError, match='unknown feature groups'):
+        parse_feature_set('trajectory+speed')
 
 
 def test_validation_mismatch_names_method_modes_and_distance():

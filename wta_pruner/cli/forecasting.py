@@ -365,7 +365,7 @@ ABLATION_FEATURE_SETS = (
     'trajectory+weight+density', 'trajectory+weight+density+set',
     'trajectory+weight+density+uncertainty', 'trajectory+weight+density+motion',
     'all', 'trajectory+weight+density+uncertainty+motion+agent_type')
-ABLATION_METRICS = ('brier_min_fde', 'miss_rate', 'ece', 'nll')
+ABLATION_METRICS = ('brier_min_fde', 'min_fde', 'miss', 'nll', 'ece', 'mass_within')
 
 
 def ablation_experiment(args, scene_dir: str, logs: dict, seed: int, out) -> dict:
@@ -430,8 +430,7 @@ def format_ablation(results: dict, modes: int) -> str:
         for method in methods:
             key = method if label == 'no head' else method + scoring.EM_SUFFIX
             cell = results[label].get(key, {})
-            line += [f'{cell.get(m, float("nan")):.3f}'
-                     for m in ('brier_min_fde', 'miss_rate', 'ece')]
+            line += [f'{cell.get(m, float("nan")):.3f}' for m in ('brier_min_fde', 'miss', 'ece')]
         lines.append(line)
     return (f'brier-minFDE_{modes}, miss rate and ECE of the kept modes, by head\n'
             + format_table(header, lines))

@@ -26,9 +26,8 @@ from torch import nn
 
 from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, one_line,
                                           save_checkpoint, WEIGHTS_FILE)
-from wta_pruner.pruner.head_features import (group_columns, GROUPS, mlp_corrections,
-                                             mode_features)
-from wta_pruner.pruner.weights import log_weights
+from wta_pruner.pruner.head_features import (features_and_log_weights, group_columns, GROUPS,
+                                             mlp_corrections)
 
 # Format 2: the feature groups of :mod:`.head_features` (format 1 had Gaussian densities).
 FORMAT_VERSION = 2
@@ -131,12 +130,19 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
     ``current`` (N, 2) and ``headings`` (N,) are the agents' poses (current_pose);
     ``covariances`` (N, K, T, 3) or None; ``agent_types`` (N,) or None (all UNKNOWN).
     """
-    features = mode_features(positions, probabilities, current, headings,
-                             config.density_radii_m, config.position_scale, config.step_s,
-                             covariances, agent_types)
-    if len(config.feature_groups) == len(GROUPS):
-        return features
-    return np.ascontiguousarray(features[:, :, config.columns])
+    return _features(positions, probabilities, current, headings, config, covariances,
+                     agent_types)[0]
+
+
+def _features(positions, probabilities, current, headings, config, covariances,
+              agent_types) -> tuple:
+    """Return the head's features and the log-weights (N, K) its logits start from."""
+    features, logs = features_and_log_weights(
+        positions, probabilities, current, headings, config.density_radii_m,
+        config.position_scale, config.step_s, covariances, agent_types)
+    if len(config.feature_groups) < len(GROUPS):
+        features = np.ascontiguousarray(features[:, :, config.columns])
+    return features, logs
 
 
 class ProbabilityHead(nn.Module):
@@ -223,17 +229,16 @@ def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndar
     problem = check_fits(head.config, probabilities.shape[1], positions.shape[2])
     if problem:
         raise HeadError(problem)
-    features = head_features(positions, probabilities, current, headings, head.config,
-                             covariances, agent_types)
+    features, logits = _features(positions, probabilities, current, headings, head.config,
+                                 covariances, agent_types)
     first, second = head.mlp[0], head.mlp[2]
-    corrections = mlp_corrections(features, first.weight.detach().numpy(),
-                                  first.bias.detach().numpy(),
-                                  second.weight.detach().numpy(),
-                                  float(second.bias.detach()[0]))
-    logits = log_weights(probabilities) + corrections
+    logits += mlp_corrections(features, first.weight.detach().numpy(),
+                              first.bias.detach().numpy(), second.weight.detach().numpy(),
+                              float(second.bias.detach()[0]))
     logits -= logits.max(axis=1, keepdims=True)
-    weights = np.exp(logits)
-    return weights / weights.sum(axis=1, keepdims=True)
+    np.exp(logits, out=logits)
+    logits /= logits.sum(axis=1, keepdims=True)
+    return logits
 
 
 def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

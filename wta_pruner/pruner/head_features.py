@@ -35,6 +35,8 @@ import math
 import numba
 import numpy as np
 
+from wta_pruner.pruner.weights import normalize_probabilities
+
 TRAJECTORY_SAMPLES = 6
 # A zero weight is legal input (a float32 softmax gives it) and its log is -inf; the
 # features take log-weights from this floor up, so that centring them stays finite.
@@ -84,11 +86,22 @@ def sample_steps(num_steps: int) -> np.ndarray:
 def mode_features(positions: np.ndarray, probabilities: np.ndarray, current: np.ndarray,
                   headings: np.ndarray, radii_m, position_scale: float, step_s: float,
                   covariances=None, agent_types=None) -> np.ndarray:
+    """Return the full (N, K, F) float32 features (:func:`features_and_log_weights`)."""
+    return features_and_log_weights(positions, probabilities, current, headings, radii_m,
+                                    position_scale, step_s, covariances, agent_types)[0]
+
+
+def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
+                             current: np.ndarray, headings: np.ndarray, radii_m,
+                             position_scale: float, step_s: float, covariances=None,
+                             agent_types=None) -> tuple:
     """
     Return the full (N, K, F) float32 features of forecasts (N, K, T, 2) (all groups).
 
-    ``probabilities`` (N, K) need not be normalised (all-zero rows count as uniform);
-    ``current`` (N, 2) and ``headings`` (N,) are the agents' poses; ``covariances`` is
+    Also the log of the normalised weights (N, K), float64 (-inf for a zero weight), which
+    the head's logits start from. ``probabilities`` (N, K) need not be normalised
+    (all-zero rows count as uniform); ``current`` (N, 2) and ``headings`` (N,) are the
+    agents' poses; ``covariances`` is
     (N, K, T, 3) [sigma_x, sigma_y, rho] or None; ``agent_types`` (N,) or None (UNKNOWN).
     Positions far from the origin (map coordinates) keep their precision: the offsets
     from ``current`` are taken in float64.
@@ -105,7 +118,7 @@ def mode_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
             covariances = covariances.astype(positions.dtype)
     types = (np.zeros(num_agents, dtype=np.int64) if agent_types is None
              else np.asarray(agent_types, dtype=np.int64).reshape(num_agents))
-    weights = normalised_weights(probabilities)
+    weights = normalize_probabilities(probabilities)
     widths = group_widths(len(radii_m))
     out = np.empty((num_agents, num_modes, sum(widths.values())), dtype=np.float32)
     _features(np.ascontiguousarray(positions), weights,
@@ -115,13 +128,15 @@ def mode_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
               np.array([1.0 / (r * r) for r in radii_m], dtype=np.float32),
               float(position_scale), out)
     # The logarithms, vectorised over all modes at once (the kernel wrote their arguments).
-    logs = np.maximum(np.log(np.maximum(weights, 1e-300)), LOG_WEIGHT_FLOOR)
+    with np.errstate(divide='ignore'):
+        logs = np.log(weights)
+    floored = np.maximum(logs, LOG_WEIGHT_FLOOR)
     weight_column = 2 * TRAJECTORY_SAMPLES
-    out[:, :, weight_column] = logs - logs.mean(axis=1, keepdims=True)
+    out[:, :, weight_column] = floored - floored.mean(axis=1, keepdims=True)
     motion = weight_column + sum(widths[g] for g in (WEIGHT, DENSITY, SET, UNCERTAINTY))
     for column in (motion, motion + 3, motion + 4):
         out[:, :, column] = np.log1p(out[:, :, column] / np.float32(step_s))
-    return out
+    return out, logs
 
 
 def compile_kernels() -> None:
@@ -135,13 +150,6 @@ def compile_kernels() -> None:
         positions = np.zeros((1, 2, 2, 2), dtype=dtype)
         mode_features(positions, np.ones((1, 2)), np.zeros((1, 2)), np.zeros(1), (1.0,), 1.0,
                       0.1, np.ones((1, 2, 2, 3), dtype=dtype) * 0.5)
-
-
-def normalised_weights(probabilities: np.ndarray) -> np.ndarray:
-    """Return weights (N, K) normalised per row in float64; all-zero rows count as uniform."""
-    p = np.asarray(probabilities, dtype=np.float64)
-    total = p.sum(axis=-1, keepdims=True)
-    return np.where(total > 0, p / np.where(total > 0, total, 1.0), 1.0 / p.shape[-1])
 
 
 # Reassociation lets the sums over modes vectorise; no-NaN/no-inf are not assumed.
