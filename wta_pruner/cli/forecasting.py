@@ -20,7 +20,8 @@ from wta_pruner.pruner import methods as registry
 from wta_pruner.workbench import datasets
 from wta_pruner.workbench import scoring
 
-FITTED_FOR = ('greedy', 'nms')  # the methods the heads and finetunes are chosen for
+FITTED_FOR = ('greedy', 'nms')  # the methods the finetunes are chosen for, together
+EM_METHODS = ('greedy', 'nms', 'merge')  # each gets an EM head chosen for it alone
 # Windows and agent type of the experiments' forecasters.
 ETH_UCY_SHAPE = {'history': 8, 'future': 12, 'step_s': 0.4, 'agent_type': 2}
 HIGHWAY_SHAPE = {'history': 20, 'future': 30, 'step_s': 0.1, 'agent_type': 1}
@@ -321,23 +322,37 @@ def _loads(head_dir: str) -> bool:
 
 def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out) -> dict:
     """
-    Fit the EM head on held-out forecasts of the split's val part; evaluate on the test.
+    Fit an EM head per method on held-out forecasts of the split's val part; evaluate.
 
     The forecaster trained on the train part only (early stopping on val), so its
-    forecasts of the val part are forecasts it did not train on.
+    forecasts of the val part are forecasts it did not train on. Each method of
+    :data:`EM_METHODS` gets the head ``fit-em --methods <method>`` chooses for it (as a
+    user serving that method would fit it), and its +EM row is that head's. The result
+    has ``chosen``: the candidate each method's fit kept.
     """
     from wta_pruner.cli.evaluate import evaluate_logs
     from wta_pruner.cli.fit_em import fit_em_logs
+    from wta_pruner.pruner.em_head import load_head
     val_log = os.path.join(scene_dir, 'val_forecasts_wta.mcap')
-    head_dir = os.path.join(scene_dir, 'em_head')
     if not os.path.isfile(val_log) or args.retrain:
         forecast_tracks(os.path.join(scene_dir, 'model_wta'), parts['val'], val_log, out)
-    if not _loads(head_dir) or args.retrain:
-        fit_em_logs([val_log], head_dir, modes=args.modes, nms_distance=args.nms_distance,
-                    sigma=1.0, temperatures=list(args.temperatures), val_fraction=0.2,
-                    hidden=64, epochs=30, seed=seed, out=out, methods=FITTED_FOR)
-    result = evaluate_logs([logs['wta']], head=head_dir, direct_paths=[logs['direct']],
+    result = evaluate_logs([logs['wta']], direct_paths=[logs['direct']],
                            num_modes=args.modes, nms_distance=args.nms_distance)
+    em_rows = []
+    result['chosen'] = {}
+    for method in EM_METHODS:
+        head_dir = os.path.join(scene_dir, f'em_head_{method}')
+        if not _loads(head_dir) or args.retrain:
+            fit_em_logs([val_log], head_dir, modes=args.modes, nms_distance=args.nms_distance,
+                        sigma=1.0, temperatures=list(args.temperatures), val_fraction=0.2,
+                        hidden=64, epochs=30, seed=seed, out=out, methods=[method])
+        with_head = evaluate_logs([logs['wta']], head=head_dir, num_modes=args.modes,
+                                  nms_distance=args.nms_distance, methods=[method])
+        em_rows += [row for row in with_head['rows']
+                    if row['method'].endswith(scoring.EM_SUFFIX)]
+        result['chosen'][method] = load_head(head_dir).config.training.get('chosen')
+    direct = [row for row in result['rows'] if row['method'].startswith('direct')]
+    result['rows'] = [row for row in result['rows'] if row not in direct] + em_rows + direct
     if args.finetune:
         # The paper's own EM step beside the node's: finetuned inside the forecaster on
         # the train part, chosen on val, forecasting the same test scene.
