@@ -27,9 +27,7 @@ and the time step. Columns come in groups (:data:`GROUPS`), in this order:
 The time step of a head is fixed (a head only runs on forecasts with its own, see
 :func:`wta_pruner.pruner.em_head.fits`), so it enters as the unit of the speeds rather
 than as a column. The kernel is compiled once by numba (cached on disk): one loop over
-agents, vectorised over modes, with no K x K temporaries; the agents run on numba's
-threads (all cores unless ``NUMBA_NUM_THREADS`` says fewer), each agent on one thread,
-so the numbers do not depend on how many. No ROS.
+agents, vectorised over modes, with no K x K temporaries. No ROS.
 """
 
 import math
@@ -158,15 +156,15 @@ def compile_kernels() -> None:
 _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
 
 
-@numba.njit(cache=True, nogil=True, parallel=True, fastmath=_FAST)
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def _features(positions, weights, current, headings, covariances, agent_types, steps,
               inverse_squared_radii, scale, out):  # pragma: no cover (compiled)
     """
     Fill ``out`` (N, K, F) but for the logarithms, whose arguments it holds.
 
-    The weight column and the speed columns are finished by
-    :func:`features_and_log_weights`, vectorised. The pairs of modes run in float32, in
-    decreasing-weight order, in whole loops over all K modes that vectorise.
+    The weight column and the speed columns are finished by :func:`mode_features`,
+    vectorised. The pairs of modes run in float32, branch-free over
+    all K modes in decreasing-weight ``order`` (N, K), so that they vectorise.
     """
     num_agents, num_modes, num_steps = positions.shape[0], positions.shape[1], \
         positions.shape[2]
@@ -181,14 +179,14 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
     zero = np.float32(0.0)
     one = np.float32(1.0)
     log_scale = math.log(scale)
+    sorted_x = np.empty(num_modes, dtype=np.float32)
+    sorted_y = np.empty(num_modes, dtype=np.float32)
+    sorted_w = np.empty(num_modes, dtype=np.float32)
+    squared = np.empty(num_modes, dtype=np.float32)
+    ranks = np.empty(num_modes, dtype=np.int64)
+    order = np.empty(num_modes, dtype=np.int64)
     last = num_steps - 1
-    for n in numba.prange(num_agents):  # agents are independent: any thread, same numbers
-        sorted_x = np.empty(num_modes, dtype=np.float32)
-        sorted_y = np.empty(num_modes, dtype=np.float32)
-        sorted_w = np.empty(num_modes, dtype=np.float32)
-        squared = np.empty(num_modes, dtype=np.float32)
-        ranks = np.empty(num_modes, dtype=np.int64)
-        order = np.empty(num_modes, dtype=np.int64)
+    for n in range(num_agents):
         cos = math.cos(headings[n])
         sin = math.sin(headings[n])
         cx = current[n, 0]
