@@ -162,9 +162,11 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
     """
     Fill ``out`` (N, K, F) but for the logarithms, whose arguments it holds.
 
-    The weight column and the speed columns are finished by :func:`mode_features`,
-    vectorised. The pairs of modes run in float32, branch-free over
-    all K modes in decreasing-weight ``order`` (N, K), so that they vectorise.
+    The weight column and the speed columns are finished by
+    :func:`features_and_log_weights`, vectorised. The pairs of modes run in float32, in
+    decreasing-weight order, in whole loops over all K modes that vectorise. One thread:
+    numba's parallel loop over agents made rescoring 5x slower in the bench, its threads
+    competing with BLAS's.
     """
     num_agents, num_modes, num_steps = positions.shape[0], positions.shape[1], \
         positions.shape[2]
