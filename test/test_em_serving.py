@@ -70,8 +70,7 @@ def test_a_head_fitted_for_its_methods_is_never_worse_on_validation(data, tmp_pa
     save_head(head, str(tmp_path / 'head'))  # the record survives the file's checks
 
 
-def test_feature_sets_and_head_sizes_are_candidates_and_the_file_keeps_the_choice(data,
-                                                                                   tmp_path):
+def test_feature_sets_and_head_sizes_are_candidates_and_the_file_keeps_them(data, tmp_path):
     train, val = data
     config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
     sets = [parse_feature_set('trajectory+weight'), parse_feature_set('all')]

@@ -59,7 +59,7 @@ class HeadData:
             agent_types=None if self.agent_types is None else self.agent_types[rows])
 
     def features(self, config: HeadConfig) -> np.ndarray:
-        """Compute the head's features (N, K, F) of these forecasts."""
+        """Compute what the head sees of these forecasts: (N, K, F) float32."""
         return head_features(self.positions, self.probabilities, self.current, self.headings,
                              config, self.covariances, self.agent_types)
 
