@@ -14,7 +14,8 @@ from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.em import entropy, responsibilities, trajectory_log_likelihood
+from wta_pruner.workbench.em import (clustered, entropy, responsibilities,
+                                     trajectory_log_likelihood)
 from wta_pruner.workbench.em_fit import fit_head, head_data, split_by_track
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
@@ -242,3 +243,27 @@ def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ro
                 'mass_within'):
         assert from_node[key]['mean'] == pytest.approx(computed[key]['mean'], rel=1e-4,
                                                        abs=1e-4), key
+
+
+def test_clustered_targets_go_to_the_mode_a_selection_keeps():
+    # Final points on a line: A 0 m (0.4), B 0.5 m (0.3), C 10 m (0.2), D 10.5 m (0.1).
+    positions = np.zeros((1, 4, 2, 2))
+    positions[0, :, -1, 0] = [0.0, 0.5, 10.0, 10.5]
+    probabilities = np.array([[0.4, 0.3, 0.2, 0.1]])
+    weights = np.array([[0.1, 0.6, 0.05, 0.25]])
+    np.testing.assert_allclose(clustered(weights, positions, probabilities, 1.0),
+                               [[0.7, 0.0, 0.3, 0.0]])
+    # A chain climbs to its top: G (0.2) -> F (0.3) -> E (0.5), E not within 1 m of G.
+    chain = np.zeros((1, 3, 1, 2))
+    chain[0, :, -1, 0] = [0.0, 0.9, 1.8]
+    got = clustered(np.array([[0.2, 0.3, 0.5]]), chain, np.array([[0.5, 0.3, 0.2]]), 1.0)
+    np.testing.assert_allclose(got, [[1.0, 0.0, 0.0]])
+    # Equal weights: the lower index keeps; nothing within the distance: unchanged.
+    np.testing.assert_allclose(clustered(weights, positions, np.full((1, 4), 0.25), 1.0),
+                               [[0.7, 0.0, 0.3, 0.0]])
+    np.testing.assert_allclose(clustered(weights, positions, probabilities, 0.1), weights)
+    rng = np.random.default_rng(3)
+    many = rng.dirichlet(np.ones(16), 8)
+    moved = clustered(many, rng.normal(0, 2, (8, 16, 3, 2)), rng.dirichlet(np.ones(16), 8), 1.5)
+    np.testing.assert_allclose(moved.sum(axis=1), 1.0)
+    assert (moved >= 0).all()

@@ -14,6 +14,7 @@ from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.workbench.em_fit import (choose_for_selection, feature_set_label, fit_head,
                                          head_data, parse_feature_set, selection_scores,
                                          split_by_track)
+from wta_pruner.workbench.em import entropy
 from wta_pruner.workbench.simulation import SimulationConfig
 
 SIM = SimulationConfig(seed=1, duration_s=40.0)
@@ -153,3 +154,16 @@ def test_a_malformed_validation_record_is_refused_on_load(tmp_path):
     path.write_text(json.dumps(saved))
     with pytest.raises(HeadError, match='validated_for'):
         load_head(str(tmp_path / 'head'))
+
+
+def test_the_clustered_target_trains_a_head_that_concentrates_weight(data):
+    train, val = data
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    head, _ = fit_head(train, val, config, temperatures=(3.0,), epochs=4, progress=None,
+                       target='clustered', nms_distance=1.0)
+    assert head.config.training['target'] == 'clustered'
+    # Trained to give each group's weight to one mode, it sharpens the weights.
+    before = entropy(val.probabilities / val.probabilities.sum(axis=1, keepdims=True))
+    assert entropy(val.rescored(head)).mean() < before.mean()
+    with pytest.raises(ValueError, match='target'):
+        fit_head(train, val, config, target='hard')

@@ -16,7 +16,7 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.pruner.weights import log_weights, logsumexp
+from wta_pruner.pruner.weights import log_weights, logsumexp, normalize_probabilities
 
 LOG_TWO_PI = float(np.log(2.0 * np.pi))
 
@@ -73,3 +73,34 @@ def entropy(weights: np.ndarray) -> np.ndarray:
     with np.errstate(divide='ignore', invalid='ignore'):
         terms = np.where(weights > 0, weights * np.log(weights), 0.0)
     return -terms.sum(axis=-1)
+
+
+def clustered(weights: np.ndarray, positions: np.ndarray, probabilities: np.ndarray,
+              distance_m: float) -> np.ndarray:
+    """
+    Move every mode's E-step weight to the mode a selection would keep for it: (N, K).
+
+    A mode's representative is reached by climbing from it to the heaviest mode (by the
+    forecast's own weight, ties to the lower index) whose final point lies within
+    ``distance_m`` of the current one, until no heavier mode is that close: the
+    modes NMS and greedy keep first. The target then says "keep this one of the
+    duplicates", which the head can learn from the message alone (the weight near a
+    mode among heavier ones, the distance to the nearest heavier mode), where the plain
+    E-step gives duplicates near the truth the same weight. Rows still sum to 1.
+    """
+    num_agents, num_modes = weights.shape
+    finals = positions[:, :, -1, :]
+    squared = ((finals[:, :, None, :] - finals[:, None, :, :]) ** 2).sum(axis=-1)
+    order = normalize_probabilities(probabilities)
+    # argmax over the near modes of the weight: the first of equal ones, the lower index.
+    near = np.where(squared <= distance_m * distance_m, order[:, None, :], -1.0)
+    step = np.argmax(near, axis=2)  # (N, K): one climb; a mode is near itself
+    representative = step
+    for _ in range(num_modes):  # pointer jumping: each round doubles the climb
+        jumped = np.take_along_axis(representative, representative, axis=1)
+        if np.array_equal(jumped, representative):
+            break
+        representative = jumped
+    flat = representative + num_modes * np.arange(num_agents)[:, None]
+    return np.bincount(flat.ravel(), weights=np.asarray(weights, dtype=np.float64).ravel(),
+                       minlength=num_agents * num_modes).reshape(num_agents, num_modes)

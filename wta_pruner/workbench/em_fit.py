@@ -25,11 +25,12 @@ from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHea
 from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
-from wta_pruner.workbench.em import entropy, posterior, trajectory_log_likelihood
+from wta_pruner.workbench.em import clustered, entropy, posterior, trajectory_log_likelihood
 from wta_pruner.workbench.evaluation import evaluate
 from wta_pruner.workbench.reproducible import deterministic_training
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
+TARGETS = ('posterior', 'clustered')
 
 
 @dataclass
@@ -257,7 +258,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
              selection_modes: int = 5, nms_distance: float = 1.0,
              criterion: str = 'selected', progress=sys.stderr, methods=None,
-             feature_sets=None, hidden_sizes=None) -> tuple:
+             feature_sets=None, hidden_sizes=None, target: str = 'posterior') -> tuple:
     """
     Fit the head; return (head, report). The config gets the chosen settings.
 
@@ -268,7 +269,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     validation score (``criterion``) is ``'selected'``, the NLL under the
     ``selection_modes`` modes that NMS at ``nms_distance`` keeps (:func:`selected_nll`),
     or ``'mixture'``, the NLL under all K modes; it stops each training and, without
-    ``methods``, chooses the head.
+    ``methods``, chooses the head. ``target`` is ``'posterior'``, the paper's E-step
+    responsibilities, or ``'clustered'``, the same moved to the mode a selection keeps
+    for each group of modes within ``nms_distance`` (:func:`~.em.clustered`).
 
     With ``methods`` (the selection methods the head will serve, at ``selection_modes``
     and ``nms_distance``), the head is chosen for them instead
@@ -278,6 +281,8 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     """
     if criterion not in ('selected', 'mixture'):
         raise ValueError(f"criterion must be 'selected' or 'mixture', got {criterion!r}")
+    if target not in TARGETS:
+        raise ValueError(f'target must be one of {TARGETS}, got {target!r}')
     started = time.monotonic()
     if len(train) == 0 or len(val) == 0:
         raise ValueError('need forecasts with ground truth in both train and validation')
@@ -305,6 +310,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                             config.sigma_m)
     before = score(val_log_p.numpy())
     targets = {float(t): posterior(log_p.numpy(), loglik, t) for t in temperatures}
+    if target == 'clustered':
+        targets = {t: clustered(w, train.positions, train.probabilities, nms_distance)
+                   for t, w in targets.items()}
     several = len(feature_sets) > 1 or len(hidden_sizes) > 1
     results = {}
     trained = []  # (name, head, validation score)
@@ -313,18 +321,18 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         features = all_features[:, :, columns].contiguous()
         val_features = all_val_features[:, :, columns].contiguous()
         for hidden in hidden_sizes:
-            for temperature, target in targets.items():
+            for temperature, wanted in targets.items():
                 variant = replace(config, temperature=temperature, feature_groups=groups,
                                   hidden=int(hidden))
                 head, val_nll, ran = _train_one(
-                    variant, features, log_p, torch.from_numpy(target.astype(np.float32)),
+                    variant, features, log_p, torch.from_numpy(wanted.astype(np.float32)),
                     val_features, val_log_p, score, epochs, batch_size, learning_rate,
                     patience, seed)
                 name = f'temperature {temperature:g}'
                 if several:
                     name = f'{feature_set_label(groups)}, hidden {hidden}, {name}'
                 results[name] = {'val_nll': val_nll,
-                                 'entropy_nats': float(np.mean(entropy(target))),
+                                 'entropy_nats': float(np.mean(entropy(wanted))),
                                  'epochs': ran, 'temperature': temperature,
                                  'feature_groups': list(groups), 'hidden': int(hidden)}
                 if progress is not None:
@@ -333,7 +341,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                                    f'NLL {val_nll:.3f} (before {before:.3f}), {ran} epochs\n')
                 trained.append((name, head, val_nll))
     name, head, val_nll = min(trained, key=lambda entry: entry[2])  # ties to the earlier
-    training = {'criterion': criterion, 'by_candidate': results,
+    training = {'criterion': criterion, 'target': target, 'by_candidate': results,
                 'val_nll_before': before, 'val_nll_after': val_nll,
                 'train_forecasts': len(train), 'val_forecasts': len(val)}
     if methods:
