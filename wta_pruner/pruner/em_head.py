@@ -271,7 +271,7 @@ def load_head(path: str) -> ProbabilityHead:
         if config.format_version != FORMAT_VERSION or config.feature_set != FEATURE_SET:
             raise HeadError(f'{config_path}: head format {config.format_version} / '
                             f'{config.feature_set}; this build reads {FORMAT_VERSION} / '
-                            f'{FEATURE_SET}')
+                            f'{FEATURE_SET} (fit it again with fit-em)')
         return config
     config, state = load_checkpoint(path, CONFIG_FILE, 'an EM head', make_config, HeadError)
     head = ProbabilityHead(config)
