@@ -59,6 +59,7 @@ def test_a_head_fitted_for_its_methods_is_never_worse_on_validation(data, tmp_pa
                                        'nms_distance_m': 1.0}
     assert [row['name'] for row in record['candidates']] == [
         'identity', 'temperature 1', 'temperature 10']
+    assert record['target'] in ('posterior', None)
     assert record['chosen'] == report.chosen
     after = selection_scores(val, val.rescored(head), ['greedy', 'nms'], 5, 1.0)
     before = selection_scores(val, val.probabilities, ['greedy', 'nms'], 5, 1.0)
@@ -160,10 +161,14 @@ def test_the_clustered_target_trains_a_head_that_concentrates_weight(data):
     train, val = data
     config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
     head, _ = fit_head(train, val, config, temperatures=(3.0,), epochs=4, progress=None,
-                       target='clustered', nms_distance=1.0)
+                       targets=['clustered'], nms_distance=1.0)
     assert head.config.training['target'] == 'clustered'
+    both, _ = fit_head(train, val, config, temperatures=(3.0,), epochs=1, progress=None,
+                       targets=['posterior', 'clustered'], methods=['nms'])
+    assert [row['name'] for row in both.config.training['candidates']] == [
+        'identity', 'posterior, temperature 3', 'clustered, temperature 3']
     # Trained to give each group's weight to one mode, it sharpens the weights.
     before = entropy(val.probabilities / val.probabilities.sum(axis=1, keepdims=True))
     assert entropy(val.rescored(head)).mean() < before.mean()
-    with pytest.raises(ValueError, match='target'):
-        fit_head(train, val, config, target='hard')
+    with pytest.raises(ValueError, match='targets'):
+        fit_head(train, val, config, targets=['hard'])

@@ -25,7 +25,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 sigma: float = 1.0, temperatures=None, val_fraction: float = 0.2,
                 hidden=(64,), epochs: int = 30, seed: int = 0, out=sys.stdout,
                 methods=DEFAULT_METHODS, feature_sets=('all',),
-                target: str = 'posterior') -> dict:
+                targets=('posterior', 'clustered')) -> dict:
     """Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record."""
     from wta_pruner.pruner.em_head import HeadConfig, save_head
     from wta_pruner.ros.log_data import logs_with_truth
@@ -51,7 +51,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                             epochs=epochs, seed=seed, selection_modes=modes,
                             nms_distance=nms_distance, methods=list(methods),
                             feature_sets=[parse_feature_set(f) for f in feature_sets],
-                            hidden_sizes=hidden, target=target)
+                            hidden_sizes=hidden, targets=targets)
     save_head(head, out_dir)
     training = head.config.training
     print(f'validation brier-minFDE_{modes} per candidate (NMS {nms_distance:g} m):', file=out)
@@ -72,7 +72,7 @@ def run_fit_em(args, out=sys.stdout) -> dict:
     """Run ``fit-em``."""
     return fit_em_logs(args.logs, args.out, args.modes, args.nms_distance, args.sigma,
                        args.temperatures, args.val_fraction, args.hidden, args.epochs,
-                       args.seed, out, args.methods, args.features, args.target)
+                       args.seed, out, args.methods, args.features, args.targets)
 
 
 def _feature_set(text: str) -> str:
@@ -107,10 +107,10 @@ def add_fit_em_command(sub) -> None:
                         metavar='SET',
                         help='feature sets to try: all, or groups joined by + of '
                              f'{", ".join(GROUPS)}')
-    parser.add_argument('--target', choices=TARGETS, default='posterior',
-                        help="posterior: the paper's E-step responsibilities; clustered: the "
-                             'same moved to the mode a selection keeps of each group within '
-                             '--nms-distance')
+    parser.add_argument('--targets', nargs='+', choices=TARGETS, default=list(TARGETS),
+                        help="what to train towards, each a candidate: posterior, the paper's "
+                             'E-step responsibilities; clustered, the same moved to the mode a '
+                             'selection keeps of each group within --nms-distance')
     parser.add_argument('--epochs', type=int, default=30)
     parser.add_argument('--seed', type=int, default=0)
     parser.set_defaults(func=run_fit_em)

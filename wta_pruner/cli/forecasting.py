@@ -419,11 +419,6 @@ def ablation_experiment(args, scene_dir: str, logs: dict, seed: int, out) -> dic
         print(f'ablation {label}: temperature {best:g} chosen on validation', file=out)
         if groups == parse_feature_set('all'):
             heads.update({f'all, temperature {t:g} only': fitted[t][1] for t in temperatures})
-    # The selection-aware target: the responsibilities moved to the mode NMS keeps.
-    head, _ = fit_head(train, val, config, temperatures=list(args.temperatures), epochs=30,
-                       seed=seed, selection_modes=args.modes, nms_distance=args.nms_distance,
-                       progress=None, target='clustered')
-    heads['all, clustered target'] = head
     results = {}
     for label, head in heads.items():
         folder = os.path.join(scene_dir, 'ablation', label.replace(' ', '_').replace(',', ''))

@@ -258,7 +258,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
              selection_modes: int = 5, nms_distance: float = 1.0,
              criterion: str = 'selected', progress=sys.stderr, methods=None,
-             feature_sets=None, hidden_sizes=None, target: str = 'posterior') -> tuple:
+             feature_sets=None, hidden_sizes=None, targets=('posterior',)) -> tuple:
     """
     Fit the head; return (head, report). The config gets the chosen settings.
 
@@ -269,9 +269,10 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     validation score (``criterion``) is ``'selected'``, the NLL under the
     ``selection_modes`` modes that NMS at ``nms_distance`` keeps (:func:`selected_nll`),
     or ``'mixture'``, the NLL under all K modes; it stops each training and, without
-    ``methods``, chooses the head. ``target`` is ``'posterior'``, the paper's E-step
-    responsibilities, or ``'clustered'``, the same moved to the mode a selection keeps
-    for each group of modes within ``nms_distance`` (:func:`~.em.clustered`).
+    ``methods``, chooses the head. ``targets`` are what the heads are trained towards,
+    each a candidate: ``'posterior'``, the paper's E-step responsibilities, and
+    ``'clustered'``, the same moved to the mode a selection keeps of each group of modes
+    within ``nms_distance`` (:func:`~.em.clustered`).
 
     With ``methods`` (the selection methods the head will serve, at ``selection_modes``
     and ``nms_distance``), the head is chosen for them instead
@@ -281,8 +282,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     """
     if criterion not in ('selected', 'mixture'):
         raise ValueError(f"criterion must be 'selected' or 'mixture', got {criterion!r}")
-    if target not in TARGETS:
-        raise ValueError(f'target must be one of {TARGETS}, got {target!r}')
+    targets = [targets] if isinstance(targets, str) else list(targets)
+    if not targets or any(t not in TARGETS for t in targets):
+        raise ValueError(f'targets must be some of {TARGETS}, got {targets!r}')
     started = time.monotonic()
     if len(train) == 0 or len(val) == 0:
         raise ValueError('need forecasts with ground truth in both train and validation')
@@ -309,10 +311,12 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         return selected_nll(val, np.exp(new_log_p), selection_modes, nms_distance,
                             config.sigma_m)
     before = score(val_log_p.numpy())
-    targets = {float(t): posterior(log_p.numpy(), loglik, t) for t in temperatures}
-    if target == 'clustered':
-        targets = {t: clustered(w, train.positions, train.probabilities, nms_distance)
-                   for t, w in targets.items()}
+    wanted_by = {}  # (target, temperature): the responsibilities to train towards
+    for temperature in temperatures:
+        weights = posterior(log_p.numpy(), loglik, temperature)
+        for target in targets:
+            wanted_by[target, float(temperature)] = weights if target == 'posterior' else \
+                clustered(weights, train.positions, train.probabilities, nms_distance)
     several = len(feature_sets) > 1 or len(hidden_sizes) > 1
     results = {}
     trained = []  # (name, head, validation score)
@@ -321,7 +325,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         features = all_features[:, :, columns].contiguous()
         val_features = all_val_features[:, :, columns].contiguous()
         for hidden in hidden_sizes:
-            for temperature, wanted in targets.items():
+            for (target, temperature), wanted in wanted_by.items():
                 variant = replace(config, temperature=temperature, feature_groups=groups,
                                   hidden=int(hidden))
                 head, val_nll, ran = _train_one(
@@ -329,11 +333,13 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                     val_features, val_log_p, score, epochs, batch_size, learning_rate,
                     patience, seed)
                 name = f'temperature {temperature:g}'
+                if len(targets) > 1:
+                    name = f'{target}, {name}'
                 if several:
                     name = f'{feature_set_label(groups)}, hidden {hidden}, {name}'
                 results[name] = {'val_nll': val_nll,
                                  'entropy_nats': float(np.mean(entropy(wanted))),
-                                 'epochs': ran, 'temperature': temperature,
+                                 'epochs': ran, 'temperature': temperature, 'target': target,
                                  'feature_groups': list(groups), 'hidden': int(hidden)}
                 if progress is not None:
                     progress.write(f'{name}: responsibility entropy '
@@ -341,7 +347,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                                    f'NLL {val_nll:.3f} (before {before:.3f}), {ran} epochs\n')
                 trained.append((name, head, val_nll))
     name, head, val_nll = min(trained, key=lambda entry: entry[2])  # ties to the earlier
-    training = {'criterion': criterion, 'target': target, 'by_candidate': results,
+    training = {'criterion': criterion, 'by_candidate': results,
                 'val_nll_before': before, 'val_nll_after': val_nll,
                 'train_forecasts': len(train), 'val_forecasts': len(val)}
     if methods:
@@ -366,8 +372,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         if progress is not None:
             progress.write(f'chosen for {", ".join(methods)} at M={selection_modes}: '
                            f'{name}\n')
+    entry = results.get(name, {'entropy_nats': 0.0, 'epochs': 0, 'target': None})
+    training['target'] = entry['target']  # None: the identity
     head.config.training = training
-    entry = results.get(name, {'entropy_nats': 0.0, 'epochs': 0})
     report = FitReport(temperature=head.config.temperature,
                        entropy_nats=entry['entropy_nats'],
                        val_nll_before=before, val_nll_after=val_nll, by_candidate=results,
