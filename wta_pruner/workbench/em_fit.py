@@ -269,7 +269,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     validation score (``criterion``) is ``'selected'``, the NLL under the
     ``selection_modes`` modes that NMS at ``nms_distance`` keeps (:func:`selected_nll`),
     or ``'mixture'``, the NLL under all K modes; it stops each training and, without
-    ``methods``, chooses the head. ``targets`` are what the heads are trained towards,
+    ``methods``, chooses the head (the ``'clustered'`` target stops on the validation
+    brier-minFDE_M of ``methods``, or NMS, instead). ``targets`` are what the heads are
+    trained towards,
     each a candidate: ``'posterior'``, the paper's E-step responsibilities, and
     ``'clustered'``, the same moved to the mode a selection keeps of each group of modes
     within ``nms_distance`` (:func:`~.em.clustered`).
@@ -310,6 +312,14 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
             return float(np.mean(mixture_nll(new_log_p, val_loglik)))
         return selected_nll(val, np.exp(new_log_p), selection_modes, nms_distance,
                             config.sigma_m)
+    stopping_methods = list(methods) if methods else ['nms']
+
+    def selection_score(new_log_p):
+        return float(np.mean(list(selection_scores(
+            val, np.exp(new_log_p), stopping_methods, selection_modes, nms_distance).values())))
+    # Each target stops on what it trains for: the E-step's likelihood on the NLL, the
+    # clustered target on the selection's brier-minFDE_M (its NLL only grows).
+    stopping = {'posterior': score, 'clustered': selection_score}
     before = score(val_log_p.numpy())
     wanted_by = {}  # (target, temperature): the responsibilities to train towards
     for temperature in temperatures:
@@ -328,10 +338,13 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
             for (target, temperature), wanted in wanted_by.items():
                 variant = replace(config, temperature=temperature, feature_groups=groups,
                                   hidden=int(hidden))
-                head, val_nll, ran = _train_one(
+                head, _, ran = _train_one(
                     variant, features, log_p, torch.from_numpy(wanted.astype(np.float32)),
-                    val_features, val_log_p, score, epochs, batch_size, learning_rate,
-                    patience, seed)
+                    val_features, val_log_p, stopping[target], epochs, batch_size,
+                    learning_rate, patience, seed)
+                with torch.no_grad():
+                    val_nll = score(torch.log_softmax(head(val_features, val_log_p),
+                                                      dim=1).numpy())
                 name = f'temperature {temperature:g}'
                 if len(targets) > 1:
                     name = f'{target}, {name}'
