@@ -11,10 +11,10 @@ from wta_pruner.pruner.em_head import (HeadConfig, load_head, ProbabilityHead, s
                                        validation_mismatch)
 from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench.em import entropy
 from wta_pruner.workbench.em_fit import (choose_for_selection, feature_set_label, fit_head,
                                          head_data, parse_feature_set, selection_scores,
                                          split_by_track)
-from wta_pruner.workbench.em import entropy
 from wta_pruner.workbench.simulation import SimulationConfig
 
 SIM = SimulationConfig(seed=1, duration_s=40.0)
