@@ -3,8 +3,10 @@
 
 The logs should hold forecasts the upstream model did not train on. The forecasts are
 split by track into train and validation; a head is trained for every feature set
-(``--features``), head size (``--hidden``) and temperature of the grid (early stopping
-on the validation NLL of the NMS top-M), and the one saved is
+(``--features``), head size (``--hidden``), training target (``--targets``: the E-step
+responsibilities, or the same moved to the mode a selection keeps of each group) and
+temperature of the grid (early stopping on the validation NLL of the NMS top-M, or for
+the clustered target on the methods' brier-minFDE_M), and the one saved is
 chosen for the selection methods it will serve (``--methods``, at ``--modes`` and
 ``--nms-distance``): among those heads and the identity (no change to the weights), by
 those methods' validation brier-minFDE_M, never one worse than no head for any of
