@@ -232,18 +232,52 @@ def run_seeds(args, splits: dict, shape: dict, out=sys.stdout) -> dict:
     runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out, splits, shape)
             for seed in args.seeds}
     if len(runs) > 1:
-        summary = {'seeds': list(runs),
-                   'wta_failure': scoring.seed_spread_wta({s: r[0] for s, r in runs.items()}),
-                   'em': (scoring.seed_spread({s: r[1] for s, r in runs.items()})
-                          if all(r[1] for r in runs.values()) else None)}
-        print(f'\n== spread over seeds {", ".join(map(str, runs))}', file=out)
-        print(format_seed_spread(summary), file=out)
-        path = os.path.join(args.out, 'seed_spread.json')
-        from wta_pruner.cli.evaluate import json_ready
-        with open(path, 'w', encoding='utf-8') as stream:
-            json.dump(json_ready(summary), stream, indent=2)
-        print(f'wrote {path}', file=out)
+        write_seed_spread(args.out, {s: r[0] for s, r in runs.items()},
+                          {s: r[1] for s, r in runs.items()}, out)
     return runs
+
+
+# The columns the spread over seeds reports beside brier-minFDE (seed_spread.json).
+SPREAD_METRICS = ('min_fde', 'miss', 'nll', 'ece', 'mass_within')
+
+
+def write_seed_spread(root: str, reports: dict, em_results: dict, out=sys.stdout) -> dict:
+    """
+    Print and save (``root``/seed_spread.json) the spread over seeds of saved results.
+
+    ``reports`` and ``em_results`` are {seed: wta_failure.json / em_results.json}: the
+    WTA failure's minFDE, brier-minFDE per scene, and the other metrics'
+    (:data:`SPREAD_METRICS`) spread of the mean over scenes.
+    """
+    from wta_pruner.cli.evaluate import json_ready
+    with_em = all(em_results.values())
+    summary = {'seeds': list(reports), 'wta_failure': scoring.seed_spread_wta(reports),
+               'em': scoring.seed_spread(em_results) if with_em else None,
+               'em_metrics': {key: {method: cells['average'] for method, cells in
+                                    scoring.seed_spread(em_results, key).items()}
+                              for key in SPREAD_METRICS} if with_em else None}
+    print(f'\n== spread over seeds {", ".join(map(str, reports))}', file=out)
+    print(format_seed_spread(summary), file=out)
+    path = os.path.join(root, 'seed_spread.json')
+    with open(path, 'w', encoding='utf-8') as stream:
+        json.dump(json_ready(summary), stream, indent=2)
+    print(f'wrote {path}', file=out)
+    return summary
+
+
+def seed_spread_command(args, out=sys.stdout) -> dict:
+    """Run ``seed-spread``: the spread over seeds from what earlier runs saved."""
+    reports, em_results = {}, {}
+    for seed in args.seeds:
+        folder = seed_folder(args.out, seed)
+        with open(os.path.join(folder, 'wta_failure.json'), encoding='utf-8') as stream:
+            reports[seed] = json.load(stream)
+        path = os.path.join(folder, 'em_results.json')
+        em_results[seed] = {}
+        if os.path.isfile(path):
+            with open(path, encoding='utf-8') as stream:
+                em_results[seed] = json.load(stream)
+    return write_seed_spread(args.out, reports, em_results, out)
 
 
 def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
@@ -486,6 +520,15 @@ def format_seed_spread(summary: dict) -> str:
                     '+- the mean half-width of the per-seed 95 % bootstrap CI over tracks; '
                     '"average" is the mean over scenes')
         text.append(format_table(['method'] + scenes, rows))
+    metrics = summary.get('em_metrics')
+    if metrics:
+        methods = list(next(iter(metrics.values())))
+        text.append('')
+        text.append(f'mean over scenes, then mean [min, max] over {seeds} seeds')
+        text.append(format_table(['method'] + list(metrics), [
+            [method] + [f'{metrics[key][method]["mean"]:.3f} [{metrics[key][method]["min"]:.3f}, '
+                        f'{metrics[key][method]["max"]:.3f}]' for key in metrics]
+            for method in methods]))
     return '\n'.join(text)
 
 
@@ -605,3 +648,9 @@ def add_commands(sub) -> None:
     highway.add_argument('--duration', type=float, default=600.0, help='seconds of traffic')
     shared_experiment_options(highway)
     highway.set_defaults(func=highway_experiment)
+
+    spread = sub.add_parser('seed-spread', help='the spread over seeds of what eth-ucy or '
+                            'highway runs saved (seed_spread.json), without running them')
+    spread.add_argument('--out', required=True, help='the --out of those runs')
+    spread.add_argument('--seeds', type=int, nargs='+', required=True)
+    spread.set_defaults(func=seed_spread_command)
