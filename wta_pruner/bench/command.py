@@ -37,12 +37,12 @@ def run_bench(args) -> int:
         report['kernels'] = bench_kernels(
             (1, 16) if quick else tuple(args.agents), (12,) if quick else tuple(args.steps),
             repeats=2 if quick else 5, min_seconds=0.0 if quick else 0.3, seed=args.seed,
-            log=log)
+            log=log, em_hidden=args.em_hidden)
     with tempfile.TemporaryDirectory() as folder:
         if args.transport == 'large-shm':
             report['transport_profile'] = use_large_shm_transport()
         head = os.path.join(folder, 'head')
-        make_head(head, 80)
+        make_head(head, 80, args.em_hidden)
         gc.freeze()
         if not args.skip_node:
             log('node')
@@ -99,6 +99,8 @@ def add_bench_command(sub) -> None:
                         help='agent counts N of the kernel part')
     parser.add_argument('--steps', type=int, nargs='+', default=[12, 80],
                         help='forecast steps T of the kernel part')
+    parser.add_argument('--em-hidden', type=int, default=64,
+                        help="the EM head's hidden units (fit-em --hidden)")
     parser.add_argument('--node-messages', type=int, default=100,
                         help='messages per node variant')
     parser.add_argument('--node-pause-ms', type=float, default=50.0,

@@ -57,24 +57,24 @@ def _agree(batched, reference) -> bool:
                 and np.allclose(batched.covariances, covariances, atol=1e-3))
 
 
-def make_head(folder: str, num_steps: int):
-    """Build an untrained EM head for K = 64 and ``num_steps`` and save it in ``folder``."""
+def make_head(folder: str, num_steps: int, hidden: int = 64):
+    """Build an untrained EM head for K = 64, ``num_steps`` and ``hidden``; save it."""
     from wta_pruner.pruner.em_head import HeadConfig, ProbabilityHead, save_head
     head = ProbabilityHead(HeadConfig(num_modes=NUM_INPUT, num_steps=num_steps,
-                                      step_s=STEP_S))
+                                      step_s=STEP_S, hidden=hidden))
     head.eval()
     save_head(head, folder)
     return head
 
 
 def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, seed: int,
-                  log) -> list:
+                  log, em_hidden: int = 64) -> list:
     """Time the kernels against their per-agent references and a copy of the same bytes."""
     from wta_pruner.pruner.em_head import rescore
     rows = []
     for num_steps in step_counts:
         with tempfile.TemporaryDirectory() as folder:
-            head = make_head(folder, num_steps)
+            head = make_head(folder, num_steps, em_hidden)
         for num_agents in agent_counts:
             rng = np.random.default_rng(seed + 1000 * num_steps + num_agents)
             positions, probabilities, covariances, current, headings = synthetic_forecasts(
