@@ -473,3 +473,28 @@ def test_expected_calibration_error_on_cases_of_known_calibration():
                               np.zeros((10, 1), bool)).sum() == 0.0
     value, low, high = ece_ci(overconfident, np.arange(10) // 2, num_resamples=200)
     assert value == pytest.approx(0.2) and low <= value <= high
+
+
+def test_the_seed_spread_of_saved_results(tmp_path):
+    from wta_pruner.cli.forecasting import seed_folder, SPREAD_METRICS, write_seed_spread
+    import io
+
+    def cell(mean):
+        return {'mean': mean, 'low': mean - 0.1, 'high': mean + 0.1}
+
+    def rows(offset):
+        return [{'method': method, **{key: cell(base + offset) for key in
+                                      ('brier_min_fde',) + SPREAD_METRICS}}
+                for method, base in (('greedy', 1.0), ('greedy+EM', 0.5))]
+    em = {seed: {'a': {'rows': rows(seed)}, 'b': {'rows': rows(2 * seed)}} for seed in (0, 1)}
+    wta = {seed: {scene: {m: {'min_ade': 1.0, 'min_fde': 2.0 + seed}
+                          for m in ('oracle', 'greedy', 'nms', 'merge', 'direct')}
+                  for scene in ('a', 'b')} for seed in (0, 1)}
+    summary = write_seed_spread(str(tmp_path), wta, em, io.StringIO())
+    # Seed 0: both scenes at the base; seed 1: +1 and +2, so its scene mean is +1.5.
+    assert summary['em']['greedy']['average'] == pytest.approx(
+        {'mean': 1.75, 'min': 1.0, 'max': 2.5, 'ci_half_width': 0.1})
+    assert summary['em_metrics']['ece']['greedy+EM']['max'] == pytest.approx(2.0)
+    assert summary['wta_failure']['a']['greedy']['min_fde']['max'] == 3.0
+    assert seed_folder('root', 0) == 'root' and seed_folder('root', 2).endswith('seed_2')
+    assert (tmp_path / 'seed_spread.json').is_file()
