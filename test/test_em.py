@@ -267,3 +267,9 @@ def test_clustered_targets_go_to_the_mode_a_selection_keeps():
     moved = clustered(many, rng.normal(0, 2, (8, 16, 3, 2)), rng.dirichlet(np.ones(16), 8), 1.5)
     np.testing.assert_allclose(moved.sum(axis=1), 1.0)
     assert (moved >= 0).all()
+    # Agents are independent: more than one block of agents gives the same as each alone.
+    weights = rng.dirichlet(np.ones(8), 2100)
+    paths, priors = rng.normal(0, 2, (2100, 8, 2, 2)), rng.dirichlet(np.ones(8), 2100)
+    np.testing.assert_array_equal(clustered(weights, paths, priors, 1.5), np.concatenate(
+        [clustered(weights[i:i + 700], paths[i:i + 700], priors[i:i + 700], 1.5)
+         for i in range(0, 2100, 700)]))

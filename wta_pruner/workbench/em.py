@@ -19,6 +19,7 @@ import numpy as np
 from wta_pruner.pruner.weights import log_weights, logsumexp, normalize_probabilities
 
 LOG_TWO_PI = float(np.log(2.0 * np.pi))
+CLUSTER_CHUNK = 1024  # agents per block of :func:`clustered`
 
 
 def trajectory_log_likelihood(positions: np.ndarray, covariances: Optional[np.ndarray],
@@ -89,13 +90,16 @@ def clustered(weights: np.ndarray, positions: np.ndarray, probabilities: np.ndar
     E-step gives duplicates near the truth the same weight. Rows still sum to 1.
     """
     num_agents, num_modes = weights.shape
-    finals = positions[:, :, -1, :]
-    squared = ((finals[:, :, None, :] - finals[:, None, :, :]) ** 2).sum(axis=-1)
     order = normalize_probabilities(probabilities)
-    # argmax over the near modes of the weight: the first of equal ones, the lower index.
-    near = np.where(squared <= distance_m * distance_m, order[:, None, :], -1.0)
-    step = np.argmax(near, axis=2)  # (N, K): one climb; a mode is near itself
-    representative = step
+    representative = np.empty((num_agents, num_modes), dtype=np.int64)
+    for start in range(0, num_agents, CLUSTER_CHUNK):  # bounds the (n, K, K) temporaries
+        rows = slice(start, start + CLUSTER_CHUNK)
+        finals = positions[rows, :, -1, :]
+        squared = ((finals[:, :, None, :] - finals[:, None, :, :]) ** 2).sum(axis=-1)
+        # argmax over the near modes of the weight: the first of equal ones, the lower
+        # index; a mode is near itself, so this is one climb.
+        near = np.where(squared <= distance_m * distance_m, order[rows, None, :], -1.0)
+        representative[rows] = np.argmax(near, axis=2)
     for _ in range(num_modes):  # pointer jumping: each round doubles the climb
         jumped = np.take_along_axis(representative, representative, axis=1)
         if np.array_equal(jumped, representative):
