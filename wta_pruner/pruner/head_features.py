@@ -101,8 +101,8 @@ def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
     Also the log of the normalised weights (N, K), float64 (-inf for a zero weight), which
     the head's logits start from. ``probabilities`` (N, K) need not be normalised
     (all-zero rows count as uniform); ``current`` (N, 2) and ``headings`` (N,) are the
-    agents' poses; ``covariances`` is
-    (N, K, T, 3) [sigma_x, sigma_y, rho] or None; ``agent_types`` (N,) or None (UNKNOWN).
+    agents' poses; ``covariances`` is (N, K, T, 3) [sigma_x, sigma_y, rho] or None;
+    ``agent_types`` (N,) or None (UNKNOWN).
     Positions far from the origin (map coordinates) keep their precision: the offsets
     from ``current`` are taken in float64.
     """
