@@ -203,6 +203,14 @@ def wta_report(args, out=sys.stdout) -> dict:
     return report
 
 
+def write_json(path: str, data, out=sys.stdout) -> None:
+    """Write ``data`` as indented JSON (numpy values as numbers) and say where."""
+    from wta_pruner.cli.evaluate import json_ready
+    with open(path, 'w', encoding='utf-8') as stream:
+        json.dump(json_ready(data), stream, indent=2)
+    print(f'wrote {path}', file=out)
+
+
 def seed_folder(root: str, seed: int) -> str:
     """Return where one seed's models, logs and JSON go: seed 0 in ``root`` itself."""
     return root if seed == 0 else os.path.join(root, f'seed_{seed}')
@@ -249,7 +257,6 @@ def write_seed_spread(root: str, reports: dict, em_results: dict, out=sys.stdout
     WTA failure's minFDE, brier-minFDE per scene, and the other metrics'
     (:data:`SPREAD_METRICS`) spread of the mean over scenes.
     """
-    from wta_pruner.cli.evaluate import json_ready
     with_em = all(em_results.values())
     summary = {'seeds': list(reports), 'wta_failure': scoring.seed_spread_wta(reports),
                'em': scoring.seed_spread(em_results) if with_em else None,
@@ -258,10 +265,7 @@ def write_seed_spread(root: str, reports: dict, em_results: dict, out=sys.stdout
                               for key in SPREAD_METRICS} if with_em else None}
     print(f'\n== spread over seeds {", ".join(map(str, reports))}', file=out)
     print(format_seed_spread(summary), file=out)
-    path = os.path.join(root, 'seed_spread.json')
-    with open(path, 'w', encoding='utf-8') as stream:
-        json.dump(json_ready(summary), stream, indent=2)
-    print(f'wrote {path}', file=out)
+    write_json(os.path.join(root, 'seed_spread.json'), summary, out)
     return summary
 
 
@@ -318,29 +322,21 @@ def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
             print(f'\n== ablation, {scene}, seed {seed}', file=out)
             print(format_ablation(ablations[scene], args.modes), file=out)
     print(format_wta_reports(reports), file=out)
-    path = os.path.join(folder, 'wta_failure.json')
-    with open(path, 'w', encoding='utf-8') as stream:
-        json.dump(reports, stream, indent=2)
-    print(f'wrote {path}', file=out)
+    write_json(os.path.join(folder, 'wta_failure.json'), reports, out)
     if em_results:
-        from wta_pruner.cli.evaluate import format_evaluation, json_ready
+        from wta_pruner.cli.evaluate import format_evaluation
         for scene, result in em_results.items():
             print(f'\n== {scene}, seed {seed}', file=out)
             print(format_evaluation(result), file=out)
         print(f'\n== average over scenes, seed {seed}', file=out)
         print(format_scene_average(em_results), file=out)
-        path = os.path.join(folder, 'em_results.json')
-        with open(path, 'w', encoding='utf-8') as stream:
-            json.dump(json_ready(em_results), stream, indent=2)
-        print(f'wrote {path}', file=out)
+        write_json(os.path.join(folder, 'em_results.json'), em_results, out)
     if ablations:
         average = average_ablations(ablations)
         print(f'\n== ablation, average over {len(ablations)} scenes, seed {seed}', file=out)
         print(format_ablation(average, args.modes), file=out)
-        path = os.path.join(folder, 'ablation.json')
-        with open(path, 'w', encoding='utf-8') as stream:
-            json.dump({'by_scene': ablations, 'average': average}, stream, indent=2)
-        print(f'wrote {path}', file=out)
+        write_json(os.path.join(folder, 'ablation.json'),
+                   {'by_scene': ablations, 'average': average}, out)
     return reports, em_results
 
 
