@@ -16,7 +16,7 @@ them. head.json records what it was validated for, with the scores before and af
 import argparse
 import sys
 
-from wta_pruner.cli.tables import format_table
+from wta_pruner.cli.tables import format_candidates
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import GREEDY, NMS
 
@@ -57,9 +57,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     save_head(head, out_dir)
     training = head.config.training
     print(f'validation brier-minFDE_{modes} per candidate (NMS {nms_distance:g} m):', file=out)
-    print(format_table(['candidate'] + list(methods),
-                       [[row['name']] + [f'{row["brier_min_fde"][m]:.3f}' for m in methods]
-                        for row in training['candidates']]), file=out)
+    print(format_candidates(training['candidates'], methods), file=out)
     print(f'chosen: {report.chosen}, never worse than no head for {", ".join(methods)} on '
           f'validation; validation NLL under the NMS top-{modes} '
           f'{report.val_nll_before:.3f} -> {report.val_nll_after:.3f}; '

@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.cli.tables import format_table
+from wta_pruner.cli.tables import format_candidates, format_table
 from wta_pruner.pruner import methods as registry
 from wta_pruner.workbench import datasets
 from wta_pruner.workbench import scoring
@@ -124,9 +124,7 @@ def finetune_model(model, parts: dict, out_dir: str, methods, modes: int = 5,
                                            nms_distance, temperatures, em_hidden, epochs,
                                            seed)
     save_model(tuned, out_dir, {'finetune': record})
-    print(format_table(['candidate'] + list(methods),
-                       [[row['name']] + [f'{row["brier_min_fde"][m]:.3f}' for m in methods]
-                        for row in record['candidates']]), file=out)
+    print(format_candidates(record['candidates'], methods), file=out)
     print(f'chosen: {record["chosen"]}; saved {out_dir}', file=out)
     return record
 

@@ -18,3 +18,10 @@ def format_table(header: Sequence[str], rows: Sequence[Sequence[str]], left: int
                          for index, (cell, width) in enumerate(zip(cells, widths))).rstrip()
     return '\n'.join([join(lines[0]), '  '.join('-' * w for w in widths)]
                      + [join(line) for line in lines[1:]])
+
+
+def format_candidates(candidates: Sequence[dict], methods: Sequence[str]) -> str:
+    """Lay out a fit's candidates ({name, brier_min_fde: {method: score}}) per method."""
+    return format_table(['candidate'] + list(methods),
+                        [[row['name']] + [f'{row["brier_min_fde"][m]:.3f}' for m in methods]
+                         for row in candidates])

@@ -11,7 +11,7 @@ zero.
 
 It is trained in torch with the soft cross-entropy -sum_k w_k log p'_k against the
 E-step responsibilities w (:mod:`wta_pruner.workbench.em`); the node runs the same
-weights in a compiled float32 forward pass (:func:`rescore`), to float32 precision the
+weights without torch, in float32 numpy (:func:`rescore`), to float32 precision the
 torch module's. No ROS.
 """
 
@@ -130,12 +130,12 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
     ``current`` (N, 2) and ``headings`` (N,) are the agents' poses (current_pose);
     ``covariances`` (N, K, T, 3) or None; ``agent_types`` (N,) or None (all UNKNOWN).
     """
-    return _features(positions, probabilities, current, headings, config, covariances,
-                     agent_types)[0]
+    return _inputs(positions, probabilities, current, headings, config, covariances,
+                   agent_types)[0]
 
 
-def _features(positions, probabilities, current, headings, config, covariances,
-              agent_types) -> tuple:
+def _inputs(positions, probabilities, current, headings, config, covariances,
+            agent_types) -> tuple:
     """Return the head's features and the log-weights (N, K) its logits start from."""
     features, logs = features_and_log_weights(
         positions, probabilities, current, headings, config.density_radii_m,
@@ -223,14 +223,15 @@ def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndar
     """
     Return the head's weights (N, K), rows summing to 1; HeadError if K or T differ.
 
-    The compiled forward pass (:func:`~wta_pruner.pruner.head_features.mlp_corrections`)
-    with the module's weights: the torch module's result to float32 precision.
+    The features from the compiled kernel, then the MLP as two float32 matrix products
+    (:func:`~wta_pruner.pruner.head_features.mlp_corrections`) with the module's weights:
+    the torch module's result to float32 precision.
     """
     problem = check_fits(head.config, probabilities.shape[1], positions.shape[2])
     if problem:
         raise HeadError(problem)
-    features, logits = _features(positions, probabilities, current, headings, head.config,
-                                 covariances, agent_types)
+    features, logits = _inputs(positions, probabilities, current, headings, head.config,
+                               covariances, agent_types)
     first, second = head.mlp[0], head.mlp[2]
     logits += mlp_corrections(features, first.weight.detach().numpy(),
                               first.bias.detach().numpy(), second.weight.detach().numpy(),

@@ -481,11 +481,11 @@ def _rescored(head, positions: np.ndarray, probabilities: np.ndarray,
     from wta_pruner.pruner.em_head import rescore
     done = np.zeros(len(fitting), dtype=bool)
     # All rows fit in the usual case: views, not copies of megabytes of paths.
-    rows = slice(None) if fitting.all() else fitting
+    fit = slice(None) if fitting.all() else fitting
     try:
-        new = rescore(head, positions[rows], probabilities[rows], poses[rows, :2],
-                      _headings(poses[rows]),
-                      None if covariances is None else covariances[rows], types[rows])
+        new = rescore(head, positions[fit], probabilities[fit], poses[fit, :2],
+                      _headings(poses[fit]),
+                      None if covariances is None else covariances[fit], types[fit])
     except Exception as error:  # a bug in the head must cost the agents their rescoring only
         errors.append(('rescore', error))
         return probabilities, done

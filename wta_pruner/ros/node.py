@@ -793,8 +793,9 @@ def run_node(make_node, program: str, args=None) -> int:
 def prepare_process() -> None:
     """Set up the node's process: allocator thresholds, one torch thread."""
     keep_freed_memory()
-    # The EM head is a small MLP: a second torch thread gains nothing on it and competes
-    # with DDS for the cores. Read when torch is first imported (when a head is loaded).
+    # The EM head is a small MLP: a second thread (torch's when it loads a head, BLAS's
+    # for its forward pass, both read this) gains little on it and competes with DDS
+    # for the cores.
     os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 

@@ -271,10 +271,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     or ``'mixture'``, the NLL under all K modes; it stops each training and, without
     ``methods``, chooses the head (the ``'clustered'`` target stops on the validation
     brier-minFDE_M of ``methods``, or NMS, instead). ``targets`` are what the heads are
-    trained towards,
-    each a candidate: ``'posterior'``, the paper's E-step responsibilities, and
-    ``'clustered'``, the same moved to the mode a selection keeps of each group of modes
-    within ``nms_distance`` (:func:`~.em.clustered`).
+    trained towards, each a candidate: ``'posterior'``, the paper's E-step
+    responsibilities, and ``'clustered'``, the same moved to the mode a selection keeps of
+    each group of modes within ``nms_distance`` (:func:`~.em.clustered`).
 
     With ``methods`` (the selection methods the head will serve, at ``selection_modes``
     and ``nms_distance``), the head is chosen for them instead
