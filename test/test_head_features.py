@@ -7,7 +7,7 @@ import torch
 from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHead, rescore)
 from wta_pruner.pruner.head_features import (group_columns, group_widths, GROUPS,
                                              mode_features, sample_steps)
-from wta_pruner.pruner.weights import log_weights
+from wta_pruner.pruner.weights import log_weights, normalize_probabilities
 
 RADII = (0.5, 1.0, 2.0, 4.0)
 
@@ -170,3 +170,42 @@ def test_compiled_rescoring_is_the_torch_module_to_float32_precision():
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-7)
     np.testing.assert_allclose(got.sum(axis=1), 1.0, rtol=1e-12)
     assert np.all(got[0, :5] == 0.0)
+
+
+def test_rescoring_follows_every_change_of_the_weights():
+    # The node's forward pass keeps the weights out of torch between calls; an optimizer
+    # step, a load_state_dict and a subset of the feature groups must all show through.
+    rng = np.random.default_rng(12)
+    positions, probabilities, current, headings, covs, types = random_case(
+        rng, count=4, modes=16, steps=12)
+    for groups in (GROUPS, ('trajectory', 'set', 'motion')):
+        config = HeadConfig(num_modes=16, num_steps=12, feature_groups=groups)
+        head = ProbabilityHead(config)
+        head.eval()
+
+        def torch_weights():
+            features = head_features(positions, probabilities, current, headings, config,
+                                     covs, types)
+            with torch.no_grad():
+                logits = head(torch.from_numpy(features),
+                              torch.from_numpy(log_weights(probabilities).astype(np.float32)))
+            return torch.softmax(logits, dim=1).double().numpy()
+
+        def ours():
+            return rescore(head, positions, probabilities, current, headings, covs, types)
+        np.testing.assert_allclose(ours(), normalize_probabilities(probabilities), rtol=1e-5)
+        optimizer = torch.optim.SGD(head.parameters(), lr=0.5)
+        for parameter in head.parameters():
+            parameter.grad = torch.full_like(parameter, -0.1)
+        optimizer.step()
+        stepped = ours()
+        assert not np.allclose(stepped, normalize_probabilities(probabilities), atol=1e-3)
+        np.testing.assert_allclose(stepped, torch_weights(), rtol=1e-4, atol=1e-7)
+        other = ProbabilityHead(config)
+        torch.manual_seed(3)
+        for parameter in other.parameters():
+            torch.nn.init.normal_(parameter, std=0.3)
+        head.load_state_dict(other.state_dict())
+        loaded = ours()
+        assert not np.allclose(loaded, stepped, atol=1e-3)
+        np.testing.assert_allclose(loaded, torch_weights(), rtol=1e-4, atol=1e-7)

@@ -26,8 +26,8 @@ from torch import nn
 
 from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, one_line,
                                           save_checkpoint, WEIGHTS_FILE)
-from wta_pruner.pruner.head_features import (features_and_log_weights, group_columns, GROUPS,
-                                             mlp_corrections)
+from wta_pruner.pruner.head_features import (features_and_log_weights, first_layer_matrix,
+                                             group_columns, GROUPS, mlp_corrections)
 
 # Format 2: the feature groups of :mod:`.head_features` (format 1 had Gaussian densities).
 FORMAT_VERSION = 2
@@ -135,13 +135,20 @@ def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
 
 
 def _inputs(positions, probabilities, current, headings, config, covariances,
-            agent_types) -> tuple:
-    """Return the head's features and the log-weights (N, K) its logits start from."""
+            agent_types, bias_column: bool = False) -> tuple:
+    """
+    Return the head's features and the log-weights (N, K) its logits start from.
+
+    With ``bias_column``, the features end in a column of ones (for :func:`rescore`).
+    """
     features, logs = features_and_log_weights(
         positions, probabilities, current, headings, config.density_radii_m,
-        config.position_scale, config.step_s, covariances, agent_types)
+        config.position_scale, config.step_s, covariances, agent_types, bias_column)
     if len(config.feature_groups) < len(GROUPS):
-        features = np.ascontiguousarray(features[:, :, config.columns])
+        columns = config.columns
+        if bias_column:
+            columns = np.append(columns, features.shape[2] - 1)
+        features = np.ascontiguousarray(features[:, :, columns])
     return features, logs
 
 
@@ -231,15 +238,34 @@ def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndar
     if problem:
         raise HeadError(problem)
     features, logits = _inputs(positions, probabilities, current, headings, head.config,
-                               covariances, agent_types)
-    first, second = head.mlp[0], head.mlp[2]
-    logits += mlp_corrections(features, first.weight.detach().numpy(),
-                              first.bias.detach().numpy(), second.weight.detach().numpy(),
-                              float(second.bias.detach()[0]))
+                               covariances, agent_types, bias_column=True)
+    logits += mlp_corrections(features, *_serving_weights(head))
     logits -= logits.max(axis=1, keepdims=True)
     np.exp(logits, out=logits)
     logits /= logits.sum(axis=1, keepdims=True)
     return logits
+
+
+def _serving_weights(head: ProbabilityHead) -> tuple:
+    """
+    Return the head's weights as :func:`mlp_corrections` takes them, cached on the head.
+
+    Reading them out of torch costs about 50 us a call; the cache holds while the
+    parameters are the same tensors at the same version (torch counts every in-place
+    change, an optimizer step or a ``load_state_dict`` among them).
+    """
+    first, second = head.mlp[0], head.mlp[2]
+    parameters = (first.weight, first.bias, second.weight, second.bias)
+    versions = tuple(p._version for p in parameters)
+    cached = getattr(head, '_serving_cache', None)
+    if (cached is None or cached[1] != versions
+            or any(a is not b for a, b in zip(cached[0], parameters))):
+        weight, bias, second_weight, second_bias = (p.detach().numpy() for p in parameters)
+        cached = (parameters, versions, (first_layer_matrix(weight, bias),
+                                         second_weight.astype(np.float32).reshape(-1),
+                                         float(second_bias[0])))
+        head._serving_cache = cached
+    return cached[2]
 
 
 def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

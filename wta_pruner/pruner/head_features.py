@@ -30,6 +30,7 @@ than as a column. The kernel is compiled once by numba (cached on disk): one loo
 agents, vectorised over modes, with no K x K temporaries. No ROS.
 """
 
+import functools
 import math
 
 import numba
@@ -78,9 +79,13 @@ def group_columns(groups, num_radii: int) -> np.ndarray:
     return np.asarray(columns, dtype=np.int64)
 
 
+@functools.lru_cache(maxsize=64)
 def sample_steps(num_steps: int) -> np.ndarray:
     """Return the step indices the head looks at: evenly spaced, always the last."""
-    return np.unique(np.linspace(0, num_steps - 1, TRAJECTORY_SAMPLES).round().astype(int))
+    # Cached (read-only): every rescoring asks, and building it costs as much as 30 us.
+    steps = np.unique(np.linspace(0, num_steps - 1, TRAJECTORY_SAMPLES).round().astype(int))
+    steps.setflags(write=False)
+    return steps
 
 
 def mode_features(positions: np.ndarray, probabilities: np.ndarray, current: np.ndarray,
@@ -94,7 +99,7 @@ def mode_features(positions: np.ndarray, probabilities: np.ndarray, current: np.
 def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
                              current: np.ndarray, headings: np.ndarray, radii_m,
                              position_scale: float, step_s: float, covariances=None,
-                             agent_types=None) -> tuple:
+                             agent_types=None, bias_column: bool = False) -> tuple:
     """
     Return the full (N, K, F) float32 features of forecasts (N, K, T, 2) (all groups).
 
@@ -104,7 +109,8 @@ def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
     agents' poses; ``covariances`` is (N, K, T, 3) [sigma_x, sigma_y, rho] or None;
     ``agent_types`` (N,) or None (UNKNOWN).
     Positions far from the origin (map coordinates) keep their precision: the offsets
-    from ``current`` are taken in float64.
+    from ``current`` are taken in float64. With ``bias_column`` the features get one more
+    column of ones at the end (F + 1), so that a layer's bias rides in its matrix product.
     """
     positions = np.asarray(positions)
     if positions.dtype not in (np.float32, np.float64):
@@ -120,22 +126,15 @@ def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
              else np.asarray(agent_types, dtype=np.int64).reshape(num_agents))
     weights = normalize_probabilities(probabilities)
     widths = group_widths(len(radii_m))
-    out = np.empty((num_agents, num_modes, sum(widths.values())), dtype=np.float32)
+    out = np.empty((num_agents, num_modes, sum(widths.values()) + bool(bias_column)),
+                   dtype=np.float32)
+    logs = np.empty((num_agents, num_modes), dtype=np.float64)
     _features(np.ascontiguousarray(positions), weights,
               np.ascontiguousarray(current, dtype=np.float64).reshape(num_agents, 2),
               np.ascontiguousarray(headings, dtype=np.float64).reshape(num_agents),
               np.ascontiguousarray(covariances), types, sample_steps(num_steps),
               np.array([1.0 / (r * r) for r in radii_m], dtype=np.float32),
-              float(position_scale), out)
-    # The logarithms, vectorised over all modes at once (the kernel wrote their arguments).
-    with np.errstate(divide='ignore'):
-        logs = np.log(weights)
-    floored = np.maximum(logs, LOG_WEIGHT_FLOOR)
-    weight_column = 2 * TRAJECTORY_SAMPLES
-    out[:, :, weight_column] = floored - floored.mean(axis=1, keepdims=True)
-    motion = weight_column + sum(widths[g] for g in (WEIGHT, DENSITY, SET, UNCERTAINTY))
-    for column in (motion, motion + 3, motion + 4):
-        out[:, :, column] = np.log1p(out[:, :, column] / np.float32(step_s))
+              float(position_scale), float(step_s), out, logs)
     return out, logs
 
 
@@ -158,13 +157,12 @@ _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def _features(positions, weights, current, headings, covariances, agent_types, steps,
-              inverse_squared_radii, scale, out):  # pragma: no cover (compiled)
+              inverse_squared_radii, scale, step_s, out, logs):  # pragma: no cover (compiled)
     """
-    Fill ``out`` (N, K, F) but for the logarithms, whose arguments it holds.
+    Fill ``out`` (N, K, F) and the log-weights ``logs`` (N, K) (-inf for a zero weight).
 
-    The weight column and the speed columns are finished by
-    :func:`features_and_log_weights`, vectorised. The pairs of modes run in float32, in
-    decreasing-weight order, in whole loops over all K modes that vectorise. One thread:
+    The pairs of modes run in float32, in decreasing-weight order, each pair once, in
+    loops over the heavier modes that vectorise. One thread:
     numba's parallel loop over agents made rescoring 5x slower in the bench, its threads
     competing with BLAS's.
     """
@@ -185,6 +183,8 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
     sorted_y = np.empty(num_modes, dtype=np.float32)
     sorted_w = np.empty(num_modes, dtype=np.float32)
     squared = np.empty(num_modes, dtype=np.float32)
+    lighter = np.empty((num_radii, num_modes), dtype=np.float32)
+    heavier = np.empty((num_radii, num_modes), dtype=np.float32)
     ranks = np.empty(num_modes, dtype=np.int64)
     order = np.empty(num_modes, dtype=np.int64)
     last = num_steps - 1
@@ -205,6 +205,7 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
             order[count] = k
         velocity_x = 0.0
         velocity_y = 0.0
+        floored_sum = 0.0
         for k in range(num_modes):  # in memory order
             i = ranks[k]
             for index in range(TRAJECTORY_SAMPLES):
@@ -227,6 +228,8 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
             first_y = -sin * dx + cos * dy
             velocity_x += weights[n, k] * first_x
             velocity_y += weights[n, k] * first_y
+            logs[n, k] = math.log(weights[n, k]) if weights[n, k] > 0.0 else -np.inf
+            floored_sum += max(logs[n, k], LOG_WEIGHT_FLOOR)
             out[n, k, weight_column + 1] = i / num_modes
             if num_steps > 1:
                 dx = positions[n, k, last, 0] - positions[n, k, last - 1, 0]
@@ -237,16 +240,18 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
                 end_x = first_x
                 end_y = first_y
             end = math.sqrt(end_x * end_x + end_y * end_y)
-            out[n, k, motion_column + 3] = math.sqrt(first_x * first_x + first_y * first_y)
-            out[n, k, motion_column + 4] = end
+            out[n, k, motion_column + 3] = math.log1p(
+                math.sqrt(first_x * first_x + first_y * first_y) / step_s)
+            out[n, k, motion_column + 4] = math.log1p(end / step_s)
             out[n, k, motion_column + 5] = end_y / end if end > 0 else 0.0
             out[n, k, motion_column + 6] = end_x / end if end > 0 else 1.0
             out[n, k, uncertainty_column] = 1.0 if has_covariances else 0.0
             if has_covariances:  # float64: a float32 sigma_x sigma_y can overflow
-                final_log = 0.5 * (math.log(float(covariances[n, k, last, 0]))
-                                   + math.log(float(covariances[n, k, last, 1])))
-                first_log = 0.5 * (math.log(float(covariances[n, k, 0, 0]))
-                                   + math.log(float(covariances[n, k, 0, 1])))
+                # (The product of two float32 values cannot overflow float64.)
+                final_log = 0.5 * math.log(float(covariances[n, k, last, 0])
+                                           * float(covariances[n, k, last, 1]))
+                first_log = 0.5 * math.log(float(covariances[n, k, 0, 0])
+                                           * float(covariances[n, k, 0, 1]))
                 out[n, k, uncertainty_column + 1] = final_log - log_scale
                 out[n, k, uncertainty_column + 2] = final_log - first_log
             else:
@@ -254,11 +259,22 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
                 out[n, k, uncertainty_column + 2] = 0.0
             for index in range(NUM_AGENT_TYPES):
                 out[n, k, type_column + index] = 1.0 if index == kind else 0.0
+            for column in range(type_column + NUM_AGENT_TYPES, out.shape[2]):
+                out[n, k, column] = 1.0  # the bias column, when asked for
         speed = math.sqrt(velocity_x * velocity_x + velocity_y * velocity_y)
         offset_sin = velocity_y / speed if speed > 0 else 0.0
         offset_cos = velocity_x / speed if speed > 0 else 1.0
+        speed = math.log1p(speed / step_s)
+        # The log-weights, floored so that a zero weight stays finite, centred per agent.
+        floored_mean = floored_sum / num_modes
+        for k in range(num_modes):
+            out[n, k, weight_column] = max(logs[n, k], LOG_WEIGHT_FLOOR) - floored_mean
         # Modes in decreasing weight: the heavier modes of the i-th are those before it.
-        # Whole loops over j (both orders of a pair) vectorise; one pass per pair does not.
+        # Each pair once (j < i): its kernel value adds to i's heavier sum and to j's
+        # sum over lighter modes; the density is heavier + own + lighter.
+        for r in range(num_radii):
+            for j in range(num_modes):
+                lighter[r, j] = zero
         for i in range(num_modes):
             k = order[i]
             out[n, k, motion_column] = speed
@@ -266,44 +282,58 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
             out[n, k, motion_column + 2] = offset_cos
             x = sorted_x[i]
             y = sorted_y[i]
-            for j in range(num_modes):
-                squared[j] = (sorted_x[j] - x) ** 2 + (sorted_y[j] - y) ** 2
+            w_i = sorted_w[i]
             closest = np.float32(np.inf)
+            for j in range(i):
+                squared[j] = (sorted_x[j] - x) ** 2 + (sorted_y[j] - y) ** 2
             for j in range(i):
                 closest = min(closest, squared[j])
             for r in range(num_radii):
                 c = inverse_squared_radii[r]
-                within = zero
-                for j in range(num_modes):
-                    t = one - squared[j] * c
-                    t = t if t > zero else zero
-                    within += sorted_w[j] * t * t
                 near_heavier = zero
-                for j in range(i):  # the heavier ones: a prefix
+                for j in range(i):
                     t = one - squared[j] * c
                     t = t if t > zero else zero
-                    near_heavier += sorted_w[j] * t * t
-                out[n, k, density_column + r] = within
+                    t = t * t
+                    near_heavier += sorted_w[j] * t
+                    lighter[r, j] += w_i * t
+                heavier[r, i] = near_heavier
                 out[n, k, set_column + r] = near_heavier
             if i == 0:
                 out[n, k, set_column + num_radii] = 1.0
             else:
                 distance = math.sqrt(closest)
                 out[n, k, set_column + num_radii] = distance / (distance + scale)
+        for i in range(num_modes):
+            k = order[i]
+            for r in range(num_radii):
+                out[n, k, density_column + r] = heavier[r, i] + sorted_w[i] + lighter[r, i]
 
 
-def mlp_corrections(features: np.ndarray, first_weight: np.ndarray, first_bias: np.ndarray,
-                    second_weight: np.ndarray, second_bias: float) -> np.ndarray:
+def first_layer_matrix(first_weight: np.ndarray, first_bias: np.ndarray) -> np.ndarray:
+    """
+    Return [W1^T; b1] (F + 1, H) float32, C-ordered, for :func:`mlp_corrections`.
+
+    ``first_weight`` (H, F) and ``first_bias`` (H,) as torch's ``nn.Linear`` keeps them.
+    """
+    return np.ascontiguousarray(np.vstack([np.asarray(first_weight, dtype=np.float32).T,
+                                           np.asarray(first_bias, dtype=np.float32)[None]]))
+
+
+def mlp_corrections(features: np.ndarray, first_layer: np.ndarray, second_weight: np.ndarray,
+                    second_bias: float) -> np.ndarray:
     """
     Return the two-layer MLP's output relu(x W1^T + b1) w2 + b2 per mode (N, K), float32.
 
-    ``features`` (N, K, F); ``first_weight`` (H, F) and ``first_bias`` (H,) as torch's
-    ``nn.Linear`` keeps them, ``second_weight`` (H,). Two float32 matrix products (BLAS):
-    the torch module's numbers to float32 rounding, without its per-call overhead.
+    ``features`` (N, K, F + 1) end in the column of ones (``bias_column`` of
+    :func:`features_and_log_weights`) and ``first_layer`` is
+    :func:`first_layer_matrix`, so the first bias comes with the product instead of a
+    pass of its own over the (N K, H) hidden units; ``second_weight`` (H,). Two float32
+    matrix products (BLAS): the torch module's numbers to float32 rounding, without its
+    per-call overhead.
     """
     rows = np.ascontiguousarray(features, dtype=np.float32).reshape(-1, features.shape[-1])
-    hidden = rows @ np.asarray(first_weight, dtype=np.float32).T
-    hidden += np.asarray(first_bias, dtype=np.float32)
+    hidden = rows @ first_layer
     np.maximum(hidden, np.float32(0.0), out=hidden)
     out = hidden @ np.asarray(second_weight, dtype=np.float32).reshape(-1)
     out += np.float32(second_bias)
