@@ -209,3 +209,18 @@ def test_rescoring_follows_every_change_of_the_weights():
         loaded = ours()
         assert not np.allclose(loaded, stepped, atol=1e-3)
         np.testing.assert_allclose(loaded, torch_weights(), rtol=1e-4, atol=1e-7)
+
+
+def test_huge_float32_sigmas_give_finite_uncertainty_features():
+    # sigma_x sigma_y = 6e40 overflows float32; the kernel must take the product wide.
+    rng = np.random.default_rng(13)
+    positions, probabilities, current, headings, covs, types = random_case(
+        rng, count=2, modes=8, steps=5)
+    covs[..., :2] = 2e20
+    covs[1, :, -1, :2] = 3e38  # near float32's largest
+    got = mode_features(positions.astype(np.float32), probabilities, current, headings,
+                        RADII, 2.0, 0.1, covs.astype(np.float32), types)
+    expected = direct_features(positions, probabilities, current, headings, RADII, 2.0, 0.1,
+                               covs.astype(np.float32).astype(np.float64), types)
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, expected, rtol=2e-5, atol=2e-5)

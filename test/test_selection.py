@@ -254,3 +254,37 @@ def test_no_agents_give_an_empty_selection(method):
                     method=method, num_modes=3)
     assert result.positions.shape == (0, 3, 3, 2) and result.probabilities.shape == (0, 3)
     assert result.covariances.shape == (0, 3, 3, 3)
+
+
+def test_merge_of_huge_float32_sigmas_is_the_float64_merge():
+    # Squares of sigma 2e20 overflow float32: the moments are taken in float64, and the
+    # merged sigma (which fits float32) comes back finite and equal to the wide merge.
+    rng = np.random.default_rng(23)
+    positions, probabilities, covariances = random_batch(rng, num_agents=3, num_input=12)
+    covariances[..., :2] = rng.uniform(1e20, 2e20, covariances[..., :2].shape)
+    narrow = select(positions.astype(np.float32), probabilities,
+                    covariances.astype(np.float32), method='merge', num_modes=3)
+    wide = select(positions.astype(np.float32).astype(np.float64), probabilities,
+                  covariances.astype(np.float32).astype(np.float64), method='merge',
+                  num_modes=3)
+    assert np.isfinite(narrow.covariances).all()
+    np.testing.assert_array_equal(narrow.assignment, wide.assignment)
+    np.testing.assert_allclose(narrow.covariances, wide.covariances, rtol=1e-5)
+    assert narrow.covariances[..., :2].min() > 1e20
+
+
+def test_merge_beyond_float32_range_gives_float64_covariances():
+    # sigma_x 3e38 on every mode plus a spread of 3e38 m: the merged sigma_x, 3.7e38,
+    # is past float32's largest (3.4e38), so every agent's covariances come in float64.
+    positions = np.zeros((2, 3, 1, 2), dtype=np.float32)
+    positions[0, 1, 0, 0] = 3e38
+    positions[0, 2, 0, 0] = -3e38
+    covariances = np.full((2, 3, 1, 3), 0.5, dtype=np.float32)
+    covariances[0, :, :, 0] = 3e38
+    covariances[..., 2] = 0.0
+    result = select(positions, np.array([[0.5, 0.25, 0.25]] * 2), covariances,
+                    method='merge', num_modes=1)
+    assert result.covariances.dtype == np.float64
+    np.testing.assert_allclose(result.covariances[0, 0, 0, 0],
+                               np.sqrt(np.float64(3e38) ** 2 * 1.5), rtol=1e-6)
+    np.testing.assert_allclose(result.covariances[1, 0, 0], [0.5, 0.5, 0.0])

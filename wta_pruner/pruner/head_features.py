@@ -248,10 +248,10 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
             out[n, k, uncertainty_column] = 1.0 if has_covariances else 0.0
             if has_covariances:  # float64: a float32 sigma_x sigma_y can overflow
                 # (The product of two float32 values cannot overflow float64.)
-                final_log = 0.5 * math.log(float(covariances[n, k, last, 0])
-                                           * float(covariances[n, k, last, 1]))
-                first_log = 0.5 * math.log(float(covariances[n, k, 0, 0])
-                                           * float(covariances[n, k, 0, 1]))
+                final_log = 0.5 * math.log(np.float64(covariances[n, k, last, 0])
+                                           * np.float64(covariances[n, k, last, 1]))
+                first_log = 0.5 * math.log(np.float64(covariances[n, k, 0, 0])
+                                           * np.float64(covariances[n, k, 0, 1]))
                 out[n, k, uncertainty_column + 1] = final_log - log_scale
                 out[n, k, uncertainty_column + 2] = final_log - first_log
             else:

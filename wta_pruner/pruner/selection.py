@@ -7,8 +7,9 @@ Every function works on a batch of agents that share K (modes) and T (steps):
 - ``probabilities``: (N, K) float, non-negative mixture weights (any scale).
 - ``covariances``: None, or (N, K, T, 3) float as [sigma_x, sigma_y, rho] per step.
 
-Loops run over the M output modes or over merge iterations, never over agents or the
-K input modes. The methods are registered, and called, in :mod:`wta_pruner.pruner.methods`.
+In numpy, loops run over the M output modes, never over agents or the K input modes;
+merging's iterations and merged moments are compiled loops (:mod:`.merge_kernels`). The
+methods are registered, and called, in :mod:`wta_pruner.pruner.methods`.
 """
 
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from wta_pruner.pruner.merge_kernels import kmeans_step, merged_moments
 from wta_pruner.pruner.weights import normalize_probabilities
 
 
@@ -77,10 +79,6 @@ def final_points(positions: np.ndarray) -> tuple:
     return np.ascontiguousarray(finals[:, :, 0]), np.ascontiguousarray(finals[:, :, 1])
 
 
-# Bounds of a merged covariance (sigma > 0, -1 < rho < 1 in float32, as inputs must be).
-SIGMA_FLOOR = 1e-18  # metres; its square is still a normal float32
-RHO_LIMIT = 1.0 - 1e-6  # the largest |rho| published, < 1 in float32
-
 _SUPPRESSED = -1.0  # NMS scores: below every weight, above every picked mode
 _PICKED = -2.0
 
@@ -137,29 +135,6 @@ def nms_indices(positions: np.ndarray, probabilities: np.ndarray, num_modes: int
     return picks
 
 
-def _assign_to_centres(final_x: np.ndarray, final_y: np.ndarray,
-                       centre_finals: np.ndarray) -> tuple:
-    """
-    Nearest centre (N, K) by final-waypoint distance, ties to the lower centre.
-
-    Also returns the squared distances, laid out (M, N, K): the minimum over centres is
-    then an elementwise pass, where an argmin over a short last axis is not.
-    """
-    squared = final_x - centre_finals[:, :, 0].T[:, :, None]
-    dy = final_y - centre_finals[:, :, 1].T[:, :, None]
-    squared *= squared
-    dy *= dy
-    squared += dy
-    # The first centre at the minimum distance, as argmin would pick it: each centre at
-    # the minimum scores M - m, and the best score is the lowest m. Minima and maxima
-    # over the first axis are elementwise passes; argmin and argmax over it are not.
-    num_centres = squared.shape[0]
-    scores = np.arange(num_centres, 0, -1, dtype=np.min_scalar_type(num_centres))[:, None, None]
-    at_minimum = (squared == squared.min(axis=0)).view(np.uint8)  # broadcasts to the dtype
-    nearest = num_centres - (at_minimum * scores).max(axis=0).astype(np.int64)
-    return nearest, squared
-
-
 def _flat_index(indices: np.ndarray, row_length: int) -> np.ndarray:
     """
     Flat positions, in a raveled (N, ``row_length``) array, of the (N, M) ``indices``.
@@ -170,154 +145,12 @@ def _flat_index(indices: np.ndarray, row_length: int) -> np.ndarray:
     return (indices + (np.arange(indices.shape[0]) * row_length)[:, None]).ravel()
 
 
-def _cluster_counts(assignment: np.ndarray, num_clusters: int) -> np.ndarray:
-    """Members per cluster (N, M)."""
-    return np.bincount(_flat_index(assignment, num_clusters),
-                       minlength=assignment.shape[0] * num_clusters).reshape(-1, num_clusters)
-
-
-def _refill_empty_clusters(assignment: np.ndarray, distances: np.ndarray,
-                           num_clusters: int) -> np.ndarray:
-    """
-    Give every empty cluster the mode farthest from its own centre; distances (M, N, K).
-
-    Only modes of clusters with more than one member move, so refilling one cluster
-    never empties another. The mode moved is the farthest by final-waypoint distance,
-    ties to the lowest index (the scikit-learn relocation rule).
-    """
-    counts = _cluster_counts(assignment, num_clusters)
-    if counts.size == 0 or counts.min() > 0:  # the usual case: nothing to refill, no copy
-        return assignment
-    assignment = assignment.copy()
-    num_agents = assignment.shape[0]
-    rows = np.arange(num_agents)
-    own_distance = np.take_along_axis(distances, assignment[None], axis=0)[0]
-    for cluster in range(num_clusters):
-        empty = counts[:, cluster] == 0
-        if not empty.any():
-            continue
-        movable = np.take_along_axis(counts, assignment, axis=1) > 1
-        score = np.where(movable, own_distance, -np.inf)
-        mover = score.argmax(axis=1)
-        agents = rows[empty]
-        movers = mover[empty]
-        counts[agents, assignment[agents, movers]] -= 1
-        counts[agents, cluster] = 1
-        assignment[agents, movers] = cluster
-        own_distance[agents, movers] = 0.0
-    return assignment
-
-
-def _cluster_final_means(weights: np.ndarray, assignment: np.ndarray, final_x: np.ndarray,
-                         final_y: np.ndarray, num_clusters: int) -> np.ndarray:
-    """
-    Weighted mean final point of every cluster (N, M, 2), by bincount over all agents.
-
-    A cluster whose members all have zero weight averages them uniformly, as
-    :func:`_cluster_weights` does; no cluster is empty after the refill.
-    """
-    index = _flat_index(assignment, num_clusters)
-    size = assignment.shape[0] * num_clusters
-    flat_weights = weights.ravel()
-    mass = np.bincount(index, flat_weights, minlength=size)
-    sums = [np.bincount(index, flat_weights * values.ravel(), minlength=size)
-            for values in (final_x, final_y)]
-    massless = mass <= 0.0
-    if massless.any():
-        counts = np.bincount(index, minlength=size)
-        uniform = [np.bincount(index, values.ravel(), minlength=size)
-                   for values in (final_x, final_y)]
-        sums = [np.where(massless, u, s) for u, s in zip(uniform, sums)]
-        mass = np.where(massless, counts, mass)
-    means = np.stack(sums, axis=-1) / np.where(mass > 0.0, mass, 1.0)[:, None]
-    return means.reshape(-1, num_clusters, 2)
-
-
-def _cluster_weights(weights: np.ndarray, assignment: np.ndarray, num_clusters: int,
-                     dtype=np.float64) -> tuple:
-    """
-    Per-cluster normalised member weights (N, K, M) in ``dtype`` and cluster masses (N, M).
-
-    A non-empty cluster whose members all have zero weight averages them uniformly.
-    """
-    index = _flat_index(assignment, num_clusters)
-    size = assignment.shape[0] * num_clusters
-    mass = np.bincount(index, weights.ravel(), minlength=size)
-    counts = np.bincount(index, minlength=size)
-    own_mass, own_count = mass[index], counts[index]
-    massless = own_mass <= 0.0
-    own = np.where(massless, 1.0 / own_count,
-                   weights.ravel() / np.where(massless, 1.0, own_mass))
-    member_weights = np.zeros(assignment.shape + (num_clusters,), dtype=dtype)
-    np.put_along_axis(member_weights, assignment[:, :, None],
-                      own.reshape(assignment.shape)[:, :, None], axis=2)
-    return member_weights, mass.reshape(-1, num_clusters)
-
-
 def covariance_matrices(covariances: np.ndarray) -> tuple:
     """Split [sigma_x, sigma_y, rho] into the entries (xx, yy, xy) of each 2x2 matrix."""
     sigma_x = covariances[..., 0].astype(np.float64)
     sigma_y = covariances[..., 1].astype(np.float64)
     rho = covariances[..., 2].astype(np.float64)
     return sigma_x * sigma_x, sigma_y * sigma_y, rho * sigma_x * sigma_y
-
-
-def covariance_parameters(xx: np.ndarray, yy: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """
-    Inverse of :func:`covariance_matrices`: (..., 3) as [sigma_x, sigma_y, rho].
-
-    In the dtype of the inputs. The result is a valid covariance as the messages define
-    it: sigma at least :data:`SIGMA_FLOOR` (a variance can underflow to 0) and |rho| at
-    most :data:`RHO_LIMIT` (modes far apart give correlations that round to +-1). Each
-    channel is computed whole and contiguous and interleaved once at the end: numpy is
-    several times slower per element writing into one channel of an interleaved array.
-    """
-    sigma_x = np.sqrt(np.maximum(xx, SIGMA_FLOOR * SIGMA_FLOOR))
-    sigma_y = np.sqrt(np.maximum(yy, SIGMA_FLOOR * SIGMA_FLOOR))
-    scale = sigma_x * sigma_y
-    rho = np.zeros_like(scale)  # where the product of the sigmas underflows
-    np.divide(xy, scale, out=rho, where=scale > 0.0)
-    np.clip(rho, -RHO_LIMIT, RHO_LIMIT, out=rho)
-    return np.stack([sigma_x, sigma_y, rho], axis=-1)
-
-
-def _weighted_rows(member_weights: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Sum_k w_km values_k for values (N, K, ...): (N, M, ...), one batched BLAS matmul."""
-    num_agents, num_input = values.shape[:2]
-    flat = values.reshape(num_agents, num_input, int(np.prod(values.shape[2:])))  # N may be 0
-    merged = np.matmul(member_weights.transpose(0, 2, 1), flat)
-    return merged.reshape((num_agents, member_weights.shape[2]) + values.shape[2:])
-
-
-def _moment_matched_covariances(positions: np.ndarray, covariances: np.ndarray,
-                                member_weights: np.ndarray, centres: np.ndarray,
-                                assignment: np.ndarray) -> np.ndarray:
-    """
-    Covariance of each cluster's mixture: members' covariances plus their spread.
-
-    Sigma_m = sum_k w_km Sigma_k + sum_k w_km d_k d_k^T with d_k = y_k - c_m, per step.
-    Every mode belongs to one cluster, so its spread is taken about its own centre: one
-    (N, K, T) pass, like sum_k w_km y_k y_k^T - c_m c_m^T, but without that form's
-    cancellation, which float32 could not afford far from the origin. Computed in the
-    dtype of ``member_weights`` and returned in it as [sigma_x, sigma_y, rho].
-    """
-    dtype = member_weights.dtype
-    # numpy is fast on whole contiguous arrays and several times slower per element on
-    # one channel of an interleaved one: square all channels at once ([sigma_x^2,
-    # sigma_y^2, rho^2]), overwrite the third, and keep the spread terms apart, adding
-    # them channel by channel only on the small (N, M, T) results, in one dtype.
-    terms = np.square(covariances, dtype=dtype)
-    np.multiply(covariances[..., 0], covariances[..., 1], out=terms[..., 2])
-    terms[..., 2] *= covariances[..., 2]
-    spread = _gather(centres, assignment)
-    np.subtract(positions, spread, out=spread)
-    cross = spread[..., 0] * spread[..., 1]
-    np.square(spread, out=spread)
-    own = _weighted_rows(member_weights, terms)
-    spread = _weighted_rows(member_weights, spread)
-    cross = _weighted_rows(member_weights, cross)
-    return covariance_parameters(own[..., 0] + spread[..., 0], own[..., 1] + spread[..., 1],
-                                 own[..., 2] + cross)
 
 
 def merge_modes(positions: np.ndarray, weights: np.ndarray,
@@ -340,66 +173,55 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
 
     Only final points decide assignments, and a centre's final point is the weighted
     mean of its members' final points, so the iterations run on final points alone and
-    whole trajectories are averaged once, for the final assignment, in the dtype of
-    ``positions`` (float32 stays float32).
+    whole trajectories are averaged once, for the final assignment. Both are compiled
+    loops (:mod:`.merge_kernels`), accumulated in float64; the results come back in the
+    dtype of ``positions`` (float32 stays float32).
 
     Returns (centres (N, M, T, 2), masses (N, M), covariances (N, M, T, 3) or None,
     assignment (N, K) or None, iterations run).
     """
+    num_agents, num_input = weights.shape
     num_clusters = seed_indices.shape[1]
     final_x, final_y = final_points(positions) if finals is None else finals
-    rows = np.arange(positions.shape[0])[:, None]
+    weights = np.ascontiguousarray(weights, dtype=np.float64)
+    rows = np.arange(num_agents)[:, None]
     centre_finals = np.stack([final_x[rows, seed_indices], final_y[rows, seed_indices]], -1)
-    assignment = None
-    iterations = 0
+    assignment = np.zeros((num_agents, num_input), dtype=np.int64)
     # Agents whose assignment still changes. One that did not change is at a fixed
-    # point (same assignment, same centres) and stays there, so it drops out.
-    active = np.arange(positions.shape[0])
-    active_x, active_y, active_weights = final_x, final_y, weights
+    # point (same assignment, same centres) and drops out.
+    active = np.ones(num_agents, dtype=bool)
+    iterations = 0
     while iterations < max_iterations and not (should_stop is not None and should_stop()):
-        new_assignment, distances = _assign_to_centres(active_x, active_y,
-                                                       centre_finals[active])
-        new_assignment = _refill_empty_clusters(new_assignment, distances, num_clusters)
-        if assignment is None:
-            assignment = new_assignment
-        else:
-            changed = (new_assignment != assignment[active]).any(axis=1)
-            if not changed.any():
-                break
-            if not changed.all():
-                active, new_assignment = active[changed], new_assignment[changed]
-                active_x, active_y = active_x[changed], active_y[changed]
-                active_weights = active_weights[changed]
-            assignment[active] = new_assignment
-        centre_finals[active] = _cluster_final_means(active_weights, new_assignment, active_x,
-                                                     active_y, num_clusters)
+        changed = kmeans_step(final_x, final_y, weights, centre_finals, assignment, active,
+                              iterations == 0)
+        if iterations > 0 and changed == 0:
+            break
         iterations += 1
-    if assignment is None:
+    if iterations == 0:
         seeds_covariances = _gather(covariances, seed_indices)
         dtype = np.result_type(positions.dtype, np.float32)  # as merged covariances have
         return (_gather(positions, seed_indices), _gather(weights, seed_indices),
                 None if seeds_covariances is None else seeds_covariances.astype(dtype),
                 None, 0)
     dtype = np.result_type(positions.dtype, np.float32)
-    member_weights, mass = _cluster_weights(weights, assignment, num_clusters, dtype)
-    positions = positions.astype(dtype, copy=False)
-    centres = _weighted_rows(member_weights, positions)
+    if positions.dtype not in (np.float32, np.float64):
+        positions = positions.astype(dtype)
+    num_steps = positions.shape[2]
+    centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)
+    mass = np.empty((num_agents, num_clusters), dtype=np.float64)
+    merged = np.empty((num_agents, num_clusters, num_steps, 3), dtype=np.float64)
+    no_covariances = np.zeros((0, 1, 1, 3), dtype=positions.dtype)
+    merged_moments(np.ascontiguousarray(positions),
+                   no_covariances if covariances is None else np.ascontiguousarray(
+                       covariances, dtype=positions.dtype),
+                   weights, assignment, centres, mass, merged)
     merged_covariances = None
     if covariances is not None:
-        merged_covariances = _moment_matched_covariances(positions, covariances,
-                                                         member_weights, centres, assignment)
-        overflowed = ~np.isfinite(merged_covariances).all(axis=(1, 2, 3))
-        if dtype != np.float64 and overflowed.any():
-            # Squares of huge sigmas or spreads overflow float32 (sigma 1e20 is valid
-            # input): those agents again in float64, the result in float64 for all.
-            wide_weights, _ = _cluster_weights(weights[overflowed], assignment[overflowed],
-                                               num_clusters, np.float64)
-            wide_positions = positions[overflowed].astype(np.float64)
-            merged_covariances = merged_covariances.astype(np.float64)
-            merged_covariances[overflowed] = _moment_matched_covariances(
-                wide_positions, covariances[overflowed].astype(np.float64), wide_weights,
-                _weighted_rows(wide_weights, wide_positions), assignment[overflowed])
-    return centres, mass, merged_covariances, assignment, iterations
+        # In the dtype of the positions, unless a value does not fit it (sigma beyond
+        # float32's range): then float64 for every agent, one dtype per result.
+        narrow = merged.astype(dtype)
+        merged_covariances = narrow if np.isfinite(narrow).all() else merged
+    return centres.astype(dtype), mass, merged_covariances, assignment, iterations
 
 
 def _check_inputs(positions, probabilities, covariances, num_modes) -> None:

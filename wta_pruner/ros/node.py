@@ -49,6 +49,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, requested_method
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
+from wta_pruner.pruner.merge_kernels import compile_kernels as compile_merge_kernels
 from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
@@ -332,6 +333,7 @@ class PrunerNodeCore:
     """
 
     def _init_core(self, clock) -> None:
+        compile_merge_kernels()  # here, not in the first message's latency
         self._processing_clock = clock
         self._costs = CostModel()
         self._head = self._pending_head = None
