@@ -48,8 +48,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, requested_method
-from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.merge_kernels import compile_kernels as compile_merge_kernels
+from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
