@@ -140,15 +140,17 @@ def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
 
 def compile_kernels() -> None:
     """
-    Compile the kernel (or load it from numba's cache) for float32 and float64 input.
+    Compile the kernels (or load them from numba's cache): features, the MLP's last layer.
 
     A node calls this when it loads a head, so that no message pays for compiling (a few
     seconds the first time, then about a second to load).
     """
     for dtype in (np.float32, np.float64):
         positions = np.zeros((1, 2, 2, 2), dtype=dtype)
-        mode_features(positions, np.ones((1, 2)), np.zeros((1, 2)), np.zeros(1), (1.0,), 1.0,
-                      0.1, np.ones((1, 2, 2, 3), dtype=dtype) * 0.5)
+        features = mode_features(positions, np.ones((1, 2)), np.zeros((1, 2)), np.zeros(1),
+                                 (1.0,), 1.0, 0.1, np.ones((1, 2, 2, 3), dtype=dtype) * 0.5)
+    mlp_corrections(features, np.zeros((features.shape[-1], 1), dtype=np.float32),
+                    np.zeros(1, dtype=np.float32), 0.0)
 
 
 # Reassociation lets the sums over modes vectorise; no-NaN/no-inf are not assumed.
@@ -195,12 +197,13 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
         cy = current[n, 1]
         kind = agent_types[n] if 0 <= agent_types[n] < NUM_AGENT_TYPES else 0
         # A mode's rank: the modes heavier than it, and those as heavy before it. K^2
-        # comparisons, vectorised, beat sorting 64 values.
+        # comparisons, vectorised (int32 counts: twice the lanes), beat sorting 64 values.
         for k in range(num_modes):
             weight = weights[n, k]
-            count = 0
+            count = np.int32(0)
             for j in range(num_modes):
-                count += (weights[n, j] > weight) | ((weights[n, j] == weight) & (j < k))
+                count += np.int32((weights[n, j] > weight)
+                                  | ((weights[n, j] == weight) & (j < k)))
             ranks[k] = count
             order[count] = k
         velocity_x = 0.0
@@ -240,9 +243,10 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
                 end_x = first_x
                 end_y = first_y
             end = math.sqrt(end_x * end_x + end_y * end_y)
-            out[n, k, motion_column + 3] = math.log1p(
-                math.sqrt(first_x * first_x + first_y * first_y) / step_s)
-            out[n, k, motion_column + 4] = math.log1p(end / step_s)
+            # log(1 + s), not log1p: half the cost, off by at most 1e-16 (the rounding of 1 + s).
+            out[n, k, motion_column + 3] = math.log(
+                1.0 + math.sqrt(first_x * first_x + first_y * first_y) / step_s)
+            out[n, k, motion_column + 4] = math.log(1.0 + end / step_s)
             out[n, k, motion_column + 5] = end_y / end if end > 0 else 0.0
             out[n, k, motion_column + 6] = end_x / end if end > 0 else 1.0
             out[n, k, uncertainty_column] = 1.0 if has_covariances else 0.0
@@ -328,13 +332,26 @@ def mlp_corrections(features: np.ndarray, first_layer: np.ndarray, second_weight
     ``features`` (N, K, F + 1) end in the column of ones (``bias_column`` of
     :func:`features_and_log_weights`) and ``first_layer`` is
     :func:`first_layer_matrix`, so the first bias comes with the product instead of a
-    pass of its own over the (N K, H) hidden units; ``second_weight`` (H,). Two float32
-    matrix products (BLAS): the torch module's numbers to float32 rounding, without its
-    per-call overhead.
+    pass of its own over the (N K, H) hidden units; ``second_weight`` (H,). The first
+    layer is one float32 matrix product (BLAS), the ReLU and the second layer one
+    compiled pass over the hidden units: the torch module's numbers to float32
+    rounding, without its per-call overhead.
     """
     rows = np.ascontiguousarray(features, dtype=np.float32).reshape(-1, features.shape[-1])
     hidden = rows @ first_layer
-    np.maximum(hidden, np.float32(0.0), out=hidden)
-    out = hidden @ np.asarray(second_weight, dtype=np.float32).reshape(-1)
-    out += np.float32(second_bias)
+    out = np.empty(hidden.shape[0], dtype=np.float32)
+    _relu_dot(hidden, np.ascontiguousarray(second_weight, dtype=np.float32).reshape(-1),
+              np.float32(second_bias), out)
     return out.reshape(features.shape[:-1])
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_FAST)
+def _relu_dot(hidden, weight, bias, out):  # pragma: no cover (compiled)
+    """Set out_i = sum_h relu(hidden_ih) weight_h + bias: one read of the hidden units."""
+    zero = np.float32(0.0)
+    for i in range(hidden.shape[0]):
+        total = zero
+        for h in range(hidden.shape[1]):
+            value = hidden[i, h]
+            total += (value if value > zero else zero) * weight[h]
+        out[i] = total + bias
