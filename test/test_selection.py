@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from wta_pruner.bench.reference import reference_select
+from wta_pruner.bench.settings import MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_KEPT
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.selection import (covariance_matrices, greedy_indices, merge_modes,
                                          nms_indices)
@@ -288,3 +290,28 @@ def test_merge_beyond_float32_range_gives_float64_covariances():
     np.testing.assert_allclose(result.covariances[0, 0, 0, 0],
                                np.sqrt(np.float64(3e38) ** 2 * 1.5), rtol=1e-6)
     np.testing.assert_allclose(result.covariances[1, 0, 0], [0.5, 0.5, 0.0])
+
+
+@pytest.mark.parametrize('seed', range(4))
+def test_merge_equals_the_per_agent_reference_on_random_cases(seed):
+    # The compiled K-means against a plain per-agent numpy version of the same algorithm
+    # (the bench's reference), with stacked modes (empty clusters to refill), zero
+    # weights and ties in the mix; float32 and float64.
+    rng = np.random.default_rng(40 + seed)
+    positions, probabilities, covariances = random_batch(rng, num_agents=9, num_steps=5)
+    positions[1, 10:30] = positions[1, 0]  # twenty copies of one path
+    probabilities[2, ::2] = 0.0
+    probabilities[3] = 1.0 / 64  # all tied
+    positions[4] *= 0.01  # everything within the NMS distance
+    for dtype in (np.float64, np.float32):
+        result = select(positions.astype(dtype), probabilities, covariances.astype(dtype),
+                        method='merge', num_modes=NUM_KEPT, nms_distance=NMS_DISTANCE_M,
+                        merge_max_iterations=MERGE_ITERATIONS)
+        expected = reference_select(positions.astype(dtype), probabilities,
+                                    covariances.astype(dtype), 'merge')
+        tolerance = 1e-9 if dtype == np.float64 else 2e-5
+        np.testing.assert_allclose(result.positions, expected[0], rtol=tolerance,
+                                   atol=tolerance)
+        np.testing.assert_allclose(result.probabilities, expected[1], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(result.covariances, expected[2], rtol=tolerance,
+                                   atol=tolerance)
