@@ -315,3 +315,16 @@ def test_merge_equals_the_per_agent_reference_on_random_cases(seed):
         np.testing.assert_allclose(result.probabilities, expected[1], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(result.covariances, expected[2], rtol=tolerance,
                                    atol=tolerance)
+
+
+def test_merge_keeps_huge_float64_sigmas_beside_float32_positions():
+    # Covariances wider than the positions are read wide: sigma 1e100 is not float32.
+    positions = np.zeros((1, 3, 2, 2), dtype=np.float32)
+    positions[0, 2] = 50.0
+    covariances = np.full((1, 3, 2, 3), 1e100)
+    covariances[..., 2] = 0.0
+    result = select(positions, np.array([[0.5, 0.3, 0.2]]), covariances, method='merge',
+                    num_modes=2, nms_distance=5.0)
+    assert result.covariances.dtype == np.float64
+    np.testing.assert_allclose(result.covariances[0, :, :, :2], 1e100, rtol=1e-12)
+    assert result.positions.dtype == np.float32

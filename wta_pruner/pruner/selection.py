@@ -204,16 +204,16 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
                 None if seeds_covariances is None else seeds_covariances.astype(dtype),
                 None, 0)
     dtype = np.result_type(positions.dtype, np.float32)
-    if positions.dtype not in (np.float32, np.float64):
-        positions = positions.astype(dtype)
+    # The kernel reads positions and covariances in one dtype, float32 or float64 (the
+    # wider of the two: float64 covariances are not narrowed, a huge sigma would be lost).
+    read_as = dtype if covariances is None else np.result_type(dtype, covariances.dtype)
     num_steps = positions.shape[2]
     centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)
     mass = np.empty((num_agents, num_clusters), dtype=np.float64)
     merged = np.empty((num_agents, num_clusters, num_steps, 3), dtype=np.float64)
-    no_covariances = np.zeros((0, 1, 1, 3), dtype=positions.dtype)
-    merged_moments(np.ascontiguousarray(positions),
-                   no_covariances if covariances is None else np.ascontiguousarray(
-                       covariances, dtype=positions.dtype),
+    merged_moments(np.ascontiguousarray(positions, dtype=read_as),
+                   np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
+                   else np.ascontiguousarray(covariances, dtype=read_as),
                    weights, assignment, centres, mass, merged)
     merged_covariances = None
     if covariances is not None:
