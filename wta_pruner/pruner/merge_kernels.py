@@ -38,7 +38,8 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active,
     for the agents whose assignment changed (all active ones on the ``first``
     iteration); an agent whose assignment did not change is at a fixed point and is
     marked inactive. A cluster whose members all have zero weight averages them
-    uniformly.
+    uniformly. With K >= M no cluster stays empty; with fewer modes than clusters
+    (which the methods never merge) the empty ones keep their centres.
     """
     num_agents, num_input = final_x.shape
     num_clusters = centres.shape[1]
@@ -76,6 +77,8 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active,
             for k in range(num_input):
                 if counts[new[k]] > 1 and (mover < 0 or own[k] > own[mover]):
                     mover = k
+            if mover < 0:  # fewer modes than clusters (K < M): nothing to move
+                continue
             counts[new[mover]] -= 1
             counts[m] = 1
             new[mover] = m
@@ -104,7 +107,7 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active,
             if mass[m] > 0.0:
                 centres[n, m, 0] = sum_x[m] / mass[m]
                 centres[n, m, 1] = sum_y[m] / mass[m]
-            else:  # massless: the members' plain mean
+            elif counts[m] > 0:  # massless: the members' plain mean
                 x = 0.0
                 y = 0.0
                 for k in range(num_input):
