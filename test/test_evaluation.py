@@ -498,3 +498,30 @@ def test_the_seed_spread_of_saved_results(tmp_path):
     assert summary['wta_failure']['a']['greedy']['min_fde']['max'] == 3.0
     assert seed_folder('root', 0) == 'root' and seed_folder('root', 2).endswith('seed_2')
     assert (tmp_path / 'seed_spread.json').is_file()
+
+
+def test_the_ablation_spread_over_seeds(tmp_path):
+    from wta_pruner.cli.forecasting import write_seed_spread
+    import io
+
+    def average(offset):
+        cells = {'brier_min_fde': 1.0 + offset, 'miss': 0.1, 'ece': 0.05 * (1 + offset),
+                 'nll': 10.0}
+        return {'no head': {'greedy': dict(cells)},
+                'all': {'greedy+EM': {**cells, 'brier_min_fde': 0.8 + 2 * offset}}}
+    ablations = {seed: {'by_scene': {}, 'average': average(0.1 * seed)} for seed in (0, 1, 2)}
+    wta = {seed: {'a': {m: {'min_ade': 1.0, 'min_fde': 2.0}
+                        for m in ('oracle', 'greedy', 'nms', 'merge', 'direct')}}
+           for seed in ablations}
+    printed = io.StringIO()
+    summary = write_seed_spread(str(tmp_path), wta, {seed: {} for seed in ablations},
+                                printed, ablations)
+    assert summary['em'] is None
+    assert summary['ablation']['all']['greedy+EM']['brier_min_fde'] == pytest.approx(
+        {'mean': 1.0, 'min': 0.8, 'max': 1.2})
+    assert summary['ablation']['no head']['greedy']['ece']['max'] == pytest.approx(0.06)
+    assert '1.000 [0.800, 1.200]' in printed.getvalue()
+    # A seed without an ablation: no spread, rather than one over fewer seeds.
+    ablations[2] = {}
+    assert write_seed_spread(str(tmp_path), wta, {seed: {} for seed in ablations},
+                             io.StringIO(), ablations)['ablation'] is None

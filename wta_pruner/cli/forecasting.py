@@ -247,39 +247,49 @@ def run_seeds(args, splits: dict, shape: dict, out=sys.stdout) -> dict:
 SPREAD_METRICS = ('min_fde', 'miss', 'nll', 'ece', 'mass_within')
 
 
-def write_seed_spread(root: str, reports: dict, em_results: dict, out=sys.stdout) -> dict:
+def write_seed_spread(root: str, reports: dict, em_results: dict, out=sys.stdout,
+                      ablations: Optional[dict] = None) -> dict:
     """
     Print and save (``root``/seed_spread.json) the spread over seeds of saved results.
 
     ``reports`` and ``em_results`` are {seed: wta_failure.json / em_results.json}: the
     WTA failure's minFDE, brier-minFDE per scene, and the other metrics'
-    (:data:`SPREAD_METRICS`) spread of the mean over scenes.
+    (:data:`SPREAD_METRICS`) spread of the mean over scenes. ``ablations``, when every
+    seed has one, is {seed: ablation.json}: the spread of its scene averages.
     """
     with_em = all(em_results.values())
     summary = {'seeds': list(reports), 'wta_failure': scoring.seed_spread_wta(reports),
                'em': scoring.seed_spread(em_results) if with_em else None,
                'em_metrics': {key: {method: cells['average'] for method, cells in
                                     scoring.seed_spread(em_results, key).items()}
-                              for key in SPREAD_METRICS} if with_em else None}
+                              for key in SPREAD_METRICS} if with_em else None,
+               'ablation': scoring.ablation_spread(
+                   {seed: ablation['average'] for seed, ablation in ablations.items()})
+               if ablations and all(ablations.values()) else None}
     print(f'\n== spread over seeds {", ".join(map(str, reports))}', file=out)
     print(format_seed_spread(summary), file=out)
+    if summary['ablation']:
+        print(f'\n== ablation, mean [min, max] over seeds {", ".join(map(str, reports))}',
+              file=out)
+        print(format_ablation_spread(summary['ablation']), file=out)
     write_json(os.path.join(root, 'seed_spread.json'), summary, out)
     return summary
 
 
 def seed_spread_command(args, out=sys.stdout) -> dict:
     """Run ``seed-spread``: the spread over seeds from what earlier runs saved."""
-    reports, em_results = {}, {}
+    reports, em_results, ablations = {}, {}, {}
     for seed in args.seeds:
         folder = seed_folder(args.out, seed)
         with open(os.path.join(folder, 'wta_failure.json'), encoding='utf-8') as stream:
             reports[seed] = json.load(stream)
-        path = os.path.join(folder, 'em_results.json')
-        em_results[seed] = {}
-        if os.path.isfile(path):
-            with open(path, encoding='utf-8') as stream:
-                em_results[seed] = json.load(stream)
-    return write_seed_spread(args.out, reports, em_results, out)
+        for name, saved in (('em_results.json', em_results), ('ablation.json', ablations)):
+            path = os.path.join(folder, name)
+            saved[seed] = {}
+            if os.path.isfile(path):
+                with open(path, encoding='utf-8') as stream:
+                    saved[seed] = json.load(stream)
+    return write_seed_spread(args.out, reports, em_results, out, ablations)
 
 
 def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
@@ -477,6 +487,25 @@ def format_ablation(results: dict, modes: int) -> str:
         lines.append(line)
     return (f'brier-minFDE_{modes}, miss rate and ECE of the kept modes, by head\n'
             + format_table(header, lines))
+
+
+def format_ablation_spread(spread: dict) -> str:
+    """Format the ablation over seeds: brier-minFDE mean [min, max]; miss, ECE, NLL means."""
+    methods = list(spread['no head'])
+    header = ['head'] + [f'{m} {metric}' for m in methods
+                         for metric in ('brier', 'miss', 'ECE', 'NLL')]
+    lines = []
+    for label, rows in spread.items():
+        line = [label]
+        for method in methods:
+            cells = rows.get(method if label == 'no head' else method + scoring.EM_SUFFIX, {})
+            brier = cells.get('brier_min_fde')
+            line.append(f'{brier["mean"]:.3f} [{brier["min"]:.3f}, {brier["max"]:.3f}]'
+                        if brier else '-')
+            line += [f'{cells[m]["mean"]:{spec}}' if m in cells else '-'
+                     for m, spec in (('miss', '.3f'), ('ece', '.3f'), ('nll', '.1f'))]
+        lines.append(line)
+    return format_table(header, lines)
 
 
 def average_ablations(by_scene: dict) -> dict:

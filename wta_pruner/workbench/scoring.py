@@ -390,6 +390,22 @@ def seed_spread(results_by_seed: dict, key: str = 'brier_min_fde') -> dict:
     return table
 
 
+def ablation_spread(averages_by_seed: dict) -> dict:
+    """
+    Spread over seeds of the ablation's scene averages {seed: {label: {method: {metric}}}}.
+
+    Returns {label: {method: {metric: {mean, min, max}}}} for the labels, methods and
+    metrics every seed has.
+    """
+    seeds = list(averages_by_seed.values())
+    return {label: {method: {metric: spread([seed[label][method][metric] for seed in seeds])
+                             for metric in cells
+                             if all(metric in seed[label][method] for seed in seeds)}
+                    for method, cells in rows.items()
+                    if all(method in seed.get(label, {}) for seed in seeds)}
+            for label, rows in seeds[0].items() if all(label in seed for seed in seeds)}
+
+
 def seed_spread_wta(reports_by_seed: dict) -> dict:
     """Spread over seeds of WTA reports {seed: {scene: wta_report()}}: per scene and method."""
     first = next(iter(reports_by_seed.values()))
