@@ -7,8 +7,8 @@ Two numba kernels, each one loop over agents (one thread):
   nearest centre (ties to the lower centre), refill empty clusters (the scikit-learn
   relocation rule), and move the centres to their members' weighted mean final point.
 - :func:`merged_moments`: the merged trajectories and their moment-matched covariances
-  for the final assignment, in one pass over the modes' trajectories and one over their
-  covariances, accumulated in float64.
+  for the final assignment, in two passes over the modes' trajectories (the centres,
+  then the spread about them with the covariances), accumulated in float64.
 
 The iterations run without fast-math: assignments follow exact comparisons of
 distances, and ties must break as the per-agent reference breaks them. The moments,
@@ -131,8 +131,8 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
     ``merged`` (N, M, T, 3) float64 (untouched without covariances).
 
     Sigma_m = sum_k w_km (Sigma_k + d_k d_k^T) with d_k = y_k - c_m, per step: the spread
-    about the centre itself, not sum w y y^T - c c^T, whose cancellation far from the
-    origin float32 could not afford. The result is a valid covariance as the messages
+    about the centre itself, not sum w y y^T - c c^T, which cancels far from the origin
+    (map coordinates). The result is a valid covariance as the messages
     define it: sigma at least :data:`SIGMA_FLOOR` (a variance can underflow to 0) and
     |rho| at most :data:`RHO_LIMIT` (modes far apart give correlations that round to 1).
     """
