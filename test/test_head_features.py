@@ -52,8 +52,9 @@ def direct_features(positions, probabilities, current, headings, radii, scale, s
             if covariances is None:
                 row += [0.0, 0.0, 0.0]
             else:
-                final = np.sqrt(covariances[n, k, -1, 0] * covariances[n, k, -1, 1])
-                first = np.sqrt(covariances[n, k, 0, 0] * covariances[n, k, 0, 1])
+                # sigma = sqrt(sigma_x sigma_y), as a product of roots: no overflow.
+                final = np.sqrt(covariances[n, k, -1, 0]) * np.sqrt(covariances[n, k, -1, 1])
+                first = np.sqrt(covariances[n, k, 0, 0]) * np.sqrt(covariances[n, k, 0, 1])
                 row += [1.0, np.log(final / scale), np.log(final / first)]
             end = local(positions[n, k, -1] - positions[n, k, -2]) if num_steps > 1 \
                 else firsts[k]
@@ -209,6 +210,29 @@ def test_rescoring_follows_every_change_of_the_weights():
         loaded = ours()
         assert not np.allclose(loaded, stepped, atol=1e-3)
         np.testing.assert_allclose(loaded, torch_weights(), rtol=1e-4, atol=1e-7)
+        # Changes torch's version counter does not see: through .data, through numpy.
+        head.mlp[0].weight.data.mul_(2.0)
+        doubled = ours()
+        assert not np.allclose(doubled, loaded, atol=1e-3)
+        np.testing.assert_allclose(doubled, torch_weights(), rtol=1e-4, atol=1e-7)
+        head.mlp[2].bias.detach().numpy()[:] += 1.0  # a constant: the weights stay
+        head.mlp[2].weight.detach().numpy()[:] *= -1.0
+        np.testing.assert_allclose(ours(), torch_weights(), rtol=1e-4, atol=1e-7)
+
+
+def test_extreme_float64_sigmas_give_finite_uncertainty_features():
+    # sigma_x sigma_y of 1e400 or 1e-400 is beyond float64: the logarithm is taken apart.
+    rng = np.random.default_rng(14)
+    positions, probabilities, current, headings, covs, types = random_case(
+        rng, count=2, modes=6, steps=4)
+    covs[0, ..., :2] = 1e200
+    covs[1, ..., :2] = 1e-200
+    got = mode_features(positions, probabilities, current, headings, RADII, 2.0, 0.1, covs,
+                        types)
+    expected = direct_features(positions, probabilities, current, headings, RADII, 2.0, 0.1,
+                               covs, types)
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, expected, rtol=2e-5, atol=2e-5)
 
 
 def test_huge_float32_sigmas_give_finite_uncertainty_features():

@@ -328,3 +328,26 @@ def test_merge_keeps_huge_float64_sigmas_beside_float32_positions():
     assert result.covariances.dtype == np.float64
     np.testing.assert_allclose(result.covariances[0, :, :, :2], 1e100, rtol=1e-12)
     assert result.positions.dtype == np.float32
+
+
+def test_a_merge_stopped_before_it_began_keeps_wide_covariances_too():
+    positions = np.zeros((1, 3, 2, 2), dtype=np.float32)
+    positions[0, 2] = 50.0
+    covariances = np.full((1, 3, 2, 3), 1e100)
+    covariances[..., 2] = 0.0
+    for stop in (None, lambda: True):
+        result = select(positions, np.array([[0.5, 0.3, 0.2]]), covariances, method='merge',
+                        num_modes=2, nms_distance=5.0, should_stop=stop)
+        assert result.covariances.dtype == np.float64
+        np.testing.assert_allclose(result.covariances[..., :2], 1e100, rtol=1e-12)
+
+
+def test_merge_of_longdouble_positions():
+    rng = np.random.default_rng(24)
+    positions, probabilities, covariances = random_batch(rng, num_agents=2, num_input=10)
+    wide = select(positions.astype(np.longdouble), probabilities, covariances,
+                  method='merge', num_modes=3)
+    expected = select(positions, probabilities, covariances, method='merge', num_modes=3)
+    assert wide.positions.dtype == np.longdouble
+    np.testing.assert_allclose(wide.positions.astype(np.float64), expected.positions,
+                               rtol=1e-12)

@@ -230,9 +230,10 @@ def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndar
     """
     Return the head's weights (N, K), rows summing to 1; HeadError if K or T differ.
 
-    The features from the compiled kernel, then the MLP as two float32 matrix products
-    (:func:`~wta_pruner.pruner.head_features.mlp_corrections`) with the module's weights:
-    the torch module's result to float32 precision.
+    The features from the compiled kernel, then the MLP
+    (:func:`~wta_pruner.pruner.head_features.mlp_corrections`: one float32 matrix
+    product, then a compiled pass for the ReLU and the last layer) with the module's
+    weights: the torch module's result to float32 precision.
     """
     problem = check_fits(head.config, probabilities.shape[1], positions.shape[2])
     if problem:
@@ -250,22 +251,22 @@ def _serving_weights(head: ProbabilityHead) -> tuple:
     """
     Return the head's weights as :func:`mlp_corrections` takes them, cached on the head.
 
-    Reading them out of torch costs about 50 us a call; the cache holds while the
-    parameters are the same tensors at the same version (torch counts every in-place
-    change, an optimizer step or a ``load_state_dict`` among them).
+    Building them costs about 50 us a call. The cache holds while the parameters hold
+    the same numbers: compared in full (about 15 us), because some changes move neither
+    a tensor's identity nor torch's version counter (``weight.data.mul_(2)``, a write
+    through ``.numpy()``).
     """
     first, second = head.mlp[0], head.mlp[2]
     parameters = (first.weight, first.bias, second.weight, second.bias)
-    versions = tuple(p._version for p in parameters)
     cached = getattr(head, '_serving_cache', None)
-    if (cached is None or cached[1] != versions
-            or any(a is not b for a, b in zip(cached[0], parameters))):
-        weight, bias, second_weight, second_bias = (p.detach().numpy() for p in parameters)
-        cached = (parameters, versions, (first_layer_matrix(weight, bias),
-                                         second_weight.astype(np.float32).reshape(-1),
-                                         float(second_bias[0])))
+    if cached is None or not all(torch.equal(p, saved)
+                                 for p, saved in zip(parameters, cached[0])):
+        saved = tuple(p.detach().clone() for p in parameters)
+        weight, bias, second_weight, second_bias = (p.numpy() for p in saved)
+        cached = (saved, (first_layer_matrix(weight, bias),
+                          second_weight.astype(np.float32).reshape(-1), float(second_bias[0])))
         head._serving_cache = cached
-    return cached[2]
+    return cached[1]
 
 
 def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

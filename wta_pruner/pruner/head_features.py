@@ -157,6 +157,16 @@ def compile_kernels() -> None:
 _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
 
 
+@numba.njit(cache=True, nogil=True, inline='always')
+def _log_product(a, b):  # pragma: no cover (compiled)
+    """Return log(a b) in float64: one logarithm, two where the product over- or underflows."""
+    # (numba's float() keeps a float32 a float32: np.float64 widens it.)
+    product = np.float64(a) * np.float64(b)
+    if 0.0 < product < np.inf:  # always for float32 input
+        return math.log(product)
+    return math.log(np.float64(a)) + math.log(np.float64(b))
+
+
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def _features(positions, weights, current, headings, covariances, agent_types, steps,
               inverse_squared_radii, scale, step_s, out, logs):  # pragma: no cover (compiled)
@@ -250,12 +260,11 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
             out[n, k, motion_column + 5] = end_y / end if end > 0 else 0.0
             out[n, k, motion_column + 6] = end_x / end if end > 0 else 1.0
             out[n, k, uncertainty_column] = 1.0 if has_covariances else 0.0
-            if has_covariances:  # float64: a float32 sigma_x sigma_y can overflow
-                # (The product of two float32 values cannot overflow float64.)
-                final_log = 0.5 * math.log(np.float64(covariances[n, k, last, 0])
-                                           * np.float64(covariances[n, k, last, 1]))
-                first_log = 0.5 * math.log(np.float64(covariances[n, k, 0, 0])
-                                           * np.float64(covariances[n, k, 0, 1]))
+            if has_covariances:
+                final_log = 0.5 * _log_product(covariances[n, k, last, 0],
+                                               covariances[n, k, last, 1])
+                first_log = 0.5 * _log_product(covariances[n, k, 0, 0],
+                                               covariances[n, k, 0, 1])
                 out[n, k, uncertainty_column + 1] = final_log - log_scale
                 out[n, k, uncertainty_column + 2] = final_log - first_log
             else:
@@ -353,5 +362,5 @@ def _relu_dot(hidden, weight, bias, out):  # pragma: no cover (compiled)
         total = zero
         for h in range(hidden.shape[1]):
             value = hidden[i, h]
-            total += (value if value > zero else zero) * weight[h]
+            total += (zero if value <= zero else value) * weight[h]  # NaN stays NaN
         out[i] = total + bias

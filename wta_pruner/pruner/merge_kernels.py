@@ -11,8 +11,8 @@ Two numba kernels, each one loop over agents (one thread):
   then the spread about them with the covariances), accumulated in float64.
 
 The iterations run without fast-math: assignments follow exact comparisons of
-distances, and ties must break as the per-agent reference breaks them. The moments,
-which decide nothing, may reassociate their sums. No ROS.
+distances, ties to the lower centre, as in the numpy version these replaced. The
+moments, which decide nothing, may reassociate their sums. No ROS.
 """
 
 import math

@@ -197,16 +197,17 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
         if iterations > 0 and changed == 0:
             break
         iterations += 1
+    dtype = np.result_type(positions.dtype, np.float32)
     if iterations == 0:
         seeds_covariances = _gather(covariances, seed_indices)
-        dtype = np.result_type(positions.dtype, np.float32)  # as merged covariances have
         return (_gather(positions, seed_indices), _gather(weights, seed_indices),
-                None if seeds_covariances is None else seeds_covariances.astype(dtype),
+                None if seeds_covariances is None else _narrowed(seeds_covariances, dtype),
                 None, 0)
-    dtype = np.result_type(positions.dtype, np.float32)
     # The kernel reads positions and covariances in one dtype, float32 or float64 (the
     # wider of the two: float64 covariances are not narrowed, a huge sigma would be lost).
     read_as = dtype if covariances is None else np.result_type(dtype, covariances.dtype)
+    if read_as not in (np.float32, np.float64):  # longdouble: numba has no such type
+        read_as = np.float64
     num_steps = positions.shape[2]
     centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)
     mass = np.empty((num_agents, num_clusters), dtype=np.float64)
@@ -215,13 +216,23 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
                    np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
                    else np.ascontiguousarray(covariances, dtype=read_as),
                    weights, assignment, centres, mass, merged)
-    merged_covariances = None
-    if covariances is not None:
-        # In the dtype of the positions, unless a value does not fit it (sigma beyond
-        # float32's range): then float64 for every agent, one dtype per result.
-        narrow = merged.astype(dtype)
-        merged_covariances = narrow if np.isfinite(narrow).all() else merged
-    return centres.astype(dtype), mass, merged_covariances, assignment, iterations
+    return (centres.astype(dtype), mass,
+            None if covariances is None else _narrowed(merged, dtype), assignment, iterations)
+
+
+def _narrowed(covariances: np.ndarray, dtype) -> np.ndarray:
+    """
+    Return covariances in ``dtype`` (the positions'), unless a value does not fit it.
+
+    A sigma beyond float32's range keeps the wider dtype, for every agent: one dtype per
+    result, however early a merge stopped.
+    """
+    narrow = covariances.astype(dtype)
+    wide = np.result_type(dtype, covariances.dtype)
+    if wide == narrow.dtype or np.isfinite(narrow).all() or not np.isfinite(
+            covariances).all():
+        return narrow
+    return covariances.astype(wide, copy=False)
 
 
 def _check_inputs(positions, probabilities, covariances, num_modes) -> None:
