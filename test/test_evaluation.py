@@ -3,6 +3,7 @@
 import argparse
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -522,6 +523,17 @@ def test_the_ablation_spread_over_seeds(tmp_path):
     assert summary['ablation']['no head']['greedy']['ece']['max'] == pytest.approx(0.06)
     assert '1.000 [0.800, 1.200]' in printed.getvalue()
     # A seed without an ablation: no spread, rather than one over fewer seeds.
-    ablations[2] = {}
     assert write_seed_spread(str(tmp_path), wta, {seed: {} for seed in ablations},
-                             io.StringIO(), ablations)['ablation'] is None
+                             io.StringIO(), {**ablations, 2: {}})['ablation'] is None
+    # From the files the runs saved (seed 0 in the root, the others in seed_<n>).
+    from wta_pruner.cli.forecasting import seed_folder, seed_spread_command
+    for seed in ablations:
+        folder = seed_folder(str(tmp_path / 'runs'), seed)
+        os.makedirs(folder, exist_ok=True)
+        for name, contents in (('wta_failure.json', wta[seed]),
+                               ('ablation.json', ablations[seed])):
+            with open(os.path.join(folder, name), 'w', encoding='utf-8') as stream:
+                json.dump(contents, stream)
+    saved = seed_spread_command(argparse.Namespace(out=str(tmp_path / 'runs'),
+                                                   seeds=[0, 1, 2]), io.StringIO())
+    assert saved['ablation'] == summary['ablation'] and saved['em'] is None

@@ -237,9 +237,9 @@ def run_seeds(args, splits: dict, shape: dict, out=sys.stdout) -> dict:
     """Run :func:`eth_ucy_seed` for every seed; with more than one, print the spread."""
     runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out, splits, shape)
             for seed in args.seeds}
-    if len(runs) > 1:
-        write_seed_spread(args.out, {s: r[0] for s, r in runs.items()},
-                          {s: r[1] for s, r in runs.items()}, out)
+    if len(runs) > 1:  # from the saved files: EM results and ablations of earlier runs too
+        reports, em_results, ablations = saved_seed_results(args.out, args.seeds)
+        write_seed_spread(args.out, reports, em_results, out, ablations)
     return runs
 
 
@@ -278,9 +278,19 @@ def write_seed_spread(root: str, reports: dict, em_results: dict, out=sys.stdout
 
 def seed_spread_command(args, out=sys.stdout) -> dict:
     """Run ``seed-spread``: the spread over seeds from what earlier runs saved."""
+    reports, em_results, ablations = saved_seed_results(args.out, args.seeds)
+    return write_seed_spread(args.out, reports, em_results, out, ablations)
+
+
+def saved_seed_results(root: str, seeds) -> tuple:
+    """
+    Read each seed's wta_failure.json, em_results.json and ablation.json under ``root``.
+
+    Returns three {seed: contents} maps; a missing EM or ablation file reads as {}.
+    """
     reports, em_results, ablations = {}, {}, {}
-    for seed in args.seeds:
-        folder = seed_folder(args.out, seed)
+    for seed in seeds:
+        folder = seed_folder(root, seed)
         with open(os.path.join(folder, 'wta_failure.json'), encoding='utf-8') as stream:
             reports[seed] = json.load(stream)
         for name, saved in (('em_results.json', em_results), ('ablation.json', ablations)):
@@ -289,7 +299,7 @@ def seed_spread_command(args, out=sys.stdout) -> dict:
             if os.path.isfile(path):
                 with open(path, encoding='utf-8') as stream:
                     saved[seed] = json.load(stream)
-    return write_seed_spread(args.out, reports, em_results, out, ablations)
+    return reports, em_results, ablations
 
 
 def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
