@@ -795,9 +795,10 @@ def run_node(make_node, program: str, args=None) -> int:
 def prepare_process() -> None:
     """Set up the node's process: allocator thresholds, one torch thread."""
     keep_freed_memory()
-    # The EM head is a small MLP: a second thread (torch's when it loads a head, BLAS's
-    # for its forward pass, both read this) gains little on it and competes with DDS
-    # for the cores.
+    # torch, imported only when a head is loaded, starts one thread: a second gains
+    # little on the small MLP and competes with DDS for the cores. numpy's BLAS was
+    # loaded with this module and keeps its own count (the cores): the head's one
+    # matrix product takes 0.1 ms on two threads here, 0.19 ms on one.
     os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 
