@@ -139,8 +139,7 @@ def _flat_index(indices: np.ndarray, row_length: int) -> np.ndarray:
     """
     Flat positions, in a raveled (N, ``row_length``) array, of the (N, M) ``indices``.
 
-    For gathers by one take, and for bincount over all agents at once (an assignment's
-    flat (agent, cluster) index).
+    For gathers of whole rows by one take (:func:`_gather`).
     """
     return (indices + (np.arange(indices.shape[0]) * row_length)[:, None]).ravel()
 
