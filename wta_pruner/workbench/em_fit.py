@@ -368,12 +368,10 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
                                              nms_distance)
         name, head = candidates[chosen]
+        # Its validation NLL was scored when it was trained; the identity's is ``before``.
+        val_nll = results[name]['val_nll'] if head is not None else before
         if head is None:  # no candidate helps every method: the weights as they are
             head = ProbabilityHead(replace(config, temperature=1.0))
-        with torch.no_grad():
-            val_nll = score(torch.log_softmax(head(
-                all_val_features[:, :, torch.as_tensor(head.config.columns)], val_log_p),
-                dim=1).numpy())
         training.update(
             val_nll_after=val_nll, chosen=name, candidates=table,
             validated_for={'methods': methods, 'num_modes': int(selection_modes),
