@@ -537,3 +537,10 @@ def test_the_ablation_spread_over_seeds(tmp_path):
     saved = seed_spread_command(argparse.Namespace(out=str(tmp_path / 'runs'),
                                                    seeds=[0, 1, 2]), io.StringIO())
     assert saved['ablation'] == summary['ablation'] and saved['em'] is None
+    # One seed's scene average, as ablation.json holds it.
+    from wta_pruner.cli.forecasting import format_ablation
+    from wta_pruner.workbench.scoring import average_ablation
+    scenes = average_ablation({'a': average(0.0), 'b': average(0.2)})
+    assert scenes['all']['greedy+EM']['brier_min_fde'] == pytest.approx(1.0)
+    assert scenes['no head']['greedy']['ece'] == pytest.approx(0.055)
+    assert '0.055' in format_ablation(scenes, 5)

@@ -350,7 +350,7 @@ def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
         print(format_scene_average(em_results), file=out)
         write_json(os.path.join(folder, 'em_results.json'), em_results, out)
     if ablations:
-        average = average_ablations(ablations)
+        average = scoring.average_ablation(ablations)
         print(f'\n== ablation, average over {len(ablations)} scenes, seed {seed}', file=out)
         print(format_ablation(average, args.modes), file=out)
         write_json(os.path.join(folder, 'ablation.json'),
@@ -481,50 +481,50 @@ def ablation_experiment(args, scene_dir: str, logs: dict, seed: int, out) -> dic
     return results
 
 
+# The ablation's columns per method: (metric, title, format).
+ABLATION_COLUMNS = (('brier_min_fde', 'brier', '.3f'), ('miss', 'miss', '.3f'),
+                    ('ece', 'ECE', '.3f'), ('nll', 'NLL', '.1f'))
+
+
 def format_ablation(results: dict, modes: int) -> str:
-    """Format the ablation's rows: one per head, brier-minFDE_M, miss rate, ECE per method."""
-    labels = list(results)
-    methods = list(results['no head'])
-    header = ['head'] + [f'{m} {metric}' for m in methods
-                         for metric in ('brier', 'miss', 'ECE')]
-    lines = []
-    for label in labels:
-        line = [label]
-        for method in methods:
-            key = method if label == 'no head' else method + scoring.EM_SUFFIX
-            cell = results[label].get(key, {})
-            line += [f'{cell.get(m, float("nan")):.3f}' for m in ('brier_min_fde', 'miss', 'ece')]
-        lines.append(line)
+    """Format one seed's ablation: per head, brier-minFDE_M, miss rate, ECE per method."""
     return (f'brier-minFDE_{modes}, miss rate and ECE of the kept modes, by head\n'
-            + format_table(header, lines))
+            + _ablation_table(results, ('brier_min_fde', 'miss', 'ece')))
 
 
 def format_ablation_spread(spread: dict) -> str:
     """Format the ablation over seeds: brier-minFDE mean [min, max]; miss, ECE, NLL means."""
-    methods = list(spread['no head'])
-    header = ['head'] + [f'{m} {metric}' for m in methods
-                         for metric in ('brier', 'miss', 'ECE', 'NLL')]
+    return _ablation_table(spread, ('brier_min_fde', 'miss', 'ece', 'nll'))
+
+
+def _ablation_table(results: dict, metrics) -> str:
+    """
+    Lay out {label: {method: {metric: cell}}}: a row per head, the ``metrics`` per method.
+
+    A cell is a number (one seed) or a spread {mean, min, max} (seeds), whose
+    brier-minFDE shows its range; a cell missing shows as '-'.
+    """
+    columns = [column for column in ABLATION_COLUMNS if column[0] in metrics]
+    methods = list(results['no head'])
+    header = ['head'] + [f'{m} {title}' for m in methods for _, title, _ in columns]
     lines = []
-    for label, rows in spread.items():
+    for label, rows in results.items():
         line = [label]
         for method in methods:
             cells = rows.get(method if label == 'no head' else method + scoring.EM_SUFFIX, {})
-            brier = cells.get('brier_min_fde')
-            line.append(f'{brier["mean"]:.3f} [{brier["min"]:.3f}, {brier["max"]:.3f}]'
-                        if brier else '-')
-            line += [f'{cells[m]["mean"]:{spec}}' if m in cells else '-'
-                     for m, spec in (('miss', '.3f'), ('ece', '.3f'), ('nll', '.1f'))]
+            for metric, _, spec in columns:
+                value = cells.get(metric)
+                if value is None:
+                    line.append('-')
+                elif not isinstance(value, dict):
+                    line.append(f'{value:{spec}}')
+                elif metric == 'brier_min_fde':
+                    line.append(f'{value["mean"]:{spec}} [{value["min"]:{spec}}, '
+                                f'{value["max"]:{spec}}]')
+                else:
+                    line.append(f'{value["mean"]:{spec}}')
         lines.append(line)
     return format_table(header, lines)
-
-
-def average_ablations(by_scene: dict) -> dict:
-    """Average the ablation's numbers over scenes: {label: {method: {metric: mean}}}."""
-    first = next(iter(by_scene.values()))
-    return {label: {method: {metric: float(np.nanmean([
-        scene[label][method][metric] for scene in by_scene.values()]))
-        for metric in cells} for method, cells in rows.items()}
-        for label, rows in first.items()}
 
 
 def format_seed_spread(summary: dict) -> str:

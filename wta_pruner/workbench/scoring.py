@@ -390,6 +390,15 @@ def seed_spread(results_by_seed: dict, key: str = 'brier_min_fde') -> dict:
     return table
 
 
+def average_ablation(by_scene: dict) -> dict:
+    """Average one seed's ablation over scenes: {label: {method: {metric: mean}}}."""
+    first = next(iter(by_scene.values()))
+    return {label: {method: {metric: float(np.nanmean([
+        scene[label][method][metric] for scene in by_scene.values()]))
+        for metric in cells} for method, cells in rows.items()}
+        for label, rows in first.items()}
+
+
 def ablation_spread(averages_by_seed: dict) -> dict:
     """
     Spread over seeds of the ablation's scene averages {seed: {label: {method: {metric}}}}.
