@@ -358,14 +358,13 @@ def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
     return reports, em_results
 
 
-def _loads(head_dir: str) -> bool:
-    """Return whether a head saved earlier is there and this build reads it."""
+def _saved_head(head_dir: str):
+    """Return the head saved earlier in ``head_dir``, or None if none this build reads."""
     from wta_pruner.pruner.em_head import HeadError, load_head
     try:
-        load_head(head_dir)
+        return load_head(head_dir)
     except HeadError:
-        return False
-    return True
+        return None
 
 
 def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out) -> dict:
@@ -390,15 +389,17 @@ def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out)
     result['chosen'] = {}
     for method in EM_METHODS:
         head_dir = os.path.join(scene_dir, f'em_head_{method}')
-        if not _loads(head_dir) or args.retrain:
+        head = None if args.retrain else _saved_head(head_dir)
+        if head is None:
             fit_em_logs([val_log], head_dir, modes=args.modes, nms_distance=args.nms_distance,
                         sigma=1.0, temperatures=list(args.temperatures), val_fraction=0.2,
                         hidden=64, epochs=30, seed=seed, out=out, methods=[method])
-        with_head = evaluate_logs([logs['wta']], head=head_dir, num_modes=args.modes,
+            head = load_head(head_dir)
+        with_head = evaluate_logs([logs['wta']], head=head, num_modes=args.modes,
                                   nms_distance=args.nms_distance, methods=[method])
         em_rows += [row for row in with_head['rows']
                     if row['method'].endswith(scoring.EM_SUFFIX)]
-        result['chosen'][method] = load_head(head_dir).config.training.get('chosen')
+        result['chosen'][method] = head.config.training.get('chosen')
     direct = [row for row in result['rows'] if row['method'].startswith('direct')]
     result['rows'] = [row for row in result['rows'] if row not in direct] + em_rows + direct
     if args.finetune:
