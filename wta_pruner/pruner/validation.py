@@ -27,12 +27,15 @@ NON_FINITE_OUTPUT = 'non_finite_output'
 PROCESSING_FAILED = 'processing_failed'
 RAGGED_PATHS = 'ragged_paths'
 NON_FINITE_OBJECT = 'non_finite_object'
+INCONSISTENT_TIME_STEPS = 'inconsistent_time_steps'
+DUPLICATE_OBJECT_ID = 'duplicate_object_id'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
     INVALID_POSE, TOO_MANY_AGENTS, TOO_MANY_MODES, TOO_MANY_POINTS, HEAD_MISMATCH,
     NON_FINITE_OUTPUT, PROCESSING_FAILED, RAGGED_PATHS, NON_FINITE_OBJECT,
+    INCONSISTENT_TIME_STEPS, DUPLICATE_OBJECT_ID,
 )
 
 # |x|, |y|, |z| of a current_pose: far beyond any map (UTM northings are < 1e7 m), near
@@ -61,6 +64,9 @@ REASON_TEXT = {
     RAGGED_PATHS: 'the paths of one PredictedObject differ in length',
     NON_FINITE_OBJECT: 'a PredictedObject value carried through (pose, twist, z, '
                        'orientation, shape, probability) is not finite',
+    INCONSISTENT_TIME_STEPS: 'the paths of one PredictedObject differ in time_step',
+    DUPLICATE_OBJECT_ID: 'agent_id maps to the object_id (UUID) of an earlier agent of the '
+                         'message',
 }
 
 

@@ -381,6 +381,9 @@ class PrunerNodeCore:
     def _create_input(self) -> None:
         interface = INTERFACES[self.get_parameter('input_type').value]
         self._input_class = interface.message_class()
+        if interface.name == PREDICTED_OBJECTS:
+            from wta_pruner.ros.predicted_objects_cdr import compile_kernels
+            compile_kernels()  # here, not in the first message's latency
         # Raw: the message is timed from its bytes, deserialising included.
         self._last_sequence = None
         self._input = self.create_subscription(
@@ -405,8 +408,11 @@ class PrunerNodeCore:
     def _builder(self):
         """Return the output builder for the output type (and the input's encoding)."""
         if self.get_parameter('output_type').value == PREDICTED_OBJECTS:
-            from wta_pruner.ros.autoware import AutowareOutput
-            return AutowareOutput()
+            from wta_pruner.ros import autoware, marker_cdr, predicted_objects_cdr
+            builder = autoware.output_builder()
+            predicted_objects_cdr.compile_kernels()  # here, not in the first message
+            marker_cdr.compile_kernels()
+            return builder
         return None  # ForecastArray: CDR bytes or messages, chosen per message
 
     def _describe(self) -> str:
@@ -576,16 +582,21 @@ class PrunerNodeCore:
         self._stats.received += 1
         # Little-endian CDR (what rmw_fastrtps writes) is read into numpy views and the
         # output written back as bytes: rclpy's conversion of every field to and from
-        # Python objects cost more than the pruning. Anything else goes through rclpy.
-        # PredictedObjects always go through rclpy (and are read per pose).
+        # Python objects cost more than the pruning. A ForecastArray in another encoding
+        # goes through rclpy; PredictedObjects are always read from little-endian bytes
+        # (others are converted by rclpy first), the limits applied before any pose.
         native = self._input_class is ForecastArray
-        fast = native and is_little_endian_cdr(data)
+        fast = not native or is_little_endian_cdr(data)
         try:
-            msg = decode_forecast_array(data) if fast else deserialize_message(
-                data, self._input_class)
             if not native:
-                from wta_pruner.ros.autoware import decode_predicted_objects
-                msg = decode_predicted_objects(msg)
+                from wta_pruner.ros.predicted_objects_cdr import (decode_predicted_objects,
+                                                                  to_little_endian)
+                if not is_little_endian_cdr(data):
+                    data = to_little_endian(data, self._input_class)
+                msg = decode_predicted_objects(data, self._config)
+            else:
+                msg = decode_forecast_array(data) if fast else deserialize_message(
+                    data, ForecastArray)
         except Exception as error:  # CdrError, or rclpy's plain exceptions on bad CDR
             self._stats.malformed += 1
             self.get_logger().warning(
@@ -601,7 +612,7 @@ class PrunerNodeCore:
         output = self._output_builder or (CdrOutput if fast else MessageOutput)
         result = prune_forecast_array(msg, config, self._head, timing, output)
         publishing = self._processing_clock()
-        self._output.publish(result.output.data if output is CdrOutput else result.output)
+        self._output.publish(result.output if output is MessageOutput else result.output.data)
         finished = self._processing_clock()
         observe_publish(timing, result, finished - publishing)
         for stage, error in result.errors:
@@ -619,9 +630,12 @@ class PrunerNodeCore:
                 f'dropped {len(result.rejections)} of {result.agents_in} agents: {listed}'
                 + (f' and {more} more' if more > 0 else ''),
                 throttle_duration_sec=WARNING_THROTTLE_S)
-        if (self._publish_markers and self._output_builder is None
-                and self._markers.get_subscription_count() > 0):
-            self._markers.publish(forecast_markers(result.output))
+        if self._publish_markers and self._markers.get_subscription_count() > 0:
+            if self._output_builder is None:
+                self._markers.publish(forecast_markers(result.output))
+            else:
+                from wta_pruner.ros.predicted_objects_cdr import predicted_objects_markers
+                self._markers.publish(predicted_objects_markers(result.output))
         return elapsed_ms
 
     def _publish_diagnostics(self) -> None:

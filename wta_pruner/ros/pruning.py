@@ -68,16 +68,30 @@ def prune_forecast_array(msg, config: PruningConfig, head=None,
     Prune every valid agent of ``msg`` (:func:`wta_pruner.pruner.pipeline.prune`).
 
     ``msg`` is a ForecastArray, or anything with its fields (a
-    :class:`~wta_pruner.ros.forecast_cdr.DecodedForecastArray`); ``output`` builds
-    ``result.output``: :class:`MessageOutput` (a ForecastArray) or :class:`CdrOutput` (an
-    :class:`~wta_pruner.ros.forecast_cdr.EncodedForecastArray`, for publishing raw).
+    :class:`~wta_pruner.ros.forecast_cdr.DecodedForecastArray`), or a decoded message
+    that gives its own ``agent_batch()`` (a
+    :class:`~wta_pruner.ros.predicted_objects_cdr.DecodedPredictedObjects`); ``output``
+    builds ``result.output``: :class:`MessageOutput` (a ForecastArray), :class:`CdrOutput`
+    (an :class:`~wta_pruner.ros.forecast_cdr.EncodedForecastArray`, for publishing raw) or
+    :class:`~wta_pruner.ros.predicted_objects_cdr.AutowareOutput` (PredictedObjects
+    bytes; its ``id_rejections`` keeps the output UUIDs unique).
     """
     agents = {}
 
     def emit(index, positions, probabilities, covariances, sources):
         agents[index] = output.agent(msg.agents[index], positions, probabilities, covariances,
                                      sources)
-    result = prune(agent_batch(msg), config, head, timing, emit)
+    # A decoder that made the pipeline's arrays itself (PredictedObjects) gives them.
+    batch = msg.agent_batch() if hasattr(msg, 'agent_batch') else agent_batch(msg)
+    id_rejections = getattr(output, 'id_rejections', None)
+    if id_rejections is not None and not hasattr(msg, 'agent_batch'):
+        # Output ids that are not the agent ids (UUIDs from hashed ids) must stay unique;
+        # beyond max_agents every agent is rejected anyway.
+        found = id_rejections(batch.agent_ids[:config.max_agents])
+        earlier = batch.rejections or [None] * len(batch)
+        batch.rejections = [reason or (found[i] if i < len(found) else None)
+                            for i, reason in enumerate(earlier)]
+    result = prune(batch, config, head, timing, emit)
     result.output = output.array(msg.header, [agents[i] for i in sorted(agents)],
                                  result.selection)
     return result

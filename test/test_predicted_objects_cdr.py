@@ -1,0 +1,392 @@
+"""The PredictedObjects CDR reader and writer, against rclpy's own (de)serialisation."""
+
+import hashlib
+
+from builtin_interfaces.msg import Duration as DurationMsg
+from geometry_msgs.msg import Point, Point32, Pose
+import numpy as np
+import pytest
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from wta_pruner.pruner.pipeline import prune, PruningConfig
+from wta_pruner.ros import autoware
+from wta_pruner.ros.forecast_cdr import CdrError, Header as CdrHeader, Time
+from wta_pruner.ros.marker_cdr import line_strip_markers, probability_colors
+from wta_pruner.ros.predicted_objects_cdr import (AutowareOutput, decode_predicted_objects,
+                                                  encode_predicted_objects, KINEMATICS,
+                                                  LABEL_TO_AGENT_TYPE, MIN_OBJECT_BYTES,
+                                                  predicted_objects_markers, SHAPE, START)
+from wta_pruner.ros.pruning import prune_forecast_array
+
+if not autoware.available():  # tools/dev.sh test builds the fixture package
+    pytest.skip('autoware_perception_msgs is not built (run tools/dev.sh test)',
+                allow_module_level=True)
+
+from autoware_perception_msgs.msg import (ObjectClassification,  # noqa: E402, I100
+                                          PredictedObject, PredictedObjectKinematics,
+                                          PredictedObjects, PredictedPath, Shape)
+
+
+def random_pose(rng, origin=(0.0, 0.0)) -> Pose:
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = (
+        float(origin[0] + rng.normal(0, 50)), float(origin[1] + rng.normal(0, 50)),
+        float(rng.normal()))
+    q = pose.orientation
+    q.x, q.y, q.z, q.w = (float(v) for v in rng.normal(size=4))
+    return pose
+
+
+def random_object(rng, num_paths=None, num_steps=None, origin=(0.0, 0.0)) -> PredictedObject:
+    """Build an object with every field set, of varied sizes: varied alignment."""
+    obj = PredictedObject(existence_probability=float(rng.random()))
+    obj.object_id.uuid = rng.integers(0, 256, 16, dtype=np.uint8)
+    obj.classification = [
+        ObjectClassification(label=int(rng.integers(0, 12)), probability=float(rng.random()))
+        for _ in range(rng.integers(0, 4))]
+    kinematics = obj.kinematics
+    kinematics.initial_pose_with_covariance.pose = random_pose(rng, origin)
+    for name in ('initial_pose_with_covariance', 'initial_twist_with_covariance',
+                 'initial_acceleration_with_covariance'):
+        getattr(kinematics, name).covariance = rng.normal(size=36)
+    twist = kinematics.initial_twist_with_covariance.twist
+    accel = kinematics.initial_acceleration_with_covariance.accel
+    for vector in (twist.linear, twist.angular, accel.linear, accel.angular):
+        vector.x, vector.y, vector.z = (float(v) for v in rng.normal(size=3))
+    num_paths = int(rng.integers(0, 5)) if num_paths is None else num_paths
+    num_steps = int(rng.integers(0, 5)) if num_steps is None else num_steps
+    step = DurationMsg(sec=int(rng.integers(0, 3)), nanosec=int(rng.integers(0, 10 ** 9)))
+    start = kinematics.initial_pose_with_covariance.pose.position
+    for _ in range(num_paths):
+        path = PredictedPath(confidence=float(rng.random()))
+        path.time_step = DurationMsg(sec=step.sec, nanosec=step.nanosec)
+        path.path = [random_pose(rng, (start.x, start.y)) for _ in range(num_steps)]
+        kinematics.predicted_paths.append(path)
+    obj.shape.type = int(rng.integers(0, 3))
+    obj.shape.footprint.points = [Point32(x=float(v[0]), y=float(v[1]), z=float(v[2]))
+                                  for v in rng.normal(size=(rng.integers(0, 4), 3))]
+    obj.shape.dimensions.x, obj.shape.dimensions.y, obj.shape.dimensions.z = (
+        float(v) for v in rng.random(3))
+    return obj
+
+
+def random_objects(rng, max_objects=4, **sizes) -> PredictedObjects:
+    msg = PredictedObjects()
+    msg.header.frame_id = ''.join(rng.choice(list('map_1é'), rng.integers(0, 7)))
+    msg.header.stamp.sec = int(rng.integers(-2 ** 31, 2 ** 31))
+    msg.header.stamp.nanosec = int(rng.integers(0, 10 ** 9))
+    msg.objects = [random_object(rng, **sizes) for _ in range(rng.integers(0, max_objects + 1))]
+    return float32_exact(msg)
+
+
+def float32_exact(msg: PredictedObjects) -> PredictedObjects:
+    """Return the message as a subscriber gets it: float32 fields rounded."""
+    return deserialize_message(serialize_message(msg), PredictedObjects)
+
+
+def xy(path) -> np.ndarray:
+    return np.array([(p.position.x, p.position.y) for p in path.path], np.float64).reshape(-1, 2)
+
+
+def expected_agent_type(obj) -> int:
+    if not obj.classification:
+        return 0
+    best = int(np.argmax([c.probability for c in obj.classification]))  # ties: the first
+    return LABEL_TO_AGENT_TYPE.get(int(obj.classification[best].label), 0)
+
+
+def test_the_message_fields_are_the_ones_the_codec_reads_in_order():
+    from geometry_msgs.msg import PoseWithCovariance, TwistWithCovariance
+    assert PredictedObjects.get_fields_and_field_types() == {
+        'header': 'std_msgs/Header',
+        'objects': 'sequence<autoware_perception_msgs/PredictedObject>'}
+    assert PredictedObject.get_fields_and_field_types() == {
+        'object_id': 'unique_identifier_msgs/UUID', 'existence_probability': 'float',
+        'classification': 'sequence<autoware_perception_msgs/ObjectClassification>',
+        'kinematics': 'autoware_perception_msgs/PredictedObjectKinematics',
+        'shape': 'autoware_perception_msgs/Shape'}
+    assert ObjectClassification.get_fields_and_field_types() == {'label': 'uint8',
+                                                                 'probability': 'float'}
+    assert PredictedObjectKinematics.get_fields_and_field_types() == {
+        'initial_pose_with_covariance': 'geometry_msgs/PoseWithCovariance',
+        'initial_twist_with_covariance': 'geometry_msgs/TwistWithCovariance',
+        'initial_acceleration_with_covariance': 'geometry_msgs/AccelWithCovariance',
+        'predicted_paths': 'sequence<autoware_perception_msgs/PredictedPath>'}
+    assert PredictedPath.get_fields_and_field_types() == {
+        'path': 'sequence<geometry_msgs/Pose>', 'time_step': 'builtin_interfaces/Duration',
+        'confidence': 'float'}
+    assert Shape.get_fields_and_field_types() == {
+        'type': 'uint8', 'footprint': 'geometry_msgs/Polygon',
+        'dimensions': 'geometry_msgs/Vector3'}
+    assert PoseWithCovariance.get_fields_and_field_types() == {
+        'pose': 'geometry_msgs/Pose', 'covariance': 'double[36]'}
+    assert TwistWithCovariance.get_fields_and_field_types() == {
+        'twist': 'geometry_msgs/Twist', 'covariance': 'double[36]'}
+
+
+def test_decoding_rclpy_bytes_gives_every_object_over_random_messages():
+    rng = np.random.default_rng(0)
+    for _ in range(80):
+        msg = random_objects(rng)
+        decoded = decode_predicted_objects(serialize_message(msg))
+        assert decoded.header.stamp == (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        assert decoded.header.frame_id == msg.header.frame_id
+        batch = decoded.agent_batch()
+        assert len(batch) == len(msg.objects)
+        for index, obj in enumerate(msg.objects):
+            paths = obj.kinematics.predicted_paths
+            pose = obj.kinematics.initial_pose_with_covariance.pose
+            p, q = pose.position, pose.orientation
+            assert batch.agent_ids[index] == bytes(obj.object_id.uuid).hex()
+            np.testing.assert_array_equal(batch.poses[index], (p.x, p.y, p.z, q.x, q.y, q.z,
+                                                               q.w))
+            assert batch.num_modes[index] == len(paths)
+            assert batch.num_steps[index] == (len(paths[0].path) if paths else 0)
+            step = paths[0].time_step if paths else DurationMsg()
+            assert batch.step_s[index] == step.sec + 1e-9 * step.nanosec
+            assert batch.rejections[index] is None
+            assert batch.agent_types[index] == expected_agent_type(obj)
+            offsets = np.array([xy(path) - (p.x, p.y) for path in paths]).reshape(-1)
+            np.testing.assert_array_equal(batch.positions[index], offsets)  # float64, exact
+            assert batch.positions[index].dtype == np.float64
+            np.testing.assert_array_equal(batch.probabilities[index],
+                                          np.array([path.confidence for path in paths],
+                                                   np.float32))
+            source = decoded.agents[index]
+            assert (source.agent_id, source.num_modes, source.time_step) == (
+                batch.agent_ids[index], len(paths), (step.sec, step.nanosec))
+            assert source.current_pose == ((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+
+
+def kept_unchanged(decoded, limits=PruningConfig()) -> list:
+    """Encode every accepted object with all its paths as they came (an identity output)."""
+    output = AutowareOutput()
+    batch = decoded.agent_batch()
+    objects = []
+    for index, reason in enumerate(batch.rejections):
+        if reason is None:
+            num_modes, num_steps = batch.num_modes[index], batch.num_steps[index]
+            objects.append(output.agent(
+                decoded.agents[index], batch.positions[index].reshape(num_modes, num_steps, 2),
+                batch.probabilities[index], None, np.arange(num_modes)))
+    return objects
+
+
+def test_encoded_bytes_deserialize_in_rclpy_to_the_same_message():
+    rng = np.random.default_rng(1)
+    for _ in range(80):
+        msg = random_objects(rng)
+        decoded = decode_predicted_objects(serialize_message(msg))
+        data = encode_predicted_objects(decoded.header, kept_unchanged(decoded))
+        assert deserialize_message(data, PredictedObjects) == msg
+
+
+def test_the_encoder_writes_what_rclpy_writes_but_padding():
+    # rclpy leaves padding bytes as they were in its buffer; every other byte is equal.
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        msg = random_objects(rng)
+        theirs = serialize_message(msg)
+        decoded = decode_predicted_objects(theirs)
+        ours = encode_predicted_objects(decoded.header, kept_unchanged(decoded))
+        assert len(ours) == len(theirs)
+        differ = np.flatnonzero(np.frombuffer(ours, np.uint8) != np.frombuffer(theirs, np.uint8))
+        assert all(ours[i] == 0 for i in differ)
+
+
+def test_ragged_paths_differing_time_steps_and_non_finite_values_are_rejected_by_reason():
+    rng = np.random.default_rng(3)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=3, num_steps=4) for _ in range(7)]
+    paths = [obj.kinematics.predicted_paths for obj in msg.objects]
+    paths[1][2].path.pop()  # ragged, even when the poses add up to K * T
+    paths[1][1].path.append(paths[1][1].path[-1])
+    paths[2][2].time_step.nanosec += 1  # time steps differ
+    paths[3][0].path[2].position.z = float('nan')  # carried through: must be finite
+    msg.objects[4].kinematics.initial_twist_with_covariance.covariance[7] = float('inf')
+    paths[5][1].path[0].orientation.w = float('-inf')
+    paths[6][1].path[3].position.x = float('nan')  # the pipeline's own check
+    decoded = decode_predicted_objects(serialize_message(msg))
+    assert decoded.rejections == [None, 'ragged_paths', 'inconsistent_time_steps',
+                                  'non_finite_object', 'non_finite_object',
+                                  'non_finite_object', None]
+    assert decoded.positions[1].size == decoded.positions[2].size == 0  # never read
+    result = prune_forecast_array(decoded, PruningConfig(num_modes=2), output=AutowareOutput())
+    assert [reason for _, reason in result.rejections] == [
+        'ragged_paths', 'inconsistent_time_steps', 'non_finite_object', 'non_finite_object',
+        'non_finite_object', 'non_finite_positions']
+    out = deserialize_message(result.output.data, PredictedObjects)
+    assert [o.object_id for o in out.objects] == [msg.objects[0].object_id]
+
+
+def test_limits_act_before_any_pose_is_read():
+    rng = np.random.default_rng(4)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=1, num_steps=3), random_object(rng, 1, 3),
+                   random_object(rng, 5, 2), random_object(rng, 2, 4), random_object(rng, 1, 1)]
+    limits = PruningConfig(max_agents=4, max_input_modes=4, max_mode_steps=7)
+    decoded = decode_predicted_objects(serialize_message(msg), limits)
+    assert decoded.rejections == [None, None, 'too_many_modes', 'too_many_points',
+                                  'too_many_agents']
+    assert [p.size for p in decoded.positions] == [6, 6, 0, 0, 0]
+    result = prune_forecast_array(decoded, limits, output=AutowareOutput())
+    assert [reason for _, reason in result.rejections] == decoded.rejections[2:]
+    assert len(deserialize_message(result.output.data, PredictedObjects).objects) == 2
+
+
+def test_one_object_of_100000_poses_and_10000_objects_are_rejected_from_their_lengths():
+    # Built as bytes: rclpy would take seconds to write them from Python objects.
+    rng = np.random.default_rng(5)
+    template = random_objects(rng, max_objects=0)
+    template.objects = [random_object(rng, num_paths=1, num_steps=1)]
+    decoded = decode_predicted_objects(serialize_message(template))
+    output = AutowareOutput()
+    source = decoded.agents[0]
+    long = output.agent(source, np.zeros((1, 100_000, 2)), np.ones(1), None)
+    data = encode_predicted_objects(decoded.header, [long])
+    result = decode_predicted_objects(data)
+    assert result.rejections == ['too_many_points'] and result.positions[0].size == 0
+    many = output.agent(source, np.zeros((1, 5, 2)), np.ones(1), None)
+    data = encode_predicted_objects(decoded.header, [many] * 10_000)
+    result = decode_predicted_objects(data)
+    assert result.rejections.count('too_many_agents') == 10_000 - 256
+    assert sum(p.size for p in result.positions) == 256 * 5 * 2
+
+
+def count_offsets(data: bytes) -> dict:
+    """Byte offsets of each sequence count of a message with one object of one path."""
+    record = decode_predicted_objects(data).records[0]
+    start, kinematics = 4 + int(record[START]), 4 + int(record[KINEMATICS])
+    return {'objects': start - 4, 'classification': start + 20, 'paths': kinematics + 1016,
+            'poses': kinematics + 1020, 'points': 4 + int(record[SHAPE]) + 4}
+
+
+def test_truncated_bytes_and_count_bombs_raise_cdr_error_only():
+    rng = np.random.default_rng(6)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=1, num_steps=2)]
+    data = serialize_message(msg)
+    for end in range(len(data)):
+        with pytest.raises(CdrError):
+            decode_predicted_objects(data[:end])
+    where = count_offsets(data)
+    for name, offset in where.items():
+        for count in (2 ** 31, 2 ** 32 - 1, len(data)):
+            bomb = bytearray(data)
+            bomb[offset:offset + 4] = count.to_bytes(4, 'little')
+            with pytest.raises(CdrError, match='runs past the end'):
+                decode_predicted_objects(bytes(bomb))
+    assert MIN_OBJECT_BYTES * 2 > len(data) - where['objects']  # so 2 objects cannot fit
+    with pytest.raises(CdrError, match='not little-endian CDR'):
+        decode_predicted_objects(b'\x00\x00' + data[2:])
+
+
+def test_merged_paths_are_placed_from_the_initial_pose_in_float64():
+    rng = np.random.default_rng(7)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=6, num_steps=5, origin=(4e6, -3e6))]
+    decoded = decode_predicted_objects(serialize_message(msg))
+    result = prune(decoded.agent_batch(), PruningConfig(selection='merge', num_modes=2))
+    offsets, probabilities, _, sources = result.kept[0]
+    assert sources is None
+    obj = AutowareOutput().agent(decoded.agents[0], offsets, probabilities, None, sources)
+    out = deserialize_message(encode_predicted_objects(decoded.header, [obj]),
+                              PredictedObjects).objects[0]
+    start = msg.objects[0].kinematics.initial_pose_with_covariance.pose.position
+    for path, offset, probability in zip(out.kinematics.predicted_paths, offsets,
+                                         probabilities):
+        placed = xy(path)
+        np.testing.assert_array_equal(placed, np.array([start.x, start.y]) + offset)
+        delta = np.diff(np.vstack([[0.0, 0.0], offset]), axis=0)
+        heading = np.arctan2(delta[:, 1], delta[:, 0])
+        np.testing.assert_array_equal([(p.orientation.z, p.orientation.w) for p in path.path],
+                                      np.stack([np.sin(heading / 2), np.cos(heading / 2)], 1))
+        assert all(p.position.z == start.z for p in path.path)
+        assert path.confidence == np.float32(probability)
+        assert path.time_step == msg.objects[0].kinematics.predicted_paths[0].time_step
+
+
+def test_bounded_types_keep_the_most_probable_paths_cut_to_the_bound():
+    rng = np.random.default_rng(8)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=5, num_steps=6) for _ in range(3)]
+    output = AutowareOutput(path_bound=2, pose_bound=3)
+    result = prune_forecast_array(decode_predicted_objects(serialize_message(msg)),
+                                  PruningConfig(selection='greedy', num_modes=4), output=output)
+    out = deserialize_message(result.output.data, PredictedObjects)
+    for sent, obj in zip(msg.objects, out.objects):
+        paths = obj.kinematics.predicted_paths
+        assert len(paths) == 2 and all(len(p.path) == 3 for p in paths)
+        assert sum(p.confidence for p in paths) == pytest.approx(1.0)
+        order = np.argsort([-p.confidence for p in sent.kinematics.predicted_paths],
+                           kind='stable')
+        for path, mode in zip(paths, order):
+            assert path.path == sent.kinematics.predicted_paths[mode].path[:3]
+    assert output.truncated == 2 * len(out.objects)
+
+
+def test_ids_that_map_to_one_uuid_leave_once():
+    from wta_pruner.ros.simulated_log import forecast_message
+    msg = forecast_message(4, 3, seed=9)
+    twin = hashlib.sha256(b'car_17').digest()[:16].hex()
+    msg.agents[0].agent_id, msg.agents[2].agent_id = 'car_17', twin
+    msg.agents[3].agent_id = 'car_17'  # the same id again: the pipeline's own reason
+    result = prune_forecast_array(msg, PruningConfig(num_modes=2), output=AutowareOutput())
+    assert result.rejections == [(twin, 'duplicate_object_id'), ('car_17', 'duplicate_agent_id')]
+    out = deserialize_message(result.output.data, PredictedObjects)
+    uuids = [bytes(o.object_id.uuid) for o in out.objects]
+    assert len(uuids) == len(set(uuids)) == 2
+
+
+def test_markers_are_the_line_strips_rclpy_would_write():
+    rng = np.random.default_rng(10)
+    for trial in range(20):
+        namespaces = ['n' * int(rng.integers(0, 7)) for _ in range(rng.integers(0, 4))]
+        counts = [int(rng.integers(0, 4)) for _ in namespaces]
+        lengths = rng.integers(0, 5, sum(counts))
+        starts = np.concatenate([[0], np.cumsum(lengths)])
+        points = rng.normal(size=(int(starts[-1]), 3)) * 1e6
+        colors = rng.random((len(lengths), 4))
+        header = Header(frame_id='f' * int(rng.integers(0, 9)))
+        header.stamp.sec, header.stamp.nanosec = int(rng.integers(-2 ** 31, 2 ** 31)), 7
+        data = line_strip_markers(CdrHeader(Time(header.stamp.sec, 7), header.frame_id),
+                                  namespaces, counts, colors, points, starts, 0.2)
+        markers = [Marker(header=header, action=Marker.DELETEALL)]
+        strip = 0
+        for namespace, count in zip(namespaces, counts):
+            for index in range(count):
+                marker = Marker(header=header, ns=namespace, id=index, type=Marker.LINE_STRIP,
+                                action=Marker.ADD)
+                marker.pose.orientation.w = 1.0
+                marker.scale.x = 0.2
+                marker.color = ColorRGBA(**dict(zip('rgba', np.float32(colors[strip]).tolist())))
+                marker.points = [Point(x=x, y=y, z=z) for x, y, z in
+                                 points[starts[strip]:starts[strip + 1]].tolist()]
+                markers.append(marker)
+                strip += 1
+        assert deserialize_message(data, MarkerArray) == MarkerArray(markers=markers), trial
+
+
+def test_predicted_objects_markers_follow_the_published_poses():
+    rng = np.random.default_rng(11)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=4, num_steps=3, origin=(5e5, 5e6))
+                   for _ in range(2)]
+    result = prune_forecast_array(decode_predicted_objects(serialize_message(msg)),
+                                  PruningConfig(selection='nms', num_modes=3),
+                                  output=AutowareOutput())
+    out = deserialize_message(result.output.data, PredictedObjects)
+    array = deserialize_message(predicted_objects_markers(result.output), MarkerArray).markers
+    assert array[0].action == Marker.DELETEALL and len(array) == 1 + 3 * 2
+    for obj, strips in zip(out.objects, (array[1:4], array[4:])):
+        start = obj.kinematics.initial_pose_with_covariance.pose.position
+        confidences = [p.confidence for p in obj.kinematics.predicted_paths]
+        colors = probability_colors(confidences)
+        for rank, (marker, path) in enumerate(zip(strips, obj.kinematics.predicted_paths)):
+            assert (marker.ns, marker.id, marker.type) == (
+                bytes(obj.object_id.uuid).hex(), rank, Marker.LINE_STRIP)
+            assert marker.points[0] == Point(x=start.x, y=start.y, z=start.z)
+            assert marker.points[1:] == [p.position for p in path.path]  # float64, exact
+            assert marker.color.a == pytest.approx(colors[rank, 3])

@@ -1,0 +1,647 @@
+"""
+autoware_perception_msgs/PredictedObjects straight between CDR bytes and numpy.
+
+rclpy turns a PredictedObjects into one Python object per pose, and back: 1.5 s to read
+32 objects of 64 paths of 80 poses here, and 0.5 s to write them. This module reads the
+little-endian CDR (XCDR1, as rmw_fastrtps writes it) in three steps:
+
+1. :func:`_scan_objects`, one compiled pass that reads only sequence lengths and time
+   steps: per object where its parts start, its path count K and first path's pose
+   count T, and why it is refused before any pose is read (beyond ``max_agents``,
+   ``max_input_modes`` or ``max_mode_steps``, paths of different lengths, paths with
+   different time steps). Every count is checked against the bytes left, so a
+   truncated message or a count whose items cannot fit ("count bomb") is a
+   :class:`~wta_pruner.ros.forecast_cdr.CdrError` at the cost of reading lengths.
+2. :func:`_gather_objects`, a compiled pass over the accepted objects only: path
+   (x, y) minus the initial pose (x, y) in float64 (the pipeline's offsets), the
+   confidences, the most probable label, and whether every value that is published as
+   it came is finite.
+3. Per object (a Python step each, none per path or pose), the pipeline's arrays.
+
+The output is written as bytes too (:class:`AutowareOutput`): a kept path's poses are
+the input's bytes, bit for bit; a merged path is the initial pose's (x, y) plus its
+offsets in float64, its heading the direction of travel, its z the initial pose's.
+What an object carries through (id, existence probability, classification,
+initial pose, twist and acceleration with covariances, shape) is copied as bytes.
+
+Layout facts this relies on, from the CDR alignment rules (offsets count from after the
+4-byte encapsulation header; 8-byte values are 8-aligned): every object after the
+first starts 8-aligned (it follows the shape's float64 dimensions); its kinematics
+(127 float64) start 8-aligned, so its paths start at 4 mod 8, and a path of T poses
+is exactly 4 + 56 T + 12 bytes with no padding, leaving the next path at 4 mod 8. The
+paths of an object with one T are therefore evenly spaced, and its shape starts at
+4 mod 8 in any message. The field lists are the released autoware_msgs 1.x ones
+(``test/fixtures/autoware_perception_msgs``); ``test/test_predicted_objects_cdr.py``
+checks this module against rclpy's own (de)serialisation of that type, both ways.
+
+Hosts are assumed little-endian (x86-64, aarch64): the arrays are views of the bytes.
+"""
+
+import hashlib
+from typing import List, Optional
+
+import numba
+import numpy as np
+
+from wta_pruner.pruner import validation
+from wta_pruner.ros.forecast_cdr import (_HEADER_BYTES, _Reader, _TIME, CDR_LE, CdrError,
+                                         Duration, Header, is_little_endian_cdr, Point, Pose,
+                                         Quaternion, Time)
+
+UNKNOWN, VEHICLE, PEDESTRIAN, CYCLIST = 0, 1, 2, 3  # AgentForecast.agent_type
+# ObjectClassification labels: UNKNOWN 0, CAR 1, TRUCK 2, BUS 3, TRAILER 4, MOTORCYCLE 5,
+# BICYCLE 6, PEDESTRIAN 7, ANIMAL 8, HAZARD 9, OVER_DRIVABLE 10, UNDER_DRIVABLE 11.
+LABEL_TO_AGENT_TYPE = {1: VEHICLE, 2: VEHICLE, 3: VEHICLE, 4: VEHICLE, 5: VEHICLE,
+                       6: CYCLIST, 7: PEDESTRIAN}
+AGENT_TYPE_TO_LABEL = {UNKNOWN: 0, VEHICLE: 1, PEDESTRIAN: 7, CYCLIST: 6}
+_AGENT_TYPE_OF_LABEL = np.array([LABEL_TO_AGENT_TYPE.get(label, UNKNOWN)
+                                 for label in range(256)], dtype=np.int64)
+
+# Sizes in bytes. Kinematics: pose (7) and its covariance (36), twist (6) and its
+# covariance (36), acceleration (6) and its covariance (36), all float64.
+KINEMATICS_DOUBLES = 127
+_KINEMATICS_BYTES = 8 * KINEMATICS_DOUBLES
+_POSE_BYTES = 56  # geometry_msgs/Pose: position (3) and orientation (4), float64
+_PATH_TAIL_BYTES = 12  # time_step (int32 sec, uint32 nanosec) and float32 confidence
+_CLASSIFICATION_BYTES = 8  # uint8 label, 3 padding, float32 probability
+# The smallest object: id, existence, no classification, kinematics, no path, shape of
+# no point (type, padding, count, dimensions).
+MIN_OBJECT_BYTES = 16 + 4 + 4 + _KINEMATICS_BYTES + 4 + 1 + 3 + 4 + 24
+
+# Columns of the per-object records the scanner fills.
+(START, CLASSES, KINEMATICS, PATHS, FIRST_PATH, STEPS, STEP_SEC, STEP_NANOSEC, SHAPE,
+ POINTS, DIMENSIONS, END, REASON) = range(13)
+_COLUMNS = 13
+
+# What the scanner finds wrong with a message, and with an object (REASON).
+_OK, _TRUNCATED, _PAST_END = 0, 1, 2
+_EXPONENT = np.uint64(0x7FF0000000000000)  # a float64 with these bits set is inf or NaN
+_OBJECT_REASONS = (None, validation.TOO_MANY_AGENTS, validation.TOO_MANY_MODES,
+                   validation.TOO_MANY_POINTS, validation.RAGGED_PATHS,
+                   validation.INCONSISTENT_TIME_STEPS)
+
+
+@numba.njit(cache=True, nogil=True)
+def _align(offset, alignment):  # pragma: no cover (compiled)
+    return (offset + alignment - 1) // alignment * alignment
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan_objects(words, size, offset, records, max_agents, max_modes,
+                  max_mode_steps):  # pragma: no cover (compiled)
+    """
+    Walk the objects from ``offset``, reading only sequence lengths and time steps.
+
+    ``words`` is the message as uint32 from the CDR origin, ``size`` its length in bytes
+    from there; ``records`` (N, columns) int64 is filled per object. Return (status, at):
+    ``_OK`` and the offset after the objects, or what is wrong and where.
+    """
+    for n in range(records.shape[0]):
+        record = records[n]
+        record[START] = offset
+        if offset + 24 > size:  # object_id, existence_probability, classification count
+            return _TRUNCATED, offset
+        classes = np.int64(words[(offset + 20) >> 2])
+        o = offset + 24
+        if classes * _CLASSIFICATION_BYTES > size - o:
+            return _PAST_END, offset + 20
+        record[CLASSES] = classes
+        o = _align(o + classes * _CLASSIFICATION_BYTES, 8)
+        record[KINEMATICS] = o
+        o += _KINEMATICS_BYTES
+        if o + 4 > size:
+            return _TRUNCATED, o
+        paths = np.int64(words[o >> 2])
+        o += 4
+        if paths * (4 + _PATH_TAIL_BYTES) > size - o:
+            return _PAST_END, o - 4
+        record[PATHS] = paths
+        record[FIRST_PATH] = o
+        steps = np.int64(0)
+        step_sec = np.int64(0)
+        step_nanosec = np.int64(0)
+        ragged = False
+        differ = False
+        for k in range(paths):
+            if o + 4 > size:
+                return _TRUNCATED, o
+            count = np.int64(words[o >> 2])
+            o += 4
+            if count > 0:
+                o = _align(o, 8)
+                if count * _POSE_BYTES > size - o:
+                    return _PAST_END, o - 4
+                o += count * _POSE_BYTES
+            if o + _PATH_TAIL_BYTES > size:
+                return _TRUNCATED, o
+            sec = np.int64(words[o >> 2])
+            nanosec = np.int64(words[(o + 4) >> 2])
+            if k == 0:
+                steps, step_sec, step_nanosec = count, sec, nanosec
+            else:
+                ragged |= count != steps
+                differ |= sec != step_sec or nanosec != step_nanosec
+            o += _PATH_TAIL_BYTES
+        record[STEPS] = steps
+        record[STEP_SEC] = step_sec - (step_sec >> 31) * (np.int64(1) << 32)  # int32
+        record[STEP_NANOSEC] = step_nanosec
+        record[SHAPE] = o
+        o = _align(o + 1, 4)  # type, then the footprint's point count
+        if o + 4 > size:
+            return _TRUNCATED, o
+        points = np.int64(words[o >> 2])
+        o += 4
+        if points * 12 > size - o:
+            return _PAST_END, o - 4
+        record[POINTS] = points
+        o = _align(o + 12 * points, 8)
+        record[DIMENSIONS] = o
+        o += 24
+        if o > size:
+            return _TRUNCATED, o - 24
+        record[END] = o
+        offset = o
+        if n >= max_agents:  # the order of the pipeline's checks: limits first
+            record[REASON] = 1
+        elif paths > max_modes:
+            record[REASON] = 2
+        elif paths * steps > max_mode_steps:
+            record[REASON] = 3
+        elif ragged:
+            record[REASON] = 4
+        elif differ:
+            record[REASON] = 5
+        else:
+            record[REASON] = 0
+    return _OK, offset
+
+
+@numba.njit(cache=True, nogil=True)
+def _gather_objects(singles, doubles, quads, octets, records, accepted, position_starts,
+                    offsets, confidences, best_labels,
+                    finite):  # pragma: no cover (compiled)
+    """
+    Read the accepted objects' paths and check what they carry through.
+
+    ``singles``, ``doubles``, ``quads``, ``octets``: the message as float32, float64,
+    uint64 and uint8 from the CDR origin (4 bytes into the buffer, so the 8-byte views
+    are not 8-aligned in memory; x86-64 and aarch64 load such values). For accepted object ``a`` (record
+    ``accepted[a]``, K paths of T poses) ``offsets[position_starts[a]:]`` gets K * T
+    (x, y) of its paths minus the initial pose's (x, y), in float64 (minus 0 where that
+    pose is not finite: then the pose is what the pipeline refuses), ``confidences``
+    its K path confidences after the earlier objects', ``best_labels[a]`` its most
+    probable classification label (ties: the first; none: 0) and ``finite[a]`` whether
+    every value published as it came is finite: the existence and classification
+    probabilities, the covariances, twist and acceleration, the shape, and each pose's
+    z and orientation.
+    """
+    confidence_start = 0
+    for a in range(accepted.shape[0]):
+        record = records[accepted[a]]
+        ok = np.isfinite(singles[(record[START] + 16) >> 2])
+        best = -1
+        best_probability = -np.inf
+        for c in range(record[CLASSES]):
+            at = record[START] + 24 + c * _CLASSIFICATION_BYTES
+            probability = singles[(at + 4) >> 2]
+            ok &= np.isfinite(probability)
+            if best < 0 or probability > best_probability:
+                best = c
+                best_probability = probability
+        best_labels[a] = 0 if best < 0 else octets[record[START] + 24
+                                                   + best * _CLASSIFICATION_BYTES]
+        kinematics = record[KINEMATICS] >> 3
+        for i in range(7, KINEMATICS_DOUBLES):
+            ok &= np.isfinite(doubles[kinematics + i])
+        points_at = (record[SHAPE] + 8) >> 2  # after type, padding and the count
+        for i in range(3 * record[POINTS]):
+            ok &= np.isfinite(singles[points_at + i])
+        for i in range(3):
+            ok &= np.isfinite(doubles[(record[DIMENSIONS] >> 3) + i])
+        origin_x = doubles[kinematics]
+        origin_y = doubles[kinematics + 1]
+        if not (np.isfinite(origin_x) and np.isfinite(origin_y)):
+            origin_x = 0.0
+            origin_y = 0.0
+        num_paths, num_steps = record[PATHS], record[STEPS]
+        stride = (_POSE_BYTES * num_steps + 4 + _PATH_TAIL_BYTES) >> 3
+        out = position_starts[a]
+        for k in range(num_paths):
+            first = ((record[FIRST_PATH] + 4) >> 3) + k * stride
+            # Any non-finite value among the path's: exponent bits all set (integers, so
+            # the loop vectorises). Rare: then which ones, x and y being the pipeline's.
+            special = False
+            for j in range(first, first + 7 * num_steps):
+                special |= (quads[j] & _EXPONENT) == _EXPONENT
+            if special:
+                for t in range(num_steps):
+                    for i in range(2, 7):
+                        ok &= np.isfinite(doubles[first + 7 * t + i])
+            for t in range(num_steps):
+                offsets[out] = doubles[first + 7 * t] - origin_x
+                offsets[out + 1] = doubles[first + 7 * t + 1] - origin_y
+                out += 2
+            confidences[confidence_start + k] = singles[
+                (record[FIRST_PATH] + 4 + k * 8 * stride + _POSE_BYTES * num_steps + 8) >> 2]
+        confidence_start += num_paths
+        finite[a] = ok
+
+
+class MessageViews:
+    """One received message: its bytes and typed views of them from the CDR origin."""
+
+    __slots__ = ('data', 'octets', 'words', 'singles', 'doubles', 'quads', 'size')
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.size = len(data) - _HEADER_BYTES  # from the CDR origin
+        self.octets = np.frombuffer(data, np.uint8, self.size, _HEADER_BYTES)
+        self.words = np.frombuffer(data, '<u4', self.size // 4, _HEADER_BYTES)
+        self.singles = self.words.view('<f4')
+        self.doubles = np.frombuffer(data, '<f8', self.size // 8, _HEADER_BYTES)
+        self.quads = self.doubles.view('<u8')
+
+    def path_rows(self, record, num_paths: Optional[int] = None) -> np.ndarray:
+        """Return the object's paths as (K, 56 T + 16) bytes from each first pose (a view)."""
+        num_steps = int(record[STEPS])
+        stride = _POSE_BYTES * num_steps + 4 + _PATH_TAIL_BYTES
+        num_paths = int(record[PATHS]) if num_paths is None else num_paths
+        return np.ndarray((num_paths, stride), np.uint8, self.data,
+                          _HEADER_BYTES + int(record[FIRST_PATH]) + 4, (stride, 1))
+
+    def path_poses(self, record) -> np.ndarray:
+        """Return the object's path poses as (K, T, 7) float64 (a view)."""
+        num_steps = int(record[STEPS])
+        stride = _POSE_BYTES * num_steps + 4 + _PATH_TAIL_BYTES
+        return np.ndarray((int(record[PATHS]), num_steps, 7), '<f8', self.data,
+                          _HEADER_BYTES + int(record[FIRST_PATH]) + 4, (stride, 56, 8))
+
+
+class ObjectSource:
+    """One PredictedObject as the output builders read it: the agent fields and its bytes."""
+
+    __slots__ = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_steps',
+                 'time_step', 'views', 'record')
+
+    def __init__(self, agent_id: str, agent_type: int, views: MessageViews, record) -> None:
+        self.agent_id = agent_id
+        self.agent_type = agent_type
+        self.views, self.record = views, record
+        self.num_modes, self.num_steps = int(record[PATHS]), int(record[STEPS])
+        self.time_step = Duration(int(record[STEP_SEC]), int(record[STEP_NANOSEC]))
+        values = views.doubles[int(record[KINEMATICS]) >> 3:][:7].tolist()
+        self.current_pose = Pose(Point(*values[:3]), Quaternion(*values[3:]))
+
+
+class _Sources:
+    """The objects of a message as :class:`ObjectSource`, made when an output asks."""
+
+    def __init__(self, decoded) -> None:
+        self._decoded = decoded
+
+    def __len__(self) -> int:
+        return len(self._decoded.agent_ids)
+
+    def __getitem__(self, index: int) -> ObjectSource:
+        decoded = self._decoded
+        return ObjectSource(decoded.agent_ids[index], int(decoded.agent_types[index]),
+                            decoded.views, decoded.records[index])
+
+
+class DecodedPredictedObjects:
+    """
+    A PredictedObjects read from CDR: the header, the objects, and the pipeline's arrays.
+
+    ``agents[i]`` is object i as an :class:`ObjectSource`; :meth:`agent_batch` gives the
+    pipeline's :class:`~wta_pruner.pruner.pipeline.AgentBatch` (offsets from the initial
+    pose, float64), with the decoder's rejections. ``selection`` is empty (no field).
+    """
+
+    def __init__(self, header: Header, views: MessageViews, records: np.ndarray,
+                 agent_ids: List[str], agent_types: np.ndarray, rejections: list,
+                 positions: list, probabilities: list) -> None:
+        self.header, self.views, self.records = header, views, records
+        self.agent_ids, self.agent_types, self.rejections = agent_ids, agent_types, rejections
+        self.positions, self.probabilities = positions, probabilities
+        self.agents = _Sources(self)
+        self.selection = ''
+
+    def agent_batch(self):
+        """Return the pipeline's arrays of the objects (positions are offsets, float64)."""
+        from wta_pruner.pruner.pipeline import AgentBatch
+        records = self.records
+        views = self.views
+        kinematics = (records[:, KINEMATICS] >> 3)[:, None] + np.arange(7)
+        empty = np.zeros(0, np.float64)
+        nanosec = records[:, STEP_NANOSEC]
+        # Seconds of each time step; NaN where it is not a normalised Duration.
+        step_s = np.where(nanosec < 1_000_000_000, records[:, STEP_SEC] + 1e-9 * nanosec,
+                          np.nan)
+        return AgentBatch(
+            agent_ids=self.agent_ids, num_modes=records[:, PATHS].tolist(),
+            num_steps=records[:, STEPS].tolist(), step_s=step_s,
+            poses=views.doubles[kinematics].reshape(-1, 7), positions=self.positions,
+            covariances=[empty] * len(records), probabilities=self.probabilities,
+            agent_types=self.agent_types, rejections=self.rejections)
+
+
+def _read_header(data: bytes):
+    """Return the header, the object count and where the objects start."""
+    reader = _Reader(data)
+    stamp = Time(*reader.unpack(_TIME, 4))
+    header = Header(stamp, reader.string())
+    count = reader.count(MIN_OBJECT_BYTES)
+    return header, count, reader.offset - _HEADER_BYTES
+
+
+def _object_ids(views: MessageViews, starts: np.ndarray) -> List[str]:
+    """Return the objects' UUIDs as 32 lowercase hex digits, one call for all."""
+    text = views.octets[starts[:, None] + np.arange(16)].tobytes().hex()
+    return [text[i:i + 32] for i in range(0, len(text), 32)]
+
+
+_SCAN_ERRORS = {_TRUNCATED: 'message ends at byte {size}, inside an object field at {at}',
+                _PAST_END: 'a sequence at byte {at} runs past the end of the {size}-byte '
+                           'message'}
+
+
+def decode_predicted_objects(data: bytes, limits=None) -> DecodedPredictedObjects:
+    """
+    Read little-endian CDR PredictedObjects; CdrError with where, if malformed.
+
+    ``limits`` has ``max_agents``, ``max_input_modes`` and ``max_mode_steps`` (a
+    :class:`~wta_pruner.pruner.pipeline.PruningConfig`; None: its defaults): objects
+    beyond them, and objects whose paths differ in length or time step, are rejected
+    before any of their poses is read.
+    """
+    if limits is None:
+        from wta_pruner.pruner.pipeline import PruningConfig
+        limits = PruningConfig()
+    if not is_little_endian_cdr(data):
+        raise CdrError(f'encapsulation {bytes(data[:2]).hex()} is not little-endian CDR')
+    header, count, start = _read_header(data)
+    views = MessageViews(data)
+    records = np.zeros((count, _COLUMNS), np.int64)
+    status, at = _scan_objects(views.words, views.size, start, records,
+                               int(limits.max_agents), int(limits.max_input_modes),
+                               int(limits.max_mode_steps))
+    if status != _OK:
+        raise CdrError(_SCAN_ERRORS[status].format(size=len(data), at=at + _HEADER_BYTES))
+    reasons = records[:, REASON]
+    accepted = np.flatnonzero(reasons == 0)
+    values = records[accepted, PATHS] * records[accepted, STEPS]
+    position_starts = np.concatenate([[0], np.cumsum(2 * values)])
+    offsets = np.empty(int(position_starts[-1]), np.float64)
+    confidence_starts = np.concatenate([[0], np.cumsum(records[accepted, PATHS])])
+    confidences = np.empty(int(confidence_starts[-1]), np.float32)
+    best_labels = np.zeros(len(accepted), np.uint8)
+    finite = np.zeros(len(accepted), np.bool_)
+    _gather_objects(views.singles, views.doubles, views.quads, views.octets, records, accepted,
+                    position_starts, offsets, confidences, best_labels, finite)
+    rejections = [_OBJECT_REASONS[code] for code in reasons.tolist()]
+    empty = np.zeros(0, np.float64)
+    positions = [empty] * count
+    probabilities = [empty] * count
+    agent_types = np.zeros(count, np.int64)
+    agent_types[accepted] = _AGENT_TYPE_OF_LABEL[best_labels]
+    for row, index in enumerate(accepted.tolist()):
+        positions[index] = offsets[position_starts[row]:position_starts[row + 1]]
+        probabilities[index] = confidences[confidence_starts[row]:confidence_starts[row + 1]]
+        if not finite[row]:
+            rejections[index] = validation.NON_FINITE_OBJECT
+    return DecodedPredictedObjects(header, views, records, _object_ids(views, records[:, START]),
+                                   agent_types, rejections, positions, probabilities)
+
+
+def to_little_endian(data: bytes, message_class) -> bytes:
+    """Return the bytes of a message in another CDR encapsulation as little-endian CDR."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    return serialize_message(deserialize_message(data, message_class))
+
+
+def agent_id_to_uuid_bytes(agent_id: str) -> bytes:
+    """
+    Return the UUID bytes of an agent id: its 32 lowercase hex digits, else a hash of it.
+
+    Only lowercase hex is read back (what the decoder writes), so ids that differ only in
+    case stay different objects. Two ids can map to one UUID (an id and the hex text of
+    its hash): :meth:`AutowareOutput.id_rejections` finds them.
+    """
+    if len(agent_id) == 32 and all(c in '0123456789abcdef' for c in agent_id):
+        return bytes.fromhex(agent_id)
+    return hashlib.sha256(agent_id.encode('utf-8')).digest()[:16]
+
+
+def _travel_orientations(offsets: np.ndarray) -> np.ndarray:
+    """Quaternions (M, T, 4) of each step's direction of travel, from the initial pose."""
+    previous = np.concatenate([np.zeros_like(offsets[:, :1]), offsets[:, :-1]], axis=1)
+    delta = offsets - previous
+    heading = np.arctan2(delta[..., 1], delta[..., 0])
+    quaternions = np.zeros(offsets.shape[:2] + (4,), np.float64)
+    quaternions[..., 2] = np.sin(0.5 * heading)
+    quaternions[..., 3] = np.cos(0.5 * heading)
+    return quaternions
+
+
+def _placed_poses(offsets: np.ndarray, pose) -> np.ndarray:
+    """Poses (M, T, 7) of paths given as offsets from ``pose``, placed in float64."""
+    offsets = np.asarray(offsets, dtype=np.float64)
+    position = pose.position
+    poses = np.empty(offsets.shape[:2] + (7,), np.float64)
+    poses[..., 0] = position.x + offsets[..., 0]
+    poses[..., 1] = position.y + offsets[..., 1]
+    poses[..., 2] = position.z
+    poses[..., 3:] = _travel_orientations(offsets)
+    return poses
+
+
+def _uint32(value: int) -> bytes:
+    return int(value).to_bytes(4, 'little')
+
+
+_DEFAULT_SHAPE = (b'\x00' + b'\x00' * 3 + _uint32(0) + b'\x00' * 4 + b'\x00' * 24)
+
+
+class EncodedObject:
+    """One output PredictedObject as bytes: up to its kinematics, and from them on."""
+
+    __slots__ = ('agent_id', 'head', 'body', 'paths', 'num_steps', 'start', 'probabilities')
+
+    def __init__(self, agent_id: str, head: bytes, body: bytes, paths: np.ndarray,
+                 num_steps: int, start, probabilities: np.ndarray) -> None:
+        # head: object_id, existence_probability, classification (relocatable at any
+        # 4-aligned offset, 24 + 8 n bytes); body: from the 8-aligned kinematics on.
+        self.agent_id, self.head, self.body = agent_id, head, body
+        self.paths, self.num_steps = paths, num_steps  # (M, 56 T + 16) bytes, for markers
+        self.start, self.probabilities = start, probabilities
+
+
+class EncodedPredictedObjects:
+    """An output PredictedObjects: its header, objects and little-endian CDR bytes."""
+
+    __slots__ = ('header', 'agents', 'selection', '_data')
+
+    def __init__(self, header, agents: List[EncodedObject], selection: str) -> None:
+        self.header, self.agents, self.selection = header, agents, selection
+        self._data = None
+
+    @property
+    def data(self) -> bytes:
+        """Return the serialization, as rclpy would publish the message."""
+        if self._data is None:
+            self._data = encode_predicted_objects(self.header, self.agents)
+        return self._data
+
+
+def _string(text: str) -> bytes:
+    encoded = text.encode('utf-8') + b'\x00'
+    return _uint32(len(encoded)) + encoded
+
+
+def encode_predicted_objects(header, objects: List[EncodedObject]) -> bytes:
+    """Write PredictedObjects as little-endian CDR from a header and encoded objects."""
+    chunks = [CDR_LE + b'\x00\x00', _TIME.pack(header.stamp.sec, header.stamp.nanosec),
+              _string(header.frame_id)]
+    offset = 8 + len(chunks[-1])
+    padding = -offset % 4
+    chunks += [b'\x00' * padding, _uint32(len(objects))]
+    offset += padding + 4
+    for obj in objects:  # each starts 4-aligned; its kinematics must be 8-aligned
+        padding = -(offset + len(obj.head)) % 8
+        chunks += [obj.head, b'\x00' * padding, obj.body]
+        offset += len(obj.head) + padding + len(obj.body)
+    return b''.join(chunks)
+
+
+class AutowareOutput:
+    """
+    Build the output as PredictedObjects bytes (the node's ``output`` builder).
+
+    ``path_bound`` and ``pose_bound``: the installed type's bounds of paths per object
+    and poses per path (None: unbounded, as the released type).
+    """
+
+    def __init__(self, path_bound: Optional[int] = None,
+                 pose_bound: Optional[int] = None) -> None:
+        self.path_bound, self.pose_bound = path_bound, pose_bound
+        self.truncated = 0  # outputs cut to the type's bounds, since start
+
+    @staticmethod
+    def id_rejections(agent_ids) -> list:
+        """
+        Return per agent ``duplicate_object_id`` where its UUID is an earlier agent's, else None.
+
+        An id that is an earlier agent's own is left to the pipeline
+        (``duplicate_agent_id``); this finds two ids that map to one UUID.
+        """
+        owners = {}
+        reasons = []
+        for agent_id in agent_ids:
+            uuid = agent_id_to_uuid_bytes(agent_id)
+            owner = owners.setdefault(uuid, agent_id)
+            reasons.append(None if owner == agent_id else validation.DUPLICATE_OBJECT_ID)
+        return reasons
+
+    def agent(self, source, offsets: np.ndarray, probabilities: np.ndarray,
+              covariances: Optional[np.ndarray], sources: Optional[np.ndarray] = None
+              ) -> EncodedObject:
+        """Build one object from its input agent and the kept paths (offsets, M x T x 2)."""
+        probabilities = np.asarray(probabilities, dtype=np.float64)
+        if self.path_bound is not None and len(probabilities) > self.path_bound:
+            self.truncated += 1  # the most probable paths, renormalised
+            offsets, probabilities = offsets[:self.path_bound], probabilities[:self.path_bound]
+            probabilities = probabilities / probabilities.sum()
+            sources = None if sources is None else sources[:self.path_bound]
+        num_paths, num_steps = offsets.shape[:2]
+        if self.pose_bound is not None and num_steps > self.pose_bound:
+            self.truncated += 1  # the horizon cut at the bound
+            num_steps = self.pose_bound
+            offsets = offsets[:, :num_steps]
+        pose_bytes = _POSE_BYTES * num_steps
+        paths = np.empty((num_paths, pose_bytes + 4 + _PATH_TAIL_BYTES), np.uint8)
+        paths[:, :4] = np.frombuffer(_uint32(num_steps), np.uint8)
+        own = isinstance(source, ObjectSource)
+        if own and sources is not None:  # input paths: their bytes, bit for bit
+            rows = source.views.path_rows(source.record)
+            paths[:, 4:4 + pose_bytes] = rows[np.asarray(sources, np.intp), :pose_bytes]
+        else:
+            poses = _placed_poses(offsets, source.current_pose)
+            paths[:, 4:4 + pose_bytes] = poses.reshape(num_paths, -1).view(np.uint8)
+        step = source.time_step
+        paths[:, 4 + pose_bytes:8 + pose_bytes] = np.frombuffer(
+            int(step.sec).to_bytes(4, 'little', signed=True), np.uint8)
+        paths[:, 8 + pose_bytes:12 + pose_bytes] = np.frombuffer(_uint32(step.nanosec), np.uint8)
+        paths[:, 12 + pose_bytes:] = probabilities.astype('<f4').view(np.uint8).reshape(-1, 4)
+        if own:
+            record, data = source.record, source.views.data
+            start = _HEADER_BYTES + int(record[START])
+            head = data[start:start + 24 + _CLASSIFICATION_BYTES * int(record[CLASSES])]
+            kinematics = _HEADER_BYTES + int(record[KINEMATICS])
+            body = b''.join((data[kinematics:kinematics + _KINEMATICS_BYTES],
+                             _uint32(num_paths), paths.tobytes(),
+                             data[_HEADER_BYTES + int(record[SHAPE]):
+                                  _HEADER_BYTES + int(record[END])]))
+        else:
+            head, body = _new_object(source, num_paths, paths)
+        return EncodedObject(source.agent_id, head, body, paths, num_steps,
+                             source.current_pose.position, probabilities)
+
+    array = EncodedPredictedObjects
+
+
+def _new_object(source, num_paths: int, paths: np.ndarray) -> tuple:
+    """Head and body bytes of an object made from an agent forecast (not a PredictedObject)."""
+    label = AGENT_TYPE_TO_LABEL.get(int(source.agent_type), 0)
+    head = b''.join((agent_id_to_uuid_bytes(source.agent_id), np.float32(1.0).tobytes(),
+                     _uint32(1), bytes((label, 0, 0, 0)), np.float32(1.0).tobytes()))
+    p, q = source.current_pose.position, source.current_pose.orientation
+    kinematics = np.zeros(KINEMATICS_DOUBLES, '<f8')
+    kinematics[:7] = (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+    body = b''.join((kinematics.tobytes(), _uint32(num_paths), paths.tobytes(),
+                     _DEFAULT_SHAPE))
+    return head, body
+
+
+class _Probe:
+    """An agent of one pose, to compile the kernels with."""
+
+    agent_id, agent_type, time_step = 'probe', 0, Duration(0, 0)
+    current_pose = Pose(Point(0.0, 0.0, 0.0), Quaternion(0.0, 0.0, 0.0, 1.0))
+
+
+def compile_kernels() -> None:
+    """
+    Compile the scanner and the gather (or load them from numba's cache).
+
+    The node calls this when it starts with PredictedObjects, so that no message pays.
+    """
+    probe = AutowareOutput().agent(_Probe(), np.zeros((1, 1, 2)), np.ones(1), None)
+    decode_predicted_objects(encode_predicted_objects(Header(Time(0, 0), ''), [probe]))
+
+
+def predicted_objects_markers(output: EncodedPredictedObjects,
+                              line_width_m: float = 0.15) -> bytes:
+    """
+    Return the MarkerArray bytes of an output: a line strip per path, as its poses.
+
+    Each strip starts at the initial pose and runs through the published poses (float64,
+    z included); namespace the object id, id the path's rank, opacity by probability.
+    """
+    from wta_pruner.ros.marker_cdr import line_strip_markers, probability_colors
+    namespaces, counts, colors, points, lengths = [], [], [], [], []
+    for obj in output.agents:
+        num_paths, num_steps = obj.paths.shape[0], obj.num_steps
+        strips = np.empty((num_paths, num_steps + 1, 3), np.float64)
+        strips[:, 0] = (obj.start.x, obj.start.y, obj.start.z)
+        strips[:, 1:] = np.ndarray((num_paths, num_steps, 3), '<f8', obj.paths, 4,
+                                   (obj.paths.strides[0], _POSE_BYTES, 8))
+        namespaces.append(obj.agent_id)
+        counts.append(num_paths)
+        colors.append(probability_colors(obj.probabilities))
+        points.append(strips.reshape(-1, 3))
+        lengths.append(np.full(num_paths, num_steps + 1))
+    starts = np.concatenate([[0]] + lengths).cumsum()
+    return line_strip_markers(output.header, namespaces, counts,
+                              np.concatenate(colors) if colors else np.zeros((0, 4)),
+                              np.concatenate(points) if points else np.zeros((0, 3)),
+                              starts, line_width_m)
