@@ -185,15 +185,16 @@ def _gather_objects(singles, doubles, quads, octets, records, accepted, position
 
     ``singles``, ``doubles``, ``quads``, ``octets``: the message as float32, float64,
     uint64 and uint8 from the CDR origin (4 bytes into the buffer, so the 8-byte views
-    are not 8-aligned in memory; x86-64 and aarch64 load such values). For accepted object ``a`` (record
-    ``accepted[a]``, K paths of T poses) ``offsets[position_starts[a]:]`` gets K * T
-    (x, y) of its paths minus the initial pose's (x, y), in float64 (minus 0 where that
-    pose is not finite: then the pose is what the pipeline refuses), ``confidences``
-    its K path confidences after the earlier objects', ``best_labels[a]`` its most
-    probable classification label (ties: the first; none: 0) and ``finite[a]`` whether
-    every value published as it came is finite: the existence and classification
-    probabilities, the covariances, twist and acceleration, the shape, and each pose's
-    z and orientation.
+    are not 8-aligned in memory; x86-64 and aarch64 load such values).
+
+    For accepted object ``a`` (record ``accepted[a]``, K paths of T poses):
+    ``offsets[position_starts[a]:]`` gets the K * T (x, y) of its paths minus the
+    initial pose's (x, y), in float64 (minus 0 where that pose is not finite: then the
+    pose is what the pipeline refuses); ``confidences`` its K path confidences, after
+    the earlier objects'; ``best_labels[a]`` its most probable classification label
+    (ties: the first; none: 0); ``finite[a]`` whether every value published as it came
+    is finite: the existence and classification probabilities, the covariances, twist
+    and acceleration, the shape, and each pose's z and orientation.
     """
     confidence_start = 0
     for a in range(accepted.shape[0]):
