@@ -6,6 +6,7 @@ from builtin_interfaces.msg import Duration as DurationMsg
 from geometry_msgs.msg import Point, Point32, Pose
 import numpy as np
 import pytest
+from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -390,3 +391,289 @@ def test_predicted_objects_markers_follow_the_published_poses():
             assert marker.points[0] == Point(x=start.x, y=start.y, z=start.z)
             assert marker.points[1:] == [p.position for p in path.path]  # float64, exact
             assert marker.color.a == pytest.approx(colors[rank, 3])
+
+
+def reference_rejection(index, obj, limits) -> object:
+    """Return why an object is refused before the pipeline's own checks, per pose in Python."""
+    paths = obj.kinematics.predicted_paths
+    steps = len(paths[0].path) if paths else 0
+    if index >= limits.max_agents:
+        return 'too_many_agents'
+    if len(paths) > limits.max_input_modes:
+        return 'too_many_modes'
+    if len(paths) * steps > limits.max_mode_steps:
+        return 'too_many_points'
+    if any(len(path.path) != steps for path in paths):
+        return 'ragged_paths'
+    if any(path.time_step != paths[0].time_step for path in paths):
+        return 'inconsistent_time_steps'
+    kinematics = obj.kinematics
+    twist = kinematics.initial_twist_with_covariance
+    accel = kinematics.initial_acceleration_with_covariance
+    vectors = (twist.twist.linear, twist.twist.angular, accel.accel.linear,
+               accel.accel.angular, obj.shape.dimensions)
+    carried = np.concatenate([
+        [obj.existence_probability], [c.probability for c in obj.classification],
+        kinematics.initial_pose_with_covariance.covariance, twist.covariance,
+        accel.covariance, [value for v in vectors for value in (v.x, v.y, v.z)],
+        [value for p in obj.shape.footprint.points for value in (p.x, p.y, p.z)],
+        [value for path in paths for p in path.path for value in (
+            p.position.z, p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w)]])
+    return None if np.isfinite(carried).all() else 'non_finite_object'
+
+
+def same_objects(decoded, msg, limits) -> bool:
+    """Return whether the decoder read what rclpy reads, and refused what it should."""
+    if (decoded.header.stamp != (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            or decoded.header.frame_id != msg.header.frame_id
+            or len(decoded.agent_ids) != len(msg.objects)):
+        return False
+    batch = decoded.agent_batch()
+    for index, obj in enumerate(msg.objects):
+        paths = obj.kinematics.predicted_paths
+        pose = obj.kinematics.initial_pose_with_covariance.pose
+        p, q = pose.position, pose.orientation
+        if (batch.agent_ids[index] != bytes(obj.object_id.uuid).hex()
+                or batch.num_modes[index] != len(paths)
+                or batch.rejections[index] != reference_rejection(index, obj, limits)
+                or not np.array_equal(batch.poses[index], (p.x, p.y, p.z, q.x, q.y, q.z, q.w),
+                                      equal_nan=True)):
+            return False
+        if batch.rejections[index] is None:
+            origin = np.array([p.x, p.y]) if np.isfinite([p.x, p.y]).all() else np.zeros(2)
+            offsets = np.array([xy(path) - origin for path in paths]).reshape(-1)
+            confidences = np.array([path.confidence for path in paths], np.float32)
+            if not (np.array_equal(batch.positions[index], offsets, equal_nan=True)
+                    and np.array_equal(batch.probabilities[index], confidences, equal_nan=True)
+                    and (not paths or batch.agent_types[index] == expected_agent_type(obj))):
+                return False
+    return True
+
+
+def test_the_decoder_agrees_with_rclpy_on_damaged_bytes():
+    from test_fuzz import c_stderr, mutations
+    rng = np.random.default_rng(12)
+    limits = PruningConfig(max_agents=3, max_input_modes=3, max_mode_steps=9)
+    outcomes = {'both read': 0, 'both refuse': 0, 'rclpy reads a sequence past the end': 0}
+    for _ in range(30):
+        msg = random_objects(rng, max_objects=4)
+        for damaged in mutations(serialize_message(msg), rng, 40):
+            if damaged[:2] != b'\x00\x01':
+                continue  # another encapsulation: the node converts it with rclpy first
+            warnings = []
+            with c_stderr(warnings):
+                try:
+                    theirs = deserialize_message(damaged, PredictedObjects)
+                except Exception:
+                    theirs = None
+            try:
+                ours = decode_predicted_objects(damaged, limits)
+            except CdrError as error:
+                if theirs is not None and 'sequence size exceeds remaining buffer' in warnings[0]:
+                    # rclpy ignores a nested message's failure on a count past the end and
+                    # reads on from there: a garbled message. Refused here.
+                    outcomes['rclpy reads a sequence past the end'] += 1
+                    continue
+                assert theirs is None, f'rclpy reads what we refuse ({error}): {damaged!r}'
+                outcomes['both refuse'] += 1
+                continue
+            assert theirs is not None, f'we read what rclpy refuses: {damaged!r}'
+            assert same_objects(ours, theirs, limits), damaged
+            outcomes['both read'] += 1
+    assert outcomes['both read'] > 150 and outcomes['both refuse'] > 150, outcomes
+
+
+def test_random_legal_objects_get_the_reasons_of_a_per_pose_reference():
+    rng = np.random.default_rng(13)
+    limits = PruningConfig(max_agents=5, max_input_modes=3, max_mode_steps=8)
+    reasons = set()
+    for _ in range(150):
+        msg = random_objects(rng, max_objects=6)
+        for obj in msg.objects:  # borderline values and shapes, now and then
+            paths = obj.kinematics.predicted_paths
+            kind = rng.integers(0, 6)
+            if kind == 0 and len(paths) > 1:
+                paths[-1].path.append(Pose())
+            elif kind == 1 and len(paths) > 1:
+                paths[-1].time_step.sec += 1
+            elif kind == 2 and paths and paths[0].path:
+                pose = paths[0].path[-1]
+                setattr(pose.orientation if rng.random() < 0.5 else pose.position,
+                        str(rng.choice(['x', 'y', 'z'])), float(rng.choice([np.nan, np.inf])))
+            elif kind == 3:
+                obj.shape.dimensions.y = float('nan')
+        decoded = decode_predicted_objects(serialize_message(msg), limits)
+        assert same_objects(decoded, float32_exact(msg), limits)
+        reasons.update(decoded.rejections)
+    assert reasons >= {None, 'too_many_agents', 'too_many_modes', 'too_many_points',
+                       'ragged_paths', 'inconsistent_time_steps', 'non_finite_object'}
+
+
+# Through the node: bytes in, bytes out.
+
+def captured_node(context, **parameters):
+    """Return a real node of PredictedObjects in and out, and the bytes it publishes."""
+    from test_robustness import CapturedNode
+    parameters = {'input_type': 'predicted_objects', 'output_type': 'predicted_objects',
+                  **parameters}
+    node = CapturedNode(context, **parameters)
+    return node, node.published
+
+
+def test_the_node_survives_damaged_objects_and_publishes_only_finite_sorted_paths(
+        ros_context):
+    from test_fuzz import mutations
+    node, published = captured_node(ros_context, num_modes=2, max_input_modes=3,
+                                     selection='merge')
+    rng = np.random.default_rng(14)
+    try:
+        sent = 0
+        for _ in range(12):
+            msg = random_objects(rng, max_objects=3, num_paths=int(rng.integers(1, 5)),
+                                 num_steps=int(rng.integers(1, 4)))
+            for damaged in mutations(serialize_message(msg), rng, 25):
+                node.node.process_serialized(damaged)
+                sent += 1
+        counts = node.node.message_counts()
+        values = node.diagnostics()
+        assert counts['received'] == sent
+        assert counts['malformed'] + counts['published'] == sent
+        assert values['exceptions'] == '0' and values['messages_failed'] == '0'
+        assert counts['published'] > 50 and counts['malformed'] > 50
+        for data in published:
+            for obj in deserialize_message(data, PredictedObjects).objects:
+                confidences = [p.confidence for p in obj.kinematics.predicted_paths]
+                assert confidences == sorted(confidences, reverse=True)
+                assert sum(confidences) == pytest.approx(1.0, abs=1e-5)
+                values = [v for p in obj.kinematics.predicted_paths for pose in p.path
+                          for v in (pose.position.x, pose.position.y, pose.position.z,
+                                    pose.orientation.z, pose.orientation.w)]
+                assert np.isfinite(values).all()
+    finally:
+        node.node.destroy_node()
+
+
+def test_the_node_rejects_huge_objects_from_their_lengths_and_counts_them(ros_context):
+    rng = np.random.default_rng(15)
+    template = random_objects(rng, max_objects=0)
+    template.objects = [random_object(rng, num_paths=1, num_steps=1)]
+    decoded = decode_predicted_objects(serialize_message(template))
+    output = AutowareOutput()
+    long = output.agent(decoded.agents[0], np.zeros((1, 100_000, 2)), np.ones(1), None)
+    short = output.agent(decoded.agents[0], np.zeros((1, 5, 2)), np.ones(1), None)
+    node, published = captured_node(ros_context, num_modes=1)
+    try:
+        node.node.process_serialized(encode_predicted_objects(decoded.header, [long]))
+        node.node.process_serialized(encode_predicted_objects(decoded.header, [short] * 10_000))
+        values = node.diagnostics()
+        assert values['rejected_too_many_points'] == '1'
+        assert values['rejected_too_many_agents'] == str(10_000 - 256)
+        # The 256 accepted share one UUID: the first is published.
+        assert values['rejected_duplicate_agent_id'] == '255'
+        assert [len(deserialize_message(d, PredictedObjects).objects) for d in published] == [
+            0, 1]
+    finally:
+        node.node.destroy_node()
+
+
+def test_the_node_keeps_output_uuids_unique_from_a_forecast_array(ros_context):
+    from test_robustness import CapturedNode
+    from wta_pruner.ros.simulated_log import forecast_message
+    msg = forecast_message(3, 4, seed=16)
+    msg.agents[0].agent_id = 'car_17'
+    msg.agents[1].agent_id = hashlib.sha256(b'car_17').digest()[:16].hex()
+    node = CapturedNode(ros_context, output_type='predicted_objects', num_modes=2)
+    try:
+        node.node.process_serialized(serialize_message(msg))
+        out = deserialize_message(node.published[-1], PredictedObjects)
+        assert len(out.objects) == 2
+        assert node.diagnostics()['rejected_duplicate_object_id'] == '1'
+    finally:
+        node.node.destroy_node()
+
+
+def shifted(msg: PredictedObjects, dx: float, dy: float) -> PredictedObjects:
+    """Return the message with every object, its initial pose and paths moved by (dx, dy)."""
+    moved = float32_exact(msg)
+    for obj in moved.objects:
+        pose = obj.kinematics.initial_pose_with_covariance.pose
+        pose.position.x += dx
+        pose.position.y += dy
+        for path in obj.kinematics.predicted_paths:
+            for p in path.path:
+                p.position.x += dx
+                p.position.y += dy
+    return moved
+
+
+def picks(out: PredictedObjects, sent: PredictedObjects) -> list:
+    """Return per object the input path index and confidence of each published path."""
+    result = []
+    for obj, source in zip(out.objects, sent.objects):
+        inputs = [path.path for path in source.kinematics.predicted_paths]
+        result.append([(inputs.index(path.path), path.confidence)
+                       for path in obj.kinematics.predicted_paths])
+    return result
+
+
+def map_scale_objects(seed: int) -> PredictedObjects:
+    """Objects of 16 paths fanning out from near the origin, as a forecaster gives them."""
+    rng = np.random.default_rng(seed)
+    msg = random_objects(rng, max_objects=0)
+    msg.header.frame_id = 'map'
+    msg.objects = [random_object(rng, num_paths=16, num_steps=6) for _ in range(5)]
+    for obj in msg.objects:
+        start = obj.kinematics.initial_pose_with_covariance.pose.position
+        for path in obj.kinematics.predicted_paths:
+            velocity = rng.normal(0, 3, 2)
+            for step, pose in enumerate(path.path, 1):
+                pose.position.x = start.x + step * velocity[0]
+                pose.position.y = start.y + step * velocity[1]
+    return float32_exact(msg)
+
+
+@pytest.mark.parametrize('selection', ['greedy', 'nms'])
+def test_kept_paths_are_the_same_bit_for_bit_at_any_map_offset(selection):
+    msg = map_scale_objects(17)
+    config = PruningConfig(selection=selection, num_modes=4, nms_distance_m=3.0)
+    chosen = None
+    for offset in (0.0, 1e5, 1e7):
+        sent = shifted(msg, offset, -0.5 * offset)
+        result = prune_forecast_array(decode_predicted_objects(serialize_message(sent)),
+                                      config, output=AutowareOutput())
+        out = deserialize_message(result.output.data, PredictedObjects)
+        kept = picks(out, sent)  # raises if a published path is not an input path exactly
+        assert chosen is None or kept == chosen, offset
+        chosen = kept
+    assert any(index != rank for obj in chosen for rank, (index, _) in enumerate(obj))
+
+
+def test_kept_paths_are_the_same_bit_for_bit_at_any_map_offset_through_dds(ros, ros_context):
+    from wta_pruner.ros.node import forecast_qos, WtaPrunerNode
+    ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter(name, value=value) for name, value in (
+            ('input_type', 'predicted_objects'), ('output_type', 'predicted_objects'),
+            ('selection', 'nms'), ('num_modes', 4), ('nms_distance_m', 3.0))]))
+    outputs = ros.collect(PredictedObjects, '/wta_pruner/output/objects')
+    markers = ros.collect(MarkerArray, '/wta_pruner/output/markers')
+    publisher = ros.node.create_publisher(PredictedObjects, '/wta_pruner/input/objects',
+                                          forecast_qos(10))
+    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the pruner')
+    ros.wait_for_publishers()
+    msg = map_scale_objects(18)
+    chosen = None
+    for offset in (0.0, 1e5, 1e7):
+        sent = shifted(msg, -offset, offset)
+        before = len(outputs)
+        publisher.publish(sent)
+        ros.wait_for(lambda: len(outputs) > before, what='an output')
+        out = outputs[-1]
+        assert out.header == sent.header
+        kept = picks(out, sent)
+        assert chosen is None or kept == chosen, offset
+        chosen = kept
+    ros.wait_for(lambda: len(markers) >= 3, what='markers')
+    strips = markers[-1].markers[1:]
+    assert len(strips) == 4 * len(msg.objects)
+    first = out.objects[0].kinematics.predicted_paths[0].path
+    assert strips[0].points[1:] == [pose.position for pose in first]
