@@ -524,7 +524,7 @@ def test_the_node_survives_damaged_objects_and_publishes_only_finite_sorted_path
         ros_context):
     from test_fuzz import mutations
     node, published = captured_node(ros_context, num_modes=2, max_input_modes=3,
-                                     selection='merge')
+                                    selection='merge')
     rng = np.random.default_rng(14)
     try:
         sent = 0
