@@ -7,9 +7,11 @@ import sys
 import tempfile
 import time
 
+from wta_pruner.bench.interfaces import bench_interfaces
 from wta_pruner.bench.kernels import bench_kernels, make_head
 from wta_pruner.bench.node import bench_node, bench_worst_case
-from wta_pruner.bench.pipeline import bench_pipeline, use_large_shm_transport
+from wta_pruner.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
+                                       use_large_shm_transport)
 from wta_pruner.bench.report import format_tables, machine_info
 from wta_pruner.bench.settings import GREEDY, MERGE, NMS
 
@@ -55,6 +57,20 @@ def run_bench(args) -> int:
                                         args.seed, log,
                                         0.0 if quick else args.node_pause_ms / 1000.0)
             report['node_pause_ms'] = 0.0 if quick else args.node_pause_ms
+        if not args.skip_interfaces:
+            log('interfaces: PredictedObjects beside ForecastArray')
+            variants = {NMS: {'selection': NMS}, MERGE: {'selection': MERGE},
+                        'em+nms': {'selection': NMS, 'em_head_path': head},
+                        'em+merge': {'selection': MERGE, 'em_head_path': head}}
+            report['interfaces'] = bench_interfaces(
+                (2,) if quick else tuple(args.interface_sizes), variants,
+                3 if quick else args.interface_messages, 2 if quick else args.bare_messages,
+                args.seed, log, 0.0 if quick else args.node_pause_ms / 1000.0)
+            report['interfaces']['pause_ms'] = 0.0 if quick else args.node_pause_ms
+            if args.objects_pipeline_seconds > 0:
+                report['objects_pipeline'] = bench_objects_pipeline(
+                    args.objects_pipeline_hz, 1.0 if quick else args.objects_pipeline_seconds,
+                    2 if quick else args.objects_pipeline_objects, args.seed, head, log)
         if args.worst_case:
             log('worst case within the limits')
             report['worst_case'] = bench_worst_case(1 if quick else 3, args.seed, log)
@@ -127,9 +143,25 @@ def add_bench_command(sub) -> None:
     parser.add_argument('--transport', choices=('default', 'large-shm'), default='default',
                         help='DDS transport: Fast DDS defaults, or config/fastdds_shm_large.xml '
                         '(shared memory only, 64 MB segment) for this process and the node')
+    parser.add_argument('--interface-sizes', type=int, nargs='+', default=[16, 32, 64],
+                        help='objects (agents) per message of the interfaces part, each of '
+                        '64 paths of 80 poses')
+    parser.add_argument('--interface-messages', type=int, default=100,
+                        help='messages per interface, size and selection')
+    parser.add_argument('--bare-messages', type=int, default=10,
+                        help="calls of rclpy's bare PredictedObjects cost per size (seconds "
+                        'each at 64 objects)')
+    parser.add_argument('--objects-pipeline-hz', type=float, default=10.0,
+                        help='rate of the PredictedObjects pipeline run (EM head, merge)')
+    parser.add_argument('--objects-pipeline-seconds', type=float, default=60.0,
+                        help='seconds of the PredictedObjects pipeline run; 0: none')
+    parser.add_argument('--objects-pipeline-objects', type=int, default=64,
+                        help='objects per message of the PredictedObjects pipeline run')
     parser.add_argument('--worst-case', action='store_true',
                         help='also time the worst message the default limits accept')
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
     parser.add_argument('--skip-node', action='store_true', help='no node part')
+    parser.add_argument('--skip-interfaces', action='store_true',
+                        help='no PredictedObjects part (needs autoware_perception_msgs)')
     parser.add_argument('--skip-pipeline', action='store_true', help='no pipeline part')
     parser.set_defaults(func=run_bench)

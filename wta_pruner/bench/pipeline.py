@@ -1,6 +1,8 @@
 """The pipeline part: the installed node as its own process, over DDS on loopback."""
 
+import contextlib
 import os
+import struct
 import threading
 import time
 from typing import Optional
@@ -24,29 +26,42 @@ def _resident_mb(pid: int) -> dict:
 
 
 class _Pipeline:
-    """The publisher and the planner-side subscriber of the loopback pipeline."""
+    """
+    The publisher and the planner-side subscriber of the loopback pipeline.
 
-    def __init__(self, node, num_agents: int, seed: int) -> None:
+    ``objects``: PredictedObjects in and out instead of ForecastArray, published and
+    received as bytes (rclpy takes seconds to write or read one from Python objects; a
+    planner reads it in C++).
+    """
+
+    def __init__(self, node, num_agents: int, seed: int, objects: bool = False) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64
         from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
-                                         DEFAULT_PROCESSING_TIME_TOPIC, forecast_qos)
-        from wta_pruner_msgs.msg import ForecastArray
+                                         DEFAULT_PROCESSING_TIME_TOPIC, forecast_qos, NODE_NAME)
         self.node = node
-        self.message = forecast_message(num_agents, 80, seed)
+        self.objects = objects
+        if objects:
+            from autoware_perception_msgs.msg import PredictedObjects as message_class
+            from wta_pruner.ros.simulated_log import predicted_objects_message
+            self.message = predicted_objects_message(num_agents, 80, seed)
+            topics = (f'/{NODE_NAME}/input/objects', f'/{NODE_NAME}/output/objects')
+        else:
+            from wta_pruner_msgs.msg import ForecastArray as message_class
+            self.message = forecast_message(num_agents, 80, seed)
+            topics = (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC)
         # Both ends here keep more than a planner's keep-last 1, so that a sample still
         # in flight is not replaced in our own writer's history, nor an output in our
         # reader's: only the node, with its own keep-last qos_depth, can drop a message.
-        self.publisher = node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
-                                               forecast_qos(10))
+        self.publisher = node.create_publisher(message_class, topics[0], forecast_qos(10))
         self.lock = threading.Lock()
         self.received = {}  # input stamp (ns) -> receipt (ns)
         self.outputs_total = 0
         self.selections = {}
         self.processing_ms = []
         self.diagnostics = {}
-        self.output = node.create_subscription(ForecastArray, DEFAULT_OUTPUT_TOPIC,
-                                               self._on_output, forecast_qos(100))
+        self.output = node.create_subscription(message_class, topics[1], self._on_output,
+                                               forecast_qos(100), raw=objects)
         self.timing = node.create_subscription(Float64, DEFAULT_PROCESSING_TIME_TOPIC,
                                                self._on_time, 100)
         self.status = node.create_subscription(DiagnosticArray, '/diagnostics',
@@ -54,11 +69,17 @@ class _Pipeline:
 
     def _on_output(self, msg) -> None:
         arrived = time.time_ns()
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        if self.objects:  # the header stamp: the CDR's first 8 bytes; no selection field
+            sec, nanosec = struct.unpack_from('<iI', msg, 4)
+            selection = ''
+        else:
+            sec, nanosec = msg.header.stamp.sec, msg.header.stamp.nanosec
+            selection = msg.selection
+        stamp = sec * 1_000_000_000 + nanosec
         with self.lock:
             self.outputs_total += 1
             self.received[stamp] = arrived
-            self.selections[msg.selection] = self.selections.get(msg.selection, 0) + 1
+            self.selections[selection] = self.selections.get(selection, 0) + 1
 
     def _on_time(self, msg) -> None:
         with self.lock:
@@ -76,6 +97,11 @@ class _Pipeline:
     def send(self) -> int:
         from wta_pruner.ros.conversions import time_from_ns
         stamp = time.time_ns()
+        if self.objects:
+            data = bytearray(self.message)
+            struct.pack_into('<iI', data, 4, *divmod(stamp, 1_000_000_000))
+            self.publisher.publish(bytes(data))
+            return stamp
         self.message.header.stamp = time_from_ns(stamp)
         self.publisher.publish(self.message)
         return stamp
@@ -149,30 +175,21 @@ class _Pipeline:
                 'node_ms': _percentiles(processing), 'selections': selections}
 
 
-def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int, head: str,
-                   budget_run: dict, log, sustain: Optional[tuple] = None,
-                   node_parameters: Optional[dict] = None) -> dict:
-    """Run the installed node as a process; publish into it; receive its outputs here."""
+@contextlib.contextmanager
+def _running_pipeline(parameters: dict, seed: int, objects: bool = False,
+                      num_agents: int = 64):
+    """Start the installed node process and the bench's ends; yield (pipeline, process, env)."""
     import rclpy
     from rclpy.node import Node
-    from rclpy.parameter_client import AsyncParameterClient
-    from wta_pruner.ros.processes import (isolated_ros_environment, node_executable,
-                                          set_parameters, spin_in_background, start_node,
-                                          stop_node)
-    from wta_pruner.ros.node import NODE_NAME
+    from wta_pruner.ros.processes import (isolated_ros_environment, spin_in_background,
+                                          start_node, stop_node)
     env = isolated_ros_environment()
-    parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5}
-    parameters.update(node_parameters or {})
-    if head:
-        parameters['em_head_path'] = head
     process = start_node(parameters, env)
     rclpy.init()
     node = Node('wta_pruner_bench')
     executor = spin_in_background(node)
-    result = {'executable': node_executable(), 'domain_id': env['ROS_DOMAIN_ID'],
-              'parameters': parameters, 'runs': []}
     try:
-        pipeline = _Pipeline(node, 64, seed)
+        pipeline = _Pipeline(node, num_agents, seed, objects)
         deadline = time.monotonic() + 30.0
         while not pipeline.connected() and time.monotonic() < deadline:
             if process.poll() is not None:
@@ -182,6 +199,55 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
             raise RuntimeError('the node did not connect to the bench topics in 30 s')
         time.sleep(0.5)  # reliable endpoints finish matching both ways
         pipeline.run(5.0, 1.0)  # warm-up: first messages load code and the head
+        yield pipeline, process, env
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        stop_node(process)
+
+
+def bench_objects_pipeline(rate_hz: float, seconds: float, num_objects: int, seed: int,
+                           head: str, log) -> dict:
+    """
+    Stream PredictedObjects into the node process at ``rate_hz``: EM head, merge, M = 6.
+
+    Return the run (as :func:`bench_pipeline`'s) with the node's parameters, or
+    ``{'skipped': reason}`` without autoware_perception_msgs.
+    """
+    from wta_pruner.ros import autoware
+    from wta_pruner.ros.node import PREDICTED_OBJECTS
+    if not autoware.available():
+        return {'skipped': 'autoware_perception_msgs is not importable'}
+    parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5,
+                  'input_type': PREDICTED_OBJECTS, 'output_type': PREDICTED_OBJECTS,
+                  'em_head_path': head}
+    with _running_pipeline(parameters, seed, objects=True, num_agents=num_objects) as (
+            pipeline, process, _):
+        run = pipeline.run(rate_hz, seconds)
+        run.update(_resident_mb(process.pid))
+    run.update({'objects': num_objects, 'parameters': parameters, 'seconds': seconds})
+    log(f'  PredictedObjects, {num_objects} objects at {rate_hz:g} Hz for {seconds:g} s: sent '
+        f'{run["sent"]}, node took {run["node_received"]}, published {run["node_published"]}, '
+        f'received {run["received"]}')
+    return run
+
+
+def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int, head: str,
+                   budget_run: dict, log, sustain: Optional[tuple] = None,
+                   node_parameters: Optional[dict] = None) -> dict:
+    """Run the installed node as a process; publish into it; receive its outputs here."""
+    from rclpy.parameter_client import AsyncParameterClient
+    from wta_pruner.ros.processes import node_executable, set_parameters
+    from wta_pruner.ros.node import NODE_NAME
+    parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5}
+    parameters.update(node_parameters or {})
+    if head:
+        parameters['em_head_path'] = head
+    with _running_pipeline(parameters, seed) as (pipeline, process, env):
+        node = pipeline.node
+        result = {'executable': node_executable(), 'domain_id': env['ROS_DOMAIN_ID'],
+                  'parameters': parameters, 'runs': []}
         plan = [(rates[0], first_seconds)] + [(rate, sweep_seconds) for rate in rates[1:]]
         highest = None
         for rate, seconds in plan:
@@ -222,11 +288,6 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
             result['budget_run'] = run
             log(f'  budget run {budget_run["parameters"]} at {budget_run["rate_hz"]:g} Hz: '
                 f'{run["selections"]}, drops {run["drops"]}')
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-        stop_node(process)
     return result
 
 

@@ -67,6 +67,44 @@ def format_tables(report: dict) -> str:
                 if 'latency_budget_ms' in row['parameters'] else ''))
         lines.append(format_table(('selection', 'node p50', 'node p99', 'node max', 'bare p50',
                                    'bare p99', 'bare max', 'p99 ratio', 'budget'), rows))
+    interfaces = report.get('interfaces')
+    if interfaces and interfaces.get('skipped'):
+        lines += ['', f'interfaces: skipped: {interfaces["skipped"]}']
+    elif interfaces and interfaces['rows']:
+        first = interfaces['rows'][0]
+        lines.append('')
+        lines.append(
+            'interfaces: objects x 64 paths x 80 poses, M=6; node ms per message, serialized '
+            'in to published: ForecastArray (with covariances) and PredictedObjects, '
+            f'{first["messages"]} messages each, alternating, {interfaces["pause_ms"]:g} ms '
+            'idle before each; bare = rclpy deserialize_message, keep 6 paths per object, '
+            f'serialize_message of the same PredictedObjects, {first["bare_messages"]} calls')
+        lines.append(format_table(
+            ('selection', 'objects', 'MB in', 'FA p50', 'FA p99', 'PO p50', 'PO p99',
+             'PO/FA p99', 'bare p50', 'bare p99', 'PO/bare p99'),
+            [(row['variant'], row['objects'],
+              f'{row["bytes"]["predicted_objects"] / 1e6:.1f}',
+              *(f'{value:.2f}' for value in (
+                  row['forecast_array_ms']['p50'], row['forecast_array_ms']['p99'],
+                  row['predicted_objects_ms']['p50'], row['predicted_objects_ms']['p99'])),
+              f'{row["objects_over_forecasts_p99"]:.2f}',
+              f'{row["bare_rclpy_ms"]["p50"]:.0f}', f'{row["bare_rclpy_ms"]["p99"]:.0f}',
+              f'{row["objects_over_bare_p99"]:.4f}') for row in interfaces['rows']]))
+    objects_run = report.get('objects_pipeline')
+    if objects_run and objects_run.get('skipped'):
+        lines.append(f'PredictedObjects pipeline: skipped: {objects_run["skipped"]}')
+    elif objects_run:
+        lines.append(
+            f'PredictedObjects pipeline: the node process, {objects_run["objects"]} objects x '
+            f'64 x 80 at {objects_run["rate_hz"]:g} Hz for {objects_run["seconds"]:g} s, EM '
+            f'head, merge, M=6: sent {objects_run["sent"]}, node took '
+            f'{objects_run["node_received"]}, published {objects_run["node_published"]}, '
+            f'received {objects_run["received"]} (drops {objects_run["drops"]}); node p50 '
+            f'{objects_run["node_ms"]["p50"] or float("nan"):.1f} p99 '
+            f'{objects_run["node_ms"]["p99"] or float("nan"):.1f} ms, e2e p50 '
+            f'{objects_run["e2e_ms"]["p50"] or float("nan"):.1f} p99 '
+            f'{objects_run["e2e_ms"]["p99"] or float("nan"):.1f} ms, RSS '
+            f'{objects_run["rss_mb"] or float("nan"):.0f} MB')
     worst = report.get('worst_case')
     if worst:
         lines.append('')

@@ -153,6 +153,23 @@ Emit = Callable[[int, np.ndarray, np.ndarray, Optional[np.ndarray], Optional[np.
                 None]
 
 
+def _stacked(arrays: list) -> np.ndarray:
+    """
+    Return ``np.stack`` of equal 1-D arrays; a read-only view when they lie back to back.
+
+    A decoder that gathered every agent's values into one buffer (PredictedObjects)
+    spares the pipeline a copy of them.
+    """
+    first = arrays[0]
+    step, start = first.nbytes, first.ctypes.data
+    if first.base is not None and first.ndim == 1 and first.flags.c_contiguous and all(
+            a.base is first.base and a.dtype == first.dtype and a.shape == first.shape
+            and a.ctypes.data == start + i * step for i, a in enumerate(arrays)):
+        return np.lib.stride_tricks.as_strided(first, (len(arrays),) + first.shape,
+                                               (step,) + first.strides, writeable=False)
+    return np.stack(arrays)
+
+
 def _above_floor(probabilities: np.ndarray, floor: float) -> np.ndarray:
     """
     Count per agent (N,) the kept modes at or above ``floor``: a prefix, never empty.
@@ -321,8 +338,8 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
 
     batches = []
     for (num_modes, num_steps, has_covariances), members in groups.items():
-        positions = np.stack([m[1] for m in members]).reshape(-1, num_modes, num_steps, 2)
-        probabilities = np.stack([m[3] for m in members])
+        positions = _stacked([m[1] for m in members]).reshape(-1, num_modes, num_steps, 2)
+        probabilities = _stacked([m[3] for m in members])
         covariances = None
         if has_covariances:
             covariances = np.stack([m[2] for m in members]).reshape(-1, num_modes, num_steps, 3)

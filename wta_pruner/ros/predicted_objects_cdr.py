@@ -37,6 +37,7 @@ checks this module against rclpy's own (de)serialisation of that type, both ways
 Hosts are assumed little-endian (x86-64, aarch64): the arrays are views of the bytes.
 """
 
+from collections import namedtuple
 import hashlib
 from typing import List, Optional
 
@@ -603,11 +604,9 @@ def _new_object(source, num_paths: int, paths: np.ndarray) -> tuple:
     return head, body
 
 
-class _Probe:
-    """An agent of one pose, to compile the kernels with."""
-
-    agent_id, agent_type, time_step = 'probe', 0, Duration(0, 0)
-    current_pose = Pose(Point(0.0, 0.0, 0.0), Quaternion(0.0, 0.0, 0.0, 1.0))
+# An agent forecast's fields that an output object is made from (a ForecastArray's agent
+# has them, and more).
+AgentSource = namedtuple('AgentSource', 'agent_id agent_type current_pose time_step')
 
 
 def compile_kernels() -> None:
@@ -616,7 +615,9 @@ def compile_kernels() -> None:
 
     The node calls this when it starts with PredictedObjects, so that no message pays.
     """
-    probe = AutowareOutput().agent(_Probe(), np.zeros((1, 1, 2)), np.ones(1), None)
+    probe = AgentSource('probe', UNKNOWN, Pose(Point(0.0, 0.0, 0.0),
+                                               Quaternion(0.0, 0.0, 0.0, 1.0)), Duration(0, 0))
+    probe = AutowareOutput().agent(probe, np.zeros((1, 1, 2)), np.ones(1), None)
     decode_predicted_objects(encode_predicted_objects(Header(Time(0, 0), ''), [probe]))
 
 

@@ -58,3 +58,29 @@ def forecast_message(num_agents: int, num_steps: int, seed: int, stamp_ns: int =
     msg.header.frame_id = 'map'
     msg.header.stamp = time_from_ns(stamp_ns)
     return msg
+
+
+def predicted_objects_message(num_objects: int, num_steps: int, seed: int,
+                              stamp_ns: int = 0) -> bytes:
+    """
+    Return the CDR bytes of PredictedObjects of synthetic forecasts (K = 64, 0.1 s).
+
+    The forecasts of :func:`forecast_message` as a learned predictor publishes them: 64
+    paths per object, headings along the path, vehicles.
+    """
+    from wta_pruner.ros.forecast_cdr import Duration, Header, Point, Pose, Quaternion, Time
+    from wta_pruner.ros.predicted_objects_cdr import (AgentSource, AutowareOutput,
+                                                      encode_predicted_objects)
+    positions, probabilities, _, current, headings = synthetic_forecasts(
+        np.random.default_rng(seed), num_objects, num_steps=num_steps)
+    step = Duration(0, int(STEP_S * 1e9))
+    output = AutowareOutput()
+    objects = [
+        output.agent(AgentSource(f'agent_{i}', 1, Pose(
+            Point(float(current[i, 0]), float(current[i, 1]), 0.0),
+            Quaternion(0.0, 0.0, float(np.sin(headings[i] / 2)),
+                       float(np.cos(headings[i] / 2)))), step),
+            positions[i] - current[i], probabilities[i], None)
+        for i in range(num_objects)]
+    stamp = time_from_ns(stamp_ns)
+    return encode_predicted_objects(Header(Time(stamp.sec, stamp.nanosec), 'map'), objects)
