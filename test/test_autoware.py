@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 
 from test_node import replay, start_node_process, stop
 from test_robustness import CapturedNode
@@ -13,8 +13,10 @@ from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros import autoware
 from wta_pruner.ros.conversions import float32_values, heading_of
 from wta_pruner.ros.mcap_log import LogWriter
-from wta_pruner.ros.pruning import MessageOutput, prune_forecast_array
+from wta_pruner.ros.predicted_objects_cdr import agent_id_to_uuid_bytes, LABEL_TO_AGENT_TYPE
+from wta_pruner.ros.pruning import CdrOutput, MessageOutput, prune_forecast_array
 from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner_msgs.msg import ForecastArray
 
 if not autoware.available():  # tools/dev.sh test builds the fixture package
     pytest.skip('autoware_perception_msgs is not built (run tools/dev.sh test)',
@@ -36,8 +38,9 @@ def predicted_objects(count=3, modes=MODES, steps=STEPS, seed=0) -> PredictedObj
         agent.probabilities = agent.probabilities[:modes]
         agent.covariances = agent.covariances[:0]
         agent.current_pose.position.z = float(rng.normal())
-    built = prune_forecast_array(source, PruningConfig(selection='greedy', num_modes=modes),
-                                 output=autoware.AutowareOutput()).output
+    built = autoware.to_message(prune_forecast_array(
+        source, PruningConfig(selection='greedy', num_modes=modes),
+        output=autoware.AutowareOutput()).output)
     for index, obj in enumerate(built.objects):
         obj.object_id.uuid = list(rng.integers(0, 256, 16, dtype=np.uint8).tobytes())
         obj.existence_probability = 0.5 + 0.1 * index
@@ -56,14 +59,14 @@ def predicted_objects(count=3, modes=MODES, steps=STEPS, seed=0) -> PredictedObj
                 pose.position.z = float(rng.normal())
                 pose.orientation.x = float(rng.normal())  # anything, carried as it is
     built.header.frame_id = 'map'
-    return built
+    return deserialize_message(serialize_message(built), PredictedObjects)  # float32 fields
 
 
 def test_predicted_objects_round_trip_every_field_when_nothing_is_pruned():
     msg = predicted_objects()
-    out = prune_forecast_array(autoware.decode_predicted_objects(msg),
-                               PruningConfig(selection='nms', num_modes=MODES),
-                               output=autoware.AutowareOutput()).output
+    out = autoware.to_message(prune_forecast_array(
+        autoware.read_message(msg), PruningConfig(selection='nms', num_modes=MODES),
+        output=autoware.AutowareOutput()).output)
     assert out.header == msg.header and len(out.objects) == len(msg.objects)
     for sent, got in zip(msg.objects, out.objects):
         assert got.object_id == sent.object_id
@@ -87,23 +90,28 @@ def test_predicted_objects_round_trip_every_field_when_nothing_is_pruned():
 
 def test_the_agents_read_from_predicted_objects_carry_their_fields():
     msg = predicted_objects()
-    decoded = autoware.decode_predicted_objects(msg)
-    for obj, agent in zip(msg.objects, decoded.agents):
-        assert agent.agent_id == bytes(obj.object_id.uuid).hex()
-        assert autoware.agent_id_to_uuid_bytes(agent.agent_id) == bytes(obj.object_id.uuid)
+    decoded = autoware.read_message(msg)
+    batch = decoded.agent_batch()
+    for index, obj in enumerate(msg.objects):
+        assert batch.agent_ids[index] == bytes(obj.object_id.uuid).hex()
+        assert agent_id_to_uuid_bytes(batch.agent_ids[index]) == bytes(obj.object_id.uuid)
         label = obj.classification[1].label  # the more probable one
-        assert agent.agent_type == autoware.LABEL_TO_AGENT_TYPE.get(label, 0)
-        assert agent.current_pose == obj.kinematics.initial_pose_with_covariance.pose
-        assert (agent.num_modes, agent.num_steps) == (MODES, STEPS)
+        assert batch.agent_types[index] == LABEL_TO_AGENT_TYPE.get(label, 0)
+        pose = obj.kinematics.initial_pose_with_covariance.pose
+        assert decoded.agents[index].current_pose == (
+            (pose.position.x, pose.position.y, pose.position.z),
+            (pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w))
+        assert (batch.num_modes[index], batch.num_steps[index]) == (MODES, STEPS)
         paths = obj.kinematics.predicted_paths
-        np.testing.assert_array_equal(
-            float32_values(agent.positions).reshape(MODES, STEPS, 2),
-            np.array([[(p.position.x, p.position.y) for p in path.path] for path in paths],
-                     np.float32))
-        np.testing.assert_array_equal(agent.probabilities,
+        np.testing.assert_array_equal(  # offsets from the initial pose, in float64
+            batch.positions[index].reshape(MODES, STEPS, 2),
+            np.array([[(p.position.x, p.position.y) for p in path.path] for path in paths])
+            - (pose.position.x, pose.position.y))
+        np.testing.assert_array_equal(batch.probabilities[index],
                                       np.array([p.confidence for p in paths], np.float32))
-        assert agent.time_step == paths[0].time_step
-        assert agent.covariances.size == 0
+        assert decoded.agents[index].time_step == (paths[0].time_step.sec,
+                                                   paths[0].time_step.nanosec)
+        assert batch.covariances[index].size == 0
     # Paths of different lengths, even when the poses add up to K * T: rejected.
     paths = msg.objects[1].kinematics.predicted_paths
     paths[2].path.pop()
@@ -111,8 +119,8 @@ def test_the_agents_read_from_predicted_objects_carry_their_fields():
     # A NaN among what is carried through as it came (a pose's z, the twist): rejected.
     msg.objects[0].kinematics.predicted_paths[0].path[1].position.z = float('nan')
     msg.objects[2].kinematics.initial_twist_with_covariance.twist.angular.z = float('inf')
-    result = prune_forecast_array(autoware.decode_predicted_objects(msg),
-                                  PruningConfig(num_modes=3), output=MessageOutput)
+    result = prune_forecast_array(autoware.read_message(msg), PruningConfig(num_modes=3),
+                                  output=MessageOutput)
     assert [reason for _, reason in result.rejections] == [
         'non_finite_object', 'ragged_paths', 'non_finite_object']
     assert len(result.output.agents) == len(msg.objects) - 3
@@ -125,42 +133,46 @@ def test_a_forecast_array_becomes_predicted_objects_and_back():
         agent.agent_type = agent_type
     config = PruningConfig(selection='nms', num_modes=3)
     native = prune_forecast_array(msg, config, output=MessageOutput).output
-    objects = prune_forecast_array(msg, config, output=autoware.AutowareOutput()).output
+    objects = autoware.to_message(
+        prune_forecast_array(msg, config, output=autoware.AutowareOutput()).output)
     assert objects.header == msg.header
-    back = prune_forecast_array(autoware.decode_predicted_objects(objects),
-                                PruningConfig(selection='greedy', num_modes=3),
-                                output=MessageOutput).output
+    back = deserialize_message(prune_forecast_array(
+        autoware.read_message(objects), PruningConfig(selection='greedy', num_modes=3),
+        output=CdrOutput).output.data, ForecastArray)
     assert bytes(objects.objects[0].object_id.uuid).hex() == msg.agents[0].agent_id
     assert back.agents[0].agent_id == msg.agents[0].agent_id  # 32 hex digits: both ways
     assert len(back.agents[1].agent_id) == 32  # 'agent_1' is hashed: one way
     # Ids that differ only in case stay different objects.
-    assert autoware.agent_id_to_uuid_bytes('AB' * 16) != autoware.agent_id_to_uuid_bytes(
-        'ab' * 16)
+    assert agent_id_to_uuid_bytes('AB' * 16) != agent_id_to_uuid_bytes('ab' * 16)
     for agent, obj, again, labels in zip(native.agents, objects.objects, back.agents,
                                          (0, 1, 7, 6)):
         assert [(c.label, c.probability) for c in obj.classification] == [(labels, 1.0)]
         assert again.agent_type == agent.agent_type
         assert again.current_pose == agent.current_pose
         assert again.time_step == agent.time_step
-        np.testing.assert_allclose(float32_values(again.positions),
-                                   float32_values(agent.positions), rtol=1e-6)
+        # Offsets from the pose, placed in float64 and taken back: float32 ulps at most.
+        np.testing.assert_allclose(float32_values(again.offsets),
+                                   float32_values(agent.offsets), rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(float32_values(again.probabilities),
                                    float32_values(agent.probabilities), rtol=1e-6)
         assert len(again.covariances) == 0  # PredictedPath has none: lost
         # Kept (NMS) modes: headings from their direction of travel, z of the agent.
         first = obj.kinematics.predicted_paths[0].path
-        positions = float32_values(agent.positions).reshape(3, STEPS, 2)[0].astype(float)
+        offsets = float32_values(agent.offsets).reshape(3, STEPS, 2)[0].astype(float)
         start = agent.current_pose.position
-        expected = np.arctan2(positions[0, 1] - start.y, positions[0, 0] - start.x)
+        expected = np.arctan2(offsets[0, 1], offsets[0, 0])
+        np.testing.assert_array_equal(
+            [(p.position.x, p.position.y) for p in first],
+            np.array([start.x, start.y]) + offsets)  # placed in float64
         assert heading_of(first[0]) == pytest.approx(expected, abs=1e-6)
         assert all(pose.position.z == start.z for pose in first)
 
 
 def test_merged_paths_get_their_heading_from_their_direction_of_travel():
     msg = predicted_objects(count=2)
-    out = prune_forecast_array(autoware.decode_predicted_objects(msg),
-                               PruningConfig(selection='merge', num_modes=2),
-                               output=autoware.AutowareOutput()).output
+    out = autoware.to_message(prune_forecast_array(
+        autoware.read_message(msg), PruningConfig(selection='merge', num_modes=2),
+        output=autoware.AutowareOutput()).output)
     for sent, obj in zip(msg.objects, out.objects):
         start = sent.kinematics.initial_pose_with_covariance.pose.position
         for path in obj.kinematics.predicted_paths:
@@ -178,17 +190,18 @@ def test_outputs_longer_than_a_bounded_type_are_cut_to_the_bound():
     from autoware_perception_msgs.msg import PredictedObjectKinematics, PredictedPath
     assert autoware.sequence_bound(PredictedObjectKinematics, 'predicted_paths') is None
     assert autoware.sequence_bound(PredictedPath, 'path') is None
-    output = autoware.AutowareOutput()
-    output.path_bound, output.pose_bound = 2, 3
-    result = prune_forecast_array(autoware.decode_predicted_objects(predicted_objects()),
+    assert autoware.output_builder().path_bound is None
+    output = autoware.AutowareOutput(path_bound=2, pose_bound=3)
+    result = prune_forecast_array(autoware.read_message(predicted_objects()),
                                   PruningConfig(selection='greedy', num_modes=4),
                                   output=output)
-    for obj in result.output.objects:
+    objects = autoware.to_message(result.output).objects
+    for obj in objects:
         paths = obj.kinematics.predicted_paths
         assert len(paths) == 2 and all(len(p.path) == 3 for p in paths)
         assert sum(p.confidence for p in paths) == pytest.approx(1.0)
         assert paths[0].confidence >= paths[1].confidence
-    assert output.truncated == 2 * len(result.output.objects)
+    assert output.truncated == 2 * len(objects)
 
 
 def test_the_node_refuses_predicted_objects_when_the_package_is_missing(ros_context,
@@ -205,8 +218,8 @@ def test_predicted_objects_through_the_node_with_limits_and_a_head(ros_context):
                         output_type='predicted_objects', num_modes=3, max_agents=2)
     try:
         node.node.process_serialized(serialize_message(predicted_objects(count=3)))
-        out = node.published[-1]
-        assert isinstance(out, PredictedObjects) and len(out.objects) == 2
+        out = deserialize_message(node.published[-1], PredictedObjects)  # published raw
+        assert len(out.objects) == 2
         assert all(len(o.kinematics.predicted_paths) == 3 for o in out.objects)
         assert node.diagnostics()['rejected_too_many_agents'] == '1'
         before = node.node.message_counts()['malformed']
