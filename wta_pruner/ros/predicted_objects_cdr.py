@@ -263,20 +263,16 @@ class MessageViews:
         self.doubles = np.frombuffer(data, '<f8', self.size // 8, _HEADER_BYTES)
         self.quads = self.doubles.view('<u8')
 
-    def path_rows(self, record, num_paths: Optional[int] = None) -> np.ndarray:
-        """Return the object's paths as (K, 56 T + 16) bytes from each first pose (a view)."""
-        num_steps = int(record[STEPS])
-        stride = _POSE_BYTES * num_steps + 4 + _PATH_TAIL_BYTES
-        num_paths = int(record[PATHS]) if num_paths is None else num_paths
-        return np.ndarray((num_paths, stride), np.uint8, self.data,
-                          _HEADER_BYTES + int(record[FIRST_PATH]) + 4, (stride, 1))
+    def path_rows(self, record) -> np.ndarray:
+        """
+        Return an accepted object's paths as (K, 56 T + 16) bytes (a view).
 
-    def path_poses(self, record) -> np.ndarray:
-        """Return the object's path poses as (K, T, 7) float64 (a view)."""
-        num_steps = int(record[STEPS])
-        stride = _POSE_BYTES * num_steps + 4 + _PATH_TAIL_BYTES
-        return np.ndarray((int(record[PATHS]), num_steps, 7), '<f8', self.data,
-                          _HEADER_BYTES + int(record[FIRST_PATH]) + 4, (stride, 56, 8))
+        Each row is one PredictedPath as CDR writes it: pose count, poses, time step,
+        confidence (a path of an object with one T has no padding).
+        """
+        stride = _POSE_BYTES * int(record[STEPS]) + 4 + _PATH_TAIL_BYTES
+        return np.ndarray((int(record[PATHS]), stride), np.uint8, self.data,
+                          _HEADER_BYTES + int(record[FIRST_PATH]), (stride, 1))
 
 
 class ObjectSource:
@@ -560,27 +556,31 @@ class AutowareOutput:
             num_steps = self.pose_bound
             offsets = offsets[:, :num_steps]
         pose_bytes = _POSE_BYTES * num_steps
-        paths = np.empty((num_paths, pose_bytes + 4 + _PATH_TAIL_BYTES), np.uint8)
-        paths[:, :4] = np.frombuffer(_uint32(num_steps), np.uint8)
         own = isinstance(source, ObjectSource)
-        if own and sources is not None:  # input paths: their bytes, bit for bit
-            rows = source.views.path_rows(source.record)
-            paths[:, 4:4 + pose_bytes] = rows[np.asarray(sources, np.intp), :pose_bytes]
+        if own and sources is not None and num_steps == source.num_steps:
+            # Input paths: their bytes, bit for bit (count, poses, time step).
+            paths = source.views.path_rows(source.record)[np.asarray(sources, np.intp)]
         else:
-            poses = _placed_poses(offsets, source.current_pose)
-            paths[:, 4:4 + pose_bytes] = poses.reshape(num_paths, -1).view(np.uint8)
-        step = source.time_step
-        paths[:, 4 + pose_bytes:8 + pose_bytes] = np.frombuffer(
-            int(step.sec).to_bytes(4, 'little', signed=True), np.uint8)
-        paths[:, 8 + pose_bytes:12 + pose_bytes] = np.frombuffer(_uint32(step.nanosec), np.uint8)
-        paths[:, 12 + pose_bytes:] = probabilities.astype('<f4').view(np.uint8).reshape(-1, 4)
+            paths = np.empty((num_paths, pose_bytes + 4 + _PATH_TAIL_BYTES), np.uint8)
+            paths[:, :4] = np.frombuffer(_uint32(num_steps), np.uint8)
+            if own and sources is not None:  # cut to a bound: the first poses, as they are
+                rows = source.views.path_rows(source.record)
+                paths[:, 4:4 + pose_bytes] = rows[np.asarray(sources, np.intp),
+                                                  4:4 + pose_bytes]
+            else:
+                poses = _placed_poses(offsets, source.current_pose)
+                paths[:, 4:4 + pose_bytes] = poses.reshape(num_paths, -1).view(np.uint8)
+            step = source.time_step
+            paths[:, 4 + pose_bytes:12 + pose_bytes] = np.frombuffer(
+                _TIME.pack(int(step.sec), int(step.nanosec)), np.uint8)
+        paths[:, -4:] = probabilities.astype('<f4').view(np.uint8).reshape(-1, 4)
         if own:
             record, data = source.record, source.views.data
             start = _HEADER_BYTES + int(record[START])
             head = data[start:start + 24 + _CLASSIFICATION_BYTES * int(record[CLASSES])]
             kinematics = _HEADER_BYTES + int(record[KINEMATICS])
             body = b''.join((data[kinematics:kinematics + _KINEMATICS_BYTES],
-                             _uint32(num_paths), paths.tobytes(),
+                             _uint32(num_paths), paths,
                              data[_HEADER_BYTES + int(record[SHAPE]):
                                   _HEADER_BYTES + int(record[END])]))
         else:
@@ -599,8 +599,7 @@ def _new_object(source, num_paths: int, paths: np.ndarray) -> tuple:
     p, q = source.current_pose.position, source.current_pose.orientation
     kinematics = np.zeros(KINEMATICS_DOUBLES, '<f8')
     kinematics[:7] = (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
-    body = b''.join((kinematics.tobytes(), _uint32(num_paths), paths.tobytes(),
-                     _DEFAULT_SHAPE))
+    body = b''.join((kinematics.tobytes(), _uint32(num_paths), paths, _DEFAULT_SHAPE))
     return head, body
 
 
