@@ -25,7 +25,7 @@ install_venv() {
     fi
     local stamp="$venv/.requirements.sha"
     local want
-    want=$(sha256sum "$root/tools/requirements.txt" "$root/tools/patch_ros_wheels.py" | sha256sum)
+    want=$(cat "$root/tools/requirements.txt" "$root/tools/patch_ros_wheels.py" | sha256sum)
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
         log "installing tools/requirements.txt (ROS 2 Jazzy wheels, torch, mcap, ...)"
         "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
