@@ -11,7 +11,7 @@ from test_node import replay, start_node_process, stop
 from test_robustness import CapturedNode
 from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros import autoware
-from wta_pruner.ros.conversions import float32_values, heading_of
+from wta_pruner.ros.conversions import float32_values, forecast_positions, heading_of
 from wta_pruner.ros.mcap_log import LogWriter
 from wta_pruner.ros.pruning import MessageOutput, prune_forecast_array
 from wta_pruner.ros.simulated_log import forecast_message
@@ -32,7 +32,7 @@ def predicted_objects(count=3, modes=MODES, steps=STEPS, seed=0) -> PredictedObj
     source = forecast_message(count, steps, seed=seed, stamp_ns=1_234_000_000_567)
     for agent in source.agents:
         agent.num_modes = modes
-        agent.positions = agent.positions[:modes * steps * 2]
+        agent.offsets = agent.offsets[:modes * steps * 2]
         agent.probabilities = agent.probabilities[:modes]
         agent.covariances = agent.covariances[:0]
         agent.current_pose.position.z = float(rng.normal())
@@ -96,10 +96,11 @@ def test_the_agents_read_from_predicted_objects_carry_their_fields():
         assert agent.current_pose == obj.kinematics.initial_pose_with_covariance.pose
         assert (agent.num_modes, agent.num_steps) == (MODES, STEPS)
         paths = obj.kinematics.predicted_paths
+        start = agent.current_pose.position
         np.testing.assert_array_equal(
-            float32_values(agent.positions).reshape(MODES, STEPS, 2),
+            agent.offsets.reshape(MODES, STEPS, 2),
             np.array([[(p.position.x, p.position.y) for p in path.path] for path in paths],
-                     np.float32))
+                     np.float64) - (start.x, start.y))
         np.testing.assert_array_equal(agent.probabilities,
                                       np.array([p.confidence for p in paths], np.float32))
         assert agent.time_step == paths[0].time_step
@@ -142,14 +143,14 @@ def test_a_forecast_array_becomes_predicted_objects_and_back():
         assert again.agent_type == agent.agent_type
         assert again.current_pose == agent.current_pose
         assert again.time_step == agent.time_step
-        np.testing.assert_allclose(float32_values(again.positions),
-                                   float32_values(agent.positions), rtol=1e-6)
+        np.testing.assert_allclose(forecast_positions(again), forecast_positions(agent),
+                                   rtol=0, atol=1e-5)
         np.testing.assert_allclose(float32_values(again.probabilities),
                                    float32_values(agent.probabilities), rtol=1e-6)
         assert len(again.covariances) == 0  # PredictedPath has none: lost
         # Kept (NMS) modes: headings from their direction of travel, z of the agent.
         first = obj.kinematics.predicted_paths[0].path
-        positions = float32_values(agent.positions).reshape(3, STEPS, 2)[0].astype(float)
+        positions = forecast_positions(agent)[0]
         start = agent.current_pose.position
         expected = np.arctan2(positions[0, 1] - start.y, positions[0, 0] - start.x)
         assert heading_of(first[0]) == pytest.approx(expected, abs=1e-6)

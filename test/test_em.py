@@ -192,7 +192,7 @@ def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_
 
     short = forecast_frame_to_msg(frame, 'map')
     for agent in short.agents:  # a forecast of another horizon than the head's
-        agent.positions = agent.positions[:64 * 10 * 2]
+        agent.offsets = agent.offsets[:64 * 10 * 2]
         agent.covariances = agent.covariances[:0]
         agent.num_steps = 10
     passed = send(short)

@@ -49,7 +49,7 @@ def test_the_message_fields_are_the_ones_the_codec_reads_in_order():
     assert AgentForecast.get_fields_and_field_types() == {
         'agent_id': 'string', 'agent_type': 'uint8', 'current_pose': 'geometry_msgs/Pose',
         'num_modes': 'uint32', 'num_steps': 'uint32',
-        'time_step': 'builtin_interfaces/Duration', 'positions': 'sequence<float>',
+        'time_step': 'builtin_interfaces/Duration', 'offsets': 'sequence<float>',
         'covariances': 'sequence<float>', 'probabilities': 'sequence<float>'}
     assert tuple(AgentForecast.get_fields_and_field_types()) == AGENT_FIELDS
 
@@ -71,7 +71,7 @@ def test_decoding_rclpy_bytes_gives_every_field_over_random_messages():
             assert got.time_step == (sent.time_step.sec, sent.time_step.nanosec)
             p, q = sent.current_pose.position, sent.current_pose.orientation
             assert got.current_pose == ((p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
-            for name in ('positions', 'covariances', 'probabilities'):
+            for name in ('offsets', 'covariances', 'probabilities'):
                 np.testing.assert_array_equal(getattr(got, name), values(getattr(sent, name)))
 
 
@@ -82,9 +82,9 @@ def test_encoded_bytes_deserialize_in_rclpy_to_the_same_message():
         decoded = decode_forecast_array(serialize_message(msg))
         agents = []
         for agent in decoded.agents:
-            shape = (agent.positions.size // 2, 1, 2)  # any (K, T, 2) of the right size
+            shape = (agent.offsets.size // 2, 1, 2)  # any (K, T, 2) of the right size
             covariances = agent.covariances if agent.covariances.size else None
-            output = OutputAgent(agent, agent.positions.reshape(shape), agent.probabilities,
+            output = OutputAgent(agent, agent.offsets.reshape(shape), agent.probabilities,
                                  covariances)
             output.num_modes, output.num_steps = agent.num_modes, agent.num_steps
             agents.append(output)

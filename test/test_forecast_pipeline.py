@@ -129,8 +129,8 @@ def test_online_chain_tracks_forecaster_pruner(tmp_path, model_and_log, ros,
     for online, expected in zip(forecasts, offline):
         assert online.header == expected.header
         assert [a.agent_id for a in online.agents] == [a.agent_id for a in expected.agents]
-        np.testing.assert_allclose(float32_values(online.agents[0].positions),
-                                   float32_values(expected.agents[0].positions), atol=1e-3)
+        np.testing.assert_allclose(float32_values(online.agents[0].offsets),
+                                   float32_values(expected.agents[0].offsets), atol=1e-3)
     assert all(a.num_modes == 3 for msg in pruned for a in msg.agents)
     assert [m.header for m in pruned] == [m.header for m in offline]
 

@@ -99,6 +99,12 @@ def test_the_node_answers_every_legal_message_with_planner_ready_modes(ros_conte
             assert [a.agent_id for a in output.agents] == [a.agent_id for a in msg.agents]
             for sent, kept in zip(msg.agents, output.agents):
                 assert kept.num_modes == min(num_modes, sent.num_modes)
+                if selection != 'merge':  # kept input modes: their offsets, bit for bit
+                    modes = np.frombuffer(sent.offsets, np.float32).reshape(
+                        sent.num_modes, -1).view(np.uint32)
+                    for mode in np.frombuffer(kept.offsets, np.float32).reshape(
+                            kept.num_modes, -1).view(np.uint32):
+                        assert (modes == mode).all(axis=1).any()
             assert node.diagnostics()['exceptions'] == '0'
         check()
         values = node.diagnostics()
@@ -142,7 +148,7 @@ def same_message(ours, theirs) -> bool:
         if got.current_pose != ((p.x, p.y, p.z), (q.x, q.y, q.z, q.w)) and not any(
                 np.isnan([p.x, p.y, p.z, q.x, q.y, q.z, q.w])):
             return False
-        for name in ('positions', 'covariances', 'probabilities'):
+        for name in ('offsets', 'covariances', 'probabilities'):
             theirs_values = np.frombuffer(getattr(sent, name), dtype=np.float32)
             if getattr(got, name).tobytes() != theirs_values.tobytes():
                 return False

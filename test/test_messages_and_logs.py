@@ -9,7 +9,8 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
 from wta_pruner.ros import schemas
-from wta_pruner.ros.conversions import (float32_values, forecast_frame_to_msg, heading_of,
+from wta_pruner.ros.conversions import (agent_state_positions, float32_values,
+                                        forecast_frame_to_msg, forecast_positions, heading_of,
                                         track_frame_to_msg)
 from wta_pruner.ros.log_data import load_tracks, read_forecasts
 from wta_pruner.ros.mcap_log import LogError, LogReader, LogWriter
@@ -31,7 +32,9 @@ def test_agent_forecast_constants_and_fields():
     assert (AgentForecast.UNKNOWN, AgentForecast.VEHICLE, AgentForecast.PEDESTRIAN,
             AgentForecast.CYCLIST) == (0, 1, 2, 3)
     fields = AgentForecast.get_fields_and_field_types()
-    assert fields['positions'] == 'sequence<float>'
+    assert fields['offsets'] == 'sequence<float>'
+    assert 'positions' not in fields
+    assert AgentStateArray.get_fields_and_field_types()['positions'] == 'sequence<double>'
     assert fields['time_step'] == 'builtin_interfaces/Duration'
     assert fields['current_pose'] == 'geometry_msgs/Pose'
     assert ForecastArray.get_fields_and_field_types()['selection'] == 'string'
@@ -45,8 +48,8 @@ def test_forecast_message_round_trip_preserves_arrays():
     assert [a.agent_id for a in back.agents] == frame.agent_ids
     agent = back.agents[0]
     assert (agent.num_modes, agent.num_steps) == (64, SMALL.num_steps)
-    np.testing.assert_array_equal(
-        float32_values(agent.positions).reshape(64, -1, 2), frame.positions[0])
+    np.testing.assert_allclose(forecast_positions(agent), frame.positions[0], rtol=0,
+                               atol=1e-5)
     np.testing.assert_array_equal(float32_values(agent.covariances).reshape(64, -1, 3),
                                   frame.covariances[0])
     assert heading_of(agent.current_pose) == pytest.approx(frame.poses[0, 2], abs=1e-6)
@@ -58,8 +61,7 @@ def test_track_message_round_trip():
     back = deserialize_message(serialize_message(track_frame_to_msg(frame, 'map')),
                                AgentStateArray)
     assert list(back.agent_ids) == frame.agent_ids
-    np.testing.assert_array_equal(float32_values(back.positions).reshape(-1, 2),
-                                  frame.positions)
+    np.testing.assert_array_equal(agent_state_positions(back), frame.positions)
 
 
 def test_schema_text_is_the_msg_files_with_each_dependency_once():
@@ -92,8 +94,9 @@ def test_log_is_rosbag2_style_and_foxglove_decodes_it(small_log):
     assert len(forecasts) == len(sim.forecasts)
     first = forecasts[0].agents[0]
     assert first.agent_id == sim.forecasts[0].agent_ids[0]
-    np.testing.assert_allclose(np.array(first.positions).reshape(64, -1, 2),
-                               sim.forecasts[0].positions[0])
+    pose = first.current_pose.position
+    np.testing.assert_allclose(np.array(first.offsets).reshape(64, -1, 2) + (pose.x, pose.y),
+                               sim.forecasts[0].positions[0], rtol=0, atol=1e-5)
     assert len(decoded['/tracks']) == len(sim.tracks)
 
 
@@ -149,3 +152,54 @@ def test_cli_reports_a_truncated_log_in_one_line(tmp_path, small_log, installed_
 def test_unknown_topic_is_a_clear_error(small_log):
     with pytest.raises(LogError, match='no topic /nope'):
         list(LogReader(small_log).messages(['/nope']))
+
+
+def _write_with_schema(path, topic, type_name, schema_text, data):
+    from mcap.writer import Writer
+    with open(path, 'wb') as stream:
+        writer = Writer(stream)
+        writer.start(profile='ros2', library='test')
+        schema = writer.register_schema(name=type_name, encoding='ros2msg',
+                                        data=schema_text.encode('utf-8'))
+        channel = writer.register_channel(topic=topic, message_encoding='cdr',
+                                          schema_id=schema)
+        writer.add_message(channel_id=channel, log_time=1, publish_time=1, data=data)
+        writer.finish()
+
+
+def test_a_log_of_the_old_layout_is_one_line_that_says_so(tmp_path):
+    name = 'wta_pruner_msgs/msg/ForecastArray'
+    current = schemas.ros2msg_schema(name)
+    old = current.replace('float32[] offsets', 'float32[] positions')
+    assert old != current
+    path = tmp_path / 'old.mcap'
+    _write_with_schema(path, '/forecasts', name, old, serialize_message(ForecastArray()))
+    with pytest.raises(LogError) as caught:
+        LogReader(str(path))
+    message = str(caught.value)
+    assert '\n' not in message and 'old layout' in message and 'offsets' in message
+    # The same fields with other comments are the same layout.
+    commented = current.replace('# Track identifier', '# The track identifier')
+    assert commented != current
+    _write_with_schema(path, '/forecasts', name, commented, serialize_message(ForecastArray()))
+    assert LogReader(str(path)).topics == {'/forecasts': name}
+    # Through a command: one line on stderr, exit status 2.
+    _write_with_schema(path, '/forecasts', name, old, serialize_message(ForecastArray()))
+    result = subprocess.run(['wta_pruner', 'wta-report', str(path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and 'old layout' in result.stderr
+
+
+@pytest.mark.parametrize('origin', [0.0, 1e5, 1e7])
+def test_map_scale_positions_round_trip_through_messages_and_the_log(tmp_path, origin):
+    frame = simulate(SMALL).forecasts[3]
+    frame.positions = frame.positions.astype(np.float64) + origin
+    frame.poses = frame.poses.astype(np.float64)
+    frame.poses[:, :2] += origin
+    msg = deserialize_message(serialize_message(forecast_frame_to_msg(frame, 'map')),
+                              ForecastArray)
+    for agent, positions in zip(msg.agents, frame.positions):
+        # float32 offsets from a float64 pose: within float32 rounding of the offsets,
+        # whatever the origin (float32 positions would be off by 0.5 m at 1e7 m).
+        np.testing.assert_allclose(forecast_positions(agent), positions, rtol=0, atol=2e-5)

@@ -75,7 +75,7 @@ def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, install
         assert [a.agent_id for a in result.agents] == [a.agent_id for a in source.agents]
         for agent in result.agents:
             assert agent.num_modes == 5 and len(agent.probabilities) == 5
-            assert len(agent.positions) == 5 * agent.num_steps * 2
+            assert len(agent.offsets) == 5 * agent.num_steps * 2
             assert len(agent.covariances) == 5 * agent.num_steps * 3
             probabilities = float32_values(agent.probabilities)
             assert probabilities.sum() == pytest.approx(1.0, abs=1e-5)
@@ -181,7 +181,7 @@ def test_bad_agents_are_dropped_counted_and_logged(ros, installed_executable):
     assert values['messages_published'] == '1'
     assert any(s.level == s.WARN for d in diagnostics for s in d.status)
     assert 'dropped 9 of 11 agents' in log_text
-    assert 'positions contain NaN or infinity' in log_text
+    assert 'offsets (positions) contain NaN or infinity' in log_text
 
 
 def test_markers_are_line_strips_shaded_by_probability(ros, ros_context):

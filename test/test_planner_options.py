@@ -98,7 +98,7 @@ def test_the_floor_shows_in_the_output_message_num_modes(ros_context):
         for agent in output.agents:
             probabilities = float32_values(agent.probabilities)
             assert agent.num_modes == len(probabilities) <= 6
-            assert len(agent.positions) == agent.num_modes * agent.num_steps * 2
+            assert len(agent.offsets) == agent.num_modes * agent.num_steps * 2
             assert probabilities.sum() == pytest.approx(1.0, abs=1e-5)
             assert probabilities[0] >= probabilities[-1]
             assert agent.num_modes == 1 or probabilities.min() >= 0.2 * (1 - 1e-6)

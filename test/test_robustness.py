@@ -78,7 +78,7 @@ def captured(ros_context):
 def assert_planner_ready(output):
     """Every agent: finite, sorted, summing to 1."""
     for agent in output.agents:
-        for name in ('positions', 'covariances', 'probabilities'):
+        for name in ('offsets', 'covariances', 'probabilities'):
             assert np.isfinite(float32_values(getattr(agent, name))).all(), name
         p = float32_values(agent.probabilities)
         assert np.all(np.diff(p) <= 0) and p.sum() == pytest.approx(1.0, abs=1e-5)
@@ -104,9 +104,8 @@ def test_zero_weights_rescore_and_bad_poses_are_rejected_with_a_head(captured, t
     # The zero-weight modes were rescored, not dropped: the head's weights, renormalised.
     agent = msg.agents[0]
     pose = agent.current_pose
-    new = rescore(head, float32_values(agent.positions).reshape(1, 64, STEPS, 2),
-                  zeros[None], np.array([[pose.position.x, pose.position.y]]),
-                  np.array([heading_of(pose)]))
+    new = rescore(head, float32_values(agent.offsets).reshape(1, 64, STEPS, 2),
+                  zeros[None], np.zeros((1, 2)), np.array([heading_of(pose)]))
     assert np.isfinite(new).all() and np.all(new[0, ::3] == 0.0)
     assert new.sum() == pytest.approx(1.0) and not np.allclose(new[0], zeros / zeros.sum())
 
@@ -235,11 +234,11 @@ def test_huge_but_valid_values_never_publish_non_finite_numbers(captured):
     covariances = float32_values(msg.agents[0].covariances).reshape(-1, 3).copy()
     covariances[:, :2] = 1e20
     msg.agents[0].covariances = float32_field(covariances)
-    msg.agents[1].positions = float32_field(float32_values(msg.agents[1].positions) * 1e20)
+    msg.agents[1].offsets = float32_field(float32_values(msg.agents[1].offsets) * 1e20)
     # Sigma 3e38 and modes 6e38 apart: the merged sigma is past float32 even in float64.
-    extreme = float32_values(msg.agents[2].positions).reshape(64, STEPS, 2).copy()
+    extreme = float32_values(msg.agents[2].offsets).reshape(64, STEPS, 2).copy()
     extreme[::2], extreme[1::2] = 3.0e38, -3.0e38
-    msg.agents[2].positions = float32_field(extreme)
+    msg.agents[2].offsets = float32_field(extreme)
     covariances = float32_values(msg.agents[2].covariances).reshape(-1, 3).copy()
     covariances[:, 0] = 3.0e38
     msg.agents[2].covariances = float32_field(covariances)
@@ -284,10 +283,10 @@ def test_agents_beyond_the_per_message_limits_are_rejected_and_counted(captured)
     node = captured(num_modes=1024, max_agents=3, max_input_modes=128, max_mode_steps=128 * 20)
     msg = forecast_message(5, STEPS, seed=4)
     wide = AgentForecast(agent_id='wide', num_modes=100_000, num_steps=1)
-    wide.positions = float32_field(np.zeros(200_000))
+    wide.offsets = float32_field(np.zeros(200_000))
     wide.probabilities = float32_field(np.ones(100_000))
     long = AgentForecast(agent_id='long', num_modes=64, num_steps=100)
-    long.positions = float32_field(np.zeros(64 * 100 * 2))
+    long.offsets = float32_field(np.zeros(64 * 100 * 2))
     long.probabilities = float32_field(np.ones(64))
     msg.agents = [wide, long] + msg.agents
     output = node.prune(msg)
@@ -320,7 +319,7 @@ def test_errors_inside_pruning_are_survived_counted_and_answered(captured, tmp_p
     output = node.prune(msg)
     assert output.selection == 'greedy(error)'  # no agent rescored: no em+
     greedy = real_select(
-        np.stack([float32_values(a.positions).reshape(64, STEPS, 2) for a in msg.agents]),
+        np.stack([float32_values(a.offsets).reshape(64, STEPS, 2) for a in msg.agents]),
         np.stack([float32_values(a.probabilities) for a in msg.agents]), method='greedy',
         num_modes=3)
     np.testing.assert_allclose(float32_values(output.agents[0].probabilities),
@@ -380,7 +379,7 @@ def test_an_absurd_message_costs_the_node_little(captured):
     node = captured(num_modes=1024)
     msg = ForecastArray()
     agent = AgentForecast(agent_id='absurd', num_modes=100_000, num_steps=1)
-    agent.positions = float32_field(np.random.default_rng(0).normal(size=200_000))
+    agent.offsets = float32_field(np.random.default_rng(0).normal(size=200_000))
     agent.probabilities = float32_field(np.ones(100_000))
     msg.agents = [agent]
     output = node.prune(msg)

@@ -1,8 +1,15 @@
 # Multi-modal trajectory forecast of one agent.
 #
-# Frame and time come from the enclosing ForecastArray header: every position is in
-# metres in header.frame_id, and step s (1-based) of every mode lies s * time_step after
-# header.stamp. Step 0 (the agent now) is not repeated in positions; it is current_pose.
+# Frame and time come from the enclosing ForecastArray header: current_pose is in
+# header.frame_id (float64, so map coordinates of millions of metres lose nothing), every
+# mode's steps are float32 offsets from current_pose.position along that frame's x and y
+# axes, and step s (1-based) of every mode lies s * time_step after header.stamp. Step 0
+# (the agent now) is not repeated in offsets; it is current_pose.
+#
+# To fill it from positions p (K, T, 2) in the frame, in float64:
+#   offsets = p - [current_pose.position.x, current_pose.position.y], then to float32.
+# To read it back: p = [current_pose.position.x, current_pose.position.y] + offsets, in
+# float64. float32 offsets keep micrometres within 10 m and 8 mm at 100 km.
 
 uint8 UNKNOWN=0
 uint8 VEHICLE=1
@@ -23,8 +30,9 @@ uint32 num_steps
 # Time between two consecutive steps.
 builtin_interfaces/Duration time_step
 
-# K*T*2 values, row-major [mode][step][x, y], metres in header.frame_id.
-float32[] positions
+# K*T*2 values, row-major [mode][step][dx, dy]: metres along header.frame_id's x and y
+# axes, from current_pose.position (not from the frame's origin).
+float32[] offsets
 # Empty, or K*T*3 values, row-major [mode][step][sigma_x, sigma_y, rho]: standard
 # deviations in metres along the frame's x and y axes and their correlation in (-1, 1).
 float32[] covariances

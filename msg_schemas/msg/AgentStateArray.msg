@@ -8,8 +8,9 @@ std_msgs/Header header
 string[] agent_ids
 # Empty, or N values, AgentForecast agent type constants (UNKNOWN, VEHICLE, ...).
 uint8[] agent_types
-# N*2 values [x, y] per agent, metres in header.frame_id.
-float32[] positions
+# N*2 values [x, y] per agent, metres in header.frame_id (float64: map coordinates of
+# millions of metres lose nothing).
+float64[] positions
 # Empty, or N*2 values [vx, vy] per agent, metres per second in header.frame_id.
 float32[] velocities
 # Empty, or N values, heading in radians in header.frame_id (counter-clockwise from x).

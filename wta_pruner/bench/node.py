@@ -14,18 +14,18 @@ from wta_pruner.workbench.synthetic import synthetic_forecasts
 def bare_ros_cost(data: bytes, num_modes: int = NUM_KEPT) -> None:
     """Do what any node must with a message: deserialize, arrays, output built, serialized."""
     from rclpy.serialization import deserialize_message, serialize_message
-    from wta_pruner.ros.conversions import agent_forecast, float32_values
+    from wta_pruner.ros.conversions import agent_forecast_from_offsets, float32_values
     from wta_pruner_msgs.msg import ForecastArray
     msg = deserialize_message(data, ForecastArray)
     agents = []
     for agent in msg.agents:
         shape = (agent.num_modes, agent.num_steps)
-        positions = float32_values(agent.positions).reshape(shape + (2,))
+        offsets = float32_values(agent.offsets).reshape(shape + (2,))
         covariances = float32_values(agent.covariances).reshape(shape + (3,))
         probabilities = float32_values(agent.probabilities)
-        agents.append(agent_forecast(agent.agent_id, agent.agent_type, agent.current_pose,
-                                     agent.time_step, positions[:num_modes],
-                                     probabilities[:num_modes], covariances[:num_modes]))
+        agents.append(agent_forecast_from_offsets(
+            agent.agent_id, agent.agent_type, agent.current_pose, agent.time_step,
+            offsets[:num_modes], probabilities[:num_modes], covariances[:num_modes]))
     serialize_message(ForecastArray(header=msg.header, agents=agents, selection='bare'))
 
 

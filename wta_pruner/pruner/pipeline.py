@@ -30,8 +30,9 @@ from wta_pruner.pruner.budget import (Clock, CostModel, MergeMonitor, Plan, plan
 from wta_pruner.pruner.selection import SelectionSettings
 from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
                                           DUPLICATE_AGENT_ID, finite_rows, HEAD_MISMATCH,
-                                          INVALID_POSE, NON_FINITE_OUTPUT, PROCESSING_FAILED,
-                                          valid_poses, valid_value_rows)
+                                          INVALID_POSE, INVALID_TIME_STEP, NON_FINITE_OUTPUT,
+                                          PROCESSING_FAILED, valid_poses, valid_time_steps,
+                                          valid_value_rows)
 
 
 @dataclass(frozen=True)
@@ -124,8 +125,12 @@ class AgentBatch:
 
     Sequences of N: ``agent_ids``, declared ``num_modes`` K and ``num_steps`` T, and the
     flat float arrays ``positions`` (K*T*2), ``covariances`` (empty or K*T*3) and
-    ``probabilities`` (K), unchecked; arrays ``step_s`` (N,) (time steps, seconds) and
-    ``poses`` (N, 7) (current_pose as [x, y, z, qx, qy, qz, qw]); ``agent_types`` (N,)
+    ``probabilities`` (K), unchecked; arrays ``step_s`` (N,) (time steps, seconds; NaN
+    for one that is not a normalised Duration) and ``poses`` (N, 7) (current_pose as
+    [x, y, z, qx, qy, qz, qw], float64). ``positions`` are offsets from each agent's
+    current pose (x, y): float32 as AgentForecast carries them, or float64. Selection,
+    merging and rescoring run on them, so nothing depends on where the map's origin is,
+    and the kept modes come out as offsets too. ``agent_types`` (N,)
     (AgentForecast constants; None: all UNKNOWN); ``rejections`` (N,) a reason of
     :mod:`wta_pruner.pruner.validation` per agent that its decoder already rejects, or
     None.
@@ -299,12 +304,15 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     errors = []
     groups = {}
     seen_ids = set()
+    steps_ok = valid_time_steps(batch.step_s).reshape(len(batch))
     for index, agent_id in enumerate(batch.agent_ids):
         num_modes, num_steps = int(batch.num_modes[index]), int(batch.num_steps[index])
         reason = check_limits(index, num_modes, num_steps, config.max_agents,
-                              config.max_input_modes, config.max_mode_steps)
+                              config.max_input_modes, config.max_mode_steps, agent_id)
         if reason is None and batch.rejections is not None:
             reason = batch.rejections[index]  # what the decoder already found wrong
+        if reason is None and not steps_ok[index]:
+            reason = INVALID_TIME_STEP
         if reason is None and agent_id in seen_ids:
             reason = DUPLICATE_AGENT_ID
         seen_ids.add(agent_id)
@@ -483,8 +491,9 @@ def _rescored(head, positions: np.ndarray, probabilities: np.ndarray,
     # All rows fit in the usual case: views, not copies of megabytes of paths.
     fit = slice(None) if fitting.all() else fitting
     try:
-        new = rescore(head, positions[fit], probabilities[fit], poses[fit, :2],
-                      _headings(poses[fit]),
+        # Positions are offsets from the current pose: the agent sits at the origin.
+        new = rescore(head, positions[fit], probabilities[fit],
+                      np.zeros((len(positions[fit]), 2)), _headings(poses[fit]),
                       None if covariances is None else covariances[fit], types[fit])
     except Exception as error:  # a bug in the head must cost the agents their rescoring only
         errors.append(('rescore', error))

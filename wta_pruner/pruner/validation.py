@@ -27,13 +27,24 @@ NON_FINITE_OUTPUT = 'non_finite_output'
 PROCESSING_FAILED = 'processing_failed'
 RAGGED_PATHS = 'ragged_paths'
 NON_FINITE_OBJECT = 'non_finite_object'
+INVALID_TIME_STEP = 'invalid_time_step'
+AGENT_ID_TOO_LONG = 'agent_id_too_long'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
     INVALID_POSE, TOO_MANY_AGENTS, TOO_MANY_MODES, TOO_MANY_POINTS, HEAD_MISMATCH,
-    NON_FINITE_OUTPUT, PROCESSING_FAILED, RAGGED_PATHS, NON_FINITE_OBJECT,
+    NON_FINITE_OUTPUT, PROCESSING_FAILED, RAGGED_PATHS, NON_FINITE_OBJECT, INVALID_TIME_STEP,
+    AGENT_ID_TOO_LONG,
 )
+
+# A forecast's time step: positive, at most this (forecasters step 0.05 s to 1 s), and a
+# normalised Duration (nanosec < 1e9).
+MAX_TIME_STEP_S = 60.0
+# Strings copied into every output (ids into markers, per mode): bounded, so that an
+# input cannot multiply itself (a frame_id longer than this makes the message malformed).
+MAX_AGENT_ID_BYTES = 256
+MAX_FRAME_ID_BYTES = 256
 
 # |x|, |y|, |z| of a current_pose: far beyond any map (UTM northings are < 1e7 m), near
 # enough that differences and squares stay finite in float32 after centring.
@@ -44,10 +55,10 @@ MAX_QUATERNION_COMPONENT = 1e6
 REASON_TEXT = {
     ZERO_MODES: 'num_modes is 0',
     ZERO_STEPS: 'num_steps is 0',
-    POSITIONS_LENGTH: 'positions length is not num_modes * num_steps * 2',
+    POSITIONS_LENGTH: 'offsets (positions) length is not num_modes * num_steps * 2',
     COVARIANCES_LENGTH: 'covariances is neither empty nor num_modes * num_steps * 3 long',
     PROBABILITIES_LENGTH: 'probabilities length is not num_modes',
-    NON_FINITE_POSITIONS: 'positions contain NaN or infinity',
+    NON_FINITE_POSITIONS: 'offsets (positions) contain NaN or infinity',
     INVALID_COVARIANCES: 'covariances need finite sigma > 0 and -1 < rho < 1',
     INVALID_PROBABILITIES: 'probabilities must be finite and >= 0',
     DUPLICATE_AGENT_ID: 'agent_id already used by an earlier agent of the message',
@@ -61,11 +72,28 @@ REASON_TEXT = {
     RAGGED_PATHS: 'the paths of one PredictedObject differ in length',
     NON_FINITE_OBJECT: 'a PredictedObject value carried through (pose, twist, z, '
                        'orientation, shape, probability) is not finite',
+    INVALID_TIME_STEP: f'time_step is not positive, not normalised (nanosec >= 1e9) or '
+                       f'beyond {MAX_TIME_STEP_S:g} s',
+    AGENT_ID_TOO_LONG: f'agent_id is longer than {MAX_AGENT_ID_BYTES} bytes',
 }
 
 
+def time_step_seconds(sec: int, nanosec: int) -> float:
+    """Return a Duration's seconds, NaN when it is not normalised (nanosec >= 1e9)."""
+    if not 0 <= nanosec < 1_000_000_000:
+        return float('nan')
+    return sec + 1e-9 * nanosec
+
+
+def valid_time_steps(step_s: np.ndarray) -> np.ndarray:
+    """Return which time steps (seconds) are usable: in (0, MAX_TIME_STEP_S], (N,) bool."""
+    step_s = np.asarray(step_s, dtype=np.float64)
+    with np.errstate(invalid='ignore'):
+        return (step_s > 0) & (step_s <= MAX_TIME_STEP_S)  # NaN fails both
+
+
 def check_limits(index: int, num_modes: int, num_steps: int, max_agents: int,
-                 max_modes: int, max_mode_steps: int) -> Optional[str]:
+                 max_modes: int, max_mode_steps: int, agent_id: str = '') -> Optional[str]:
     """
     Return why agent ``index`` of a message is beyond the per-message limits, or None.
 
@@ -73,6 +101,9 @@ def check_limits(index: int, num_modes: int, num_steps: int, max_agents: int,
     """
     if index >= max_agents:
         return TOO_MANY_AGENTS
+    if len(agent_id) > MAX_AGENT_ID_BYTES or len(agent_id.encode('utf-8', 'replace')) \
+            > MAX_AGENT_ID_BYTES:
+        return AGENT_ID_TOO_LONG
     if num_modes > max_modes:
         return TOO_MANY_MODES
     if num_modes * num_steps > max_mode_steps:

@@ -140,13 +140,14 @@ def decode_predicted_objects(msg) -> DecodedForecastArray:
         paths = obj.kinematics.predicted_paths
         poses = [pose for path in paths for pose in path.path]
         steps = len(paths[0].path) if paths else 0
+        start = obj.kinematics.initial_pose_with_covariance.pose
+        # Offsets from the initial pose, in float64: exact at map coordinates.
+        offsets = (np.array([(p.position.x, p.position.y) for p in poses], np.float64)
+                   .reshape(-1, 2) - (start.position.x, start.position.y)).reshape(-1)
         agent = ObjectAgent(
             uuid_to_agent_id(obj.object_id), agent_type_of(obj.classification),
-            obj.kinematics.initial_pose_with_covariance.pose, len(paths), steps,
-            paths[0].time_step if paths else Duration(),
-            np.array([(p.position.x, p.position.y) for p in poses], np.float32).reshape(-1),
-            np.zeros(0, np.float32),
-            np.array([path.confidence for path in paths], np.float32))
+            start, len(paths), steps, paths[0].time_step if paths else Duration(), offsets,
+            np.zeros(0, np.float32), np.array([path.confidence for path in paths], np.float32))
         agent.source = obj
         agent.orientations = np.array([(p.orientation.x, p.orientation.y, p.orientation.z,
                                         p.orientation.w) for p in poses], np.float64)
@@ -186,11 +187,12 @@ class AutowareOutput:
         self.pose_bound = sequence_bound(PredictedPath, 'path')
         self.truncated = 0  # outputs cut to the type's bounds, since start
 
-    def agent(self, source, positions: np.ndarray, probabilities: np.ndarray,
+    def agent(self, source, offsets: np.ndarray, probabilities: np.ndarray,
               covariances: Optional[np.ndarray], sources: Optional[np.ndarray] = None):
-        """Build one PredictedObject from its input agent and the kept modes."""
+        """Build one PredictedObject from its input agent and the kept modes (offsets)."""
         path_bound, pose_bound = self.path_bound, self.pose_bound
-        positions = np.asarray(positions, dtype=np.float64)
+        start = source.current_pose.position
+        positions = np.asarray(offsets, dtype=np.float64) + (start.x, start.y)
         probabilities = np.asarray(probabilities, dtype=np.float64)
         if path_bound is not None and len(probabilities) > path_bound:
             self.truncated += 1  # the most probable paths, renormalised
@@ -202,7 +204,6 @@ class AutowareOutput:
             positions = positions[:, :pose_bound]
         obj = _object_of(source)
         num_steps = positions.shape[1]
-        start = source.current_pose.position
         exact = sources is not None and getattr(source, 'orientations', None) is not None
         if not exact:
             headings = _travel_headings(positions, start)

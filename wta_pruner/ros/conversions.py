@@ -1,6 +1,11 @@
 """
 Between wta_pruner_msgs messages and numpy arrays, without per-element Python work.
 
+AgentForecast carries each mode's steps as float32 offsets from its float64
+``current_pose``: :func:`agent_forecast` takes positions in the frame and writes the
+offsets (taken in float64), :func:`forecast_positions` reads positions back in float64,
+so map coordinates of millions of metres lose nothing.
+
 ``float32[]`` fields are ``array.array('f')`` in rclpy: reading them with
 ``np.frombuffer`` is a view, and filling them from ``array.array`` bytes is about 100x
 faster than assigning a numpy array (the generated setter checks numpy element by
@@ -26,6 +31,13 @@ def float32_field(values) -> array.array:
     return field
 
 
+def float64_field(values) -> array.array:
+    """Flatten ``values`` into an ``array.array('d')`` for a float64[] field."""
+    field = array.array('d')
+    field.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return field
+
+
 def uint8_field(values) -> array.array:
     """Pack ``values`` into an ``array.array('B')`` for a uint8[] field."""
     return array.array('B', np.ascontiguousarray(values, dtype=np.uint8).tobytes())
@@ -33,9 +45,40 @@ def uint8_field(values) -> array.array:
 
 def float32_values(field) -> np.ndarray:
     """Return a read-only float32 view of a float32[] field."""
+    return _values(field, np.float32)
+
+
+def float64_values(field) -> np.ndarray:
+    """Return a read-only float64 view of a float64[] field."""
+    return _values(field, np.float64)
+
+
+def _values(field, dtype) -> np.ndarray:
     if isinstance(field, array.array):
-        return np.frombuffer(field, dtype=np.float32) if len(field) else np.zeros(0, np.float32)
-    return np.asarray(field, dtype=np.float32)
+        return np.frombuffer(field, dtype=dtype) if len(field) else np.zeros(0, dtype)
+    return np.asarray(field, dtype=dtype)
+
+
+def pose_values(pose) -> tuple:
+    """Return a Pose as the 7 floats (x, y, z, qx, qy, qz, qw)."""
+    p, q = pose.position, pose.orientation
+    return (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+
+
+def forecast_positions(agent) -> np.ndarray:
+    """
+    Return an AgentForecast's positions in the frame, (K, T, 2) float64.
+
+    ``agent`` is an AgentForecast or anything with its fields; ValueError when the
+    offsets do not fit the declared K and T.
+    """
+    offsets = float32_values(agent.offsets)
+    if offsets.size != 2 * agent.num_modes * agent.num_steps:
+        raise ValueError(f'agent {agent.agent_id!r}: {offsets.size} offset values for '
+                         f'K={agent.num_modes}, T={agent.num_steps}')
+    origin = np.array([agent.current_pose.position.x, agent.current_pose.position.y],
+                      dtype=np.float64)
+    return origin + offsets.reshape(agent.num_modes, agent.num_steps, 2)
 
 
 def stamp_to_ns(stamp) -> int:
@@ -73,12 +116,27 @@ def heading_of(pose: Pose) -> float:
 def agent_forecast(agent_id: str, agent_type: int, current_pose: Pose, time_step: Duration,
                    positions: np.ndarray, probabilities: np.ndarray,
                    covariances=None) -> AgentForecast:
-    """Build an AgentForecast from (K, T, 2) positions, (K,) weights, (K, T, 3) or None."""
-    num_modes, num_steps = positions.shape[:2]
+    """
+    Build an AgentForecast from (K, T, 2) positions in the frame, (K,) weights, covs.
+
+    The offsets from ``current_pose`` are taken in float64; ``covariances`` (K, T, 3) or
+    None.
+    """
+    origin = np.array([current_pose.position.x, current_pose.position.y], dtype=np.float64)
+    offsets = np.asarray(positions, dtype=np.float64) - origin
+    return agent_forecast_from_offsets(agent_id, agent_type, current_pose, time_step,
+                                       offsets, probabilities, covariances)
+
+
+def agent_forecast_from_offsets(agent_id: str, agent_type: int, current_pose: Pose,
+                                time_step: Duration, offsets: np.ndarray,
+                                probabilities: np.ndarray, covariances=None) -> AgentForecast:
+    """Build an AgentForecast from (K, T, 2) offsets from ``current_pose``, weights, covs."""
+    num_modes, num_steps = offsets.shape[:2]
     return AgentForecast(
         agent_id=agent_id, agent_type=int(agent_type), current_pose=current_pose,
         num_modes=int(num_modes), num_steps=int(num_steps), time_step=time_step,
-        positions=float32_field(positions),
+        offsets=float32_field(offsets),
         covariances=float32_field(() if covariances is None else covariances),
         probabilities=float32_field(probabilities))
 
@@ -103,14 +161,14 @@ def track_frame_to_msg(frame, frame_id: str) -> AgentStateArray:
         header=Header(stamp=time_from_ns(frame.stamp_ns), frame_id=frame_id),
         agent_ids=list(frame.agent_ids),
         agent_types=uint8_field(frame.agent_types),
-        positions=float32_field(frame.positions),
+        positions=float64_field(frame.positions),
         velocities=float32_field(frame.velocities),
         headings=float32_field(frame.headings))
 
 
 def agent_state_positions(msg: AgentStateArray) -> np.ndarray:
     """Return the (N, 2) positions of an AgentStateArray; ValueError on a bad length."""
-    positions = float32_values(msg.positions)
+    positions = float64_values(msg.positions)
     if positions.size != 2 * len(msg.agent_ids):
         raise ValueError(f'AgentStateArray has {len(msg.agent_ids)} ids but '
                          f'{positions.size} position values')

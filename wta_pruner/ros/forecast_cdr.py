@@ -19,6 +19,8 @@ from typing import List, Optional
 
 import numpy as np
 
+from wta_pruner.ros.conversions import pose_values
+
 CDR_LE = b'\x00\x01'  # encapsulation kind of plain little-endian CDR, as rmw_fastrtps writes
 _HEADER_BYTES = 4  # encapsulation kind (2) and options (2); alignment counts from after it
 
@@ -32,7 +34,7 @@ Duration = namedtuple('Duration', 'sec nanosec')
 
 # AgentForecast's fields in message order: the attributes of the agents read and written.
 AGENT_FIELDS = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_steps',
-                'time_step', 'positions', 'covariances', 'probabilities')
+                'time_step', 'offsets', 'covariances', 'probabilities')
 
 
 class CdrError(ValueError):
@@ -45,7 +47,7 @@ class DecodedAgent:
     __slots__ = AGENT_FIELDS
 
     def __init__(self, agent_id: str, agent_type: int, current_pose: Pose, num_modes: int,
-                 num_steps: int, time_step: Duration, positions: np.ndarray,
+                 num_steps: int, time_step: Duration, offsets: np.ndarray,
                  covariances: np.ndarray, probabilities: np.ndarray) -> None:
         self.agent_id = agent_id
         self.agent_type = agent_type
@@ -53,7 +55,7 @@ class DecodedAgent:
         self.num_modes = num_modes
         self.num_steps = num_steps
         self.time_step = time_step
-        self.positions = positions
+        self.offsets = offsets
         self.covariances = covariances
         self.probabilities = probabilities
 
@@ -154,19 +156,23 @@ def decode_forecast_array(data: bytes) -> DecodedForecastArray:
 
 
 class OutputAgent:
-    """A pruned AgentForecast to encode: the source agent's fields and the kept arrays."""
+    """
+    A pruned AgentForecast to encode: the source agent's fields and the kept arrays.
+
+    ``offsets`` (M, T, 2) are from the source's current_pose, as the pipeline keeps them.
+    """
 
     __slots__ = AGENT_FIELDS
 
-    def __init__(self, source, positions: np.ndarray, probabilities: np.ndarray,
+    def __init__(self, source, offsets: np.ndarray, probabilities: np.ndarray,
                  covariances: Optional[np.ndarray], sources: Optional[np.ndarray] = None
                  ) -> None:
         self.agent_id = source.agent_id
         self.agent_type = int(source.agent_type)
         self.current_pose = source.current_pose
         self.time_step = source.time_step
-        self.num_modes, self.num_steps = positions.shape[:2]
-        self.positions = np.ascontiguousarray(positions, dtype='<f4').ravel()
+        self.num_modes, self.num_steps = offsets.shape[:2]
+        self.offsets = np.ascontiguousarray(offsets, dtype='<f4').ravel()
         self.covariances = (np.zeros(0, '<f4') if covariances is None
                             else np.ascontiguousarray(covariances, dtype='<f4').ravel())
         self.probabilities = np.ascontiguousarray(probabilities, dtype='<f4').ravel()
@@ -215,11 +221,6 @@ class _Writer:
         self.put(values.tobytes())
 
 
-def _pose_values(pose) -> tuple:
-    p, q = pose.position, pose.orientation
-    return (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
-
-
 def encode_forecast_array(header, agents, selection: str) -> bytes:
     """Write a ForecastArray as little-endian CDR from a header and :class:`OutputAgent`."""
     writer = _Writer()
@@ -229,10 +230,10 @@ def encode_forecast_array(header, agents, selection: str) -> bytes:
     for agent in agents:
         writer.string(agent.agent_id)
         writer.put(bytes((agent.agent_type,)))
-        writer.put(_POSE.pack(*_pose_values(agent.current_pose)), 8)
+        writer.put(_POSE.pack(*pose_values(agent.current_pose)), 8)
         writer.put(_SIZES_AND_STEP.pack(agent.num_modes, agent.num_steps, agent.time_step.sec,
                                         agent.time_step.nanosec), 4)
-        writer.float32s(agent.positions)
+        writer.float32s(agent.offsets)
         writer.float32s(agent.covariances)
         writer.float32s(agent.probabilities)
     writer.string(selection)

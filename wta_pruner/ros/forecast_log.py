@@ -11,7 +11,8 @@ import numpy as np
 from std_msgs.msg import Header
 
 from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns, float32_field,
-                                        pose_from_xy_heading, time_from_ns, uint8_field)
+                                        float64_field, pose_from_xy_heading, time_from_ns,
+                                        uint8_field)
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.mcap_log import LogWriter
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
@@ -39,7 +40,7 @@ def state_message(grid, column: int, stamp_ns: int, frame_id: str,
         header=Header(stamp=time_from_ns(stamp_ns), frame_id=frame_id),
         agent_ids=[grid.agent_ids[r] for r in rows],
         agent_types=uint8_field(grid.agent_types[rows]),
-        positions=float32_field(grid.positions[rows, column]),
+        positions=float64_field(grid.positions[rows, column]),
         velocities=float32_field(velocity),
         headings=float32_field(np.arctan2(velocity[:, 1], velocity[:, 0])))
 

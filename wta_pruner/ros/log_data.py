@@ -16,7 +16,7 @@ import numpy as np
 from wta_pruner.pruner.validation import (check_forecast, check_sizes, INVALID_POSE, valid_poses,
                                           valid_value_rows)
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
-                                        stamp_to_ns)
+                                        pose_values, stamp_to_ns)
 from wta_pruner.ros.mcap_log import LogError, LogReader
 from wta_pruner.workbench.evaluation import TruthBatch
 from wta_pruner.workbench.tracks import TrackHistory
@@ -82,7 +82,7 @@ def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBa
     rejected = Counter() if rejected is None else rejected
     groups = {}
     for agent in msg.agents:
-        reason = check_sizes(agent.num_modes, agent.num_steps, float32_values(agent.positions),
+        reason = check_sizes(agent.num_modes, agent.num_steps, float32_values(agent.offsets),
                              float32_values(agent.covariances),
                              float32_values(agent.probabilities))
         if reason is not None:
@@ -98,19 +98,16 @@ def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBa
         if has_covariances:
             covariances = np.stack([float32_values(a.covariances) for a in agents]).reshape(
                 len(agents), num_modes, num_steps, 3)
-        positions = np.stack([float32_values(a.positions) for a in agents]).reshape(
+        offsets = np.stack([float32_values(a.offsets) for a in agents]).reshape(
             len(agents), num_modes, num_steps, 2)
         probabilities = np.stack([float32_values(a.probabilities) for a in agents])
-        poses = np.array([(a.current_pose.position.x, a.current_pose.position.y,
-                           a.current_pose.position.z, a.current_pose.orientation.x,
-                           a.current_pose.orientation.y, a.current_pose.orientation.z,
-                           a.current_pose.orientation.w) for a in agents], dtype=np.float64)
-        values_ok = valid_value_rows(positions, covariances, probabilities)
+        poses = np.array([pose_values(a.current_pose) for a in agents], dtype=np.float64)
+        values_ok = valid_value_rows(offsets, covariances, probabilities)
         poses_ok = valid_poses(poses)
         for row in np.flatnonzero(~(values_ok & poses_ok)):
             agent = agents[row]
             reason = INVALID_POSE if values_ok[row] else check_forecast(
-                num_modes, num_steps, float32_values(agent.positions),
+                num_modes, num_steps, float32_values(agent.offsets),
                 float32_values(agent.covariances), float32_values(agent.probabilities))
             rejected[reason] += 1
         keep = values_ok & poses_ok
@@ -119,7 +116,8 @@ def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBa
         agents = [a for a, ok in zip(agents, keep) if ok]
         batches.append(ForecastBatch(
             stamp_ns=stamp, step_ns=step_ns, agent_ids=[a.agent_id for a in agents],
-            positions=positions[keep].astype(np.float64),
+            # Positions in the frame, in float64: the current pose plus the offsets.
+            positions=poses[keep, None, None, :2] + offsets[keep],
             probabilities=probabilities[keep].astype(np.float64),
             current=poses[keep, :2],
             headings=np.array([heading_of(a.current_pose) for a in agents]),

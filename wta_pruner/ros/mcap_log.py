@@ -146,6 +146,8 @@ class LogReader:
                 summary = reader.get_summary()
             if summary is not None:
                 self._read_summary(summary)
+        except LogError:
+            raise
         except _PARSE_ERRORS as error:
             raise LogError(f'{path}: not a readable MCAP file ({self._describe(error)})') from None
         if summary is None:
@@ -158,6 +160,10 @@ class LogReader:
             schema = summary.schemas.get(channel.schema_id)
             if channel.message_encoding != 'cdr' or schema is None:
                 continue
+            problem = schemas.layout_problem(
+                schema.name, schema.data.decode('utf-8', errors='replace'))
+            if problem:
+                raise LogError(f'{self.path}: {channel.topic}: {problem}')
             self._channels[channel.topic] = schemas.full_type_name(schema.name)
         self.message_counts = {}
         if summary.statistics is not None:

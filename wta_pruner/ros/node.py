@@ -50,8 +50,8 @@ from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, requested_method
 from wta_pruner.pruner.merge_kernels import compile_kernels as compile_merge_kernels
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
-from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
-from wta_pruner.ros.conversions import float32_values
+from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT, REJECTION_REASONS
+from wta_pruner.ros.conversions import float32_values, forecast_positions
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, observe_publish, prune_forecast_array
 from wta_pruner_msgs.msg import ForecastArray
@@ -204,6 +204,14 @@ _OTHER_PARAMETERS = {
 PARAMETERS = parameter_table()  # the built-in methods' table, for defaults and docs
 
 
+def check_frame_id(frame_id: str) -> None:
+    """Raise ValueError when a header's frame_id is beyond MAX_FRAME_ID_BYTES."""
+    if len(frame_id) > MAX_FRAME_ID_BYTES or len(frame_id.encode('utf-8', 'replace')) \
+            > MAX_FRAME_ID_BYTES:
+        raise ValueError(f'header.frame_id is {len(frame_id.encode("utf-8", "replace"))} '
+                         f'bytes, more than {MAX_FRAME_ID_BYTES}')
+
+
 class ConfigurationError(Exception):
     """A parameter value the node cannot start with; the message is one line."""
 
@@ -217,6 +225,13 @@ def load_em_head(path: str):
     head = load_head(path)
     compile_kernels()  # here, not in the first message's latency
     return head
+
+
+def _shown_id(agent_id: str, limit: int = 64) -> str:
+    """Return an agent id as the log shows it: never empty, long ones cut."""
+    if not agent_id:
+        return '<empty id>'
+    return agent_id if len(agent_id) <= limit else f'{agent_id[:limit]}... ({len(agent_id)} chars)'
 
 
 def _first_line(error: BaseException) -> str:
@@ -586,6 +601,7 @@ class PrunerNodeCore:
             if not native:
                 from wta_pruner.ros.autoware import decode_predicted_objects
                 msg = decode_predicted_objects(msg)
+            check_frame_id(msg.header.frame_id)
         except Exception as error:  # CdrError, or rclpy's plain exceptions on bad CDR
             self._stats.malformed += 1
             self.get_logger().warning(
@@ -612,7 +628,7 @@ class PrunerNodeCore:
         self._stats.truncated = getattr(self._output_builder, 'truncated', 0)
         self._processing_time.publish(Float64(data=elapsed_ms))
         if result.rejections:
-            listed = ', '.join(f'{agent_id or "<empty id>"} ({REASON_TEXT[reason]})'
+            listed = ', '.join(f'{_shown_id(agent_id)} ({REASON_TEXT[reason]})'
                                for agent_id, reason in result.rejections[:5])
             more = len(result.rejections) - 5
             self.get_logger().warning(
@@ -695,7 +711,7 @@ def forecast_markers(msg, line_width_m: float = 0.15) -> MarkerArray:
                         frame_id=header.frame_id)
     markers = [Marker(header=header, action=Marker.DELETEALL)]
     for agent in msg.agents:
-        positions = float32_values(agent.positions).reshape(agent.num_modes, agent.num_steps, 2)
+        positions = forecast_positions(agent)
         probabilities = float32_values(agent.probabilities)
         top = float(probabilities.max()) if probabilities.size else 1.0
         start = Point(x=agent.current_pose.position.x, y=agent.current_pose.position.y)

@@ -14,7 +14,8 @@ import numpy as np
 
 from wta_pruner.pruner.budget import STAGE_PUBLISH
 from wta_pruner.pruner.pipeline import AgentBatch, prune, PruneResult, PruningConfig, Timing
-from wta_pruner.ros.conversions import agent_forecast, float32_values
+from wta_pruner.pruner.validation import time_step_seconds
+from wta_pruner.ros.conversions import agent_forecast_from_offsets, float32_values, pose_values
 from wta_pruner.ros.forecast_cdr import EncodedForecastArray, OutputAgent
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -23,11 +24,12 @@ class MessageOutput:
     """Build the output as rclpy messages: AgentForecast agents in a ForecastArray."""
 
     @staticmethod
-    def agent(source, positions: np.ndarray, probabilities: np.ndarray,
+    def agent(source, offsets: np.ndarray, probabilities: np.ndarray,
               covariances: Optional[np.ndarray], sources: Optional[np.ndarray] = None):
-        """Build one output agent from its input agent and the kept arrays."""
-        return agent_forecast(source.agent_id, source.agent_type, source.current_pose,
-                              source.time_step, positions, probabilities, covariances)
+        """Build one output agent from its input agent and the kept arrays (offsets)."""
+        return agent_forecast_from_offsets(source.agent_id, source.agent_type,
+                                           source.current_pose, source.time_step, offsets,
+                                           probabilities, covariances)
 
     @staticmethod
     def array(header, agents: list, selection: str):
@@ -43,19 +45,20 @@ class CdrOutput:
 
 
 def agent_batch(msg) -> AgentBatch:
-    """Read a message's agents into the pipeline's arrays (one Python step per agent)."""
+    """
+    Read a message's agents into the pipeline's arrays (one Python step per agent).
+
+    The pipeline's positions are the messages' offsets from each current_pose.
+    """
     agents = msg.agents
-    poses = np.array([(a.current_pose.position.x, a.current_pose.position.y,
-                       a.current_pose.position.z, a.current_pose.orientation.x,
-                       a.current_pose.orientation.y, a.current_pose.orientation.z,
-                       a.current_pose.orientation.w) for a in agents],
+    poses = np.array([pose_values(a.current_pose) for a in agents],
                      dtype=np.float64).reshape(-1, 7)
     return AgentBatch(
         agent_ids=[a.agent_id for a in agents], num_modes=[a.num_modes for a in agents],
         num_steps=[a.num_steps for a in agents],
-        step_s=np.array([a.time_step.sec + 1e-9 * a.time_step.nanosec for a in agents],
-                        dtype=np.float64),
-        poses=poses, positions=[float32_values(a.positions) for a in agents],
+        step_s=np.array([time_step_seconds(a.time_step.sec, a.time_step.nanosec)
+                         for a in agents], dtype=np.float64),
+        poses=poses, positions=[float32_values(a.offsets) for a in agents],
         covariances=[float32_values(a.covariances) for a in agents],
         probabilities=[float32_values(a.probabilities) for a in agents],
         agent_types=[a.agent_type for a in agents],

@@ -20,6 +20,7 @@ PRIMITIVE_TYPES = frozenset({
     'int32', 'uint32', 'int64', 'uint64', 'string', 'wstring', 'time', 'duration',
 })
 SCHEMA_SEPARATOR = '=' * 80
+OUR_PACKAGE = 'wta_pruner_msgs'
 
 
 class UnknownMessageType(ValueError):
@@ -125,6 +126,35 @@ def ros2msg_schema(type_name: str) -> str:
     for dependency, text in ordered:
         parts.append(f'{SCHEMA_SEPARATOR}\nMSG: {dependency}\n{text.rstrip(chr(10))}')
     return '\n'.join(parts) + '\n'
+
+
+def schema_layout(schema_text: str) -> tuple:
+    """Return a ``ros2msg`` schema's field and constant lines, comments and spacing dropped."""
+    lines = (' '.join(line.split('#', 1)[0].split()) for line in schema_text.splitlines())
+    return tuple(line for line in lines if line)
+
+
+def layout_problem(type_name: str, schema_text: str) -> str:
+    """
+    Say how a log's schema of one of our types differs from the installed one, or ''.
+
+    Only the fields count (comments may differ); types of other packages are not checked.
+    """
+    if split_type_name(type_name)[0] != OUR_PACKAGE:
+        return ''
+    try:
+        installed = schema_layout(ros2msg_schema(full_type_name(type_name)))
+    except UnknownMessageType:
+        return ''
+    logged = schema_layout(schema_text)
+    if logged == installed:
+        return ''
+    if 'float32[] positions' in logged and 'float32[] offsets' in installed:
+        return (f'{full_type_name(type_name)} of the old layout (positions in the frame, '
+                'float32); this version reads offsets from current_pose: write the log '
+                'again with this version (wta_pruner simulate, forecast)')
+    return (f'{full_type_name(type_name)} of another layout than the installed '
+            'wta_pruner_msgs: write the log again with this version')
 
 
 @functools.lru_cache(maxsize=None)
