@@ -34,7 +34,7 @@ def predicted_objects(count=3, modes=MODES, steps=STEPS, seed=0) -> PredictedObj
     source = forecast_message(count, steps, seed=seed, stamp_ns=1_234_000_000_567)
     for agent in source.agents:
         agent.num_modes = modes
-        agent.positions = agent.positions[:modes * steps * 2]
+        agent.offsets = agent.offsets[:modes * steps * 2]
         agent.probabilities = agent.probabilities[:modes]
         agent.covariances = agent.covariances[:0]
         agent.current_pose.position.z = float(rng.normal())
