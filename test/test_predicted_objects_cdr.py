@@ -677,3 +677,20 @@ def test_kept_paths_are_the_same_bit_for_bit_at_any_map_offset_through_dds(ros, 
     assert len(strips) == 4 * len(msg.objects)
     first = out.objects[0].kinematics.predicted_paths[0].path
     assert strips[0].points[1:] == [pose.position for pose in first]
+
+
+def test_time_steps_that_are_not_positive_or_normalised_are_rejected():
+    rng = np.random.default_rng(19)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=2, num_steps=3) for _ in range(5)]
+    steps = [(0, 100_000_000), (-1, 0), (0, 0), (0, 4_000_000_000), (2 ** 31 - 1, 0)]
+    for obj, (sec, nanosec) in zip(msg.objects, steps):
+        for path in obj.kinematics.predicted_paths:
+            path.time_step.sec, path.time_step.nanosec = sec, nanosec
+    decoded = decode_predicted_objects(serialize_message(msg))
+    assert [decoded.agents[i].time_step for i in range(5)] == steps  # read as they came
+    result = prune_forecast_array(decoded, PruningConfig(num_modes=1), output=AutowareOutput())
+    assert [reason for _, reason in result.rejections] == ['invalid_time_step'] * 4
+    out = deserialize_message(result.output.data, PredictedObjects)
+    assert [o.kinematics.predicted_paths[0].time_step for o in out.objects] == [
+        DurationMsg(sec=0, nanosec=100_000_000)]
