@@ -172,34 +172,46 @@ def c_stderr(captured: list):
             captured.append(sink.read().decode(errors='replace'))
 
 
+def compare_with_rclpy(payloads, message_class, decode, same, outcomes: dict) -> None:
+    """
+    Decode damaged little-endian CDR with ``decode`` and with rclpy; count in ``outcomes``.
+
+    Both read the same message (``same(ours, theirs)``), or both refuse, or rclpy reads
+    a sequence past the end (and garbles the rest) where ``decode`` refuses with CdrError;
+    anything else fails.
+    """
+    for damaged in payloads:
+        if damaged[:2] != b'\x00\x01':
+            continue  # another encapsulation: the node hands it to rclpy
+        warnings = []
+        with c_stderr(warnings):
+            try:
+                theirs = deserialize_message(damaged, message_class)
+            except Exception:
+                theirs = None
+        try:
+            ours = decode(damaged)
+        except CdrError as error:
+            if theirs is not None and 'sequence size exceeds remaining buffer' in warnings[0]:
+                # rclpy's generated code ignores a nested message's failure on a count
+                # past the end and reads on from there: a garbled message. Refused here.
+                outcomes['rclpy reads a sequence past the end'] += 1
+                continue
+            assert theirs is None, f'rclpy reads what we refuse ({error}): {damaged!r}'
+            outcomes['both refuse'] += 1
+            continue
+        assert theirs is not None, f'we read what rclpy refuses: {damaged!r}'
+        assert same(ours, theirs), damaged
+        outcomes['both read'] += 1
+
+
 def test_the_cdr_reader_agrees_with_rclpy_on_damaged_bytes():
     rng = np.random.default_rng(11)
     outcomes = {'both read': 0, 'both refuse': 0, 'rclpy reads a sequence past the end': 0}
     for _ in range(40):
         msg = random_message(rng, max_agents=4)
-        for damaged in mutations(serialize_message(msg), rng, 50):
-            if damaged[:2] != b'\x00\x01':
-                continue  # another encapsulation: the node hands it to rclpy
-            warnings = []
-            with c_stderr(warnings):
-                try:
-                    theirs = deserialize_message(damaged, ForecastArray)
-                except Exception:
-                    theirs = None
-            try:
-                ours = decode_forecast_array(damaged)
-            except CdrError as error:
-                if theirs is not None and 'sequence size exceeds remaining buffer' in warnings[0]:
-                    # rclpy's generated code ignores a nested message's failure on a count
-                    # past the end and reads on from there: a garbled message. Refused here.
-                    outcomes['rclpy reads a sequence past the end'] += 1
-                    continue
-                assert theirs is None, f'rclpy reads what we refuse ({error}): {damaged!r}'
-                outcomes['both refuse'] += 1
-                continue
-            assert theirs is not None, f'we read what rclpy refuses: {damaged!r}'
-            assert same_message(ours, theirs), damaged
-            outcomes['both read'] += 1
+        compare_with_rclpy(mutations(serialize_message(msg), rng, 50), ForecastArray,
+                           decode_forecast_array, same_message, outcomes)
     assert outcomes['both read'] > 200 and outcomes['both refuse'] > 200, outcomes
 
 

@@ -451,35 +451,15 @@ def same_objects(decoded, msg, limits) -> bool:
 
 
 def test_the_decoder_agrees_with_rclpy_on_damaged_bytes():
-    from test_fuzz import c_stderr, mutations
+    from test_fuzz import compare_with_rclpy, mutations
     rng = np.random.default_rng(12)
     limits = PruningConfig(max_agents=3, max_input_modes=3, max_mode_steps=9)
     outcomes = {'both read': 0, 'both refuse': 0, 'rclpy reads a sequence past the end': 0}
     for _ in range(30):
         msg = random_objects(rng, max_objects=4)
-        for damaged in mutations(serialize_message(msg), rng, 40):
-            if damaged[:2] != b'\x00\x01':
-                continue  # another encapsulation: the node converts it with rclpy first
-            warnings = []
-            with c_stderr(warnings):
-                try:
-                    theirs = deserialize_message(damaged, PredictedObjects)
-                except Exception:
-                    theirs = None
-            try:
-                ours = decode_predicted_objects(damaged, limits)
-            except CdrError as error:
-                if theirs is not None and 'sequence size exceeds remaining buffer' in warnings[0]:
-                    # rclpy ignores a nested message's failure on a count past the end and
-                    # reads on from there: a garbled message. Refused here.
-                    outcomes['rclpy reads a sequence past the end'] += 1
-                    continue
-                assert theirs is None, f'rclpy reads what we refuse ({error}): {damaged!r}'
-                outcomes['both refuse'] += 1
-                continue
-            assert theirs is not None, f'we read what rclpy refuses: {damaged!r}'
-            assert same_objects(ours, theirs, limits), damaged
-            outcomes['both read'] += 1
+        compare_with_rclpy(mutations(serialize_message(msg), rng, 40), PredictedObjects,
+                           lambda data: decode_predicted_objects(data, limits),
+                           lambda ours, theirs: same_objects(ours, theirs, limits), outcomes)
     assert outcomes['both read'] > 150 and outcomes['both refuse'] > 150, outcomes
 
 
