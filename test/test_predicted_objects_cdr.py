@@ -674,3 +674,25 @@ def test_time_steps_that_are_not_positive_or_normalised_are_rejected():
     out = deserialize_message(result.output.data, PredictedObjects)
     assert [o.kinematics.predicted_paths[0].time_step for o in out.objects] == [
         DurationMsg(sec=0, nanosec=100_000_000)]
+
+
+def test_a_pruned_message_frees_its_arrays_without_the_garbage_collector():
+    # A reference cycle kept the float64 offsets (2.5 MB per 32 objects) until a
+    # collection: the node's memory grew by hundreds of megabytes.
+    import gc
+    import weakref
+    rng = np.random.default_rng(20)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=4, num_steps=3) for _ in range(3)]
+    data = serialize_message(msg)
+    gc.disable()
+    try:
+        decoded = decode_predicted_objects(data)
+        offsets = weakref.ref(decoded.positions[0].base)
+        result = prune_forecast_array(decoded, PruningConfig(num_modes=2),
+                                      output=AutowareOutput())
+        assert result.output.data
+        del decoded, result
+        assert offsets() is None
+    finally:
+        gc.enable()

@@ -294,16 +294,18 @@ class ObjectSource:
 class _Sources:
     """The objects of a message as :class:`ObjectSource`, made when an output asks."""
 
-    def __init__(self, decoded) -> None:
-        self._decoded = decoded
+    # The decoded message's parts, not the message: no reference cycle, so its megabytes
+    # go when the message does, not at the next garbage collection.
+    def __init__(self, agent_ids, agent_types, views, records) -> None:
+        self._agent_ids, self._agent_types = agent_ids, agent_types
+        self._views, self._records = views, records
 
     def __len__(self) -> int:
-        return len(self._decoded.agent_ids)
+        return len(self._agent_ids)
 
     def __getitem__(self, index: int) -> ObjectSource:
-        decoded = self._decoded
-        return ObjectSource(decoded.agent_ids[index], int(decoded.agent_types[index]),
-                            decoded.views, decoded.records[index])
+        return ObjectSource(self._agent_ids[index], int(self._agent_types[index]),
+                            self._views, self._records[index])
 
 
 class DecodedPredictedObjects:
@@ -321,7 +323,7 @@ class DecodedPredictedObjects:
         self.header, self.views, self.records = header, views, records
         self.agent_ids, self.agent_types, self.rejections = agent_ids, agent_types, rejections
         self.positions, self.probabilities = positions, probabilities
-        self.agents = _Sources(self)
+        self.agents = _Sources(agent_ids, agent_types, views, records)
         self.selection = ''
 
     def agent_batch(self):
