@@ -67,10 +67,11 @@ def run_bench(args) -> int:
                 3 if quick else args.interface_messages, 2 if quick else args.bare_messages,
                 args.seed, log, 0.0 if quick else args.node_pause_ms / 1000.0)
             report['interfaces']['pause_ms'] = 0.0 if quick else args.node_pause_ms
-            if args.objects_pipeline_seconds > 0:
-                report['objects_pipeline'] = bench_objects_pipeline(
-                    args.objects_pipeline_hz, 1.0 if quick else args.objects_pipeline_seconds,
-                    2 if quick else args.objects_pipeline_objects, args.seed, head, log)
+        if not args.skip_objects_pipeline:
+            log('PredictedObjects pipeline')
+            report['objects_pipeline'] = bench_objects_pipeline(
+                args.objects_pipeline_hz, 1.0 if quick else args.objects_pipeline_seconds,
+                2 if quick else args.objects_pipeline_objects, args.seed, head, log)
         if args.worst_case:
             log('worst case within the limits')
             report['worst_case'] = bench_worst_case(1 if quick else 3, args.seed, log)
@@ -154,7 +155,7 @@ def add_bench_command(sub) -> None:
     parser.add_argument('--objects-pipeline-hz', type=float, default=10.0,
                         help='rate of the PredictedObjects pipeline run (EM head, merge)')
     parser.add_argument('--objects-pipeline-seconds', type=float, default=60.0,
-                        help='seconds of the PredictedObjects pipeline run; 0: none')
+                        help='seconds of the PredictedObjects pipeline run')
     parser.add_argument('--objects-pipeline-objects', type=int, default=64,
                         help='objects per message of the PredictedObjects pipeline run')
     parser.add_argument('--worst-case', action='store_true',
@@ -162,6 +163,9 @@ def add_bench_command(sub) -> None:
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
     parser.add_argument('--skip-node', action='store_true', help='no node part')
     parser.add_argument('--skip-interfaces', action='store_true',
-                        help='no PredictedObjects part (needs autoware_perception_msgs)')
+                        help='no interfaces part: the node on PredictedObjects beside '
+                        'ForecastArray (needs autoware_perception_msgs)')
+    parser.add_argument('--skip-objects-pipeline', action='store_true',
+                        help='no PredictedObjects pipeline run (needs autoware_perception_msgs)')
     parser.add_argument('--skip-pipeline', action='store_true', help='no pipeline part')
     parser.set_defaults(func=run_bench)
