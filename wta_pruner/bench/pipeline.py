@@ -226,6 +226,9 @@ def bench_objects_pipeline(rate_hz: float, seconds: float, num_objects: int, see
             pipeline, process, _):
         run = pipeline.run(rate_hz, seconds)
         run.update(_resident_mb(process.pid))
+        with pipeline.lock:  # where inputs were lost: the node counts gaps it saw
+            run['diagnostics'] = {k: v for k, v in pipeline.diagnostics.items()
+                                  if k.startswith(('messages_', 'processing_time'))}
     run.update({'objects': num_objects, 'parameters': parameters, 'seconds': seconds})
     log(f'  PredictedObjects, {num_objects} objects at {rate_hz:g} Hz for {seconds:g} s: sent '
         f'{run["sent"]}, node took {run["node_received"]}, published {run["node_published"]}, '

@@ -104,7 +104,9 @@ def format_tables(report: dict) -> str:
             f'{objects_run["node_ms"]["p99"] or float("nan"):.1f} ms, e2e p50 '
             f'{objects_run["e2e_ms"]["p50"] or float("nan"):.1f} p99 '
             f'{objects_run["e2e_ms"]["p99"] or float("nan"):.1f} ms, RSS '
-            f'{objects_run["rss_mb"] or float("nan"):.0f} MB')
+            f'{objects_run["rss_mb"] or float("nan"):.0f} MB; the node counted '
+            f'{objects_run.get("diagnostics", {}).get("messages_skipped", "?")} inputs lost '
+            'before it since start')
     worst = report.get('worst_case')
     if worst:
         lines.append('')
