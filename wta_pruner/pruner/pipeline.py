@@ -166,10 +166,11 @@ def _stacked(arrays: list) -> np.ndarray:
     spares the pipeline a copy of them.
     """
     first = arrays[0]
-    step, start = first.nbytes, first.ctypes.data
+    step, start = first.nbytes, first.__array_interface__['data'][0]
     if first.base is not None and first.ndim == 1 and first.flags.c_contiguous and all(
             a.base is first.base and a.dtype == first.dtype and a.shape == first.shape
-            and a.ctypes.data == start + i * step for i, a in enumerate(arrays)):
+            and a.__array_interface__['data'][0] == start + i * step
+            for i, a in enumerate(arrays)):
         return np.lib.stride_tricks.as_strided(first, (len(arrays),) + first.shape,
                                                (step,) + first.strides, writeable=False)
     return np.stack(arrays)
