@@ -4,7 +4,8 @@ The interfaces part: the node on PredictedObjects beside ForecastArray, and bare
 For each size (objects x 64 paths x 80 poses) and selection: the node's processing of a
 serialized ForecastArray (with covariances) and of the same forecasts as a serialized
 PredictedObjects, each from bytes in to bytes published, alternating, each after an
-idle pause as in a stream; and beside them the bare rclpy cost of the PredictedObjects
+idle pause as in a stream and on a fresh copy of the bytes (as a subscription callback
+gets them from rclpy's take, just written); and beside them the bare rclpy cost of the PredictedObjects
 message: ``deserialize_message``, keep the first M paths of each object, and
 ``serialize_message`` (what a node that uses rclpy's messages cannot avoid).
 """
@@ -83,8 +84,10 @@ def bench_interfaces(sizes, variants: dict, messages: int, bare_messages: int, s
                     for i in range(messages):
                         for kind, node in nodes.items():
                             time.sleep(pause_s)
-                            times[kind].append(node.process_serialized(
-                                payloads[kind][i % _PAYLOADS]))
+                            # A fresh copy, as rclpy's take writes the bytes the
+                            # subscription callback gets just before it runs.
+                            data = bytes(memoryview(payloads[kind][i % _PAYLOADS]))
+                            times[kind].append(node.process_serialized(data))
                     counts = {kind: node.message_counts() for kind, node in nodes.items()}
                 finally:
                     for node in nodes.values():
