@@ -5,9 +5,9 @@ For each size (objects x 64 paths x 80 poses) and selection: the node's processi
 serialized ForecastArray (with covariances) and of the same forecasts as a serialized
 PredictedObjects, each from bytes in to bytes published, alternating, each after an
 idle pause as in a stream and on a fresh copy of the bytes (as a subscription callback
-gets them from rclpy's take, just written); and beside them the bare rclpy cost of the PredictedObjects
-message: ``deserialize_message``, keep the first M paths of each object, and
-``serialize_message`` (what a node that uses rclpy's messages cannot avoid).
+gets them from rclpy's take, just written); and beside them the bare rclpy cost of the
+PredictedObjects message: ``deserialize_message``, keep the first M paths of each
+object, and ``serialize_message`` (what a node that uses rclpy's messages cannot avoid).
 """
 
 import time
