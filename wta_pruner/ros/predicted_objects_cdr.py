@@ -1,9 +1,9 @@
 """
 autoware_perception_msgs/PredictedObjects straight between CDR bytes and numpy.
 
-rclpy turns a PredictedObjects into one Python object per pose, and back: 1.5 s to read
-32 objects of 64 paths of 80 poses here, and 0.5 s to write them. This module reads the
-little-endian CDR (XCDR1, as rmw_fastrtps writes it) in three steps:
+rclpy turns a PredictedObjects into one Python object per pose, and back: seconds for
+32 objects of 64 paths of 80 poses (``wta_pruner bench``, docs/performance.md). This
+module reads the little-endian CDR (XCDR1, as rmw_fastrtps writes it) in three steps:
 
 1. :func:`_scan_objects`, one compiled pass that reads only sequence lengths and time
    steps: per object where its parts start, its path count K and first path's pose
@@ -18,11 +18,12 @@ little-endian CDR (XCDR1, as rmw_fastrtps writes it) in three steps:
    it came is finite.
 3. Per object (a Python step each, none per path or pose), the pipeline's arrays.
 
-The output is written as bytes too (:class:`AutowareOutput`): a kept path's poses are
-the input's bytes, bit for bit; a merged path is the initial pose's (x, y) plus its
-offsets in float64, its heading the direction of travel, its z the initial pose's.
-What an object carries through (id, existence probability, classification,
-initial pose, twist and acceleration with covariances, shape) is copied as bytes.
+The output is written as bytes too (:class:`AutowareOutput`, then one compiled pass,
+:func:`_write_objects`): a kept path is the input's bytes, bit for bit; a merged path
+is the initial pose's (x, y) plus its offsets in float64, its heading the direction of
+travel, its z the initial pose's. What an object carries through (id, existence
+probability, classification, initial pose, twist and acceleration with covariances,
+shape) is copied as bytes.
 
 Layout facts this relies on, from the CDR alignment rules (offsets count from after the
 4-byte encapsulation header; 8-byte values are 8-aligned): every object after the
