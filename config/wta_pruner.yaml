@@ -1,47 +1,72 @@
-# Defaults of the wta_pruner node; load with
+# Defaults of the wta_pruner node, from its parameter table
+# (wta_pruner/ros/parameters.py; `wta_pruner parameters` writes this
+# file).
+# Load with
 #   ros2 run wta_pruner wta_pruner_node --ros-args --params-file config/wta_pruner.yaml
 # or through launch/wta_pruner.launch.py.
 wta_pruner:
   ros__parameters:
-    # greedy | nms | merge | auto (best that fits latency_budget_ms)
+    # How each agent is pruned: greedy (the M modes of highest weight), nms (MTR
+    # non-maximum suppression on final points at nms_distance_m), merge
+    # (probability-weighted K-means of the modes, seeded by the NMS picks), auto (the best
+    # of merge, nms, greedy whose predicted cost fits latency_budget_ms). Range: greedy,
+    # nms, merge, auto.
     selection: merge
-    # M, modes kept per agent
+    # M, the modes kept per agent. Agents with K <= M pass through sorted. Range: 1..1024.
     num_modes: 6
-    # NMS threshold on final-waypoint distance (m); also seeds merge
+    # NMS threshold on final-waypoint distance, metres; a mode strictly closer than this
+    # to a kept one is suppressed. Also seeds merge. Range: 0..1000.
     nms_distance_m: 2.5
-    # per agent_type overrides (m); negative: nms_distance_m
+    # NMS (and merge-seeding) distance for agent_type UNKNOWN, metres; negative:
+    # nms_distance_m. Other agent_type values count as unknown. Range: -1..1000.
     nms_distance_unknown_m: -1.0
+    # NMS (and merge-seeding) distance for agent_type VEHICLE, metres; negative:
+    # nms_distance_m. Range: -1..1000.
     nms_distance_vehicle_m: -1.0
+    # NMS (and merge-seeding) distance for agent_type PEDESTRIAN, metres; negative:
+    # nms_distance_m. Range: -1..1000.
     nms_distance_pedestrian_m: -1.0
+    # NMS (and merge-seeding) distance for agent_type CYCLIST, metres; negative:
+    # nms_distance_m. Range: -1..1000.
     nms_distance_cyclist_m: -1.0
-    # drop kept modes below this renormalised probability (never the top one); 0: off
+    # Drop kept modes whose renormalised probability is below this (never the most
+    # probable one) and renormalise again; the output num_modes says how many are left. 0:
+    # off. Range: 0..1.
     min_probability: 0.0
-    # most K-means iterations per message for merge
+    # Most K-means iterations per message for merge. Range: 1..1000.
     merge_max_iterations: 10
-    # deadline per message, received to published (ms); 0: none. Falls back
-    # merge -> nms -> greedy when the predicted cost does not fit
+    # Deadline per message, received to published, ms; 0: none. Under a budget a method
+    # whose predicted cost does not fit falls back (merge, nms, greedy) and merge stops
+    # between iterations when time runs out (docs/latency-budget.md). Range: 0..10000.
     latency_budget_ms: 0.0
-    # EM probability head from wta_pruner fit-em; empty: no rescoring
+    # Folder written by wta_pruner fit-em; empty: no rescoring. Validated on load; a bad
+    # one is refused with the reason and the previous head stays.
     em_head_path: ''
-    # reject agents whose K, T or time step does not fit the head (else: passed
-    # on unrescored)
+    # Reject agents whose K, T or time step does not fit the EM head, instead of passing
+    # them on with their own weights.
     strict: false
-    # per-message limits; agents beyond them are rejected and counted
+    # Agents pruned per message; the ones after these are rejected (too_many_agents).
+    # Range: 1..100000.
     max_agents: 256
+    # Largest K an agent may have; more is rejected (too_many_modes). Range: 1..100000.
     max_input_modes: 128
-    # K * T of one agent
+    # Largest K * T an agent may have; more is rejected (too_many_points). Range:
+    # 1..10000000.
     max_mode_steps: 16384
-    # publish ~/output/markers (built only while somebody subscribes)
+    # Publish ~/output/markers (only built while somebody subscribes).
     publish_markers: true
-    # forecast_array (wta_pruner_msgs/ForecastArray on ~/input/forecasts) or
-    # predicted_objects (autoware_perception_msgs/PredictedObjects on ~/input/objects)
+    # What the node subscribes to: forecast_array (wta_pruner_msgs/ForecastArray on
+    # ~/input/forecasts) or predicted_objects (autoware_perception_msgs/PredictedObjects
+    # on ~/input/objects). Read only. Range: forecast_array, predicted_objects.
     input_type: forecast_array
-    # forecast_array (~/output/forecasts) or predicted_objects (~/output/objects)
+    # What the node publishes: forecast_array (on ~/output/forecasts) or predicted_objects
+    # (on ~/output/objects). Read only. Range: forecast_array, predicted_objects.
     output_type: forecast_array
-    # keep-last depth of the forecast and marker publications (read only)
+    # Keep-last depth of the forecast and marker publications. Read only. Range: 1..1000.
     qos_depth: 1
-    # keep-last depth of the forecast subscription: inputs that may wait while one
-    # is pruned; overwritten ones count as messages_skipped (read only)
+    # Keep-last depth of the forecast subscription: inputs that may wait while one is
+    # pruned. Inputs lost before the node took them count as messages_skipped. Read only.
+    # Range: 1..1000.
     input_queue_depth: 3
-    # /diagnostics period, seconds (read only)
+    # Period of the /diagnostics report, seconds. Read only. Range: 0.05..60.
     diagnostics_period_s: 1.0

@@ -43,11 +43,11 @@ def test_install_tree_has_what_ros2_run_needs():
 def test_config_yaml_matches_the_node_defaults():
     import yaml
 
-    from wta_pruner.ros.node import PARAMETERS
+    from wta_pruner.ros.parameters import defaults
     with open(INSTALL / 'wta_pruner' / 'share' / 'wta_pruner' / 'config'
               / 'wta_pruner.yaml') as stream:
         values = yaml.safe_load(stream)['wta_pruner']['ros__parameters']
-    assert values == {name: default for name, (default, _) in PARAMETERS.items()}
+    assert values == defaults()
 
 
 @pytest.mark.parametrize('line, message', [

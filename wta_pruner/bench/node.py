@@ -120,9 +120,11 @@ def bench_worst_case(messages: int, seed: int, log) -> dict:
     import rclpy
     from rclpy.context import Context
     from rclpy.parameter import Parameter
-    from wta_pruner.ros.node import PARAMETERS, WtaPrunerNode
-    num_agents, num_modes = PARAMETERS['max_agents'][0], PARAMETERS['max_input_modes'][0]
-    num_steps = PARAMETERS['max_mode_steps'][0] // num_modes
+    from wta_pruner.ros.node import WtaPrunerNode
+    from wta_pruner.ros.parameters import defaults
+    limits = defaults()
+    num_agents, num_modes = limits['max_agents'], limits['max_input_modes']
+    num_steps = limits['max_mode_steps'] // num_modes
     data = worst_case_message(num_agents, num_modes, num_steps, seed)
     rows = []
     context = Context()

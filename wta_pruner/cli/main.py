@@ -49,6 +49,14 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_parameters(args) -> int:
+    """Print the node's parameters: config/wta_pruner.yaml, or the README's table."""
+    from wta_pruner.ros import parameters
+    print(parameters.params_yaml() if args.format == 'yaml' else parameters.markdown_table(),
+          end='')
+    return 0
+
+
 def cmd_replay(args) -> int:
     """Publish a log's topics at recorded timing."""
     from rclpy.node import Node
@@ -194,6 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument('--nms-distance', type=float, default=2.5, help='metres')
     demo.add_argument('--rate', type=_positive_float, default=2.0, help='replay speed factor')
     demo.set_defaults(func=cmd_demo)
+
+    table = sub.add_parser('parameters', help="print the node's parameter table as the "
+                           'params file or as the README table')
+    table.add_argument('--format', choices=('yaml', 'markdown'), default='yaml')
+    table.set_defaults(func=cmd_parameters)
 
     toy = sub.add_parser('toy', help="the paper's minimal 2D example (Figure 3)")
     toy.add_argument('--out', default='toy.png', help='PNG to write')

@@ -35,8 +35,7 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 import numpy as np
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType, SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -53,10 +52,11 @@ from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values, forecast_positions
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
+from wta_pruner.ros.parameters import (check_value, CLASS_NAMES, descriptor, FORECAST_ARRAY,
+                                       NODE_NAME, parameter_specs, PREDICTED_OBJECTS)
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, observe_publish, prune_forecast_array
 from wta_pruner_msgs.msg import ForecastArray
 
-NODE_NAME = 'wta_pruner'
 INPUT_TOPIC = '~/input/forecasts'
 OUTPUT_TOPIC = '~/output/forecasts'
 MARKER_TOPIC = '~/output/markers'
@@ -64,8 +64,6 @@ PROCESSING_TIME_TOPIC = '~/debug/processing_time_ms'
 DEFAULT_INPUT_TOPIC = f'/{NODE_NAME}/input/forecasts'
 DEFAULT_OUTPUT_TOPIC = f'/{NODE_NAME}/output/forecasts'
 DEFAULT_PROCESSING_TIME_TOPIC = f'/{NODE_NAME}/debug/processing_time_ms'
-FORECAST_ARRAY = 'forecast_array'
-PREDICTED_OBJECTS = 'predicted_objects'
 WARNING_THROTTLE_S = 2.0
 PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
 
@@ -100,108 +98,6 @@ def forecast_qos(depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
-
-
-def _descriptor(description, type_, read_only=False, integer_range=None,
-                float_range=None, choices=None):
-    text = description if choices is None else f'{description} One of: {", ".join(choices)}.'
-    descriptor = ParameterDescriptor(description=text, type=type_, read_only=read_only)
-    if integer_range is not None:
-        descriptor.integer_range = [IntegerRange(from_value=integer_range[0],
-                                                 to_value=integer_range[1], step=1)]
-    if float_range is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float_range[0], to_value=float_range[1], step=0.0)]
-    return descriptor
-
-
-# AgentForecast.agent_type order: UNKNOWN, VEHICLE, PEDESTRIAN, CYCLIST.
-CLASS_NAMES = ('unknown', 'vehicle', 'pedestrian', 'cyclist')
-
-
-def parameter_table() -> dict:
-    """
-    Return the node's parameters, name: (default, descriptor).
-
-    Ranges are enforced by rclpy; the set-parameters callback checks what a range cannot
-    express. The selection methods are the registry's, as they stand when called.
-    """
-    methods = registry.methods()
-    chain = ', '.join(registry.preference())
-    return {
-        'selection': (registry.MERGE, _descriptor(
-            'How each agent is pruned: '
-            + ', '.join(f'{m.name} ({m.description})' for m in methods)
-            + f', auto (the best of {chain} whose predicted cost fits latency_budget_ms).',
-            ParameterType.PARAMETER_STRING, choices=registry.selections())),
-        **_OTHER_PARAMETERS}
-
-
-_OTHER_PARAMETERS = {
-    'num_modes': (6, _descriptor(
-        'M, the modes kept per agent. Agents with K <= M pass through sorted.',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 1024))),
-    'nms_distance_m': (2.5, _descriptor(
-        'NMS threshold on final-waypoint distance, metres; a mode strictly closer than '
-        'this to a kept one is suppressed. Also seeds merge.',
-        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 1000.0))),
-    **{f'nms_distance_{name}_m': (-1.0, _descriptor(
-        f'NMS (and merge-seeding) distance for agent_type {name.upper()}, metres; '
-        'negative: nms_distance_m.'
-        + (' Other agent_type values count as unknown.' if name == 'unknown' else ''),
-        ParameterType.PARAMETER_DOUBLE, float_range=(-1.0, 1000.0)))
-       for name in CLASS_NAMES},
-    'min_probability': (0.0, _descriptor(
-        'Drop kept modes whose renormalised probability is below this (never the most '
-        'probable one) and renormalise again; 0: off.',
-        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 1.0))),
-    'merge_max_iterations': (10, _descriptor(
-        'Most K-means iterations per message for merge.',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 1000))),
-    'latency_budget_ms': (0.0, _descriptor(
-        'Deadline per message, received to published, ms; 0: none. Under a budget a '
-        'method whose predicted cost does not fit falls back (merge, nms, greedy) and '
-        'merge stops between iterations when time runs out.',
-        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 10000.0))),
-    'em_head_path': ('', _descriptor(
-        'Folder written by wta_pruner fit-em; empty: no rescoring. Validated on load.',
-        ParameterType.PARAMETER_STRING)),
-    'strict': (False, _descriptor(
-        'Reject agents whose K, T or time step does not fit the EM head, instead of passing '
-        'them on with their own weights.', ParameterType.PARAMETER_BOOL)),
-    'max_agents': (256, _descriptor(
-        'Agents pruned per message; the ones after these are rejected (too_many_agents).',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
-    'max_input_modes': (128, _descriptor(
-        'Largest K an agent may have; more is rejected (too_many_modes).',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
-    'max_mode_steps': (16384, _descriptor(
-        'Largest K * T an agent may have; more is rejected (too_many_points).',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 10000000))),
-    'publish_markers': (True, _descriptor(
-        'Publish ~/output/markers (only built while somebody subscribes).',
-        ParameterType.PARAMETER_BOOL)),
-    'input_type': (FORECAST_ARRAY, _descriptor(
-        'What the node subscribes to: forecast_array (wta_pruner_msgs/ForecastArray on '
-        '~/input/forecasts) or predicted_objects (autoware_perception_msgs/PredictedObjects '
-        'on ~/input/objects).', ParameterType.PARAMETER_STRING, read_only=True,
-        choices=tuple(INTERFACES))),
-    'output_type': (FORECAST_ARRAY, _descriptor(
-        'What the node publishes: forecast_array (on ~/output/forecasts) or '
-        'predicted_objects (on ~/output/objects).', ParameterType.PARAMETER_STRING,
-        read_only=True, choices=tuple(INTERFACES))),
-    'qos_depth': (1, _descriptor(
-        'Keep-last depth of the forecast and marker publications.',
-        ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
-    'input_queue_depth': (3, _descriptor(
-        'Keep-last depth of the forecast subscription: inputs that may wait while one is '
-        'pruned. Inputs lost before the node took them count as messages_skipped.',
-        ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
-    'diagnostics_period_s': (1.0, _descriptor(
-        'Period of the /diagnostics report, seconds.',
-        ParameterType.PARAMETER_DOUBLE, read_only=True, float_range=(0.05, 60.0))),
-}
-PARAMETERS = parameter_table()  # the built-in methods' table, for defaults and docs
 
 
 def check_frame_id(frame_id: str) -> None:
@@ -361,16 +257,19 @@ class PrunerNodeCore:
         self._parameter_callbacks_added = False
 
     def _setup_parameters(self) -> None:
-        for name, (default, descriptor) in parameter_table().items():
-            if self.has_parameter(name):  # a managed node configured again
+        self._parameter_specs = {spec.name: spec for spec in parameter_specs()}
+        for spec in self._parameter_specs.values():
+            if self.has_parameter(spec.name):  # a managed node configured again
                 continue
             try:
-                self.declare_parameter(name, default, descriptor)
+                self.declare_parameter(spec.name, spec.default, descriptor(spec))
             except ParameterException as error:
-                raise ConfigurationError(f'parameter {name}: {error}'.splitlines()[0]) from None
+                raise ConfigurationError(
+                    f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         # Values from a params file or the command line skip the set callback: check them.
         self._head_path = ''
-        verdict = self._check_parameters([self.get_parameter(name) for name in PARAMETERS])
+        verdict = self._check_parameters([self.get_parameter(name)
+                                          for name in self._parameter_specs])
         if not verdict.successful:
             raise ConfigurationError(verdict.reason)
         self._head = None
@@ -472,16 +371,11 @@ class PrunerNodeCore:
         # A new em_head_path is loaded here, so a bad file is refused with its reason.
         self._pending_head = self._head
         for parameter in parameters:
-            if parameter.name == 'selection' and parameter.value not in registry.selections():
-                return SetParametersResult(
-                    successful=False,
-                    reason=f'selection must be one of {", ".join(registry.selections())}; '
-                           f'got {parameter.value!r}')
+            spec = self._parameter_specs.get(parameter.name)
+            problem = None if spec is None else check_value(spec, parameter.value)
+            if problem:
+                return SetParametersResult(successful=False, reason=problem)
             if parameter.name in ('input_type', 'output_type'):
-                if parameter.value not in INTERFACES:
-                    return SetParametersResult(
-                        successful=False, reason=f'{parameter.name} must be one of '
-                        f'{", ".join(INTERFACES)}; got {parameter.value!r}')
                 try:
                     INTERFACES[parameter.value].message_class()
                 except RuntimeError as error:
@@ -505,7 +399,7 @@ class PrunerNodeCore:
             self.record_error('parameter update', error)
 
     def _configure(self) -> None:
-        value = {name: self.get_parameter(name).value for name in PARAMETERS}
+        value = {name: self.get_parameter(name).value for name in self._parameter_specs}
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
             nms_distance_m=value['nms_distance_m'],
