@@ -8,8 +8,7 @@ import pytest
 from rclpy.parameter import Parameter
 import torch
 
-from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
-                                       rescore, save_head)
+from wta_pruner.pruner.em_head import HeadConfig, HeadError, load_head, rescore, save_head
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
@@ -17,6 +16,7 @@ from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.workbench.em import (clustered, entropy, responsibilities,
                                      trajectory_log_likelihood)
 from wta_pruner.workbench.em_fit import fit_head, head_data, split_by_track
+from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -85,12 +85,13 @@ def test_untrained_head_is_the_identity_and_any_head_is_order_equivariant():
     rng = np.random.default_rng(4)
     positions, probabilities, current, headings = random_forecasts(rng)
     config = HeadConfig(num_modes=8, num_steps=6)
-    head = ProbabilityHead(config)
-    np.testing.assert_allclose(rescore(head, positions, probabilities, current, headings),
-                               probabilities, rtol=1e-5)
+    module = ProbabilityHead(config)
+    np.testing.assert_allclose(rescore(module.to_head(), positions, probabilities, current,
+                                       headings), probabilities, rtol=1e-5)
     torch.manual_seed(0)
-    for parameter in head.parameters():
+    for parameter in module.parameters():
         torch.nn.init.normal_(parameter)
+    head = module.to_head()
     new = rescore(head, positions, probabilities, current, headings)
     assert not np.allclose(new, probabilities, atol=1e-3)
     order = rng.permutation(8)
@@ -127,7 +128,6 @@ def test_a_short_fit_lowers_the_validation_nll(simulated_head):
 
 def test_the_fit_lowers_the_validation_soft_cross_entropy(simulated_head):
     head, report, _, log = simulated_head
-    from wta_pruner.pruner.em_head import soft_cross_entropy
     data, _ = head_data(logs_with_truth([log]))
     _, val = split_by_track(data, 0.3, seed=0)
     targets = torch.from_numpy(responsibilities(
@@ -151,7 +151,7 @@ def test_head_file_round_trip_and_refusals(simulated_head, tmp_path):
         load_head(str(tmp_path))
     broken = tmp_path / 'broken'
     save_head(head, str(broken))
-    (broken / 'weights.pt').write_bytes(b'xx' + (broken / 'weights.pt').read_bytes()[2:])
+    (broken / 'weights.npz').write_bytes(b'xx' + (broken / 'weights.npz').read_bytes()[2:])
     with pytest.raises(HeadError, match='do not match the hash'):
         load_head(str(broken))
     record = json.loads((broken / 'head.json').read_text())

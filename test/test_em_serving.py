@@ -7,14 +7,14 @@ from rclpy.parameter import Parameter
 from test_robustness import CapturedNode
 import torch
 
-from wta_pruner.pruner.em_head import (HeadConfig, load_head, ProbabilityHead, save_head,
-                                       validation_mismatch)
+from wta_pruner.pruner.em_head import EmHead, HeadConfig, load_head, save_head, validation_mismatch
 from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.workbench.em import entropy
 from wta_pruner.workbench.em_fit import (choose_for_selection, feature_set_label, fit_head,
                                          head_data, parse_feature_set, selection_scores,
                                          split_by_track)
+from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner.workbench.simulation import SimulationConfig
 
 SIM = SimulationConfig(seed=1, duration_s=40.0)
@@ -33,7 +33,7 @@ def harmful_head(config):
     head = ProbabilityHead(config)
     for parameter in head.parameters():
         torch.nn.init.normal_(parameter, std=2.0)
-    return head
+    return head.to_head()
 
 
 def test_the_identity_wins_when_no_candidate_helps(data):
@@ -112,7 +112,7 @@ def test_the_node_warns_once_when_it_runs_a_head_outside_its_validation(ros, ros
                                                                         tmp_path):
     config = HeadConfig(num_modes=64, num_steps=12, step_s=0.1, training={
         'validated_for': {'methods': ['nms'], 'num_modes': 5, 'nms_distance_m': 1.0}})
-    save_head(ProbabilityHead(config), str(tmp_path / 'head'))
+    save_head(EmHead.identity(config), str(tmp_path / 'head'))
     node = CapturedNode(ros_context, em_head_path=str(tmp_path / 'head'), selection='nms',
                         num_modes=5, nms_distance_m=1.0, diagnostics_period_s=0.1)
     ros.add_node(node.node)
@@ -148,7 +148,7 @@ def test_a_malformed_validation_record_is_refused_on_load(tmp_path):
             HeadConfig(training={'validated_for': record})
     # Tampered in the file (the hash covers the weights only): refused with the reason.
     import json
-    save_head(ProbabilityHead(HeadConfig()), str(tmp_path / 'head'))
+    save_head(EmHead.identity(HeadConfig()), str(tmp_path / 'head'))
     path = tmp_path / 'head' / 'head.json'
     saved = json.loads(path.read_text())
     saved['config']['training'] = {'validated_for': {'methods': ['nms'], 'num_modes': 5}}

@@ -297,16 +297,16 @@ def test_truth_headings_and_speeds_for_the_waymo_frame():
 @pytest.fixture(scope='module')
 def simulated(tmp_path_factory):
     """Write a short simulated log, an identity EM head and a head for the wrong K."""
-    from wta_pruner.pruner.em_head import HeadConfig, ProbabilityHead, save_head
+    from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head
     from wta_pruner.workbench.simulation import SimulationConfig
     from wta_pruner.ros.simulated_log import write_simulated_log
     root = tmp_path_factory.mktemp('evaluation')
     log = str(root / 'sim.mcap')
     write_simulated_log(log, SimulationConfig(seed=1, duration_s=8.0))
     head = str(root / 'head')
-    save_head(ProbabilityHead(HeadConfig(num_modes=64, num_steps=25, step_s=0.2)), head)
+    save_head(EmHead.identity(HeadConfig(num_modes=64, num_steps=25, step_s=0.2)), head)
     wrong = str(root / 'head_k32')
-    save_head(ProbabilityHead(HeadConfig(num_modes=32, num_steps=25, step_s=0.2)), wrong)
+    save_head(EmHead.identity(HeadConfig(num_modes=32, num_steps=25, step_s=0.2)), wrong)
     return {'root': root, 'log': log, 'head': head, 'wrong_head': wrong}
 
 

@@ -160,7 +160,7 @@ def test_commands_train_and_forecast_from_csv(tmp_path, installed_executable):
                             timeout=300)
     assert report.returncode == 0, report.stderr
     assert 'redundant' in report.stdout and (tmp_path / 'r.json').is_file()
-    (tmp_path / 'model' / 'weights.pt').write_bytes(b'tampered')
+    (tmp_path / 'model' / 'weights.npz').write_bytes(b'tampered')
     refused = subprocess.run([tool, 'forecast', '--model', str(tmp_path / 'model'),
                               '--tracks', str(csv), '--out', str(tmp_path / 'g.mcap')],
                              capture_output=True, text=True, timeout=300)

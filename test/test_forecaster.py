@@ -116,7 +116,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     for got, expected in zip(predict(loaded, val[0][:5]), predict(model, val[0][:5])):
         np.testing.assert_array_equal(got, expected)
 
-    weights = folder / 'weights.pt'
+    weights = folder / 'weights.npz'
     original = weights.read_bytes()
     weights.write_bytes(original[:-10] + b'0123456789')
     with pytest.raises(CheckpointError, match='do not match the hash'):
@@ -125,15 +125,30 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     class Exploit:
         def __reduce__(self):
             return (print, ('code ran',))
-    # A pickle that would run code, with its hash put into the config: still refused.
-    weights.write_bytes(pickle.dumps({'x': Exploit()}))
     config_path = folder / 'config.json'
     import hashlib
+    import io
     import json
-    record = json.loads(config_path.read_text())
-    record['weights_sha256'] = hashlib.sha256(weights.read_bytes()).hexdigest()
-    config_path.write_text(json.dumps(record))
-    with pytest.raises(CheckpointError, match='refused to load'):
+
+    def with_hash(data):
+        weights.write_bytes(data)
+        record = json.loads(config_path.read_text())
+        record['weights_sha256'] = hashlib.sha256(data).hexdigest()
+        config_path.write_text(json.dumps(record))
+    # A pickle that would run code, with its hash put into the config: still refused,
+    # bare or as an object array inside an npz archive.
+    with_hash(pickle.dumps({'x': Exploit()}))
+    with pytest.raises(CheckpointError, match='not an npz archive'):
+        load_model(str(folder))
+    with np.load(io.BytesIO(original)) as saved:
+        arrays = {name: saved[name] for name in saved.files}
+    first = next(iter(arrays))
+    arrays[first] = np.array([Exploit()] * arrays[first].size, dtype=object).reshape(
+        arrays[first].shape)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    with_hash(buffer.getvalue())
+    with pytest.raises(CheckpointError, match='object, not float32'):
         load_model(str(folder))
     (folder / 'config.json').unlink()
     with pytest.raises(CheckpointError, match='missing config.json'):

@@ -18,10 +18,11 @@ from test_robustness import assert_planner_ready, CapturedNode
 import torch
 
 from wta_pruner.cli.main import main
-from wta_pruner.pruner.em_head import HeadConfig, ProbabilityHead, save_head
+from wta_pruner.pruner.em_head import HeadConfig, save_head
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
 from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner.workbench.simulation import SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -36,7 +37,7 @@ def head_folder(tmp_path_factory):
     for parameter in head.parameters():
         torch.nn.init.normal_(parameter, std=0.5)
     folder = str(tmp_path_factory.mktemp('fuzz') / 'head')
-    save_head(head, folder)
+    save_head(head.to_head(), folder)
     return folder
 
 

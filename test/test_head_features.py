@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHead, rescore)
+from wta_pruner.pruner.em_head import head_features, HeadConfig, rescore
 from wta_pruner.pruner.head_features import (group_columns, group_widths, GROUPS,
                                              mode_features, sample_steps)
 from wta_pruner.pruner.weights import log_weights, normalize_probabilities
+from wta_pruner.workbench.head_model import ProbabilityHead
 
 RADII = (0.5, 1.0, 2.0, 4.0)
 
@@ -160,8 +161,8 @@ def test_compiled_rescoring_is_the_torch_module_to_float32_precision():
     for parameter in head.parameters():
         torch.nn.init.normal_(parameter, std=0.3)
     head.eval()
-    got = rescore(head, positions.astype(np.float32), probabilities, current, headings,
-                  covs.astype(np.float32), types)
+    got = rescore(head.to_head(), positions.astype(np.float32), probabilities, current,
+                  headings, covs.astype(np.float32), types)
     features = head_features(positions.astype(np.float32), probabilities, current, headings,
                              config, covs.astype(np.float32), types)
     with torch.no_grad():
@@ -173,9 +174,10 @@ def test_compiled_rescoring_is_the_torch_module_to_float32_precision():
     assert np.all(got[0, :5] == 0.0)
 
 
-def test_rescoring_follows_every_change_of_the_weights():
-    # The node's forward pass keeps the weights out of torch between calls; an optimizer
-    # step, a load_state_dict and a subset of the feature groups must all show through.
+def test_a_served_head_is_a_snapshot_and_to_head_follows_every_change():
+    # What rescoring serves is numpy arrays copied from the module: an optimizer step, a
+    # load_state_dict or a write through .data or numpy shows in the next to_head (with
+    # a subset of the feature groups too), never in a head taken before.
     rng = np.random.default_rng(12)
     positions, probabilities, current, headings, covs, types = random_case(
         rng, count=4, modes=16, steps=12)
@@ -192,8 +194,10 @@ def test_rescoring_follows_every_change_of_the_weights():
                               torch.from_numpy(log_weights(probabilities).astype(np.float32)))
             return torch.softmax(logits, dim=1).double().numpy()
 
-        def ours():
-            return rescore(head, positions, probabilities, current, headings, covs, types)
+        def ours(served=None):
+            return rescore(served or head.to_head(), positions, probabilities, current,
+                           headings, covs, types)
+        snapshot = head.to_head()
         np.testing.assert_allclose(ours(), normalize_probabilities(probabilities), rtol=1e-5)
         optimizer = torch.optim.SGD(head.parameters(), lr=0.5)
         for parameter in head.parameters():
@@ -218,6 +222,12 @@ def test_rescoring_follows_every_change_of_the_weights():
         head.mlp[2].bias.detach().numpy()[:] += 1.0  # a constant: the weights stay
         head.mlp[2].weight.detach().numpy()[:] *= -1.0
         np.testing.assert_allclose(ours(), torch_weights(), rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(ours(snapshot), normalize_probabilities(probabilities),
+                                   rtol=1e-5)
+        with pytest.raises(ValueError, match='read-only'):
+            snapshot.weights['mlp.2.weight'][0, 0] = 1.0
+        with pytest.raises(ValueError, match='read-only'):
+            snapshot.serving[0][0, 0] = 1.0
 
 
 def test_extreme_float64_sigmas_give_finite_uncertainty_features():

@@ -101,7 +101,7 @@ def test_the_managed_node_through_its_transitions(ros, ros_context, tmp_path):
     random_head(tmp_path / 'head', num_steps=6)
     (result,) = node.set_parameters([Parameter('em_head_path', value=str(tmp_path / 'head'))])
     assert result.successful
-    weights = tmp_path / 'head' / 'weights.pt'
+    weights = tmp_path / 'head' / 'weights.npz'
     weights.write_bytes(weights.read_bytes()[:-8])
     assert not manager.transition(Transition.TRANSITION_CONFIGURE)
     assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED

@@ -14,14 +14,14 @@ import torch
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner import pipeline
 from wta_pruner.pruner.budget import CostModel
-from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead, rescore,
-                                       save_head)
+from wta_pruner.pruner.em_head import HeadConfig, HeadError, load_head, rescore, save_head
 from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros.conversions import float32_field, float32_values, heading_of
 from wta_pruner.ros.forecast_cdr import decode_forecast_array
 from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array
 from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 
 STEPS = 12  # forecast_message: K = 64, time step 0.1 s
@@ -30,9 +30,10 @@ STEPS = 12  # forecast_message: K = 64, time step 0.1 s
 def random_head(path, num_steps=STEPS, step_s=0.1, seed=0):
     """Save a head with random weights (far from the identity) and return it."""
     torch.manual_seed(seed)
-    head = ProbabilityHead(HeadConfig(num_modes=64, num_steps=num_steps, step_s=step_s))
-    for parameter in head.parameters():
+    module = ProbabilityHead(HeadConfig(num_modes=64, num_steps=num_steps, step_s=step_s))
+    for parameter in module.parameters():
         torch.nn.init.normal_(parameter, std=0.3)
+    head = module.to_head()
     save_head(head, str(path))
     return head
 
@@ -113,18 +114,24 @@ def test_zero_weights_rescore_and_bad_poses_are_rejected_with_a_head(captured, t
 
 # 2. Heads that passed "validated on load" and then killed the node.
 def tampered(path, head_path, change_config=None, change_weights=None):
-    """Copy a head folder with a change, the weights' hash recomputed."""
+    """
+    Copy a head folder with a change, the weights' hash recomputed.
+
+    ``change_weights`` changes the dict of arrays in place; the weights are written again
+    with numpy's own ``np.savez``, whatever their dtypes.
+    """
     import hashlib
     import shutil
     shutil.copytree(head_path, path)
     record = json.loads((path / 'head.json').read_text())
     if change_weights is not None:
-        state = torch.load(path / 'weights.pt', weights_only=True)
-        change_weights(state)
-        torch.save(state, path / 'weights.pt')
+        with np.load(path / 'weights.npz') as saved:
+            arrays = {name: saved[name] for name in saved.files}
+        change_weights(arrays)
+        np.savez(path / 'weights.npz', **arrays)
     if change_config is not None:
         change_config(record['config'])
-    record['weights_sha256'] = hashlib.sha256((path / 'weights.pt').read_bytes()).hexdigest()
+    record['weights_sha256'] = hashlib.sha256((path / 'weights.npz').read_bytes()).hexdigest()
     (path / 'head.json').write_text(json.dumps(record))
     return str(path)
 
@@ -133,10 +140,33 @@ def set_in(name, value):
     return lambda config: config.__setitem__(name, value)
 
 
+def as_dtype(name, dtype, value=None):
+    """Change array ``name`` to ``dtype`` (holding ``value`` everywhere if given)."""
+    def change(arrays):
+        array = arrays[name].astype(dtype)
+        if value is not None:
+            array[...] = value
+        arrays[name] = array
+    return change
+
+
 @pytest.mark.parametrize('label, change_config, change_weights, message', [
     ('nan weights', None, lambda s: s['mlp.0.weight'].__setitem__((0, 0), float('nan')),
      'NaN or infinite'),
-    ('inf bias', None, lambda s: s['mlp.2.bias'].fill_(float('inf')), 'NaN or infinite'),
+    ('inf bias', None, lambda s: s['mlp.2.bias'].fill(float('inf')), 'NaN or infinite'),
+    # Each was cast to float32 before, and became inf or NaN in the model.
+    ('float64 1e300', None, as_dtype('mlp.0.weight', np.float64, 1e300), 'float64, not float32'),
+    ('complex NaN', None, as_dtype('mlp.2.weight', np.complex64, complex(float('nan'), 0)),
+     'complex64, not float32'),
+    ('float64 finite', None, as_dtype('mlp.0.bias', np.float64), 'float64, not float32'),
+    ('float16', None, as_dtype('mlp.0.bias', np.float16), 'float16, not float32'),
+    ('big-endian', None, as_dtype('mlp.0.bias', '>f4'), 'not float32'),
+    ('objects', None, as_dtype('mlp.2.bias', object), 'object, not float32'),
+    ('integers', None, as_dtype('mlp.2.bias', np.int32), 'int32, not float32'),
+    ('wrong shape', None, lambda s: s.__setitem__('mlp.0.bias', s['mlp.0.bias'][:-1]),
+     'has shape'),
+    ('extra array', None, lambda s: s.__setitem__('extra', np.zeros(1, np.float32)), 'holds'),
+    ('missing array', None, lambda s: s.pop('mlp.2.bias'), 'holds'),
     ('nan radius', lambda c: c['density_radii_m'].__setitem__(1, float('nan')), None,
      'density_radii_m'),
     ('zero scale', set_in('position_scale', 0), None, 'position_scale'),
@@ -174,25 +204,25 @@ def test_head_files_that_are_special_or_huge_are_refused(tmp_path):
     link = tmp_path / 'link'
     link.mkdir()
     (link / 'head.json').write_bytes((tmp_path / 'good' / 'head.json').read_bytes())
-    os.symlink('/dev/zero', link / 'weights.pt')
+    os.symlink('/dev/zero', link / 'weights.npz')
     with pytest.raises(HeadError, match='not a regular file'):
         load_head(str(link))
     fifo = tmp_path / 'fifo'
     fifo.mkdir()
-    (fifo / 'weights.pt').write_bytes((tmp_path / 'good' / 'weights.pt').read_bytes())
+    (fifo / 'weights.npz').write_bytes((tmp_path / 'good' / 'weights.npz').read_bytes())
     os.mkfifo(fifo / 'head.json')  # opening must not wait for a writer
     with pytest.raises(HeadError, match='not a regular file'):
         load_head(str(fifo))
     huge = tmp_path / 'huge'
     huge.mkdir()
     (huge / 'head.json').write_bytes((tmp_path / 'good' / 'head.json').read_bytes())
-    with open(huge / 'weights.pt', 'wb') as stream:
+    with open(huge / 'weights.npz', 'wb') as stream:
         stream.truncate(3 << 30)  # sparse: 3 GB that were read whole before
     with pytest.raises(HeadError, match='more than the'):
         load_head(str(huge))
     folder = tmp_path / 'folder'
     (folder / 'head.json').mkdir(parents=True)
-    (folder / 'weights.pt').write_bytes(b'')
+    (folder / 'weights.npz').write_bytes(b'')
     with pytest.raises(HeadError, match='not a regular file|cannot open'):
         load_head(str(folder))
 
@@ -203,7 +233,7 @@ def test_a_head_that_cannot_be_read_stops_the_node_with_one_line(tmp_path, ros_d
     link = tmp_path / 'link'
     link.mkdir()
     (link / 'head.json').write_bytes((tmp_path / 'good' / 'head.json').read_bytes())
-    os.symlink('/dev/zero', link / 'weights.pt')
+    os.symlink('/dev/zero', link / 'weights.npz')
     run = subprocess.run([installed_executable('wta_pruner_node'), '--ros-args', '-p',
                           f'em_head_path:={link}'], capture_output=True, text=True, timeout=60)
     assert run.returncode == 1

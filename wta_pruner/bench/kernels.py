@@ -59,10 +59,10 @@ def _agree(batched, reference) -> bool:
 
 def make_head(folder: str, num_steps: int, hidden: int = 64):
     """Build an untrained EM head for K = 64, ``num_steps`` and ``hidden``; save it."""
-    from wta_pruner.pruner.em_head import HeadConfig, ProbabilityHead, save_head
+    from wta_pruner.pruner.em_head import HeadConfig, save_head
+    from wta_pruner.workbench.head_model import ProbabilityHead
     head = ProbabilityHead(HeadConfig(num_modes=NUM_INPUT, num_steps=num_steps,
-                                      step_s=STEP_S, hidden=hidden))
-    head.eval()
+                                      step_s=STEP_S, hidden=hidden)).to_head()
     save_head(head, folder)
     return head
 

@@ -38,7 +38,7 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     """
     Read the logs and score every selection per agent (:func:`score_batches`).
 
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a
+    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a
     head folder. ValueError for invalid settings or logs without any forecast that has
     ground truth; :class:`wta_pruner.ros.mcap_log.LogError` for unreadable logs.
     """
@@ -73,7 +73,7 @@ def evaluate_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     """
     Score greedy, NMS and merging (and +EM, direct-M) at M modes on logs; return the rows.
 
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a head
+    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a head
     folder. ``direct_paths``: logs of a model trained for M modes. The result has
     ``rows`` (one dict per method: ``method``, ``agents``, ``tracks``, {mean, low, high}
     per column of :data:`wta_pruner.workbench.evaluation.COLUMN_KEYS`, ``nll_median``,

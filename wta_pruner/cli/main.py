@@ -148,6 +148,7 @@ def cmd_toy(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
     from wta_pruner.bench.command import add_bench_command
+    from wta_pruner.cli.convert_head import add_convert_head_command
     from wta_pruner.cli.evaluate import add_evaluate_command
     from wta_pruner.cli.fit_em import add_fit_em_command
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
@@ -202,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_forecasting_commands(sub)
     add_fit_em_command(sub)
+    add_convert_head_command(sub)
     add_evaluate_command(sub)
     add_bench_command(sub)
     return parser

@@ -10,9 +10,11 @@ never moves a trajectory, and gives back the original weights when its correctio
 zero.
 
 It is trained in torch with the soft cross-entropy -sum_k w_k log p'_k against the
-E-step responsibilities w (:mod:`wta_pruner.workbench.em`); the node runs the same
-weights without torch, in float32 numpy (:func:`rescore`), to float32 precision the
-torch module's. No ROS.
+E-step responsibilities w (:mod:`wta_pruner.workbench.head_model`,
+:mod:`wta_pruner.workbench.em_fit`); what is saved, loaded and served is an
+:class:`EmHead`: the config and the float32 numpy arrays of the weights. The node runs
+it without torch, in float32 numpy and numba (:func:`rescore`), to float32 precision
+the torch module's. No ROS, no torch.
 """
 
 from dataclasses import asdict, dataclass, field
@@ -21,11 +23,9 @@ import os
 from typing import Optional
 
 import numpy as np
-import torch
-from torch import nn
 
-from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, one_line,
-                                          save_checkpoint, WEIGHTS_FILE)
+from wta_pruner.pruner.checkpoint import (CheckpointError, DTYPE, load_checkpoint, one_line,
+                                          save_checkpoint)
 from wta_pruner.pruner.head_features import (features_and_log_weights, first_layer_matrix,
                                              group_columns, GROUPS, mlp_corrections)
 
@@ -35,7 +35,7 @@ FEATURE_SET = 'message-features-v2'
 # How far a forecast's time step may be from the head's and still fit it, seconds.
 STEP_TOLERANCE_S = 1e-3
 CONFIG_FILE = 'head.json'
-# The checkpoint's size limits (64 MiB of weights) hold the largest head (hidden 4096).
+# The largest head (hidden 4096, 16 radii) has about 1 MB of weights.
 MAX_HIDDEN = 4096
 MAX_MODES = 4096
 MAX_STEPS = 100_000
@@ -152,22 +152,70 @@ def _inputs(positions, probabilities, current, headings, config, covariances,
     return features, logs
 
 
-class ProbabilityHead(nn.Module):
-    """Two-layer MLP shared across modes: correction d_k added to log p_k."""
+FIRST_WEIGHT, FIRST_BIAS = 'mlp.0.weight', 'mlp.0.bias'
+SECOND_WEIGHT, SECOND_BIAS = 'mlp.2.weight', 'mlp.2.bias'
 
-    def __init__(self, config: HeadConfig) -> None:
-        super().__init__()
+
+def weight_shapes(config: HeadConfig) -> dict:
+    """
+    Return the arrays a head of ``config`` has, {name: shape}, as torch names them.
+
+    The two linear layers of the MLP, weights (out, in) and biases (out,): the state
+    dict of :class:`wta_pruner.workbench.head_model.ProbabilityHead`.
+    """
+    return {FIRST_WEIGHT: (config.hidden, config.num_features), FIRST_BIAS: (config.hidden,),
+            SECOND_WEIGHT: (1, config.hidden), SECOND_BIAS: (1,)}
+
+
+class EmHead:
+    """
+    A head as inference uses it: its config and its weights, float32 numpy arrays.
+
+    ``weights`` must be exactly the arrays of :func:`weight_shapes`, float32 and finite
+    (HeadError otherwise: nothing is converted). They are copied and made read-only, and
+    the matrices :func:`rescore` multiplies by are built once here and checked finite
+    too: what is served is what was checked.
+    """
+
+    def __init__(self, config: HeadConfig, weights: dict, source: str = 'EM head') -> None:
+        shapes = weight_shapes(config)
+        if sorted(weights) != sorted(shapes):
+            raise HeadError(f'{source}: weights {", ".join(sorted(weights)) or "none"}; '
+                            f'expected {", ".join(sorted(shapes))}')
+        kept = {}
+        for name, shape in shapes.items():
+            array = np.asarray(weights[name])
+            if array.dtype != DTYPE or array.shape != shape:
+                raise HeadError(f'{source}: {name} is {array.dtype} {array.shape}; a head '
+                                f'of this config needs float32 {shape}')
+            if not np.isfinite(array).all():
+                raise HeadError(f'{source}: {name} has NaN or infinite values')
+            array = np.array(array, dtype=DTYPE, order='C')  # a copy of its own
+            array.setflags(write=False)
+            kept[name] = array
+        first_layer = first_layer_matrix(kept[FIRST_WEIGHT], kept[FIRST_BIAS])
+        second_weight = np.ascontiguousarray(kept[SECOND_WEIGHT].reshape(-1))
+        second_bias = DTYPE.type(kept[SECOND_BIAS][0])
+        if not (np.isfinite(first_layer).all() and np.isfinite(second_weight).all()
+                and np.isfinite(second_bias)):  # cannot happen for float32 input; checked
+            raise HeadError(f'{source}: weights not finite as served')
+        first_layer.setflags(write=False)
+        second_weight.setflags(write=False)
         self.config = config
-        self.mlp = nn.Sequential(nn.Linear(config.num_features, config.hidden), nn.ReLU(),
-                                 nn.Linear(config.hidden, 1))
-        with torch.no_grad():
-            # Start at the identity: zero correction gives back the original weights.
-            self.mlp[2].weight.zero_()
-            self.mlp[2].bias.zero_()
+        self.weights = kept
+        self.serving = (first_layer, second_weight, float(second_bias))
 
-    def forward(self, features: torch.Tensor, log_probabilities: torch.Tensor) -> torch.Tensor:
-        """Map (N, K, F) features and (N, K) log-weights to new logits (N, K)."""
-        return log_probabilities + self.mlp(features)[..., 0]
+    @classmethod
+    def identity(cls, config: HeadConfig) -> 'EmHead':
+        """Return the head that leaves every weight as it is (all weights zero)."""
+        return cls(config, {name: np.zeros(shape, dtype=DTYPE)
+                            for name, shape in weight_shapes(config).items()})
+
+    def __repr__(self) -> str:
+        """Name the head by its shape."""
+        config = self.config
+        return (f'EmHead(K={config.num_modes}, T={config.num_steps}, step {config.step_s:g} s, '
+                f'{config.num_features} features, hidden {config.hidden})')
 
 
 def fits(config: HeadConfig, num_modes: int, num_steps: int, step_s) -> np.ndarray:
@@ -224,7 +272,7 @@ def validation_mismatch(config: HeadConfig, method: str, num_modes: int, nms_dis
     return '; '.join(problems) or None
 
 
-def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndarray,
+def rescore(head: EmHead, positions: np.ndarray, probabilities: np.ndarray,
             current: np.ndarray, headings: np.ndarray, covariances=None,
             agent_types=None) -> np.ndarray:
     """
@@ -232,81 +280,57 @@ def rescore(head: ProbabilityHead, positions: np.ndarray, probabilities: np.ndar
 
     The features from the compiled kernel, then the MLP
     (:func:`~wta_pruner.pruner.head_features.mlp_corrections`: one float32 matrix
-    product, then a compiled pass for the ReLU and the last layer) with the module's
-    weights: the torch module's result to float32 precision.
+    product, then a compiled pass for the ReLU and the last layer) with the head's
+    float32 arrays: the torch module's result to float32 precision.
     """
     problem = check_fits(head.config, probabilities.shape[1], positions.shape[2])
     if problem:
         raise HeadError(problem)
     features, logits = _inputs(positions, probabilities, current, headings, head.config,
                                covariances, agent_types, bias_column=True)
-    logits += mlp_corrections(features, *_serving_weights(head))
+    logits += mlp_corrections(features, *head.serving)
     logits -= logits.max(axis=1, keepdims=True)
     np.exp(logits, out=logits)
     logits /= logits.sum(axis=1, keepdims=True)
     return logits
 
 
-def _serving_weights(head: ProbabilityHead) -> tuple:
+def save_head(head: EmHead, path: str) -> None:
+    """Write the head as a checkpoint folder (:mod:`.checkpoint`): head.json, weights.npz."""
+    save_checkpoint(path, CONFIG_FILE, asdict(head.config), head.weights)
+
+
+def head_config(record: dict, source: str = CONFIG_FILE) -> HeadConfig:
     """
-    Return the head's weights as :func:`mlp_corrections` takes them, cached on the head.
+    Build and check a head's config from its head.json record; HeadError (one line) if bad.
 
-    Building them costs about 50 us a call. The cache holds while the parameters hold
-    the same numbers: compared in full (about 15 us), because some changes move neither
-    a tensor's identity nor torch's version counter (``weight.data.mul_(2)``, a write
-    through ``.numpy()``).
+    The one place head.json is read: every number finite and in range
+    (:class:`HeadConfig`), and the format and feature set this build reads.
     """
-    first, second = head.mlp[0], head.mlp[2]
-    parameters = (first.weight, first.bias, second.weight, second.bias)
-    cached = getattr(head, '_serving_cache', None)
-    if cached is None or not all(torch.equal(p, saved)
-                                 for p, saved in zip(parameters, cached[0])):
-        saved = tuple(p.detach().clone() for p in parameters)
-        weight, bias, second_weight, second_bias = (p.numpy() for p in saved)
-        cached = (saved, (first_layer_matrix(weight, bias),
-                          second_weight.astype(np.float32).reshape(-1), float(second_bias[0])))
-        head._serving_cache = cached
-    return cached[1]
+    try:
+        config = HeadConfig(**record['config'])
+    except (ValueError, TypeError) as error:
+        raise HeadError(f'{source}: corrupt head config ({one_line(error)})') from None
+    if config.format_version != FORMAT_VERSION or config.feature_set != FEATURE_SET:
+        raise HeadError(f'{source}: head format {config.format_version} / '
+                        f'{config.feature_set}; this build reads {FORMAT_VERSION} / '
+                        f'{FEATURE_SET} (fit it again with fit-em)')
+    return config
 
 
-def soft_cross_entropy(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
-    """Return -sum_k w_k log softmax(logits)_k, averaged over agents."""
-    return -(targets * torch.log_softmax(logits, dim=1)).sum(dim=1).mean()
-
-
-def save_head(head: ProbabilityHead, path: str) -> None:
-    """Write the head as a checkpoint folder (:mod:`.checkpoint`): head.json, weights.pt."""
-    save_checkpoint(path, CONFIG_FILE, asdict(head.config), head.state_dict())
-
-
-def load_head(path: str) -> ProbabilityHead:
+def load_head(path: str) -> EmHead:
     """
-    Load and validate a head folder without executing code from it.
+    Load and validate a head folder with numpy only, without executing code from it.
 
-    Every number of head.json is checked (finite, in range), every weight must be
-    finite, and both files are read in bounded chunks (regular files only,
+    Every number of head.json is checked (finite, in range), the weights must be
+    exactly the float32 arrays the config implies, every value finite, and both files
+    are read in bounded chunks (regular files only,
     :func:`wta_pruner.pruner.checkpoint.load_checkpoint`). Any failure is a HeadError
-    with one line.
+    with one line; a folder of the old format (weights.pt) names the command that
+    converts it.
     """
     config_path = os.path.join(path, CONFIG_FILE)
-
-    def make_config(record: dict) -> HeadConfig:
-        try:
-            config = HeadConfig(**record['config'])
-        except (ValueError, TypeError) as error:
-            raise HeadError(f'{config_path}: corrupt head config ({one_line(error)})'
-                            ) from None
-        if config.format_version != FORMAT_VERSION or config.feature_set != FEATURE_SET:
-            raise HeadError(f'{config_path}: head format {config.format_version} / '
-                            f'{config.feature_set}; this build reads {FORMAT_VERSION} / '
-                            f'{FEATURE_SET} (fit it again with fit-em)')
-        return config
-    config, state = load_checkpoint(path, CONFIG_FILE, 'an EM head', make_config, HeadError)
-    head = ProbabilityHead(config)
-    try:
-        head.load_state_dict(state)
-    except (RuntimeError, TypeError, KeyError) as error:  # shapes or keys do not fit
-        raise HeadError(f'{os.path.join(path, WEIGHTS_FILE)}: does not fit its config '
-                        f'({one_line(error)})') from None
-    head.eval()
-    return head
+    config, weights = load_checkpoint(
+        path, CONFIG_FILE, 'an EM head', lambda record: head_config(record, config_path),
+        weight_shapes, HeadError)
+    return EmHead(config, weights, path)

@@ -26,8 +26,9 @@ and the time step. Columns come in groups (:data:`GROUPS`), in this order:
 
 The time step of a head is fixed (a head only runs on forecasts with its own, see
 :func:`wta_pruner.pruner.em_head.fits`), so it enters as the unit of the speeds rather
-than as a column. The kernel is compiled once by numba (cached on disk): one loop over
-agents, vectorised over modes, with no K x K temporaries. No ROS.
+than as a column. The kernel is compiled once by numba (cached on disk,
+:mod:`.kernel_cache`): one loop over agents, vectorised over modes, with no K x K
+temporaries. No ROS.
 """
 
 import functools
@@ -36,7 +37,10 @@ import math
 import numba
 import numpy as np
 
+from wta_pruner.pruner.kernel_cache import configure_kernel_cache
 from wta_pruner.pruner.weights import normalize_probabilities
+
+configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 
 TRAJECTORY_SAMPLES = 6
 # A zero weight is legal input (a float32 softmax gives it) and its log is -inf; the
@@ -142,8 +146,8 @@ def compile_kernels() -> None:
     """
     Compile the kernels (or load them from numba's cache): features, the MLP's last layer.
 
-    A node calls this when it loads a head, so that no message pays for compiling (a few
-    seconds the first time, then about a second to load).
+    The node calls this when it starts, so that neither a message nor a head swap pays for
+    compiling (a few seconds the first time, then some 20 ms to load from the cache).
     """
     for dtype in (np.float32, np.float64):
         positions = np.zeros((1, 2, 2, 2), dtype=dtype)

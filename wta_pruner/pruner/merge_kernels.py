@@ -12,7 +12,8 @@ Two numba kernels, each one loop over agents (one thread):
 
 The iterations run without fast-math: assignments follow exact comparisons of
 distances, ties to the lower centre, as in the numpy version these replaced. The
-moments, which decide nothing, may reassociate their sums. No ROS.
+moments, which decide nothing, may reassociate their sums. Cached on disk
+(:mod:`.kernel_cache`). No ROS.
 """
 
 import math
@@ -20,6 +21,9 @@ import math
 import numba
 import numpy as np
 
+from wta_pruner.pruner.kernel_cache import configure_kernel_cache
+
+configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 # Bounds of a merged covariance (sigma > 0, -1 < rho < 1 in float32, as inputs must be).
 SIGMA_FLOOR = 1e-18  # metres; its square is still a normal float32
 RHO_LIMIT = 1.0 - 1e-6  # the largest |rho| published, < 1 in float32

@@ -26,7 +26,6 @@ reports no sequence numbers counts nothing.
 
 from collections import Counter, deque
 import gc
-import os
 import sys
 import time
 import traceback
@@ -48,6 +47,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, requested_method
+from wta_pruner.pruner.em_head import load_head, validated_for, validation_mismatch
+from wta_pruner.pruner.head_features import compile_kernels as compile_head_kernels
 from wta_pruner.pruner.merge_kernels import compile_kernels as compile_merge_kernels
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import REASON_TEXT, REJECTION_REASONS
@@ -209,14 +210,13 @@ class ConfigurationError(Exception):
 
 
 def load_em_head(path: str):
-    """Load the EM head of ``em_head_path``; None for an empty path. HeadError if bad."""
-    if not path:
-        return None
-    from wta_pruner.pruner.em_head import load_head  # torch only when a head is used
-    from wta_pruner.pruner.head_features import compile_kernels
-    head = load_head(path)
-    compile_kernels()  # here, not in the first message's latency
-    return head
+    """
+    Load the EM head of ``em_head_path``; None for an empty path. HeadError if bad.
+
+    numpy only (no torch) and bounded reads of about a megabyte at most, and its kernels
+    were compiled when the node started: a swap takes milliseconds, the first included.
+    """
+    return load_head(path) if path else None
 
 
 def _first_line(error: BaseException) -> str:
@@ -240,6 +240,7 @@ class PruningStats:
         self.rescored = 0
         self.not_rescored = 0
         self.rescore_failed = 0
+        self.rescore_failed_since_report = 0  # agents the head failed on: WARN
         self.below_floor = 0  # kept modes dropped by min_probability
         self.truncated = 0  # PredictedObjects cut to the type's bounds
         self.failed = 0  # messages an unexpected error kept from being answered
@@ -271,6 +272,7 @@ class PruningStats:
         self.rescored += result.rescored
         self.not_rescored += result.not_rescored
         self.rescore_failed += result.rescore_failed
+        self.rescore_failed_since_report += result.rescore_failed
         self.below_floor += result.modes_below_floor
         self.times_ms.append(elapsed_ms)
         self.last_ms = elapsed_ms
@@ -333,7 +335,9 @@ class PrunerNodeCore:
     """
 
     def _init_core(self, clock) -> None:
-        compile_merge_kernels()  # here, not in the first message's latency
+        # Here (from numba's cache: tens of ms), not in a message's latency or a head swap.
+        compile_merge_kernels()
+        compile_head_kernels()
         self._processing_clock = clock
         self._costs = CostModel()
         self._head = self._pending_head = None
@@ -477,7 +481,7 @@ class PrunerNodeCore:
                     self._pending_head = load_em_head(parameter.value)
                 except ValueError as error:  # HeadError: missing, corrupt or tampered
                     return SetParametersResult(successful=False, reason=str(error))
-                except Exception as error:  # torch or the OS: refused all the same
+                except Exception as error:  # numpy or the OS: refused all the same
                     return SetParametersResult(
                         successful=False,
                         reason=f'{parameter.value}: cannot load ({_first_line(error)})')
@@ -514,7 +518,6 @@ class PrunerNodeCore:
     def _note_head_mismatch(self) -> None:
         mismatch = None
         if self._head is not None:
-            from wta_pruner.pruner.em_head import validation_mismatch
             method = registry.get(requested_method(self._config.selection))
             distance = self._config.nms_distances(())
             mismatch = validation_mismatch(
@@ -633,7 +636,6 @@ class PrunerNodeCore:
     def _head_values(self, mismatch) -> list:
         if self._head is None:
             return []
-        from wta_pruner.pruner.em_head import validated_for
         record = validated_for(self._head.config)
         text = ('nothing' if record is None else
                 f'{", ".join(record.get("methods", ()))}; M={record.get("num_modes")}; '
@@ -648,10 +650,13 @@ class PrunerNodeCore:
         late = self._stats.overruns_since_report
         skipped = self._stats.skipped_since_report
         errors = self._stats.exceptions_since_report
+        not_rescored = self._stats.rescore_failed_since_report
         mismatch = self._head_mismatch
         status.level = (DiagnosticStatus.WARN if rejected or late or skipped or errors
-                        or mismatch else DiagnosticStatus.OK)
+                        or not_rescored or mismatch else DiagnosticStatus.OK)
         problems = [f'{errors} errors survived'] if errors else []
+        problems += ([f'{not_rescored} agents not rescored (the EM head failed)']
+                     if not_rescored else [])
         problems += [f'{rejected} agents rejected'] if rejected else []
         problems += [f'{late} messages over the latency budget'] if late else []
         problems += [f'{skipped} input messages skipped'] if skipped else []
@@ -661,6 +666,7 @@ class PrunerNodeCore:
             status.message += f'; EM head not validated for this selection: {mismatch}'
         self._stats.rejected_since_report = self._stats.overruns_since_report = 0
         self._stats.skipped_since_report = self._stats.exceptions_since_report = 0
+        self._stats.rescore_failed_since_report = 0
         status.values = self._stats.report_values() + self._head_values(mismatch)
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
@@ -775,7 +781,7 @@ def run_node(make_node, program: str, args=None) -> int:
     node = None
     try:
         node = make_node()
-        # Everything built so far (rclpy, numpy, torch with a model: over 100k objects)
+        # Everything built so far (rclpy, numpy, numba and its kernels: over 100k objects)
         # lives as long as the process: out of the collector's sight, a full collection
         # no longer costs tens of milliseconds in the middle of a message.
         gc.freeze()
@@ -793,13 +799,13 @@ def run_node(make_node, program: str, args=None) -> int:
 
 
 def prepare_process() -> None:
-    """Set up the node's process: allocator thresholds, one torch thread."""
+    """
+    Set up the node's process: allocator thresholds.
+
+    numpy's BLAS was loaded with this module and keeps its own thread count (the cores):
+    the head's one matrix product takes 0.1 ms on two threads here, 0.19 ms on one.
+    """
     keep_freed_memory()
-    # torch, imported only when a head is loaded, starts one thread: a second gains
-    # little on the small MLP and competes with DDS for the cores. numpy's BLAS was
-    # loaded with this module and keeps its own count (the cores): the head's one
-    # matrix product takes 0.1 ms on two threads here, 0.19 ms on one.
-    os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 
 def main(args=None) -> int:

@@ -20,13 +20,13 @@ from typing import Iterable, Optional
 import numpy as np
 import torch
 
-from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHead,
-                                       soft_cross_entropy)
+from wta_pruner.pruner.em_head import EmHead, head_features, HeadConfig
 from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
 from wta_pruner.workbench.em import clustered, entropy, posterior, trajectory_log_likelihood
 from wta_pruner.workbench.evaluation import evaluate
+from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
@@ -260,7 +260,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              criterion: str = 'selected', progress=sys.stderr, methods=None,
              feature_sets=None, hidden_sizes=None, targets=('posterior',)) -> tuple:
     """
-    Fit the head; return (head, report). The config gets the chosen settings.
+    Fit the head; return (head, report), the head an :class:`~wta_pruner.pruner.em_head.EmHead`.
 
     ``config.position_scale`` is measured on ``train`` (RMS of the local final points).
     A head is trained for every feature set of ``feature_sets`` (tuples of groups of
@@ -357,7 +357,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                     progress.write(f'{name}: responsibility entropy '
                                    f'{results[name]["entropy_nats"]:.2f} nats, validation '
                                    f'NLL {val_nll:.3f} (before {before:.3f}), {ran} epochs\n')
-                trained.append((name, head, val_nll))
+                trained.append((name, head.to_head(), val_nll))
     name, head, val_nll = min(trained, key=lambda entry: entry[2])  # ties to the earlier
     training = {'criterion': criterion, 'by_candidate': results,
                 'val_nll_before': before, 'val_nll_after': val_nll,
@@ -371,7 +371,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         # Its validation NLL was scored when it was trained; the identity's is ``before``.
         val_nll = results[name]['val_nll'] if head is not None else before
         if head is None:  # no candidate helps every method: the weights as they are
-            head = ProbabilityHead(replace(config, temperature=1.0))
+            head = EmHead.identity(replace(config, temperature=1.0))
         training.update(
             val_nll_after=val_nll, chosen=name, candidates=table,
             validated_for={'methods': methods, 'num_modes': int(selection_modes),

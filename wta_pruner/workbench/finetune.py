@@ -21,10 +21,10 @@ import copy
 import numpy as np
 import torch
 
-from wta_pruner.pruner.em_head import soft_cross_entropy
 from wta_pruner.workbench.em import posterior
 from wta_pruner.workbench.em_fit import HeadData, pick_admissible, selection_scores
 from wta_pruner.workbench.forecaster import gaussian_nll, predict, prepare, WtaForecaster
+from wta_pruner.workbench.head_model import soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0)

@@ -25,8 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from wta_pruner.pruner.checkpoint import (CheckpointError, load_checkpoint, save_checkpoint,
-                                          WEIGHTS_FILE)
+from wta_pruner.pruner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from wta_pruner.workbench.reproducible import deterministic_training
 
 FORMAT_VERSION = 1
@@ -349,8 +348,10 @@ def predict(model: WtaForecaster, history: np.ndarray) -> tuple:
 
 
 def save_model(model: WtaForecaster, directory: str, extra: Optional[dict] = None) -> None:
-    """Write the model as a checkpoint folder: ``config.json`` and ``weights.pt``."""
-    save_checkpoint(directory, CONFIG_FILE, asdict(model.config), model.state_dict(), extra)
+    """Write the model as a checkpoint folder: ``config.json`` and ``weights.npz``."""
+    save_checkpoint(directory, CONFIG_FILE, asdict(model.config),
+                    {name: tensor.detach().cpu().numpy()
+                     for name, tensor in model.state_dict().items()}, extra)
 
 
 def load_model(directory: str) -> WtaForecaster:
@@ -367,12 +368,14 @@ def load_model(directory: str) -> WtaForecaster:
             raise CheckpointError(f'{config_path}: format version {config.format_version}, '
                                   f'this build reads {FORMAT_VERSION}')
         return config
-    config, state = load_checkpoint(directory, CONFIG_FILE, 'a forecaster model', make_config)
+
+    def array_shapes(config: ForecasterConfig) -> dict:
+        return {name: tuple(tensor.shape)
+                for name, tensor in WtaForecaster(config).state_dict().items()}
+    config, arrays = load_checkpoint(directory, CONFIG_FILE, 'a forecaster model',
+                                     make_config, array_shapes)
     model = WtaForecaster(config)
-    try:
-        model.load_state_dict(state)
-    except (RuntimeError, TypeError, AttributeError) as error:
-        raise CheckpointError(f'{directory}/{WEIGHTS_FILE}: does not fit its config '
-                              f'({error})'.splitlines()[0]) from None
+    # Names and shapes were checked against a model of this config before reading.
+    model.load_state_dict({name: torch.from_numpy(array) for name, array in arrays.items()})
     model.eval()
     return model

@@ -149,7 +149,7 @@ def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
     are iterables of :class:`~wta_pruner.workbench.evaluation.TruthBatch`; ``counts``
     and ``direct_counts`` are the dicts their reader fills (``messages``,
     ``forecasts``, ``skipped_no_truth``). ``head``: None or a loaded
-    :class:`~wta_pruner.pruner.em_head.ProbabilityHead`: every method again after
+    :class:`~wta_pruner.pruner.em_head.EmHead`: every method again after
     rescoring. ``methods``: names of registered methods, all of them by default.
     ``source`` names the input in errors. ValueError for invalid settings or no
     forecast with ground truth.
