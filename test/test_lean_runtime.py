@@ -1,0 +1,155 @@
+"""The node's runtime: no torch, no workbench, and numba kernels loaded from a cache."""
+
+import glob
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+
+import pytest
+from rclpy.serialization import serialize_message
+from test_robustness import STEPS
+
+import wta_pruner
+from wta_pruner.pruner import kernel_cache
+from wta_pruner.ros.simulated_log import forecast_message
+
+# What the node must not load: training and offline tooling.
+FORBIDDEN = ('torch', 'wta_pruner.workbench', 'wta_pruner.cli', 'wta_pruner.bench', 'mcap')
+
+NODE_IMPORTS = """
+import importlib, json, pkgutil, sys
+import wta_pruner.pruner
+names = ['wta_pruner.ros.node', 'wta_pruner.ros.lifecycle_node', 'wta_pruner.ros.pruning',
+         'wta_pruner.ros.conversions', 'wta_pruner.ros.forecast_cdr', 'wta_pruner.ros.autoware']
+names += ['wta_pruner.pruner.' + m.name for m in pkgutil.iter_modules(wta_pruner.pruner.__path__)]
+for name in names:
+    importlib.import_module(name)
+import rclpy
+from rclpy.parameter import Parameter
+from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head
+from wta_pruner.ros.lifecycle_node import WtaPrunerLifecycleNode
+from wta_pruner.ros.node import WtaPrunerNode
+folder, message = sys.argv[1], sys.argv[2]
+save_head(EmHead.identity(HeadConfig(num_modes=64, num_steps=%d, step_s=0.1)), folder)
+rclpy.init()
+node = WtaPrunerNode(parameter_overrides=[Parameter('em_head_path', value=folder),
+                                          Parameter('selection', value='nms')])
+node.process_serialized(open(message, 'rb').read())
+managed = WtaPrunerLifecycleNode(parameter_overrides=[Parameter('em_head_path', value=folder)])
+managed.trigger_configure()
+print(json.dumps({'rescored': node._stats.rescored, 'modules': sorted(sys.modules),
+                  'managed_head': managed._head is not None}))
+""" % STEPS
+
+
+def test_the_node_and_its_rescoring_load_neither_torch_nor_the_workbench(
+        tmp_path, ros_domain):
+    message = tmp_path / 'message.cdr'
+    message.write_bytes(serialize_message(forecast_message(3, STEPS, seed=0)))
+    run = subprocess.run([sys.executable, '-c', NODE_IMPORTS, str(tmp_path / 'head'),
+                          str(message)], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    assert result['rescored'] == 3 and result['managed_head']  # the head ran, and loaded
+    loaded = [m for m in result['modules']
+              if any(m == f or m.startswith(f + '.') for f in FORBIDDEN)]
+    assert loaded == [], f'the node loaded {loaded}'
+
+
+KERNEL_STATS = """
+import json
+import rclpy
+from wta_pruner.pruner import head_features, kernel_cache, merge_kernels
+from wta_pruner.ros.node import WtaPrunerNode
+rclpy.init()
+WtaPrunerNode().destroy_node()  # a start: the node compiles (or loads) every kernel
+hits = misses = 0
+paths = set()
+for module in (head_features, merge_kernels):
+    for value in vars(module).values():
+        if hasattr(value, 'py_func') and hasattr(value, 'stats'):
+            hits += sum(value.stats.cache_hits.values())
+            misses += sum(value.stats.cache_misses.values())
+            paths.add(value.stats.cache_path)
+print(json.dumps({'hits': hits, 'misses': misses, 'paths': sorted(paths),
+                  'chosen': kernel_cache.configure_kernel_cache()}))
+"""
+
+
+def read_only_namespace():
+    """Return the command prefix that runs a command with the package read-only, or None."""
+    unshare = shutil.which('unshare')
+    if unshare is None or subprocess.run([unshare, '-rm', 'true'],
+                                         capture_output=True).returncode != 0:
+        return None
+    package = os.path.dirname(os.path.realpath(wta_pruner.__file__))
+    # A private mount namespace: the package is read-only for this command alone.
+    return [unshare, '-rm', 'sh', '-c', f'mount --bind "{package}" "{package}" && '
+            f'mount -o remount,bind,ro "{package}" && exec "$@"', 'read-only']
+
+
+def run_python(prefix, script, env):
+    run = subprocess.run(prefix + [sys.executable, '-c', script], capture_output=True,
+                         text=True, timeout=600, env=env)
+    assert run.returncode == 0, run.stderr
+    return json.loads(run.stdout.strip().splitlines()[-1]), run.stderr
+
+
+def test_a_restart_loads_every_kernel_from_the_cache_even_from_a_read_only_install(
+        tmp_path, ros_domain):
+    # With the package read-only (a private mount namespace) the cache goes to
+    # $XDG_CACHE_HOME/wta_pruner/numba; where namespaces are not allowed, to a given
+    # NUMBA_CACHE_DIR. Either way the second start compiles nothing.
+    env = {k: v for k, v in os.environ.items() if k != kernel_cache.CACHE_ENVIRONMENT}
+    prefix = read_only_namespace()
+    if prefix is None:
+        env[kernel_cache.CACHE_ENVIRONMENT] = cache = str(tmp_path / 'numba')
+    else:
+        env['XDG_CACHE_HOME'] = str(tmp_path / 'xdg')
+        cache = str(tmp_path / 'xdg' / 'wta_pruner' / 'numba')
+    first, _ = run_python(prefix or [], KERNEL_STATS, env)
+    assert first['misses'] > 0 and first['hits'] == 0  # compiled, into a fresh cache
+    assert all(path.startswith(cache) for path in first['paths'])
+    assert first['chosen'] == (cache if prefix else None)
+    assert glob.glob(os.path.join(cache, '**', '*.nbi'), recursive=True)
+    second, _ = run_python(prefix or [], KERNEL_STATS, env)
+    assert second['misses'] == 0 and second['hits'] == first['misses']
+
+
+def test_with_nowhere_to_write_the_kernels_still_load(tmp_path):
+    prefix = read_only_namespace()
+    if prefix is None:
+        pytest.skip('no private mount namespace here (unshare -rm)')
+    package = os.path.dirname(os.path.realpath(wta_pruner.__file__))
+    env = {k: v for k, v in os.environ.items() if k != kernel_cache.CACHE_ENVIRONMENT}
+    env.update(HOME=package, XDG_CACHE_HOME=package)  # read-only too
+    script = ('import json; from wta_pruner.pruner import head_features, kernel_cache, '
+              'merge_kernels; print(json.dumps({"chosen": kernel_cache.configure_kernel_cache()'
+              ', "path": head_features._features.stats.cache_path}))')
+    result, stderr = run_python(prefix, script, env)
+    assert result['chosen'].startswith(os.path.join(tempfile.gettempdir(),
+                                                    'wta_pruner-numba-'))
+    assert result['path'].startswith(result['chosen'])
+    assert 'compile at every start' in stderr
+    shutil.rmtree(result['chosen'], ignore_errors=True)
+
+
+def test_the_cache_folder_is_chosen_by_what_can_be_written(tmp_path):
+    blocked = tmp_path / 'a file'
+    blocked.write_text('')  # nothing can be made below a file, even by root
+    package = str(tmp_path / 'package')
+    assert kernel_cache.choose_cache_dir(package, {}) is None  # writable: numba's own
+    assert os.path.isdir(os.path.join(package, '__pycache__'))
+    assert kernel_cache.choose_cache_dir(str(blocked / 'pkg'), {
+        'NUMBA_CACHE_DIR': '/given'}) is None  # given: numba's own
+    xdg = {'XDG_CACHE_HOME': str(tmp_path / 'xdg')}
+    assert kernel_cache.choose_cache_dir(str(blocked / 'pkg'), xdg) == str(
+        tmp_path / 'xdg' / 'wta_pruner' / 'numba')
+    with pytest.warns(RuntimeWarning, match='compile at every start'):
+        chosen = kernel_cache.choose_cache_dir(str(blocked / 'pkg'),
+                                               {'XDG_CACHE_HOME': str(blocked / 'xdg')})
+    assert os.path.basename(chosen).startswith('wta_pruner-numba-') and os.path.isdir(chosen)
+    os.rmdir(chosen)
