@@ -30,9 +30,10 @@
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <!-- The EM head's features, compiled: wta_pruner/pruner/head_features.py. -->
+  <!-- Merging and the EM head, compiled: wta_pruner/pruner/merge_kernels.py, head_features.py. -->
   <exec_depend>python3-numba</exec_depend>
-  <!-- The EM head and the reference forecaster. -->
+  <!-- Training the EM head and the reference forecaster, convert-head: tools only (the
+       node does not import torch, test/test_lean_runtime.py). -->
   <exec_depend>python3-torch</exec_depend>
   <!-- MCAP logs: mcap-ros2-support (pip) brings mcap. -->
   <exec_depend>mcap-ros2-support</exec_depend>
