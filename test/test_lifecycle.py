@@ -2,6 +2,7 @@
 
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.parameter import Parameter
@@ -22,18 +23,18 @@ class Manager:
         assert self.change.wait_for_service(timeout_sec=20.0)
         assert self.get.wait_for_service(timeout_sec=20.0)
 
-    def _call(self, client, request):
+    def _call(self, client, request, timeout_s=20.0):
         future = client.call_async(request)
-        self.ros.wait_for(future.done, what=f'{client.srv_name} answer')
+        self.ros.wait_for(future.done, timeout_s, what=f'{client.srv_name} answer')
         return future.result()
 
     def state(self) -> int:
         return self._call(self.get, GetState.Request()).current_state.id
 
-    def transition(self, transition_id: int) -> bool:
+    def transition(self, transition_id: int, timeout_s=20.0) -> bool:
         request = ChangeState.Request()
         request.transition.id = transition_id
-        return self._call(self.change, request).success
+        return self._call(self.change, request, timeout_s).success
 
 
 def test_the_managed_node_through_its_transitions(ros, ros_context, tmp_path):
@@ -117,19 +118,49 @@ def test_the_managed_node_through_its_transitions(ros, ros_context, tmp_path):
                  what='everything released at shutdown')
 
 
+def test_a_transition_that_does_not_exist_in_the_state_is_answered_false(ros, ros_context):
+    node = ros.add_node(WtaPrunerLifecycleNode(context=ros_context))
+    manager = Manager(ros)
+    # Not from unconfigured: activate, deactivate, an id no state has, the largest id.
+    for transition_id in (Transition.TRANSITION_ACTIVATE, Transition.TRANSITION_DEACTIVATE,
+                          99, 255):
+        assert manager.transition(transition_id, timeout_s=5.0) is False
+        assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.transition(Transition.TRANSITION_CONFIGURE, timeout_s=5.0) is False
+    assert manager.state() == State.PRIMARY_STATE_INACTIVE
+    assert manager.transition(Transition.TRANSITION_INACTIVE_SHUTDOWN)
+    assert manager.state() == State.PRIMARY_STATE_FINALIZED
+    # Nothing leaves finalized.
+    assert manager.transition(Transition.TRANSITION_CONFIGURE, timeout_s=5.0) is False
+    assert manager.state() == State.PRIMARY_STATE_FINALIZED
+    assert node._refused_transitions == 6
+
+
+def test_refused_transitions_are_counted_on_diagnostics(ros, ros_context):
+    ros.add_node(WtaPrunerLifecycleNode(context=ros_context, parameter_overrides=[
+        Parameter('diagnostics_period_s', value=0.1)]))
+    manager = Manager(ros)
+    diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    assert manager.transition(Transition.TRANSITION_CONFIGURE, timeout_s=5.0) is False
+    assert manager.transition(Transition.TRANSITION_CLEANUP + 40, timeout_s=5.0) is False
+    ros.wait_for(lambda: ros.diagnostic_values(diagnostics).get(
+        'lifecycle_transitions_refused') == '2', what='2 refused transitions on /diagnostics')
+
+
 def test_a_transition_id_that_does_not_exist_in_the_state_does_not_end_the_process(
         ros, installed_executable):
     from test_node import start_node_process, stop
     process = start_node_process(installed_executable('wta_pruner_lifecycle_node'))
     try:
         manager = Manager(ros)
-        request = ChangeState.Request()
-        request.transition.id = Transition.TRANSITION_ACTIVATE  # not from unconfigured
-        manager.change.call_async(request)  # rclpy raises in its service callback
-        time.sleep(1.0)
+        # Not from unconfigured: answered, refused; the process goes on.
+        assert manager.transition(Transition.TRANSITION_ACTIVATE, timeout_s=5.0) is False
         assert process.poll() is None
         assert manager.transition(Transition.TRANSITION_CONFIGURE)
         assert manager.state() == State.PRIMARY_STATE_INACTIVE
     finally:
         log_text = stop(process)
-    assert 'survived' in log_text and 'Traceback' in log_text  # logged once, with its trace
+    assert 'refused change_state to transition 3' in log_text
+    assert 'Traceback' not in log_text and 'survived' not in log_text

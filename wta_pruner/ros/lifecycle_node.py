@@ -11,11 +11,20 @@ under the ROS 2 node lifecycle (``rclpy.lifecycle``):
 - deactivate: unsubscribe and disable the publishers; counters, the cost model and
   the head are kept, so activating again carries on.
 - cleanup and shutdown: release the subscription, publishers, timer and head.
+
+A ``change_state`` request for a transition that does not exist in the current state
+(activate from unconfigured, an id such as 99, anything once finalized) is answered
+``success: false``, logged and counted (``lifecycle_transitions_refused``): rclpy's own
+service callback raises instead, and the caller would wait out its timeout.
 """
 
+import functools
 import sys
 import time
 
+from diagnostic_msgs.msg import KeyValue
+from lifecycle_msgs.srv import ChangeState
+from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from wta_pruner.ros.node import NODE_NAME, prepare_process, PrunerNodeCore, run_node
@@ -27,6 +36,30 @@ class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
     def __init__(self, clock=time.perf_counter, **kwargs) -> None:
         LifecycleNode.__init__(self, NODE_NAME, **kwargs)
         self._init_core(clock)
+        self._refused_transitions = 0
+        self._answer_every_change_state()
+
+    def _answer_every_change_state(self) -> None:
+        # rclpy's change_state callback raises when rcl has no such transition from the
+        # current state, and the request is never answered: wrap it to answer false.
+        name = f'{self.get_fully_qualified_name()}/change_state'
+        for service in self.services:
+            if service.srv_type is ChangeState and service.srv_name == name:
+                service.callback = functools.partial(self._change_state_or_refuse,
+                                                     service.callback)
+
+    def _change_state_or_refuse(self, change_state, request, response):
+        try:
+            return change_state(request, response)
+        except rclpy_implementation.RCLError as error:  # not a transition of this state
+            self._refused_transitions += 1
+            self.get_logger().warning(
+                f'refused change_state to transition {request.transition.id} '
+                f'{request.transition.label!r}: not a transition of the current state '
+                f'({str(error).splitlines()[0] if str(error) else "rcl error"}; '
+                f'{self._refused_transitions} refused so far)')
+            response.success = False
+            return response
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Check the parameters, load the head, create the (inactive) publishers."""
@@ -60,6 +93,10 @@ class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
         """Release everything, from any state."""
         self._release()
         return super().on_shutdown(state)
+
+    def _node_values(self) -> list:
+        return [KeyValue(key='lifecycle_transitions_refused',
+                         value=str(self._refused_transitions))]
 
     def _release(self) -> None:
         for publisher in (self._output, self._markers, self._processing_time):

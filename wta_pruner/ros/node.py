@@ -641,6 +641,10 @@ class PrunerNodeCore:
         return [KeyValue(key='em_head_validated_for', value=text),
                 KeyValue(key='em_head_mismatch', value=mismatch or '')]
 
+    def _node_values(self) -> list:
+        """Return the key-value pairs only this kind of node reports (none here)."""
+        return []
+
     def _report(self) -> None:
         status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',
                                   hardware_id=self.get_fully_qualified_name())
@@ -661,7 +665,8 @@ class PrunerNodeCore:
             status.message += f'; EM head not validated for this selection: {mismatch}'
         self._stats.rejected_since_report = self._stats.overruns_since_report = 0
         self._stats.skipped_since_report = self._stats.exceptions_since_report = 0
-        status.values = self._stats.report_values() + self._head_values(mismatch)
+        status.values = (self._stats.report_values() + self._head_values(mismatch)
+                         + self._node_values())
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(array)
