@@ -129,3 +129,76 @@ def test_cli_errors_are_one_line(tmp_path, installed_executable, ros_domain, arg
     assert 'Traceback' not in result.stderr and message in lines[-1]
     if arguments[-1] != '0':  # argparse prints its usage before a usage error
         assert len(lines) == 1
+
+
+def _log_with_gaps(path, log_times_s):
+    from wta_pruner.ros.mcap_log import LogWriter
+    from wta_pruner.ros.simulated_log import forecast_message
+    with LogWriter(str(path)) as writer:
+        for index, log_time_s in enumerate(log_times_s):
+            writer.write(DEFAULT_INPUT_TOPIC, forecast_message(1, 4, seed=index),
+                         int(log_time_s * 1e9))
+    return str(path)
+
+
+def test_replay_plays_a_gap_in_log_time_as_at_most_max_gap(tmp_path, installed_executable,
+                                                           ros_domain):
+    log = _log_with_gaps(tmp_path / 'gap.mcap', [0.0, 700.0, 700.1])
+    started = time.monotonic()
+    result = subprocess.run([installed_executable('wta_pruner'), 'replay', log,
+                             '--max-gap', '0.5'], capture_output=True, text=True, timeout=60)
+    elapsed_s = time.monotonic() - started
+    assert result.returncode == 0, result.stderr
+    assert 'a gap in log time over 0.5 s is played as 0.5 s' in result.stdout
+    assert f'       3  {DEFAULT_INPUT_TOPIC}' in result.stdout
+    assert 'cut 1 gaps in log time, 699.500 s of log time left out' in result.stdout
+    assert elapsed_s < 30.0
+
+
+@pytest.mark.parametrize('signal_name, wait_option', [
+    ('SIGTERM', []), ('SIGINT', []),
+    ('SIGTERM', ['--wait-for-subscribers', '600']),  # waiting for a subscriber that never comes
+])
+def test_replay_stops_soon_on_a_signal_while_it_waits(tmp_path, installed_executable,
+                                                      ros_domain, signal_name, wait_option):
+    import signal
+    log = _log_with_gaps(tmp_path / 'gap.mcap', [0.0, 600.0])
+    process = subprocess.Popen(
+        [installed_executable('wta_pruner'), 'replay', log, '--max-gap', 'inf', *wait_option],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first_line = process.stdout.readline()  # said once the player is set up
+        assert 'a gap in log time over inf s is played as inf s' in first_line
+        time.sleep(1.0)  # into the 600 s wait
+        assert process.poll() is None
+        sent = time.monotonic()
+        process.send_signal(getattr(signal, signal_name))
+        out, err = process.communicate(timeout=30)
+        elapsed_s = time.monotonic() - sent
+    finally:
+        if process.poll() is None:
+            process.kill()
+    print(f'replay ended {elapsed_s:.3f} s after {signal_name}')
+    assert 'Traceback' not in err, err
+    expected = {'SIGTERM': (0, 143), 'SIGINT': (0, 130)}[signal_name]
+    assert process.returncode in expected, (process.returncode, err)
+    assert elapsed_s < 5.0  # within 1 s when the machine is not loaded
+
+
+def test_replay_says_its_default_max_gap_on_start(tmp_path, installed_executable, ros_domain):
+    log = _log_with_gaps(tmp_path / 'one.mcap', [0.0])
+    result = subprocess.run([installed_executable('wta_pruner'), 'replay', log],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert 'a gap in log time over 5 s is played as 5 s (--max-gap)' in result.stdout
+
+
+def test_the_command_line_does_not_import_torch_to_parse(python_executable):
+    # Torch costs a second to import and half a second to unload: replay, record and
+    # simulate never need it, and replay must end within a second of a signal.
+    check = ('import sys; from wta_pruner.cli.main import build_parser; build_parser(); '
+             'print("torch" in sys.modules)')
+    result = subprocess.run([python_executable, '-c', check], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == 'False'

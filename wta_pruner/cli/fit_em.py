@@ -87,7 +87,7 @@ def _feature_set(text: str) -> str:
 def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.head_features import GROUPS
-    from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES, TARGETS
+    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, TARGETS
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
     parser.add_argument('--out', required=True, help='head folder to write')

@@ -14,6 +14,7 @@ import time
 from wta_pruner.ros.mcap_log import LogError
 
 EXIT_USAGE = 2
+EXIT_TERMINATED = 128 + signal.SIGTERM  # stopped by a signal before the end (143)
 
 
 def _parse_pairs(pairs, what):
@@ -30,6 +31,13 @@ def _positive_float(text):
     value = float(text)
     if not value > 0:
         raise argparse.ArgumentTypeError(f'must be > 0, got {text}')
+    return value
+
+
+def _non_negative_float(text):
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f'must be >= 0, got {text}')
     return value
 
 
@@ -50,32 +58,36 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    """Publish a log's topics at recorded timing."""
+    """Publish a log's topics at recorded timing; SIGINT or SIGTERM stop it at once."""
     from rclpy.node import Node
     from wta_pruner.ros.mcap_log import LogReader
     from wta_pruner.ros.transport import LogPlayer
 
     reader = LogReader(args.log)
     remap = _parse_pairs(args.remap, '--remap')
-    _init_ros(args.ros_args)
+    _init_ros(args.ros_args)  # rclpy's handlers shut the context down on SIGINT and SIGTERM
     import rclpy
     node = Node('wta_pruner_replay')
     try:
         player = LogPlayer(node, reader, topics=args.topics or None, remap=remap,
-                           rate=args.rate)
+                           rate=args.rate, max_gap_s=args.max_gap)
+        print(f'replaying {args.log} at rate {args.rate:g}; a gap in log time over '
+              f'{args.max_gap:g} s is played as {args.max_gap:g} s (--max-gap)', flush=True)
         if args.wait_for_subscribers > 0 and not player.wait_for_subscribers(
-                args.wait_for_subscribers):
+                args.wait_for_subscribers) and node.context.ok():
             print(f'warning: not every topic had a subscriber after '
                   f'{args.wait_for_subscribers:g} s; playing anyway', file=sys.stderr)
         report = player.play()
-        # Give reliable transport a moment to deliver the last samples.
-        time.sleep(0.2)
+        if node.context.ok():
+            # Give reliable transport a moment to deliver the last samples.
+            time.sleep(0.2)
         print(f'replayed {args.log} at rate {args.rate:g}:')
         print('\n'.join(report.lines()))
+        stopped = not node.context.ok()
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return EXIT_TERMINATED if stopped else 0
 
 
 def cmd_record(args) -> int:
@@ -153,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
     from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
+    from wta_pruner.ros.transport import DEFAULT_MAX_GAP_S
 
     parser = argparse.ArgumentParser(
         prog='wta_pruner', description='Prune 64-mode trajectory forecasts: tools and demo.')
@@ -174,6 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument('--remap', nargs='+', metavar='FROM:=TO', help='publish FROM on TO')
     replay.add_argument('--wait-for-subscribers', type=float, default=0.0, metavar='SECONDS',
                         help='first wait until every topic has a subscriber')
+    replay.add_argument('--max-gap', type=_non_negative_float, default=DEFAULT_MAX_GAP_S,
+                        metavar='SECONDS',
+                        help='play a gap in log time longer than this as this long '
+                        f'(default {DEFAULT_MAX_GAP_S:g}; inf: as recorded)')
     replay.set_defaults(func=cmd_replay)
 
     record = sub.add_parser('record', help='record topics into an MCAP file')

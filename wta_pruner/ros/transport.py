@@ -2,18 +2,27 @@
 Play MCAP logs onto ROS topics at recorded timing, and record topics into MCAP logs.
 
 Both move CDR bytes without decoding them: the player publishes serialized messages,
-the recorder subscribes in raw mode, as rosbag2 does.
+the recorder subscribes in raw mode, as rosbag2 does. The player waits in slices of
+at most :data:`STOP_POLL_S`, so a signal that shuts the ROS context down (rclpy's
+handlers do, for SIGINT and SIGTERM) stops it that soon, and it plays a gap in log time
+longer than ``max_gap_s`` as ``max_gap_s``: a log whose times jump ahead does not hold
+it for as long as the jump.
 """
 
 from dataclasses import dataclass, field
+import math
 import time
-from typing import Dict, Iterable, Optional
+from typing import Callable, Dict, Iterable, Optional
 
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from wta_pruner.ros import schemas
 from wta_pruner.ros.mcap_log import LogError, LogReader, LogWriter, qos_profiles_yaml
+
+
+DEFAULT_MAX_GAP_S = 5.0  # log time between two messages played at most as this (at rate 1)
+STOP_POLL_S = 0.05  # the longest the player sleeps before it checks whether to stop
 
 
 def transport_qos(depth: int = 100) -> QoSProfile:
@@ -40,22 +49,39 @@ class PlaybackReport:
     sent: Dict[str, int] = field(default_factory=dict)
     duration_s: float = 0.0
     max_lateness_ms: float = 0.0
+    gaps_cut: int = 0  # gaps in log time played shorter, as max_gap_s
+    log_time_cut_s: float = 0.0  # log time those cuts left out
+    stopped: bool = False  # stopped before the end of the log
 
     def lines(self) -> list:
         """Human-readable summary, one line per topic."""
         rows = [f'{count:8d}  {topic}' for topic, count in sorted(self.sent.items())]
-        return rows + [f'sent {sum(self.sent.values())} messages in {self.duration_s:.2f} s '
-                       f'(at most {self.max_lateness_ms:.1f} ms behind schedule)']
+        rows.append(f'sent {sum(self.sent.values())} messages in {self.duration_s:.2f} s '
+                    f'(at most {self.max_lateness_ms:.1f} ms behind schedule)')
+        if self.gaps_cut:
+            rows.append(f'cut {self.gaps_cut} gaps in log time, {self.log_time_cut_s:.3f} s '
+                        'of log time left out')
+        if self.stopped:
+            rows.append('stopped before the end of the log')
+        return rows
 
 
 class LogPlayer:
-    """Publishes a log's messages at their recorded log times, scaled by ``rate``."""
+    """
+    Publishes a log's messages at their recorded log times, scaled by ``rate``.
+
+    A gap in log time between two messages longer than ``max_gap_s`` is played as
+    ``max_gap_s`` (then scaled by ``rate``); ``math.inf`` plays every gap as it is.
+    """
 
     def __init__(self, node: Node, reader: LogReader, topics: Optional[Iterable[str]] = None,
                  remap: Optional[Dict[str, str]] = None, rate: float = 1.0,
-                 depth: int = 10) -> None:
-        if rate <= 0:
-            raise ValueError(f'rate must be > 0, got {rate}')
+                 depth: int = 10, max_gap_s: float = DEFAULT_MAX_GAP_S) -> None:
+        if not rate > 0 or not math.isfinite(rate):
+            raise ValueError(f'rate must be > 0 and finite, got {rate}')
+        if not max_gap_s >= 0:
+            raise ValueError(f'max_gap_s must be >= 0, got {max_gap_s}')
+        self._max_gap_ns = max_gap_s * 1e9
         self._node = node
         self._reader = reader
         self._topics = None if topics is None else list(topics)
@@ -78,26 +104,48 @@ class LogPlayer:
         """Return the topics this player publishes on, after remapping."""
         return [publisher.topic_name for publisher in self._publishers.values()]
 
-    def wait_for_subscribers(self, timeout_s: float) -> bool:
-        """Wait until every publisher has a matched subscriber; False on timeout."""
-        return poll_until(lambda: all(p.get_subscription_count() > 0
-                                      for p in self._publishers.values()), timeout_s)
+    def _stopping(self) -> bool:
+        return not self._node.context.ok()
 
-    def play(self) -> PlaybackReport:
-        """Publish every selected message; returns what was sent."""
+    def wait_for_subscribers(self, timeout_s: float) -> bool:
+        """Wait until every publisher has a matched subscriber; False on timeout or stop."""
+        return poll_until(lambda: self._stopping() or all(
+            p.get_subscription_count() > 0 for p in self._publishers.values()),
+            timeout_s) and not self._stopping()
+
+    def play(self, should_stop: Optional[Callable[[], bool]] = None) -> PlaybackReport:
+        """
+        Publish every selected message; returns what was sent.
+
+        Stops early, within :data:`STOP_POLL_S` of a wait, when ``should_stop()`` is
+        true (by default: when the node's context has been shut down, as rclpy's
+        SIGINT and SIGTERM handlers do); the report says so.
+        """
+        should_stop = should_stop or self._stopping
         report = PlaybackReport(sent={self._publishers[t].topic_name: 0
                                       for t in self._publishers})
         started = time.monotonic()
-        first_log_time = None
+        previous_log_time = None
+        schedule_ns = 0.0  # log time since the first message, gaps cut
         for message in self._reader.messages(self._publishers):
-            if first_log_time is None:
-                first_log_time = message.log_time_ns
-            due = started + (message.log_time_ns - first_log_time) * 1e-9 / self._rate
+            if previous_log_time is not None:
+                gap_ns = message.log_time_ns - previous_log_time
+                if gap_ns > self._max_gap_ns:
+                    report.gaps_cut += 1
+                    report.log_time_cut_s += (gap_ns - self._max_gap_ns) * 1e-9
+                    gap_ns = self._max_gap_ns
+                schedule_ns += max(gap_ns, 0)
+            previous_log_time = message.log_time_ns
+            due = started + schedule_ns * 1e-9 / self._rate
             wait = due - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            else:
+            if wait <= 0:
                 report.max_lateness_ms = max(report.max_lateness_ms, -1000.0 * wait)
+            while wait > 0 and not should_stop():
+                time.sleep(min(wait, STOP_POLL_S))
+                wait = due - time.monotonic()
+            if should_stop():
+                report.stopped = True
+                break
             publisher = self._publishers[message.topic]
             publisher.publish(message.data)
             report.sent[publisher.topic_name] += 1

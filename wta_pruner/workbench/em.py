@@ -19,6 +19,8 @@ import numpy as np
 from wta_pruner.pruner.weights import log_weights, logsumexp, normalize_probabilities
 
 LOG_TWO_PI = float(np.log(2.0 * np.pi))
+DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)  # the grid the head is fitted over
+TARGETS = ('posterior', 'clustered')  # what the head trains towards: :func:`posterior`, ...
 CLUSTER_CHUNK = 1024  # agents per block of :func:`clustered`
 
 

@@ -25,12 +25,10 @@ from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHea
 from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
-from wta_pruner.workbench.em import clustered, entropy, posterior, trajectory_log_likelihood
+from wta_pruner.workbench.em import (clustered, DEFAULT_TEMPERATURES, entropy, posterior,
+                                     TARGETS, trajectory_log_likelihood)
 from wta_pruner.workbench.evaluation import evaluate
 from wta_pruner.workbench.reproducible import deterministic_training
-
-DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
-TARGETS = ('posterior', 'clustered')
 
 
 @dataclass
