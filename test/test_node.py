@@ -287,3 +287,34 @@ def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_conte
         values = ros.diagnostic_values(diagnostics)
         return values.get('messages_malformed') == '1' and values.get('messages_published') == '1'
     ros.wait_for(counted, what='the malformed message on diagnostics')
+
+
+def test_a_publisher_with_incompatible_qos_is_warned_about_while_it_stays(ros, ros_context):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    node = ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter('diagnostics_period_s', value=0.1)]))
+    diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+    ros.wait_for_publishers()
+    best_effort = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    ros.wait_for(lambda: node.count_publishers(DEFAULT_INPUT_TOPIC) == 1,
+                 what='the best-effort publisher in the graph')
+
+    def last_status():
+        return diagnostics[-1].status[0] if diagnostics else None
+
+    def warned():
+        status = last_status()
+        values = {kv.key: kv.value for kv in status.values} if status else {}
+        return (values.get('input_qos_incompatible') == '1' and status.level == status.WARN
+                and '1 input publishers with incompatible QoS' in status.message)
+    ros.wait_for(warned, what='WARN for the incompatible publisher')
+    # Still there several reports later: still WARN, still counted once.
+    time.sleep(0.5)
+    ros.wait_for(warned, what='WARN while the publisher stays')
+    best_effort.publish(forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map'))
+    time.sleep(0.3)
+    assert node.message_counts()['received'] == 0  # it delivers nothing: why it is a WARN
+    ros.node.destroy_publisher(best_effort)
+    ros.wait_for(lambda: last_status() is not None and last_status().level == last_status().OK,
+                 what='OK once the publisher is gone')

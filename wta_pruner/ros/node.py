@@ -21,7 +21,10 @@ one is being pruned. Inputs lost before the node took them are not silent: a gap
 the publisher's sequence numbers is counted (``messages_skipped``) and logged, whether
 the node's queue overwrote them or the publisher's history or the transport dropped
 them (the gap does not say which). Counted while one publisher is matched; an RMW that
-reports no sequence numbers counts nothing.
+reports no sequence numbers counts nothing. A publisher whose QoS does not match the
+input's (best effort, say) delivers nothing: the middleware's incompatible-QoS event
+is counted (``input_qos_incompatible``) and logged, and ``/diagnostics`` stays at WARN
+while a publisher of the input topic is left unmatched after such an event.
 """
 
 from collections import Counter, deque
@@ -38,10 +41,12 @@ import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_policy_name_from_kind, QoSProfile,
+                       ReliabilityPolicy)
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import ColorRGBA, Float64, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -243,6 +248,8 @@ class PruningStats:
         self.below_floor = 0  # kept modes dropped by min_probability
         self.truncated = 0  # PredictedObjects cut to the type's bounds
         self.failed = 0  # messages an unexpected error kept from being answered
+        self.qos_incompatible = 0  # input publishers found with QoS that cannot match
+        self.qos_incompatible_since_report = 0
         self.exceptions = Counter()  # by type name, survived anywhere in the node
         self.exceptions_since_report = 0
         self.times_ms = []
@@ -299,6 +306,7 @@ class PruningStats:
             'agents_not_rescored_head_failed': self.rescore_failed,
             'modes_below_probability_floor': self.below_floor,
             'outputs_cut_to_type_bounds': self.truncated,
+            'input_qos_incompatible': self.qos_incompatible,
             'exceptions': sum(self.exceptions.values()),
             'processing_time_ms_last': f'{self.last_ms:.3f}',
             'processing_time_ms_mean': summary(np.mean),
@@ -385,7 +393,29 @@ class PrunerNodeCore:
         self._last_sequence = None
         self._input = self.create_subscription(
             self._input_class, interface.input_topic, self._on_input,
-            forecast_qos(self.get_parameter('input_queue_depth').value), raw=True)
+            forecast_qos(self.get_parameter('input_queue_depth').value), raw=True,
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=self._on_incompatible_qos))
+
+    def _on_incompatible_qos(self, info) -> None:
+        try:
+            found = max(int(info.total_count_change), 1)
+            self._stats.qos_incompatible += found
+            self._stats.qos_incompatible_since_report += found
+            self.get_logger().warning(
+                f'{found} publisher(s) of {self._input.topic_name} offer QoS this input cannot '
+                f'match ({qos_policy_name_from_kind(info.last_policy_kind)}; the input is '
+                'reliable, volatile): nothing they publish arrives '
+                f'({self._stats.qos_incompatible} so far)')
+        except Exception as error:
+            self.record_error('input QoS event', error)
+
+    def _unmatched_input_publishers(self) -> int:
+        """Count publishers of the input topic that the input has not matched."""
+        if self._input is None:
+            return 0
+        return max(self.count_publishers(self._input.topic_name)
+                   - self._input.get_publisher_count(), 0)
 
     def _destroy_input(self) -> None:
         if self._input is not None:
@@ -653,9 +683,14 @@ class PrunerNodeCore:
         skipped = self._stats.skipped_since_report
         errors = self._stats.exceptions_since_report
         mismatch = self._head_mismatch
+        # An incompatible publisher stays unmatched: WARN for as long as one is left.
+        unmatched = self._unmatched_input_publishers() if self._stats.qos_incompatible else 0
+        incompatible = self._stats.qos_incompatible_since_report or unmatched
         status.level = (DiagnosticStatus.WARN if rejected or late or skipped or errors
-                        or mismatch else DiagnosticStatus.OK)
+                        or mismatch or incompatible else DiagnosticStatus.OK)
         problems = [f'{errors} errors survived'] if errors else []
+        problems += ([f'{incompatible} input publishers with incompatible QoS']
+                     if incompatible else [])
         problems += [f'{rejected} agents rejected'] if rejected else []
         problems += [f'{late} messages over the latency budget'] if late else []
         problems += [f'{skipped} input messages skipped'] if skipped else []
@@ -665,6 +700,7 @@ class PrunerNodeCore:
             status.message += f'; EM head not validated for this selection: {mismatch}'
         self._stats.rejected_since_report = self._stats.overruns_since_report = 0
         self._stats.skipped_since_report = self._stats.exceptions_since_report = 0
+        self._stats.qos_incompatible_since_report = 0
         status.values = (self._stats.report_values() + self._head_values(mismatch)
                          + self._node_values())
         array = DiagnosticArray(status=[status])
