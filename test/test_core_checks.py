@@ -41,6 +41,17 @@ def test_each_bad_forecast_has_its_reason(change, reason):
     assert reason in validation.REASON_TEXT
 
 
+def test_existence_probabilities_outside_zero_to_one_are_invalid():
+    values = np.float32([0.0, 1.0, 0.5, -0.0, -7.0, 3e38, -1e-7, 1.0000001, np.nan, np.inf,
+                         -np.inf])
+    assert validation.valid_existence_probabilities(values).tolist() == [
+        True, True, True, True, False, False, False, False, False, False, False]
+    assert validation.valid_existence_probabilities(0.25) and not (
+        validation.valid_existence_probabilities(-7.0))
+    reason = validation.INVALID_EXISTENCE_PROBABILITY
+    assert reason in validation.REJECTION_REASONS and reason in validation.REASON_TEXT
+
+
 def test_valid_forecasts_pass_with_or_without_covariances_and_with_zero_weights():
     for with_covariances in (True, False):
         positions, covariances, _ = arrays(covariances=with_covariances)

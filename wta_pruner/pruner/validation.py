@@ -27,12 +27,14 @@ NON_FINITE_OUTPUT = 'non_finite_output'
 PROCESSING_FAILED = 'processing_failed'
 RAGGED_PATHS = 'ragged_paths'
 NON_FINITE_OBJECT = 'non_finite_object'
+INVALID_EXISTENCE_PROBABILITY = 'invalid_existence_probability'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
     INVALID_POSE, TOO_MANY_AGENTS, TOO_MANY_MODES, TOO_MANY_POINTS, HEAD_MISMATCH,
     NON_FINITE_OUTPUT, PROCESSING_FAILED, RAGGED_PATHS, NON_FINITE_OBJECT,
+    INVALID_EXISTENCE_PROBABILITY,
 )
 
 # |x|, |y|, |z| of a current_pose: far beyond any map (UTM northings are < 1e7 m), near
@@ -61,6 +63,7 @@ REASON_TEXT = {
     RAGGED_PATHS: 'the paths of one PredictedObject differ in length',
     NON_FINITE_OBJECT: 'a PredictedObject value carried through (pose, twist, z, '
                        'orientation, shape, probability) is not finite',
+    INVALID_EXISTENCE_PROBABILITY: 'a PredictedObject existence_probability is not in [0, 1]',
 }
 
 
@@ -78,6 +81,20 @@ def check_limits(index: int, num_modes: int, num_steps: int, max_agents: int,
     if num_modes * num_steps > max_mode_steps:
         return TOO_MANY_POINTS
     return None
+
+
+def valid_existence_probabilities(values) -> np.ndarray:
+    """
+    Return which existence probabilities are usable: bool, the shape of ``values``.
+
+    ``values`` is one PredictedObject's ``existence_probability`` or an array of them.
+    It is carried through to planners as it is, so it must be a probability:
+    0 <= p <= 1 (NaN fails). An object where this is false is rejected with
+    :data:`INVALID_EXISTENCE_PROBABILITY`.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid='ignore'):
+        return (values >= 0.0) & (values <= 1.0)
 
 
 def valid_poses(poses: np.ndarray) -> np.ndarray:
