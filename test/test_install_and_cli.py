@@ -113,7 +113,10 @@ def test_record_captures_a_replay_with_remapping(tmp_path, installed_executable,
 
 
 @pytest.mark.parametrize('arguments, message', [
-    (['replay', 'missing.mcap'], 'no such file'),
+    (['replay', 'missing.mcap'], 'missing.mcap: no such file'),
+    (['replay', '{dir}'], 'is a directory, not an MCAP file'),
+    (['evaluate', '{dir}'], 'is a directory, not an MCAP file'),
+    (['replay', '/dev/null'], '/dev/null: not a regular file'),
     (['replay', '{log}', '--topics', '/nope'], 'no topic /nope'),
     (['replay', '{log}', '--rate', '0'], '--rate: must be > 0'),
 ])
@@ -122,7 +125,8 @@ def test_cli_errors_are_one_line(tmp_path, installed_executable, ros_domain, arg
     log = tmp_path / 'in.mcap'
     subprocess.run([installed_executable('wta_pruner'), 'simulate', '--out', str(log),
                     '--duration', '6'], check=True, capture_output=True, timeout=60)
-    command = [installed_executable('wta_pruner')] + [a.format(log=log) for a in arguments]
+    command = [installed_executable('wta_pruner')] + [a.format(log=log, dir=tmp_path)
+                                                      for a in arguments]
     result = subprocess.run(command, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
@@ -183,6 +187,25 @@ def test_replay_stops_soon_on_a_signal_while_it_waits(tmp_path, installed_execut
     expected = {'SIGTERM': (0, 143), 'SIGINT': (0, 130)}[signal_name]
     assert process.returncode in expected, (process.returncode, err)
     assert elapsed_s < 5.0  # within 1 s when the machine is not loaded
+
+
+def test_a_log_on_a_pipe_is_not_reported_missing(tmp_path, installed_executable, ros_domain):
+    log = _log_with_gaps(tmp_path / 'one.mcap', [0.0])
+    with open(log, 'rb') as data:
+        piped = subprocess.Popen(['cat'], stdin=data, stdout=subprocess.PIPE)
+        result = subprocess.run([installed_executable('wta_pruner'), 'replay', '/dev/stdin'],
+                                stdin=piped.stdout, capture_output=True, text=True, timeout=60)
+        piped.stdout.close()
+        piped.wait()
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        'wta_pruner replay: error: /dev/stdin: not a regular file (MCAP logs are read by '
+        'seeking: save a pipe or device to a file first)']
+    # Redirected from a file, /dev/stdin is that file: it is read.
+    with open(log, 'rb') as data:
+        result = subprocess.run([installed_executable('wta_pruner'), 'replay', '/dev/stdin'],
+                                stdin=data, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
 
 
 def test_replay_says_its_default_max_gap_on_start(tmp_path, installed_executable, ros_domain):

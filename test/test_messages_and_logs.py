@@ -149,3 +149,75 @@ def test_cli_reports_a_truncated_log_in_one_line(tmp_path, small_log, installed_
 def test_unknown_topic_is_a_clear_error(small_log):
     with pytest.raises(LogError, match='no topic /nope'):
         list(LogReader(small_log).messages(['/nope']))
+
+
+def _tracks_cdr_with_float64_positions(stamp_s: int, ids, xy) -> bytes:
+    """Write AgentStateArray bytes as a version with float64 positions would."""
+    import struct
+    out = bytearray(b'\x00\x01\x00\x00')
+
+    def align(n):
+        out.extend(b'\x00' * (-(len(out) - 4) % n))
+
+    def string(text):
+        align(4)
+        data = text.encode() + b'\x00'
+        out.extend(struct.pack('<I', len(data)) + data)
+    out.extend(struct.pack('<iI', stamp_s, 0))
+    string('map')
+    align(4)
+    out.extend(struct.pack('<I', len(ids)))
+    for agent_id in ids:
+        string(agent_id)
+    align(4)
+    out.extend(struct.pack('<I', len(ids)) + bytes(len(ids)))
+    align(4)
+    out.extend(struct.pack('<I', len(xy)))
+    align(8)
+    out.extend(struct.pack(f'<{len(xy)}d', *xy))
+    for _ in range(2):  # no velocities, no headings
+        align(4)
+        out.extend(struct.pack('<I', 0))
+    return bytes(out)
+
+
+def test_a_log_written_with_other_fields_is_refused_in_one_line(tmp_path, installed_executable,
+                                                                ros_domain):
+    from mcap.writer import Writer
+    path = tmp_path / 'other_fields.mcap'
+    track_type = 'wta_pruner_msgs/msg/AgentStateArray'
+    other = schemas.ros2msg_schema(track_type).replace('float32[] positions',
+                                                       'float64[] positions')
+    with open(path, 'wb') as stream:
+        writer = Writer(stream)
+        writer.start(profile='ros2', library='test')
+        schema = writer.register_schema(name=track_type, encoding='ros2msg',
+                                        data=other.encode())
+        channel = writer.register_channel(topic='/tracks', message_encoding='cdr',
+                                          schema_id=schema)
+        for second in range(3):
+            data = _tracks_cdr_with_float64_positions(
+                second, ['a', 'b'], [1.5e5 + second, 4.2e6, 1.5e5, 4.2e6])
+            writer.add_message(channel_id=channel, log_time=second * 10**9,
+                               publish_time=second * 10**9, data=data)
+        writer.finish()
+    with pytest.raises(LogError, match='topic /tracks was written with other fields than the '
+                       'installed wta_pruner_msgs/msg/AgentStateArray .*field 4 is float64'):
+        load_tracks(LogReader(str(path)))
+    result = subprocess.run([installed_executable('wta_pruner'), 'wta-report', str(path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'other fields' in lines[0], result.stderr  # no C-layer line
+    assert 'error not set' not in result.stderr
+
+
+def test_a_message_that_does_not_decode_is_named_not_error_not_set(tmp_path):
+    path = tmp_path / 'cut.mcap'
+    with LogWriter(str(path)) as writer:
+        data = _tracks_cdr_with_float64_positions(0, ['a'], [1.5e5, 4.2e6])
+        writer.write_serialized('/tracks', 'wta_pruner_msgs/msg/AgentStateArray', data, 1)
+    with pytest.raises(LogError) as error:
+        load_tracks(LogReader(str(path)))
+    assert 'does not decode as wta_pruner_msgs/msg/AgentStateArray' in str(error.value)
+    assert 'error not set' not in str(error.value)

@@ -138,7 +138,7 @@ class LogReader:
     def __init__(self, path: str) -> None:
         self.path = path
         if not os.path.isfile(path):
-            raise LogError(f'{path}: no such file')
+            raise LogError(f'{path}: {self._not_a_file(path)}')
         try:
             with open(path, 'rb') as stream:
                 reader = make_reader(stream)
@@ -154,16 +154,42 @@ class LogReader:
 
     def _read_summary(self, summary) -> None:
         self._channels = {}
+        self._schema_differences = {}
         for channel in summary.channels.values():
             schema = summary.schemas.get(channel.schema_id)
             if channel.message_encoding != 'cdr' or schema is None:
                 continue
-            self._channels[channel.topic] = schemas.full_type_name(schema.name)
+            type_name = schemas.full_type_name(schema.name)
+            self._channels[channel.topic] = type_name
+            difference = self._schema_difference(schema, type_name)
+            if difference:
+                self._schema_differences[channel.topic] = difference
         self.message_counts = {}
         if summary.statistics is not None:
             for channel_id, count in summary.statistics.channel_message_counts.items():
                 topic = summary.channels[channel_id].topic
                 self.message_counts[topic] = self.message_counts.get(topic, 0) + count
+
+    @staticmethod
+    def _not_a_file(path: str) -> str:
+        if os.path.isdir(path):
+            return 'is a directory, not an MCAP file'
+        if os.path.exists(path):  # a FIFO, device or socket, such as /dev/stdin on a pipe
+            return ('not a regular file (MCAP logs are read by seeking: save a pipe or '
+                    'device to a file first)')
+        return 'no such file'
+
+    @staticmethod
+    def _schema_difference(schema, type_name: str) -> Optional[str]:
+        # Messages are decoded with the installed type: a log written with other fields
+        # would be read as garbage, or fail inside rclpy with no useful reason.
+        if schema.encoding != 'ros2msg':
+            return None
+        try:
+            return schemas.schema_difference(
+                bytes(schema.data).decode('utf-8', errors='replace'), type_name)
+        except schemas.UnknownMessageType:
+            return None  # not installed: refused when something needs its class
 
     @staticmethod
     def _describe(error: Exception) -> str:
@@ -182,6 +208,11 @@ class LogReader:
         if unknown:
             raise LogError(f'{self.path}: no topic {", ".join(sorted(unknown))} in the log '
                            f'(has {", ".join(sorted(self._channels)) or "none"})')
+        for topic in sorted(self._channels if wanted is None else wanted):
+            if topic in self._schema_differences:
+                raise LogError(f'{self.path}: topic {topic} was written with other fields than '
+                               f'the installed {self._channels[topic]} '
+                               f'({self._schema_differences[topic]})')
         try:
             with open(self.path, 'rb') as stream:
                 reader = make_reader(stream)
@@ -200,6 +231,9 @@ class LogReader:
             try:
                 yield message, message.decode()
             except Exception as error:  # rclpy raises plain exceptions on bad CDR
+                text = str(error).splitlines()[0] if str(error) else type(error).__name__
+                if 'error not set' in text:  # what rclpy says when the CDR layer said nothing
+                    text = 'a length or field runs past the end of the message'
                 raise LogError(f'{self.path}: message on {message.topic} at '
                                f'{message.log_time_ns} ns does not decode as '
-                               f'{message.type_name} ({error})') from None
+                               f'{message.type_name} ({text})') from None

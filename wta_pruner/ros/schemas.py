@@ -79,9 +79,25 @@ def message_definition(type_name: str) -> str:
         return stream.read()
 
 
-def field_types(definition: str, package: str) -> list:
-    """Complex field types 'pkg/Type' of a .msg text, in order, constants skipped."""
-    found = []
+def _qualified(base: str, package: str) -> str:
+    """'pkg/Type' of a field's complex type as written in a .msg of ``package``."""
+    if base == 'Header':
+        return 'std_msgs/Header'
+    if '/' in base:
+        dep_package, dep_name = split_type_name(base)
+        return f'{dep_package}/{dep_name}'
+    return f'{package}/{base}'
+
+
+def definition_fields(definition: str, package: str) -> list:
+    """
+    Return the fields of a .msg text as (type, name), in order; constants skipped.
+
+    Complex types are written 'pkg/Type' (``Header`` is std_msgs'); array and bound
+    suffixes stay on the type (``float32[]``, ``string<=8``, ``pkg/Type[3]``); default
+    values and comments are left out.
+    """
+    fields = []
     for line in definition.splitlines():
         line = line.split('#', 1)[0].strip()
         if not line:
@@ -89,18 +105,62 @@ def field_types(definition: str, package: str) -> list:
         tokens = line.split()
         if len(tokens) < 2 or '=' in tokens[1] or (len(tokens) > 2 and tokens[2].startswith('=')):
             continue  # a constant, NAME=value
-        base = re.sub(r'\[.*\]$', '', tokens[0])
-        base = re.sub(r'<=\d+$', '', base)
-        if base in PRIMITIVE_TYPES:
-            continue
-        if base == 'Header':
-            found.append('std_msgs/Header')
-        elif '/' in base:
-            dep_package, dep_name = split_type_name(base)
-            found.append(f'{dep_package}/{dep_name}')
-        else:
-            found.append(f'{package}/{base}')
+        match = re.match(r'^(.*?)((?:<=\d+)?(?:\[.*\])?)$', tokens[0])
+        base, suffix = match.group(1), match.group(2)
+        plain = re.sub(r'<=\d+$', '', base)
+        if plain not in PRIMITIVE_TYPES:
+            base = _qualified(plain, package)
+        fields.append((base + suffix, tokens[1]))
+    return fields
+
+
+def field_types(definition: str, package: str) -> list:
+    """Complex field types 'pkg/Type' of a .msg text, in order, constants skipped."""
+    found = []
+    for field_type, _ in definition_fields(definition, package):
+        base = re.sub(r'\[.*\]$', '', field_type)
+        if re.sub(r'<=\d+$', '', base) not in PRIMITIVE_TYPES:
+            found.append(base)
     return found
+
+
+def schema_sections(text: str, type_name: str) -> dict:
+    """Split a ``ros2msg`` schema into {'pkg/Type': fields} for the type and its dependencies."""
+    package, name = split_type_name(type_name)
+    sections = {}
+    parts = re.split(r'^=+[ \t]*$', text, flags=re.MULTILINE)
+    for index, part in enumerate(parts):
+        section_name, body = f'{package}/{name}', part
+        if index > 0:
+            header = re.match(r'\s*MSG:\s*(\S+)[^\n]*\n?', part)
+            if header is None:
+                continue
+            section_name = '/'.join(split_type_name(header.group(1)))
+            body = part[header.end():]
+        sections[section_name] = definition_fields(body, section_name.split('/')[0])
+    return sections
+
+
+def schema_difference(text: str, type_name: str):
+    """
+    Say how a log's ``ros2msg`` schema of ``type_name`` differs from the installed type.
+
+    Return None when every type both schemas describe has the same fields (names and
+    types, in order; comments, defaults and constants aside), else a short text naming
+    the first difference. UnknownMessageType when the type is not installed.
+    """
+    logged = schema_sections(text, type_name)
+    installed = schema_sections(ros2msg_schema(full_type_name(type_name)), type_name)
+    for section, fields in installed.items():
+        if section not in logged or logged[section] == fields:
+            continue
+        theirs = logged[section]
+        for position, (ours, other) in enumerate(zip(fields, theirs)):
+            if ours != other:
+                return (f'{section} field {position + 1} is {" ".join(other)} in the log, '
+                        f'{" ".join(ours)} installed')
+        return (f'{section} has {len(theirs)} fields in the log, {len(fields)} installed')
+    return None
 
 
 @functools.lru_cache(maxsize=None)
