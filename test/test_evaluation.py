@@ -398,8 +398,8 @@ def test_evaluate_command_prints_writes_json_figures_and_direct(simulated, capsy
     assert 'brier-minFDE_4' in text and 'NLL top-4 median' in text
     assert 'miss rate: argoverse' in text and 'NMS threshold 1 m' in text
     assert 'merge seeding nms' in text
-    assert f'{result["counts"]["agents"]} agent forecasts on {result["counts"]["tracks"]} tracks'\
-        in text
+    assert (f'{result["counts"]["agents"]} agent forecasts scored on '
+            f'{result["counts"]["tracks"]} tracks') in text
     assert 'direct-64' in text and 'not M=4' in text
     greedy = result['rows'][0]
     assert f'{greedy["min_fde"]["mean"]:.3f} [{greedy["min_fde"]["low"]:.2f}, ' in text
@@ -544,3 +544,110 @@ def test_the_ablation_spread_over_seeds(tmp_path):
     assert scenes['all']['greedy+EM']['brier_min_fde'] == pytest.approx(1.0)
     assert scenes['no head']['greedy']['ece'] == pytest.approx(0.055)
     assert '0.055' in format_ablation(scenes, 5)
+
+
+# --- bad ground truth and time steps: skipped, counted, named ------------------------------
+
+def _rewrite_log(source: str, target: str, tracks=None, forecasts=None) -> str:
+    """Copy a log, passing each decoded track and forecast message through a function."""
+    from wta_pruner.ros.log_data import FORECAST_TYPE, TRACK_TYPE
+    from wta_pruner.ros.mcap_log import LogReader, LogWriter
+    with LogWriter(target) as writer:
+        for index, (message, msg) in enumerate(LogReader(source).decoded()):
+            change = {TRACK_TYPE: tracks, FORECAST_TYPE: forecasts}.get(message.type_name)
+            if change is not None:
+                change(msg, index)
+            writer.write(message.topic, msg, message.log_time_ns, message.publish_time_ns)
+    return target
+
+
+def _run_command(arguments):
+    import contextlib
+    import io
+    from wta_pruner.cli.main import main
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(arguments)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_non_finite_ground_truth_is_skipped_and_counted(simulated):
+    from wta_pruner.cli.evaluate import evaluate_logs, format_evaluation
+
+    def quarter_nan(msg, index):  # a NaN coordinate for a quarter of the tracks
+        values = np.array(msg.positions, dtype=np.float32).reshape(-1, 2)
+        broken = [int(agent_id.rsplit('_', 1)[-1]) % 4 == 0 for agent_id in msg.agent_ids]
+        values[broken, index % 2] = np.nan
+        msg.positions = values.ravel().tolist()
+    log = _rewrite_log(simulated['log'], str(simulated['root'] / 'nan_tracks.mcap'),
+                       tracks=quarter_nan)
+    clean = evaluate_logs([simulated['log']], num_resamples=20)['counts']
+    result = evaluate_logs([log], num_resamples=20)
+    counts = result['counts']
+    assert counts['skipped_invalid_truth'] > 0
+    # Every agent read is scored or counted once; the table and the footer agree.
+    assert (counts['agents'] + counts['skipped_invalid_truth'] + counts['skipped_no_truth']
+            == counts['forecasts'] == clean['forecasts'])
+    assert {row['agents'] for row in result['rows']} == {counts['agents']}
+    text = format_evaluation(result)
+    assert f'{counts["agents"]} agent forecasts scored' in text
+    assert f'{counts["skipped_invalid_truth"]} with non-finite ground truth skipped' in text
+
+    def all_inf(msg, index):
+        msg.positions = [float('inf')] * len(msg.positions)
+    log = _rewrite_log(simulated['log'], str(simulated['root'] / 'inf_tracks.mcap'),
+                       tracks=all_inf)
+    with pytest.raises(ValueError, match='no agent forecasts with a ground-truth future .* '
+                       'with non-finite ground truth skipped'):
+        evaluate_logs([log], num_resamples=20)
+    for command, options in (('evaluate', []), ('wta-report', []),
+                             ('fit-em', ['--out', str(simulated['root'] / 'no_head')])):
+        code, _, err = _run_command([command, log] + options)
+        assert code == 2 and len(err.strip().splitlines()) == 1, (command, err)
+        assert 'non-finite ground truth' in err and 'must be finite' not in err, (command, err)
+
+
+@pytest.mark.parametrize('step_s', [-0.2, 0.0])
+def test_forecasts_whose_time_step_is_not_positive_are_refused_by_name(simulated, step_s):
+    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.ros.conversions import duration_from_ns
+
+    def every_other(msg, index):
+        for number, agent in enumerate(msg.agents):
+            if number % 2 == 0:
+                agent.time_step = duration_from_ns(int(step_s * 1e9))
+    log = _rewrite_log(simulated['log'], str(simulated['root'] / f'step_{step_s}.mcap'),
+                       forecasts=every_other)
+    counts = evaluate_logs([log], num_resamples=20)['counts']
+    clean = evaluate_logs([simulated['log']], num_resamples=20)['counts']
+    assert counts['skipped_reasons'] == {'invalid_time_step': counts['skipped_invalid']}
+    assert counts['skipped_invalid'] + counts['forecasts'] == clean['forecasts']
+
+    def every_one(msg, index):
+        for agent in msg.agents:
+            agent.time_step = duration_from_ns(int(step_s * 1e9))
+    log = _rewrite_log(simulated['log'], str(simulated['root'] / f'all_step_{step_s}.mcap'),
+                       forecasts=every_one)
+    for command, options in (('evaluate', []), ('wta-report', []),
+                             ('fit-em', ['--out', str(simulated['root'] / 'no_head')])):
+        code, _, err = _run_command([command, log] + options)
+        assert code == 2 and len(err.strip().splitlines()) == 1, (command, err)
+        assert 'that the node would reject (invalid_time_step ' in err, (command, err)
+        assert 'step_s' not in err, (command, err)
+
+
+def test_a_log_without_forecasts_is_a_one_line_error_in_every_scoring_command(simulated):
+    from wta_pruner.ros.log_data import FORECAST_TYPE, TRACK_TYPE
+    from wta_pruner.ros.mcap_log import LogWriter
+    empty = str(simulated['root'] / 'no_forecasts.mcap')
+    with LogWriter(empty) as writer:
+        writer.channel('/tracks', TRACK_TYPE)
+        writer.channel('/forecasts', FORECAST_TYPE)
+    for command, options in (('evaluate', []), ('wta-report', []),
+                             ('fit-em', ['--out', str(simulated['root'] / 'no_head')])):
+        code, out, err = _run_command([command, empty] + options)
+        assert code == 2, (command, out, err)
+        assert err.strip().splitlines() == [line for line in err.strip().splitlines()
+                                            if line.startswith(f'wta_pruner {command}: error: ')]
+        assert len(err.strip().splitlines()) == 1 and 'nan' not in out, (command, out, err)
+        assert '0 forecast messages' in err, (command, err)

@@ -23,8 +23,8 @@ import numpy as np
 from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
 from wta_pruner.ros.log_data import logs_with_truth
-from wta_pruner.workbench.evaluation import (expected_calibration_error, MISS_RATES,
-                                             reliability, TABLE_COLUMNS)
+from wta_pruner.workbench.evaluation import (describe_counts, expected_calibration_error,
+                                             MISS_RATES, reliability, TABLE_COLUMNS)
 from wta_pruner.workbench.scoring import (check_settings, Collected, EM_SUFFIX, MERGE_SEEDINGS,
                                           RANKS_SHOWN, score_batches, summarise)
 
@@ -129,11 +129,8 @@ def format_evaluation(result: dict) -> str:
         f'NLL in nats per trajectory, from the forecast covariances (isotropic '
         f'{settings["sigma_m"]:g} m where none); mass: weight of the kept modes ending '
         f'within 2 m of the truth',
-        f'{counts["agents"]} agent forecasts on {counts["tracks"]} tracks from '
-        f'{counts["logs"]} log(s), {counts["messages"]} messages; '
-        f'{counts["skipped_no_truth"]} forecasts without a ground-truth future skipped'
-        + (f', {counts["skipped_invalid"]} invalid ones (the node would reject them)'
-           if counts.get('skipped_invalid') else '') + '; '
+        f'{counts["agents"]} agent forecasts scored on {counts["tracks"]} tracks from '
+        f'{counts["logs"]} log(s); read {describe_counts(counts)}; '
         f'[{level} % bootstrap CI over tracks, {settings["bootstrap_resamples"]} resamples, '
         f'seed {settings["bootstrap_seed"]}]',
     ]

@@ -34,18 +34,19 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     from wta_pruner.ros.mcap_log import LogError
     from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, fit_head, head_data,
                                              parse_feature_set, split_by_track)
+    from wta_pruner.workbench.evaluation import describe_counts
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     counts = {}
-    try:
-        data, left_out = head_data(logs_with_truth(logs, counts=counts))
-    except ValueError:
-        raise LogError(f'no forecasts with ground truth in {", ".join(logs)}') from None
-    skipped = left_out + counts['skipped_no_truth'] + counts['skipped_invalid']
+    batches = list(logs_with_truth(logs, counts=counts))
+    if not batches:
+        raise LogError(f'no forecasts with ground truth in {", ".join(logs)} '
+                       f'({describe_counts(counts)})')
+    data, left_out = head_data(batches)
     train, val = split_by_track(data, val_fraction, seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
-          f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth, '
-          f'another K/T or invalid values)', file=out)
+          f'(K={num_modes}, T={num_steps}; {left_out} of another K, T or time step left '
+          f'out; read {describe_counts(counts)})', file=out)
     hidden = [hidden] if isinstance(hidden, int) else list(hidden)
     config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
                         hidden=hidden[0], sigma_m=sigma)

@@ -157,10 +157,13 @@ def forecast(args, out=sys.stdout) -> dict:
     return forecast_tracks(args.model, tracks, args.out, out, model)
 
 
-def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
+def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
+                       counts: Optional[dict] = None) -> dict:
     """Oracle, every method at M, redundancy and mass near the truth, from logs."""
     from wta_pruner.ros.log_data import logs_with_truth
-    return scoring.wta_report(logs_with_truth(paths), num_modes, nms_distance)
+    counts = {} if counts is None else counts
+    return scoring.wta_report(logs_with_truth(paths, counts=counts), num_modes, nms_distance,
+                              counts, ', '.join(paths))
 
 
 def format_wta_reports(reports: dict) -> str:
@@ -193,8 +196,11 @@ def format_wta_reports(reports: dict) -> str:
 
 def wta_report(args, out=sys.stdout) -> dict:
     """Print (and write as JSON) the WTA failure report of logs."""
-    report = wta_report_of_logs(args.logs, args.modes, args.nms_distance)
+    from wta_pruner.workbench.evaluation import describe_counts
+    counts = {}
+    report = wta_report_of_logs(args.logs, args.modes, args.nms_distance, counts)
     print(format_wta_reports({'logs': report}), file=out)
+    print(f'read {describe_counts(counts)}', file=out)
     if args.json:
         with open(args.json, 'w', encoding='utf-8') as stream:
             json.dump(report, stream, indent=2)

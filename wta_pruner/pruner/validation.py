@@ -28,13 +28,14 @@ PROCESSING_FAILED = 'processing_failed'
 RAGGED_PATHS = 'ragged_paths'
 NON_FINITE_OBJECT = 'non_finite_object'
 INVALID_EXISTENCE_PROBABILITY = 'invalid_existence_probability'
+INVALID_TIME_STEP = 'invalid_time_step'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
     INVALID_POSE, TOO_MANY_AGENTS, TOO_MANY_MODES, TOO_MANY_POINTS, HEAD_MISMATCH,
     NON_FINITE_OUTPUT, PROCESSING_FAILED, RAGGED_PATHS, NON_FINITE_OBJECT,
-    INVALID_EXISTENCE_PROBABILITY,
+    INVALID_EXISTENCE_PROBABILITY, INVALID_TIME_STEP,
 )
 
 # |x|, |y|, |z| of a current_pose: far beyond any map (UTM northings are < 1e7 m), near
@@ -42,6 +43,8 @@ REJECTION_REASONS = (
 MAX_POSE_COORDINATE_M = 1e8
 # A quaternion is homogeneous for the heading; only its finiteness and scale matter.
 MAX_QUATERNION_COMPONENT = 1e6
+# The longest time between two forecast steps taken as meant (forecasters step 0.1-1 s).
+MAX_TIME_STEP_S = 60.0
 
 REASON_TEXT = {
     ZERO_MODES: 'num_modes is 0',
@@ -64,6 +67,8 @@ REASON_TEXT = {
     NON_FINITE_OBJECT: 'a PredictedObject value carried through (pose, twist, z, '
                        'orientation, shape, probability) is not finite',
     INVALID_EXISTENCE_PROBABILITY: 'a PredictedObject existence_probability is not in [0, 1]',
+    INVALID_TIME_STEP: f'time_step is not > 0, not normalised (nanosec >= 1e9) or over '
+                       f'{MAX_TIME_STEP_S:g} s',
 }
 
 
@@ -80,6 +85,22 @@ def check_limits(index: int, num_modes: int, num_steps: int, max_agents: int,
         return TOO_MANY_MODES
     if num_modes * num_steps > max_mode_steps:
         return TOO_MANY_POINTS
+    return None
+
+
+def check_time_step(sec: int, nanosec: int) -> Optional[str]:
+    """
+    Return why a time step (a builtin_interfaces Duration's fields) is unusable, or None.
+
+    Step s of a forecast is at stamp + s * time_step: a step that is not positive would
+    put the future in the past or the present, one over :data:`MAX_TIME_STEP_S` is not a
+    forecaster's, and a nanosec field of a second or more is not a Duration at all.
+    """
+    if not 0 <= nanosec < 1_000_000_000:
+        return INVALID_TIME_STEP
+    step_ns = int(sec) * 1_000_000_000 + int(nanosec)
+    if not 0 < step_ns <= MAX_TIME_STEP_S * 1e9:
+        return INVALID_TIME_STEP
     return None
 
 

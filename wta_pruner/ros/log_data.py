@@ -13,17 +13,22 @@ from typing import Iterator, List, Optional
 
 import numpy as np
 
-from wta_pruner.pruner.validation import (check_forecast, check_sizes, INVALID_POSE, valid_poses,
-                                          valid_value_rows)
+from wta_pruner.pruner.pipeline import PruningConfig
+from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
+                                          check_time_step, DUPLICATE_AGENT_ID, INVALID_POSE,
+                                          valid_poses, valid_value_rows)
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
                                         stamp_to_ns)
+from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array, is_little_endian_cdr
 from wta_pruner.ros.mcap_log import LogError, LogReader
-from wta_pruner.workbench.evaluation import TruthBatch
+from wta_pruner.workbench.evaluation import TruthBatch, usable_truth
 from wta_pruner.workbench.tracks import TrackHistory
 
 FORECAST_TYPE = 'wta_pruner_msgs/msg/ForecastArray'
 TRACK_TYPE = 'wta_pruner_msgs/msg/AgentStateArray'
 DEFAULT_TRACK_TOPIC = '/tracks'
+# The node's per-message limits (its parameters' defaults), applied to logged forecasts.
+NODE_LIMITS = PruningConfig()
 
 
 def topics_of_type(reader: LogReader, type_name: str) -> list:
@@ -72,19 +77,32 @@ class ForecastBatch:
     agent_types: Optional[np.ndarray] = None  # (N,) AgentForecast constants
 
 
-def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBatch]:
+def forecast_batches(msg, rejected: Optional[Counter] = None,
+                     limits: PruningConfig = NODE_LIMITS) -> List[ForecastBatch]:
     """
     Split a ForecastArray into batches of agents with equal (M, T, time step, covs).
 
     Agents that the node would reject (the checks of :mod:`wta_pruner.pruner.validation`:
-    sizes, values, current_pose) are left out and counted by reason in ``rejected``.
+    the per-message limits of ``limits`` first, before any array is copied; a repeated
+    agent_id, the time step, sizes, values, current_pose) are left out and counted by
+    reason in ``rejected``.
     """
     rejected = Counter() if rejected is None else rejected
     groups = {}
-    for agent in msg.agents:
-        reason = check_sizes(agent.num_modes, agent.num_steps, float32_values(agent.positions),
-                             float32_values(agent.covariances),
-                             float32_values(agent.probabilities))
+    seen_ids = set()
+    for index, agent in enumerate(msg.agents):
+        reason = check_limits(index, agent.num_modes, agent.num_steps, limits.max_agents,
+                              limits.max_input_modes, limits.max_mode_steps)
+        if reason is None and agent.agent_id in seen_ids:
+            reason = DUPLICATE_AGENT_ID
+        seen_ids.add(agent.agent_id)
+        if reason is None:
+            reason = check_time_step(agent.time_step.sec, agent.time_step.nanosec)
+        if reason is None:
+            reason = check_sizes(agent.num_modes, agent.num_steps,
+                                 float32_values(agent.positions),
+                                 float32_values(agent.covariances),
+                                 float32_values(agent.probabilities))
         if reason is not None:
             rejected[reason] += 1
             continue
@@ -134,6 +152,26 @@ def read_forecasts(reader: LogReader, topic: Optional[str] = None) -> Iterator[t
     yield from reader.decoded([topic])
 
 
+def forecast_arrays(reader: LogReader, topic: Optional[str] = None) -> Iterator:
+    """
+    Yield the log's ForecastArrays as the node reads them: arrays are views of the bytes.
+
+    Little-endian CDR goes through :func:`~wta_pruner.ros.forecast_cdr.decode_forecast_array`
+    (nothing is copied before the limits are checked), anything else through rclpy.
+    """
+    topic = only_topic_of_type(reader, FORECAST_TYPE, topic)
+    for message in reader.messages([topic]):
+        if not is_little_endian_cdr(message.data):
+            yield message.decode()
+            continue
+        try:
+            yield decode_forecast_array(message.data)
+        except CdrError as error:
+            raise LogError(f'{reader.path}: message on {message.topic} at '
+                           f'{message.log_time_ns} ns does not decode as {message.type_name} '
+                           f'({error})') from None
+
+
 def batches_with_truth(reader: LogReader, tracks: Optional[TrackHistory] = None,
                        topic: Optional[str] = None, counts: Optional[dict] = None,
                        group: str = '') -> Iterator[TruthBatch]:
@@ -143,25 +181,35 @@ def batches_with_truth(reader: LogReader, tracks: Optional[TrackHistory] = None,
     The one log-evaluation reader: ForecastArrays of the log's forecast topic (or
     ``topic``) are split by :func:`forecast_batches` (agents the node would reject left
     out), and the ground truth comes from ``tracks``, by default the log's own track
-    topic. Agents without a valid future step are left out. ``counts`` (a dict) gets
-    ``messages``, ``forecasts`` (agents read), ``skipped_no_truth`` and
-    ``skipped_invalid`` added; track ids are ``f'{group}:{agent_id}'``.
+    topic. Agents without a valid future step are left out, and so are agents whose
+    truth is not finite where the track was observed. ``counts`` (a dict) gets
+    ``messages``, ``forecasts`` (agents with valid values), ``skipped_no_truth``,
+    ``skipped_invalid_truth``, ``skipped_invalid`` (what the node would reject) with
+    ``skipped_reasons`` ({reason: count}) and ``skipped_chunks`` (log chunks too large
+    to read) added; track ids are ``f'{group}:{agent_id}'``.
     """
+    chunks_before = reader.skipped_chunks
     tracks = load_tracks(reader) if tracks is None else tracks
     counts = {} if counts is None else counts
-    for key in ('messages', 'forecasts', 'skipped_no_truth', 'skipped_invalid'):
+    for key in ('messages', 'forecasts', 'skipped_no_truth', 'skipped_invalid_truth',
+                'skipped_invalid', 'skipped_chunks'):
         counts.setdefault(key, 0)
-    for _, msg in read_forecasts(reader, topic):
+    reasons = Counter(counts.get('skipped_reasons', {}))
+    for msg in forecast_arrays(reader, topic):
         counts['messages'] += 1
         invalid = Counter()
         batches = forecast_batches(msg, invalid)
         counts['skipped_invalid'] += sum(invalid.values())
+        reasons.update(invalid)
+        counts['skipped_reasons'] = dict(reasons)
         for batch in batches:
             truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
                                           batch.positions.shape[2])
-            keep = valid.any(axis=1)
+            has_truth = valid.any(axis=1)
+            keep = usable_truth(truth, valid)
             counts['forecasts'] += keep.size
-            counts['skipped_no_truth'] += int((~keep).sum())
+            counts['skipped_no_truth'] += int((~has_truth).sum())
+            counts['skipped_invalid_truth'] += int((has_truth & ~keep).sum())
             if not keep.any():
                 continue
             ids = [agent_id for agent_id, kept in zip(batch.agent_ids, keep) if kept]
@@ -173,6 +221,8 @@ def batches_with_truth(reader: LogReader, tracks: Optional[TrackHistory] = None,
                 current=batch.current[keep], headings=batch.headings[keep],
                 truth=truth[keep], valid=valid[keep], tracks=tracks,
                 agent_types=None if batch.agent_types is None else batch.agent_types[keep])
+    counts['skipped_reasons'] = dict(reasons)
+    counts['skipped_chunks'] += reader.skipped_chunks - chunks_before
 
 
 def logs_with_truth(paths, topic: Optional[str] = None, counts: Optional[dict] = None,

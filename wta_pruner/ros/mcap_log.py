@@ -5,19 +5,30 @@ rosbag2-style MCAP logs: profile ros2, ros2msg schemas, CDR messages, QoS metada
 installed .msg files, see :mod:`wta_pruner.ros.schemas`); :class:`LogReader` reads such
 files, from us or from rosbag2, and turns every malformed or truncated file into one
 :class:`LogError` with a one-line message.
+
+A chunk is decompressed only up to :data:`MAX_CHUNK_BYTES` (what it declares, and
+no further whatever its compressed stream holds): a larger chunk is skipped and counted
+(:attr:`LogReader.skipped_chunks`), so a small file cannot make a tool hold gigabytes.
 """
 
 from dataclasses import dataclass
+import heapq
+import io
 import os
 from typing import Iterable, Iterator, Optional
 
 from mcap.reader import make_reader
+from mcap.records import Chunk, Message
+from mcap.stream_reader import breakup_chunk, StreamReader
 from mcap.writer import CompressionType, Writer
 from rclpy.serialization import deserialize_message, serialize_message
 
 from wta_pruner.ros import schemas
 
 LIBRARY = 'wta_pruner'
+# Decompressed bytes of one chunk: above the largest message the node accepts (256
+# agents of K = T = 128 with covariances, 84 MB), far above a rosbag2 chunk (768 KiB).
+MAX_CHUNK_BYTES = 128 << 20
 # A duration that rosbag2 (Jazzy) writes for "infinite".
 _INFINITE = {'sec': 9223372036, 'nsec': 854775807}
 
@@ -45,6 +56,28 @@ def qos_profiles_yaml(reliable: bool = True, depth: int = 1, transient_local: bo
         + '  liveliness: automatic\n' + duration('liveliness_lease_duration')
         + '  avoid_ros_namespace_conventions: false\n'
     )
+
+
+def _bounded_decompress(chunk: Chunk) -> bytes:
+    """Decompress a chunk's data, never to more than one byte past what it declares."""
+    limit = chunk.uncompressed_size + 1
+    if chunk.compression == 'zstd':
+        import zstandard
+        with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data)) as source:
+            parts, size = [], 0
+            while size < limit:
+                part = source.read(min(limit - size, 1 << 20))
+                if not part:
+                    break
+                parts.append(part)
+                size += len(part)
+        return b''.join(parts)
+    if chunk.compression == 'lz4':
+        import lz4.frame
+        return lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=limit)
+    if chunk.compression == '':
+        return chunk.data
+    raise ValueError(f'unknown chunk compression {chunk.compression!r}')
 
 
 @dataclass(frozen=True)
@@ -137,6 +170,7 @@ class LogReader:
 
     def __init__(self, path: str) -> None:
         self.path = path
+        self._skipped = {}  # chunks over MAX_CHUNK_BYTES left out of messages(): size by key
         if not os.path.isfile(path):
             raise LogError(f'{path}: {self._not_a_file(path)}')
         try:
@@ -153,6 +187,7 @@ class LogReader:
         self.profile = header.profile
 
     def _read_summary(self, summary) -> None:
+        self._summary = summary
         self._channels = {}
         self._schema_differences = {}
         for channel in summary.channels.values():
@@ -213,17 +248,84 @@ class LogReader:
                 raise LogError(f'{self.path}: topic {topic} was written with other fields than '
                                f'the installed {self._channels[topic]} '
                                f'({self._schema_differences[topic]})')
+        summary = self._summary
+        channels = {channel_id: channel.topic for channel_id, channel in summary.channels.items()
+                    if channel.topic in self._channels
+                    and (wanted is None or channel.topic in wanted)}
         try:
             with open(self.path, 'rb') as stream:
-                reader = make_reader(stream)
-                for schema, channel, message in reader.iter_messages(
-                        topics=None if wanted is None else sorted(wanted), log_time_order=True):
-                    if channel.topic not in self._channels:
-                        continue
-                    yield LogMessage(channel.topic, self._channels[channel.topic], message.data,
+                records = (self._indexed_messages(stream, channels) if summary.chunk_indexes
+                           else self._linear_messages(stream, channels))
+                for message in records:
+                    topic = channels[message.channel_id]
+                    yield LogMessage(topic, self._channels[topic], message.data,
                                      message.log_time, message.publish_time)
         except _PARSE_ERRORS as error:
             raise LogError(f'{self.path}: corrupt MCAP data ({self._describe(error)})') from None
+
+    def _indexed_messages(self, stream, channels: dict) -> Iterator[Message]:
+        """Yield messages of ``channels`` in log-time order, chunk by chunk via the index."""
+        # As the mcap reader orders them: a chunk is opened when its first log time comes
+        # up; ties go by chunk offset, then by place in the chunk.
+        queue = []
+        for index in self._summary.chunk_indexes:
+            if index.message_index_offsets and not set(index.message_index_offsets) & set(
+                    channels):
+                continue  # the index says none of the wanted channels is in it
+            queue.append((index.message_start_time, index.chunk_start_offset, -1, index))
+        heapq.heapify(queue)
+        while queue:
+            log_time, offset, position, item = heapq.heappop(queue)
+            if position >= 0:
+                yield item
+                continue
+            if item.uncompressed_size > MAX_CHUNK_BYTES:
+                self._skip_chunk(offset, item.uncompressed_size)
+                continue
+            stream.seek(item.chunk_start_offset)
+            chunk = next(StreamReader(stream, skip_magic=True, emit_chunks=True).records)
+            if not isinstance(chunk, Chunk):
+                raise ValueError(f'the index points at a {type(chunk).__name__}, not a chunk')
+            for position, record in enumerate(self._chunk_records(chunk, offset)):
+                if isinstance(record, Message) and record.channel_id in channels:
+                    heapq.heappush(queue, (record.log_time, offset, position, record))
+
+    def _linear_messages(self, stream, channels: dict) -> Iterator[Message]:
+        """Yield messages of ``channels`` of a file without a chunk index, by log time."""
+        found = []
+        for number, record in enumerate(StreamReader(stream, emit_chunks=True).records):
+            inner = ([record] if not isinstance(record, Chunk)
+                     else self._chunk_records(record, ('record', number)))
+            found += [r for r in inner if isinstance(r, Message) and r.channel_id in channels]
+        found.sort(key=lambda message: message.log_time)
+        yield from found
+
+    @property
+    def skipped_chunks(self) -> int:
+        """Count the chunks (each once) that reading left out: over MAX_CHUNK_BYTES."""
+        return len(self._skipped)
+
+    @property
+    def skipped_chunk_bytes(self) -> int:
+        """Return the decompressed bytes those chunks declare."""
+        return sum(self._skipped.values())
+
+    def _skip_chunk(self, key, size: int) -> None:
+        self._skipped[key] = size
+
+    def _chunk_records(self, chunk: Chunk, key) -> list:
+        """Return a chunk's records, decompressed to at most MAX_CHUNK_BYTES; [] if larger."""
+        if chunk.uncompressed_size > MAX_CHUNK_BYTES:
+            self._skip_chunk(key, chunk.uncompressed_size)
+            return []
+        data = _bounded_decompress(chunk)
+        if len(data) != chunk.uncompressed_size:
+            raise ValueError(f'a chunk declares {chunk.uncompressed_size} bytes and holds '
+                             f'{"more" if len(data) > chunk.uncompressed_size else len(data)}')
+        return breakup_chunk(Chunk(compression='', data=data,
+                                   message_start_time=chunk.message_start_time,
+                                   message_end_time=chunk.message_end_time,
+                                   uncompressed_crc=0, uncompressed_size=len(data)))
 
     def decoded(self, topics: Optional[Iterable[str]] = None) -> Iterator[tuple]:
         """Yield (LogMessage, decoded ROS message) pairs in log-time order."""

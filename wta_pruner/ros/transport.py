@@ -18,7 +18,8 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from wta_pruner.ros import schemas
-from wta_pruner.ros.mcap_log import LogError, LogReader, LogWriter, qos_profiles_yaml
+from wta_pruner.ros.mcap_log import (LogError, LogReader, LogWriter, MAX_CHUNK_BYTES,
+                                     qos_profiles_yaml)
 
 
 DEFAULT_MAX_GAP_S = 5.0  # log time between two messages played at most as this (at rate 1)
@@ -52,6 +53,7 @@ class PlaybackReport:
     gaps_cut: int = 0  # gaps in log time played shorter, as max_gap_s
     log_time_cut_s: float = 0.0  # log time those cuts left out
     stopped: bool = False  # stopped before the end of the log
+    skipped_chunks: int = 0  # log chunks too large to decompress (mcap_log.MAX_CHUNK_BYTES)
 
     def lines(self) -> list:
         """Human-readable summary, one line per topic."""
@@ -61,6 +63,9 @@ class PlaybackReport:
         if self.gaps_cut:
             rows.append(f'cut {self.gaps_cut} gaps in log time, {self.log_time_cut_s:.3f} s '
                         'of log time left out')
+        if self.skipped_chunks:
+            rows.append(f'skipped {self.skipped_chunks} log chunks larger than '
+                        f'{MAX_CHUNK_BYTES >> 20} MiB decompressed')
         if self.stopped:
             rows.append('stopped before the end of the log')
         return rows
@@ -150,6 +155,7 @@ class LogPlayer:
             publisher.publish(message.data)
             report.sent[publisher.topic_name] += 1
         report.duration_s = time.monotonic() - started
+        report.skipped_chunks = self._reader.skipped_chunks
         return report
 
 

@@ -107,6 +107,42 @@ class TruthBatch:
                             self.current, self.truth, self.valid)
 
 
+def usable_truth(truth: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """
+    Return which agents (N,) have ground truth to be scored against.
+
+    At least one valid step, and a finite (x, y) at every valid step: a NaN or an
+    infinity where the track was observed is a broken track, not a miss, and the whole
+    forecast is left out rather than scored on the steps that remain.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    finite = np.isfinite(truth).all(axis=-1) | ~valid
+    return valid.any(axis=1) & finite.all(axis=1)
+
+
+def describe_counts(counts: dict) -> str:
+    """
+    Say what a log reader read and left out, from the ``counts`` it filled.
+
+    The keys are those of :func:`wta_pruner.ros.log_data.batches_with_truth`; missing
+    ones count as 0.
+    """
+    parts = [f'{counts.get("messages", 0)} forecast messages, '
+             f'{counts.get("forecasts", 0)} agent forecasts with valid values']
+    skipped = [(counts.get('skipped_no_truth', 0), 'without a ground-truth future'),
+               (counts.get('skipped_invalid_truth', 0), 'with non-finite ground truth')]
+    reasons = counts.get('skipped_reasons') or {}
+    if counts.get('skipped_invalid', 0):
+        listed = ', '.join(f'{reason} {count}' for reason, count in sorted(reasons.items()))
+        skipped.append((counts['skipped_invalid'], 'that the node would reject'
+                        + (f' ({listed})' if listed else '')))
+    if counts.get('skipped_chunks', 0):
+        skipped.append((counts['skipped_chunks'], 'log chunks too large to decompress '
+                        '(messages unknown)'))
+    parts += [f'{number} {what} skipped' for number, what in skipped if number]
+    return '; '.join(parts)
+
+
 def last_valid_step(valid: np.ndarray) -> tuple:
     """Return each agent's last valid step index (N,) and whether it has one (N,)."""
     valid = np.asarray(valid, dtype=bool)

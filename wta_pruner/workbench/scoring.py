@@ -29,7 +29,8 @@ from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.workbench.evaluation import (agent_metrics, CALIBRATION_BINS,
                                              calibration_counts, check_miss_rate, COLUMN_KEYS,
-                                             ece_ci, evaluate, MISS_RATE_DEFINITIONS,
+                                             describe_counts, ece_ci, evaluate,
+                                             MISS_RATE_DEFINITIONS,
                                              reliability, table_row, truth_headings,
                                              TruthBatch, wta_diagnostics)
 
@@ -218,8 +219,7 @@ def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
                                          batch.stamp_ns, headings)
     if counts['agents'] == 0:
         raise ValueError(f'no agent forecasts with a ground-truth future in '
-                         f'{source} ({counts.get("messages", 0)} forecast messages, '
-                         f'{counts.get("forecasts", 0)} agent forecasts)')
+                         f'{source} ({describe_counts(counts)})')
     counts['tracks'] = len(groups_seen)
     if head is not None:
         for problem, number in head_problems.items():
@@ -315,12 +315,14 @@ def _mean(values) -> float:
 
 
 def wta_report(batches: Iterable[TruthBatch], num_modes: int = 5,
-               nms_distance: float = 1.0) -> dict:
+               nms_distance: float = 1.0, counts: Optional[dict] = None,
+               source: str = 'the input') -> dict:
     """
     Measure the WTA failure: the K modes (oracle) and every method at M, per mean.
 
     Also how many of the K modes end within 1 m of a higher-weighted one (redundancy)
-    and the weight of the modes ending within 2 m of the truth.
+    and the weight of the modes ending within 2 m of the truth. ``counts``: the dict
+    the batches' reader fills, for the error. ValueError when there is no batch.
     """
     rows = {name: {'min_ade': [], 'min_fde': [], 'brier_min_fde': [], 'miss': []}
             for name in ('oracle',) + registry.names()}
@@ -342,6 +344,9 @@ def wta_report(batches: Iterable[TruthBatch], num_modes: int = 5,
         diagnostics = wta_diagnostics(positions, weights, truth, valid)
         redundant.append(diagnostics['redundant_modes'])
         mass.append(diagnostics['mass_near_truth'])
+    if agents == 0:
+        raise ValueError(f'no agent forecasts with a ground-truth future in {source}'
+                         + (f' ({describe_counts(counts)})' if counts is not None else ''))
     report = {'agents': agents, 'modes_kept': num_modes, 'nms_distance_m': nms_distance,
               'redundant_modes_within_1m': _mean(redundant),
               'weight_mass_within_2m_of_truth': _mean(mass)}
