@@ -12,6 +12,9 @@ ROSDEP_KEYS = {
     'matplotlib': 'python3-matplotlib',
     'mcap': 'mcap-ros2-support', 'mcap_ros2': 'mcap-ros2-support', 'yaml': 'python3-yaml',
     'pytest': 'python3-pytest', 'hypothesis': 'python3-hypothesis',
+    # mcap requires both (its chunk compressions); the log reader decompresses chunks with
+    # them itself, to bound the size. rosdep has no key of their own.
+    'zstandard': 'mcap-ros2-support', 'lz4': 'mcap-ros2-support',
 }
 OWN = {'wta_pruner'}
 

@@ -17,6 +17,12 @@ from wta_pruner.workbench.simulation import SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 BOMB_STEPS = 33_554_432  # K = 1: 268 MB of positions, a few KB of zstd
+# Run a command from a small process and write its peak resident memory (KB) to a file: a
+# child forked straight from pytest would count pytest's own pages as its peak.
+MEASURE = ('import os, subprocess, sys; child = subprocess.Popen(sys.argv[2:]); '
+           '_, status, usage = os.wait4(child.pid, 0); '
+           'open(sys.argv[1], "w").write(str(usage.ru_maxrss)); '
+           'sys.exit(os.waitstatus_to_exitcode(status))')
 
 
 @pytest.fixture(scope='module')
@@ -66,17 +72,15 @@ def test_a_log_without_a_chunk_index_is_read_and_bounded_the_same(tmp_path, simu
     ('replay', ['--rate', '100'], 'skipped 1 log chunks larger than 128 MiB decompressed'),
 ])
 def test_every_tool_skips_a_chunk_bomb_and_says_so(bomb_log, tmp_path, installed_executable,
-                                                   ros_domain, command, options, says):
-    with open(tmp_path / 'out.txt', 'w+') as out, open(tmp_path / 'err.txt', 'w+') as err:
-        process = subprocess.Popen(
-            [installed_executable('wta_pruner'), command, bomb_log]
-            + [o.format(tmp=tmp_path) for o in options], stdout=out, stderr=err)
-        _, status, usage = os.wait4(process.pid, 0)
-        process.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        err.seek(0)
-        text, errors = out.read(), err.read()
-    peak_mb = usage.ru_maxrss / 1024
+                                                   python_executable, ros_domain, command,
+                                                   options, says):
+    peak_file = tmp_path / 'peak_kb'
+    process = subprocess.run(
+        [python_executable, '-c', MEASURE, str(peak_file), installed_executable('wta_pruner'),
+         command, bomb_log] + [o.format(tmp=tmp_path) for o in options],
+        capture_output=True, text=True, timeout=600)
+    text, errors = process.stdout, process.stderr
+    peak_mb = int(peak_file.read_text()) / 1024
     print(f'{command} on a {os.path.getsize(bomb_log)} B log holding a 268 MB chunk: peak '
           f'{peak_mb:.0f} MB resident')
     assert process.returncode == 0, errors
