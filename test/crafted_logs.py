@@ -18,37 +18,47 @@ import zstandard
 ZEROS = bytes(1 << 20)
 
 
+class CdrBytes:
+    """Little-endian CDR written field by field, for layouts no installed type has."""
+
+    def __init__(self) -> None:
+        self.data = bytearray(b'\x00\x01\x00\x00')
+
+    def align(self, alignment: int) -> None:
+        """Pad to ``alignment``, counted from after the encapsulation header."""
+        self.data.extend(b'\x00' * (-(len(self.data) - 4) % alignment))
+
+    def pack(self, layout: str, *values, alignment: int = 1) -> None:
+        """Append the values packed little-endian by a struct layout, after aligning."""
+        self.align(alignment)
+        self.data.extend(struct.pack('<' + layout, *values))
+
+    def string(self, text: str) -> None:
+        """Append a string: its length with the NUL, the bytes, the NUL."""
+        encoded = text.encode() + b'\x00'
+        self.pack('I', len(encoded), alignment=4)
+        self.data.extend(encoded)
+
+
 def bomb_forecast_prefix_and_suffix(num_steps: int, stamp_s: int = 0) -> tuple:
     """
     Return the CDR of a ForecastArray of one K = 1 agent around its 8 * T zero bytes.
 
     The message is prefix + num_steps * 8 zero bytes + suffix, little-endian CDR.
     """
-    out = bytearray(b'\x00\x01\x00\x00')
-
-    def align(n):
-        out.extend(b'\x00' * (-(len(out) - 4) % n))
-
-    def string(text):
-        align(4)
-        data = text.encode() + b'\x00'
-        out.extend(struct.pack('<I', len(data)) + data)
-    out.extend(struct.pack('<iI', stamp_s, 0))
-    string('map')
-    align(4)
-    out.extend(struct.pack('<I', 1))
-    string('bomb')
-    out.extend(b'\x01')  # agent_type
-    align(8)
-    out.extend(struct.pack('<7d', 0, 0, 0, 0, 0, 0, 1))
-    align(4)
-    out.extend(struct.pack('<IIiI', 1, num_steps, 0, 200_000_000))
-    out.extend(struct.pack('<I', 2 * num_steps))  # positions: 2T floats of zeros follow
-    suffix = bytearray()
-    suffix.extend(struct.pack('<I', 0))  # covariances
-    suffix.extend(struct.pack('<If', 1, 1.0))  # probabilities
-    suffix.extend(struct.pack('<I', 1) + b'\x00')  # selection ''
-    return bytes(out), bytes(suffix)
+    out = CdrBytes()
+    out.pack('iI', stamp_s, 0, alignment=4)
+    out.string('map')
+    out.pack('I', 1, alignment=4)
+    out.string('bomb')
+    out.pack('B', 1)  # agent_type
+    out.pack('7d', 0, 0, 0, 0, 0, 0, 1, alignment=8)
+    out.pack('IIiI', 1, num_steps, 0, 200_000_000, alignment=4)
+    out.pack('I', 2 * num_steps)  # positions: 2T floats of zeros follow
+    suffix = struct.pack('<I', 0)  # covariances
+    suffix += struct.pack('<If', 1, 1.0)  # probabilities
+    suffix += struct.pack('<I', 1) + b'\x00'  # selection ''
+    return bytes(out.data), suffix
 
 
 def _message_record(channel_id: int, sequence: int, log_time: int, data: bytes) -> bytes:

@@ -153,32 +153,20 @@ def test_unknown_topic_is_a_clear_error(small_log):
 
 def _tracks_cdr_with_float64_positions(stamp_s: int, ids, xy) -> bytes:
     """Write AgentStateArray bytes as a version with float64 positions would."""
-    import struct
-    out = bytearray(b'\x00\x01\x00\x00')
-
-    def align(n):
-        out.extend(b'\x00' * (-(len(out) - 4) % n))
-
-    def string(text):
-        align(4)
-        data = text.encode() + b'\x00'
-        out.extend(struct.pack('<I', len(data)) + data)
-    out.extend(struct.pack('<iI', stamp_s, 0))
-    string('map')
-    align(4)
-    out.extend(struct.pack('<I', len(ids)))
+    from crafted_logs import CdrBytes
+    out = CdrBytes()
+    out.pack('iI', stamp_s, 0, alignment=4)
+    out.string('map')
+    out.pack('I', len(ids), alignment=4)
     for agent_id in ids:
-        string(agent_id)
-    align(4)
-    out.extend(struct.pack('<I', len(ids)) + bytes(len(ids)))
-    align(4)
-    out.extend(struct.pack('<I', len(xy)))
-    align(8)
-    out.extend(struct.pack(f'<{len(xy)}d', *xy))
+        out.string(agent_id)
+    out.pack('I', len(ids), alignment=4)
+    out.pack(f'{len(ids)}B', *([0] * len(ids)))
+    out.pack('I', len(xy), alignment=4)
+    out.pack(f'{len(xy)}d', *xy, alignment=8)
     for _ in range(2):  # no velocities, no headings
-        align(4)
-        out.extend(struct.pack('<I', 0))
-    return bytes(out)
+        out.pack('I', 0, alignment=4)
+    return bytes(out.data)
 
 
 def test_a_log_written_with_other_fields_is_refused_in_one_line(tmp_path, installed_executable,
