@@ -29,13 +29,14 @@ RAGGED_PATHS = 'ragged_paths'
 NON_FINITE_OBJECT = 'non_finite_object'
 INVALID_TIME_STEP = 'invalid_time_step'
 AGENT_ID_TOO_LONG = 'agent_id_too_long'
+INVALID_EXISTENCE_PROBABILITY = 'invalid_existence_probability'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
     NON_FINITE_POSITIONS, INVALID_COVARIANCES, INVALID_PROBABILITIES, DUPLICATE_AGENT_ID,
     INVALID_POSE, TOO_MANY_AGENTS, TOO_MANY_MODES, TOO_MANY_POINTS, HEAD_MISMATCH,
     NON_FINITE_OUTPUT, PROCESSING_FAILED, RAGGED_PATHS, NON_FINITE_OBJECT, INVALID_TIME_STEP,
-    AGENT_ID_TOO_LONG,
+    AGENT_ID_TOO_LONG, INVALID_EXISTENCE_PROBABILITY,
 )
 
 # A forecast's time step: positive, at most this (forecasters step 0.05 s to 1 s), and a
@@ -51,7 +52,6 @@ MAX_FRAME_ID_BYTES = 256
 MAX_POSE_COORDINATE_M = 1e8
 # A quaternion is homogeneous for the heading; only its finiteness and scale matter.
 MAX_QUATERNION_COMPONENT = 1e6
-
 REASON_TEXT = {
     ZERO_MODES: 'num_modes is 0',
     ZERO_STEPS: 'num_steps is 0',
@@ -75,6 +75,7 @@ REASON_TEXT = {
     INVALID_TIME_STEP: f'time_step is not positive, not normalised (nanosec >= 1e9) or '
                        f'beyond {MAX_TIME_STEP_S:g} s',
     AGENT_ID_TOO_LONG: f'agent_id is longer than {MAX_AGENT_ID_BYTES} bytes',
+    INVALID_EXISTENCE_PROBABILITY: 'a PredictedObject existence_probability is not in [0, 1]',
 }
 
 
@@ -109,6 +110,31 @@ def check_limits(index: int, num_modes: int, num_steps: int, max_agents: int,
     if num_modes * num_steps > max_mode_steps:
         return TOO_MANY_POINTS
     return None
+
+
+def check_time_step(sec: int, nanosec: int) -> Optional[str]:
+    """
+    Return why a time step (a builtin_interfaces Duration's fields) is unusable, or None.
+
+    Step s of a forecast is at stamp + s * time_step: a step that is not positive would
+    put the future in the past or the present, one over :data:`MAX_TIME_STEP_S` is not a
+    forecaster's, and a nanosec field of a second or more is not a Duration at all.
+    """
+    return None if valid_time_steps(time_step_seconds(sec, nanosec)) else INVALID_TIME_STEP
+
+
+def valid_existence_probabilities(values) -> np.ndarray:
+    """
+    Return which existence probabilities are usable: bool, the shape of ``values``.
+
+    ``values`` is one PredictedObject's ``existence_probability`` or an array of them.
+    It is carried through to planners as it is, so it must be a probability:
+    0 <= p <= 1 (NaN fails). An object where this is false is rejected with
+    :data:`INVALID_EXISTENCE_PROBABILITY`.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid='ignore'):
+        return (values >= 0.0) & (values <= 1.0)
 
 
 def valid_poses(poses: np.ndarray) -> np.ndarray:

@@ -24,13 +24,11 @@ from wta_pruner.pruner.em_head import EmHead, head_features, HeadConfig
 from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp
-from wta_pruner.workbench.em import clustered, entropy, posterior, trajectory_log_likelihood
+from wta_pruner.workbench.em import (clustered, DEFAULT_TEMPERATURES, entropy, posterior,
+                                     TARGETS, trajectory_log_likelihood)
 from wta_pruner.workbench.evaluation import evaluate
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
-
-DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
-TARGETS = ('posterior', 'clustered')
 
 
 @dataclass
