@@ -154,16 +154,19 @@ def test_unknown_topic_is_a_clear_error(small_log):
         list(LogReader(small_log).messages(['/nope']))
 
 
-def _write_with_schema(path, topic, type_name, schema_text, data):
+def _write_with_schema(path, topic, type_name, schema_text, data, *more):
+    """Write one message per channel, each (topic, type, schema text, data)."""
     from mcap.writer import Writer
     with open(path, 'wb') as stream:
         writer = Writer(stream)
         writer.start(profile='ros2', library='test')
-        schema = writer.register_schema(name=type_name, encoding='ros2msg',
-                                        data=schema_text.encode('utf-8'))
-        channel = writer.register_channel(topic=topic, message_encoding='cdr',
-                                          schema_id=schema)
-        writer.add_message(channel_id=channel, log_time=1, publish_time=1, data=data)
+        channels = ((topic, type_name, schema_text, data),) + more
+        for topic, type_name, schema_text, data in channels:
+            schema = writer.register_schema(name=type_name, encoding='ros2msg',
+                                            data=schema_text.encode('utf-8'))
+            channel = writer.register_channel(topic=topic, message_encoding='cdr',
+                                              schema_id=schema)
+            writer.add_message(channel_id=channel, log_time=1, publish_time=1, data=data)
         writer.finish()
 
 
@@ -183,8 +186,13 @@ def test_a_log_of_the_old_layout_is_one_line_that_says_so(tmp_path):
     assert commented != current
     _write_with_schema(path, '/forecasts', name, commented, serialize_message(ForecastArray()))
     assert len(list(LogReader(str(path)).messages())) == 1
-    # Through a command: one line on stderr, exit status 2.
-    _write_with_schema(path, '/forecasts', name, old, serialize_message(ForecastArray()))
+    # Through a command, on a log of both old types: one line on stderr, exit status 2.
+    track_type = 'wta_pruner_msgs/msg/AgentStateArray'
+    old_tracks = schemas.ros2msg_schema(track_type).replace('float64[] positions',
+                                                            'float32[] positions')
+    _write_with_schema(path, '/forecasts', name, old, serialize_message(ForecastArray()),
+                       ('/tracks', track_type, old_tracks,
+                        serialize_message(AgentStateArray())))
     result = subprocess.run(['wta_pruner', 'wta-report', str(path)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
@@ -245,7 +253,8 @@ def test_a_log_written_with_other_fields_is_refused_in_one_line(tmp_path, instal
                                publish_time=second * 10**9, data=data)
         writer.finish()
     with pytest.raises(LogError, match='topic /tracks was written with other fields than the '
-                       'installed wta_pruner_msgs/msg/AgentStateArray .*field 4 is float32.*old layout'):
+                       'installed wta_pruner_msgs/msg/AgentStateArray .*field 4 is float32'
+                       '.*old layout'):
         load_tracks(LogReader(str(path)))
     result = subprocess.run([installed_executable('wta_pruner'), 'wta-report', str(path)],
                             capture_output=True, text=True, timeout=120)
