@@ -209,15 +209,19 @@ def test_ragged_paths_differing_time_steps_and_non_finite_values_are_rejected_by
     msg.objects[4].kinematics.initial_twist_with_covariance.covariance[7] = float('inf')
     paths[5][1].path[0].orientation.w = float('-inf')
     paths[6][1].path[3].position.x = float('nan')  # the pipeline's own check
+    for existence in (-7.0, 3e38, float('nan')):  # published as it came: a probability
+        msg.objects.append(random_object(rng, num_paths=3, num_steps=4))
+        msg.objects[-1].existence_probability = existence
     decoded = decode_predicted_objects(serialize_message(msg))
     assert decoded.rejections == [None, 'ragged_paths', 'inconsistent_time_steps',
                                   'non_finite_object', 'non_finite_object',
-                                  'non_finite_object', None]
+                                  'non_finite_object', None] + [
+                                      'invalid_existence_probability'] * 3
     assert decoded.positions[1].size == decoded.positions[2].size == 0  # never read
     result = prune_forecast_array(decoded, PruningConfig(num_modes=2), output=AutowareOutput())
     assert [reason for _, reason in result.rejections] == [
         'ragged_paths', 'inconsistent_time_steps', 'non_finite_object', 'non_finite_object',
-        'non_finite_object', 'non_finite_positions']
+        'non_finite_object', 'non_finite_positions'] + ['invalid_existence_probability'] * 3
     out = deserialize_message(result.output.data, PredictedObjects)
     assert [o.object_id for o in out.objects] == [msg.objects[0].object_id]
 
@@ -407,6 +411,8 @@ def reference_rejection(index, obj, limits) -> object:
         return 'ragged_paths'
     if any(path.time_step != paths[0].time_step for path in paths):
         return 'inconsistent_time_steps'
+    if not 0.0 <= obj.existence_probability <= 1.0:
+        return 'invalid_existence_probability'
     kinematics = obj.kinematics
     twist = kinematics.initial_twist_with_covariance
     accel = kinematics.initial_acceleration_with_covariance
@@ -482,11 +488,14 @@ def test_random_legal_objects_get_the_reasons_of_a_per_pose_reference():
                         str(rng.choice(['x', 'y', 'z'])), float(rng.choice([np.nan, np.inf])))
             elif kind == 3:
                 obj.shape.dimensions.y = float('nan')
+            elif kind == 4:
+                obj.existence_probability = float(rng.choice([-1e-3, 1.5, np.nan, 1.0]))
         decoded = decode_predicted_objects(serialize_message(msg), limits)
         assert same_objects(decoded, float32_exact(msg), limits)
         reasons.update(decoded.rejections)
     assert reasons >= {None, 'too_many_agents', 'too_many_modes', 'too_many_points',
-                       'ragged_paths', 'inconsistent_time_steps', 'non_finite_object'}
+                       'ragged_paths', 'inconsistent_time_steps', 'non_finite_object',
+                       'invalid_existence_probability'}
 
 
 # Through the node: bytes in, bytes out.

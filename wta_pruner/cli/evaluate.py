@@ -23,8 +23,8 @@ import numpy as np
 from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
 from wta_pruner.ros.log_data import logs_with_truth
-from wta_pruner.workbench.evaluation import (expected_calibration_error, MISS_RATES,
-                                             reliability, TABLE_COLUMNS)
+from wta_pruner.workbench.evaluation import (describe_counts, expected_calibration_error,
+                                             MISS_RATES, reliability, TABLE_COLUMNS)
 from wta_pruner.workbench.scoring import (check_settings, Collected, EM_SUFFIX, MERGE_SEEDINGS,
                                           RANKS_SHOWN, score_batches, summarise)
 
@@ -38,7 +38,7 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     """
     Read the logs and score every selection per agent (:func:`score_batches`).
 
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a
+    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a
     head folder. ValueError for invalid settings or logs without any forecast that has
     ground truth; :class:`wta_pruner.ros.mcap_log.LogError` for unreadable logs.
     """
@@ -73,7 +73,7 @@ def evaluate_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     """
     Score greedy, NMS and merging (and +EM, direct-M) at M modes on logs; return the rows.
 
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a head
+    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a head
     folder. ``direct_paths``: logs of a model trained for M modes. The result has
     ``rows`` (one dict per method: ``method``, ``agents``, ``tracks``, {mean, low, high}
     per column of :data:`wta_pruner.workbench.evaluation.COLUMN_KEYS`, ``nll_median``,
@@ -129,11 +129,8 @@ def format_evaluation(result: dict) -> str:
         f'NLL in nats per trajectory, from the forecast covariances (isotropic '
         f'{settings["sigma_m"]:g} m where none); mass: weight of the kept modes ending '
         f'within 2 m of the truth',
-        f'{counts["agents"]} agent forecasts on {counts["tracks"]} tracks from '
-        f'{counts["logs"]} log(s), {counts["messages"]} messages; '
-        f'{counts["skipped_no_truth"]} forecasts without a ground-truth future skipped'
-        + (f', {counts["skipped_invalid"]} invalid ones (the node would reject them)'
-           if counts.get('skipped_invalid') else '') + '; '
+        f'{counts["agents"]} agent forecasts scored on {counts["tracks"]} tracks from '
+        f'{counts["logs"]} log(s); read {describe_counts(counts)}; '
         f'[{level} % bootstrap CI over tracks, {settings["bootstrap_resamples"]} resamples, '
         f'seed {settings["bootstrap_seed"]}]',
     ]

@@ -21,12 +21,14 @@ one is being pruned. Inputs lost before the node took them are not silent: a gap
 the publisher's sequence numbers is counted (``messages_skipped``) and logged, whether
 the node's queue overwrote them or the publisher's history or the transport dropped
 them (the gap does not say which). Counted while one publisher is matched; an RMW that
-reports no sequence numbers counts nothing.
+reports no sequence numbers counts nothing. A publisher whose QoS does not match the
+input's (best effort, say) delivers nothing: the middleware's incompatible-QoS event
+is counted (``input_qos_incompatible``) and logged, and ``/diagnostics`` stays at WARN
+while a publisher of the input topic is left unmatched after such an event.
 """
 
 from collections import Counter, deque
 import gc
-import os
 import sys
 import time
 import traceback
@@ -35,28 +37,32 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point
 import numpy as np
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType, SetParametersResult)
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_policy_name_from_kind, QoSProfile,
+                       ReliabilityPolicy)
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import ColorRGBA, Float64, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, requested_method
+from wta_pruner.pruner.em_head import load_head, validated_for, validation_mismatch
+from wta_pruner.pruner.head_features import compile_kernels as compile_head_kernels
 from wta_pruner.pruner.merge_kernels import compile_kernels as compile_merge_kernels
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT, REJECTION_REASONS
 from wta_pruner.ros.conversions import float32_values, forecast_positions
 from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
+from wta_pruner.ros.parameters import (check_value, CLASS_NAMES, descriptor, FORECAST_ARRAY,
+                                       NODE_NAME, parameter_specs, PREDICTED_OBJECTS)
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, observe_publish, prune_forecast_array
 from wta_pruner_msgs.msg import ForecastArray
 
-NODE_NAME = 'wta_pruner'
 INPUT_TOPIC = '~/input/forecasts'
 OUTPUT_TOPIC = '~/output/forecasts'
 MARKER_TOPIC = '~/output/markers'
@@ -64,8 +70,6 @@ PROCESSING_TIME_TOPIC = '~/debug/processing_time_ms'
 DEFAULT_INPUT_TOPIC = f'/{NODE_NAME}/input/forecasts'
 DEFAULT_OUTPUT_TOPIC = f'/{NODE_NAME}/output/forecasts'
 DEFAULT_PROCESSING_TIME_TOPIC = f'/{NODE_NAME}/debug/processing_time_ms'
-FORECAST_ARRAY = 'forecast_array'
-PREDICTED_OBJECTS = 'predicted_objects'
 WARNING_THROTTLE_S = 2.0
 PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
 
@@ -102,108 +106,6 @@ def forecast_qos(depth: int) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-def _descriptor(description, type_, read_only=False, integer_range=None,
-                float_range=None, choices=None):
-    text = description if choices is None else f'{description} One of: {", ".join(choices)}.'
-    descriptor = ParameterDescriptor(description=text, type=type_, read_only=read_only)
-    if integer_range is not None:
-        descriptor.integer_range = [IntegerRange(from_value=integer_range[0],
-                                                 to_value=integer_range[1], step=1)]
-    if float_range is not None:
-        descriptor.floating_point_range = [FloatingPointRange(
-            from_value=float_range[0], to_value=float_range[1], step=0.0)]
-    return descriptor
-
-
-# AgentForecast.agent_type order: UNKNOWN, VEHICLE, PEDESTRIAN, CYCLIST.
-CLASS_NAMES = ('unknown', 'vehicle', 'pedestrian', 'cyclist')
-
-
-def parameter_table() -> dict:
-    """
-    Return the node's parameters, name: (default, descriptor).
-
-    Ranges are enforced by rclpy; the set-parameters callback checks what a range cannot
-    express. The selection methods are the registry's, as they stand when called.
-    """
-    methods = registry.methods()
-    chain = ', '.join(registry.preference())
-    return {
-        'selection': (registry.MERGE, _descriptor(
-            'How each agent is pruned: '
-            + ', '.join(f'{m.name} ({m.description})' for m in methods)
-            + f', auto (the best of {chain} whose predicted cost fits latency_budget_ms).',
-            ParameterType.PARAMETER_STRING, choices=registry.selections())),
-        **_OTHER_PARAMETERS}
-
-
-_OTHER_PARAMETERS = {
-    'num_modes': (6, _descriptor(
-        'M, the modes kept per agent. Agents with K <= M pass through sorted.',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 1024))),
-    'nms_distance_m': (2.5, _descriptor(
-        'NMS threshold on final-waypoint distance, metres; a mode strictly closer than '
-        'this to a kept one is suppressed. Also seeds merge.',
-        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 1000.0))),
-    **{f'nms_distance_{name}_m': (-1.0, _descriptor(
-        f'NMS (and merge-seeding) distance for agent_type {name.upper()}, metres; '
-        'negative: nms_distance_m.'
-        + (' Other agent_type values count as unknown.' if name == 'unknown' else ''),
-        ParameterType.PARAMETER_DOUBLE, float_range=(-1.0, 1000.0)))
-       for name in CLASS_NAMES},
-    'min_probability': (0.0, _descriptor(
-        'Drop kept modes whose renormalised probability is below this (never the most '
-        'probable one) and renormalise again; 0: off.',
-        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 1.0))),
-    'merge_max_iterations': (10, _descriptor(
-        'Most K-means iterations per message for merge.',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 1000))),
-    'latency_budget_ms': (0.0, _descriptor(
-        'Deadline per message, received to published, ms; 0: none. Under a budget a '
-        'method whose predicted cost does not fit falls back (merge, nms, greedy) and '
-        'merge stops between iterations when time runs out.',
-        ParameterType.PARAMETER_DOUBLE, float_range=(0.0, 10000.0))),
-    'em_head_path': ('', _descriptor(
-        'Folder written by wta_pruner fit-em; empty: no rescoring. Validated on load.',
-        ParameterType.PARAMETER_STRING)),
-    'strict': (False, _descriptor(
-        'Reject agents whose K, T or time step does not fit the EM head, instead of passing '
-        'them on with their own weights.', ParameterType.PARAMETER_BOOL)),
-    'max_agents': (256, _descriptor(
-        'Agents pruned per message; the ones after these are rejected (too_many_agents).',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
-    'max_input_modes': (128, _descriptor(
-        'Largest K an agent may have; more is rejected (too_many_modes).',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 100000))),
-    'max_mode_steps': (16384, _descriptor(
-        'Largest K * T an agent may have; more is rejected (too_many_points).',
-        ParameterType.PARAMETER_INTEGER, integer_range=(1, 10000000))),
-    'publish_markers': (True, _descriptor(
-        'Publish ~/output/markers (only built while somebody subscribes).',
-        ParameterType.PARAMETER_BOOL)),
-    'input_type': (FORECAST_ARRAY, _descriptor(
-        'What the node subscribes to: forecast_array (wta_pruner_msgs/ForecastArray on '
-        '~/input/forecasts) or predicted_objects (autoware_perception_msgs/PredictedObjects '
-        'on ~/input/objects).', ParameterType.PARAMETER_STRING, read_only=True,
-        choices=tuple(INTERFACES))),
-    'output_type': (FORECAST_ARRAY, _descriptor(
-        'What the node publishes: forecast_array (on ~/output/forecasts) or '
-        'predicted_objects (on ~/output/objects).', ParameterType.PARAMETER_STRING,
-        read_only=True, choices=tuple(INTERFACES))),
-    'qos_depth': (1, _descriptor(
-        'Keep-last depth of the forecast and marker publications.',
-        ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
-    'input_queue_depth': (3, _descriptor(
-        'Keep-last depth of the forecast subscription: inputs that may wait while one is '
-        'pruned. Inputs lost before the node took them count as messages_skipped.',
-        ParameterType.PARAMETER_INTEGER, read_only=True, integer_range=(1, 1000))),
-    'diagnostics_period_s': (1.0, _descriptor(
-        'Period of the /diagnostics report, seconds.',
-        ParameterType.PARAMETER_DOUBLE, read_only=True, float_range=(0.05, 60.0))),
-}
-PARAMETERS = parameter_table()  # the built-in methods' table, for defaults and docs
-
-
 def check_frame_id(frame_id: str) -> None:
     """Raise ValueError when a header's frame_id is beyond MAX_FRAME_ID_BYTES."""
     if len(frame_id) > MAX_FRAME_ID_BYTES or len(frame_id.encode('utf-8', 'replace')) \
@@ -217,14 +119,13 @@ class ConfigurationError(Exception):
 
 
 def load_em_head(path: str):
-    """Load the EM head of ``em_head_path``; None for an empty path. HeadError if bad."""
-    if not path:
-        return None
-    from wta_pruner.pruner.em_head import load_head  # torch only when a head is used
-    from wta_pruner.pruner.head_features import compile_kernels
-    head = load_head(path)
-    compile_kernels()  # here, not in the first message's latency
-    return head
+    """
+    Load the EM head of ``em_head_path``; None for an empty path. HeadError if bad.
+
+    numpy only (no torch) and bounded reads of about a megabyte at most, and its kernels
+    were compiled when the node started: a swap takes milliseconds, the first included.
+    """
+    return load_head(path) if path else None
 
 
 def _shown_id(agent_id: str, limit: int = 64) -> str:
@@ -255,9 +156,12 @@ class PruningStats:
         self.rescored = 0
         self.not_rescored = 0
         self.rescore_failed = 0
+        self.rescore_failed_since_report = 0  # agents the head failed on: WARN
         self.below_floor = 0  # kept modes dropped by min_probability
         self.truncated = 0  # PredictedObjects cut to the type's bounds
         self.failed = 0  # messages an unexpected error kept from being answered
+        self.qos_incompatible = 0  # input publishers found with QoS that cannot match
+        self.qos_incompatible_since_report = 0
         self.exceptions = Counter()  # by type name, survived anywhere in the node
         self.exceptions_since_report = 0
         self.times_ms = []
@@ -286,6 +190,7 @@ class PruningStats:
         self.rescored += result.rescored
         self.not_rescored += result.not_rescored
         self.rescore_failed += result.rescore_failed
+        self.rescore_failed_since_report += result.rescore_failed
         self.below_floor += result.modes_below_floor
         self.times_ms.append(elapsed_ms)
         self.last_ms = elapsed_ms
@@ -314,6 +219,7 @@ class PruningStats:
             'agents_not_rescored_head_failed': self.rescore_failed,
             'modes_below_probability_floor': self.below_floor,
             'outputs_cut_to_type_bounds': self.truncated,
+            'input_qos_incompatible': self.qos_incompatible,
             'exceptions': sum(self.exceptions.values()),
             'processing_time_ms_last': f'{self.last_ms:.3f}',
             'processing_time_ms_mean': summary(np.mean),
@@ -348,7 +254,9 @@ class PrunerNodeCore:
     """
 
     def _init_core(self, clock) -> None:
-        compile_merge_kernels()  # here, not in the first message's latency
+        # Here (from numba's cache: tens of ms), not in a message's latency or a head swap.
+        compile_merge_kernels()
+        compile_head_kernels()
         self._processing_clock = clock
         self._costs = CostModel()
         self._head = self._pending_head = None
@@ -361,16 +269,19 @@ class PrunerNodeCore:
         self._parameter_callbacks_added = False
 
     def _setup_parameters(self) -> None:
-        for name, (default, descriptor) in parameter_table().items():
-            if self.has_parameter(name):  # a managed node configured again
+        self._parameter_specs = {spec.name: spec for spec in parameter_specs()}
+        for spec in self._parameter_specs.values():
+            if self.has_parameter(spec.name):  # a managed node configured again
                 continue
             try:
-                self.declare_parameter(name, default, descriptor)
+                self.declare_parameter(spec.name, spec.default, descriptor(spec))
             except ParameterException as error:
-                raise ConfigurationError(f'parameter {name}: {error}'.splitlines()[0]) from None
+                raise ConfigurationError(
+                    f'parameter {spec.name}: {error}'.splitlines()[0]) from None
         # Values from a params file or the command line skip the set callback: check them.
         self._head_path = ''
-        verdict = self._check_parameters([self.get_parameter(name) for name in PARAMETERS])
+        verdict = self._check_parameters([self.get_parameter(name)
+                                          for name in self._parameter_specs])
         if not verdict.successful:
             raise ConfigurationError(verdict.reason)
         self._head = None
@@ -403,7 +314,29 @@ class PrunerNodeCore:
         self._last_sequence = None
         self._input = self.create_subscription(
             self._input_class, interface.input_topic, self._on_input,
-            forecast_qos(self.get_parameter('input_queue_depth').value), raw=True)
+            forecast_qos(self.get_parameter('input_queue_depth').value), raw=True,
+            event_callbacks=SubscriptionEventCallbacks(
+                incompatible_qos=self._on_incompatible_qos))
+
+    def _on_incompatible_qos(self, info) -> None:
+        try:
+            found = max(int(info.total_count_change), 1)
+            self._stats.qos_incompatible += found
+            self._stats.qos_incompatible_since_report += found
+            self.get_logger().warning(
+                f'{found} publisher(s) of {self._input.topic_name} offer QoS this input cannot '
+                f'match ({qos_policy_name_from_kind(info.last_policy_kind)}; the input is '
+                'reliable, volatile): nothing they publish arrives '
+                f'({self._stats.qos_incompatible} so far)')
+        except Exception as error:
+            self.record_error('input QoS event', error)
+
+    def _unmatched_input_publishers(self) -> int:
+        """Count publishers of the input topic that the input has not matched."""
+        if self._input is None:
+            return 0
+        return max(self.count_publishers(self._input.topic_name)
+                   - self._input.get_publisher_count(), 0)
 
     def _destroy_input(self) -> None:
         if self._input is not None:
@@ -478,16 +411,11 @@ class PrunerNodeCore:
         # A new em_head_path is loaded here, so a bad file is refused with its reason.
         self._pending_head = self._head
         for parameter in parameters:
-            if parameter.name == 'selection' and parameter.value not in registry.selections():
-                return SetParametersResult(
-                    successful=False,
-                    reason=f'selection must be one of {", ".join(registry.selections())}; '
-                           f'got {parameter.value!r}')
+            spec = self._parameter_specs.get(parameter.name)
+            problem = None if spec is None else check_value(spec, parameter.value)
+            if problem:
+                return SetParametersResult(successful=False, reason=problem)
             if parameter.name in ('input_type', 'output_type'):
-                if parameter.value not in INTERFACES:
-                    return SetParametersResult(
-                        successful=False, reason=f'{parameter.name} must be one of '
-                        f'{", ".join(INTERFACES)}; got {parameter.value!r}')
                 try:
                     INTERFACES[parameter.value].message_class()
                 except RuntimeError as error:
@@ -498,7 +426,7 @@ class PrunerNodeCore:
                     self._pending_head = load_em_head(parameter.value)
                 except ValueError as error:  # HeadError: missing, corrupt or tampered
                     return SetParametersResult(successful=False, reason=str(error))
-                except Exception as error:  # torch or the OS: refused all the same
+                except Exception as error:  # numpy or the OS: refused all the same
                     return SetParametersResult(
                         successful=False,
                         reason=f'{parameter.value}: cannot load ({_first_line(error)})')
@@ -511,7 +439,7 @@ class PrunerNodeCore:
             self.record_error('parameter update', error)
 
     def _configure(self) -> None:
-        value = {name: self.get_parameter(name).value for name in PARAMETERS}
+        value = {name: self.get_parameter(name).value for name in self._parameter_specs}
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
             nms_distance_m=value['nms_distance_m'],
@@ -535,7 +463,6 @@ class PrunerNodeCore:
     def _note_head_mismatch(self) -> None:
         mismatch = None
         if self._head is not None:
-            from wta_pruner.pruner.em_head import validation_mismatch
             method = registry.get(requested_method(self._config.selection))
             distance = self._config.nms_distances(())
             mismatch = validation_mismatch(
@@ -663,13 +590,16 @@ class PrunerNodeCore:
     def _head_values(self, mismatch) -> list:
         if self._head is None:
             return []
-        from wta_pruner.pruner.em_head import validated_for
         record = validated_for(self._head.config)
         text = ('nothing' if record is None else
                 f'{", ".join(record.get("methods", ()))}; M={record.get("num_modes")}; '
                 f'{record.get("nms_distance_m")} m')
         return [KeyValue(key='em_head_validated_for', value=text),
                 KeyValue(key='em_head_mismatch', value=mismatch or '')]
+
+    def _node_values(self) -> list:
+        """Return the key-value pairs only this kind of node reports (none here)."""
+        return []
 
     def _report(self) -> None:
         status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',
@@ -678,10 +608,18 @@ class PrunerNodeCore:
         late = self._stats.overruns_since_report
         skipped = self._stats.skipped_since_report
         errors = self._stats.exceptions_since_report
+        not_rescored = self._stats.rescore_failed_since_report
         mismatch = self._head_mismatch
+        # An incompatible publisher stays unmatched: WARN for as long as one is left.
+        unmatched = self._unmatched_input_publishers() if self._stats.qos_incompatible else 0
+        incompatible = self._stats.qos_incompatible_since_report or unmatched
         status.level = (DiagnosticStatus.WARN if rejected or late or skipped or errors
-                        or mismatch else DiagnosticStatus.OK)
+                        or not_rescored or mismatch or incompatible else DiagnosticStatus.OK)
         problems = [f'{errors} errors survived'] if errors else []
+        problems += ([f'{not_rescored} agents not rescored (the EM head failed)']
+                     if not_rescored else [])
+        problems += ([f'{incompatible} input publishers with incompatible QoS']
+                     if incompatible else [])
         problems += [f'{rejected} agents rejected'] if rejected else []
         problems += [f'{late} messages over the latency budget'] if late else []
         problems += [f'{skipped} input messages skipped'] if skipped else []
@@ -691,7 +629,10 @@ class PrunerNodeCore:
             status.message += f'; EM head not validated for this selection: {mismatch}'
         self._stats.rejected_since_report = self._stats.overruns_since_report = 0
         self._stats.skipped_since_report = self._stats.exceptions_since_report = 0
-        status.values = self._stats.report_values() + self._head_values(mismatch)
+        self._stats.rescore_failed_since_report = 0
+        self._stats.qos_incompatible_since_report = 0
+        status.values = (self._stats.report_values() + self._head_values(mismatch)
+                         + self._node_values())
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(array)
@@ -805,7 +746,7 @@ def run_node(make_node, program: str, args=None) -> int:
     node = None
     try:
         node = make_node()
-        # Everything built so far (rclpy, numpy, torch with a model: over 100k objects)
+        # Everything built so far (rclpy, numpy, numba and its kernels: over 100k objects)
         # lives as long as the process: out of the collector's sight, a full collection
         # no longer costs tens of milliseconds in the middle of a message.
         gc.freeze()
@@ -823,13 +764,13 @@ def run_node(make_node, program: str, args=None) -> int:
 
 
 def prepare_process() -> None:
-    """Set up the node's process: allocator thresholds, one torch thread."""
+    """
+    Set up the node's process: allocator thresholds.
+
+    numpy's BLAS was loaded with this module and keeps its own thread count (the cores):
+    the head's one matrix product takes 0.1 ms on two threads here, 0.19 ms on one.
+    """
     keep_freed_memory()
-    # torch, imported only when a head is loaded, starts one thread: a second gains
-    # little on the small MLP and competes with DDS for the cores. numpy's BLAS was
-    # loaded with this module and keeps its own count (the cores): the head's one
-    # matrix product takes 0.1 ms on two threads here, 0.19 ms on one.
-    os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 
 def main(args=None) -> int:

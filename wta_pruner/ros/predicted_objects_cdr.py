@@ -405,10 +405,15 @@ def decode_predicted_objects(data: bytes, limits=None) -> DecodedPredictedObject
     probabilities = [empty] * count
     agent_types = np.zeros(count, np.int64)
     agent_types[accepted] = _AGENT_TYPE_OF_LABEL[best_labels]
+    # Published as it came, so it must be a probability (NaN included: not one).
+    existence = validation.valid_existence_probabilities(
+        views.singles[(records[accepted, START] + 16) >> 2])
     for row, index in enumerate(accepted.tolist()):
         positions[index] = offsets[position_starts[row]:position_starts[row + 1]]
         probabilities[index] = confidences[confidence_starts[row]:confidence_starts[row + 1]]
-        if not finite[row]:
+        if not existence[row]:
+            rejections[index] = validation.INVALID_EXISTENCE_PROBABILITY
+        elif not finite[row]:
             rejections[index] = validation.NON_FINITE_OBJECT
     return DecodedPredictedObjects(header, views, records, _object_ids(views, records[:, START]),
                                    agent_types, rejections, positions, probabilities)
