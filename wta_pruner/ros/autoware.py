@@ -27,7 +27,8 @@ What maps to what:
   published as they came (pose z and orientations, twist, acceleration, covariances,
   shape, probabilities) is rejected (``non_finite_object``), and one whose
   ``existence_probability`` is not in [0, 1] (``invalid_existence_probability``):
-  nothing non-finite or out of range is published. These checks and the per-message limits act before any pose is read.
+  nothing non-finite or out of range is published. The per-message limits and the
+  length and time-step checks act before any pose is read.
 - Bounds: the released type bounds neither paths per object nor poses per path, so a
   K = 64 input comes in whole. Where an installed type does bound them (the older
   autoware_auto_perception_msgs had 10 paths of 100 poses), the output keeps the most
