@@ -62,7 +62,7 @@ def agent_batch(msg) -> AgentBatch:
         covariances=[float32_values(a.covariances) for a in agents],
         probabilities=[float32_values(a.probabilities) for a in agents],
         agent_types=[a.agent_type for a in agents],
-        rejections=[getattr(a, 'rejection', None) for a in agents])
+        rejections=None)  # the PredictedObjects decoder gives its own batch
 
 
 def prune_forecast_array(msg, config: PruningConfig, head=None,
