@@ -79,15 +79,15 @@ class RosHarness:
 
     def collect(self, msg_type, topic, depth=100):
         """Subscribe reliably to ``topic``; returns the list that fills up."""
-        from wta_pruner.ros.transport import transport_qos
+        from wta_pruner.ros.interfaces import forecast_qos
         received = []
         self.subscriptions.append(self.node.create_subscription(
-            msg_type, topic, received.append, transport_qos(depth)))
+            msg_type, topic, received.append, forecast_qos(depth)))
         return received
 
     def pruner_input_publisher(self, depth=1, what='the pruner'):
         """Publish on the pruner's input topic, once the pruner subscribes to it."""
-        from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, forecast_qos
+        from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, forecast_qos
         from wta_pruner_msgs.msg import ForecastArray
         publisher = self.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
                                                forecast_qos(depth))

@@ -206,7 +206,8 @@ def test_outputs_longer_than_a_bounded_type_are_cut_to_the_bound():
 
 def test_the_node_refuses_predicted_objects_when_the_package_is_missing(ros_context,
                                                                         monkeypatch):
-    from wta_pruner.ros.node import ConfigurationError, WtaPrunerNode
+    from wta_pruner.ros.node import WtaPrunerNode
+    from wta_pruner.ros.parameters import ConfigurationError
     monkeypatch.setattr(autoware, 'PredictedObjects', None)
     with pytest.raises(ConfigurationError, match='autoware_perception_msgs is not installed'):
         WtaPrunerNode(context=ros_context, parameter_overrides=[

@@ -17,7 +17,8 @@ from wta_pruner.pruner.pipeline import parse_selection, PruningConfig, selection
 from wta_pruner.pruner.selection import merge_modes, nms_indices
 from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
-from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
+from wta_pruner.ros.interfaces import DEFAULT_OUTPUT_TOPIC
+from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.pruning import prune_forecast_array
 from wta_pruner.ros.simulated_log import forecast_message
 from wta_pruner.workbench.simulation import simulate, SimulationConfig

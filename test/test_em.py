@@ -10,11 +10,11 @@ import torch
 
 from wta_pruner.pruner.em_head import HeadConfig, HeadError, load_head, rescore, save_head
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
+from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.log_data import logs_with_truth
-from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
+from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.em import (clustered, entropy, responsibilities,
-                                     trajectory_log_likelihood)
+from wta_pruner.workbench.em import clustered, entropy, responsibilities, trajectory_log_likelihood
 from wta_pruner.workbench.em_fit import fit_head, head_data, split_by_track
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.simulation import simulate, SimulationConfig

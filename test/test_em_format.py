@@ -18,7 +18,8 @@ import torch
 from wta_pruner.pruner.checkpoint import CheckpointError, decode_arrays, encode_arrays
 from wta_pruner.pruner.em_head import (EmHead, HeadConfig, HeadError, load_head, rescore,
                                        save_head, weight_shapes)
-from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
+from wta_pruner.ros.interfaces import DEFAULT_OUTPUT_TOPIC
+from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.simulated_log import forecast_message
 from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner_msgs.msg import ForecastArray

@@ -9,9 +9,9 @@ from xml.etree import ElementTree
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 import pytest
 
+from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
 from wta_pruner.ros.log_data import read_forecasts
 from wta_pruner.ros.mcap_log import LogReader
-from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
 
 INSTALL = pathlib.Path(__file__).resolve().parents[1] / 'install'
 

@@ -7,8 +7,8 @@ from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 from rclpy.parameter import Parameter
 
+from wta_pruner.ros.interfaces import DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.lifecycle_node import WtaPrunerLifecycleNode
-from wta_pruner.ros.node import DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.simulated_log import forecast_message
 from wta_pruner_msgs.msg import ForecastArray
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
+from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
 from wta_pruner.ros.log_data import batches_with_truth, load_tracks
 from wta_pruner.ros.mcap_log import LogReader, LogWriter, MAX_CHUNK_BYTES
-from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.workbench.simulation import SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray

@@ -14,9 +14,10 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_values,
                                         forecast_frame_to_msg, pose_from_xy_heading)
+from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.log_data import read_forecasts
 from wta_pruner.ros.mcap_log import LogReader
-from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
+from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
@@ -244,7 +245,7 @@ def test_inputs_overwritten_in_the_input_queue_are_counted(ros, ros_context):
 
 
 def test_a_second_publisher_does_not_count_as_skipped_inputs(ros, ros_context):
-    from wta_pruner.ros.node import forecast_qos
+    from wta_pruner.ros.interfaces import forecast_qos
     msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
     with hand_spun_node(ros_context, input_queue_depth=50) as (node, executor):
         def spin_until(predicate):

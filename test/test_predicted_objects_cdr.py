@@ -14,11 +14,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 from wta_pruner.pruner.pipeline import prune, PruningConfig
 from wta_pruner.ros import autoware
 from wta_pruner.ros.forecast_cdr import CdrError, Header as CdrHeader, Time
-from wta_pruner.ros.marker_cdr import line_strip_markers, probability_colors
+from wta_pruner.ros.markers import (line_strip_markers, predicted_objects_markers,
+                                    probability_colors)
 from wta_pruner.ros.predicted_objects_cdr import (AutowareOutput, decode_predicted_objects,
                                                   encode_predicted_objects, KINEMATICS,
                                                   LABEL_TO_AGENT_TYPE, MIN_OBJECT_BYTES,
-                                                  predicted_objects_markers, SHAPE, START)
+                                                  SHAPE, START)
 from wta_pruner.ros.pruning import prune_forecast_array
 
 if not autoware.available():  # tools/dev.sh test builds the fixture package
@@ -638,7 +639,8 @@ def test_kept_paths_are_the_same_bit_for_bit_at_any_map_offset(selection):
 
 
 def test_kept_paths_are_the_same_bit_for_bit_at_any_map_offset_through_dds(ros, ros_context):
-    from wta_pruner.ros.node import forecast_qos, WtaPrunerNode
+    from wta_pruner.ros.interfaces import forecast_qos
+    from wta_pruner.ros.node import WtaPrunerNode
     ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
         Parameter(name, value=value) for name, value in (
             ('input_type', 'predicted_objects'), ('output_type', 'predicted_objects'),

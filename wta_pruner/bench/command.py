@@ -21,7 +21,7 @@ def run_bench(args) -> int:
     def log(text):
         print(text, file=sys.stderr, flush=True)
     from wta_pruner.ros.processes import isolated_ros_environment
-    from wta_pruner.ros.node import keep_freed_memory
+    from wta_pruner.ros.process import keep_freed_memory
     isolated_ros_environment()  # before any ROS context: loopback, a domain of its own
     # As the node's own process does (wta_pruner.ros.node.main), so that the node part
     # here measures the node: allocator thresholds, one torch thread, a frozen heap. The

@@ -46,7 +46,8 @@ def bench_interfaces(sizes, variants: dict, messages: int, bare_messages: int, s
     from rclpy.context import Context
     from rclpy.parameter import Parameter
     from rclpy.serialization import serialize_message
-    from wta_pruner.ros.node import PREDICTED_OBJECTS, WtaPrunerNode
+    from wta_pruner.ros.node import WtaPrunerNode
+    from wta_pruner.ros.parameters import PREDICTED_OBJECTS
     from wta_pruner.ros.simulated_log import forecast_message, predicted_objects_message
     rows = []
     context = Context()

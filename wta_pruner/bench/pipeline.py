@@ -37,8 +37,9 @@ class _Pipeline:
     def __init__(self, node, num_agents: int, seed: int, objects: bool = False) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64
-        from wta_pruner.ros.node import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
-                                         DEFAULT_PROCESSING_TIME_TOPIC, forecast_qos, NODE_NAME)
+        from wta_pruner.ros.interfaces import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
+                                               DEFAULT_PROCESSING_TIME_TOPIC, forecast_qos)
+        from wta_pruner.ros.parameters import NODE_NAME
         self.node = node
         self.objects = objects
         if objects:
@@ -216,7 +217,7 @@ def bench_objects_pipeline(rate_hz: float, seconds: float, num_objects: int, see
     ``{'skipped': reason}`` without autoware_perception_msgs.
     """
     from wta_pruner.ros import autoware
-    from wta_pruner.ros.node import PREDICTED_OBJECTS
+    from wta_pruner.ros.parameters import PREDICTED_OBJECTS
     if not autoware.available():
         return {'skipped': 'autoware_perception_msgs is not importable'}
     parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5,
@@ -242,7 +243,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
     """Run the installed node as a process; publish into it; receive its outputs here."""
     from rclpy.parameter_client import AsyncParameterClient
     from wta_pruner.ros.processes import node_executable, set_parameters
-    from wta_pruner.ros.node import NODE_NAME
+    from wta_pruner.ros.parameters import NODE_NAME
     parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5}
     parameters.update(node_parameters or {})
     if head:

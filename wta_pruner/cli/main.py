@@ -173,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     from wta_pruner.cli.fit_em import add_fit_em_command
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
-    from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
+    from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
     from wta_pruner.ros.transport import DEFAULT_MAX_GAP_S
 
     parser = argparse.ArgumentParser(

@@ -27,6 +27,8 @@ import zipfile
 import numpy as np
 from numpy.lib import format as npy_format
 
+from wta_pruner.pruner.errors import one_line
+
 WEIGHTS_FILE = 'weights.npz'
 TORCH_WEIGHTS_FILE = 'weights.pt'  # the format before this one: a torch pickle
 CONVERT_COMMAND = 'wta_pruner convert-head'
@@ -41,12 +43,6 @@ _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 class CheckpointError(ValueError):
     """A checkpoint folder that is missing, corrupt, tampered with, too big or unsafe."""
-
-
-def one_line(error: BaseException) -> str:
-    """Describe ``error`` in one line: its type and the first line of its text."""
-    text = str(error).strip().splitlines()
-    return f'{type(error).__name__}{": " + text[0] if text else ""}'
 
 
 def read_bounded(path: str, max_bytes: int, chunk_bytes: int = 1 << 20,

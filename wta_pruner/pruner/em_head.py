@@ -24,8 +24,9 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.pruner.checkpoint import (CheckpointError, DTYPE, load_checkpoint, one_line,
+from wta_pruner.pruner.checkpoint import (CheckpointError, DTYPE, load_checkpoint,
                                           save_checkpoint)
+from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.head_features import (features_and_log_weights, first_layer_matrix,
                                              group_columns, GROUPS, mlp_corrections)
 

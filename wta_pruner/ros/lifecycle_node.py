@@ -27,7 +27,9 @@ from lifecycle_msgs.srv import ChangeState
 from rclpy.impl.implementation_singleton import rclpy_implementation
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
-from wta_pruner.ros.node import NODE_NAME, prepare_process, PrunerNodeCore, run_node
+from wta_pruner.ros.node import PrunerNodeCore
+from wta_pruner.ros.parameters import NODE_NAME
+from wta_pruner.ros.process import prepare_process, run_node
 
 
 class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
@@ -99,13 +101,11 @@ class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
                          value=str(self._refused_transitions))]
 
     def _release(self) -> None:
-        for publisher in (self._output, self._markers, self._processing_time):
-            if publisher is not None:
-                self._managed_entities.discard(publisher)
         self._destroy_input()
-        self._destroy_outputs()
-        self._head = self._pending_head = None
-        self._head_path = ''
+        # rclpy's public way: the lifecycle publishers leave its managed entities too (a
+        # plain one, /diagnostics, is destroyed all the same).
+        self._destroy_outputs(self.destroy_lifecycle_publisher)
+        self._heads.clear()
 
 
 def main(args=None) -> int:

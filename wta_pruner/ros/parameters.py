@@ -24,6 +24,11 @@ INTERFACE_NAMES = (FORECAST_ARRAY, PREDICTED_OBJECTS)
 # AgentForecast.agent_type order: UNKNOWN, VEHICLE, PEDESTRIAN, CYCLIST.
 CLASS_NAMES = ('unknown', 'vehicle', 'pedestrian', 'cyclist')
 
+
+class ConfigurationError(Exception):
+    """A parameter value the node cannot start with; the message is one line."""
+
+
 _TYPES = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
           float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
 

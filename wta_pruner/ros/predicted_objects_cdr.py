@@ -803,32 +803,3 @@ def compile_kernels() -> None:
     kept = AutowareOutput().agent(decoded.agents[0], np.zeros((1, 1, 2)), np.ones(1), None,
                                   np.zeros(1, np.int64))
     encode_predicted_objects(decoded.header, [kept])
-
-
-def predicted_objects_markers(output: EncodedPredictedObjects,
-                              line_width_m: float = 0.15) -> bytes:
-    """
-    Return the MarkerArray bytes of an output: a line strip per path, as its poses.
-
-    Each strip starts at the initial pose and runs through the published poses (float64,
-    z included); namespace the object id, id the path's rank, opacity by probability.
-    """
-    from wta_pruner.ros.marker_cdr import line_strip_markers, probability_colors
-    namespaces, counts, colors, points, lengths = [], [], [], [], []
-    for index, obj in enumerate(output.agents):
-        poses = output.path_poses(index)
-        num_paths, num_steps = poses.shape[:2]
-        start = obj.source.current_pose.position
-        strips = np.empty((num_paths, num_steps + 1, 3), np.float64)
-        strips[:, 0] = (start.x, start.y, start.z)
-        strips[:, 1:] = poses[..., :3]
-        namespaces.append(obj.agent_id)
-        counts.append(num_paths)
-        colors.append(probability_colors(obj.probabilities))
-        points.append(strips.reshape(-1, 3))
-        lengths.append(np.full(num_paths, num_steps + 1))
-    starts = np.concatenate([[0]] + lengths).cumsum()
-    return line_strip_markers(output.header, namespaces, counts,
-                              np.concatenate(colors) if colors else np.zeros((0, 4)),
-                              np.concatenate(points) if points else np.zeros((0, 3)),
-                              starts, line_width_m)

@@ -11,9 +11,9 @@ import numpy as np
 
 from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns, forecast_frame_to_msg,
                                         pose_from_xy_heading, time_from_ns, track_frame_to_msg)
+from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
 from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.mcap_log import LogWriter
-from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
 from wta_pruner.workbench.simulation import simulate, SimulationConfig
 from wta_pruner.workbench.synthetic import STEP_S, synthetic_forecasts
 from wta_pruner_msgs.msg import ForecastArray

@@ -15,22 +15,16 @@ import time
 from typing import Callable, Dict, Iterable, Optional
 
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
 from wta_pruner.ros import schemas
+from wta_pruner.ros.interfaces import forecast_qos
 from wta_pruner.ros.mcap_log import (LogError, LogReader, LogWriter, MAX_CHUNK_BYTES,
                                      qos_profiles_yaml)
 
 
 DEFAULT_MAX_GAP_S = 5.0  # log time between two messages played at most as this (at rate 1)
 STOP_POLL_S = 0.05  # the longest the player sleeps before it checks whether to stop
-
-
-def transport_qos(depth: int = 100) -> QoSProfile:
-    """Reliable, volatile, keep-last ``depth``: matches reliable and best-effort peers."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
 
 
 def poll_until(predicate, timeout_s: float, period_s: float = 0.02) -> bool:
@@ -100,7 +94,7 @@ class LogPlayer:
                            f'(has {", ".join(sorted(available)) or "none"})')
         self._publishers = {
             topic: node.create_publisher(schemas.message_class(available[topic]),
-                                         self._remap.get(topic, topic), transport_qos(depth))
+                                         self._remap.get(topic, topic), forecast_qos(depth))
             for topic in selected
         }
 
@@ -207,7 +201,7 @@ class TopicRecorder:
             self.counts[topic] += 1
 
         self._subscriptions[topic] = self._node.create_subscription(
-            message_class, topic, on_message, transport_qos(self._depth), raw=True)
+            message_class, topic, on_message, forecast_qos(self._depth), raw=True)
 
     def _offered_qos(self, topic: str) -> str:
         publishers = self._node.get_publishers_info_by_topic(topic)

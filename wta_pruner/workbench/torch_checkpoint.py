@@ -20,9 +20,10 @@ import numpy as np
 import torch
 
 from wta_pruner.pruner import em_head
-from wta_pruner.pruner.checkpoint import (CheckpointError, MAX_WEIGHTS_BYTES, one_line,
-                                          read_bounded, read_config_file, save_checkpoint,
+from wta_pruner.pruner.checkpoint import (CheckpointError, MAX_WEIGHTS_BYTES, read_bounded,
+                                          read_config_file, save_checkpoint,
                                           TORCH_WEIGHTS_FILE)
+from wta_pruner.pruner.errors import one_line
 from wta_pruner.workbench import forecaster
 
 # What a folder can be: its config file, its name, its loader.

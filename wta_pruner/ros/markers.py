@@ -1,5 +1,10 @@
 """
-A visualization_msgs/MarkerArray of line strips written as CDR bytes from arrays.
+The node's markers: a MarkerArray of line strips, written as CDR bytes from arrays.
+
+:func:`forecast_markers` and :func:`predicted_objects_markers` draw an output of each
+interface: a DELETEALL, then one line strip per kept mode from the agent's current
+pose, namespace the agent id, opacity by probability (float64 points: exact at map
+coordinates).
 
 rclpy's Marker takes one ``geometry_msgs/Point`` object per point; an output of 64
 objects of 6 paths of 80 poses is 31,000 of them. :func:`line_strip_markers` writes the
@@ -159,3 +164,57 @@ def compile_kernels() -> None:
     from wta_pruner.ros.forecast_cdr import Header, Time
     line_strip_markers(Header(Time(0, 0), ''), ['a'], [1], np.ones((1, 4)), np.zeros((1, 3)),
                        [0, 1])
+
+
+def _strips(header, agents, num_paths, points, probabilities, line_width_m) -> bytes:
+    """Write the strips of every agent: its (M, T + 1, 3) points and (M,) probabilities."""
+    namespaces = [agent.agent_id for agent in agents]
+    colors = [probability_colors(p) for p in probabilities]
+    lengths = [np.full(m, strip.shape[1]) for m, strip in zip(num_paths, points)]
+    starts = np.concatenate([[0]] + lengths).cumsum()
+    return line_strip_markers(header, namespaces, num_paths,
+                              np.concatenate(colors) if colors else np.zeros((0, 4)),
+                              np.concatenate([s.reshape(-1, 3) for s in points])
+                              if points else np.zeros((0, 3)), starts, line_width_m)
+
+
+def forecast_markers(output, line_width_m: float = 0.15) -> bytes:
+    """
+    Return the MarkerArray bytes of a ForecastArray output: a strip per kept mode.
+
+    ``output`` is an :class:`~wta_pruner.ros.forecast_cdr.EncodedForecastArray` or a
+    ForecastArray; each strip runs from the current pose through the mode's steps.
+    """
+    from wta_pruner.ros.conversions import float32_values, forecast_positions
+    points, probabilities = [], []
+    for agent in output.agents:
+        positions = forecast_positions(agent)
+        start = agent.current_pose.position
+        strips = np.zeros((positions.shape[0], positions.shape[1] + 1, 3))
+        strips[:, 0, :2] = (start.x, start.y)
+        strips[:, 1:, :2] = positions
+        points.append(strips)
+        probabilities.append(float32_values(agent.probabilities))
+    return _strips(output.header, output.agents, [len(p) for p in probabilities], points,
+                   probabilities, line_width_m)
+
+
+def predicted_objects_markers(output, line_width_m: float = 0.15) -> bytes:
+    """
+    Return the MarkerArray bytes of a PredictedObjects output: a strip per path.
+
+    ``output`` is an :class:`~wta_pruner.ros.predicted_objects_cdr.EncodedPredictedObjects`;
+    each strip starts at the initial pose and runs through the published poses (z
+    included); namespace the object id, id the path's rank.
+    """
+    points, probabilities = [], []
+    for index, obj in enumerate(output.agents):
+        poses = output.path_poses(index)
+        start = obj.source.current_pose.position
+        strips = np.empty((poses.shape[0], poses.shape[1] + 1, 3), np.float64)
+        strips[:, 0] = (start.x, start.y, start.z)
+        strips[:, 1:] = poses[..., :3]
+        points.append(strips)
+        probabilities.append(obj.probabilities)
+    return _strips(output.header, output.agents, [len(p) for p in points], points,
+                   probabilities, line_width_m)
