@@ -27,7 +27,7 @@ setup(
         'console_scripts': [
             'wta_pruner_node = wta_pruner.ros.node:main',
             'wta_pruner_lifecycle_node = wta_pruner.ros.lifecycle_node:main',
-            'forecaster_node = wta_pruner.ros.forecaster_node:main',
+            'forecaster_node = wta_pruner.workbench.forecaster_node:main',
             'wta_pruner = wta_pruner.cli.main:main',
         ],
     },

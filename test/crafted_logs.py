@@ -12,7 +12,7 @@ from mcap.data_stream import RecordBuilder
 from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message,
                           MessageIndex, Schema, Statistics)
 from mcap.writer import MCAP0_MAGIC
-from wta_pruner.ros import schemas
+from wta_pruner.tooling import schemas
 import zstandard
 
 ZEROS = bytes(1 << 20)

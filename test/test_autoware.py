@@ -12,10 +12,10 @@ from test_robustness import CapturedNode
 from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros import autoware
 from wta_pruner.ros.conversions import float32_values, heading_of
-from wta_pruner.ros.mcap_log import LogWriter
 from wta_pruner.ros.predicted_objects_cdr import agent_id_to_uuid_bytes, LABEL_TO_AGENT_TYPE
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, prune_forecast_array
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.mcap_log import LogWriter
+from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner_msgs.msg import ForecastArray
 
 if not autoware.available():  # tools/dev.sh test builds the fixture package

@@ -20,8 +20,8 @@ from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.interfaces import DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.pruning import prune_forecast_array
-from wta_pruner.ros.simulated_log import forecast_message
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.tooling.simulated_log import forecast_message
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 DIAGNOSTIC_KEYS = ('budget_fallbacks', 'budget_overruns', 'budget_merges_stopped',

@@ -5,9 +5,9 @@ import pytest
 
 from wta_pruner.pruner import validation
 from wta_pruner.pruner.methods import select
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
+from wta_pruner.tooling.tracks import TrackHistory
 from wta_pruner.workbench.evaluation import displacement_errors, evaluate
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
-from wta_pruner.workbench.tracks import TrackHistory
 
 
 def arrays(num_modes=2, num_steps=3, covariances=True):

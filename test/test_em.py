@@ -11,13 +11,13 @@ import torch
 from wta_pruner.pruner.em_head import HeadConfig, HeadError, load_head, rescore, save_head
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC
-from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.node import WtaPrunerNode
-from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
 from wta_pruner.workbench.em import clustered, entropy, responsibilities, trajectory_log_likelihood
 from wta_pruner.workbench.em_fit import fit_head, head_data, split_by_track
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.workbench.log_truth import logs_with_truth
 from wta_pruner_msgs.msg import ForecastArray
 
 SIM = SimulationConfig(seed=1, duration_s=60.0)
@@ -214,8 +214,8 @@ def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_
 def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ros, ros_context,
                                                               tmp_path):
     from wta_pruner.cli.evaluate import evaluate_logs
-    from wta_pruner.ros.mcap_log import LogReader, LogWriter
-    from wta_pruner.ros.transport import LogPlayer, TopicRecorder
+    from wta_pruner.tooling.mcap_log import LogReader, LogWriter
+    from wta_pruner.tooling.transport import LogPlayer, TopicRecorder
     _, _, head_path, log = simulated_head
     ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
         Parameter('em_head_path', value=head_path), Parameter('selection', value='nms'),

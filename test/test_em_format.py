@@ -20,7 +20,7 @@ from wta_pruner.pruner.em_head import (EmHead, HeadConfig, HeadError, load_head,
                                        save_head, weight_shapes)
 from wta_pruner.ros.interfaces import DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.node import WtaPrunerNode
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner_msgs.msg import ForecastArray
 

@@ -8,14 +8,14 @@ from test_robustness import CapturedNode
 import torch
 
 from wta_pruner.pruner.em_head import EmHead, HeadConfig, load_head, save_head, validation_mismatch
-from wta_pruner.ros.log_data import logs_with_truth
-from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
 from wta_pruner.workbench.em import entropy
 from wta_pruner.workbench.em_fit import (choose_for_selection, feature_set_label, fit_head,
                                          head_data, parse_feature_set, selection_scores,
                                          split_by_track)
 from wta_pruner.workbench.head_model import ProbabilityHead
-from wta_pruner.workbench.simulation import SimulationConfig
+from wta_pruner.workbench.log_truth import logs_with_truth
 
 SIM = SimulationConfig(seed=1, duration_s=40.0)
 

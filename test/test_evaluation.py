@@ -273,7 +273,7 @@ def test_table_row_has_means_cis_and_medians():
 
 def test_truth_headings_and_speeds_for_the_waymo_frame():
     from wta_pruner.workbench.evaluation import agent_speeds, truth_headings
-    from wta_pruner.workbench.tracks import TrackHistory
+    from wta_pruner.tooling.tracks import TrackHistory
     step_ns = 200_000_000
     current = np.array([[0.0, 0.0], [5.0, 5.0], [0.0, 0.0]])
     truth = np.zeros((3, 4, 2))
@@ -298,8 +298,8 @@ def test_truth_headings_and_speeds_for_the_waymo_frame():
 def simulated(tmp_path_factory):
     """Write a short simulated log, an identity EM head and a head for the wrong K."""
     from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head
-    from wta_pruner.workbench.simulation import SimulationConfig
-    from wta_pruner.ros.simulated_log import write_simulated_log
+    from wta_pruner.tooling.simulation import SimulationConfig
+    from wta_pruner.tooling.simulated_log import write_simulated_log
     root = tmp_path_factory.mktemp('evaluation')
     log = str(root / 'sim.mcap')
     write_simulated_log(log, SimulationConfig(seed=1, duration_s=8.0))
@@ -416,8 +416,8 @@ def test_evaluate_command_prints_writes_json_figures_and_direct(simulated, capsy
 
 def test_invalid_settings_and_logs_without_forecasts(simulated):
     from wta_pruner.cli.evaluate import evaluate_logs
-    from wta_pruner.ros.log_data import FORECAST_TYPE, TRACK_TYPE
-    from wta_pruner.ros.mcap_log import LogWriter
+    from wta_pruner.tooling.log_data import FORECAST_TYPE, TRACK_TYPE
+    from wta_pruner.tooling.mcap_log import LogWriter
     with pytest.raises(ValueError, match='unknown miss rate'):
         evaluate_logs([simulated['log']], miss_rate='minfde')
     with pytest.raises(ValueError, match='M .* >= 1'):
@@ -550,8 +550,8 @@ def test_the_ablation_spread_over_seeds(tmp_path):
 
 def _rewrite_log(source: str, target: str, tracks=None, forecasts=None) -> str:
     """Copy a log, passing each decoded track and forecast message through a function."""
-    from wta_pruner.ros.log_data import FORECAST_TYPE, TRACK_TYPE
-    from wta_pruner.ros.mcap_log import LogReader, LogWriter
+    from wta_pruner.tooling.log_data import FORECAST_TYPE, TRACK_TYPE
+    from wta_pruner.tooling.mcap_log import LogReader, LogWriter
     with LogWriter(target) as writer:
         for index, (message, msg) in enumerate(LogReader(source).decoded()):
             change = {TRACK_TYPE: tracks, FORECAST_TYPE: forecasts}.get(message.type_name)
@@ -637,8 +637,8 @@ def test_forecasts_whose_time_step_is_not_positive_are_refused_by_name(simulated
 
 
 def test_a_log_without_forecasts_is_a_one_line_error_in_every_scoring_command(simulated):
-    from wta_pruner.ros.log_data import FORECAST_TYPE, TRACK_TYPE
-    from wta_pruner.ros.mcap_log import LogWriter
+    from wta_pruner.tooling.log_data import FORECAST_TYPE, TRACK_TYPE
+    from wta_pruner.tooling.mcap_log import LogWriter
     empty = str(simulated['root'] / 'no_forecasts.mcap')
     with LogWriter(empty) as writer:
         writer.channel('/tracks', TRACK_TYPE)

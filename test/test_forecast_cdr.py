@@ -11,7 +11,7 @@ from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_fr
 from wta_pruner.ros.forecast_cdr import (AGENT_FIELDS, CdrError, decode_forecast_array,
                                          encode_forecast_array, is_little_endian_cdr, OutputAgent)
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, prune_forecast_array
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 
 

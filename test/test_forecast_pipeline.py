@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from wta_pruner.ros.conversions import float32_values, stamp_to_ns
-from wta_pruner.ros.forecast_log import write_forecast_log
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC
-from wta_pruner.ros.log_data import load_tracks, read_forecasts
-from wta_pruner.ros.mcap_log import LogReader
+from wta_pruner.tooling.log_data import load_tracks, read_forecasts
+from wta_pruner.tooling.mcap_log import LogReader
 from wta_pruner.workbench.datasets import Track
+from wta_pruner.workbench.forecast_log import write_forecast_log
 from wta_pruner.workbench.forecaster import ForecasterConfig, save_model, train_forecaster
 from wta_pruner_msgs.msg import ForecastArray
 

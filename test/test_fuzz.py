@@ -21,9 +21,9 @@ from wta_pruner.cli.main import main
 from wta_pruner.pruner.em_head import HeadConfig, save_head
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
-from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
 from wta_pruner.workbench.head_model import ProbabilityHead
-from wta_pruner.workbench.simulation import SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 HEAD_MODES, HEAD_STEPS, HEAD_STEP_S = 8, 4, 0.5

@@ -10,8 +10,8 @@ from ament_index_python.packages import get_package_prefix, get_package_share_di
 import pytest
 
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
-from wta_pruner.ros.log_data import read_forecasts
-from wta_pruner.ros.mcap_log import LogReader
+from wta_pruner.tooling.log_data import read_forecasts
+from wta_pruner.tooling.mcap_log import LogReader
 
 INSTALL = pathlib.Path(__file__).resolve().parents[1] / 'install'
 
@@ -136,8 +136,8 @@ def test_cli_errors_are_one_line(tmp_path, installed_executable, ros_domain, arg
 
 
 def _log_with_gaps(path, log_times_s):
-    from wta_pruner.ros.mcap_log import LogWriter
-    from wta_pruner.ros.simulated_log import forecast_message
+    from wta_pruner.tooling.mcap_log import LogWriter
+    from wta_pruner.tooling.simulated_log import forecast_message
     with LogWriter(str(path)) as writer:
         for index, log_time_s in enumerate(log_times_s):
             writer.write(DEFAULT_INPUT_TOPIC, forecast_message(1, 4, seed=index),

@@ -14,10 +14,10 @@ from test_robustness import STEPS
 
 import wta_pruner
 from wta_pruner.pruner import kernel_cache
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.simulated_log import forecast_message
 
 # What the node must not load: training and offline tooling.
-FORBIDDEN = ('torch', 'wta_pruner.workbench', 'wta_pruner.cli', 'wta_pruner.bench', 'mcap')
+FORBIDDEN = ('torch', 'wta_pruner.workbench', 'wta_pruner.cli', 'wta_pruner.tooling.bench', 'mcap')
 
 NODE_IMPORTS = """
 import importlib, json, pkgutil, sys

@@ -9,7 +9,7 @@ from rclpy.parameter import Parameter
 
 from wta_pruner.ros.interfaces import DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.lifecycle_node import WtaPrunerLifecycleNode
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner_msgs.msg import ForecastArray
 
 

@@ -10,10 +10,11 @@ import pytest
 
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
-from wta_pruner.ros.log_data import batches_with_truth, load_tracks
-from wta_pruner.ros.mcap_log import LogReader, LogWriter, MAX_CHUNK_BYTES
-from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.simulation import SimulationConfig
+from wta_pruner.tooling.log_data import load_tracks
+from wta_pruner.tooling.mcap_log import LogReader, LogWriter, MAX_CHUNK_BYTES
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
+from wta_pruner.workbench.log_truth import batches_with_truth
 from wta_pruner_msgs.msg import ForecastArray
 
 BOMB_STEPS = 33_554_432  # K = 1: 268 MB of positions, a few KB of zstd

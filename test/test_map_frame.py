@@ -6,12 +6,12 @@ import pytest
 
 from test_robustness import assert_planner_ready, CapturedNode, random_head
 from wta_pruner.pruner.pipeline import PruningConfig
-from wta_pruner.pruner.validation import (MAX_AGENT_ID_BYTES, MAX_FRAME_ID_BYTES,
-                                          MAX_TIME_STEP_S, time_step_seconds, valid_time_steps)
+from wta_pruner.pruner.validation import (MAX_AGENT_ID_BYTES, MAX_FRAME_ID_BYTES, MAX_TIME_STEP_S,
+                                          time_step_seconds, valid_time_steps)
 from wta_pruner.ros.conversions import float32_values, forecast_positions, pose_values
 from wta_pruner.ros.forecast_cdr import decode_forecast_array
 from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.simulated_log import forecast_message
 
 STEPS = 12
 ORIGINS = (0.0, 1e5, 1e7)

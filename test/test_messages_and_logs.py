@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
-from wta_pruner.ros import schemas
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values,
                                         forecast_frame_to_msg, forecast_positions, heading_of,
                                         track_frame_to_msg)
-from wta_pruner.ros.log_data import load_tracks, read_forecasts
-from wta_pruner.ros.mcap_log import LogError, LogReader, LogWriter
-from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.tooling import schemas
+from wta_pruner.tooling.log_data import load_tracks, read_forecasts
+from wta_pruner.tooling.mcap_log import LogError, LogReader, LogWriter
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import AgentForecast, AgentStateArray, ForecastArray
 
 SMALL = SimulationConfig(seed=1, duration_s=8.0)

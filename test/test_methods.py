@@ -9,7 +9,7 @@ from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, plan_selection, requested_method
 from wta_pruner.pruner.pipeline import AgentBatch, parse_selection, prune, PruningConfig
 from wta_pruner.pruner.selection import keep_modes
-from wta_pruner.workbench.synthetic import synthetic_forecasts
+from wta_pruner.tooling.synthetic import synthetic_forecasts
 
 
 def first_modes(positions, probabilities, covariances, num_modes, settings, should_stop=None):
@@ -72,7 +72,7 @@ def test_the_node_accepts_and_describes_a_registered_method(toy_method, ros_cont
             'selection').description
         (result,) = node.node.set_parameters([Parameter('selection', value='first')])
         assert result.successful
-        from wta_pruner.ros.simulated_log import forecast_message
+        from wta_pruner.tooling.simulated_log import forecast_message
         output = node.prune(forecast_message(2, 5, seed=1))
         assert output.selection == 'first(by index)'
         assert node.diagnostics()['applied_first'] == '1'
@@ -86,8 +86,8 @@ def test_the_command_line_and_the_evaluation_rows_list_a_registered_method(
         toy_method, tmp_path):
     from wta_pruner.cli.evaluate import evaluate_logs
     from wta_pruner.cli.main import build_parser
-    from wta_pruner.ros.simulated_log import write_simulated_log
-    from wta_pruner.workbench.simulation import SimulationConfig
+    from wta_pruner.tooling.simulated_log import write_simulated_log
+    from wta_pruner.tooling.simulation import SimulationConfig
     args = build_parser().parse_args(['evaluate', 'x.mcap', '--methods', 'first', 'nms'])
     assert args.methods == ['first', 'nms']
     with pytest.raises(SystemExit):

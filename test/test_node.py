@@ -15,11 +15,11 @@ from visualization_msgs.msg import Marker, MarkerArray
 from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_values,
                                         forecast_frame_to_msg, pose_from_xy_heading)
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC
-from wta_pruner.ros.log_data import read_forecasts
-from wta_pruner.ros.mcap_log import LogReader
 from wta_pruner.ros.node import WtaPrunerNode
-from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.tooling.log_data import read_forecasts
+from wta_pruner.tooling.mcap_log import LogReader
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 SMALL = SimulationConfig(seed=2, duration_s=10.0)

@@ -5,7 +5,7 @@ import pytest
 
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.pipeline import AgentBatch, prune, PruningConfig
-from wta_pruner.workbench.synthetic import synthetic_forecasts
+from wta_pruner.tooling.synthetic import synthetic_forecasts
 
 
 def mixed_batch(types, num_modes=16, num_steps=6, seed=0):
@@ -91,7 +91,7 @@ def test_the_floor_shows_in_the_output_message_num_modes(ros_context):
     from rclpy.parameter import Parameter
     from test_robustness import CapturedNode
     from wta_pruner.ros.conversions import float32_values
-    from wta_pruner.ros.simulated_log import forecast_message
+    from wta_pruner.tooling.simulated_log import forecast_message
     node = CapturedNode(ros_context, selection='merge', num_modes=6, min_probability=0.2)
     try:
         output = node.prune(forecast_message(4, 8, seed=3))

@@ -18,8 +18,8 @@ from wta_pruner.ros.markers import (line_strip_markers, predicted_objects_marker
                                     probability_colors)
 from wta_pruner.ros.predicted_objects_cdr import (AutowareOutput, decode_predicted_objects,
                                                   encode_predicted_objects, KINEMATICS,
-                                                  LABEL_TO_AGENT_TYPE, MIN_OBJECT_BYTES,
-                                                  SHAPE, START)
+                                                  LABEL_TO_AGENT_TYPE, MIN_OBJECT_BYTES, SHAPE,
+                                                  START)
 from wta_pruner.ros.pruning import prune_forecast_array
 
 if not autoware.available():  # tools/dev.sh test builds the fixture package
@@ -334,7 +334,7 @@ def test_bounded_types_keep_the_most_probable_paths_cut_to_the_bound():
 
 
 def test_ids_that_map_to_one_uuid_leave_once():
-    from wta_pruner.ros.simulated_log import forecast_message
+    from wta_pruner.tooling.simulated_log import forecast_message
     msg = forecast_message(4, 3, seed=9)
     twin = hashlib.sha256(b'car_17').digest()[:16].hex()
     msg.agents[0].agent_id, msg.agents[2].agent_id = 'car_17', twin
@@ -568,7 +568,7 @@ def test_the_node_rejects_huge_objects_from_their_lengths_and_counts_them(ros_co
 
 def test_the_node_keeps_output_uuids_unique_from_a_forecast_array(ros_context):
     from test_robustness import CapturedNode
-    from wta_pruner.ros.simulated_log import forecast_message
+    from wta_pruner.tooling.simulated_log import forecast_message
     msg = forecast_message(3, 4, seed=16)
     msg.agents[0].agent_id = 'car_17'
     msg.agents[1].agent_id = hashlib.sha256(b'car_17').digest()[:16].hex()

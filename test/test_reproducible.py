@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 
-from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.simulation import SimulationConfig
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
 
 BUSY = 'while True: pass'
 ALLOCATES = ('import numpy as np\nwhile True:\n    block = np.ones(2 ** 28)\n'

@@ -11,8 +11,7 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 import torch
 
-from wta_pruner.pruner import methods as registry
-from wta_pruner.pruner import pipeline
+from wta_pruner.pruner import methods as registry, pipeline
 from wta_pruner.pruner.budget import CostModel
 from wta_pruner.pruner.em_head import HeadConfig, HeadError, load_head, rescore, save_head
 from wta_pruner.pruner.pipeline import PruningConfig
@@ -20,7 +19,7 @@ from wta_pruner.ros.conversions import float32_field, float32_values, heading_of
 from wta_pruner.ros.forecast_cdr import decode_forecast_array
 from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
 

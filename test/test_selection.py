@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from wta_pruner.bench.reference import reference_select
-from wta_pruner.bench.settings import MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_KEPT
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.selection import (covariance_matrices, greedy_indices, merge_modes,
                                          nms_indices)
 from wta_pruner.pruner.weights import normalize_probabilities
+from wta_pruner.tooling.bench.reference import reference_select
+from wta_pruner.tooling.bench.settings import MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_KEPT
 
 
 def straight_modes(finals, num_steps=4):

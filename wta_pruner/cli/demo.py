@@ -24,14 +24,15 @@ from wta_pruner.cli.report import evaluate_log, format_demo_table, plot_examples
 from wta_pruner.pruner import methods as registry
 from wta_pruner.ros.interfaces import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
                                        DEFAULT_PROCESSING_TIME_TOPIC)
-from wta_pruner.ros.log_data import FORECAST_TYPE, load_tracks
-from wta_pruner.ros.mcap_log import LogReader, LogWriter
 from wta_pruner.ros.parameters import NODE_NAME
-from wta_pruner.ros.processes import (isolated_ros_environment, node_executable, set_parameters,
-                                      spin_in_background, start_node, stop_node)
-from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.ros.transport import LogPlayer, TopicRecorder
-from wta_pruner.workbench.simulation import SimulationConfig
+from wta_pruner.tooling.log_data import FORECAST_TYPE, load_tracks
+from wta_pruner.tooling.mcap_log import LogReader, LogWriter
+from wta_pruner.tooling.processes import (isolated_ros_environment, node_executable,
+                                          set_parameters, spin_in_background, start_node,
+                                          stop_node)
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
+from wta_pruner.tooling.transport import LogPlayer, TopicRecorder
 
 READY_TIMEOUT_S = 20.0
 

@@ -3,7 +3,7 @@ The ``evaluate`` command: the paper's table of M-mode selections, scored on logs
 
 ``wta_pruner evaluate LOG... [--em-head HEAD] [--direct LOG...]`` reads forecast logs
 that carry their own ground truth (the ``AgentStateArray`` track topic,
-:func:`wta_pruner.ros.log_data.logs_with_truth`), scores every registered selection
+:func:`wta_pruner.tooling.log_data.logs_with_truth`), scores every registered selection
 method at M modes, and with an EM head again after rescoring
 (:func:`wta_pruner.workbench.scoring.score_batches`); ``--direct`` adds a model trained
 for M modes, its modes as they are. Each row gives brier-minFDE_M, minADE_M, minFDE_M,
@@ -20,11 +20,11 @@ import sys
 
 import numpy as np
 
-from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
-from wta_pruner.ros.log_data import logs_with_truth
+from wta_pruner.tooling.tables import format_table
 from wta_pruner.workbench.evaluation import (describe_counts, expected_calibration_error,
                                              MISS_RATES, reliability, TABLE_COLUMNS)
+from wta_pruner.workbench.log_truth import logs_with_truth
 from wta_pruner.workbench.scoring import (check_settings, Collected, EM_SUFFIX, MERGE_SEEDINGS,
                                           RANKS_SHOWN, score_batches, summarise)
 
@@ -40,7 +40,7 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
 
     ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a
     head folder. ValueError for invalid settings or logs without any forecast that has
-    ground truth; :class:`wta_pruner.ros.mcap_log.LogError` for unreadable logs.
+    ground truth; :class:`wta_pruner.tooling.mcap_log.LogError` for unreadable logs.
     """
     paths = list(paths)
     direct_paths = list(direct_paths or [])

@@ -16,9 +16,9 @@ them. head.json records what it was validated for, with the scores before and af
 import argparse
 import sys
 
-from wta_pruner.cli.tables import format_candidates
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import GREEDY, NMS
+from wta_pruner.tooling.tables import format_candidates
 
 DEFAULT_METHODS = (GREEDY, NMS)  # what a head is for: rescoring, then picking
 
@@ -30,8 +30,8 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 targets=('posterior', 'clustered')) -> dict:
     """Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record."""
     from wta_pruner.pruner.em_head import HeadConfig, save_head
-    from wta_pruner.ros.log_data import logs_with_truth
-    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.workbench.log_truth import logs_with_truth
+    from wta_pruner.tooling.mcap_log import LogError
     from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, fit_head, head_data,
                                              parse_feature_set, split_by_track)
     from wta_pruner.workbench.evaluation import describe_counts

@@ -15,10 +15,9 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.cli.tables import format_candidates, format_table
 from wta_pruner.pruner import methods as registry
-from wta_pruner.workbench import datasets
-from wta_pruner.workbench import scoring
+from wta_pruner.tooling.tables import format_candidates, format_table
+from wta_pruner.workbench import datasets, scoring
 
 FITTED_FOR = ('greedy', 'nms')  # the methods the finetunes are chosen for, together
 EM_METHODS = ('greedy', 'nms', 'merge')  # each gets an EM head chosen for it alone
@@ -132,7 +131,7 @@ def finetune_model(model, parts: dict, out_dir: str, methods, modes: int = 5,
 def forecast_tracks(model_dir: str, tracks: list, out_path: str, out=sys.stdout,
                     model=None) -> dict:
     """Forecast ``tracks`` with the model of ``model_dir`` into a log; return its counts."""
-    from wta_pruner.ros.forecast_log import write_forecast_log
+    from wta_pruner.workbench.forecast_log import write_forecast_log
     from wta_pruner.workbench.forecaster import load_model
     model = load_model(model_dir) if model is None else model
     counts = write_forecast_log(out_path, model, tracks)
@@ -160,7 +159,7 @@ def forecast(args, out=sys.stdout) -> dict:
 def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
                        counts: Optional[dict] = None) -> dict:
     """Oracle, every method at M, redundancy and mass near the truth, from logs."""
-    from wta_pruner.ros.log_data import logs_with_truth
+    from wta_pruner.workbench.log_truth import logs_with_truth
     counts = {} if counts is None else counts
     return scoring.wta_report(logs_with_truth(paths, counts=counts), num_modes, nms_distance,
                               counts, ', '.join(paths))
@@ -450,7 +449,7 @@ def ablation_experiment(args, scene_dir: str, logs: dict, seed: int, out) -> dic
     """
     from wta_pruner.cli.evaluate import evaluate_logs
     from wta_pruner.pruner.em_head import HeadConfig, save_head
-    from wta_pruner.ros.log_data import logs_with_truth
+    from wta_pruner.workbench.log_truth import logs_with_truth
     from wta_pruner.workbench.em_fit import (feature_set_label, fit_head, head_data,
                                              parse_feature_set, split_by_track)
     data, _ = head_data(logs_with_truth([os.path.join(scene_dir, 'val_forecasts_wta.mcap')]))

@@ -11,7 +11,7 @@ import signal
 import sys
 import time
 
-from wta_pruner.ros.mcap_log import LogError
+from wta_pruner.tooling.mcap_log import LogError
 
 EXIT_USAGE = 2
 EXIT_TERMINATED = 128 + signal.SIGTERM  # stopped by a signal before the end (143)
@@ -48,8 +48,8 @@ def _init_ros(ros_args):
 
 def cmd_simulate(args) -> int:
     """Write the deterministic demo log."""
-    from wta_pruner.ros.simulated_log import write_simulated_log
-    from wta_pruner.workbench.simulation import SimulationConfig
+    from wta_pruner.tooling.simulated_log import write_simulated_log
+    from wta_pruner.tooling.simulation import SimulationConfig
     config = SimulationConfig(seed=args.seed, duration_s=args.duration)
     summary = write_simulated_log(args.out, config, forecast_topic=args.forecast_topic,
                                   track_topic=args.track_topic)
@@ -68,8 +68,8 @@ def cmd_parameters(args) -> int:
 def cmd_replay(args) -> int:
     """Publish a log's topics at recorded timing; SIGINT or SIGTERM stop it at once."""
     from rclpy.node import Node
-    from wta_pruner.ros.mcap_log import LogReader
-    from wta_pruner.ros.transport import LogPlayer
+    from wta_pruner.tooling.mcap_log import LogReader
+    from wta_pruner.tooling.transport import LogPlayer
 
     reader = LogReader(args.log)
     remap = _parse_pairs(args.remap, '--remap')
@@ -102,8 +102,8 @@ def cmd_record(args) -> int:
     """Record topics into an MCAP file until stopped."""
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
-    from wta_pruner.ros.mcap_log import LogWriter
-    from wta_pruner.ros.transport import TopicRecorder
+    from wta_pruner.tooling.mcap_log import LogWriter
+    from wta_pruner.tooling.transport import TopicRecorder
 
     types = _parse_pairs(args.type, '--type')
     _init_ros(args.ros_args)
@@ -167,14 +167,14 @@ def cmd_toy(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
-    from wta_pruner.bench.command import add_bench_command
+    from wta_pruner.tooling.bench.command import add_bench_command
     from wta_pruner.cli.convert_head import add_convert_head_command
     from wta_pruner.cli.evaluate import add_evaluate_command
     from wta_pruner.cli.fit_em import add_fit_em_command
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
-    from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
+    from wta_pruner.tooling.log_data import DEFAULT_TRACK_TOPIC
     from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
-    from wta_pruner.ros.transport import DEFAULT_MAX_GAP_S
+    from wta_pruner.tooling.transport import DEFAULT_MAX_GAP_S
 
     parser = argparse.ArgumentParser(
         prog='wta_pruner', description='Prune 64-mode trajectory forecasts: tools and demo.')

@@ -4,10 +4,11 @@ import math
 
 import numpy as np
 
-from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.ros.log_data import batches_with_truth, forecast_batches, read_forecasts
+from wta_pruner.tooling.log_data import forecast_batches, read_forecasts
+from wta_pruner.tooling.tables import format_table
 from wta_pruner.workbench.evaluation import evaluate
+from wta_pruner.workbench.log_truth import batches_with_truth
 
 
 def evaluate_log(reader, tracks, label: str, topic=None) -> dict:

@@ -142,7 +142,7 @@ def agent_forecast_from_offsets(agent_id: str, agent_type: int, current_pose: Po
 
 
 def forecast_frame_to_msg(frame, frame_id: str) -> ForecastArray:
-    """Build a ForecastArray from a :class:`wta_pruner.workbench.simulation.ForecastFrame`."""
+    """Build a ForecastArray from a :class:`wta_pruner.tooling.simulation.ForecastFrame`."""
     step = duration_from_ns(frame.step_ns)
     agents = [
         agent_forecast(agent_id, agent_type, pose_from_xy_heading(*pose), step, positions,
@@ -156,7 +156,7 @@ def forecast_frame_to_msg(frame, frame_id: str) -> ForecastArray:
 
 
 def track_frame_to_msg(frame, frame_id: str) -> AgentStateArray:
-    """Build an AgentStateArray from a :class:`wta_pruner.workbench.simulation.TrackFrame`."""
+    """Build an AgentStateArray from a :class:`wta_pruner.tooling.simulation.TrackFrame`."""
     return AgentStateArray(
         header=Header(stamp=time_from_ns(frame.stamp_ns), frame_id=frame_id),
         agent_ids=list(frame.agent_ids),

@@ -83,7 +83,7 @@ class TruthBatch:
 
     Every agent has at least one valid future step. ``groups`` (N,) are track ids
     (the bootstrap's unit), unique across the logs read together; ``tracks`` is the
-    :class:`~wta_pruner.workbench.tracks.TrackHistory` the truth came from (speeds
+    :class:`~wta_pruner.tooling.tracks.TrackHistory` the truth came from (speeds
     need the observation before the forecast).
     """
 
@@ -124,7 +124,7 @@ def describe_counts(counts: dict) -> str:
     """
     Say what a log reader read and left out, from the ``counts`` it filled.
 
-    The keys are those of :func:`wta_pruner.ros.log_data.batches_with_truth`; missing
+    The keys are those of :func:`wta_pruner.tooling.log_data.batches_with_truth`; missing
     ones count as 0.
     """
     parts = [f'{counts.get("messages", 0)} forecast messages, '

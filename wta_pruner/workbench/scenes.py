@@ -12,10 +12,6 @@ from typing import List
 
 import numpy as np
 
-# Where the clock of every log the workbench writes starts (the demo's simulation and
-# forecast logs): a fixed stamp, so the same input gives the same log.
-LOG_START_NS = 1_700_000_000 * 10 ** 9
-
 
 @dataclass
 class SceneGrid:

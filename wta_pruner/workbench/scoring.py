@@ -6,7 +6,7 @@ selection method (and, with an EM head, again after rescoring), scores each agai
 ground truth (:mod:`wta_pruner.workbench.evaluation`) and keeps the per-agent columns,
 counts and figure data; :func:`summarise` turns them into rows with bootstrap CIs over
 tracks. The input is any iterable of :class:`~wta_pruner.workbench.evaluation.TruthBatch`
-(logs read by :mod:`wta_pruner.ros.log_data`). No ROS.
+(logs read by :mod:`wta_pruner.tooling.log_data`). No ROS.
 
 Choices made here:
 
@@ -27,12 +27,11 @@ import numpy as np
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import normalize_probabilities
-from wta_pruner.workbench.evaluation import (agent_metrics, CALIBRATION_BINS,
-                                             calibration_counts, check_miss_rate, COLUMN_KEYS,
-                                             describe_counts, ece_ci, evaluate,
-                                             MISS_RATE_DEFINITIONS,
-                                             reliability, table_row, truth_headings,
-                                             TruthBatch, wta_diagnostics)
+from wta_pruner.workbench.evaluation import (agent_metrics, CALIBRATION_BINS, calibration_counts,
+                                             check_miss_rate, COLUMN_KEYS, describe_counts, ece_ci,
+                                             evaluate, MISS_RATE_DEFINITIONS, reliability,
+                                             table_row, truth_headings, TruthBatch,
+                                             wta_diagnostics)
 
 MERGE_SEEDINGS = ('nms', 'greedy')
 FEW_TRACKS = 30  # fewer tracks than this: a note that the intervals cannot say much

@@ -7,20 +7,20 @@ import sys
 import tempfile
 import time
 
-from wta_pruner.bench.interfaces import bench_interfaces
-from wta_pruner.bench.kernels import bench_kernels, make_head
-from wta_pruner.bench.node import bench_node, bench_worst_case
-from wta_pruner.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
-                                       use_large_shm_transport)
-from wta_pruner.bench.report import format_tables, machine_info
-from wta_pruner.bench.settings import GREEDY, MERGE, NMS
+from wta_pruner.tooling.bench.interfaces import bench_interfaces
+from wta_pruner.tooling.bench.kernels import bench_kernels, make_head
+from wta_pruner.tooling.bench.node import bench_node, bench_worst_case
+from wta_pruner.tooling.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
+                                               use_large_shm_transport)
+from wta_pruner.tooling.bench.report import format_tables, machine_info
+from wta_pruner.tooling.bench.settings import GREEDY, MERGE, NMS
 
 
 def run_bench(args) -> int:
     """Run the bench; print the tables, write the JSON; return the exit status."""
     def log(text):
         print(text, file=sys.stderr, flush=True)
-    from wta_pruner.ros.processes import isolated_ros_environment
+    from wta_pruner.tooling.processes import isolated_ros_environment
     from wta_pruner.ros.process import keep_freed_memory
     isolated_ros_environment()  # before any ROS context: loopback, a domain of its own
     # As the node's own process does (wta_pruner.ros.node.main), so that the node part

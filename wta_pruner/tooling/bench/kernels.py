@@ -5,11 +5,11 @@ import time
 
 import numpy as np
 
-from wta_pruner.bench.reference import reference_select
-from wta_pruner.bench.settings import (KERNELS, MERGE, MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_INPUT,
-                                       NUM_KEPT, STEP_S)
 from wta_pruner.pruner.methods import select
-from wta_pruner.workbench.synthetic import synthetic_forecasts
+from wta_pruner.tooling.bench.reference import reference_select
+from wta_pruner.tooling.bench.settings import (KERNELS, MERGE, MERGE_ITERATIONS, NMS_DISTANCE_M,
+                                               NUM_INPUT, NUM_KEPT, STEP_S)
+from wta_pruner.tooling.synthetic import synthetic_forecasts
 
 
 def _time_once(function) -> float:
@@ -58,11 +58,17 @@ def _agree(batched, reference) -> bool:
 
 
 def make_head(folder: str, num_steps: int, hidden: int = 64):
-    """Build an untrained EM head for K = 64, ``num_steps`` and ``hidden``; save it."""
-    from wta_pruner.pruner.em_head import HeadConfig, save_head
-    from wta_pruner.workbench.head_model import ProbabilityHead
-    head = ProbabilityHead(HeadConfig(num_modes=NUM_INPUT, num_steps=num_steps,
-                                      step_s=STEP_S, hidden=hidden)).to_head()
+    """
+    Build an EM head for K = 64, ``num_steps`` and ``hidden`` with random weights; save it.
+
+    Random, not trained: what it costs does not depend on the values (no torch here).
+    """
+    from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head, weight_shapes
+    config = HeadConfig(num_modes=NUM_INPUT, num_steps=num_steps, step_s=STEP_S,
+                        hidden=hidden)
+    rng = np.random.default_rng(0)
+    head = EmHead(config, {name: rng.normal(0.0, 0.1, shape).astype(np.float32)
+                           for name, shape in weight_shapes(config).items()})
     save_head(head, folder)
     return head
 

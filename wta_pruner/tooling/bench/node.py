@@ -4,11 +4,11 @@ import time
 
 import numpy as np
 
-from wta_pruner.bench.kernels import _time_once
-from wta_pruner.bench.settings import NUM_KEPT, STEP_S
 from wta_pruner.pruner.methods import GREEDY, MERGE, NMS
-from wta_pruner.ros.simulated_log import forecast_message
-from wta_pruner.workbench.synthetic import synthetic_forecasts
+from wta_pruner.tooling.bench.kernels import _time_once
+from wta_pruner.tooling.bench.settings import NUM_KEPT, STEP_S
+from wta_pruner.tooling.simulated_log import forecast_message
+from wta_pruner.tooling.synthetic import synthetic_forecasts
 
 
 def bare_ros_cost(data: bytes, num_modes: int = NUM_KEPT) -> None:

@@ -20,9 +20,9 @@ from std_msgs.msg import Header
 from wta_pruner.ros.conversions import (agent_forecast, agent_state_positions, duration_from_ns,
                                         pose_from_xy_heading, stamp_to_ns)
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, forecast_qos
-from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.ros.parameters import ConfigurationError
 from wta_pruner.ros.process import run_node
+from wta_pruner.tooling.log_data import DEFAULT_TRACK_TOPIC
 from wta_pruner.workbench.forecaster import CheckpointError, load_model, local_frames, predict
 from wta_pruner_msgs.msg import AgentStateArray, ForecastArray
 

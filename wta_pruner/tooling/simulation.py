@@ -19,7 +19,7 @@ from typing import List
 
 import numpy as np
 
-from wta_pruner.workbench.scenes import LOG_START_NS
+from wta_pruner.tooling.mcap_log import LOG_START_NS
 
 STRAIGHT, LEFT, RIGHT, STOP = range(4)
 BEHAVIOUR_NAMES = ('straight', 'left', 'right', 'stop')

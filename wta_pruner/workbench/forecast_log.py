@@ -14,10 +14,10 @@ from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns, float3
                                         float64_field, pose_from_xy_heading, time_from_ns,
                                         uint8_field)
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
-from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
-from wta_pruner.ros.mcap_log import LogWriter
+from wta_pruner.tooling.log_data import DEFAULT_TRACK_TOPIC
+from wta_pruner.tooling.mcap_log import LOG_START_NS, LogWriter
 from wta_pruner.workbench.forecaster import local_frames, predict
-from wta_pruner.workbench.scenes import LOG_START_NS, scene_grid
+from wta_pruner.workbench.scenes import scene_grid
 from wta_pruner_msgs.msg import AgentStateArray, ForecastArray
 
 SCENE_GAP_S = 10.0

@@ -1,8 +1,8 @@
 """
 Simulated data as ROS messages: the demo log, and synthetic ForecastArrays.
 
-The demo log is :mod:`wta_pruner.workbench.simulation` written as a rosbag2-style MCAP
-file; :func:`forecast_message` wraps :mod:`wta_pruner.workbench.synthetic` forecasts.
+The demo log is :mod:`wta_pruner.tooling.simulation` written as a rosbag2-style MCAP
+file; :func:`forecast_message` wraps :mod:`wta_pruner.tooling.synthetic` forecasts.
 """
 
 import heapq
@@ -12,10 +12,10 @@ import numpy as np
 from wta_pruner.ros.conversions import (agent_forecast, duration_from_ns, forecast_frame_to_msg,
                                         pose_from_xy_heading, time_from_ns, track_frame_to_msg)
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
-from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
-from wta_pruner.ros.mcap_log import LogWriter
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
-from wta_pruner.workbench.synthetic import STEP_S, synthetic_forecasts
+from wta_pruner.tooling.log_data import DEFAULT_TRACK_TOPIC
+from wta_pruner.tooling.mcap_log import LogWriter
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
+from wta_pruner.tooling.synthetic import STEP_S, synthetic_forecasts
 from wta_pruner_msgs.msg import ForecastArray
 
 

@@ -2,7 +2,7 @@
 rosbag2-style MCAP logs: profile ros2, ros2msg schemas, CDR messages, QoS metadata.
 
 :class:`LogWriter` writes what ``ros2 bag record -s mcap`` writes (schemas from the
-installed .msg files, see :mod:`wta_pruner.ros.schemas`); :class:`LogReader` reads such
+installed .msg files, see :mod:`wta_pruner.tooling.schemas`); :class:`LogReader` reads such
 files, from us or from rosbag2, and turns every malformed or truncated file into one
 :class:`LogError` with a one-line message.
 
@@ -23,9 +23,12 @@ from mcap.stream_reader import breakup_chunk, StreamReader
 from mcap.writer import CompressionType, Writer
 from rclpy.serialization import deserialize_message, serialize_message
 
-from wta_pruner.ros import schemas
+from wta_pruner.tooling import schemas
 
 LIBRARY = 'wta_pruner'
+# Where the clock of every log the tools write starts (the demo's simulation and the
+# forecast logs): a fixed stamp, so the same input gives the same log.
+LOG_START_NS = 1_700_000_000 * 10 ** 9
 # Decompressed bytes of one chunk: above the largest message the node accepts (256
 # agents of K = T = 128 with covariances, 84 MB), far above a rosbag2 chunk (768 KiB).
 MAX_CHUNK_BYTES = 128 << 20

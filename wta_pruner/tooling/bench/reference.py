@@ -7,8 +7,8 @@ kernel row of the bench checks that the batched kernel gives the same answer.
 
 import numpy as np
 
-from wta_pruner.bench.settings import MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_KEPT
 from wta_pruner.pruner.methods import GREEDY, NMS
+from wta_pruner.tooling.bench.settings import MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_KEPT
 
 
 def _normalized(weights: np.ndarray) -> np.ndarray:

@@ -17,10 +17,10 @@ from typing import Callable, Dict, Iterable, Optional
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
-from wta_pruner.ros import schemas
 from wta_pruner.ros.interfaces import forecast_qos
-from wta_pruner.ros.mcap_log import (LogError, LogReader, LogWriter, MAX_CHUNK_BYTES,
-                                     qos_profiles_yaml)
+from wta_pruner.tooling import schemas
+from wta_pruner.tooling.mcap_log import (LogError, LogReader, LogWriter, MAX_CHUNK_BYTES,
+                                         qos_profiles_yaml)
 
 
 DEFAULT_MAX_GAP_S = 5.0  # log time between two messages played at most as this (at rate 1)

@@ -7,9 +7,9 @@ import threading
 import time
 from typing import Optional
 
-from wta_pruner.bench.node import _percentiles
-from wta_pruner.bench.settings import MERGE, NUM_KEPT
-from wta_pruner.ros.simulated_log import forecast_message
+from wta_pruner.tooling.bench.node import _percentiles
+from wta_pruner.tooling.bench.settings import MERGE, NUM_KEPT
+from wta_pruner.tooling.simulated_log import forecast_message
 
 
 def _resident_mb(pid: int) -> dict:
@@ -44,7 +44,7 @@ class _Pipeline:
         self.objects = objects
         if objects:
             from autoware_perception_msgs.msg import PredictedObjects as message_class
-            from wta_pruner.ros.simulated_log import predicted_objects_message
+            from wta_pruner.tooling.simulated_log import predicted_objects_message
             self.message = predicted_objects_message(num_agents, 80, seed)
             topics = (f'/{NODE_NAME}/input/objects', f'/{NODE_NAME}/output/objects')
         else:
@@ -123,7 +123,7 @@ class _Pipeline:
 
     def _node_counts(self) -> tuple:
         """Return the node's (messages_received, messages_published) after a fresh report."""
-        from wta_pruner.ros.transport import poll_until
+        from wta_pruner.tooling.transport import poll_until
         with self.lock:
             self.diagnostics.clear()
 
@@ -182,8 +182,8 @@ def _running_pipeline(parameters: dict, seed: int, objects: bool = False,
     """Start the installed node process and the bench's ends; yield (pipeline, process, env)."""
     import rclpy
     from rclpy.node import Node
-    from wta_pruner.ros.processes import (isolated_ros_environment, spin_in_background,
-                                          start_node, stop_node)
+    from wta_pruner.tooling.processes import (isolated_ros_environment, spin_in_background,
+                                              start_node, stop_node)
     env = isolated_ros_environment()
     process = start_node(parameters, env)
     rclpy.init()
@@ -242,7 +242,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
                    node_parameters: Optional[dict] = None) -> dict:
     """Run the installed node as a process; publish into it; receive its outputs here."""
     from rclpy.parameter_client import AsyncParameterClient
-    from wta_pruner.ros.processes import node_executable, set_parameters
+    from wta_pruner.tooling.processes import node_executable, set_parameters
     from wta_pruner.ros.parameters import NODE_NAME
     parameters = {'selection': MERGE, 'num_modes': NUM_KEPT, 'diagnostics_period_s': 0.5}
     parameters.update(node_parameters or {})

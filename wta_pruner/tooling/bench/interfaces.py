@@ -12,9 +12,9 @@ object, and ``serialize_message`` (what a node that uses rclpy's messages cannot
 
 import time
 
-from wta_pruner.bench.kernels import _time_once
-from wta_pruner.bench.node import _percentiles
-from wta_pruner.bench.settings import NUM_KEPT
+from wta_pruner.tooling.bench.kernels import _time_once
+from wta_pruner.tooling.bench.node import _percentiles
+from wta_pruner.tooling.bench.settings import NUM_KEPT
 
 NUM_STEPS = 80
 _PAYLOADS = 4  # different messages per size, cycled
@@ -48,7 +48,7 @@ def bench_interfaces(sizes, variants: dict, messages: int, bare_messages: int, s
     from rclpy.serialization import serialize_message
     from wta_pruner.ros.node import WtaPrunerNode
     from wta_pruner.ros.parameters import PREDICTED_OBJECTS
-    from wta_pruner.ros.simulated_log import forecast_message, predicted_objects_message
+    from wta_pruner.tooling.simulated_log import forecast_message, predicted_objects_message
     rows = []
     context = Context()
     rclpy.init(context=context)

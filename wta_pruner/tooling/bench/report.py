@@ -5,8 +5,8 @@ import platform
 
 import numpy as np
 
-from wta_pruner.bench.settings import NUM_INPUT, NUM_KEPT
-from wta_pruner.cli.tables import format_table
+from wta_pruner.tooling.bench.settings import NUM_INPUT, NUM_KEPT
+from wta_pruner.tooling.tables import format_table
 
 
 def machine_info() -> dict:

@@ -1,0 +1,1 @@
+"""Tooling: MCAP logs, replay and record, simulated logs, process helpers, the benchmark."""
