@@ -36,13 +36,25 @@ def declared(*tags) -> set:
     return {element.text.strip() for tag in tags for element in root.iter(tag)}
 
 
-def test_every_runtime_import_is_an_exec_dependency():
-    runtime = imported_modules(list((ROOT / 'wta_pruner').rglob('*.py'))
+RUNTIME = ('pruner', 'ros')  # the node's folders: what a vehicle installs
+
+
+def test_the_node_needs_exactly_its_exec_dependencies():
+    runtime = imported_modules([path for folder in RUNTIME
+                                for path in (ROOT / 'wta_pruner' / folder).rglob('*.py')]
                                + list((ROOT / 'launch').glob('*.py')))
     keys = {ROSDEP_KEYS.get(name, name) for name in runtime}
     assert keys - declared('exec_depend', 'depend') == set()
-    # And nothing declared that no code imports.
+    # And nothing declared for run time that the node does not import.
     assert declared('exec_depend') - keys == set()
+
+
+def test_what_only_the_tools_import_is_a_test_dependency():
+    tools = imported_modules(list((ROOT / 'wta_pruner').rglob('*.py')))
+    keys = {ROSDEP_KEYS.get(name, name) for name in tools}
+    assert keys - declared('exec_depend', 'depend', 'test_depend') == set()
+    assert {'python3-torch', 'mcap-ros2-support', 'python3-matplotlib'} <= declared(
+        'test_depend') - declared('exec_depend')
 
 
 def test_every_test_import_is_a_declared_dependency():
