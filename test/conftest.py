@@ -14,6 +14,19 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 INSTALL = ROOT / 'install'
 SHARED_DATA = ROOT.parent / 'shared' / 'data'
 _domains = itertools.count()
+# A test that takes one of these runs a node over DDS or an installed command.
+ROS_FIXTURES = frozenset({'ros_domain', 'ros_context', 'ros', 'installed_executable'})
+
+
+def pytest_collection_modifyitems(items):
+    """Mark every test ros, slow or fast (slow ones are marked in their modules)."""
+    for item in items:
+        if item.get_closest_marker('slow') or item.get_closest_marker('linter'):
+            continue
+        if ROS_FIXTURES & set(item.fixturenames):
+            item.add_marker(pytest.mark.ros)
+        else:
+            item.add_marker(pytest.mark.fast)
 
 
 def _next_domain() -> int:

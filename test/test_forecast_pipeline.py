@@ -17,6 +17,8 @@ from wta_pruner.workbench.forecast_log import write_forecast_log
 from wta_pruner.workbench.forecaster import ForecasterConfig, save_model, train_forecaster
 from wta_pruner_msgs.msg import ForecastArray
 
+pytestmark = pytest.mark.slow  # training
+
 ETH_UCY = pathlib.Path(__file__).resolve().parents[2] / 'shared' / 'data' / 'eth_ucy'
 CONFIG = ForecasterConfig(num_modes=8, hidden=32)
 

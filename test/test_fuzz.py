@@ -19,6 +19,7 @@ import torch
 
 from wta_pruner.cli.main import main
 from wta_pruner.pruner.em_head import HeadConfig, save_head
+from wta_pruner.pruner.validation import MAX_AGENT_ID_BYTES, MAX_TIME_STEP_S
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
 from wta_pruner.tooling.simulated_log import write_simulated_log
@@ -67,11 +68,25 @@ def legal_agents(draw, index):
         covariances = np.stack([sigma * rng.uniform(0.5, 2.0, (modes, steps)),
                                 sigma * rng.uniform(0.5, 2.0, (modes, steps)),
                                 rng.uniform(-0.99, 0.99, (modes, steps))], axis=-1)
-    step_ns = int(1e9 * (HEAD_STEP_S if draw(st.booleans()) else 0.1))
+    # Legal time steps: the head's, 0.1 s, or anything from 1 ns to the 60 s limit.
+    step_ns = draw(st.sampled_from([int(1e9 * HEAD_STEP_S), int(1e8),
+                                    draw(st.integers(1, int(MAX_TIME_STEP_S * 1e9)))]))
     pose = pose_from_xy_heading(origin + rng.normal(), origin + rng.normal(),
                                 rng.uniform(-4.0, 4.0))
-    return agent_forecast(f'agent_{index}', draw(st.integers(0, 3)), pose,
+    return agent_forecast(draw(agent_ids(index)), draw(st.integers(0, 3)), pose,
                           duration_from_ns(step_ns), positions, probabilities, covariances)
+
+
+@st.composite
+def agent_ids(draw, index, min_bytes=0, max_bytes=MAX_AGENT_ID_BYTES):
+    """Draw a unique id of ``min_bytes`` to ``max_bytes`` UTF-8 bytes, no NUL."""
+    prefix = f'{index}:'
+    text = draw(st.text(st.characters(blacklist_categories=('Cs',), blacklist_characters='\0'),
+                        max_size=max_bytes))
+    encoded = (prefix + text).encode('utf-8')
+    while len(encoded) < min_bytes:
+        encoded += encoded or b'x'
+    return encoded[:max_bytes].decode('utf-8', errors='ignore')
 
 
 @st.composite
@@ -112,6 +127,48 @@ def test_the_node_answers_every_legal_message_with_planner_ready_modes(ros_conte
         assert values['agents_rejected'] == '0' and values['messages_failed'] == '0'
         if with_head:
             assert int(values['agents_rescored']) > 0
+    finally:
+        node.node.destroy_node()
+
+
+@st.composite
+def illegal_agents(draw, index):
+    """Draw a legal agent made illegal by its time step or by an id beyond the limit."""
+    agent = draw(legal_agents(index))
+    kind = draw(st.sampled_from(['negative', 'zero', 'nanosec', 'too long', 'long id']))
+    sec, nanosec = {'negative': (-draw(st.integers(1, 2 ** 31)), 0), 'zero': (0, 0),
+                    'nanosec': (draw(st.integers(0, 100)),
+                                draw(st.integers(10 ** 9, 2 ** 32 - 1))),
+                    'too long': (draw(st.integers(61, 2 ** 31 - 1)), 0),
+                    'long id': (0, 100_000_000)}[kind]
+    agent.time_step.sec, agent.time_step.nanosec = sec, nanosec
+    if kind == 'long id':
+        agent.agent_id = draw(agent_ids(index, MAX_AGENT_ID_BYTES + 1, 4 * MAX_AGENT_ID_BYTES))
+        return agent, 'agent_id_too_long'
+    return agent, 'invalid_time_step'
+
+
+def test_the_node_rejects_every_illegal_time_step_and_long_id_by_name(ros_context):
+    node = CapturedNode(ros_context)
+    try:
+        @settings(max_examples=60, deadline=None, derandomize=True, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(legal=legal_agents(0), illegal=st.lists(
+            st.integers(1, 10 ** 6).flatmap(illegal_agents), min_size=1, max_size=4))
+        def check(legal, illegal):
+            before = dict(node.diagnostics())
+            msg = ForecastArray(agents=[legal] + [agent for agent, _ in illegal])
+            msg.header.frame_id = 'map'
+            output = node.prune(msg)
+            assert_planner_ready(output)
+            assert [a.agent_id for a in output.agents] == [legal.agent_id]
+            after = node.diagnostics()
+            for reason in ('invalid_time_step', 'agent_id_too_long'):
+                expected = sum(1 for _, why in illegal if why == reason)
+                assert int(after[f'rejected_{reason}']) - int(before[f'rejected_{reason}']) \
+                    == expected, reason
+            assert after['exceptions'] == '0'
+        check()
     finally:
         node.node.destroy_node()
 

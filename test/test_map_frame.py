@@ -115,3 +115,28 @@ def test_the_node_rejects_bad_time_steps_long_ids_and_long_frame_ids(captured):
     node.node.process_serialized(serialize_message(msg))
     assert len(node.published) == published
     assert node.diagnostics()['messages_malformed'] == '1'
+
+
+def test_markers_stay_the_size_of_the_output_whatever_the_strings():
+    """The probe's 1 MB frame_id gave 404 MB of markers; ids and frame ids are bounded now."""
+    from rclpy.serialization import serialize_message
+    from wta_pruner.ros.interfaces import INTERFACES
+    msg = forecast_message(64, STEPS, seed=5)
+    msg.header.frame_id = 'f' * MAX_FRAME_ID_BYTES
+    for index, agent in enumerate(msg.agents):
+        agent.agent_id = f'{index:03d}' + 'a' * (MAX_AGENT_ID_BYTES - 3)
+    interface = INTERFACES['forecast_array']
+    result = prune_forecast_array(interface.decode(serialize_message(msg), None),
+                                  PruningConfig(selection='nms', num_modes=6),
+                                  output=interface.output_builder())
+    assert len(result.output.agents) == 64
+    drawn = interface.draw(result.output)
+    # Per marker: the header and namespace (<= 512 bytes of strings), T + 1 points of 24
+    # bytes and some 200 bytes of fixed fields; 64 x 6 of them and one DELETEALL.
+    bound = (64 * 6 + 1) * (2 * 256 + (STEPS + 1) * 24 + 300)
+    assert len(drawn) < bound
+    from visualization_msgs.msg import MarkerArray
+    from rclpy.serialization import deserialize_message
+    markers = deserialize_message(drawn, MarkerArray).markers
+    assert len(markers) == 1 + 64 * 6
+    assert {m.header.frame_id for m in markers} == {msg.header.frame_id}

@@ -7,9 +7,12 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from wta_pruner.tooling.simulated_log import write_simulated_log
 from wta_pruner.tooling.simulation import SimulationConfig
+
+pytestmark = pytest.mark.slow  # training
 
 BUSY = 'while True: pass'
 ALLOCATES = ('import numpy as np\nwhile True:\n    block = np.ones(2 ** 28)\n'

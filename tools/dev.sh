@@ -3,8 +3,9 @@
 # wheels, builds both packages with colcon, then runs the demo or the tests.
 #
 #   tools/dev.sh demo [wta_pruner demo options]   build if needed, run the main job
-#   tools/dev.sh test [pytest options]            build if needed, run the whole suite
-#                                                 (with the test-only fixture packages)
+#   tools/dev.sh test [pytest options]            build if needed, run the whole suite on
+#                                                 every core (with the test-only fixture
+#                                                 packages); -m fast: the fast tests only
 #   tools/dev.sh setup                            only install and build
 #   tools/dev.sh shell CMD...                     run CMD inside the built environment
 #
@@ -90,7 +91,10 @@ cmd=${1:-}
 case "$cmd" in
     setup) setup ;;
     demo) setup; exec wta_pruner demo "$@" ;;
-    test) setup; build_test_fixtures; cd "$root"; exec python -m pytest "$@" ;;
+    # On every core, a test module per worker (its module fixtures built once); a later
+    # -n or --dist of yours wins, -n 0 runs in one process.
+    test) setup; build_test_fixtures; cd "$root"
+          exec python -m pytest -n "${WTA_PRUNER_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
     shell) setup; exec "$@" ;;
-    *) sed -n '2,10p' "$0" >&2; exit 2 ;;
+    *) sed -n '2,12p' "$0" >&2; exit 2 ;;
 esac
