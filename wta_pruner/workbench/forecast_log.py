@@ -45,6 +45,24 @@ def state_message(grid, column: int, stamp_ns: int, frame_id: str,
         headings=float32_field(np.arctan2(velocity[:, 1], velocity[:, 0])))
 
 
+def forecast_agents(model, agent_ids, agent_types, histories: np.ndarray,
+                    time_step) -> list:
+    """
+    Forecast agents from their world histories (B, H, 2): one AgentForecast each.
+
+    The agent's pose is its last observed position, heading along its local frame's x
+    axis (the last displacement); the modes are the model's, in the world frame.
+    """
+    positions, covariances, probabilities = predict(model, histories)
+    _, rotation = local_frames(histories)
+    headings = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
+    return [agent_forecast(agent_id, int(agent_type),
+                           pose_from_xy_heading(history[-1, 0], history[-1, 1], heading),
+                           time_step, positions[i], probabilities[i], covariances[i])
+            for i, (agent_id, agent_type, history, heading) in enumerate(
+                zip(agent_ids, agent_types, histories, headings))]
+
+
 def write_forecast_log(path: str, model, tracks, frame_id: str = 'map',
                        forecast_topic: str = DEFAULT_INPUT_TOPIC,
                        track_topic: str = DEFAULT_TRACK_TOPIC) -> dict:
@@ -61,14 +79,12 @@ def write_forecast_log(path: str, model, tracks, frame_id: str = 'map',
             by_column = {}
             for start in range(0, len(rows), BATCH):
                 r, c = rows[start:start + BATCH], columns[start:start + BATCH]
-                history = grid.histories(r, c, config.history_steps)
-                positions, covariances, probabilities = predict(model, history)
-                _, rotation = local_frames(history)
-                headings = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
-                for i, (row, column) in enumerate(zip(r.tolist(), c.tolist())):
-                    by_column.setdefault(column, []).append(
-                        (row, history[i, -1], headings[i], positions[i], covariances[i],
-                         probabilities[i]))
+                agents = forecast_agents(model, [grid.agent_ids[row] for row in r.tolist()],
+                                         grid.agent_types[r],
+                                         grid.histories(r, c, config.history_steps),
+                                         time_step)
+                for agent, column in zip(agents, c.tolist()):
+                    by_column.setdefault(column, []).append(agent)
             velocities = grid.velocities()
             for column in range(grid.num_steps):
                 stamp_ns = offset_ns + column * step_ns
@@ -76,14 +92,9 @@ def write_forecast_log(path: str, model, tracks, frame_id: str = 'map',
                     writer.write(track_topic, state_message(grid, column, stamp_ns, frame_id,
                                                             velocities), stamp_ns, stamp_ns)
                     counts['track_messages'] += 1
-                entries = by_column.get(column)
-                if not entries:
+                agents = by_column.get(column)
+                if not agents:
                     continue
-                agents = [agent_forecast(grid.agent_ids[row], grid.agent_types[row],
-                                         pose_from_xy_heading(now[0], now[1], heading),
-                                         time_step, positions, probabilities, covariances)
-                          for row, now, heading, positions, covariances, probabilities
-                          in entries]
                 msg = ForecastArray(header=Header(stamp=time_from_ns(stamp_ns),
                                                   frame_id=frame_id), agents=agents)
                 writer.write(forecast_topic, msg, stamp_ns, stamp_ns)

@@ -17,13 +17,13 @@ from rcl_interfaces.msg import ParameterDescriptor, ParameterType
 from rclpy.node import Node
 from std_msgs.msg import Header
 
-from wta_pruner.ros.conversions import (agent_forecast, agent_state_positions, duration_from_ns,
-                                        pose_from_xy_heading, stamp_to_ns)
+from wta_pruner.ros.conversions import agent_state_positions, duration_from_ns, stamp_to_ns
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, forecast_qos
 from wta_pruner.ros.parameters import ConfigurationError
 from wta_pruner.ros.process import run_node
 from wta_pruner.tooling.log_data import DEFAULT_TRACK_TOPIC
-from wta_pruner.workbench.forecaster import CheckpointError, load_model, local_frames, predict
+from wta_pruner.workbench.forecast_log import forecast_agents
+from wta_pruner.workbench.forecaster import CheckpointError, load_model
 from wta_pruner_msgs.msg import AgentStateArray, ForecastArray
 
 STEP_TOLERANCE = 0.25  # fraction of the model step two observations may be off by
@@ -95,17 +95,10 @@ class ForecasterNode(Node):
             return  # as in logs written offline: no forecast message without agents
         out = ForecastArray(header=Header(stamp=msg.header.stamp,
                                           frame_id=msg.header.frame_id))
-        history = np.stack([entry[2] for entry in ready])
-        forecast, covariances, probabilities = predict(self._model, history)
-        _, rotation = local_frames(history)
-        headings = np.arctan2(rotation[:, 1, 0], rotation[:, 0, 0])
-        time_step = duration_from_ns(self._step_ns)
-        out.agents = [
-            agent_forecast(agent_id, agent_type,
-                           pose_from_xy_heading(past[-1, 0], past[-1, 1], heading),
-                           time_step, forecast[i], probabilities[i], covariances[i])
-            for i, ((agent_id, agent_type, past), heading) in enumerate(zip(ready,
-                                                                            headings))]
+        out.agents = forecast_agents(self._model, [entry[0] for entry in ready],
+                                     [entry[1] for entry in ready],
+                                     np.stack([entry[2] for entry in ready]),
+                                     duration_from_ns(self._step_ns))
         self._publisher.publish(out)
         self.forecasts_published += 1
 
