@@ -5,6 +5,7 @@ import os
 import pathlib
 import sys
 
+from node_helpers import CapturedNode, RosHarness
 import pytest
 
 # All DDS traffic stays on this machine, in this process and in every child process.
@@ -70,81 +71,17 @@ def python_executable():
     return sys.executable
 
 
-class RosHarness:
-    """A test-side node spun in a background thread, with helpers to wait on it."""
+@pytest.fixture
+def captured(ros_context):
+    """Make real pruner nodes whose output is kept (:class:`CapturedNode`); destroyed after."""
+    nodes = []
 
-    def __init__(self, context, name='wta_pruner_test'):
-        import threading
-
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.node import Node
-        self.node = Node(name, context=context)
-        self.subscriptions = []
-        self.executor = SingleThreadedExecutor(context=context)
-        self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
-        self._thread.start()
-
-    def add_node(self, node):
-        """Spin another node of the test in the same executor."""
-        self.executor.add_node(node)
-        return node
-
-    def collect(self, msg_type, topic, depth=100):
-        """Subscribe reliably to ``topic``; returns the list that fills up."""
-        from wta_pruner.ros.interfaces import forecast_qos
-        received = []
-        self.subscriptions.append(self.node.create_subscription(
-            msg_type, topic, received.append, forecast_qos(depth)))
-        return received
-
-    def pruner_input_publisher(self, depth=1, what='the pruner'):
-        """Publish on the pruner's input topic, once the pruner subscribes to it."""
-        from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, forecast_qos
-        from wta_pruner_msgs.msg import ForecastArray
-        publisher = self.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC,
-                                               forecast_qos(depth))
-        self.wait_for(lambda: publisher.get_subscription_count() > 0, what=what)
-        return publisher
-
-    def set_parameters(self, values, node_name='wta_pruner'):
-        """Set parameters of a node over its parameter service; return the results."""
-        from rclpy.parameter import Parameter
-        from rclpy.parameter_client import AsyncParameterClient
-        client = AsyncParameterClient(self.node, node_name)
-        assert client.wait_for_services(timeout_sec=20.0)
-        future = client.set_parameters([Parameter(n, value=v) for n, v in values.items()])
-        self.wait_for(future.done, what='set_parameters answer')
-        return future.result().results
-
-    @staticmethod
-    def diagnostic_values(arrays):
-        """Merge the key-value pairs of received DiagnosticArrays, later ones winning."""
-        return {kv.key: kv.value for array in arrays for status in array.status
-                for kv in status.values}
-
-    def wait_for_publishers(self, timeout_s=20.0):
-        """Wait until every collecting subscription has matched a publisher."""
-        self.wait_for(lambda: all(s.get_publisher_count() > 0 for s in self.subscriptions),
-                      timeout_s, 'publishers for ' + ', '.join(
-                          s.topic_name for s in self.subscriptions))
-
-    @staticmethod
-    def wait_for(predicate, timeout_s=20.0, what='condition'):
-        """Poll ``predicate`` until true; fail the test on timeout."""
-        import time
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if predicate():
-                return
-            time.sleep(0.02)
-        pytest.fail(f'timed out after {timeout_s:g} s waiting for {what}')
-
-    def close(self):
-        """Stop spinning and destroy the nodes."""
-        self.executor.shutdown()
-        for node in list(self.executor.get_nodes()):
-            node.destroy_node()
+    def make(**parameters):
+        nodes.append(CapturedNode(ros_context, **parameters))
+        return nodes[-1]
+    yield make
+    for node in nodes:
+        node.node.destroy_node()
 
 
 @pytest.fixture

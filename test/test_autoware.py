@@ -2,19 +2,19 @@
 
 import time
 
+from node_helpers import CapturedNode, replay
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 
-from test_node import replay, start_node_process, stop
-from test_robustness import CapturedNode
 from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros import autoware
 from wta_pruner.ros.conversions import float32_values, heading_of
 from wta_pruner.ros.predicted_objects_cdr import agent_id_to_uuid_bytes, LABEL_TO_AGENT_TYPE
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, prune_forecast_array
 from wta_pruner.tooling.mcap_log import LogWriter
+from wta_pruner.tooling.processes import start_node, stop_node
 from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -239,10 +239,10 @@ def test_a_planner_receives_pruned_predicted_objects_from_a_replayed_log(
             stamp = 1_000_000_000 + index * 100_000_000
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 10 ** 9)
             writer.write('/prediction/objects_64', msg, stamp)
-    process = start_node_process(
-        installed_executable('wta_pruner_node'), 'input_type:=predicted_objects',
-        'output_type:=predicted_objects', 'num_modes:=5', 'selection:=merge',
-        'qos_depth:=10', 'input_queue_depth:=10')
+    process = start_node({'input_type': 'predicted_objects', 'output_type': 'predicted_objects',
+                          'num_modes': '5', 'selection': 'merge', 'qos_depth': '10',
+                          'input_queue_depth': '10'},
+                         executable=installed_executable('wta_pruner_node'))
     try:
         received = ros.collect(PredictedObjects, '/wta_pruner/output/objects')
         ros.wait_for_publishers()
@@ -251,7 +251,7 @@ def test_a_planner_receives_pruned_predicted_objects_from_a_replayed_log(
         ros.wait_for(lambda: len(received) >= len(messages), what='every pruned message')
         time.sleep(0.3)
     finally:
-        log_text = stop(process)
+        log_text = stop_node(process)
     assert len(received) == len(messages), log_text
     for sent, got in zip(messages, received):
         assert got.header == sent.header

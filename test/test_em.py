@@ -220,15 +220,17 @@ def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ro
     ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
         Parameter('em_head_path', value=head_path), Parameter('selection', value='nms'),
         Parameter('num_modes', value=5), Parameter('nms_distance_m', value=1.0),
-        Parameter('qos_depth', value=50), Parameter('input_queue_depth', value=50)]))
+        # Queues longer than the log: on a loaded machine the node falls behind a replay at
+        # 20x, and what this test compares must not lose a message to keep-last.
+        Parameter('qos_depth', value=1000), Parameter('input_queue_depth', value=1000)]))
     recorded = str(tmp_path / 'node_output.mcap')
     reader = LogReader(log)
     expected = reader.message_counts[DEFAULT_INPUT_TOPIC]
     with LogWriter(recorded) as writer:
         recorder = TopicRecorder(ros.node, writer, [DEFAULT_OUTPUT_TOPIC, '/tracks'], types={
             DEFAULT_OUTPUT_TOPIC: 'wta_pruner_msgs/msg/ForecastArray',
-            '/tracks': 'wta_pruner_msgs/msg/AgentStateArray'})
-        player = LogPlayer(ros.node, reader, rate=20.0, depth=50)
+            '/tracks': 'wta_pruner_msgs/msg/AgentStateArray'}, depth=1000)
+        player = LogPlayer(ros.node, reader, rate=20.0, depth=1000)
         assert player.wait_for_subscribers(20.0) and recorder.wait_for_publishers(20.0)
         player.play()
         ros.wait_for(lambda: recorder.counts[DEFAULT_OUTPUT_TOPIC] >= expected,

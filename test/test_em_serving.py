@@ -1,10 +1,10 @@
 """A head chosen for the selection it serves: never worse than none, and says what it is for."""
 
 from diagnostic_msgs.msg import DiagnosticArray
+from node_helpers import CapturedNode
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
-from test_robustness import CapturedNode
 import torch
 
 from wta_pruner.pruner.em_head import EmHead, HeadConfig, load_head, save_head, validation_mismatch

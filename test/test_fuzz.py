@@ -9,12 +9,12 @@ import contextlib
 import io
 
 from hypothesis import given, HealthCheck, settings, strategies as st
+from node_helpers import assert_planner_ready, CapturedNode
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 from test_forecast_cdr import random_message
-from test_robustness import assert_planner_ready, CapturedNode
 import torch
 
 from wta_pruner.cli.main import main

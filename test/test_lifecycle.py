@@ -9,6 +9,7 @@ from rclpy.parameter import Parameter
 
 from wta_pruner.ros.interfaces import DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.lifecycle_node import WtaPrunerLifecycleNode
+from wta_pruner.tooling.processes import start_node, stop_node
 from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -151,8 +152,8 @@ def test_refused_transitions_are_counted_on_diagnostics(ros, ros_context):
 
 def test_a_transition_id_that_does_not_exist_in_the_state_does_not_end_the_process(
         ros, installed_executable):
-    from test_node import start_node_process, stop
-    process = start_node_process(installed_executable('wta_pruner_lifecycle_node'))
+    process = start_node({},
+                         executable=installed_executable('wta_pruner_lifecycle_node'))
     try:
         manager = Manager(ros)
         # Not from unconfigured: answered, refused; the process goes on.
@@ -161,6 +162,6 @@ def test_a_transition_id_that_does_not_exist_in_the_state_does_not_end_the_proce
         assert manager.transition(Transition.TRANSITION_CONFIGURE)
         assert manager.state() == State.PRIMARY_STATE_INACTIVE
     finally:
-        log_text = stop(process)
+        log_text = stop_node(process)
     assert 'refused change_state to transition 3' in log_text
     assert 'Traceback' not in log_text and 'survived' not in log_text

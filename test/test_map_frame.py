@@ -1,10 +1,11 @@
 """Exact at any map coordinate; time steps, ids and frame ids checked by the node."""
 
 from builtin_interfaces.msg import Duration
+from node_helpers import assert_planner_ready
 import numpy as np
 import pytest
 
-from test_robustness import assert_planner_ready, CapturedNode, random_head
+from test_robustness import random_head
 from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.pruner.validation import (MAX_AGENT_ID_BYTES, MAX_FRAME_ID_BYTES, MAX_TIME_STEP_S,
                                           time_step_seconds, valid_time_steps)
@@ -15,18 +16,6 @@ from wta_pruner.tooling.simulated_log import forecast_message
 
 STEPS = 12
 ORIGINS = (0.0, 1e5, 1e7)
-
-
-@pytest.fixture
-def captured(ros_context):
-    nodes = []
-
-    def make(**parameters):
-        nodes.append(CapturedNode(ros_context, **parameters))
-        return nodes[-1]
-    yield make
-    for node in nodes:
-        node.node.destroy_node()
 
 
 def shifted(msg, origin: float):

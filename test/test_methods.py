@@ -1,10 +1,10 @@
 """The method registry is the only list of methods: a registered toy method is everywhere."""
 
+from node_helpers import CapturedNode
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 
-from test_robustness import CapturedNode
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, plan_selection, requested_method
 from wta_pruner.pruner.pipeline import AgentBatch, parse_selection, prune, PruningConfig

@@ -1,11 +1,11 @@
 """The node over real DDS on loopback: replay round trip, parameters, bad input, markers."""
 
 import contextlib
-import subprocess
 import time
 
 from builtin_interfaces.msg import Duration
 from diagnostic_msgs.msg import DiagnosticArray
+from node_helpers import publish_and_receive, replay
 import numpy as np
 import pytest
 from rclpy.duration import Duration as RclpyDuration
@@ -18,38 +18,12 @@ from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC
 from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.tooling.log_data import read_forecasts
 from wta_pruner.tooling.mcap_log import LogReader
+from wta_pruner.tooling.processes import start_node, stop_node
 from wta_pruner.tooling.simulated_log import write_simulated_log
 from wta_pruner.tooling.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 SMALL = SimulationConfig(seed=2, duration_s=10.0)
-
-
-def start_node_process(executable, *parameters):
-    command = [executable, '--ros-args']
-    for parameter in parameters:
-        command += ['-p', parameter]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-
-
-def replay(installed_executable, log, *options):
-    """Replay ``log`` into the running graph with ``wta_pruner replay``; return its output."""
-    run = subprocess.run([installed_executable('wta_pruner'), 'replay', log, '--rate', '2',
-                          '--wait-for-subscribers', '20', *options],
-                         capture_output=True, text=True, timeout=120)
-    assert run.returncode == 0, run.stderr
-    return run.stdout
-
-
-def stop(process):
-    process.terminate()
-    try:
-        output, _ = process.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        output, _ = process.communicate()
-    return output
 
 
 def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, installed_executable):
@@ -58,8 +32,9 @@ def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, install
     inputs = [msg for _, msg in read_forecasts(LogReader(log))]
     # Depth 10: a stall of the loaded CI machine must not turn into a keep-last drop;
     # the exact one-output-per-input count below is what this test is about.
-    node = start_node_process(installed_executable('wta_pruner_node'), 'selection:=nms',
-                              'num_modes:=5', 'qos_depth:=10', 'input_queue_depth:=10')
+    node = start_node({'selection': 'nms', 'num_modes': '5', 'qos_depth': '10',
+                       'input_queue_depth': '10'},
+                      executable=installed_executable('wta_pruner_node'))
     try:
         outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         ros.wait_for_publishers()
@@ -68,7 +43,7 @@ def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, install
         ros.wait_for(lambda: len(outputs) >= len(inputs), what='all outputs')
         time.sleep(0.3)
     finally:
-        log_text = stop(node)
+        log_text = stop_node(node)
     assert len(outputs) == len(inputs), log_text
     for source, result in zip(inputs, outputs):
         assert result.header == source.header
@@ -81,13 +56,6 @@ def test_replayed_log_gives_one_output_per_input_in_order(tmp_path, ros, install
             probabilities = float32_values(agent.probabilities)
             assert probabilities.sum() == pytest.approx(1.0, abs=1e-5)
             assert np.all(np.diff(probabilities) <= 0)
-
-
-def publish_and_receive(ros, publisher, outputs, msg):
-    before = len(outputs)
-    publisher.publish(msg)
-    ros.wait_for(lambda: len(outputs) > before, what='an output')
-    return outputs[-1]
 
 
 def test_runtime_parameter_changes_apply_to_the_next_message(ros, ros_context):
@@ -155,8 +123,8 @@ def bad_input_message():
 
 
 def test_bad_agents_are_dropped_counted_and_logged(ros, installed_executable):
-    node = start_node_process(installed_executable('wta_pruner_node'), 'selection:=greedy',
-                              'num_modes:=3', 'diagnostics_period_s:=0.2')
+    node = start_node({'selection': 'greedy', 'num_modes': '3', 'diagnostics_period_s': '0.2'},
+                      executable=installed_executable('wta_pruner_node'))
     try:
         outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
@@ -170,7 +138,7 @@ def test_bad_agents_are_dropped_counted_and_logged(ros, installed_executable):
         ros.wait_for(counted, what='diagnostics with the rejections')
         values = counted()
     finally:
-        log_text = stop(node)
+        log_text = stop_node(node)
     assert [a.agent_id for a in output.agents] == ['good', 'uniform']
     np.testing.assert_allclose(float32_values(output.agents[1].probabilities), 1 / 3)
     assert output.header.stamp.sec == 42

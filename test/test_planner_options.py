@@ -89,7 +89,7 @@ def test_the_probability_floor_drops_modes_never_the_top_one_and_renormalises():
 
 def test_the_floor_shows_in_the_output_message_num_modes(ros_context):
     from rclpy.parameter import Parameter
-    from test_robustness import CapturedNode
+    from node_helpers import CapturedNode
     from wta_pruner.ros.conversions import float32_values
     from wta_pruner.tooling.simulated_log import forecast_message
     node = CapturedNode(ros_context, selection='merge', num_modes=6, min_probability=0.2)

@@ -503,7 +503,7 @@ def test_random_legal_objects_get_the_reasons_of_a_per_pose_reference():
 
 def captured_node(context, **parameters):
     """Return a real node of PredictedObjects in and out, and the bytes it publishes."""
-    from test_robustness import CapturedNode
+    from node_helpers import CapturedNode
     parameters = {'input_type': 'predicted_objects', 'output_type': 'predicted_objects',
                   **parameters}
     node = CapturedNode(context, **parameters)
@@ -567,7 +567,7 @@ def test_the_node_rejects_huge_objects_from_their_lengths_and_counts_them(ros_co
 
 
 def test_the_node_keeps_output_uuids_unique_from_a_forecast_array(ros_context):
-    from test_robustness import CapturedNode
+    from node_helpers import CapturedNode
     from wta_pruner.tooling.simulated_log import forecast_message
     msg = forecast_message(3, 4, seed=16)
     msg.agents[0].agent_id = 'car_17'

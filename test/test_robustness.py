@@ -5,6 +5,7 @@ import os
 import subprocess
 
 from diagnostic_msgs.msg import DiagnosticArray
+from node_helpers import assert_planner_ready, publish_and_receive
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
@@ -19,6 +20,7 @@ from wta_pruner.ros.conversions import float32_field, float32_values, heading_of
 from wta_pruner.ros.forecast_cdr import decode_forecast_array
 from wta_pruner.ros.node import WtaPrunerNode
 from wta_pruner.ros.pruning import CdrOutput, prune_forecast_array
+from wta_pruner.tooling.processes import start_node, stop_node
 from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
@@ -35,53 +37,6 @@ def random_head(path, num_steps=STEPS, step_s=0.1, seed=0):
     head = module.to_head()
     save_head(head, str(path))
     return head
-
-
-class CapturedNode:
-    """A real WtaPrunerNode whose forecast output is kept as bytes, spun by nobody."""
-
-    def __init__(self, context, **parameters):
-        self.node = WtaPrunerNode(context=context, parameter_overrides=[
-            Parameter(name, value=value) for name, value in parameters.items()])
-        self.published = []
-        publish = self.node._output.publish
-
-        def keep(message):
-            self.published.append(message)
-            publish(message)
-        self.node._output.publish = keep
-
-    def prune(self, msg) -> ForecastArray:
-        before = len(self.published)
-        self.node.process_serialized(serialize_message(msg))
-        assert len(self.published) == before + 1, 'no output for the message'
-        output = self.published[-1]
-        return output if isinstance(output, ForecastArray) else deserialize_message(
-            output, ForecastArray)
-
-    def diagnostics(self) -> dict:
-        return {kv.key: kv.value for kv in self.node._stats.report_values()}
-
-
-@pytest.fixture
-def captured(ros_context):
-    nodes = []
-
-    def make(**parameters):
-        nodes.append(CapturedNode(ros_context, **parameters))
-        return nodes[-1]
-    yield make
-    for node in nodes:
-        node.node.destroy_node()
-
-
-def assert_planner_ready(output):
-    """Every agent: finite, sorted, summing to 1."""
-    for agent in output.agents:
-        for name in ('offsets', 'covariances', 'probabilities'):
-            assert np.isfinite(float32_values(getattr(agent, name))).all(), name
-        p = float32_values(agent.probabilities)
-        assert np.all(np.diff(p) <= 0) and p.sum() == pytest.approx(1.0, abs=1e-5)
 
 
 # 1. A legal forecast killed the node when an EM head was loaded.
@@ -428,11 +383,10 @@ def test_pruning_bytes_with_limits_matches_pruning_the_message():
 
 def test_the_node_process_survives_borderline_input_over_dds(ros, tmp_path,
                                                              installed_executable):
-    from test_node import publish_and_receive, start_node_process, stop
     random_head(tmp_path / 'head')
-    process = start_node_process(installed_executable('wta_pruner_node'),
-                                 f'em_head_path:={tmp_path / "head"}', 'selection:=merge',
-                                 'diagnostics_period_s:=0.2')
+    process = start_node({'em_head_path': f'{tmp_path / "head"}', 'selection': 'merge',
+                          'diagnostics_period_s': '0.2'},
+                         executable=installed_executable('wta_pruner_node'))
     try:
         outputs = ros.collect(ForecastArray, '/wta_pruner/output/forecasts')
         diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
@@ -456,7 +410,7 @@ def test_the_node_process_survives_borderline_input_over_dds(ros, tmp_path,
             'rejected_invalid_current_pose') == '2', what='the rejections on diagnostics')
         assert ros.diagnostic_values(diagnostics)['exceptions'] == '0'
     finally:
-        log_text = stop(process)
+        log_text = stop_node(process)
     assert 'Traceback' not in log_text
 
 

@@ -94,9 +94,9 @@ def run_demo(args) -> int:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-        stop_node(process)
+        node_output = stop_node(process)
     if process.returncode not in (0, -15):
-        print(process.stdout.read(), file=sys.stderr)
+        print(node_output, file=sys.stderr)
 
     tracks = load_tracks(reader)
     rows = [evaluate_log(reader, tracks, 'input (all 64 modes)')]

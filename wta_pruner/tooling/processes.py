@@ -1,5 +1,5 @@
 """
-The installed node as its own process, as ``ros2 run`` starts it: for the demo and bench.
+The installed node as its own process, as ``ros2 run`` starts it: demo, bench and tests.
 
 Each run gets DDS on loopback and a ROS domain of its own.
 """
@@ -9,6 +9,7 @@ import random
 import subprocess
 import threading
 import time
+from typing import Optional
 
 from ament_index_python.packages import get_package_prefix
 from rclpy.executors import SingleThreadedExecutor
@@ -30,9 +31,15 @@ def isolated_ros_environment() -> dict:
     return dict(os.environ)
 
 
-def start_node(parameters: dict, env: dict) -> subprocess.Popen:
-    """Start the node process with ``--ros-args -p name:=value`` for each parameter."""
-    command = [node_executable(), '--ros-args']
+def start_node(parameters: dict, env: Optional[dict] = None,
+               executable: Optional[str] = None) -> subprocess.Popen:
+    """
+    Start a node process with ``--ros-args -p name:=value`` for each parameter.
+
+    ``executable``: the installed wta_pruner_node by default; ``env``: this process's.
+    Its output (stdout and stderr) is read by :func:`stop_node`.
+    """
+    command = [executable or node_executable(), '--ros-args']
     for name, value in parameters.items():
         command += ['-p', f'{name}:={value}']
     return subprocess.Popen(command, env=env, stdout=subprocess.PIPE,
@@ -47,14 +54,15 @@ def spin_in_background(node: Node) -> SingleThreadedExecutor:
     return executor
 
 
-def stop_node(process: subprocess.Popen, timeout_s: float = 10.0) -> None:
-    """Stop a node process with SIGTERM, and kill it if it has not ended in time."""
+def stop_node(process: subprocess.Popen, timeout_s: float = 10.0) -> str:
+    """Stop a node process with SIGTERM (killed if not ended in time); return its output."""
     process.terminate()
     try:
-        process.wait(timeout=timeout_s)
+        output, _ = process.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
         process.kill()
-        process.wait()
+        output, _ = process.communicate()
+    return output or ''
 
 
 def set_parameters(client: AsyncParameterClient, values: dict, timeout_s: float = 10.0):
