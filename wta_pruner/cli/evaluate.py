@@ -22,11 +22,12 @@ import numpy as np
 
 from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
-from wta_pruner.ros.log_data import logs_with_truth
+from wta_pruner.workbench.engine import add_engine_options
 from wta_pruner.workbench.evaluation import (expected_calibration_error, MISS_RATES,
                                              reliability, TABLE_COLUMNS)
+from wta_pruner.workbench.fleet import last_summary, on_engine, score_logs
 from wta_pruner.workbench.scoring import (check_settings, Collected, EM_SUFFIX, MERGE_SEEDINGS,
-                                          RANKS_SHOWN, score_batches, summarise)
+                                          RANKS_SHOWN, summarise)
 
 ASPECT_LIMIT = 4.0  # the example figure keeps equal axes up to this extent ratio
 
@@ -37,6 +38,9 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
                  methods=None) -> Collected:
     """
     Read the logs and score every selection per agent (:func:`score_batches`).
+
+    Each log is one task on the active engine (:func:`wta_pruner.workbench.fleet.score_logs`):
+    a log that cannot be read is skipped with its one-line error unless every one is.
 
     ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a
     head folder. ValueError for invalid settings or logs without any forecast that has
@@ -53,14 +57,11 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
         from wta_pruner.pruner.em_head import load_head
         head_path = os.fspath(head)
         head = load_head(head_path)
-    counts, direct_counts = {'logs': len(paths)}, {}
-    collected = score_batches(
-        logs_with_truth(paths, counts=counts), counts, head=head,
-        direct_batches=(logs_with_truth(direct_paths, counts=direct_counts, prefix='direct')
-                        if direct_paths else None),
-        direct_counts=direct_counts, num_modes=num_modes, nms_distance=nms_distance,
-        miss_rate=miss_rate, sigma_m=sigma_m, merge_max_iterations=merge_max_iterations,
-        merge_seeding=merge_seeding, methods=methods, source=', '.join(paths))
+    collected, _ = score_logs(
+        paths, head=head, direct_paths=direct_paths, num_modes=num_modes,
+        nms_distance=nms_distance, miss_rate=miss_rate, sigma_m=sigma_m,
+        merge_max_iterations=merge_max_iterations, merge_seeding=merge_seeding,
+        methods=methods)
     collected.settings.update(logs=paths, direct_logs=direct_paths,
                               em_head=head_path or collected.settings['em_head'])
     return collected
@@ -305,6 +306,7 @@ def run_evaluate(args, out=None) -> dict:
                              merge_max_iterations=args.merge_iterations,
                              merge_seeding=args.merge_seeding, methods=args.methods)
     result = summarise(collected, args.bootstrap, args.seed)
+    result['fleet'] = last_summary()
     if args.figures:
         result['figures'] = write_figures(collected, args.figures)
     print(format_evaluation(result), file=out)
@@ -327,7 +329,8 @@ def add_evaluate_command(sub) -> None:
         'minFDE, miss rate, NLL (top-M, top-1) and the weight within 2 m of the truth, '
         'with bootstrap CIs over tracks.')
     parser.add_argument('logs', nargs='+', metavar='LOG',
-                        help='MCAP logs with K-mode forecasts and a track topic')
+                        help='MCAP logs with K-mode forecasts and a track topic, folders '
+                             'of them or manifests (one path per line)')
     parser.add_argument('--em-head', metavar='HEAD', help='EM probability head folder')
     parser.add_argument('--direct', nargs='+', metavar='LOG',
                         help='logs of a model trained for M modes (scored as they are)')
@@ -348,4 +351,5 @@ def add_evaluate_command(sub) -> None:
     parser.add_argument('--seed', type=int, default=0, help='bootstrap seed')
     parser.add_argument('--json', metavar='OUT', help='also write everything as JSON')
     parser.add_argument('--figures', metavar='DIR', help='write Figure 4-style PNGs here')
-    parser.set_defaults(func=run_evaluate)
+    add_engine_options(parser)
+    parser.set_defaults(func=on_engine(run_evaluate))

@@ -30,16 +30,17 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 targets=('posterior', 'clustered')) -> dict:
     """Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record."""
     from wta_pruner.pruner.em_head import HeadConfig, save_head
-    from wta_pruner.ros.log_data import logs_with_truth
     from wta_pruner.ros.mcap_log import LogError
-    from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, fit_head, head_data,
-                                             parse_feature_set, split_by_track)
+    from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, fit_head, parse_feature_set,
+                                             split_by_track)
+    from wta_pruner.workbench.fleet import head_data_of_logs
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     counts = {}
     try:
-        data, left_out = head_data(logs_with_truth(logs, counts=counts))
+        data, left_out = head_data_of_logs(logs, counts)  # one task per log
     except ValueError:
-        raise LogError(f'no forecasts with ground truth in {", ".join(logs)}') from None
+        named = ', '.join(logs) if len(logs) <= 3 else f'{len(logs)} logs'
+        raise LogError(f'no forecasts with ground truth in {named}') from None
     skipped = left_out + counts['skipped_no_truth'] + counts['skipped_invalid']
     train, val = split_by_track(data, val_fraction, seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
@@ -88,8 +89,11 @@ def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.head_features import GROUPS
     from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES, TARGETS
+    from wta_pruner.workbench.engine import add_engine_options
+    from wta_pruner.workbench.fleet import on_engine
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
-    parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
+    parser.add_argument('logs', nargs='+', help='forecast logs with ground truth, folders of '
+                        'them or manifests (one path per line)')
     parser.add_argument('--out', required=True, help='head folder to write')
     parser.add_argument('--methods', nargs='+', choices=registry.names(),
                         default=list(DEFAULT_METHODS),
@@ -113,4 +117,8 @@ def add_fit_em_command(sub) -> None:
                              'selection keeps of each group within --nms-distance')
     parser.add_argument('--epochs', type=int, default=30)
     parser.add_argument('--seed', type=int, default=0)
-    parser.set_defaults(func=run_fit_em)
+    parser.add_argument('--shards', metavar='DIR',
+                        help='keep the per-log shards of training data here (on a cluster: '
+                             'a folder every worker can write); default: a temporary folder')
+    add_engine_options(parser)
+    parser.set_defaults(func=on_engine(run_fit_em))

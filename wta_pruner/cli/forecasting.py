@@ -19,6 +19,8 @@ from wta_pruner.cli.tables import format_candidates, format_table
 from wta_pruner.pruner import methods as registry
 from wta_pruner.workbench import datasets
 from wta_pruner.workbench import scoring
+from wta_pruner.workbench.engine import add_engine_options
+from wta_pruner.workbench.fleet import on_engine
 
 FITTED_FOR = ('greedy', 'nms')  # the methods the finetunes are chosen for, together
 EM_METHODS = ('greedy', 'nms', 'merge')  # each gets an EM head chosen for it alone
@@ -158,9 +160,9 @@ def forecast(args, out=sys.stdout) -> dict:
 
 
 def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
-    """Oracle, every method at M, redundancy and mass near the truth, from logs."""
-    from wta_pruner.ros.log_data import logs_with_truth
-    return scoring.wta_report(logs_with_truth(paths), num_modes, nms_distance)
+    """Oracle, every method at M, redundancy and mass near the truth: one task per log."""
+    from wta_pruner.workbench.fleet import wta_report_of_logs as report_of_logs
+    return report_of_logs(paths, num_modes, nms_distance)
 
 
 def format_wta_reports(reports: dict) -> str:
@@ -661,11 +663,13 @@ def add_commands(sub) -> None:
     forecasting.set_defaults(func=forecast)
 
     report = sub.add_parser('wta-report', help='measure the WTA failure on forecast logs')
-    report.add_argument('logs', nargs='+', help='logs written by forecast')
+    report.add_argument('logs', nargs='+', help='logs written by forecast, folders of them or '
+                        'manifests (one path per line)')
     report.add_argument('--modes', type=int, default=5, help='M')
     report.add_argument('--nms-distance', type=float, default=1.0, help='metres')
     report.add_argument('--json', help='also write the report here')
-    report.set_defaults(func=wta_report)
+    add_engine_options(report)
+    report.set_defaults(func=on_engine(wta_report))
 
     experiment = sub.add_parser('eth-ucy', help='train, forecast and report every ETH/UCY split')
     experiment.add_argument('--data', default='../shared/data/eth_ucy', help='ETH/UCY root')

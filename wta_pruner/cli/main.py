@@ -158,6 +158,7 @@ def build_parser() -> argparse.ArgumentParser:
     from wta_pruner.bench.command import add_bench_command
     from wta_pruner.cli.evaluate import add_evaluate_command
     from wta_pruner.cli.fit_em import add_fit_em_command
+    from wta_pruner.cli.fleet import add_fleet_commands
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
     from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
@@ -217,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_fit_em_command(sub)
     add_evaluate_command(sub)
     add_bench_command(sub)
+    add_fleet_commands(sub)
     return parser
 
 

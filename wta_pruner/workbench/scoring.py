@@ -322,6 +322,13 @@ def wta_report(batches: Iterable[TruthBatch], num_modes: int = 5,
     Also how many of the K modes end within 1 m of a higher-weighted one (redundancy)
     and the weight of the modes ending within 2 m of the truth.
     """
+    return wta_report_from_columns([wta_report_columns(batches, num_modes, nms_distance)],
+                                   num_modes, nms_distance)
+
+
+def wta_report_columns(batches: Iterable[TruthBatch], num_modes: int = 5,
+                       nms_distance: float = 1.0) -> dict:
+    """Return the per-agent columns :func:`wta_report` averages, of these batches."""
     rows = {name: {'min_ade': [], 'min_fde': [], 'brier_min_fde': [], 'miss': []}
             for name in ('oracle',) + registry.names()}
     redundant, mass = [], []
@@ -342,11 +349,24 @@ def wta_report(batches: Iterable[TruthBatch], num_modes: int = 5,
         diagnostics = wta_diagnostics(positions, weights, truth, valid)
         redundant.append(diagnostics['redundant_modes'])
         mass.append(diagnostics['mass_near_truth'])
-    report = {'agents': agents, 'modes_kept': num_modes, 'nms_distance_m': nms_distance,
-              'redundant_modes_within_1m': _mean(redundant),
-              'weight_mass_within_2m_of_truth': _mean(mass)}
-    for name, values in rows.items():
-        report[name] = {('miss_rate' if k == 'miss' else k): _mean(v) for k, v in values.items()}
+
+    def joined(parts):
+        return np.concatenate(parts) if parts else np.zeros(0)
+    return {'agents': agents, 'redundant': joined(redundant), 'mass': joined(mass),
+            'rows': {name: {metric: joined(parts) for metric, parts in values.items()}
+                     for name, values in rows.items()}}
+
+
+def wta_report_from_columns(parts: list, num_modes: int, nms_distance: float) -> dict:
+    """Return the :func:`wta_report` of the columns of several inputs, in their order."""
+    report = {'agents': sum(part['agents'] for part in parts), 'modes_kept': num_modes,
+              'nms_distance_m': nms_distance,
+              'redundant_modes_within_1m': _mean([part['redundant'] for part in parts]),
+              'weight_mass_within_2m_of_truth': _mean([part['mass'] for part in parts])}
+    for name in ('oracle',) + registry.names():
+        report[name] = {('miss_rate' if k == 'miss' else k): _mean(
+            [part['rows'][name][k] for part in parts])
+            for k in ('min_ade', 'min_fde', 'brier_min_fde', 'miss')}
     return report
 
 

@@ -1,0 +1,290 @@
+"""
+The offline tools' engine: Dask's distributed scheduler, or the calling process.
+
+Every offline command that works on many logs or many trainings (``evaluate``,
+``fit-em``, ``wta-report``, ``eth-ucy``, ``highway``, ``simulate-fleet``) hands its
+independent tasks to :meth:`Engine.map`. By default (``--workers``, one per core) the
+command starts a local cluster of worker processes, one thread each, and stops it when
+done; ``--scheduler ADDRESS`` joins a cluster that is already running (``dask scheduler``
+and ``dask worker`` on the team's machines, dask-jobqueue on SLURM/PBS, dask-kubernetes),
+whose workers must have this package installed and see the same paths. ``--workers 0``
+runs the tasks one after another in the calling process, with no engine at all.
+
+Dask is an optional dependency of the tools (tools/requirements.txt), never of the node:
+it is imported here only when a cluster is asked for, and its absence is one line
+(:data:`MISSING`). Why Dask and not Ray: docs/fleet.md.
+
+A task is a module-level function and one item. What it raises is caught on the worker
+and comes back as that item's one-line error (a damaged log fails alone, and is not
+retried: it would fail again). A worker that dies is replaced by its nanny, and the
+scheduler runs the tasks it held again elsewhere (up to ``allowed-failures`` times);
+results are gathered as they finish, so a death costs at most the tasks on that worker.
+Each result carries the worker's peak resident memory so far (``ru_maxrss``), which the
+summary reports per worker.
+"""
+
+from contextlib import contextmanager
+from dataclasses import dataclass
+import logging
+import os
+import resource
+import sys
+import time
+from typing import Any, Callable, List, Optional
+
+MISSING = ("the engine for --workers/--scheduler is Dask's distributed scheduler, which is "
+           "not installed: pip install distributed (or --workers 0 to run in this process)")
+# Below this many tasks the default is this process: starting a cluster costs ~3 s.
+MIN_TASKS_FOR_CLUSTER = 8
+# Times a task may be on a worker that dies before the run gives it up.
+ALLOWED_FAILURES = 3
+
+
+class EngineError(ValueError):
+    """The engine cannot start or is not installed; one line for the user."""
+
+
+def local_cores() -> int:
+    """Return the cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+@dataclass
+class TaskResult:
+    """What became of one item: its value, or its one-line error."""
+
+    index: int
+    value: Any = None
+    error: Optional[str] = None
+    worker: str = ''
+    peak_rss_mib: float = 0.0
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        """Return whether the task gave a value."""
+        return self.error is None
+
+
+def one_line(error: BaseException) -> str:
+    """Return an exception as one line: its message, or its type where it has none."""
+    from wta_pruner.ros.mcap_log import LogError
+    text = str(error).strip().splitlines()
+    if isinstance(error, LogError) and text:
+        return text[0]
+    return f'{type(error).__name__}: {text[0]}' if text else type(error).__name__
+
+
+def run_task(func: Callable, index: int, item) -> TaskResult:
+    """Run ``func(item)`` and catch what it raises; runs on the worker."""
+    started = time.perf_counter()
+    try:
+        value, error = func(item), None
+    except Exception as caught:  # noqa: B902 - every failure of one item is that item's
+        value, error = None, one_line(caught)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    return TaskResult(index=index, value=value, error=error,
+                      worker=f'{os.uname().nodename}:{os.getpid()}', peak_rss_mib=peak,
+                      seconds=time.perf_counter() - started)
+
+
+class Progress:
+    """One line on stderr over the tasks: done of total, failed, elapsed."""
+
+    def __init__(self, label: str, total: int, stream=None, enabled: bool = True) -> None:
+        self.label, self.total, self.done, self.failed = label, total, 0, 0
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled and total > 0
+        self.started = time.monotonic()
+        self._last = 0.0
+        self._tty = getattr(self.stream, 'isatty', lambda: False)()
+
+    def line(self) -> str:
+        """Return the progress line."""
+        width = 24
+        filled = int(width * self.done / max(self.total, 1))
+        return (f'{self.label} [{"#" * filled}{"." * (width - filled)}] {self.done}/'
+                f'{self.total}, {self.failed} failed, {time.monotonic() - self.started:.0f} s')
+
+    def advance(self, failed: bool) -> None:
+        """Count one finished task and redraw (a terminal) or print now and then (a file)."""
+        self.done += 1
+        self.failed += int(failed)
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if self._tty:
+            self.stream.write('\r' + self.line())
+            if self.done == self.total:
+                self.stream.write('\n')
+        elif self.done == self.total or now - self._last >= 10.0:
+            self.stream.write(self.line() + '\n')
+            self._last = now
+        self.stream.flush()
+
+
+class Engine:
+    """
+    Where tasks run: a local cluster, a cluster at an address, or this process.
+
+    ``workers``: None for one per core, 0 for this process; ``scheduler``: the address
+    of a running Dask scheduler (then ``workers`` is ignored); ``scratch``: a folder the
+    workers and this process share, for what tasks write (fit-em's shards). Use as a
+    context manager; the cluster starts on entry and stops on exit.
+    """
+
+    def __init__(self, workers: Optional[int] = 0, scheduler: Optional[str] = None,
+                 memory_limit: Optional[str] = None, progress=None,
+                 scratch: Optional[str] = None) -> None:
+        if workers is not None and workers < 0:
+            raise EngineError(f'--workers must be >= 0, got {workers}')
+        self.scheduler = scheduler
+        self.workers = local_cores() if workers is None and not scheduler else workers
+        self.memory_limit = memory_limit
+        self.scratch = scratch  # a folder the workers and this process share, or None
+        self.progress_stream = progress
+        self.client = None
+        self._cluster = None
+        self.peaks = {}  # worker -> peak resident MiB seen in its results
+        self.started_s = 0.0
+
+    @property
+    def in_process(self) -> bool:
+        """Return whether tasks run in this process (no engine)."""
+        return not self.scheduler and not self.workers
+
+    def __enter__(self) -> 'Engine':
+        if self.in_process:
+            return self
+        started = time.perf_counter()
+        try:
+            import distributed
+        except ImportError:
+            raise EngineError(MISSING) from None
+        import dask
+        dask.config.set({'distributed.scheduler.allowed-failures': ALLOWED_FAILURES,
+                         # A worker's tasks are one log or one training: never steal them
+                         # mid-way, and give a busy worker time to answer.
+                         'distributed.comm.timeouts.connect': '60s'})
+        try:
+            if self.scheduler:
+                self.client = distributed.Client(self.scheduler, timeout='60s')
+                self.workers = len(self.client.scheduler_info()['workers'])
+            else:
+                self._cluster = distributed.LocalCluster(
+                    n_workers=self.workers, threads_per_worker=1, processes=True,
+                    dashboard_address=None, worker_dashboard_address=None,
+                    memory_limit=self.memory_limit or 'auto', silence_logs=logging.ERROR)
+                self.client = distributed.Client(self._cluster)
+        except (OSError, TimeoutError) as error:
+            self.close()
+            raise EngineError(f'cannot start or reach the Dask cluster '
+                              f'({self.scheduler or "local"}): {one_line(error)}') from None
+        self.started_s = time.perf_counter() - started
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the local cluster (a joined cluster is left running)."""
+        if self.client is not None:
+            self.client.close()
+            self.client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    def describe(self) -> str:
+        """Say where the tasks ran."""
+        if self.in_process:
+            return 'in this process'
+        if self.scheduler:
+            return f'{self.workers} worker(s) of the cluster at {self.scheduler}'
+        return f'a local cluster of {self.workers} worker(s), one thread each'
+
+    def map(self, func: Callable, items: list, label: str = 'tasks',
+            show_progress: Optional[bool] = None) -> List[TaskResult]:
+        """
+        Run ``func`` on every item; return the results in the items' order.
+
+        ``func`` must be importable by the workers (a module-level function). One
+        progress line over the tasks (on a cluster by default, in process when
+        ``show_progress``).
+        """
+        items = list(items)
+        show = (not self.in_process) if show_progress is None else show_progress
+        progress = Progress(label, len(items), self.progress_stream, show)
+        results: List[Optional[TaskResult]] = [None] * len(items)
+        if self.in_process:
+            for index, item in enumerate(items):
+                results[index] = run_task(func, index, item)
+                progress.advance(not results[index].ok)
+        else:
+            from distributed import as_completed
+            futures = self.client.map(run_task, [func] * len(items), range(len(items)), items,
+                                      pure=False)
+            where = {future.key: index for index, future in enumerate(futures)}
+            for future in as_completed(futures):
+                index = where[future.key]
+                try:
+                    results[index] = future.result()
+                except Exception as error:  # noqa: B902 - KilledWorker, lost connection
+                    results[index] = TaskResult(index=index, error=f'worker lost: '
+                                                f'{one_line(error)}')
+                future.release()  # the result is here now: a later death cannot lose it
+                progress.advance(not results[index].ok)
+        for result in results:
+            if result.worker:
+                self.peaks[result.worker] = max(self.peaks.get(result.worker, 0.0),
+                                                result.peak_rss_mib)
+        return results
+
+    def memory_summary(self) -> str:
+        """Return the peak resident memory per worker process seen, in MiB."""
+        if not self.peaks:
+            return 'no tasks ran'
+        peaks = sorted(self.peaks.values())
+        return (f'peak resident memory per worker process {peaks[0]:.0f}-{peaks[-1]:.0f} MiB '
+                f'({len(peaks)} process(es))')
+
+
+_ACTIVE: List[Engine] = []
+
+
+@contextmanager
+def using(engine: Engine):
+    """Make ``engine`` the one :func:`active` returns inside the block, started."""
+    with engine:
+        _ACTIVE.append(engine)
+        try:
+            yield engine
+        finally:
+            _ACTIVE.pop()
+
+
+def active() -> Engine:
+    """Return the engine of the innermost :func:`using` block, else this process."""
+    return _ACTIVE[-1] if _ACTIVE else Engine(workers=0)
+
+
+def add_engine_options(parser) -> None:
+    """Register ``--workers`` and ``--scheduler`` on a command's parser."""
+    parser.add_argument('--workers', type=int, default=None, metavar='N',
+                        help='local worker processes, one thread each (default: one per '
+                             f'core, or this process for fewer than {MIN_TASKS_FOR_CLUSTER} '
+                             'tasks; 0: this process, no engine)')
+    parser.add_argument('--scheduler', metavar='ADDRESS',
+                        help='join the Dask cluster at ADDRESS (tcp://host:8786) instead')
+
+
+def engine_for(args, tasks: int) -> Engine:
+    """Return the engine ``--workers``/``--scheduler`` ask for, for ``tasks`` tasks."""
+    workers = getattr(args, 'workers', 0)
+    scheduler = getattr(args, 'scheduler', None)
+    if workers is None and not scheduler:
+        workers = min(local_cores(), tasks) if tasks >= MIN_TASKS_FOR_CLUSTER else 0
+    return Engine(workers=workers, scheduler=scheduler, scratch=getattr(args, 'shards', None))

@@ -1,0 +1,576 @@
+"""
+Logs as a dataset: thousands of logs read, validated and reduced one per task.
+
+:func:`expand_logs` turns files, folders and manifests (text files, one path per line)
+into the list of logs, in a fixed order. Each log is then one task on the active
+engine (:mod:`wta_pruner.workbench.engine`), which reads it, validates it and reduces
+it on a worker, so that no process holds more than one log's forecasts at a time:
+
+- ``evaluate``: :func:`score_logs`, to the per-agent metric rows of every method
+  (:func:`~wta_pruner.workbench.scoring.score_batches` on that log alone), gathered in
+  log order into one :class:`~wta_pruner.workbench.scoring.Collected`; the bootstrap
+  runs on the gathered rows as before.
+- ``fit-em``: :func:`head_data_of_logs`, to the head's inputs and targets (the
+  :class:`~wta_pruner.workbench.em_fit.HeadData` fields of every forecast with ground
+  truth), one shard per log and shape, read back in log order.
+- ``wta-report``: :func:`wta_report_of_logs`, to the per-agent columns of the report.
+
+Shards are ``.npz`` files (numpy's own container: no dependency, no pickle, float64
+bit for bit, one file per log written to a temporary name and renamed, so a task run
+again after a worker died overwrites it whole). Everything gathered is concatenated in
+the logs' order, never in the order tasks finish, so one worker, two, or a cluster
+give the same rows bit for bit, and one seed the same head. A log that cannot be read
+fails alone with its one-line error naming the file, and the rest go on; the summary
+counts what was skipped and why.
+"""
+
+from dataclasses import dataclass, field
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from typing import List, Optional
+
+import numpy as np
+
+from wta_pruner.workbench import engine as engines
+
+LOG_SUFFIX = '.mcap'
+MCAP_MAGIC = b'\x89MCAP'
+MANIFEST_LIMIT = 1 << 26  # bytes: a manifest of a million paths, not a stray binary
+
+
+def _is_mcap(path: str) -> bool:
+    try:
+        with open(path, 'rb') as stream:
+            return stream.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def expand_logs(specs) -> list:
+    """
+    Return the logs that ``specs`` name, in order: files, folders and manifests.
+
+    A folder gives its ``*.mcap`` files, recursively, sorted by path; a file that ends
+    in ``.mcap``, starts as an MCAP file or does not exist is a log (a missing one fails
+    later, alone); any other file is a manifest: one path per line, relative to the
+    manifest's folder, blank lines and lines starting with ``#`` skipped. LogError for a
+    folder without logs or a manifest that is not text.
+    """
+    from wta_pruner.ros.mcap_log import LogError
+    logs = []
+    for spec in specs:
+        spec = os.fspath(spec)
+        if os.path.isdir(spec):
+            found = sorted(os.path.join(root, name) for root, _, names in os.walk(spec)
+                           for name in names if name.endswith(LOG_SUFFIX))
+            if not found:
+                raise LogError(f'{spec}: a folder without {LOG_SUFFIX} logs')
+            logs += found
+        elif spec.endswith(LOG_SUFFIX) or not os.path.isfile(spec) or _is_mcap(spec):
+            logs.append(spec)
+        else:
+            logs += _read_manifest(spec)
+    return logs
+
+
+def _read_manifest(path: str) -> list:
+    from wta_pruner.ros.mcap_log import LogError
+    if os.path.getsize(path) > MANIFEST_LIMIT:
+        raise LogError(f'{path}: not a log, and too large for a manifest of logs')
+    try:
+        with open(path, encoding='utf-8') as stream:
+            lines = stream.read().splitlines()
+    except (UnicodeDecodeError, OSError) as error:
+        raise LogError(f'{path}: neither an MCAP log nor a manifest (one log path per '
+                       f'line): {type(error).__name__}') from None
+    base = os.path.dirname(path)
+    logs = []
+    for line in lines:
+        line = line.strip()
+        if not line or line.startswith('#'):
+            continue
+        entry = line if os.path.isabs(line) else os.path.join(base, line)
+        logs += expand_logs([entry]) if os.path.isdir(entry) else [entry]
+    if not logs:
+        raise LogError(f'{path}: a manifest without logs')
+    return logs
+
+
+# --- what was skipped, and the summary ------------------------------------------------
+
+
+@dataclass
+class FleetSummary:
+    """What a run over logs did: how many, what was skipped and why, where, how long."""
+
+    command: str
+    logs: int = 0
+    skipped: dict = field(default_factory=dict)  # path -> one-line error
+    engine: str = ''
+    workers: int = 0
+    seconds: float = 0.0
+    peak_rss_mib: dict = field(default_factory=dict)  # worker -> MiB
+
+    def reasons(self) -> dict:
+        """Count the skipped logs by reason (the error without the file's name)."""
+        counts = {}
+        for path, error in self.skipped.items():
+            reason = error[len(path) + 2:] if error.startswith(path + ': ') else error
+            reason = re.sub(r'\s*\(.*$', '', reason).strip() or 'unreadable'
+            counts[reason] = counts.get(reason, 0) + 1
+        return counts
+
+    def line(self) -> str:
+        """Return the summary as one line."""
+        read = self.logs - len(self.skipped)
+        text = f'{self.command}: {read} of {self.logs} logs read'
+        if self.skipped:
+            text += ', skipped ' + ', '.join(f'{n} {reason}'
+                                             for reason, n in self.reasons().items())
+        text += f'; {self.engine}; {self.seconds:.1f} s'
+        if self.peak_rss_mib:
+            peaks = sorted(self.peak_rss_mib.values())
+            text += f'; peak resident memory per worker {peaks[0]:.0f}-{peaks[-1]:.0f} MiB'
+        return text
+
+    def as_dict(self) -> dict:
+        """Return the summary for JSON."""
+        return {'logs': self.logs, 'skipped': len(self.skipped),
+                'skipped_by_reason': self.reasons(), 'skipped_logs': dict(self.skipped),
+                'engine': self.engine, 'workers': self.workers,
+                'seconds': round(self.seconds, 3),
+                'peak_rss_mib_per_worker': dict(self.peak_rss_mib)}
+
+
+_LAST_SUMMARY: List[FleetSummary] = []
+
+
+def last_summary() -> Optional[dict]:
+    """Return the summary of this process's latest run over logs, for a command's JSON."""
+    return _LAST_SUMMARY[0].as_dict() if _LAST_SUMMARY else None
+
+
+def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> tuple:
+    """
+    Run ``func`` on the tasks (one per log of ``paths``) on the active engine.
+
+    Returns (values of the logs that were read, in order, with their indices;
+    :class:`FleetSummary`). A skipped log is one line on ``stream`` (stderr) naming the
+    file; when every log failed, the first one's error is raised as LogError.
+    """
+    from wta_pruner.ros.mcap_log import LogError
+    stream = sys.stderr if stream is None else stream
+    engine = engines.active()
+    started = time.perf_counter()
+    results = engine.map(func, tasks, label=f'{command}: logs')
+    summary = FleetSummary(command=command, logs=len(paths), engine=engine.describe(),
+                           workers=engine.workers or 0,
+                           seconds=time.perf_counter() - started)
+    values = []
+    for result, path in zip(results, paths):
+        if result.worker and not engine.in_process:
+            summary.peak_rss_mib[result.worker] = max(
+                summary.peak_rss_mib.get(result.worker, 0.0), result.peak_rss_mib)
+        if result.ok:
+            values.append((result.index, result.value))
+        else:
+            summary.skipped[path] = (result.error if path in result.error
+                                     else f'{path}: {result.error}')
+    if paths and not values:
+        first = summary.skipped[paths[0]]
+        raise LogError(first if len(paths) == 1 else
+                       f'every one of {len(paths)} logs failed; the first: {first}')
+    for path, error in summary.skipped.items():
+        print(f'wta_pruner {command}: skipped {error}', file=stream)
+    if summary.skipped or not engine.in_process:
+        print(summary.line(), file=stream)
+    _LAST_SUMMARY[:] = [summary]
+    return values, summary
+
+
+def on_engine(command):
+    """
+    Wrap a command's ``run(args)``: its logs expanded, on the engine the options ask for.
+
+    The engine (``--workers``, ``--scheduler``; :func:`engine.engine_for`) starts
+    before and stops after the command.
+    """
+    def run(args, *rest, **options):
+        args.logs = expand_logs(args.logs)
+        if getattr(args, 'direct', None):
+            args.direct = expand_logs(args.direct)
+        tasks = len(args.logs) + len(getattr(args, 'direct', None) or [])
+        with engines.using(engines.engine_for(args, tasks)):
+            return command(args, *rest, **options)
+    run.__doc__ = command.__doc__
+    return run
+
+
+# --- evaluate: per-agent rows of every method ----------------------------------------
+
+
+@dataclass(frozen=True)
+class ScoreTask:
+    """One log to score: where, its track-id group, the settings and the head."""
+
+    path: str
+    group: str
+    settings: tuple  # score_batches' keyword arguments, as (name, value) pairs
+    head: object = None
+    direct: bool = False
+
+
+@dataclass
+class LogScores:
+    """One log's per-agent rows (a Collected of that log alone) and reader counts."""
+
+    counts: dict
+    collected: object = None  # Collected, or None when no forecast had a truth
+    direct_row: object = None  # _Row of a direct-M log
+    direct_modes: tuple = ()
+
+
+def _one_chunk(row):
+    """Return a _Row whose lists hold one array each (cheap to send, same concatenation)."""
+    from wta_pruner.workbench.scoring import _Row
+    if not row.groups:
+        return row
+    columns, groups, rescored = row.arrays()
+    return _Row(columns={key: [value] for key, value in columns.items()}, groups=[groups],
+                rescored=[] if rescored is None else [rescored],
+                calibration=[np.concatenate(row.calibration)])
+
+
+def score_log(task: ScoreTask) -> LogScores:
+    """Read one log and score it (a task: runs on a worker)."""
+    from wta_pruner.ros.log_data import batches_with_truth
+    from wta_pruner.ros.mcap_log import LogReader
+    from wta_pruner.workbench.scoring import _score_direct, score_batches
+    settings = dict(task.settings)
+    counts = {}
+    batches = batches_with_truth(LogReader(task.path), counts=counts, group=task.group)
+    if task.direct:
+        rows, scored, notices = {}, {}, []
+        try:
+            _score_direct(batches, counts, settings['num_modes'], settings['miss_rate'],
+                          settings['sigma_m'], rows, scored, notices)
+        except ValueError:
+            if counts.get('forecasts', 0) - counts.get('skipped_no_truth', 0) > 0:
+                raise
+            return LogScores(counts=counts)
+        (label, row), = rows.items()
+        modes = tuple(int(m) for m in label[len('direct-'):].split('/'))
+        return LogScores(counts=counts, direct_row=_one_chunk(row), direct_modes=modes)
+    try:
+        collected = score_batches(batches, counts, head=task.head, source=task.path,
+                                  **settings)
+    except ValueError:
+        if counts.get('agents', 0) > 0:
+            raise
+        return LogScores(counts=counts)  # no forecast with ground truth in this log
+    collected.rows = {label: _one_chunk(row) for label, row in collected.rows.items()}
+    return LogScores(counts=counts, collected=collected)
+
+
+_HEAD_PROBLEM = re.compile(r'^EM head does not fit (\d+) agent forecasts \((.*)\); they are '
+                           r'left out of the \+EM rows$')
+_PER_LOG_NOTICES = ('EM head could rescore no agent', '+EM rows cover ')
+
+
+def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
+    """
+    Score every log on the active engine and gather the rows in log order.
+
+    Returns (Collected, FleetSummary) as :func:`~wta_pruner.workbench.scoring.score_batches`
+    would for all of them read in turn (track ids ``f'{index}:{agent_id}'``, direct logs'
+    ``f'direct{index}:...'``). ValueError when no log has a forecast with ground truth.
+    """
+    from wta_pruner.pruner import methods as registry
+    from wta_pruner.workbench.scoring import _Row, Collected, EM_SUFFIX, RANKS_SHOWN
+    paths, direct_paths = list(paths), list(direct_paths or [])
+    pairs = tuple(sorted(dict(settings, methods=methods).items(),
+                         key=lambda item: item[0]))
+    tasks = [ScoreTask(path, str(index), pairs, head) for index, path in enumerate(paths)]
+    tasks += [ScoreTask(path, f'direct{index}', pairs, None, direct=True)
+              for index, path in enumerate(direct_paths)]
+    values, summary = run_over_logs(score_log, tasks, paths + direct_paths, 'evaluate')
+    chosen = registry.methods() if methods is None else tuple(map(registry.get, methods))
+    rows = {method.label: _Row() for method in chosen}
+    if head is not None:
+        rows.update({method.label + EM_SUFFIX: _Row() for method in chosen})
+    counts = {'logs': len(paths) - sum(p in summary.skipped for p in paths)}
+    direct_counts, direct_row, direct_modes = {}, _Row(), set()
+    rank_weights = {'before': [np.zeros(RANKS_SHOWN), 0], 'after': [np.zeros(RANKS_SHOWN), 0]}
+    problems, notices, example, collected_settings = {}, [], None, None
+    for index, part in values:
+        if index >= len(paths):
+            for key, value in part.counts.items():
+                direct_counts[key] = direct_counts.get(key, 0) + value
+            if part.direct_row is not None:
+                _extend(direct_row, part.direct_row)
+                direct_modes.update(part.direct_modes)
+            continue
+        for key, value in part.counts.items():
+            counts[key] = counts.get(key, 0) + value
+        scored = part.collected
+        if scored is None:
+            continue
+        collected_settings = scored.settings
+        for label, row in scored.rows.items():
+            _extend(rows[label], row)
+        for key in rank_weights:
+            rank_weights[key][0] = rank_weights[key][0] + scored.rank_weights[key][0]
+            rank_weights[key][1] += scored.rank_weights[key][1]
+        if scored.example is not None and (example is None
+                                           or scored.example['score'] > example['score']):
+            example = scored.example
+        for notice in scored.notices:
+            match = _HEAD_PROBLEM.match(notice)
+            if match:
+                problems[match.group(2)] = problems.get(match.group(2), 0) + int(match.group(1))
+            elif not notice.startswith(_PER_LOG_NOTICES) and notice not in notices:
+                notices.append(notice)
+    for key in ('agents', 'tracks', 'rescored', 'not_rescored', 'messages', 'forecasts',
+                'skipped_no_truth', 'skipped_invalid'):
+        counts.setdefault(key, 0)
+    if counts['agents'] == 0:
+        raise ValueError(f'no agent forecasts with a ground-truth future in '
+                         f'{", ".join(paths)} ({counts["messages"]} forecast messages, '
+                         f'{counts["forecasts"]} agent forecasts)')
+    if head is not None:
+        notices = [f'EM head does not fit {number} agent forecasts ({problem}); they are left '
+                   f'out of the +EM rows' for problem, number in problems.items()] + notices
+        if counts['rescored'] == 0:
+            notices.append('EM head could rescore no agent: no +EM rows')
+            for method in chosen:
+                rows.pop(method.label + EM_SUFFIX)
+        elif counts['not_rescored']:
+            notices.append(f'+EM rows cover {counts["rescored"]} of {counts["agents"]} agents')
+    if direct_paths:
+        if not direct_row.groups:
+            raise ValueError('no agent forecasts with a ground-truth future in the direct-M '
+                             'input')
+        num_modes = collected_settings['num_modes']
+        if direct_modes != {num_modes}:
+            notices.append(f'--direct logs have {"/".join(map(str, sorted(direct_modes)))} '
+                           f'modes, not M={num_modes}; scored as they are')
+        rows['direct-' + '/'.join(map(str, sorted(direct_modes)))] = direct_row
+        _, groups, _ = direct_row.arrays()
+        counts['direct_agents'] = int(groups.size)
+        counts['direct_tracks'] = int(np.unique(groups).size)
+        counts['direct_skipped_no_truth'] = direct_counts.get('skipped_no_truth', 0)
+    return Collected(settings=dict(collected_settings), rows=rows, counts=counts,
+                     notices=notices, rank_weights=rank_weights, example=example), summary
+
+
+def _extend(row, part) -> None:
+    for key, chunks in part.columns.items():
+        row.columns[key] += chunks
+    row.groups += part.groups
+    row.rescored += part.rescored
+    row.calibration += part.calibration
+
+
+# --- fit-em: the head's inputs and targets as shards ---------------------------------
+
+HEAD_FIELDS = ('positions', 'probabilities', 'covariances', 'truth', 'valid', 'current',
+               'headings', 'groups', 'agent_types')
+
+
+@dataclass(frozen=True)
+class ShardTask:
+    """One log to reduce to head shards in ``folder``."""
+
+    path: str
+    index: int
+    folder: str
+
+
+@dataclass(frozen=True)
+class HeadShard:
+    """One log's forecasts of one (K, T, step) with ground truth, in an npz file."""
+
+    key: tuple  # (K, T, step_ns)
+    count: int
+    path: str
+    fields: tuple  # the HeadData fields it holds (covariances, agent_types when all have)
+
+
+def reduce_log_for_head(task: ShardTask) -> tuple:
+    """Read one log and write its head shards (a task: runs on a worker)."""
+    from wta_pruner.ros.log_data import batches_with_truth
+    from wta_pruner.ros.mcap_log import LogReader
+    counts = {}
+    chunks = {}
+    for batch in batches_with_truth(LogReader(task.path), counts=counts,
+                                    group=str(task.index)):
+        key = batch.positions.shape[1:3] + (batch.step_ns,)
+        chunks.setdefault(key, []).append(batch)
+    shards = []
+    for number, (key, parts) in enumerate(chunks.items()):
+        arrays = {}
+        for name in HEAD_FIELDS:
+            if name == 'groups':  # as head_data: the split by track uses the agent ids
+                arrays[name] = np.concatenate([np.asarray(b.agent_ids) for b in parts])
+            elif all(getattr(b, name) is not None for b in parts):
+                arrays[name] = np.concatenate([getattr(b, name) for b in parts])
+        path = os.path.join(task.folder, f'{task.index:07d}_{number}.npz')
+        _save_npz(path, arrays)
+        shards.append(HeadShard(key=tuple(int(k) for k in key), count=len(arrays['groups']),
+                                path=path, fields=tuple(arrays)))
+    return counts, shards
+
+
+def _save_npz(path: str, arrays: dict) -> None:
+    """Write ``arrays`` to ``path`` whole or not at all (a temporary name, then renamed)."""
+    temporary = f'{path}.{os.getpid()}.tmp'
+    with open(temporary, 'wb') as stream:
+        np.savez(stream, **arrays)
+    os.replace(temporary, path)
+
+
+def head_data_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str] = None):
+    """
+    Reduce every log to head shards on the active engine; read them back in log order.
+
+    Returns (HeadData, forecasts left out for another (K, T, step)) as
+    :func:`~wta_pruner.workbench.em_fit.head_data` of the logs read in turn: the most
+    common shape wins, ties to the one seen first. ``counts`` gets the readers' counts
+    summed. ``folder`` keeps the shards (it must be readable by every worker); by default
+    they go to a temporary folder, removed afterwards. ValueError when there is no
+    forecast with ground truth.
+    """
+    paths = list(paths)
+    counts = {} if counts is None else counts
+    engine = engines.active()
+    folder = folder or engine.scratch
+    if folder is None and engine.scheduler:
+        raise engines.EngineError('fit-em on a cluster needs --shards DIR: a folder every '
+                                  'worker and this machine can read and write')
+    keep = folder is not None
+    folder = folder or tempfile.mkdtemp(prefix='wta_pruner_shards_')
+    os.makedirs(folder, exist_ok=True)
+    try:
+        tasks = [ShardTask(path, index, folder) for index, path in enumerate(paths)]
+        values, _ = run_over_logs(reduce_log_for_head, tasks, paths, 'fit-em')
+        totals = {}  # key -> forecasts, in the order the keys were first seen
+        shards = []
+        for _, (log_counts, log_shards) in values:
+            for key, value in log_counts.items():
+                counts[key] = counts.get(key, 0) + value
+            for shard in log_shards:
+                totals[shard.key] = totals.get(shard.key, 0) + shard.count
+                shards.append(shard)
+        for key in ('messages', 'forecasts', 'skipped_no_truth', 'skipped_invalid'):
+            counts.setdefault(key, 0)
+        if not totals:
+            raise ValueError('no forecasts with ground truth')
+        key = max(totals, key=totals.get)
+        data = read_head_shards([s for s in shards if s.key == key], key)
+        return data, sum(n for k, n in totals.items() if k != key)
+    finally:
+        if not keep:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def read_head_shards(shards: list, key: tuple):
+    """Concatenate shards of one shape, in the order given, into HeadData (one copy)."""
+    from wta_pruner.workbench.em_fit import HeadData
+    total = sum(shard.count for shard in shards)
+    present = [name for name in HEAD_FIELDS if all(name in s.fields for s in shards)]
+    arrays = {}
+    offset = 0
+    for shard in shards:
+        with np.load(shard.path) as stored:
+            for name in present:
+                part = stored[name]
+                if name not in arrays:
+                    arrays[name] = np.empty((total,) + part.shape[1:], dtype=part.dtype)
+                elif part.dtype != arrays[name].dtype:  # strings: the widest of them
+                    wider = np.result_type(arrays[name].dtype, part.dtype)
+                    arrays[name] = arrays[name].astype(wider)
+                arrays[name][offset:offset + shard.count] = part
+        offset += shard.count
+    return HeadData(**{name: arrays.get(name) for name in HEAD_FIELDS},
+                    step_s=key[2] * 1e-9)
+
+
+# --- wta-report: per-agent columns ----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ReportTask:
+    """One log to reduce to the WTA report's columns."""
+
+    path: str
+    index: int
+    num_modes: int
+    nms_distance: float
+
+
+def report_log(task: ReportTask) -> dict:
+    """Read one log and return its WTA report columns (a task: runs on a worker)."""
+    from wta_pruner.ros.log_data import batches_with_truth
+    from wta_pruner.ros.mcap_log import LogReader
+    from wta_pruner.workbench.scoring import wta_report_columns
+    return wta_report_columns(batches_with_truth(LogReader(task.path), group=str(task.index)),
+                              task.num_modes, task.nms_distance)
+
+
+def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
+    """:func:`~wta_pruner.workbench.scoring.wta_report` of logs, one task per log."""
+    from wta_pruner.workbench.scoring import wta_report_from_columns
+    paths = list(paths)
+    tasks = [ReportTask(path, index, num_modes, nms_distance)
+             for index, path in enumerate(paths)]
+    values, _ = run_over_logs(report_log, tasks, paths, 'wta-report')
+    return wta_report_from_columns([value for _, value in values], num_modes, nms_distance)
+
+
+# --- a simulated fleet ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SimulateTask:
+    """One simulated log to write."""
+
+    path: str
+    seed: int
+    duration_s: float
+
+
+def simulate_log(task: SimulateTask) -> str:
+    """Write one simulated log (a task: runs on a worker)."""
+    from wta_pruner.ros.simulated_log import write_simulated_log
+    from wta_pruner.workbench.simulation import SimulationConfig
+    temporary = task.path + '.tmp.mcap'
+    summary = write_simulated_log(temporary, SimulationConfig(seed=task.seed,
+                                                              duration_s=task.duration_s))
+    os.replace(temporary, task.path)
+    return summary
+
+
+def simulate_fleet(folder: str, logs: int, seed: int = 0, duration_s: float = 20.0,
+                   stream=None) -> str:
+    """Write ``logs`` simulated logs (seeds ``seed``...) and ``manifest.txt`` into ``folder``."""
+    stream = sys.stderr if stream is None else stream
+    os.makedirs(folder, exist_ok=True)
+    names = [f'sim_{seed + number:06d}.mcap' for number in range(logs)]
+    tasks = [SimulateTask(os.path.join(folder, name), seed + number, duration_s)
+             for number, name in enumerate(names)]
+    engine = engines.active()
+    started = time.perf_counter()
+    results = engine.map(simulate_log, tasks, label='simulate-fleet: logs')
+    failed = [(task.path, result.error) for task, result in zip(tasks, results) if not result.ok]
+    for path, error in failed:
+        print(f'wta_pruner simulate-fleet: failed {path}: {error}', file=stream)
+    manifest = os.path.join(folder, 'manifest.txt')
+    with open(manifest, 'w', encoding='utf-8') as out:
+        out.write(''.join(f'{name}\n' for name, result in zip(names, results) if result.ok))
+    return (f'wrote {logs - len(failed)} simulated logs (seeds {seed}..{seed + logs - 1}, '
+            f'{duration_s:g} s each) and {manifest}; {len(failed)} failed; '
+            f'{engine.describe()}; {time.perf_counter() - started:.1f} s')
