@@ -236,9 +236,20 @@ def highway_experiment(args, out=sys.stdout) -> dict:
 
 
 def run_seeds(args, splits: dict, shape: dict, out=sys.stdout) -> dict:
-    """Run :func:`eth_ucy_seed` for every seed; with more than one, print the spread."""
-    runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out, splits, shape)
-            for seed in args.seeds}
+    """
+    Run :func:`eth_ucy_seed` for every seed; with more than one, print the spread.
+
+    The (scene, seed) runs are independent tasks on the engine ``--workers`` or
+    ``--scheduler`` ask for (:func:`wta_pruner.workbench.experiments.run_scene_tasks`),
+    each training on one thread: C cores run C of them at once, with the results of
+    running them in turn.
+    """
+    from wta_pruner.workbench.engine import engine_for, using
+    from wta_pruner.workbench.experiments import run_scene_tasks
+    with using(engine_for(args, len(splits) * len(args.seeds), min_tasks=2)):
+        done = run_scene_tasks(args, splits, shape)
+    runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out, splits, shape,
+                               done=done) for seed in args.seeds}
     if len(runs) > 1:  # from the saved files: EM results and ablations of earlier runs too
         reports, em_results, ablations = saved_seed_results(args.out, args.seeds)
         write_seed_spread(args.out, reports, em_results, out, ablations)
@@ -305,42 +316,29 @@ def saved_seed_results(root: str, seeds) -> tuple:
 
 
 def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
-                 shape=None) -> tuple:
+                 shape=None, done=None) -> tuple:
     """
     Train, forecast and report every split (``splits``: scene -> parts maker) for one seed.
 
-    Per scene: the 64-mode WTA model and the paper's reference row, the same network
-    trained directly for M modes, both on the split's train part with early stopping
-    on its val part, then forecasting the test scene; with EM, the head fitted on the
-    val part's forecasts. Trained models and logs in ``folder`` are reused.
+    Per scene (:func:`eth_ucy_scene`), or taken from ``done`` {(scene, seed): (report, EM
+    result, ablation, printed text)} where the scene ran as a task; then the tables and
+    JSON of the seed.
     """
-    shape = shape or ETH_UCY_SHAPE
     reports = {}
     em_results = {}
     ablations = {}
     for scene, make_parts in splits.items():
-        scene_dir = os.path.join(folder, scene)
-        parts = make_parts()
-        logs = {}
-        for name, modes in (('wta', 64), ('direct', args.modes)):
-            model_dir = os.path.join(scene_dir, f'model_{name}')
-            log = os.path.join(scene_dir, f'test_forecasts_{name}.mcap')
-            if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
-                print(f'== {scene}, seed {seed}: training the {modes}-mode model', file=out)
-                train_model(parts, model_dir, modes=modes, hidden=args.hidden,
-                            epochs=args.epochs, seed=seed, out=out, **shape)
-            if not os.path.isfile(log) or args.retrain:
-                forecast_tracks(model_dir, parts['test'], log, out)
-            logs[name] = log
-        reports[scene] = wta_report_of_logs([logs['wta']], args.modes, args.nms_distance)
-        direct = wta_report_of_logs([logs['direct']], args.modes, args.nms_distance)
-        reports[scene]['direct'] = direct['oracle']
-        if args.em:
-            em_results[scene] = em_experiment(args, parts, scene_dir, logs, seed, out)
-        if args.ablation:
-            ablations[scene] = ablation_experiment(args, scene_dir, logs, seed, out)
-            print(f'\n== ablation, {scene}, seed {seed}', file=out)
-            print(format_ablation(ablations[scene], args.modes), file=out)
+        if done is not None and (scene, seed) in done:
+            report, em_result, ablation, text = done[scene, seed]
+            out.write(text)
+        else:
+            report, em_result, ablation = eth_ucy_scene(args, seed, folder, scene, make_parts,
+                                                        shape, out)
+        reports[scene] = report
+        if em_result is not None:
+            em_results[scene] = em_result
+        if ablation is not None:
+            ablations[scene] = ablation
     print(format_wta_reports(reports), file=out)
     write_json(os.path.join(folder, 'wta_failure.json'), reports, out)
     if em_results:
@@ -358,6 +356,44 @@ def eth_ucy_seed(args, seed: int, folder: str, out=sys.stdout, splits=None,
         write_json(os.path.join(folder, 'ablation.json'),
                    {'by_scene': ablations, 'average': average}, out)
     return reports, em_results
+
+
+def eth_ucy_scene(args, seed: int, folder: str, scene: str, make_parts, shape=None,
+                  out=sys.stdout) -> tuple:
+    """
+    Train, forecast and report one split for one seed; return (report, EM result, ablation).
+
+    The 64-mode WTA model and the paper's reference row, the same network trained
+    directly for M modes, both on the split's train part with early stopping on its val
+    part, then forecasting the test scene; with EM, the head fitted on the val part's
+    forecasts. Trained models and logs in ``folder`` are reused. EM result and ablation
+    are None when not asked for.
+    """
+    shape = shape or ETH_UCY_SHAPE
+    scene_dir = os.path.join(folder, scene)
+    parts = make_parts()
+    logs = {}
+    for name, modes in (('wta', 64), ('direct', args.modes)):
+        model_dir = os.path.join(scene_dir, f'model_{name}')
+        log = os.path.join(scene_dir, f'test_forecasts_{name}.mcap')
+        if not os.path.isfile(os.path.join(model_dir, 'config.json')) or args.retrain:
+            print(f'== {scene}, seed {seed}: training the {modes}-mode model', file=out)
+            train_model(parts, model_dir, modes=modes, hidden=args.hidden,
+                        epochs=args.epochs, seed=seed, out=out, **shape)
+        if not os.path.isfile(log) or args.retrain:
+            forecast_tracks(model_dir, parts['test'], log, out)
+        logs[name] = log
+    report = wta_report_of_logs([logs['wta']], args.modes, args.nms_distance)
+    direct = wta_report_of_logs([logs['direct']], args.modes, args.nms_distance)
+    report['direct'] = direct['oracle']
+    em_result = ablation = None
+    if args.em:
+        em_result = em_experiment(args, parts, scene_dir, logs, seed, out)
+    if args.ablation:
+        ablation = ablation_experiment(args, scene_dir, logs, seed, out)
+        print(f'\n== ablation, {scene}, seed {seed}', file=out)
+        print(format_ablation(ablation, args.modes), file=out)
+    return report, em_result, ablation
 
 
 def _saved_head(head_dir: str):
@@ -590,14 +626,15 @@ def format_scene_average(results: dict) -> str:
 
 def shared_experiment_options(parser) -> None:
     """Register the options the eth-ucy and highway experiments share."""
+    add_engine_options(parser, min_tasks=2)  # a run is minutes: a cluster pays from two
     parser.add_argument('--modes', type=int, default=5, help='M')
     parser.add_argument('--nms-distance', type=float, default=1.0, help='metres')
     parser.add_argument('--hidden', type=int, default=256)
     parser.add_argument('--epochs', type=int, default=60)
     parser.add_argument('--seeds', type=int, nargs='+', default=[0],
-                        help='training seeds of the forecasters and heads, run in turn; '
-                        'with more than one, the spread over them (seed 0 in --out, '
-                        'seed s in --out/seed_s)')
+                        help='training seeds of the forecasters and heads, each (scene, '
+                        'seed) a task on the engine; with more than one, the spread over '
+                        'them (seed 0 in --out, seed s in --out/seed_s)')
     parser.add_argument('--retrain', action='store_true', help='ignore saved models')
     parser.add_argument('--no-em', dest='em', action='store_false',
                         help='skip fitting and evaluating the EM head')

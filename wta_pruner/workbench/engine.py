@@ -3,7 +3,7 @@ The offline tools' engine: Dask's distributed scheduler, or the calling process.
 
 Every offline command that works on many logs or many trainings (``evaluate``,
 ``fit-em``, ``wta-report``, ``eth-ucy``, ``highway``, ``simulate-fleet``) hands its
-independent tasks to :meth:`Engine.map`. By default (``--workers``, one per core) the
+independent tasks to :meth:`Engine.run_all`. By default (``--workers``, one per core) the
 command starts a local cluster of worker processes, one thread each, and stops it when
 done; ``--scheduler ADDRESS`` joins a cluster that is already running (``dask scheduler``
 and ``dask worker`` on the team's machines, dask-jobqueue on SLURM/PBS, dask-kubernetes),
@@ -33,7 +33,7 @@ import time
 from typing import Any, Callable, List, Optional
 
 MISSING = ("the engine for --workers/--scheduler is Dask's distributed scheduler, which is "
-           "not installed: pip install distributed (or --workers 0 to run in this process)")
+           'not installed: pip install distributed (or --workers 0 to run in this process)')
 # Below this many tasks the default is this process: starting a cluster costs ~3 s.
 MIN_TASKS_FOR_CLUSTER = 8
 # Times a task may be on a worker that dies before the run gives it up.
@@ -206,7 +206,7 @@ class Engine:
             return f'{self.workers} worker(s) of the cluster at {self.scheduler}'
         return f'a local cluster of {self.workers} worker(s), one thread each'
 
-    def map(self, func: Callable, items: list, label: str = 'tasks',
+    def run_all(self, func: Callable, items: list, label: str = 'tasks',
             show_progress: Optional[bool] = None) -> List[TaskResult]:
         """
         Run ``func`` on every item; return the results in the items' order.
@@ -271,20 +271,25 @@ def active() -> Engine:
     return _ACTIVE[-1] if _ACTIVE else Engine(workers=0)
 
 
-def add_engine_options(parser) -> None:
+def add_engine_options(parser, min_tasks: int = MIN_TASKS_FOR_CLUSTER) -> None:
     """Register ``--workers`` and ``--scheduler`` on a command's parser."""
     parser.add_argument('--workers', type=int, default=None, metavar='N',
                         help='local worker processes, one thread each (default: one per '
-                             f'core, or this process for fewer than {MIN_TASKS_FOR_CLUSTER} '
-                             'tasks; 0: this process, no engine)')
+                             f'core, or this process for fewer than {min_tasks} tasks; 0: '
+                             'this process, no engine)')
     parser.add_argument('--scheduler', metavar='ADDRESS',
                         help='join the Dask cluster at ADDRESS (tcp://host:8786) instead')
 
 
-def engine_for(args, tasks: int) -> Engine:
-    """Return the engine ``--workers``/``--scheduler`` ask for, for ``tasks`` tasks."""
+def engine_for(args, tasks: int, min_tasks: int = MIN_TASKS_FOR_CLUSTER) -> Engine:
+    """
+    Return the engine ``--workers``/``--scheduler`` ask for, for ``tasks`` tasks.
+
+    By default a local cluster of one worker per core (no more than the tasks), or this
+    process for fewer than ``min_tasks`` tasks.
+    """
     workers = getattr(args, 'workers', 0)
     scheduler = getattr(args, 'scheduler', None)
     if workers is None and not scheduler:
-        workers = min(local_cores(), tasks) if tasks >= MIN_TASKS_FOR_CLUSTER else 0
+        workers = min(local_cores(), tasks) if tasks >= min_tasks else 0
     return Engine(workers=workers, scheduler=scheduler, scratch=getattr(args, 'shards', None))

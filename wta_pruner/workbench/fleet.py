@@ -166,7 +166,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
     stream = sys.stderr if stream is None else stream
     engine = engines.active()
     started = time.perf_counter()
-    results = engine.map(func, tasks, label=f'{command}: logs')
+    results = engine.run_all(func, tasks, label=f'{command}: logs')
     summary = FleetSummary(command=command, logs=len(paths), engine=engine.describe(),
                            workers=engine.workers or 0,
                            seconds=time.perf_counter() - started)
@@ -564,7 +564,7 @@ def simulate_fleet(folder: str, logs: int, seed: int = 0, duration_s: float = 20
              for number, name in enumerate(names)]
     engine = engines.active()
     started = time.perf_counter()
-    results = engine.map(simulate_log, tasks, label='simulate-fleet: logs')
+    results = engine.run_all(simulate_log, tasks, label='simulate-fleet: logs')
     failed = [(task.path, result.error) for task, result in zip(tasks, results) if not result.ok]
     for path, error in failed:
         print(f'wta_pruner simulate-fleet: failed {path}: {error}', file=stream)
