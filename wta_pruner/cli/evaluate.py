@@ -42,7 +42,7 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     Each log is one task on the active engine (:func:`wta_pruner.workbench.fleet.score_logs`):
     a log that cannot be read is skipped with its one-line error unless every one is.
 
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a
+    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a
     head folder. ValueError for invalid settings or logs without any forecast that has
     ground truth; :class:`wta_pruner.ros.mcap_log.LogError` for unreadable logs.
     """
@@ -74,7 +74,7 @@ def evaluate_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     """
     Score greedy, NMS and merging (and +EM, direct-M) at M modes on logs; return the rows.
 
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.ProbabilityHead` or a head
+    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a head
     folder. ``direct_paths``: logs of a model trained for M modes. The result has
     ``rows`` (one dict per method: ``method``, ``agents``, ``tracks``, {mean, low, high}
     per column of :data:`wta_pruner.workbench.evaluation.COLUMN_KEYS`, ``nll_median``,
