@@ -14,6 +14,9 @@ ROSDEP_KEYS = {
     'pytest': 'python3-pytest', 'hypothesis': 'python3-hypothesis',
 }
 OWN = {'wta_pruner'}
+# The offline tools' engine (wta_pruner/workbench/engine.py): tools/requirements.txt, never
+# a dependency of the node, so not an exec_depend (test_fleet checks the node never loads it).
+OPTIONAL_TOOLS = {'distributed', 'dask'}
 
 
 def imported_modules(paths) -> set:
@@ -35,7 +38,7 @@ def declared(*tags) -> set:
 
 def test_every_runtime_import_is_an_exec_dependency():
     runtime = imported_modules(list((ROOT / 'wta_pruner').rglob('*.py'))
-                               + list((ROOT / 'launch').glob('*.py')))
+                               + list((ROOT / 'launch').glob('*.py'))) - OPTIONAL_TOOLS
     keys = {ROSDEP_KEYS.get(name, name) for name in runtime}
     assert keys - declared('exec_depend', 'depend') == set()
     # And nothing declared that no code imports.

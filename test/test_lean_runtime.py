@@ -17,7 +17,8 @@ from wta_pruner.pruner import kernel_cache
 from wta_pruner.ros.simulated_log import forecast_message
 
 # What the node must not load: training and offline tooling.
-FORBIDDEN = ('torch', 'wta_pruner.workbench', 'wta_pruner.cli', 'wta_pruner.bench', 'mcap')
+FORBIDDEN = ('torch', 'wta_pruner.workbench', 'wta_pruner.cli', 'wta_pruner.bench', 'mcap',
+             'dask', 'distributed')  # the offline tools' engine (issue 22)
 
 NODE_IMPORTS = """
 import importlib, json, pkgutil, sys

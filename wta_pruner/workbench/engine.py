@@ -176,7 +176,7 @@ class Engine:
             else:
                 self._cluster = distributed.LocalCluster(
                     n_workers=self.workers, threads_per_worker=1, processes=True,
-                    dashboard_address=None, worker_dashboard_address=None,
+                    dashboard_address=':0', worker_dashboard_address=None,
                     memory_limit=self.memory_limit or 'auto', silence_logs=logging.ERROR)
                 self.client = distributed.Client(self._cluster)
         except (OSError, TimeoutError) as error:

@@ -1,0 +1,223 @@
+"""Logs as a dataset on the engine: the same rows and head on 1 or 2 workers, failures."""
+
+import ast
+import contextlib
+import io
+import json
+import os
+import pathlib
+import signal
+
+import numpy as np
+import pytest
+
+from wta_pruner.ros.log_data import logs_with_truth
+from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench import engine as engines
+from wta_pruner.workbench import fleet
+from wta_pruner.workbench.scoring import score_batches, summarise
+from wta_pruner.workbench.simulation import SimulationConfig
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TEST_DIR = str(pathlib.Path(__file__).resolve().parent)
+SETTINGS = dict(num_modes=5, nms_distance=1.0, miss_rate='waymo', sigma_m=1.0,
+                merge_max_iterations=10, merge_seeding='nms')
+
+
+@pytest.fixture(scope='module')
+def logs(tmp_path_factory):
+    """Three small simulated logs, a damaged one and a manifest naming a missing one."""
+    root = tmp_path_factory.mktemp('fleet')
+    paths = []
+    for seed in (1, 2, 3):
+        paths.append(str(root / f'sim_{seed}.mcap'))
+        write_simulated_log(paths[-1], SimulationConfig(seed=seed, duration_s=6.0))
+    damaged = root / 'damaged.mcap'
+    damaged.write_bytes(open(paths[0], 'rb').read()[:4000])
+    manifest = root / 'manifest.txt'
+    manifest.write_text('# the fleet\nsim_1.mcap\n\ndamaged.mcap\nsim_2.mcap\nmissing.mcap\n'
+                        f'{paths[2]}\n')
+    return {'root': root, 'good': paths, 'damaged': str(damaged), 'manifest': str(manifest)}
+
+
+@pytest.fixture(scope='module')
+def clusters():
+    """Local clusters of one and of two workers, started once for the module."""
+    with engines.Engine(workers=1) as one, engines.Engine(workers=2) as two:
+        yield {1: one, 2: two}
+
+
+def _scored(paths, engine, head=None):
+    with engines.using(engine) if not engine.in_process else contextlib.nullcontext():
+        collected, summary = fleet.score_logs(paths, head=head, **SETTINGS)
+    return collected, summary
+
+
+def _rows(collected):
+    return {label: row.arrays() for label, row in collected.rows.items()}
+
+
+def _assert_rows_equal(a, b):
+    assert list(a) == list(b)
+    for label in a:
+        (columns_a, groups_a, rescored_a), (columns_b, groups_b, rescored_b) = a[label], b[label]
+        assert np.array_equal(groups_a, groups_b), label
+        for key in columns_a:  # bit for bit, NaN where NaN
+            assert columns_a[key].tobytes() == columns_b[key].tobytes(), (label, key)
+        assert (rescored_a is None) == (rescored_b is None)
+        if rescored_a is not None:
+            assert np.array_equal(rescored_a, rescored_b)
+
+
+def test_manifest_folder_and_file_expand_in_a_fixed_order(logs):
+    root = logs['root']
+    assert fleet.expand_logs([logs['manifest']]) == [
+        str(root / 'sim_1.mcap'), str(root / 'damaged.mcap'), str(root / 'sim_2.mcap'),
+        str(root / 'missing.mcap'), logs['good'][2]]
+    assert fleet.expand_logs([str(root)]) == sorted(logs['good'] + [logs['damaged']])
+    assert fleet.expand_logs([logs['good'][1], str(root / 'none.mcap')]) == [
+        logs['good'][1], str(root / 'none.mcap')]
+    binary = root / 'binary.bin'
+    binary.write_bytes(b'\xff\xfe\x00' * 10)
+    from wta_pruner.ros.mcap_log import LogError
+    with pytest.raises(LogError, match='neither an MCAP log nor a manifest'):
+        fleet.expand_logs([str(binary)])
+    (root / 'empty_folder').mkdir(exist_ok=True)
+    with pytest.raises(LogError, match='without .mcap logs'):
+        fleet.expand_logs([str(root / 'empty_folder')])
+
+
+def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs, clusters):
+    from wta_pruner.pruner.em_head import EmHead, HeadConfig
+    head = EmHead.identity(HeadConfig(num_modes=64, num_steps=25, step_s=0.2))
+    paths = logs['good']
+    by_engine = {name: _scored(paths, engine, head)
+                 for name, engine in [('process', engines.Engine(workers=0))]
+                 + list(clusters.items())}
+    # As every log read in turn into one process before the engine (track ids index:id).
+    counts = {}
+    reference = score_batches(logs_with_truth(paths, counts=counts), counts, head=head,
+                              **SETTINGS)
+    for name, (collected, summary) in by_engine.items():
+        _assert_rows_equal(_rows(collected), _rows(reference))
+        assert collected.counts['agents'] == reference.counts['agents'] > 0, name
+        assert collected.counts['tracks'] == reference.counts['tracks']
+        assert collected.counts['rescored'] == reference.counts['agents']
+        assert summary.skipped == {}
+    tables = [json.dumps(summarise(collected, 50, 0), sort_keys=True)
+              for collected, _ in by_engine.values()]
+    assert tables[0] == tables[1] == tables[2]
+    assert len(by_engine[2][1].peak_rss_mib) == 2  # both workers took logs
+
+
+def test_fit_em_gives_the_same_head_on_one_and_two_workers(logs, clusters, tmp_path):
+    from wta_pruner.cli.fit_em import fit_em_logs
+    from wta_pruner.pruner.checkpoint import WEIGHTS_FILE
+    heads = {}
+    for workers, engine in clusters.items():
+        folder = tmp_path / f'head_{workers}'
+        with engines.using(engine):
+            fit_em_logs(logs['good'], str(folder), epochs=2, temperatures=[3.0],
+                        targets=['posterior'], out=io.StringIO())
+        config = json.loads((folder / 'head.json').read_text())['config']
+        heads[workers] = (config['data_hash'], (folder / WEIGHTS_FILE).read_bytes(),
+                          config['training']['chosen'])
+    assert heads[1][0] and heads[1] == heads[2]
+    # The shards read back are the data a single process stacks from the logs in turn.
+    from wta_pruner.workbench.em_fit import head_data
+    direct, left_out = head_data(logs_with_truth(logs['good']))
+    with engines.using(clusters[2]):
+        sharded, sharded_left_out = fleet.head_data_of_logs(logs['good'],
+                                                            folder=str(tmp_path / 'shards'))
+    assert sharded.digest() == direct.digest() and left_out == sharded_left_out
+    for name in fleet.HEAD_FIELDS:
+        a, b = getattr(direct, name), getattr(sharded, name)
+        assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b))
+    assert sorted(os.listdir(tmp_path / 'shards')) == [f'{i:07d}_0.npz' for i in range(3)]
+
+
+def test_a_damaged_or_missing_log_is_reported_and_skipped(logs, tmp_path):
+    from wta_pruner.cli.main import main
+    out, errors = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(errors):
+        code = main(['evaluate', logs['manifest'], '--bootstrap', '20', '--workers', '2',
+                     '--json', str(tmp_path / 'result.json')])
+    assert code == 0, errors.getvalue()
+    lines = errors.getvalue().splitlines()
+    skipped = [line for line in lines if line.startswith('wta_pruner evaluate: skipped ')]
+    assert len(skipped) == 2 and all('error:' not in line for line in lines)
+    assert logs['damaged'] in skipped[0] and 'not a readable MCAP file' in skipped[0]
+    assert str(logs['root'] / 'missing.mcap') in skipped[1] and 'no such file' in skipped[1]
+    assert any(line.startswith('evaluate: 3 of 5 logs read, skipped 1 not a readable MCAP '
+                               'file, 1 no such file; a local cluster of 2 worker(s)')
+               for line in lines), lines
+    result = json.loads((tmp_path / 'result.json').read_text())
+    assert result['fleet']['skipped_by_reason'] == {'not a readable MCAP file': 1,
+                                                    'no such file': 1}
+    assert result['counts']['logs'] == 3
+    # Every log damaged: one line and exit status 2, as for a single log.
+    errors = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(errors):
+        code = main(['fit-em', logs['damaged'], '--out', str(tmp_path / 'head')])
+    assert code == 2
+    assert errors.getvalue().splitlines() == [
+        line for line in errors.getvalue().splitlines()
+        if line.startswith(f'wta_pruner fit-em: error: {logs["damaged"]}: ')] != []
+
+
+def record_and_die_once(item) -> int:
+    """Append the item to its log; on the first run of the item marked, kill this worker."""
+    folder, index, victim = item
+    with open(os.path.join(folder, f'ran_{index}'), 'a') as stream:
+        stream.write('x')
+    marker = os.path.join(folder, 'killed')
+    if index == victim and not os.path.exists(marker):
+        open(marker, 'w').close()
+        os.kill(os.getpid(), signal.SIGKILL)
+    return index * index
+
+
+def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, monkeypatch):
+    # The workers import this module to run its function: put the tests on their path.
+    monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
+    items = [(str(tmp_path), index, 3) for index in range(8)]
+    with engines.Engine(workers=2) as engine:
+        results = engine.run_all(record_and_die_once, items, show_progress=False)
+    assert [r.value for r in results] == [i * i for i in range(8)]
+    assert all(r.ok for r in results)
+    runs = {index: len((tmp_path / f'ran_{index}').read_text()) for index in range(8)}
+    assert runs[3] == 2  # killed once, run again on a worker that lived
+    assert sum(runs.values()) <= len(items) + 2, runs  # at most the dead worker's tasks again
+
+
+def test_the_engine_is_an_optional_dependency_of_the_tools_only():
+    runtime = [*(ROOT / 'wta_pruner' / 'pruner').rglob('*.py'),
+               *(ROOT / 'wta_pruner' / 'ros').rglob('*.py')]
+    for path in runtime:
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([alias.name for alias in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ''] if isinstance(node, ast.ImportFrom) else [])
+            for name in names:
+                assert name.split('.')[0] not in ('dask', 'distributed'), path
+                assert not name.startswith(('wta_pruner.workbench.engine',
+                                            'wta_pruner.workbench.fleet')), path
+    package = (ROOT / 'package.xml').read_text()
+    assert 'dask' not in package and 'distributed' not in package
+    requirements = (ROOT / 'tools' / 'requirements.txt').read_text().split()
+    assert 'distributed' in requirements
+
+
+def test_without_dask_a_cluster_is_one_line_and_in_process_still_runs(logs, monkeypatch):
+    import builtins
+    real_import = builtins.__import__
+
+    def no_dask(name, *args, **kwargs):
+        if name.split('.')[0] in ('dask', 'distributed'):
+            raise ImportError(name)
+        return real_import(name, *args, **kwargs)
+    monkeypatch.setattr(builtins, '__import__', no_dask)
+    with pytest.raises(engines.EngineError) as caught:
+        engines.Engine(workers=2).__enter__()
+    assert '\n' not in str(caught.value) and 'pip install distributed' in str(caught.value)
+    collected, _ = _scored(logs['good'][:1], engines.Engine(workers=0))
+    assert collected.counts['agents'] > 0
