@@ -20,8 +20,8 @@ from wta_pruner.workbench.simulation import SimulationConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TEST_DIR = str(pathlib.Path(__file__).resolve().parent)
-SETTINGS = dict(num_modes=5, nms_distance=1.0, miss_rate='waymo', sigma_m=1.0,
-                merge_max_iterations=10, merge_seeding='nms')
+SETTINGS = {'num_modes': 5, 'nms_distance': 1.0, 'miss_rate': 'waymo', 'sigma_m': 1.0,
+            'merge_max_iterations': 10, 'merge_seeding': 'nms'}
 
 
 @pytest.fixture(scope='module')

@@ -16,7 +16,9 @@ def run_simulate_fleet(args, out=sys.stdout) -> int:
 
 
 def add_fleet_commands(sub) -> None:
-    """Register ``simulate-fleet`` on the ``wta_pruner`` parser."""
+    """Register ``simulate-fleet`` and ``bench-fleet`` on the ``wta_pruner`` parser."""
+    from wta_pruner.bench.fleet import add_bench_fleet_command
+    add_bench_fleet_command(sub)
     parser = sub.add_parser('simulate-fleet', help='write many simulated logs (one seed each) '
                             'and a manifest of them')
     parser.add_argument('--out', required=True, help='folder to write the logs into')

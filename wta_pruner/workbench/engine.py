@@ -207,7 +207,7 @@ class Engine:
         return f'a local cluster of {self.workers} worker(s), one thread each'
 
     def run_all(self, func: Callable, items: list, label: str = 'tasks',
-            show_progress: Optional[bool] = None) -> List[TaskResult]:
+                show_progress: Optional[bool] = None) -> List[TaskResult]:
         """
         Run ``func`` on every item; return the results in the items' order.
 

@@ -27,6 +27,7 @@ counts what was skipped and why.
 from dataclasses import dataclass, field
 import os
 import re
+import resource
 import shutil
 import sys
 import tempfile
@@ -114,6 +115,7 @@ class FleetSummary:
     workers: int = 0
     seconds: float = 0.0
     peak_rss_mib: dict = field(default_factory=dict)  # worker -> MiB
+    caller_peak_rss_mib: float = 0.0  # this process, which gathers the results
 
     def reasons(self) -> dict:
         """Count the skipped logs by reason (the error without the file's name)."""
@@ -135,7 +137,7 @@ class FleetSummary:
         if self.peak_rss_mib:
             peaks = sorted(self.peak_rss_mib.values())
             text += f'; peak resident memory per worker {peaks[0]:.0f}-{peaks[-1]:.0f} MiB'
-        return text
+        return text + f'; this process peaked at {self.caller_peak_rss_mib:.0f} MiB'
 
     def as_dict(self) -> dict:
         """Return the summary for JSON."""
@@ -143,7 +145,8 @@ class FleetSummary:
                 'skipped_by_reason': self.reasons(), 'skipped_logs': dict(self.skipped),
                 'engine': self.engine, 'workers': self.workers,
                 'seconds': round(self.seconds, 3),
-                'peak_rss_mib_per_worker': dict(self.peak_rss_mib)}
+                'peak_rss_mib_per_worker': dict(self.peak_rss_mib),
+                'caller_peak_rss_mib': self.caller_peak_rss_mib}
 
 
 _LAST_SUMMARY: List[FleetSummary] = []
@@ -170,6 +173,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
     summary = FleetSummary(command=command, logs=len(paths), engine=engine.describe(),
                            workers=engine.workers or 0,
                            seconds=time.perf_counter() - started)
+    summary.caller_peak_rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     values = []
     for result, path in zip(results, paths):
         if result.worker and not engine.in_process:

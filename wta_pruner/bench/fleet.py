@@ -1,0 +1,136 @@
+"""
+``wta_pruner bench-fleet``: the offline tools over a fleet of logs on 1, 2, ... workers.
+
+Each run is the command as a user runs it (its own process, the engine it starts,
+started and stopped inside the timing): ``evaluate`` and ``fit-em`` on the manifest
+with every worker count asked for, then ``evaluate`` on the first 20 %, 50 % and all of
+the logs for the cost per log. Per run: wall time; the peak resident memory of each
+worker process (what a task reports, ``ru_maxrss``) and of the calling process when the
+rows are gathered (the command's fleet summary); and the peak of the largest process of
+the run (``wait4``), which for ``fit-em`` is the training after the gathering.
+"""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+from wta_pruner.cli.tables import format_table
+from wta_pruner.workbench.engine import local_cores
+
+SUMMARY = re.compile(r'^(?P<command>[\w-]+): (?P<read>\d+) of (?P<logs>\d+) logs read.*?; '
+                     r'(?P<seconds>[\d.]+) s(?:; peak resident memory per worker '
+                     r'(?P<low>\d+)-(?P<high>\d+) MiB)?; this process peaked at '
+                     r'(?P<caller>\d+) MiB$')
+
+
+def run_command(argv: list) -> dict:
+    """Run ``wta_pruner ARGV`` in its own process; return its times and memory."""
+    started = time.perf_counter()
+    process = subprocess.Popen([sys.executable, '-m', 'wta_pruner.cli.main'] + argv,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    stderr = process.stderr.read()
+    _, status, usage = os.wait4(process.pid, 0)
+    seconds = time.perf_counter() - started
+    process.returncode = os.waitstatus_to_exitcode(status)
+    if process.returncode != 0:
+        raise RuntimeError(f'wta_pruner {" ".join(argv)} failed: {stderr.strip()[-400:]}')
+    summary = next((SUMMARY.match(line) for line in stderr.splitlines()
+                    if SUMMARY.match(line)), None)
+    result = {'seconds': seconds, 'largest_process_mib': usage.ru_maxrss / 1024.0}
+    if summary:
+        result.update(logs=int(summary['logs']), read=int(summary['read']),
+                      tasks_seconds=float(summary['seconds']),
+                      worker_peak_mib=float(summary['high'] or 0) or None,
+                      caller_peak_mib=float(summary['caller']))
+    return result
+
+
+def bench_fleet(manifest: str, workers: list, fit_options: list, fractions=(0.2, 0.5, 1.0),
+                log=print) -> dict:
+    """Run the fleet bench on ``manifest``; return the rows."""
+    with open(manifest, encoding='utf-8') as stream:
+        lines = [line.strip() for line in stream if line.strip() and not line.startswith('#')]
+    base = os.path.dirname(os.path.abspath(manifest))
+    lines = [line if os.path.isabs(line) else os.path.join(base, line) for line in lines]
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for count in workers:
+            log(f'evaluate, {count} worker(s)')
+            rows.append(dict(run_command(['evaluate', manifest, '--workers', str(count),
+                                          '--bootstrap', '200']),
+                             command='evaluate', workers=count, logs_given=len(lines)))
+            log(f'fit-em, {count} worker(s)')
+            rows.append(dict(run_command(['fit-em', manifest, '--workers', str(count), '--out',
+                                          os.path.join(folder, f'head_{count}')] + fit_options),
+                             command='fit-em', workers=count, logs_given=len(lines)))
+        scaling = []
+        for fraction in fractions:
+            part = os.path.join(folder, f'part_{fraction:g}.txt')
+            number = max(1, int(round(fraction * len(lines))))
+            with open(part, 'w', encoding='utf-8') as stream:
+                stream.write(''.join(f'{line}\n' for line in lines[:number]))
+            log(f'evaluate, {number} logs, {max(workers)} worker(s)')
+            scaling.append(dict(run_command(['evaluate', part, '--workers', str(max(workers)),
+                                             '--bootstrap', '200']),
+                                logs_given=number, workers=max(workers)))
+    return {'manifest': manifest, 'logs': len(lines), 'cores': local_cores(), 'runs': rows,
+            'scaling': scaling, 'fit_options': fit_options}
+
+
+def format_fleet(report: dict) -> str:
+    """Lay out the runs and the cost per log."""
+    def mib(value):
+        return '-' if value is None else f'{value:.0f}'
+    ones = {row['command']: row['seconds'] for row in report['runs'] if row['workers'] == 1}
+    lines = [[row['command'], str(row['workers']), f'{row.get("read", "-")}/{row["logs_given"]}',
+              f'{row["seconds"]:.1f}', f'{row.get("tasks_seconds", float("nan")):.1f}',
+              f'{ones[row["command"]] / row["seconds"]:.2f}x' if row['command'] in ones else '-',
+              mib(row.get('worker_peak_mib')), mib(row.get('caller_peak_mib')),
+              mib(row['largest_process_mib'])] for row in report['runs']]
+    text = [format_table(['command', 'workers', 'logs read', 'wall s', 'tasks s',
+                          'speed-up vs 1', 'worker peak MiB', 'caller peak MiB',
+                          'largest process MiB'], lines)]
+    text.append('wall: the whole command, engine start and stop included; tasks: reading and '
+                'reducing the logs on the engine (fit-em then trains on one thread); caller '
+                'peak: the command when the rows are gathered; largest process: any process '
+                f'of the run at its peak (wait4). {report["cores"]} cores.')
+    text.append('')
+    text.append(format_table(
+        ['logs', 'workers', 'wall s', 'tasks s', 'tasks ms per log', 'worker peak MiB'],
+        [[str(row['logs_given']), str(row['workers']), f'{row["seconds"]:.1f}',
+          f'{row["tasks_seconds"]:.1f}', f'{1000 * row["tasks_seconds"] / row["logs_given"]:.0f}',
+          mib(row.get('worker_peak_mib'))] for row in report['scaling']]))
+    return '\n'.join(text)
+
+
+def run_bench_fleet(args) -> int:
+    """Run ``bench-fleet``; print the tables, write the JSON."""
+    workers = args.workers or sorted({1, 2, local_cores()})
+    report = bench_fleet(args.manifest, workers, args.fit_options.split(),
+                         log=lambda text: print(text, file=sys.stderr, flush=True))
+    report['load_average_end'] = list(os.getloadavg())
+    text = format_fleet(report)
+    print(text)
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, 'w', encoding='utf-8') as stream:
+            json.dump(report | {'table': text}, stream, indent=2)
+        print(f'wrote {args.out}')
+    return 0
+
+
+def add_bench_fleet_command(sub) -> None:
+    """Register ``bench-fleet`` on the ``wta_pruner`` parser."""
+    parser = sub.add_parser('bench-fleet', help='time evaluate and fit-em over a fleet of logs '
+                            'on 1, 2, ... workers, and the cost per log')
+    parser.add_argument('manifest', help='a manifest of logs (simulate-fleet writes one)')
+    parser.add_argument('--workers', type=int, nargs='+',
+                        help='worker counts (default: 1, 2 and one per core)')
+    parser.add_argument('--fit-options', default='--epochs 3 --temperatures 3 --targets '
+                        'posterior', help="fit-em's training options, one string")
+    parser.add_argument('--out', default='out/bench/fleet.json', help='JSON file to write')
+    parser.set_defaults(func=run_bench_fleet)
