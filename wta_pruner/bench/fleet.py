@@ -4,7 +4,7 @@
 Each run is the command as a user runs it (its own process, the engine it starts,
 started and stopped inside the timing): ``evaluate`` and ``fit-em`` on the manifest
 with every worker count asked for, then ``evaluate`` on the first 20 %, 50 % and all of
-the logs for the cost per log. Per run: wall time; the peak resident memory of each
+the logs (or of ``--scaling``) for the cost per log. Per run: wall time; the peak resident memory of each
 worker process (what a task reports, ``ru_maxrss``) and of the calling process when the
 rows are gathered (the command's fleet summary); and the peak of the largest process of
 the run (``wait4``), which for ``fit-em`` is the training after the gathering.
@@ -49,13 +49,18 @@ def run_command(argv: list) -> dict:
     return result
 
 
-def bench_fleet(manifest: str, workers: list, fit_options: list, fractions=(0.2, 0.5, 1.0),
-                log=print) -> dict:
-    """Run the fleet bench on ``manifest``; return the rows."""
+def _manifest_lines(manifest: str) -> list:
     with open(manifest, encoding='utf-8') as stream:
         lines = [line.strip() for line in stream if line.strip() and not line.startswith('#')]
     base = os.path.dirname(os.path.abspath(manifest))
-    lines = [line if os.path.isabs(line) else os.path.join(base, line) for line in lines]
+    return [line if os.path.isabs(line) else os.path.join(base, line) for line in lines]
+
+
+def bench_fleet(manifest: str, workers: list, fit_options: list, fractions=(0.2, 0.5, 1.0),
+                log=print, scaling_manifest=None) -> dict:
+    """Run the fleet bench on ``manifest`` (the cost per log on ``scaling_manifest``)."""
+    lines = _manifest_lines(manifest)
+    scaling_lines = _manifest_lines(scaling_manifest or manifest)
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for count in workers:
@@ -70,15 +75,16 @@ def bench_fleet(manifest: str, workers: list, fit_options: list, fractions=(0.2,
         scaling = []
         for fraction in fractions:
             part = os.path.join(folder, f'part_{fraction:g}.txt')
-            number = max(1, int(round(fraction * len(lines))))
+            number = max(1, int(round(fraction * len(scaling_lines))))
             with open(part, 'w', encoding='utf-8') as stream:
-                stream.write(''.join(f'{line}\n' for line in lines[:number]))
+                stream.write(''.join(f'{line}\n' for line in scaling_lines[:number]))
             log(f'evaluate, {number} logs, {max(workers)} worker(s)')
             scaling.append(dict(run_command(['evaluate', part, '--workers', str(max(workers)),
                                              '--bootstrap', '200']),
                                 logs_given=number, workers=max(workers)))
     return {'manifest': manifest, 'logs': len(lines), 'cores': local_cores(), 'runs': rows,
-            'scaling': scaling, 'fit_options': fit_options}
+            'scaling_manifest': scaling_manifest or manifest, 'scaling': scaling,
+            'fit_options': fit_options}
 
 
 def format_fleet(report: dict) -> str:
@@ -111,7 +117,8 @@ def run_bench_fleet(args) -> int:
     """Run ``bench-fleet``; print the tables, write the JSON."""
     workers = args.workers or sorted({1, 2, local_cores()})
     report = bench_fleet(args.manifest, workers, args.fit_options.split(),
-                         log=lambda text: print(text, file=sys.stderr, flush=True))
+                         log=lambda text: print(text, file=sys.stderr, flush=True),
+                         scaling_manifest=args.scaling)
     report['load_average_end'] = list(os.getloadavg())
     text = format_fleet(report)
     print(text)
@@ -132,5 +139,8 @@ def add_bench_fleet_command(sub) -> None:
                         help='worker counts (default: 1, 2 and one per core)')
     parser.add_argument('--fit-options', default='--epochs 3 --temperatures 3 --targets '
                         'posterior', help="fit-em's training options, one string")
+    parser.add_argument('--scaling', metavar='MANIFEST',
+                        help='logs for the cost per log (default: the manifest); of one kind, '
+                             'so that 20, 50 and 100 %% of them differ only in number')
     parser.add_argument('--out', default='out/bench/fleet.json', help='JSON file to write')
     parser.set_defaults(func=run_bench_fleet)
