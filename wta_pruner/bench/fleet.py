@@ -6,8 +6,9 @@ started and stopped inside the timing): ``evaluate`` and ``fit-em`` on the manif
 with every worker count asked for, then ``evaluate`` on the first 20 %, 50 % and all of
 the logs (or of ``--scaling``) for the cost per log. Per run: wall time; the peak
 resident memory of each worker process (what a task reports, ``ru_maxrss``) and of the
-calling process when the rows are gathered (the command's fleet summary); and the peak of the largest process of
-the run (``wait4``), which for ``fit-em`` is the training after the gathering.
+calling process when the rows are gathered (the command's fleet summary); and the peak
+of the largest process of the run (``wait4``), which for ``fit-em`` is the training
+after the gathering.
 """
 
 import json
