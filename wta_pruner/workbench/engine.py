@@ -78,12 +78,14 @@ def one_line(error: BaseException) -> str:
     return f'{type(error).__name__}: {text[0]}' if text else type(error).__name__
 
 
-def run_task(func: Callable, index: int, item) -> TaskResult:
-    """Run ``func(item)`` and catch what it raises; runs on the worker."""
+def run_task(func: Callable, index: int, item, reraise: bool = False) -> TaskResult:
+    """Run ``func(item)`` and catch what it raises (unless ``reraise``); runs on the worker."""
     started = time.perf_counter()
     try:
         value, error = func(item), None
     except Exception as caught:  # noqa: B902 - every failure of one item is that item's
+        if reraise:
+            raise
         value, error = None, one_line(caught)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     return TaskResult(index=index, value=value, error=error,
@@ -220,8 +222,9 @@ class Engine:
         progress = Progress(label, len(items), self.progress_stream, show)
         results: List[Optional[TaskResult]] = [None] * len(items)
         if self.in_process:
+            debug = bool(os.environ.get('WTA_PRUNER_DEBUG'))  # the traceback, as main() shows
             for index, item in enumerate(items):
-                results[index] = run_task(func, index, item)
+                results[index] = run_task(func, index, item, reraise=debug)
                 progress.advance(not results[index].ok)
         else:
             from distributed import as_completed
