@@ -221,3 +221,23 @@ def test_without_dask_a_cluster_is_one_line_and_in_process_still_runs(logs, monk
     assert '\n' not in str(caught.value) and 'pip install distributed' in str(caught.value)
     collected, _ = _scored(logs['good'][:1], engines.Engine(workers=0))
     assert collected.counts['agents'] > 0
+
+
+def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
+    from wta_pruner.cli.main import main
+    options = ['highway', '--duration', '40', '--epochs', '1', '--hidden', '8', '--seeds',
+               '0', '1', '--no-em', '--no-finetune']
+    for workers in ('0', '2'):
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            assert main(options + ['--out', str(tmp_path / workers), '--workers', workers]) == 0
+    for name in ('wta_failure.json', 'seed_1/wta_failure.json',
+                 'highway/model_wta/weights.npz', 'seed_1/highway/model_wta/weights.npz',
+                 'seed_1/highway/model_direct/weights.npz'):
+        assert (tmp_path / '0' / name).read_bytes() == (tmp_path / '2' / name).read_bytes(), name
+    from wta_pruner.ros.mcap_log import LogReader
+    # Every message the same (not the same bytes: CDR's padding bytes are whatever was
+    # in memory).
+    logs = [[(m.topic, m.log_time_ns, msg) for m, msg in LogReader(str(
+        tmp_path / workers / 'seed_1/highway/test_forecasts_wta.mcap')).decoded()]
+        for workers in ('0', '2')]
+    assert logs[0] == logs[1] and len(logs[0]) > 10
