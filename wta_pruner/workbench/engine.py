@@ -38,6 +38,8 @@ MISSING = ("the engine for --workers/--scheduler is Dask's distributed scheduler
 MIN_TASKS_FOR_CLUSTER = 8
 # Times a task may be on a worker that dies before the run gives it up.
 ALLOWED_FAILURES = 3
+# Set in each worker process before it starts (its math libraries read them then).
+WORKER_ENVIRONMENT = {'OMP_NUM_THREADS': 1, 'MKL_NUM_THREADS': 1, 'OPENBLAS_NUM_THREADS': 1}
 
 
 class EngineError(ValueError):
@@ -168,9 +170,14 @@ class Engine:
             raise EngineError(MISSING) from None
         import dask
         dask.config.set({'distributed.scheduler.allowed-failures': ALLOWED_FAILURES,
-                         # A worker's tasks are one log or one training: never steal them
-                         # mid-way, and give a busy worker time to answer.
-                         'distributed.comm.timeouts.connect': '60s'})
+                         # Give a busy worker time to answer.
+                         'distributed.comm.timeouts.connect': '60s',
+                         # One thread per worker for the math libraries, as Dask sets, but
+                         # not its MALLOC_TRIM_THRESHOLD_=65536: trimming the heap at every
+                         # free made training page-fault ~50x as often here (126 million
+                         # minor faults, 220 s of system time for eth-ucy --scenes hotel
+                         # --seeds 0 1, against 2.6 million and 29 s in one process).
+                         'distributed.nanny.pre-spawn-environ': WORKER_ENVIRONMENT})
         try:
             if self.scheduler:
                 self.client = distributed.Client(self.scheduler, timeout='60s')
