@@ -136,8 +136,20 @@ def test_fit_em_gives_the_same_head_on_one_and_two_workers(logs, clusters, tmp_p
     assert sorted(os.listdir(tmp_path / 'shards')) == [f'{i:07d}_0.npz' for i in range(3)]
 
 
-def test_a_damaged_or_missing_log_is_reported_and_skipped(logs, tmp_path):
+def test_consecutive_small_logs_share_a_task_up_to_a_size(tmp_path, monkeypatch):
+    sizes = [10, 10, 10, 50, 10, 10, 10, 10, 10, 10]
+    paths = []
+    for index, size in enumerate(sizes):
+        paths.append(str(tmp_path / f'{index}.mcap'))
+        open(paths[-1], 'wb').write(b'x' * size)
+    monkeypatch.setattr(fleet, 'TASK_BYTES', 60)
+    assert fleet.log_batches(paths, workers=1) == [[0, 1, 2], [3, 4], [5, 6, 7], [8, 9]]
+    assert fleet.log_batches(paths + ['missing.mcap'], workers=10) == [[i] for i in range(11)]
+
+
+def test_a_damaged_or_missing_log_is_reported_and_skipped(logs, tmp_path, monkeypatch):
     from wta_pruner.cli.main import main
+    monkeypatch.setattr(fleet, 'TASKS_PER_WORKER', 1)  # tasks of 3 and 2 logs: they share
     out, errors = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(errors):
         code = main(['evaluate', logs['manifest'], '--bootstrap', '20', '--workers', '2',

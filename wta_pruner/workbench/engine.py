@@ -113,9 +113,9 @@ class Progress:
         return (f'{self.label} [{"#" * filled}{"." * (width - filled)}] {self.done}/'
                 f'{self.total}, {self.failed} failed, {time.monotonic() - self.started:.0f} s')
 
-    def advance(self, failed: bool) -> None:
-        """Count one finished task and redraw (a terminal) or print now and then (a file)."""
-        self.done += 1
+    def advance(self, failed: int, done: int = 1) -> None:
+        """Count finished items and redraw (a terminal) or print now and then (a file)."""
+        self.done += done
         self.failed += int(failed)
         if not self.enabled:
             return
@@ -216,23 +216,27 @@ class Engine:
         return f'a local cluster of {self.workers} worker(s), one thread each'
 
     def run_all(self, func: Callable, items: list, label: str = 'tasks',
-                show_progress: Optional[bool] = None) -> List[TaskResult]:
+                show_progress: Optional[bool] = None, sizes: Optional[list] = None,
+                failures: Optional[Callable] = None) -> List[TaskResult]:
         """
         Run ``func`` on every item; return the results in the items' order.
 
         ``func`` must be importable by the workers (a module-level function). One
-        progress line over the tasks (on a cluster by default, in process when
-        ``show_progress``).
+        progress line (on a cluster by default, in process when ``show_progress``) over
+        the items, or over what they hold: ``sizes`` (how many each item counts for)
+        and ``failures`` (result -> how many of those failed).
         """
         items = list(items)
+        sizes = [1] * len(items) if sizes is None else list(sizes)
+        failures = failures or (lambda result: int(not result.ok))
         show = (not self.in_process) if show_progress is None else show_progress
-        progress = Progress(label, len(items), self.progress_stream, show)
+        progress = Progress(label, sum(sizes), self.progress_stream, show)
         results: List[Optional[TaskResult]] = [None] * len(items)
         if self.in_process:
             debug = bool(os.environ.get('WTA_PRUNER_DEBUG'))  # the traceback, as main() shows
             for index, item in enumerate(items):
                 results[index] = run_task(func, index, item, reraise=debug)
-                progress.advance(not results[index].ok)
+                progress.advance(failures(results[index]), sizes[index])
         else:
             from distributed import as_completed
             futures = self.client.map(run_task, [func] * len(items), range(len(items)), items,
@@ -246,7 +250,7 @@ class Engine:
                     results[index] = TaskResult(index=index, error=f'worker lost: '
                                                 f'{one_line(error)}')
                 future.release()  # the result is here now: a later death cannot lose it
-                progress.advance(not results[index].ok)
+                progress.advance(failures(results[index]), sizes[index])
         for result in results:
             if result.worker:
                 self.peaks[result.worker] = max(self.peaks.get(result.worker, 0.0),

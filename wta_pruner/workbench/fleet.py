@@ -157,33 +157,90 @@ def last_summary() -> Optional[dict]:
     return _LAST_SUMMARY[0].as_dict() if _LAST_SUMMARY else None
 
 
+# Logs per task: consecutive logs up to this many bytes, and a few tasks per worker,
+# so that a task costs far more than the engine's ~10 ms per task.
+TASK_BYTES = 32 << 20
+TASKS_PER_WORKER = 4
+
+
+@dataclass(frozen=True)
+class LogBatch:
+    """Consecutive logs of one task: ``func`` on each item in turn."""
+
+    func: object
+    items: tuple
+
+
+def run_batch(batch: LogBatch) -> list:
+    """Run the batch's logs one after another (a task); [(value, one-line error)] each."""
+    results = []
+    for item in batch.items:
+        try:
+            results.append((batch.func(item), None))
+        except Exception as error:  # noqa: B902 - a log that fails, fails alone
+            results.append((None, engines.one_line(error)))
+    return results
+
+
+def log_batches(paths: list, workers: int) -> list:
+    """Split the logs' indices into runs of consecutive logs, one run per task."""
+    most = max(1, -(-len(paths) // max(1, TASKS_PER_WORKER * workers)))
+    batches, current, size = [], [], 0
+    for index, path in enumerate(paths):
+        try:
+            length = os.path.getsize(path)
+        except OSError:
+            length = 0
+        if current and (len(current) >= most or size + length > TASK_BYTES):
+            batches.append(current)
+            current, size = [], 0
+        current.append(index)
+        size += length
+    return batches + ([current] if current else [])
+
+
 def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> tuple:
     """
     Run ``func`` on the tasks (one per log of ``paths``) on the active engine.
 
-    Returns (values of the logs that were read, in order, with their indices;
-    :class:`FleetSummary`). A skipped log is one line on ``stream`` (stderr) naming the
-    file; when every log failed, the first one's error is raised as LogError.
+    On a cluster, consecutive small logs share a task (:func:`log_batches`), read one
+    after another; each still fails alone. Returns (values of the logs that were read,
+    in order, with their indices; :class:`FleetSummary`). A skipped log is one line on
+    ``stream`` (stderr) naming the file; when every log failed, the first one's error is
+    raised as LogError.
     """
     from wta_pruner.ros.mcap_log import LogError
     stream = sys.stderr if stream is None else stream
     engine = engines.active()
     started = time.perf_counter()
-    results = engine.run_all(func, tasks, label=f'{command}: logs')
+    if engine.in_process:
+        groups = [[index] for index in range(len(paths))]
+        results = engine.run_all(func, tasks, label=f'{command}: logs')
+        for result in results:  # the shape of a batch's result
+            result.value, result.error = [(result.value, result.error)], None
+    else:
+        groups = log_batches(paths, engine.workers or 1)
+        results = engine.run_all(
+            run_batch, [LogBatch(func, tuple(tasks[i] for i in group)) for group in groups],
+            label=f'{command}: logs', sizes=[len(group) for group in groups],
+            failures=lambda result: len(groups[result.index]) if not result.ok else sum(
+                error is not None for _, error in result.value))
     summary = FleetSummary(command=command, logs=len(paths), engine=engine.describe(),
                            workers=engine.workers or 0,
                            seconds=time.perf_counter() - started)
     summary.caller_peak_rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     values = []
-    for result, path in zip(results, paths):
+    for group, result in zip(groups, results):
         if result.worker and not engine.in_process:
             summary.peak_rss_mib[result.worker] = max(
                 summary.peak_rss_mib.get(result.worker, 0.0), result.peak_rss_mib)
-        if result.ok:
-            values.append((result.index, result.value))
-        else:
-            summary.skipped[path] = (result.error if path in result.error
-                                     else f'{path}: {result.error}')
+        outcomes = result.value if result.ok else [(None, result.error)] * len(group)
+        for index, (value, error) in zip(group, outcomes):
+            path = paths[index]
+            if error is None:
+                values.append((index, value))
+            else:
+                summary.skipped[path] = error if path in error else f'{path}: {error}'
     if paths and not values:
         first = summary.skipped[paths[0]]
         raise LogError(first if len(paths) == 1 else
