@@ -11,12 +11,12 @@ import signal
 import numpy as np
 import pytest
 
-from wta_pruner.ros.log_data import logs_with_truth
-from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
 from wta_pruner.workbench import engine as engines
 from wta_pruner.workbench import fleet
+from wta_pruner.workbench.log_truth import logs_with_truth
 from wta_pruner.workbench.scoring import score_batches, summarise
-from wta_pruner.workbench.simulation import SimulationConfig
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TEST_DIR = str(pathlib.Path(__file__).resolve().parent)
@@ -79,7 +79,7 @@ def test_manifest_folder_and_file_expand_in_a_fixed_order(logs):
         logs['good'][1], str(root / 'none.mcap')]
     binary = root / 'binary.bin'
     binary.write_bytes(b'\xff\xfe\x00' * 10)
-    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.tooling.mcap_log import LogError
     with pytest.raises(LogError, match='neither an MCAP log nor a manifest'):
         fleet.expand_logs([str(binary)])
     (root / 'empty_folder').mkdir(exist_ok=True)
@@ -246,7 +246,7 @@ def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
                  'highway/model_wta/weights.npz', 'seed_1/highway/model_wta/weights.npz',
                  'seed_1/highway/model_direct/weights.npz'):
         assert (tmp_path / '0' / name).read_bytes() == (tmp_path / '2' / name).read_bytes(), name
-    from wta_pruner.ros.mcap_log import LogReader
+    from wta_pruner.tooling.mcap_log import LogReader
     # Every message the same (not the same bytes: CDR's padding bytes are whatever was
     # in memory).
     logs = [[(m.topic, m.log_time_ns, msg) for m, msg in LogReader(str(

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
-from wta_pruner.ros import schemas
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values,
                                         forecast_frame_to_msg, forecast_positions, heading_of,
                                         track_frame_to_msg)
-from wta_pruner.ros.log_data import load_tracks, read_forecasts
-from wta_pruner.ros.mcap_log import LogError, LogReader, LogWriter
-from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.tooling import schemas
+from wta_pruner.tooling.log_data import load_tracks, read_forecasts
+from wta_pruner.tooling.mcap_log import LogError, LogReader, LogWriter
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import AgentForecast, AgentStateArray, ForecastArray
 
 SMALL = SimulationConfig(seed=1, duration_s=8.0)
@@ -154,16 +154,19 @@ def test_unknown_topic_is_a_clear_error(small_log):
         list(LogReader(small_log).messages(['/nope']))
 
 
-def _write_with_schema(path, topic, type_name, schema_text, data):
+def _write_with_schema(path, topic, type_name, schema_text, data, *more):
+    """Write one message per channel, each (topic, type, schema text, data)."""
     from mcap.writer import Writer
     with open(path, 'wb') as stream:
         writer = Writer(stream)
         writer.start(profile='ros2', library='test')
-        schema = writer.register_schema(name=type_name, encoding='ros2msg',
-                                        data=schema_text.encode('utf-8'))
-        channel = writer.register_channel(topic=topic, message_encoding='cdr',
-                                          schema_id=schema)
-        writer.add_message(channel_id=channel, log_time=1, publish_time=1, data=data)
+        channels = ((topic, type_name, schema_text, data),) + more
+        for topic, type_name, schema_text, data in channels:
+            schema = writer.register_schema(name=type_name, encoding='ros2msg',
+                                            data=schema_text.encode('utf-8'))
+            channel = writer.register_channel(topic=topic, message_encoding='cdr',
+                                              schema_id=schema)
+            writer.add_message(channel_id=channel, log_time=1, publish_time=1, data=data)
         writer.finish()
 
 
@@ -175,16 +178,21 @@ def test_a_log_of_the_old_layout_is_one_line_that_says_so(tmp_path):
     path = tmp_path / 'old.mcap'
     _write_with_schema(path, '/forecasts', name, old, serialize_message(ForecastArray()))
     with pytest.raises(LogError) as caught:
-        LogReader(str(path))
+        list(LogReader(str(path)).messages())
     message = str(caught.value)
     assert '\n' not in message and 'old layout' in message and 'offsets' in message
     # The same fields with other comments are the same layout.
     commented = current.replace('# Track identifier', '# The track identifier')
     assert commented != current
     _write_with_schema(path, '/forecasts', name, commented, serialize_message(ForecastArray()))
-    assert LogReader(str(path)).topics == {'/forecasts': name}
-    # Through a command: one line on stderr, exit status 2.
-    _write_with_schema(path, '/forecasts', name, old, serialize_message(ForecastArray()))
+    assert len(list(LogReader(str(path)).messages())) == 1
+    # Through a command, on a log of both old types: one line on stderr, exit status 2.
+    track_type = 'wta_pruner_msgs/msg/AgentStateArray'
+    old_tracks = schemas.ros2msg_schema(track_type).replace('float64[] positions',
+                                                            'float32[] positions')
+    _write_with_schema(path, '/forecasts', name, old, serialize_message(ForecastArray()),
+                       ('/tracks', track_type, old_tracks,
+                        serialize_message(AgentStateArray())))
     result = subprocess.run(['wta_pruner', 'wta-report', str(path)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
@@ -203,3 +211,66 @@ def test_map_scale_positions_round_trip_through_messages_and_the_log(tmp_path, o
         # float32 offsets from a float64 pose: within float32 rounding of the offsets,
         # whatever the origin (float32 positions would be off by 0.5 m at 1e7 m).
         np.testing.assert_allclose(forecast_positions(agent), positions, rtol=0, atol=2e-5)
+
+
+def _tracks_cdr_with_float32_positions(stamp_s: int, ids, xy) -> bytes:
+    """Write AgentStateArray bytes as the old version, float32 positions, did."""
+    from crafted_logs import CdrBytes
+    out = CdrBytes()
+    out.pack('iI', stamp_s, 0, alignment=4)
+    out.string('map')
+    out.pack('I', len(ids), alignment=4)
+    for agent_id in ids:
+        out.string(agent_id)
+    out.pack('I', len(ids), alignment=4)
+    out.pack(f'{len(ids)}B', *([0] * len(ids)))
+    out.pack('I', len(xy), alignment=4)
+    out.pack(f'{len(xy)}f', *xy, alignment=4)
+    for _ in range(2):  # no velocities, no headings
+        out.pack('I', 0, alignment=4)
+    return bytes(out.data)
+
+
+def test_a_log_written_with_other_fields_is_refused_in_one_line(tmp_path, installed_executable,
+                                                                ros_domain):
+    from mcap.writer import Writer
+    path = tmp_path / 'other_fields.mcap'
+    track_type = 'wta_pruner_msgs/msg/AgentStateArray'
+    other = schemas.ros2msg_schema(track_type).replace('float64[] positions',
+                                                       'float32[] positions')
+    assert other != schemas.ros2msg_schema(track_type)
+    with open(path, 'wb') as stream:
+        writer = Writer(stream)
+        writer.start(profile='ros2', library='test')
+        schema = writer.register_schema(name=track_type, encoding='ros2msg',
+                                        data=other.encode())
+        channel = writer.register_channel(topic='/tracks', message_encoding='cdr',
+                                          schema_id=schema)
+        for second in range(3):
+            data = _tracks_cdr_with_float32_positions(
+                second, ['a', 'b'], [1.5e5 + second, 4.2e6, 1.5e5, 4.2e6])
+            writer.add_message(channel_id=channel, log_time=second * 10**9,
+                               publish_time=second * 10**9, data=data)
+        writer.finish()
+    with pytest.raises(LogError, match='topic /tracks was written with other fields than the '
+                       'installed wta_pruner_msgs/msg/AgentStateArray .*field 4 is float32'
+                       '.*old layout'):
+        load_tracks(LogReader(str(path)))
+    result = subprocess.run([installed_executable('wta_pruner'), 'wta-report', str(path)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and 'other fields' in lines[0], result.stderr  # no C-layer line
+    assert 'error not set' not in result.stderr
+
+
+def test_a_message_that_does_not_decode_is_named_not_error_not_set(tmp_path):
+    path = tmp_path / 'cut.mcap'
+    with LogWriter(str(path)) as writer:
+        # Two positions declared, one written: the message ends inside the sequence.
+        data = _tracks_cdr_with_float32_positions(0, ['a'], [1.5e5, 4.2e6])[:-12]
+        writer.write_serialized('/tracks', 'wta_pruner_msgs/msg/AgentStateArray', data, 1)
+    with pytest.raises(LogError) as error:
+        load_tracks(LogReader(str(path)))
+    assert 'does not decode as wta_pruner_msgs/msg/AgentStateArray' in str(error.value)
+    assert 'error not set' not in str(error.value)

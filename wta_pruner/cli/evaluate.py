@@ -3,7 +3,7 @@ The ``evaluate`` command: the paper's table of M-mode selections, scored on logs
 
 ``wta_pruner evaluate LOG... [--em-head HEAD] [--direct LOG...]`` reads forecast logs
 that carry their own ground truth (the ``AgentStateArray`` track topic,
-:func:`wta_pruner.ros.log_data.logs_with_truth`), scores every registered selection
+:func:`wta_pruner.tooling.log_data.logs_with_truth`), scores every registered selection
 method at M modes, and with an EM head again after rescoring
 (:func:`wta_pruner.workbench.scoring.score_batches`); ``--direct`` adds a model trained
 for M modes, its modes as they are. Each row gives brier-minFDE_M, minADE_M, minFDE_M,
@@ -20,11 +20,11 @@ import sys
 
 import numpy as np
 
-from wta_pruner.cli.tables import format_table
 from wta_pruner.pruner import methods as registry
+from wta_pruner.tooling.tables import format_table
 from wta_pruner.workbench.engine import add_engine_options
-from wta_pruner.workbench.evaluation import (expected_calibration_error, MISS_RATES,
-                                             reliability, TABLE_COLUMNS)
+from wta_pruner.workbench.evaluation import (describe_counts, expected_calibration_error,
+                                             MISS_RATES, reliability, TABLE_COLUMNS)
 from wta_pruner.workbench.fleet import last_summary, on_engine, score_logs
 from wta_pruner.workbench.scoring import (check_settings, Collected, EM_SUFFIX, MERGE_SEEDINGS,
                                           RANKS_SHOWN, summarise)
@@ -44,7 +44,7 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
 
     ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a
     head folder. ValueError for invalid settings or logs without any forecast that has
-    ground truth; :class:`wta_pruner.ros.mcap_log.LogError` for unreadable logs.
+    ground truth; :class:`wta_pruner.tooling.mcap_log.LogError` for unreadable logs.
     """
     paths = list(paths)
     direct_paths = list(direct_paths or [])
@@ -130,11 +130,8 @@ def format_evaluation(result: dict) -> str:
         f'NLL in nats per trajectory, from the forecast covariances (isotropic '
         f'{settings["sigma_m"]:g} m where none); mass: weight of the kept modes ending '
         f'within 2 m of the truth',
-        f'{counts["agents"]} agent forecasts on {counts["tracks"]} tracks from '
-        f'{counts["logs"]} log(s), {counts["messages"]} messages; '
-        f'{counts["skipped_no_truth"]} forecasts without a ground-truth future skipped'
-        + (f', {counts["skipped_invalid"]} invalid ones (the node would reject them)'
-           if counts.get('skipped_invalid') else '') + '; '
+        f'{counts["agents"]} agent forecasts scored on {counts["tracks"]} tracks from '
+        f'{counts["logs"]} log(s); read {describe_counts(counts)}; '
         f'[{level} % bootstrap CI over tracks, {settings["bootstrap_resamples"]} resamples, '
         f'seed {settings["bootstrap_seed"]}]',
     ]

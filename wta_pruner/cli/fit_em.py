@@ -16,9 +16,9 @@ them. head.json records what it was validated for, with the scores before and af
 import argparse
 import sys
 
-from wta_pruner.cli.tables import format_candidates
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import GREEDY, NMS
+from wta_pruner.tooling.tables import format_candidates
 
 DEFAULT_METHODS = (GREEDY, NMS)  # what a head is for: rescoring, then picking
 
@@ -30,9 +30,10 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 targets=('posterior', 'clustered')) -> dict:
     """Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record."""
     from wta_pruner.pruner.em_head import HeadConfig, save_head
-    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.tooling.mcap_log import LogError
     from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, fit_head, parse_feature_set,
                                              split_by_track)
+    from wta_pruner.workbench.evaluation import describe_counts
     from wta_pruner.workbench.fleet import head_data_of_logs
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     counts = {}
@@ -40,13 +41,13 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
         data, left_out = head_data_of_logs(logs, counts)  # one task per log
     except ValueError:
         named = ', '.join(logs) if len(logs) <= 3 else f'{len(logs)} logs'
-        raise LogError(f'no forecasts with ground truth in {named}') from None
-    skipped = left_out + counts['skipped_no_truth'] + counts['skipped_invalid']
+        raise LogError(f'no forecasts with ground truth in {named} '
+                       f'({describe_counts(counts)})') from None
     train, val = split_by_track(data, val_fraction, seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
-          f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth, '
-          f'another K/T or invalid values)', file=out)
+          f'(K={num_modes}, T={num_steps}; {left_out} of another K, T or time step left '
+          f'out; read {describe_counts(counts)})', file=out)
     hidden = [hidden] if isinstance(hidden, int) else list(hidden)
     config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
                         hidden=hidden[0], sigma_m=sigma)
@@ -88,7 +89,7 @@ def _feature_set(text: str) -> str:
 def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.head_features import GROUPS
-    from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES, TARGETS
+    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, TARGETS
     from wta_pruner.workbench.engine import add_engine_options
     from wta_pruner.workbench.fleet import on_engine
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')

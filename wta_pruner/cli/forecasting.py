@@ -15,10 +15,9 @@ from typing import Optional
 
 import numpy as np
 
-from wta_pruner.cli.tables import format_candidates, format_table
 from wta_pruner.pruner import methods as registry
-from wta_pruner.workbench import datasets
-from wta_pruner.workbench import scoring
+from wta_pruner.tooling.tables import format_candidates, format_table
+from wta_pruner.workbench import datasets, scoring
 from wta_pruner.workbench.engine import add_engine_options
 from wta_pruner.workbench.fleet import on_engine
 
@@ -134,7 +133,7 @@ def finetune_model(model, parts: dict, out_dir: str, methods, modes: int = 5,
 def forecast_tracks(model_dir: str, tracks: list, out_path: str, out=sys.stdout,
                     model=None) -> dict:
     """Forecast ``tracks`` with the model of ``model_dir`` into a log; return its counts."""
-    from wta_pruner.ros.forecast_log import write_forecast_log
+    from wta_pruner.workbench.forecast_log import write_forecast_log
     from wta_pruner.workbench.forecaster import load_model
     model = load_model(model_dir) if model is None else model
     counts = write_forecast_log(out_path, model, tracks)
@@ -159,10 +158,11 @@ def forecast(args, out=sys.stdout) -> dict:
     return forecast_tracks(args.model, tracks, args.out, out, model)
 
 
-def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
+def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
+                       counts: Optional[dict] = None) -> dict:
     """Oracle, every method at M, redundancy and mass near the truth: one task per log."""
     from wta_pruner.workbench.fleet import wta_report_of_logs as report_of_logs
-    return report_of_logs(paths, num_modes, nms_distance)
+    return report_of_logs(paths, num_modes, nms_distance, counts)
 
 
 def format_wta_reports(reports: dict) -> str:
@@ -195,8 +195,11 @@ def format_wta_reports(reports: dict) -> str:
 
 def wta_report(args, out=sys.stdout) -> dict:
     """Print (and write as JSON) the WTA failure report of logs."""
-    report = wta_report_of_logs(args.logs, args.modes, args.nms_distance)
+    from wta_pruner.workbench.evaluation import describe_counts
+    counts = {}
+    report = wta_report_of_logs(args.logs, args.modes, args.nms_distance, counts)
     print(format_wta_reports({'logs': report}), file=out)
+    print(f'read {describe_counts(counts)}', file=out)
     if args.json:
         with open(args.json, 'w', encoding='utf-8') as stream:
             json.dump(report, stream, indent=2)
@@ -247,7 +250,8 @@ def run_seeds(args, splits: dict, shape: dict, out=sys.stdout) -> dict:
     from wta_pruner.workbench.engine import engine_for, using
     from wta_pruner.workbench.experiments import run_scene_tasks
     with using(engine_for(args, len(splits) * len(args.seeds), min_tasks=2)):
-        done = run_scene_tasks(args, splits, shape)
+        done = run_scene_tasks(eth_ucy_scene, args, splits, shape,
+                               {seed: seed_folder(args.out, seed) for seed in args.seeds})
     runs = {seed: eth_ucy_seed(args, seed, seed_folder(args.out, seed), out, splits, shape,
                                done=done) for seed in args.seeds}
     if len(runs) > 1:  # from the saved files: EM results and ablations of earlier runs too
@@ -482,7 +486,7 @@ def ablation_experiment(args, scene_dir: str, logs: dict, seed: int, out) -> dic
     """
     from wta_pruner.cli.evaluate import evaluate_logs
     from wta_pruner.pruner.em_head import HeadConfig, save_head
-    from wta_pruner.ros.log_data import logs_with_truth
+    from wta_pruner.workbench.log_truth import logs_with_truth
     from wta_pruner.workbench.em_fit import (feature_set_label, fit_head, head_data,
                                              parse_feature_set, split_by_track)
     data, _ = head_data(logs_with_truth([os.path.join(scene_dir, 'val_forecasts_wta.mcap')]))

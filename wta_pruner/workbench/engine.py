@@ -72,12 +72,11 @@ class TaskResult:
 
 
 def one_line(error: BaseException) -> str:
-    """Return an exception as one line: its message, or its type where it has none."""
-    from wta_pruner.ros.mcap_log import LogError
+    """Return an exception as one line: a LogError's own line (it names the file first)."""
+    from wta_pruner.pruner.errors import one_line as typed_line
+    from wta_pruner.tooling.mcap_log import LogError
     text = str(error).strip().splitlines()
-    if isinstance(error, LogError) and text:
-        return text[0]
-    return f'{type(error).__name__}: {text[0]}' if text else type(error).__name__
+    return text[0] if isinstance(error, LogError) and text else typed_line(error)
 
 
 def run_task(func: Callable, index: int, item, reraise: bool = False) -> TaskResult:

@@ -61,7 +61,7 @@ def expand_logs(specs) -> list:
     manifest's folder, blank lines and lines starting with ``#`` skipped. LogError for a
     folder without logs or a manifest that is not text.
     """
-    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.tooling.mcap_log import LogError
     logs = []
     for spec in specs:
         spec = os.fspath(spec)
@@ -79,7 +79,7 @@ def expand_logs(specs) -> list:
 
 
 def _read_manifest(path: str) -> list:
-    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.tooling.mcap_log import LogError
     if os.path.getsize(path) > MANIFEST_LIMIT:
         raise LogError(f'{path}: not a log, and too large for a manifest of logs')
     try:
@@ -209,7 +209,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
     ``stream`` (stderr) naming the file; when every log failed, the first one's error is
     raised as LogError.
     """
-    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.tooling.mcap_log import LogError
     stream = sys.stderr if stream is None else stream
     engine = engines.active()
     started = time.perf_counter()
@@ -308,8 +308,8 @@ def _one_chunk(row):
 
 def score_log(task: ScoreTask) -> LogScores:
     """Read one log and score it (a task: runs on a worker)."""
-    from wta_pruner.ros.log_data import batches_with_truth
-    from wta_pruner.ros.mcap_log import LogReader
+    from wta_pruner.workbench.log_truth import batches_with_truth
+    from wta_pruner.tooling.mcap_log import LogReader
     from wta_pruner.workbench.scoring import _score_direct, score_batches
     settings = dict(task.settings)
     counts = {}
@@ -369,14 +369,12 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
     problems, notices, example, collected_settings = {}, [], None, None
     for index, part in values:
         if index >= len(paths):
-            for key, value in part.counts.items():
-                direct_counts[key] = direct_counts.get(key, 0) + value
+            add_counts(direct_counts, part.counts)
             if part.direct_row is not None:
                 _extend(direct_row, part.direct_row)
                 direct_modes.update(part.direct_modes)
             continue
-        for key, value in part.counts.items():
-            counts[key] = counts.get(key, 0) + value
+        add_counts(counts, part.counts)
         scored = part.collected
         if scored is None:
             continue
@@ -428,6 +426,16 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
                      notices=notices, rank_weights=rank_weights, example=example), summary
 
 
+def add_counts(total: dict, part: dict) -> dict:
+    """Add a reader's counts into ``total``: numbers, and {reason: count} maps, key by key."""
+    for key, value in part.items():
+        if isinstance(value, dict):
+            add_counts(total.setdefault(key, {}), value)
+        else:
+            total[key] = total.get(key, 0) + value
+    return total
+
+
 def _extend(row, part) -> None:
     for key, chunks in part.columns.items():
         row.columns[key] += chunks
@@ -463,8 +471,8 @@ class HeadShard:
 
 def reduce_log_for_head(task: ShardTask) -> tuple:
     """Read one log and write its head shards (a task: runs on a worker)."""
-    from wta_pruner.ros.log_data import batches_with_truth
-    from wta_pruner.ros.mcap_log import LogReader
+    from wta_pruner.workbench.log_truth import batches_with_truth
+    from wta_pruner.tooling.mcap_log import LogReader
     counts = {}
     chunks = {}
     for batch in batches_with_truth(LogReader(task.path), counts=counts,
@@ -521,8 +529,7 @@ def head_data_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str
         totals = {}  # key -> forecasts, in the order the keys were first seen
         shards = []
         for _, (log_counts, log_shards) in values:
-            for key, value in log_counts.items():
-                counts[key] = counts.get(key, 0) + value
+            add_counts(counts, log_counts)
             for shard in log_shards:
                 totals[shard.key] = totals.get(shard.key, 0) + shard.count
                 shards.append(shard)
@@ -573,23 +580,37 @@ class ReportTask:
     nms_distance: float
 
 
-def report_log(task: ReportTask) -> dict:
-    """Read one log and return its WTA report columns (a task: runs on a worker)."""
-    from wta_pruner.ros.log_data import batches_with_truth
-    from wta_pruner.ros.mcap_log import LogReader
+def report_log(task: ReportTask) -> tuple:
+    """Read one log; return its WTA report columns and counts (a task: runs on a worker)."""
+    from wta_pruner.tooling.mcap_log import LogReader
+    from wta_pruner.workbench.log_truth import batches_with_truth
     from wta_pruner.workbench.scoring import wta_report_columns
-    return wta_report_columns(batches_with_truth(LogReader(task.path), group=str(task.index)),
-                              task.num_modes, task.nms_distance)
+    counts = {}
+    columns = wta_report_columns(batches_with_truth(LogReader(task.path), counts=counts,
+                                                    group=str(task.index)),
+                                 task.num_modes, task.nms_distance)
+    return columns, counts
 
 
-def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0) -> dict:
-    """:func:`~wta_pruner.workbench.scoring.wta_report` of logs, one task per log."""
+def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
+                       counts: Optional[dict] = None) -> dict:
+    """
+    :func:`~wta_pruner.workbench.scoring.wta_report` of logs, one task per log.
+
+    ``counts`` gets the readers' counts, summed. ValueError when no log has a forecast
+    with ground truth.
+    """
     from wta_pruner.workbench.scoring import wta_report_from_columns
     paths = list(paths)
+    counts = {} if counts is None else counts
     tasks = [ReportTask(path, index, num_modes, nms_distance)
              for index, path in enumerate(paths)]
     values, _ = run_over_logs(report_log, tasks, paths, 'wta-report')
-    return wta_report_from_columns([value for _, value in values], num_modes, nms_distance)
+    for _, (_, log_counts) in values:
+        add_counts(counts, log_counts)
+    named = ', '.join(paths) if len(paths) <= 3 else f'{len(paths)} logs'
+    return wta_report_from_columns([columns for _, (columns, _) in values], num_modes,
+                                   nms_distance, counts, named)
 
 
 # --- a simulated fleet ----------------------------------------------------------------
@@ -606,8 +627,8 @@ class SimulateTask:
 
 def simulate_log(task: SimulateTask) -> str:
     """Write one simulated log (a task: runs on a worker)."""
-    from wta_pruner.ros.simulated_log import write_simulated_log
-    from wta_pruner.workbench.simulation import SimulationConfig
+    from wta_pruner.tooling.simulated_log import write_simulated_log
+    from wta_pruner.tooling.simulation import SimulationConfig
     temporary = task.path + '.tmp.mcap'
     summary = write_simulated_log(temporary, SimulationConfig(seed=task.seed,
                                                               duration_s=task.duration_s))

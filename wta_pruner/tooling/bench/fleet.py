@@ -19,8 +19,12 @@ import sys
 import tempfile
 import time
 
-from wta_pruner.cli.tables import format_table
-from wta_pruner.workbench.engine import local_cores
+from wta_pruner.tooling.tables import format_table
+
+def local_cores() -> int:
+    """Return the cores this process may run on."""
+    return len(os.sched_getaffinity(0))
+
 
 SUMMARY = re.compile(r'^(?P<command>[\w-]+): (?P<read>\d+) of (?P<logs>\d+) logs read.*?; '
                      r'(?P<seconds>[\d.]+) s(?:; peak resident memory per worker '
