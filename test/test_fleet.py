@@ -7,6 +7,8 @@ import json
 import os
 import pathlib
 import signal
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -236,12 +238,15 @@ def test_without_dask_a_cluster_is_one_line_and_in_process_still_runs(logs, monk
 
 
 def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
-    from wta_pruner.cli.main import main
+    # Each command in a process of its own, as a user runs it: the math libraries' settings
+    # must be made before torch first computes (reproducible.py), which this process is past.
     options = ['highway', '--duration', '40', '--epochs', '1', '--hidden', '8', '--seeds',
                '0', '1', '--no-em', '--no-finetune']
     for workers in ('0', '2'):
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            assert main(options + ['--out', str(tmp_path / workers), '--workers', workers]) == 0
+        run = subprocess.run([sys.executable, '-m', 'wta_pruner.cli.main'] + options + [
+            '--out', str(tmp_path / workers), '--workers', workers], capture_output=True,
+            text=True, timeout=600)
+        assert run.returncode == 0, run.stderr[-2000:]
     for name in ('wta_failure.json', 'seed_1/wta_failure.json',
                  'highway/model_wta/weights.npz', 'seed_1/highway/model_wta/weights.npz',
                  'seed_1/highway/model_direct/weights.npz'):

@@ -351,6 +351,7 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
     ``f'direct{index}:...'``). ValueError when no log has a forecast with ground truth.
     """
     from wta_pruner.pruner import methods as registry
+    from wta_pruner.workbench.evaluation import describe_counts
     from wta_pruner.workbench.scoring import _Row, Collected, EM_SUFFIX, RANKS_SHOWN
     paths, direct_paths = list(paths), list(direct_paths or [])
     pairs = tuple(sorted(dict(settings, methods=methods).items(),
@@ -397,9 +398,9 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
                 'skipped_no_truth', 'skipped_invalid'):
         counts.setdefault(key, 0)
     if counts['agents'] == 0:
-        raise ValueError(f'no agent forecasts with a ground-truth future in '
-                         f'{", ".join(paths)} ({counts["messages"]} forecast messages, '
-                         f'{counts["forecasts"]} agent forecasts)')
+        named = ', '.join(paths) if len(paths) <= 3 else f'{len(paths)} logs'
+        raise ValueError(f'no agent forecasts with a ground-truth future in {named} '
+                         f'({describe_counts(counts)})')
     if head is not None:
         notices = [f'EM head does not fit {number} agent forecasts ({problem}); they are left '
                    f'out of the +EM rows' for problem, number in problems.items()] + notices

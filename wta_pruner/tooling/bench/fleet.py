@@ -21,6 +21,7 @@ import time
 
 from wta_pruner.tooling.tables import format_table
 
+
 def local_cores() -> int:
     """Return the cores this process may run on."""
     return len(os.sched_getaffinity(0))
