@@ -22,6 +22,7 @@ from wta_pruner.workbench.scoring import score_batches, summarise
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TEST_DIR = str(pathlib.Path(__file__).resolve().parent)
+SLOW = pytest.mark.slow  # local clusters of worker processes (the experiment: training)
 SETTINGS = {'num_modes': 5, 'nms_distance': 1.0, 'miss_rate': 'waymo', 'sigma_m': 1.0,
             'merge_max_iterations': 10, 'merge_seeding': 'nms'}
 
@@ -89,6 +90,7 @@ def test_manifest_folder_and_file_expand_in_a_fixed_order(logs):
         fleet.expand_logs([str(root / 'empty_folder')])
 
 
+@SLOW
 def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs, clusters):
     from wta_pruner.pruner.em_head import EmHead, HeadConfig
     head = EmHead.identity(HeadConfig(num_modes=64, num_steps=25, step_s=0.2))
@@ -112,6 +114,7 @@ def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs
     assert len(by_engine[2][1].peak_rss_mib) == 2  # both workers took logs
 
 
+@SLOW
 def test_fit_em_gives_the_same_head_on_one_and_two_workers(logs, clusters, tmp_path):
     from wta_pruner.cli.fit_em import fit_em_logs
     from wta_pruner.pruner.checkpoint import WEIGHTS_FILE
@@ -149,6 +152,7 @@ def test_consecutive_small_logs_share_a_task_up_to_a_size(tmp_path, monkeypatch)
     assert fleet.log_batches(paths + ['missing.mcap'], workers=10) == [[i] for i in range(11)]
 
 
+@SLOW
 def test_a_damaged_or_missing_log_is_reported_and_skipped(logs, tmp_path, monkeypatch):
     from wta_pruner.cli.main import main
     monkeypatch.setattr(fleet, 'TASKS_PER_WORKER', 1)  # tasks of 3 and 2 logs: they share
@@ -191,6 +195,7 @@ def record_and_die_once(item) -> int:
     return index * index
 
 
+@SLOW
 def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, monkeypatch):
     # The workers import this module to run its function: put the tests on their path.
     monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
@@ -237,6 +242,7 @@ def test_without_dask_a_cluster_is_one_line_and_in_process_still_runs(logs, monk
     assert collected.counts['agents'] > 0
 
 
+@SLOW
 def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
     # Each command in a process of its own, as a user runs it: the math libraries' settings
     # must be made before torch first computes (reproducible.py), which this process is past.
