@@ -115,7 +115,8 @@ def test_record_captures_a_replay_with_remapping(tmp_path, installed_executable,
 @pytest.mark.parametrize('arguments, message', [
     (['replay', 'missing.mcap'], 'missing.mcap: no such file'),
     (['replay', '{dir}'], 'is a directory, not an MCAP file'),
-    (['evaluate', '{dir}'], 'is a directory, not an MCAP file'),
+    # evaluate takes a folder of logs (issue 22): one without any is the error.
+    (['evaluate', '{dir}/empty'], 'a folder without .mcap logs'),
     (['replay', '/dev/null'], '/dev/null: not a regular file'),
     (['replay', '{log}', '--topics', '/nope'], 'no topic /nope'),
     (['replay', '{log}', '--rate', '0'], '--rate: must be > 0'),
@@ -123,6 +124,7 @@ def test_record_captures_a_replay_with_remapping(tmp_path, installed_executable,
 def test_cli_errors_are_one_line(tmp_path, installed_executable, ros_domain, arguments,
                                  message):
     log = tmp_path / 'in.mcap'
+    (tmp_path / 'empty').mkdir()
     subprocess.run([installed_executable('wta_pruner'), 'simulate', '--out', str(log),
                     '--duration', '6'], check=True, capture_output=True, timeout=60)
     command = [installed_executable('wta_pruner')] + [a.format(log=log, dir=tmp_path)

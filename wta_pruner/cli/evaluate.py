@@ -39,8 +39,9 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
     """
     Read the logs and score every selection per agent (:func:`score_batches`).
 
-    Each log is one task on the active engine (:func:`wta_pruner.workbench.fleet.score_logs`):
-    a log that cannot be read is skipped with its one-line error unless every one is.
+    Each log is read and scored alone on the active engine
+    (:func:`wta_pruner.workbench.fleet.score_logs`): a log that cannot be read is skipped
+    with its one-line error unless every one is.
 
     ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a
     head folder. ValueError for invalid settings or logs without any forecast that has

@@ -38,7 +38,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     counts = {}
     try:
-        data, left_out = head_data_of_logs(logs, counts)  # one task per log
+        data, left_out = head_data_of_logs(logs, counts)  # each log reduced on the engine
     except ValueError:
         named = ', '.join(logs) if len(logs) <= 3 else f'{len(logs)} logs'
         raise LogError(f'no forecasts with ground truth in {named} '
