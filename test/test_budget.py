@@ -13,7 +13,8 @@ from wta_pruner.pruner.budget import (AUTO, CostModel, MergeMonitor, Plan, plan_
                                       STAGE_GREEDY, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL,
                                       STAGE_NMS)
 from wta_pruner.pruner.methods import select
-from wta_pruner.pruner.pipeline import parse_selection, PruningConfig, selection_shape, Timing
+from wta_pruner.pruner.outcomes import parse_selection
+from wta_pruner.pruner.pipeline import PruningConfig, selection_shape, Timing
 from wta_pruner.pruner.selection import merge_modes, nms_indices
 from wta_pruner.pruner.weights import normalize_probabilities
 from wta_pruner.ros.conversions import float32_values, forecast_frame_to_msg

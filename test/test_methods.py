@@ -7,7 +7,8 @@ from rclpy.parameter import Parameter
 
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, plan_selection, requested_method
-from wta_pruner.pruner.pipeline import AgentBatch, parse_selection, prune, PruningConfig
+from wta_pruner.pruner.outcomes import parse_selection
+from wta_pruner.pruner.pipeline import AgentBatch, prune, PruningConfig
 from wta_pruner.pruner.selection import keep_modes
 from wta_pruner.tooling.synthetic import synthetic_forecasts
 

@@ -18,7 +18,6 @@ the cost model, budget or not. No ROS: the node's adapter
 """
 
 from dataclasses import dataclass, field
-import re
 import time
 from typing import Callable, List, Optional, Sequence, Tuple
 
@@ -26,8 +25,9 @@ import numpy as np
 
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import (Clock, CostModel, MergeMonitor, Plan, plan_selection,
-                                      requested_method, STAGE_OUTPUT, STAGE_PUBLISH)
-from wta_pruner.pruner.selection import SelectionSettings
+                                      STAGE_OUTPUT, STAGE_PUBLISH)
+from wta_pruner.pruner.outcomes import BatchOutcome, describe_selection
+from wta_pruner.pruner.poses import headings
 from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
                                           DUPLICATE_AGENT_ID, finite_rows, HEAD_MISMATCH,
                                           INVALID_POSE, INVALID_TIME_STEP, NON_FINITE_OUTPUT,
@@ -73,19 +73,6 @@ class Timing:
     clock: Clock = time.perf_counter
     costs: CostModel = field(default_factory=CostModel)
     deadline_s: Optional[float] = None  # on ``clock``; None: no budget
-
-
-@dataclass(frozen=True)
-class BatchOutcome:
-    """What ran on one batch of agents (one K, T, covariances group)."""
-
-    method: str
-    agents: int
-    iterations: int = 0
-    stopped: bool = False  # merge cut short by the deadline
-    fallback: bool = False  # the budget chose a cheaper method than requested
-    overrun: bool = False  # nothing fitted the time left: greedy, published late
-    error: bool = False  # the planned method raised: greedy instead
 
 
 @dataclass
@@ -187,92 +174,6 @@ def _above_floor(probabilities: np.ndarray, floor: float) -> np.ndarray:
     return np.maximum((probabilities >= floor).sum(axis=1), 1)
 
 
-def describe_method(outcome: BatchOutcome, nms_distance_m: float,
-                    per_class: bool = False) -> str:
-    """
-    Format what ran on a batch: 'nms(2.5 m)', 'merge(4 it)', 'greedy'.
-
-    Budget tags follow the details: 'merge(2 it, budget)' (stopped by the deadline),
-    'nms(2.5 m, fallback)', 'greedy(fallback)', 'greedy(overrun)'; ``per_class``:
-    'nms(2.5 m, per class)' (the distance by agent type, 2.5 m the default).
-    """
-    method = registry.get(outcome.method)
-    details = list(method.details(SelectionSettings(nms_distance=nms_distance_m),
-                                  outcome.iterations))
-    if per_class and (method.seeded or method.name == registry.NMS):
-        details.append('per class')
-    if outcome.stopped:
-        details.append('budget')
-    if outcome.error:
-        details.append('error')
-    elif outcome.overrun:
-        details.append('overrun')
-    elif outcome.fallback:
-        details.append('fallback')
-    return outcome.method + (f'({", ".join(details)})' if details else '')
-
-
-def describe_selection(config: PruningConfig, iterations: int, rescored: int = 0,
-                       not_rescored: int = 0, outcomes: Optional[List[BatchOutcome]] = None
-                       ) -> str:
-    """
-    Format the output's ``selection`` string: rescoring, method and what it used.
-
-    Batches with the same outcome share one entry (merge with the most iterations any
-    of them took); batches that differ, as under a budget, give entries joined by '; '.
-    Without ``outcomes`` the requested method is described with ``iterations``.
-    """
-    if not outcomes:
-        outcomes = [BatchOutcome(requested_method(config.selection), 0, iterations)]
-    entries = {}
-    for outcome in outcomes:
-        key = (outcome.method, outcome.stopped, outcome.fallback, outcome.overrun,
-               outcome.error)
-        if key not in entries or outcome.iterations > entries[key].iterations:
-            entries[key] = outcome
-    per_class = not np.isscalar(config.nms_distances(()))
-    method = '; '.join(describe_method(o, config.nms_distance_m, per_class)
-                       for o in entries.values())
-    if rescored and not_rescored:
-        return f'em(partial: {not_rescored} not rescored)+{method}'
-    return f'em+{method}' if rescored else method
-
-
-_RESCORING = re.compile(r'em(?:\(partial: \d+ not rescored\))?\+')
-
-
-def parse_selection(text: str) -> tuple:
-    """
-    Split a ``selection`` string into (rescoring prefix, [(method, [details]), ...]).
-
-    ValueError when ``text`` is not of the form :func:`describe_selection` writes.
-    """
-    prefix = _RESCORING.match(text)
-    rest = text[prefix.end():] if prefix else text
-    entries = []
-    entry = re.compile('(' + '|'.join(map(re.escape, registry.names()))
-                       + r')(?:\(([^()]*)\))?$')
-    for part in rest.split('; '):
-        match = entry.match(part)
-        if match is None:
-            raise ValueError(f'not a selection string: {text!r}')
-        details = [d for d in (match.group(2) or '').split(', ') if d]
-        entries.append((match.group(1), details))
-    return (prefix.group(0) if prefix else ''), entries
-
-
-def yaw(quaternions: np.ndarray) -> np.ndarray:
-    """Return the heading about z of quaternions (..., 4) as [x, y, z, w], radians."""
-    q = np.asarray(quaternions, dtype=np.float64)
-    qx, qy, qz, qw = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-
-
-def _headings(poses: np.ndarray) -> np.ndarray:
-    """Yaw (N,) of (N, 7) poses [x, y, z, qx, qy, qz, qw]."""
-    return yaw(poses[:, 3:7])
-
-
 def selection_shape(num_input: int, num_steps: int, has_covariances: bool,
                     num_kept: int) -> tuple:
     """Return the cost model's shape key of a batch's selection: (K, T, covariances, M)."""
@@ -293,35 +194,54 @@ def _plan(config: PruningConfig, timing: Timing, shape: tuple, count: int,
                           lambda method: timing.costs.method_cost(method, shape, count))
 
 
-def prune(batch: AgentBatch, config: PruningConfig, head=None,
-          timing: Optional[Timing] = None, emit: Optional[Emit] = None) -> PruneResult:
+@dataclass
+class AgentGroup:
     """
-    Prune every valid agent of ``batch`` to ``config.num_modes`` modes.
+    The agents of one message that share K, T and whether they carry covariances, stacked.
 
-    Each kept agent goes to ``emit(index, positions (M, T, 2), probabilities (M,),
-    covariances (M, T, 3) or None)``, timed as the output stage of the budget; without
-    ``emit`` the kept arrays are in ``result.kept`` by input index.
-
-    With an EM ``head`` (:mod:`wta_pruner.pruner.em_head`), agents of a K, T and time step
-    the head fits are rescored before selection; the others keep their weights, or are
-    rejected as ``head_mismatch`` when ``config.strict``. ``timing`` gives the clock,
-    the cost model to train and use, and the deadline (see the module docstring);
-    without one, a private model on ``time.perf_counter`` and no deadline.
-
-    Nothing raised while rescoring or selecting a batch escapes: rescoring that fails
-    leaves the agents their own weights, a method that fails is replaced by greedy, and
-    an agent whose result is not finite in float32 is rejected (``non_finite_output``);
-    each such error is in ``errors``.
+    ``rows`` (N,) are their indices in the input :class:`AgentBatch`; ``positions``
+    (N, K, T, 2) offsets from ``poses[:, :2]``, ``probabilities`` (N, K), ``covariances``
+    (N, K, T, 3) or None, ``poses`` (N, 7), ``step_s`` (N,) seconds, ``agent_types`` (N,).
     """
-    timing = timing or Timing()
-    result = PruneResult(agents_in=len(batch))
-    if emit is None:
-        def emit(index, positions, probabilities, covariances, sources):
-            result.kept[index] = (positions, probabilities, covariances, sources)
-    rejections = []
-    errors = []
-    groups = {}
-    seen_ids = set()
+
+    num_modes: int
+    num_steps: int
+    has_covariances: bool
+    rows: np.ndarray
+    positions: np.ndarray
+    probabilities: np.ndarray
+    covariances: Optional[np.ndarray]
+    poses: np.ndarray
+    step_s: np.ndarray
+    agent_types: np.ndarray
+
+    def __len__(self) -> int:
+        """Return N, the number of agents."""
+        return len(self.rows)
+
+    def subset(self, keep: np.ndarray) -> 'AgentGroup':
+        """Return the group of the agents where ``keep`` (N,) is true."""
+        return AgentGroup(
+            self.num_modes, self.num_steps, self.has_covariances, self.rows[keep],
+            self.positions[keep], self.probabilities[keep],
+            None if self.covariances is None else self.covariances[keep], self.poses[keep],
+            self.step_s[keep], self.agent_types[keep])
+
+    def output_values(self, num_kept: int) -> int:
+        """Count the float values its output carries with ``num_kept`` modes kept."""
+        return _output_values(len(self), min(num_kept, self.num_modes), self.num_steps,
+                              self.has_covariances)
+
+
+def screen(batch: AgentBatch, config: PruningConfig) -> Tuple[dict, list]:
+    """
+    Check each agent before any array is stacked; group the ones that pass by shape.
+
+    In order: the per-message limits (before any array is read), what the decoder found,
+    the time step, a repeated agent_id (the first wins), the array sizes. Return
+    ({(K, T, has covariances): [input index, ...]}, [(input index, reason), ...]).
+    """
+    members, rejections, seen_ids = {}, [], set()
     steps_ok = valid_time_steps(batch.step_s).reshape(len(batch))
     for index, agent_id in enumerate(batch.agent_ids):
         num_modes, num_steps = int(batch.num_modes[index]), int(batch.num_steps[index])
@@ -334,151 +254,249 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
         if reason is None and agent_id in seen_ids:
             reason = DUPLICATE_AGENT_ID
         seen_ids.add(agent_id)
-        if reason is None:  # values are checked per batch below
-            positions = batch.positions[index]
-            covariances = batch.covariances[index]
-            probabilities = batch.probabilities[index]
-            reason = check_sizes(num_modes, num_steps, positions, covariances, probabilities)
+        if reason is None:  # values are checked per group, in stack_groups
+            reason = check_sizes(num_modes, num_steps, batch.positions[index],
+                                 batch.covariances[index], batch.probabilities[index])
         if reason is not None:
             rejections.append((index, reason))
             continue
-        key = (num_modes, num_steps, covariances.size > 0)
-        groups.setdefault(key, []).append((index, positions, covariances, probabilities))
+        key = (num_modes, num_steps, batch.covariances[index].size > 0)
+        members.setdefault(key, []).append(index)
+    return members, rejections
 
-    batches = []
-    for (num_modes, num_steps, has_covariances), members in groups.items():
-        positions = _stacked([m[1] for m in members]).reshape(-1, num_modes, num_steps, 2)
-        probabilities = _stacked([m[3] for m in members])
+
+def stack_groups(batch: AgentBatch, members: dict, rejections: list) -> List[AgentGroup]:
+    """
+    Stack each shape's agents into an :class:`AgentGroup` and check their values.
+
+    One pass per array of a group: finite positions, valid covariances and weights, a
+    usable current pose; an agent that fails is named by :func:`check_forecast` (or
+    ``invalid_current_pose``) in ``rejections`` and left out. Groups left empty are
+    dropped.
+    """
+    all_poses = np.asarray(batch.poses, dtype=np.float64).reshape(-1, 7)
+    all_steps = np.asarray(batch.step_s, dtype=np.float64)
+    groups = []
+    for (num_modes, num_steps, has_covariances), indices in members.items():
+        rows = np.asarray(indices, dtype=np.int64)
+        positions = _stacked([batch.positions[i] for i in indices]).reshape(
+            -1, num_modes, num_steps, 2)
+        probabilities = _stacked([batch.probabilities[i] for i in indices])
         covariances = None
         if has_covariances:
-            covariances = np.stack([m[2] for m in members]).reshape(-1, num_modes, num_steps, 3)
-        rows = [m[0] for m in members]
-        poses = np.asarray(batch.poses, dtype=np.float64).reshape(-1, 7)[rows]
-        steps = np.asarray(batch.step_s, dtype=np.float64)[rows]
+            covariances = np.stack([batch.covariances[i] for i in indices]).reshape(
+                -1, num_modes, num_steps, 3)
         types = (np.zeros(len(rows), np.int64) if batch.agent_types is None
                  else np.asarray(batch.agent_types, dtype=np.int64)[rows])
+        group = AgentGroup(num_modes, num_steps, has_covariances, rows, positions,
+                           probabilities, covariances, all_poses[rows], all_steps[rows],
+                           types)
         valid = valid_value_rows(positions, covariances, probabilities)
-        pose_ok = valid_poses(poses)
+        pose_ok = valid_poses(group.poses)
         if not (valid & pose_ok).all():
             for row in np.flatnonzero(~(valid & pose_ok)):
-                index, *arrays = members[row]
-                reason = (check_forecast(num_modes, num_steps, *arrays)
-                          if not valid[row] else INVALID_POSE)
+                index = int(rows[row])
+                reason = INVALID_POSE if valid[row] else check_forecast(
+                    num_modes, num_steps, batch.positions[index], batch.covariances[index],
+                    batch.probabilities[index])
                 rejections.append((index, reason))
-            valid &= pose_ok
-            members = [m for m, ok in zip(members, valid) if ok]
-            positions, probabilities = positions[valid], probabilities[valid]
-            covariances = None if covariances is None else covariances[valid]
-            poses, steps, types = poses[valid], steps[valid], types[valid]
-        if members:
-            batches.append(((num_modes, num_steps, has_covariances), members, positions,
-                            probabilities, covariances, poses, steps, types))
+            group = group.subset(valid & pose_ok)
+        if len(group):
+            groups.append(group)
+    return groups
 
-    kept = below_floor = 0
-    outcomes = []
-    rescored = not_rescored = rescore_failed = 0
-    output_count = config.num_modes
-    remaining_values = sum(_output_values(len(b[1]), min(output_count, b[0][0]), b[0][1],
-                                          b[0][2]) for b in batches)
-    for (num_modes, num_steps, has_covariances), members, positions, probabilities, \
-            covariances, poses, steps, types in batches:
-        if head is not None:
-            from wta_pruner.pruner.em_head import fits
-            fitting = fits(head.config, num_modes, num_steps, steps)
-            if config.strict and not fitting.all():
-                rejections += [(members[row][0], HEAD_MISMATCH)
-                               for row in np.flatnonzero(~fitting)]
-                remaining_values -= _output_values(int((~fitting).sum()),
-                                                   min(output_count, num_modes), num_steps,
-                                                   has_covariances)
-                members = [m for m, ok in zip(members, fitting) if ok]
-                positions, probabilities = positions[fitting], probabilities[fitting]
-                covariances = None if covariances is None else covariances[fitting]
-                poses, types, fitting = poses[fitting], types[fitting], fitting[fitting]
-                if not members:
-                    continue
-            not_rescored += int((~fitting).sum())
-            if fitting.any():
-                probabilities, done = _rescored(head, positions, probabilities, covariances,
-                                                poses, types, fitting, errors)
-                rescored += int(done.sum())
-                rescore_failed += int((fitting & ~done).sum())
-        count = len(members)
-        kept_modes = min(output_count, num_modes)
-        shape = selection_shape(num_modes, num_steps, has_covariances, kept_modes)
-        # What must still follow this batch's selection: the output messages of this and
-        # the later batches, and publishing them.
+
+def validated_groups(batch: AgentBatch, config: PruningConfig) -> tuple:
+    """
+    Return ([AgentGroup], [(input index, reason)]): the valid agents, and the others.
+
+    :func:`screen`, then :func:`stack_groups`: what the node prunes, and what the
+    offline tools read from logs (the same agents, rejected for the same reasons).
+    """
+    members, rejections = screen(batch, config)
+    return stack_groups(batch, members, rejections), rejections
+
+
+@dataclass
+class _Tally:
+    """What the stages counted over a message's groups."""
+
+    rescored: int = 0
+    not_rescored: int = 0
+    rescore_failed: int = 0
+    kept: int = 0
+    below_floor: int = 0
+
+
+def rescore_group(group: AgentGroup, head, config: PruningConfig, tally: _Tally,
+                  rejections: list, errors: list) -> tuple:
+    """
+    Rescore the agents of ``group`` that ``head`` fits; return (group, rescored rows).
+
+    Under ``config.strict`` the agents it does not fit are rejected (``head_mismatch``)
+    and left out of the returned group (possibly empty); otherwise they keep their
+    weights. The rescored rows (N,) bool, or None without a head, are the ones its
+    calibration applies to.
+    """
+    if head is None:
+        return group, None
+    from wta_pruner.pruner.em_head import fits
+    fitting = fits(head.config, group.num_modes, group.num_steps, group.step_s)
+    if config.strict and not fitting.all():
+        rejections += [(int(index), HEAD_MISMATCH) for index in group.rows[~fitting]]
+        group, fitting = group.subset(fitting), fitting[fitting]
+        if not len(group):
+            return group, None
+    tally.not_rescored += int((~fitting).sum())
+    if not fitting.any():
+        return group, None
+    probabilities, done = _rescored(head, group.positions, group.probabilities,
+                                    group.covariances, group.poses, group.agent_types,
+                                    fitting, errors)
+    tally.rescored += int(done.sum())
+    tally.rescore_failed += int((fitting & ~done).sum())
+    group.probabilities = probabilities
+    return group, done
+
+
+def select_group(group: AgentGroup, config: PruningConfig, timing: Timing,
+                 reserve_s: float, errors: list) -> tuple:
+    """
+    Plan the group's method under the budget and run it; return (selection, outcome).
+
+    ``reserve_s`` is what must still follow this selection (outputs, publishing). A
+    method that raises is answered with greedy; when greedy raises too, the selection
+    is None. Every measured cost trains the cost model.
+    """
+    count = len(group)
+    shape = selection_shape(group.num_modes, group.num_steps, group.has_covariances,
+                            min(config.num_modes, group.num_modes))
+    plan = _plan(config, timing, shape, count, reserve_s)
+    method = registry.get(plan.method)
+    monitor = None
+    if method.anytime:
+        _, iteration_stage, tail_stage = method.cost_stages
+        monitor = MergeMonitor(
+            timing.clock, timing.deadline_s,
+            timing.costs.predict(iteration_stage, shape, count),
+            reserve_s + (timing.costs.predict(tail_stage, shape, count) or 0.0))
+    started = timing.clock()
+    failed = False
+    try:
+        selected = registry.select(
+            group.positions, group.probabilities, group.covariances, method=plan.method,
+            num_modes=config.num_modes, nms_distance=config.nms_distances(group.agent_types),
+            merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
+    except Exception as error:  # a bug must cost this group its method, not the node
+        errors.append(('select', error))
+        failed = True
+        try:
+            selected = registry.select(group.positions, group.probabilities,
+                                       group.covariances, method=registry.GREEDY,
+                                       num_modes=config.num_modes)
+        except Exception as second:
+            errors.append(('select', second))
+            return None, None
+    finished = timing.clock()
+    if group.num_modes > config.num_modes and not failed:  # K <= M: no method's cost
+        if monitor is not None:
+            monitor.observe(timing.costs, shape, count, started, finished,
+                            method.cost_stages)
+        else:
+            timing.costs.observe(method.cost_stages[0], shape, count, finished - started)
+    outcome = BatchOutcome(registry.GREEDY if failed else plan.method, count,
+                           selected.iterations, selected.stopped, plan.fallback,
+                           plan.overrun, failed)
+    return selected, outcome
+
+
+def emit_group(group: AgentGroup, selected, config: PruningConfig, emit: Emit,
+               tally: _Tally, rejections: list, errors: list) -> None:
+    """
+    Send each agent's kept modes to ``emit``, after the probability floor.
+
+    Nothing non-finite is published (huge but valid inputs can overflow float32): such
+    an agent is rejected (``non_finite_output``), and one whose output ``emit`` fails to
+    build (``processing_failed``).
+    """
+    finite = finite_rows(selected.positions, selected.probabilities, selected.covariances)
+    counts = _above_floor(selected.probabilities, config.min_probability)
+    tally.below_floor += int((selected.probabilities.shape[1] - counts)[finite].sum())
+    # Greedy and NMS keep input modes: their indices go out, for what the input carried
+    # per mode (path poses). Merged modes are new, unless the merge stopped before its
+    # first iteration (then they are the seeds).
+    sources = selected.source_indices if selected.assignment is None else None
+    for row, index in enumerate(group.rows.tolist()):
+        if not finite[row]:
+            rejections.append((index, NON_FINITE_OUTPUT))
+            continue
+        keep = counts[row]
+        probabilities = selected.probabilities[row, :keep]
+        if keep < selected.probabilities.shape[1]:
+            probabilities = probabilities / probabilities.sum()
+        try:
+            emit(index, selected.positions[row, :keep], probabilities,
+                 None if selected.covariances is None else selected.covariances[row, :keep],
+                 None if sources is None else sources[row, :keep])
+        except Exception as error:  # the output builder's bug costs this agent only
+            errors.append(('output', error))
+            rejections.append((index, PROCESSING_FAILED))
+            continue
+        tally.kept += 1
+
+
+def prune(batch: AgentBatch, config: PruningConfig, head=None,
+          timing: Optional[Timing] = None, emit: Optional[Emit] = None) -> PruneResult:
+    """
+    Prune every valid agent of ``batch`` to ``config.num_modes`` modes.
+
+    The stages: :func:`validated_groups` (checks and stacking), then per group
+    :func:`rescore_group` (the EM head), :func:`select_group` (the method under the
+    budget) and :func:`emit_group` (the kept modes out). Each kept agent goes to
+    ``emit(index, positions (M, T, 2), probabilities (M,), covariances (M, T, 3) or
+    None, sources)``, timed as the output stage of the budget; without ``emit`` the
+    kept arrays are in ``result.kept`` by input index.
+
+    With an EM ``head`` (:mod:`wta_pruner.pruner.em_head`), agents of a K, T and time step
+    the head fits are rescored before selection; the others keep their weights, or are
+    rejected as ``head_mismatch`` when ``config.strict``. ``timing`` gives the clock,
+    the cost model to train and use, and the deadline (see the module docstring);
+    without one, a private model on ``time.perf_counter`` and no deadline.
+
+    Nothing raised while rescoring or selecting a group escapes: rescoring that fails
+    leaves the agents their own weights, a method that fails is replaced by greedy, and
+    an agent whose result is not finite in float32 is rejected (``non_finite_output``);
+    each such error is in ``errors``.
+    """
+    timing = timing or Timing()
+    result = PruneResult(agents_in=len(batch))
+    if emit is None:
+        def emit(index, positions, probabilities, covariances, sources):
+            result.kept[index] = (positions, probabilities, covariances, sources)
+    groups, rejections = validated_groups(batch, config)
+    errors, outcomes, tally = [], [], _Tally()
+    # What must still follow a group's selection: the outputs of it and of the later
+    # groups, and publishing them.
+    remaining_values = sum(group.output_values(config.num_modes) for group in groups)
+    for group in groups:
+        planned_values = group.output_values(config.num_modes)
+        group, _ = rescore_group(group, head, config, tally, rejections, errors)
+        if not len(group):
+            remaining_values -= planned_values
+            continue
+        values = group.output_values(config.num_modes)
+        remaining_values -= planned_values - values  # agents the head refused (strict)
         reserve = sum(timing.costs.predict(stage, (), remaining_values) or 0.0
                       for stage in (STAGE_OUTPUT, STAGE_PUBLISH))
-        plan = _plan(config, timing, shape, count, reserve)
-        method = registry.get(plan.method)
-        monitor = None
-        if method.anytime:
-            _, iteration_stage, tail_stage = method.cost_stages
-            monitor = MergeMonitor(
-                timing.clock, timing.deadline_s,
-                timing.costs.predict(iteration_stage, shape, count),
-                reserve + (timing.costs.predict(tail_stage, shape, count) or 0.0))
-        started = timing.clock()
-        failed = False
-        try:
-            selected_modes = registry.select(
-                positions, probabilities, covariances, method=plan.method,
-                num_modes=config.num_modes, nms_distance=config.nms_distances(types),
-                merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
-        except Exception as error:  # a bug must cost this batch its method, not the node
-            errors.append(('select', error))
-            failed = True
-            try:
-                selected_modes = registry.select(positions, probabilities, covariances,
-                                                 method=registry.GREEDY,
-                                                 num_modes=config.num_modes)
-            except Exception as second:
-                errors.append(('select', second))
-                rejections += [(m[0], PROCESSING_FAILED) for m in members]
-                remaining_values -= _output_values(count, kept_modes, num_steps,
-                                                   has_covariances)
-                continue
-        selected = timing.clock()
-        if num_modes > config.num_modes and not failed:  # K <= M: no method's cost
-            if monitor is not None:
-                monitor.observe(timing.costs, shape, count, started, selected,
-                                method.cost_stages)
-            else:
-                timing.costs.observe(method.cost_stages[0], shape, count, selected - started)
-        outcomes.append(BatchOutcome(
-            registry.GREEDY if failed else plan.method, count, selected_modes.iterations,
-            selected_modes.stopped, plan.fallback, plan.overrun, failed))
-        # Nothing non-finite is published: huge but valid inputs can overflow float32.
-        finite = finite_rows(selected_modes.positions, selected_modes.probabilities,
-                             selected_modes.covariances)
-        counts = _above_floor(selected_modes.probabilities, config.min_probability)
-        below_floor += int((selected_modes.probabilities.shape[1] - counts)[finite].sum())
-        # Greedy and NMS keep input modes: their indices go out, for what the input
-        # carried per mode (path orientations). Merged modes are new, unless the merge
-        # stopped before its first iteration (then they are the seeds).
-        sources = (selected_modes.source_indices if selected_modes.assignment is None
-                   else None)
-        for row, member in enumerate(members):
-            if not finite[row]:
-                rejections.append((member[0], NON_FINITE_OUTPUT))
-                continue
-            keep = counts[row]
-            probabilities_kept = selected_modes.probabilities[row, :keep]
-            if keep < selected_modes.probabilities.shape[1]:
-                probabilities_kept = probabilities_kept / probabilities_kept.sum()
-            try:
-                emit(member[0], selected_modes.positions[row, :keep], probabilities_kept,
-                     None if selected_modes.covariances is None
-                     else selected_modes.covariances[row, :keep],
-                     None if sources is None else sources[row, :keep])
-            except Exception as error:  # the output builder's bug costs this agent only
-                errors.append(('output', error))
-                rejections.append((member[0], PROCESSING_FAILED))
-                continue
-            kept += 1
-        values = _output_values(count, kept_modes, num_steps, has_covariances)
-        timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected)
+        selected, outcome = select_group(group, config, timing, reserve, errors)
+        if selected is None:  # greedy raised too
+            rejections += [(int(index), PROCESSING_FAILED) for index in group.rows]
+            remaining_values -= values
+            continue
+        selected_at = timing.clock()
+        outcomes.append(outcome)
+        emit_group(group, selected, config, emit, tally, rejections, errors)
+        timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected_at)
         remaining_values -= values
         result.values_out += values
 
@@ -486,12 +504,12 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     result.rejections = [(batch.agent_ids[index], reason)
                          for index, reason in sorted(rejections)]
     iterations = max((o.iterations for o in outcomes), default=0)
-    result.selection = describe_selection(config, iterations, rescored,
-                                          not_rescored + rescore_failed, outcomes)
-    result.agents_out = kept
-    result.modes_below_floor = below_floor
-    result.rescored, result.not_rescored = rescored, not_rescored
-    result.rescore_failed, result.outcomes, result.errors = rescore_failed, outcomes, errors
+    result.selection = describe_selection(config, iterations, tally.rescored,
+                                          tally.not_rescored + tally.rescore_failed, outcomes)
+    result.agents_out = tally.kept
+    result.modes_below_floor = tally.below_floor
+    result.rescored, result.not_rescored = tally.rescored, tally.not_rescored
+    result.rescore_failed, result.outcomes, result.errors = tally.rescore_failed, outcomes, errors
     return result
 
 
@@ -511,7 +529,7 @@ def _rescored(head, positions: np.ndarray, probabilities: np.ndarray,
     try:
         # Positions are offsets from the current pose: the agent sits at the origin.
         new = rescore(head, positions[fit], probabilities[fit],
-                      np.zeros((len(positions[fit]), 2)), _headings(poses[fit]),
+                      np.zeros((len(positions[fit]), 2)), headings(poses[fit]),
                       None if covariances is None else covariances[fit], types[fit])
     except Exception as error:  # a bug in the head must cost the agents their rescoring only
         errors.append(('rescore', error))

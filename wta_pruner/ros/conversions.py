@@ -20,7 +20,7 @@ from geometry_msgs.msg import Pose
 import numpy as np
 from std_msgs.msg import Header
 
-from wta_pruner.pruner.pipeline import yaw
+from wta_pruner.pruner.poses import yaw
 from wta_pruner_msgs.msg import AgentForecast, AgentStateArray, ForecastArray
 
 

@@ -12,13 +12,11 @@ from typing import Iterator, List, Optional
 
 import numpy as np
 
-from wta_pruner.pruner.pipeline import PruningConfig
-from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
-                                          check_time_step, DUPLICATE_AGENT_ID, INVALID_POSE,
-                                          valid_poses, valid_value_rows)
-from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
-                                        pose_values, stamp_to_ns)
+from wta_pruner.pruner.pipeline import PruningConfig, validated_groups
+from wta_pruner.pruner.poses import yaw
+from wta_pruner.ros.conversions import agent_state_positions, stamp_to_ns
 from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array, is_little_endian_cdr
+from wta_pruner.ros.pruning import agent_batch
 from wta_pruner.tooling.mcap_log import LogError, LogReader
 from wta_pruner.tooling.tracks import TrackHistory
 
@@ -80,65 +78,32 @@ def forecast_batches(msg, rejected: Optional[Counter] = None,
     """
     Split a ForecastArray into batches of agents with equal (M, T, time step, covs).
 
-    Agents that the node would reject (the checks of :mod:`wta_pruner.pruner.validation`:
-    the per-message limits of ``limits`` first, before any array is copied; a repeated
-    agent_id, the time step, sizes, values, current_pose) are left out and counted by
-    reason in ``rejected``.
+    The agents the node would reject are left out, for the node's reasons, counted in
+    ``rejected``: the pipeline's own checks (:func:`~wta_pruner.pruner.pipeline.
+    validated_groups`: the per-message limits of ``limits`` first, before any array is
+    copied; what the decoder found, the time step, a repeated agent_id, the sizes, the
+    values, current_pose).
     """
     rejected = Counter() if rejected is None else rejected
-    groups = {}
-    seen_ids = set()
-    for index, agent in enumerate(msg.agents):
-        reason = check_limits(index, agent.num_modes, agent.num_steps, limits.max_agents,
-                              limits.max_input_modes, limits.max_mode_steps, agent.agent_id)
-        if reason is None and agent.agent_id in seen_ids:
-            reason = DUPLICATE_AGENT_ID
-        seen_ids.add(agent.agent_id)
-        if reason is None:
-            reason = check_time_step(agent.time_step.sec, agent.time_step.nanosec)
-        if reason is None:
-            reason = check_sizes(agent.num_modes, agent.num_steps,
-                                 float32_values(agent.offsets),
-                                 float32_values(agent.covariances),
-                                 float32_values(agent.probabilities))
-        if reason is not None:
-            rejected[reason] += 1
-            continue
-        key = (agent.num_modes, agent.num_steps, stamp_to_ns(agent.time_step),
-               len(agent.covariances) > 0)
-        groups.setdefault(key, []).append(agent)
+    groups, rejections = validated_groups(agent_batch(msg), limits)
+    rejected.update(reason for _, reason in rejections)
     stamp = stamp_to_ns(msg.header.stamp)
     batches = []
-    for (num_modes, num_steps, step_ns, has_covariances), agents in groups.items():
-        covariances = None
-        if has_covariances:
-            covariances = np.stack([float32_values(a.covariances) for a in agents]).reshape(
-                len(agents), num_modes, num_steps, 3)
-        offsets = np.stack([float32_values(a.offsets) for a in agents]).reshape(
-            len(agents), num_modes, num_steps, 2)
-        probabilities = np.stack([float32_values(a.probabilities) for a in agents])
-        poses = np.array([pose_values(a.current_pose) for a in agents], dtype=np.float64)
-        values_ok = valid_value_rows(offsets, covariances, probabilities)
-        poses_ok = valid_poses(poses)
-        for row in np.flatnonzero(~(values_ok & poses_ok)):
-            agent = agents[row]
-            reason = INVALID_POSE if values_ok[row] else check_forecast(
-                num_modes, num_steps, float32_values(agent.offsets),
-                float32_values(agent.covariances), float32_values(agent.probabilities))
-            rejected[reason] += 1
-        keep = values_ok & poses_ok
-        if not keep.any():
-            continue
-        agents = [a for a, ok in zip(agents, keep) if ok]
-        batches.append(ForecastBatch(
-            stamp_ns=stamp, step_ns=step_ns, agent_ids=[a.agent_id for a in agents],
-            # Positions in the frame, in float64: the current pose plus the offsets.
-            positions=poses[keep, None, None, :2] + offsets[keep],
-            probabilities=probabilities[keep].astype(np.float64),
-            current=poses[keep, :2],
-            headings=np.array([heading_of(a.current_pose) for a in agents]),
-            covariances=None if covariances is None else covariances[keep].astype(np.float64),
-            agent_types=np.array([a.agent_type for a in agents], dtype=np.int64)))
+    for group in groups:
+        steps_ns = np.round(group.step_s * 1e9).astype(np.int64)
+        for step_ns in dict.fromkeys(steps_ns.tolist()):  # in the order agents came
+            same = steps_ns == step_ns
+            part = group if same.all() else group.subset(same)
+            batches.append(ForecastBatch(
+                stamp_ns=stamp, step_ns=step_ns,
+                agent_ids=[msg.agents[index].agent_id for index in part.rows.tolist()],
+                # Positions in the frame, in float64: the current pose plus the offsets.
+                positions=part.poses[:, None, None, :2] + part.positions,
+                probabilities=part.probabilities.astype(np.float64),
+                current=part.poses[:, :2], headings=yaw(part.poses[:, 3:7]),
+                covariances=(None if part.covariances is None
+                             else part.covariances.astype(np.float64)),
+                agent_types=part.agent_types))
     return batches
 
 
