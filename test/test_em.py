@@ -216,7 +216,12 @@ def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ro
     from wta_pruner.cli.evaluate import evaluate_logs
     from wta_pruner.ros.mcap_log import LogReader, LogWriter
     from wta_pruner.ros.transport import LogPlayer, TopicRecorder
-    _, _, head_path, log = simulated_head
+    head, _, _, log = simulated_head
+    # With a calibration for NMS: the node applies it as evaluate does.
+    calibrated = load_head(simulated_head[2])
+    calibrated.config.calibration = {'nms': 1.7}
+    head_path = str(tmp_path / 'calibrated_head')
+    save_head(calibrated, head_path)
     ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
         Parameter('em_head_path', value=head_path), Parameter('selection', value='nms'),
         Parameter('num_modes', value=5), Parameter('nms_distance_m', value=1.0),
@@ -240,9 +245,15 @@ def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ro
     from_node, computed = rows['direct-5'], rows['NMS+EM']
     assert from_node['agents'] == computed['agents'] > 100
     for key in ('brier_min_fde', 'min_ade', 'min_fde', 'miss', 'nll', 'nll_top1',
-                'mass_within'):
+                'mass_within', 'ece'):
         assert from_node[key]['mean'] == pytest.approx(computed[key]['mean'], rel=1e-4,
                                                        abs=1e-4), key
+    # The calibration changed the published probabilities, not the kept modes.
+    uncalibrated = {row['method']: row for row in evaluate_logs(
+        [log], head=head, num_modes=5, nms_distance=1.0, num_resamples=10,
+        methods=['nms'])['rows']}['NMS+EM']
+    assert uncalibrated['min_fde']['mean'] == pytest.approx(computed['min_fde']['mean'])
+    assert uncalibrated['ece']['mean'] != pytest.approx(computed['ece']['mean'], abs=1e-4)
 
 
 def test_clustered_targets_go_to_the_mode_a_selection_keeps():

@@ -65,7 +65,8 @@ def test_a_head_fitted_for_its_methods_is_never_worse_on_validation(data, tmp_pa
     before = selection_scores(val, val.probabilities, ['greedy', 'nms'], 5, 1.0)
     for method in ('greedy', 'nms'):
         assert after[method] <= before[method] + 1e-9
-        assert record['validation'][method]['brier_min_fde_after'] == pytest.approx(
+        # The head's own figure; 'after' is as served, with its calibration.
+        assert record['validation'][method]['brier_min_fde_head'] == pytest.approx(
             after[method], rel=1e-6)
         assert record['validation'][method]['brier_min_fde_before'] == pytest.approx(
             before[method], rel=1e-9)
@@ -110,8 +111,14 @@ def test_validation_mismatch_names_method_modes_and_distance():
 
 def test_the_node_warns_once_when_it_runs_a_head_outside_its_validation(ros, ros_context,
                                                                         tmp_path):
-    config = HeadConfig(num_modes=64, num_steps=12, step_s=0.1, training={
-        'validated_for': {'methods': ['nms'], 'num_modes': 5, 'nms_distance_m': 1.0}})
+    config = HeadConfig(num_modes=64, num_steps=12, step_s=0.1, calibration={'nms': 1.5},
+                        training={
+        'validated_for': {'methods': ['nms'], 'num_modes': 5, 'nms_distance_m': 1.0},
+        'objective': 'guarded', 'tolerance': 0.005,
+        'validation': {'nms': {'brier_min_fde_before': 1.0, 'brier_min_fde_after': 0.9,
+                               'min_fde_before': 0.52, 'min_fde_after': 0.51,
+                               'nll_before': 44.6, 'nll_after': 40.25,
+                               'ece_before': 0.049, 'ece_after': 0.031}}})
     save_head(ProbabilityHead(config), str(tmp_path / 'head'))
     node = CapturedNode(ros_context, em_head_path=str(tmp_path / 'head'), selection='nms',
                         num_modes=5, nms_distance_m=1.0, diagnostics_period_s=0.1)
@@ -131,6 +138,12 @@ def test_the_node_warns_once_when_it_runs_a_head_outside_its_validation(ros, ros
         values = {kv.key: kv.value for kv in status.values}
         assert values['em_head_validated_for'] == 'nms; M=5; 1.0 m'
         assert values['em_head_mismatch'] == 'selection greedy (validated for nms)'
+        assert values['em_head_objective'] == (
+            'best brier-minFDE of those not worse than no head in brier-minFDE, minFDE and '
+            'NLL within 0.5 %')
+        assert values['em_head_validation'] == (
+            'nms: brier-minFDE 1.000 -> 0.900, minFDE 0.520 -> 0.510, NLL 44.60 -> 40.25, '
+            'ECE 0.049 -> 0.031 (temperature 1.5)')
         node.node.set_parameters([Parameter('selection', value='nms')])
         assert node.node._head_mismatch is None
     finally:

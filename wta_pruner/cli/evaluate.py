@@ -100,8 +100,31 @@ def format_cell(stats: dict) -> str:
             f'{_number(stats["high"], 2)}]')
 
 
+# Columns whose change a +EM row shows relative to its method's row (metres: %); the
+# others (rates, NLL in nats, weights, ECE) show the difference.
+RELATIVE_CHANGES = ('brier_min_fde', 'min_ade', 'min_fde')
+
+
+def format_change(change: dict, key: str) -> str:
+    """Format one column's change of a +EM row: '-12.3%' or '+0.018'; '' without one."""
+    if not change or key not in change:
+        return ''
+    cell = change[key]
+    if key in RELATIVE_CHANGES and cell['relative'] is not None:
+        return f'{100 * cell["relative"]:+.1f}%'
+    value = cell['absolute']
+    if value is None or not math.isfinite(value):
+        return ''
+    return f'{value:+.{1 if abs(value) >= 100 else 3}f}'
+
+
 def format_evaluation(result: dict) -> str:
-    """Format the table of :func:`evaluate_logs` with its settings underneath."""
+    """
+    Format the table of :func:`evaluate_logs` with its settings underneath.
+
+    Each +EM row shows beside every figure its change against its method's row without
+    the head (:func:`format_change`), so a trade-off is visible at a glance.
+    """
     settings, counts = result['settings'], result['counts']
     m = settings['num_modes']
     header = ['method', 'agents', 'tracks']
@@ -112,10 +135,15 @@ def format_evaluation(result: dict) -> str:
     lines = []
     for row in result['rows']:
         line = [row['method'], str(row['agents']), str(row['tracks'])]
+        change = row.get('change')
+
+        def beside(text, key):
+            extra = format_change(change, key)
+            return f'{text} {extra}' if extra else text
         for key, _ in TABLE_COLUMNS:
-            line.append(format_cell(row[key]))
+            line.append(beside(format_cell(row[key]), key))
             if key == 'nll':
-                line.append(_number(row['nll_median'], 3))
+                line.append(beside(_number(row['nll_median'], 3), 'nll_median'))
         lines.append(line)
     out = [format_table(header, lines)]
     seeding = (f'NMS picks at {settings["nms_distance_m"]:g} m'
@@ -139,7 +167,8 @@ def format_evaluation(result: dict) -> str:
     ]
     if settings.get('em_head'):
         out.append(f'EM head {settings["em_head"]}: rescored {counts["rescored"]} of '
-                   f'{counts["agents"]} agent forecasts')
+                   f'{counts["agents"]} agent forecasts; beside each +EM figure its change '
+                   f'against the row without the head (% for metres, else the difference)')
     if 'direct_agents' in counts:
         out.append(f'direct: {counts["direct_agents"]} agent forecasts on '
                    f'{counts["direct_tracks"]} tracks from {len(settings["direct_logs"])} '

@@ -8,9 +8,17 @@ responsibilities, or the same moved to the mode a selection keeps of each group)
 temperature of the grid (early stopping on the validation NLL of the NMS top-M, or for
 the clustered target on the methods' brier-minFDE_M), and the one saved is
 chosen for the selection methods it will serve (``--methods``, at ``--modes`` and
-``--nms-distance``): among those heads and the identity (no change to the weights), by
-those methods' validation brier-minFDE_M, never one worse than no head for any of
-them. head.json records what it was validated for, with the scores before and after.
+``--nms-distance``) among those heads and the identity (no change to the weights). By
+default (``--objective guarded``) a head qualifies only when, for each of those
+methods, its kept set is not worse than no head's on validation in brier-minFDE_M,
+minFDE_M and the top-M NLL, each within ``--tolerance`` (relative, 0.5 %); the
+qualifying one with the best brier-minFDE_M is kept, the identity when none qualifies.
+``--objective brier_min_fde`` (or ``min_fde``, ``nll``) chooses on that figure alone,
+never worse than no head in it (``brier_min_fde`` is the choice before the guard).
+Then each method gets a temperature for its kept modes' probabilities, fitted on
+validation, where that lowers their ECE within the same guard (``--no-calibration``:
+none). head.json records the objective, what the head was validated for and the
+validation figures of no head, of the head and as served.
 """
 
 import argparse
@@ -27,14 +35,21 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 sigma: float = 1.0, temperatures=None, val_fraction: float = 0.2,
                 hidden=(64,), epochs: int = 30, seed: int = 0, out=sys.stdout,
                 methods=DEFAULT_METHODS, feature_sets=('all',),
-                targets=('posterior', 'clustered')) -> dict:
-    """Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record."""
-    from wta_pruner.pruner.em_head import HeadConfig, save_head
+                targets=('posterior', 'clustered'), objective: str = None,
+                tolerance: float = None, calibrate: bool = True) -> dict:
+    """
+    Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record.
+
+    ``objective`` and ``tolerance``: None for the guarded choice at the default tolerance.
+    """
+    from wta_pruner.pruner.em_head import describe_objective, GUARDED, HeadConfig, save_head
     from wta_pruner.ros.log_data import logs_with_truth
     from wta_pruner.ros.mcap_log import LogError
-    from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, fit_head, head_data,
-                                             parse_feature_set, split_by_track)
+    from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, fit_head,
+                                             head_data, parse_feature_set, split_by_track)
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
+    objective = GUARDED if objective is None else objective
+    tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     counts = {}
     try:
         data, left_out = head_data(logs_with_truth(logs, counts=counts))
@@ -53,26 +68,43 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                             epochs=epochs, seed=seed, selection_modes=modes,
                             nms_distance=nms_distance, methods=list(methods),
                             feature_sets=[parse_feature_set(f) for f in feature_sets],
-                            hidden_sizes=hidden, targets=targets)
+                            hidden_sizes=hidden, targets=targets, objective=objective,
+                            tolerance=tolerance, calibrate=calibrate)
     save_head(head, out_dir)
     training = head.config.training
-    print(f'validation brier-minFDE_{modes} per candidate (NMS {nms_distance:g} m):', file=out)
-    print(format_candidates(training['candidates'], methods), file=out)
-    print(f'chosen: {report.chosen}, never worse than no head for {", ".join(methods)} on '
-          f'validation; validation NLL under the NMS top-{modes} '
-          f'{report.val_nll_before:.3f} -> {report.val_nll_after:.3f}; '
+    print(f'validation figures of the kept {modes} modes per candidate (NMS '
+          f'{nms_distance:g} m; brier: brier-minFDE_{modes}, NLL: top-{modes} NLL, nats):',
+          file=out)
+    print(format_candidates(training['candidates'], methods, report.chosen), file=out)
+    print(f'chosen ({describe_objective(training)}): {report.chosen}; '
           f'{report.seconds:.0f} s; saved {out_dir}', file=out)
+    print(format_validation(training['validation']), file=out)
     if report.chosen == 'identity':
-        print('note: no head helped every method on validation, so the saved head leaves '
-              'the weights as they are', file=sys.stderr)
+        print('note: no head qualified for every method on validation, so the saved head '
+              'leaves the weights as they are (before its calibration)', file=sys.stderr)
     return training
+
+
+def format_validation(validation: dict) -> str:
+    """One line per method: no head -> head -> as served, and the calibration."""
+    lines = []
+    for method, figures in validation.items():
+        def cell(metric, spec):
+            values = [figures.get(f'{metric}_{when}') for when in ('before', 'head', 'after')]
+            return '/'.join('-' if v is None else f'{v:{spec}}' for v in values)
+        lines.append(f'  {method}: brier {cell("brier_min_fde", ".3f")}, minFDE '
+                     f'{cell("min_fde", ".3f")}, NLL {cell("nll", ".2f")}, ECE '
+                     f'{cell("ece", ".3f")} (no head/head/served), calibration temperature '
+                     f'{figures.get("temperature", 1.0):.3g}')
+    return 'validation:\n' + '\n'.join(lines)
 
 
 def run_fit_em(args, out=sys.stdout) -> dict:
     """Run ``fit-em``."""
     return fit_em_logs(args.logs, args.out, args.modes, args.nms_distance, args.sigma,
                        args.temperatures, args.val_fraction, args.hidden, args.epochs,
-                       args.seed, out, args.methods, args.features, args.targets)
+                       args.seed, out, args.methods, args.features, args.targets,
+                       args.objective, args.tolerance, args.calibrate)
 
 
 def _feature_set(text: str) -> str:
@@ -86,8 +118,9 @@ def _feature_set(text: str) -> str:
 
 def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
+    from wta_pruner.pruner.em_head import GUARDED, OBJECTIVES
     from wta_pruner.pruner.head_features import GROUPS
-    from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES, TARGETS
+    from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
     parser.add_argument('--out', required=True, help='head folder to write')
@@ -111,6 +144,23 @@ def add_fit_em_command(sub) -> None:
                         help="what to train towards, each a candidate: posterior, the paper's "
                              'E-step responsibilities; clustered, the same moved to the mode a '
                              'selection keeps of each group within --nms-distance')
+    parser.add_argument('--objective', choices=OBJECTIVES, default=GUARDED,
+                        help='what the head is chosen by: guarded (default), the best '
+                             'brier-minFDE of the heads not worse than no head in '
+                             'brier-minFDE, minFDE and NLL for any method; or one of these '
+                             'alone (brier_min_fde: the choice before the guard)')
+    parser.add_argument('--tolerance', type=_tolerance, default=DEFAULT_TOLERANCE,
+                        help='the guard: how much worse than no head a figure may be, '
+                             'relative (0.005: 0.5 %%; for NLL of at least 1 nat)')
+    parser.add_argument('--no-calibration', dest='calibrate', action='store_false',
+                        help="fit no temperature for the kept modes' probabilities")
     parser.add_argument('--epochs', type=int, default=30)
     parser.add_argument('--seed', type=int, default=0)
     parser.set_defaults(func=run_fit_em)
+
+
+def _tolerance(text: str) -> float:
+    value = float(text)
+    if not (value >= 0 and value < float('inf')):
+        raise argparse.ArgumentTypeError(f'must be a finite number >= 0, got {text}')
+    return value

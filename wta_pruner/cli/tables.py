@@ -20,8 +20,26 @@ def format_table(header: Sequence[str], rows: Sequence[Sequence[str]], left: int
                      + [join(line) for line in lines[1:]])
 
 
-def format_candidates(candidates: Sequence[dict], methods: Sequence[str]) -> str:
-    """Lay out a fit's candidates ({name, brier_min_fde: {method: score}}) per method."""
-    return format_table(['candidate'] + list(methods),
-                        [[row['name']] + [f'{row["brier_min_fde"][m]:.3f}' for m in methods]
-                         for row in candidates])
+# A fit's candidate figures shown per method: (key, title, format).
+CANDIDATE_FIGURES = (('brier_min_fde', 'brier', '.3f'), ('min_fde', 'minFDE', '.3f'),
+                     ('nll', 'NLL', '.2f'), ('ece', 'ECE', '.3f'))
+
+
+def format_candidates(candidates: Sequence[dict], methods: Sequence[str],
+                      chosen: str = '') -> str:
+    """
+    Lay out a fit's candidates ({name, metric: {method: figure}}): figures per method.
+
+    A figure a candidate does not have shows as '-'; ``chosen`` marks that row with '*'.
+    """
+    header = ['candidate'] + [f'{m} {title}' for m in methods for _, title, _ in
+                              CANDIDATE_FIGURES]
+    rows = []
+    for row in candidates:
+        cells = [('* ' if row['name'] == chosen else '  ') + row['name']]
+        for m in methods:
+            for key, _, spec in CANDIDATE_FIGURES:
+                value = row.get(key, {}).get(m)
+                cells.append('-' if value is None else f'{value:{spec}}')
+        rows.append(cells)
+    return format_table(header, rows)

@@ -40,6 +40,13 @@ MAX_HIDDEN = 4096
 MAX_MODES = 4096
 MAX_STEPS = 100_000
 MAX_RADII = 16
+# What fit-em chooses a head by (training.objective): 'guarded', the best brier-minFDE_M
+# among the heads not worse than none in brier-minFDE_M, minFDE_M and the top-M NLL
+# (within training.tolerance), or one of these alone.
+GUARDED = 'guarded'
+OBJECTIVES = (GUARDED, 'brier_min_fde', 'min_fde', 'nll')
+# Temperatures of the kept set's calibration (HeadConfig.calibration) it may hold.
+TEMPERATURE_RANGE = (1e-3, 1e3)
 
 
 @dataclass
@@ -59,6 +66,9 @@ class HeadConfig:
     data_hash: str = ''
     format_version: int = FORMAT_VERSION
     training: dict = field(default_factory=dict)
+    # Temperature scaling of the kept modes' probabilities after selection, per method
+    # ({method name: temperature}; a method not named is not scaled).
+    calibration: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         """Refuse every setting the head cannot be built or run with (ValueError)."""
@@ -100,6 +110,7 @@ class HeadConfig:
                 and _positive_finite(record['nms_distance_m'] + 1.0)):
             raise ValueError('training.validated_for must hold methods (names), num_modes '
                              f'(>= 1) and nms_distance_m (>= 0), got {record!r}')
+        _check_selection_record(self.training, self.calibration)
 
     @property
     def columns(self) -> np.ndarray:
@@ -115,6 +126,37 @@ class HeadConfig:
 def _positive_finite(value) -> bool:
     return (isinstance(value, (int, float)) and not isinstance(value, bool)
             and math.isfinite(value) and value > 0)
+
+
+def _finite(value) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _check_selection_record(training: dict, calibration) -> None:
+    """Refuse a malformed objective, tolerance, validation figures or calibration."""
+    objective = training.get('objective')
+    if objective is not None and objective not in OBJECTIVES:
+        raise ValueError(f'training.objective must be one of {OBJECTIVES}, got {objective!r}')
+    tolerance = training.get('tolerance')
+    if tolerance is not None and not (_finite(tolerance) and tolerance >= 0):
+        raise ValueError(f'training.tolerance must be a finite number >= 0, got {tolerance!r}')
+    figures = training.get('validation')
+    if figures is not None and not (
+            isinstance(figures, dict) and all(
+                isinstance(method, str) and isinstance(values, dict)
+                and all(isinstance(k, str) and (v is None or _finite(v))
+                        for k, v in values.items())
+                for method, values in figures.items())):
+        raise ValueError('training.validation must map methods to {name: finite number or '
+                         f'null}}, got {figures!r}')
+    from wta_pruner.pruner import methods as registry
+    low, high = TEMPERATURE_RANGE
+    if not isinstance(calibration, dict) or not all(
+            method in registry.names() and _finite(value) and low <= value <= high
+            for method, value in calibration.items()):
+        raise ValueError(f'calibration must map selection methods ({", ".join(registry.names())}'
+                         f') to temperatures in {low:g}..{high:g}, got {calibration!r}')
 
 
 class HeadError(CheckpointError):
@@ -196,6 +238,67 @@ def validated_for(config: HeadConfig) -> Optional[dict]:
     """Return what the head was chosen for ({methods, num_modes, nms_distance_m}), or None."""
     record = config.training.get('validated_for') if isinstance(config.training, dict) else None
     return record if isinstance(record, dict) else None
+
+
+def describe_objective(training: dict) -> str:
+    """Say in words what a head was chosen by, from its training record."""
+    objective = training.get('objective') if isinstance(training, dict) else None
+    if objective is None:
+        return 'brier-minFDE (before the guard)'
+    if objective == GUARDED:
+        return (f'best brier-minFDE of those not worse than no head in brier-minFDE, minFDE '
+                f'and NLL within {100 * training.get("tolerance", 0.0):g} %')
+    return f'{objective} alone'
+
+
+def describe_validation(config: HeadConfig) -> str:
+    """
+    Say in one line per method what the head did on validation, from its record.
+
+    'nms: brier-minFDE 0.946 -> 0.901, minFDE 0.517 -> 0.516, NLL 44.6 -> 40.2, ECE
+    0.049 -> 0.031 (temperature 1.4)': no head's figure, then the head's as served
+    (calibrated); '; ' between methods. 'none recorded' for a head without figures.
+    """
+    figures = config.training.get('validation') if isinstance(config.training, dict) else None
+    if not isinstance(figures, dict) or not figures:
+        return 'none recorded'
+
+    def change(values, metric, title, spec):
+        before, after = values.get(f'{metric}_before'), values.get(f'{metric}_after')
+        if before is None or after is None:
+            return None
+        return f'{title} {before:{spec}} -> {after:{spec}}'
+    parts = []
+    for method, values in figures.items():
+        cells = [change(values, *column) for column in (
+            ('brier_min_fde', 'brier-minFDE', '.3f'), ('min_fde', 'minFDE', '.3f'),
+            ('nll', 'NLL', '.2f'), ('ece', 'ECE', '.3f'))]
+        temperature = config.calibration.get(method)
+        text = f'{method}: ' + ', '.join(c for c in cells if c is not None)
+        parts.append(text + (f' (temperature {temperature:.3g})' if temperature else ''))
+    return '; '.join(parts)
+
+
+def calibrate_kept(config: HeadConfig, method: str, probabilities: np.ndarray,
+                   rows=None) -> np.ndarray:
+    """
+    Return the kept modes' probabilities (N, M) after the head's calibration for ``method``.
+
+    Temperature scaling (:func:`~wta_pruner.pruner.weights.temperature_scaled`) of the
+    ``rows`` (a boolean mask or None: all), when ``config.calibration`` has a
+    temperature for ``method``; otherwise ``probabilities`` unchanged. It never changes
+    the order of the modes, so never which are kept.
+    """
+    temperature = config.calibration.get(method)
+    if temperature is None or temperature == 1.0:
+        return probabilities
+    from wta_pruner.pruner.weights import temperature_scaled
+    if rows is None:
+        return temperature_scaled(probabilities, temperature)
+    scaled = np.asarray(probabilities, dtype=np.float64).copy()
+    if np.any(rows):
+        scaled[rows] = temperature_scaled(scaled[rows], temperature)
+    return scaled
 
 
 def validation_mismatch(config: HeadConfig, method: str, num_modes: int, nms_distance_m,

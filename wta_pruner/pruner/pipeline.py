@@ -17,7 +17,7 @@ the cost model, budget or not. No ROS: the node's adapter
 ``emit`` receives.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import re
 import time
 from typing import Callable, List, Optional, Sequence, Tuple
@@ -100,7 +100,8 @@ class PruneResult:
     not_rescored: int = 0  # agents passed on with their own weights: the head did not fit
     rescore_failed: int = 0  # agents passed on with their own weights: rescoring failed
     outcomes: List[BatchOutcome] = field(default_factory=list)
-    # (stage, exception) of every unexpected error that was survived: 'rescore', 'select'.
+    # (stage, exception) of every unexpected error that was survived: 'rescore', 'select',
+    # 'calibrate', 'output'.
     errors: List[Tuple[str, BaseException]] = field(default_factory=list)
     modes_below_floor: int = 0  # kept modes dropped by min_probability
     values_out: int = 0  # float values of the kept modes: the size of the output
@@ -356,6 +357,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
                                           b[0][2]) for b in batches)
     for (num_modes, num_steps, has_covariances), members, positions, probabilities, \
             covariances, poses, steps, types in batches:
+        rescored_rows = None  # which rows the head rescored: those its calibration is for
         if head is not None:
             from wta_pruner.pruner.em_head import fits
             fitting = fits(head.config, num_modes, num_steps, steps)
@@ -375,6 +377,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
             if fitting.any():
                 probabilities, done = _rescored(head, positions, probabilities, covariances,
                                                 poses, types, fitting, errors)
+                rescored_rows = done
                 rescored += int(done.sum())
                 rescore_failed += int((fitting & ~done).sum())
         count = len(members)
@@ -420,9 +423,12 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
                                 method.cost_stages)
             else:
                 timing.costs.observe(method.cost_stages[0], shape, count, selected - started)
-        outcomes.append(BatchOutcome(
-            registry.GREEDY if failed else plan.method, count, selected_modes.iterations,
-            selected_modes.stopped, plan.fallback, plan.overrun, failed))
+        ran = registry.GREEDY if failed else plan.method
+        outcomes.append(BatchOutcome(ran, count, selected_modes.iterations,
+                                     selected_modes.stopped, plan.fallback, plan.overrun,
+                                     failed))
+        if rescored_rows is not None and rescored_rows.any():
+            selected_modes = _calibrated(head, ran, selected_modes, rescored_rows, errors)
         # Nothing non-finite is published: huge but valid inputs can overflow float32.
         finite = finite_rows(selected_modes.positions, selected_modes.probabilities,
                              selected_modes.covariances)
@@ -467,6 +473,25 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     result.rescored, result.not_rescored = rescored, not_rescored
     result.rescore_failed, result.outcomes, result.errors = rescore_failed, outcomes, errors
     return result
+
+
+def _calibrated(head, method: str, selected, rows: np.ndarray, errors: list):
+    """
+    Return the selection with the head's calibration for ``method`` on the ``rows``.
+
+    Temperature scaling keeps the order of the kept modes, so which are kept and in
+    which order stay; only their probabilities change, before ``min_probability``. When
+    it raises, the selection stays as it is (the error goes to ``errors``).
+    """
+    from wta_pruner.pruner.em_head import calibrate_kept
+    try:
+        probabilities = calibrate_kept(head.config, method, selected.probabilities, rows)
+    except Exception as error:  # a bug here must cost the agents their calibration only
+        errors.append(('calibrate', error))
+        return selected
+    if probabilities is selected.probabilities:
+        return selected
+    return replace(selected, probabilities=probabilities)
 
 
 def _rescored(head, positions: np.ndarray, probabilities: np.ndarray,

@@ -33,3 +33,18 @@ def logsumexp(values: np.ndarray, axis: int = -1, keepdims: bool = False) -> np.
     peak = np.where(np.isfinite(peak), peak, 0.0)
     total = np.log(np.sum(np.exp(values - peak), axis=axis, keepdims=True)) + peak
     return total if keepdims else np.squeeze(total, axis=axis)
+
+
+def temperature_scaled(probabilities: np.ndarray, temperature: float) -> np.ndarray:
+    """
+    Return p_m^(1/temperature) renormalised per row (float64): temperature scaling.
+
+    Monotone in p, so the order of the modes is kept, and a zero weight stays zero;
+    a temperature above 1 softens the weights, below 1 sharpens them. Rows of
+    ``probabilities`` (any non-negative scale) are normalised first; all-zero rows
+    count as uniform.
+    """
+    logs = log_weights(probabilities) / float(temperature)
+    logs -= np.max(logs, axis=-1, keepdims=True)
+    scaled = np.exp(logs)
+    return scaled / scaled.sum(axis=-1, keepdims=True)

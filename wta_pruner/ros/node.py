@@ -67,6 +67,9 @@ DEFAULT_PROCESSING_TIME_TOPIC = f'/{NODE_NAME}/debug/processing_time_ms'
 FORECAST_ARRAY = 'forecast_array'
 PREDICTED_OBJECTS = 'predicted_objects'
 WARNING_THROTTLE_S = 2.0
+# What the pipeline did instead when a stage raised (PruneResult.errors), for the log.
+ERROR_ANSWERS = {'rescore': 'own weights', 'select': 'greedy',
+                 'calibrate': 'uncalibrated probabilities', 'output': 'the agent rejected'}
 PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
 
 
@@ -605,7 +608,7 @@ class PrunerNodeCore:
         finished = self._processing_clock()
         observe_publish(timing, result, finished - publishing)
         for stage, error in result.errors:
-            answer = 'own weights' if stage == 'rescore' else 'greedy'
+            answer = ERROR_ANSWERS.get(stage, 'greedy')
             self.record_error(f'{stage} (answered with {answer})', error)
         elapsed_ms = 1000.0 * (finished - started)
         self._stats.record(result, elapsed_ms, config.latency_budget_ms)
@@ -633,13 +636,18 @@ class PrunerNodeCore:
     def _head_values(self, mismatch) -> list:
         if self._head is None:
             return []
-        from wta_pruner.pruner.em_head import validated_for
+        from wta_pruner.pruner.em_head import (describe_objective, describe_validation,
+                                               validated_for)
         record = validated_for(self._head.config)
         text = ('nothing' if record is None else
                 f'{", ".join(record.get("methods", ()))}; M={record.get("num_modes")}; '
                 f'{record.get("nms_distance_m")} m')
         return [KeyValue(key='em_head_validated_for', value=text),
-                KeyValue(key='em_head_mismatch', value=mismatch or '')]
+                KeyValue(key='em_head_mismatch', value=mismatch or ''),
+                KeyValue(key='em_head_objective',
+                         value=describe_objective(self._head.config.training)),
+                KeyValue(key='em_head_validation', value=describe_validation(
+                    self._head.config))]
 
     def _report(self) -> None:
         status = DiagnosticStatus(name=f'{self.get_name()}: forecast pruning',

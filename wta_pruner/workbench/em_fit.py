@@ -20,17 +20,33 @@ from typing import Iterable, Optional
 import numpy as np
 import torch
 
-from wta_pruner.pruner.em_head import (head_features, HeadConfig, ProbabilityHead,
-                                       soft_cross_entropy)
+from wta_pruner.pruner.em_head import (GUARDED, head_features, HeadConfig, OBJECTIVES,
+                                       ProbabilityHead, soft_cross_entropy)
 from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
-from wta_pruner.pruner.weights import log_weights, logsumexp
+from wta_pruner.pruner.weights import log_weights, logsumexp, temperature_scaled
 from wta_pruner.workbench.em import clustered, entropy, posterior, trajectory_log_likelihood
-from wta_pruner.workbench.evaluation import evaluate
+from wta_pruner.workbench.evaluation import (calibration_counts, closest_by_fde,
+                                             displacement_errors, evaluate,
+                                             expected_calibration_error, gmm_nll)
 from wta_pruner.workbench.reproducible import deterministic_training
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
 TARGETS = ('posterior', 'clustered')
+# The kept set's figures the guard holds a head to, each per served method.
+GUARDED_METRICS = ('brier_min_fde', 'min_fde', 'nll')
+# The guard's tolerance, relative to no head's figure: 0.5 %. Below the spread over
+# training seeds of the no-head rows on the test scenes (ETH/UCY NMS minFDE_5 0.512-0.520
+# m, 1.6 %; brier-minFDE_5 1.019-1.028, 0.9 %), so what it lets through cannot move a
+# test figure by as much as a retraining does; above float32's rounding of the rescored
+# weights and the ties it breaks, so a head that changes nothing is not refused.
+DEFAULT_TOLERANCE = 0.005
+# The NLL is in nats and can be near zero or negative: its tolerance is relative to at
+# least this much (0.5 % of 1 nat).
+NLL_TOLERANCE_FLOOR = 1.0
+# The calibration's temperatures tried (log-spaced), fitted by the kept set's
+# cross-entropy of which kept mode is the closest.
+CALIBRATION_TEMPERATURES = tuple(np.exp(np.linspace(np.log(0.02), np.log(100.0), 171)))
 
 
 @dataclass
@@ -195,44 +211,161 @@ def selection_scores(data: HeadData, probabilities: np.ndarray, methods, num_mod
     return scores
 
 
+def kept_figures(data: HeadData, kept, sigma_m: float = 1.0,
+                 probabilities: Optional[np.ndarray] = None) -> dict:
+    """
+    Score one selection's kept set on ``data``: {brier_min_fde, min_fde, nll, ece}.
+
+    Means over the agents; ``nll`` the top-M mixture NLL (nats per trajectory), ``ece``
+    of the kept modes' probabilities (:mod:`~wta_pruner.workbench.evaluation`).
+    ``probabilities`` (N, M) replace the kept set's own (a calibration).
+    """
+    weights = kept.probabilities if probabilities is None else probabilities
+    means = evaluate(kept.positions, weights, data.truth, data.valid).means()
+    nll = gmm_nll(kept.positions, weights, kept.covariances, data.truth, data.valid, sigma_m)
+    return {'brier_min_fde': means['brier_min_fde'], 'min_fde': means['min_fde'],
+            'nll': float(np.nanmean(nll)),
+            'ece': expected_calibration_error(calibration_counts(
+                kept.positions, weights, data.truth, data.valid))}
+
+
+def kept_sets(data: HeadData, probabilities: np.ndarray, methods, num_modes: int,
+              nms_distance: float) -> dict:
+    """Return each method's selection {method: Selection} of ``probabilities``."""
+    return {method: select(data.positions, probabilities, data.covariances, method=method,
+                           num_modes=num_modes, nms_distance=nms_distance)
+            for method in methods}
+
+
 def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: int,
-                         nms_distance: float) -> tuple:
+                         nms_distance: float, objective: str = GUARDED,
+                         tolerance: float = DEFAULT_TOLERANCE, sigma_m: float = 1.0) -> tuple:
     """
     Choose the head candidate a planner is best served by, never one worse than none.
 
     ``candidates`` are (name, head); a head of None is the identity (the weights as
-    they are) and is always first. A candidate is admissible when, for every method of
-    ``methods``, its brier-minFDE_M on ``val`` is not worse than the identity's; the
-    admissible one with the lowest mean over the methods wins, ties to the earlier (the
-    identity). Returns (index of the chosen candidate, [{name, brier per method}]).
+    they are) and is always first. Each is scored on ``val`` per method of ``methods``
+    (:func:`kept_figures`) and chosen by :func:`pick_admissible` under ``objective``.
+    Returns (index of the chosen candidate, [{name, metric: {method: figure}}]).
     """
     if not candidates or candidates[0][1] is not None:
         raise ValueError('the identity (name, None) must be the first candidate')
-    table = []
-    for name, head in candidates:
-        probabilities = val.probabilities if head is None else val.rescored(head)
-        table.append({'name': name, 'brier_min_fde': selection_scores(
-            val, probabilities, methods, num_modes, nms_distance)})
-    return pick_admissible(table, methods), table
+    table = [candidate_row(name, val, val.probabilities if head is None
+                           else val.rescored(head), methods, num_modes, nms_distance, sigma_m)
+             for name, head in candidates]
+    return pick_admissible(table, methods, objective, tolerance), table
 
 
-def pick_admissible(table: list, methods) -> int:
+def candidate_row(name: str, data: HeadData, probabilities: np.ndarray, methods,
+                  num_modes: int, nms_distance: float, sigma_m: float = 1.0) -> dict:
+    """Score weights ``probabilities`` on ``data``: {name, metric: {method: figure}}."""
+    row = {'name': name}
+    for method, kept in kept_sets(data, probabilities, methods, num_modes,
+                                  nms_distance).items():
+        for metric, value in kept_figures(data, kept, sigma_m).items():
+            row.setdefault(metric, {})[method] = value
+    return row
+
+
+def guard_slack(metric: str, baseline: float, tolerance: float) -> float:
+    """Return how much worse than no head's ``baseline`` a figure may be and pass."""
+    floor = NLL_TOLERANCE_FLOOR if metric == 'nll' else 0.0
+    return tolerance * max(abs(baseline), floor)
+
+
+def passes_guard(figures: dict, baseline: dict, objective: str = GUARDED,
+                 tolerance: float = DEFAULT_TOLERANCE) -> bool:
+    """
+    Say whether one method's ``figures`` are not worse than no head's ``baseline``.
+
+    Both are {metric: figure}. Under ``'guarded'`` every metric of
+    :data:`GUARDED_METRICS`, each within ``tolerance`` (:func:`guard_slack`); under a
+    single objective that metric alone, with no tolerance.
+    """
+    if objective == GUARDED:
+        return all(figures[m] <= baseline[m] + guard_slack(m, baseline[m], tolerance)
+                   for m in GUARDED_METRICS)
+    return figures[objective] <= baseline[objective]
+
+
+def pick_admissible(table: list, methods, objective: str = GUARDED,
+                    tolerance: float = DEFAULT_TOLERANCE) -> int:
     """
     Return the index of the row of ``table`` to keep: never worse than row 0 (no head).
 
-    Rows are {name, brier_min_fde: {method: score}}; a row is admissible when, for every
-    method, its score is not worse than row 0's; the admissible one with the lowest
-    mean over the methods wins, ties to the earlier.
+    Rows are {name, metric: {method: figure}}. A row is admissible when, for every
+    method, it passes the guard against row 0 (:func:`passes_guard`); of those, the one
+    with the lowest mean over the methods of the ranking figure (brier-minFDE_M under
+    ``'guarded'``, else the objective) wins, ties to the earlier (row 0, no head).
     """
-    baseline = table[0]['brier_min_fde']
+    if objective not in OBJECTIVES:
+        raise ValueError(f'objective must be one of {OBJECTIVES}, got {objective!r}')
+    ranking = 'brier_min_fde' if objective == GUARDED else objective
+    metrics = GUARDED_METRICS if objective == GUARDED else (objective,)
+
+    def per_method(row, method):
+        return {metric: row[metric][method] for metric in metrics}
     best = 0
     for index, row in enumerate(table[1:], start=1):
-        scores = row['brier_min_fde']
-        admissible = all(scores[m] <= baseline[m] for m in methods)
-        if admissible and np.mean([scores[m] for m in methods]) < np.mean(
-                [table[best]['brier_min_fde'][m] for m in methods]):
+        admissible = all(passes_guard(per_method(row, m), per_method(table[0], m),
+                                      objective, tolerance) for m in methods)
+        if admissible and np.mean([row[ranking][m] for m in methods]) < np.mean(
+                [table[best][ranking][m] for m in methods]):
             best = index
     return best
+
+
+def fit_temperature(probabilities: np.ndarray, closest: np.ndarray,
+                    temperatures=CALIBRATION_TEMPERATURES) -> float:
+    """
+    Return the temperature of the grid that fits the kept set's probabilities best.
+
+    Best by the mean cross-entropy -log p'_closest of which kept mode is the closest to
+    the truth (``closest`` (N,), the outcome the ECE scores), p' the temperature-scaled
+    probabilities (N, M) (Guo et al.'s temperature scaling); ties to the one nearest 1.
+    """
+    logs = log_weights(probabilities)
+    grid = np.asarray(temperatures, dtype=np.float64)
+    scaled = logs[None] / grid[:, None, None]  # (G, N, M)
+    picked = np.take_along_axis(scaled, closest[None, :, None], axis=2)[..., 0]
+    with np.errstate(invalid='ignore'):
+        losses = np.nanmean(logsumexp(scaled, axis=2) - picked, axis=1)
+    losses = np.where(np.isfinite(losses), losses, np.inf)
+    order = np.argsort(np.abs(np.log(grid)), kind='stable')  # ties: nearest 1 first
+    return float(grid[order[np.argmin(losses[order])]])
+
+
+def fit_calibration(val: HeadData, probabilities: np.ndarray, methods, num_modes: int,
+                    nms_distance: float, baseline: dict, objective: str = GUARDED,
+                    tolerance: float = DEFAULT_TOLERANCE, sigma_m: float = 1.0) -> tuple:
+    """
+    Fit a temperature per method for the kept sets of ``probabilities`` on ``val``.
+
+    ``baseline`` is no head's {metric: {method: figure}}. A method keeps its temperature
+    when it lowers the kept set's ECE on ``val`` and the calibrated figures still pass
+    the guard against no head (:func:`passes_guard`); else it gets none. Returns
+    ({method: temperature}, {method: {metric: figure}} uncalibrated,
+    {method: {metric: figure}} as served, calibrated or not).
+    """
+    calibration, uncalibrated, served = {}, {}, {}
+    for method, kept in kept_sets(val, probabilities, methods, num_modes,
+                                  nms_distance).items():
+        uncalibrated[method] = served[method] = kept_figures(val, kept, sigma_m)
+        _, fde = displacement_errors(kept.positions, val.truth, val.valid)
+        temperature = fit_temperature(kept.probabilities, closest_by_fde(fde))
+        if temperature == 1.0:
+            continue
+        figures = kept_figures(val, kept, sigma_m,
+                               temperature_scaled(kept.probabilities, temperature))
+        if figures['ece'] < uncalibrated[method]['ece'] and passes_guard(
+                figures, {m: baseline[m][method] for m in baseline}, objective, tolerance):
+            calibration[method], served[method] = temperature, figures
+    return calibration, uncalibrated, served
+
+
+def _figure(value) -> Optional[float]:
+    """Return a figure for head.json, whose numbers must be finite: None when it is not."""
+    return float(value) if np.isfinite(value) else None
 
 
 def feature_set_label(groups) -> str:
@@ -258,7 +391,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
              selection_modes: int = 5, nms_distance: float = 1.0,
              criterion: str = 'selected', progress=sys.stderr, methods=None,
-             feature_sets=None, hidden_sizes=None, targets=('posterior',)) -> tuple:
+             feature_sets=None, hidden_sizes=None, targets=('posterior',),
+             objective: str = GUARDED, tolerance: float = DEFAULT_TOLERANCE,
+             calibrate: bool = True) -> tuple:
     """
     Fit the head; return (head, report). The config gets the chosen settings.
 
@@ -277,12 +412,21 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
 
     With ``methods`` (the selection methods the head will serve, at ``selection_modes``
     and ``nms_distance``), the head is chosen for them instead
-    (:func:`choose_for_selection`): among the identity and every head trained, by
-    those methods' brier-minFDE_M on ``val``, never one worse than no head. The head's
-    ``training`` records what it was validated for and the scores before and after.
+    (:func:`choose_for_selection`): among the identity and every head trained, under
+    ``objective`` on ``val`` (:func:`pick_admissible`; by default the best
+    brier-minFDE_M of those not worse than no head in brier-minFDE_M, minFDE_M and the
+    top-M NLL for any method, within ``tolerance``). With ``calibrate``, each method
+    then gets a temperature for its kept set's probabilities where that lowers their ECE
+    on ``val`` within the same guard (:func:`fit_calibration`, ``config.calibration``).
+    The head's ``training`` records the objective, what it was validated for and the
+    figures of no head, of the head, and as served (calibrated).
     """
     if criterion not in ('selected', 'mixture'):
         raise ValueError(f"criterion must be 'selected' or 'mixture', got {criterion!r}")
+    if objective not in OBJECTIVES:
+        raise ValueError(f'objective must be one of {OBJECTIVES}, got {objective!r}')
+    if not (np.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f'tolerance must be a finite number >= 0, got {tolerance!r}')
     targets = [targets] if isinstance(targets, str) else list(targets)
     if not targets or any(t not in TARGETS for t in targets):
         raise ValueError(f'targets must be some of {TARGETS}, got {targets!r}')
@@ -366,22 +510,41 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         methods = list(methods)
         candidates = [('identity', None)] + [(n, h) for n, h, _ in trained]
         chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
-                                             nms_distance)
+                                             nms_distance, objective, tolerance,
+                                             config.sigma_m)
         name, head = candidates[chosen]
         # Its validation NLL was scored when it was trained; the identity's is ``before``.
         val_nll = results[name]['val_nll'] if head is not None else before
         if head is None:  # no candidate helps every method: the weights as they are
             head = ProbabilityHead(replace(config, temperature=1.0))
+        baseline = {metric: table[0][metric] for metric in table[0] if metric != 'name'}
+        calibration = {}
+        served = {m: {metric: table[chosen][metric][m] for metric in baseline}
+                  for m in methods}
+        if calibrate:
+            calibration, _, served = fit_calibration(
+                val, val.probabilities if chosen == 0 else val.rescored(head), methods,
+                selection_modes, nms_distance, baseline, objective, tolerance,
+                config.sigma_m)
+        head.config.calibration = calibration
+        validation = {}
+        for m in methods:
+            validation[m] = {}
+            for metric in baseline:
+                validation[m].update({
+                    f'{metric}_before': _figure(table[0][metric][m]),
+                    f'{metric}_head': _figure(table[chosen][metric][m]),
+                    f'{metric}_after': _figure(served[m][metric])})
+            validation[m]['temperature'] = calibration.get(m, 1.0)
         training.update(
-            val_nll_after=val_nll, chosen=name, candidates=table,
+            val_nll_after=val_nll, chosen=name, candidates=table, objective=objective,
+            tolerance=float(tolerance) if objective == GUARDED else 0.0,
             validated_for={'methods': methods, 'num_modes': int(selection_modes),
                            'nms_distance_m': float(nms_distance)},
-            validation={m: {'brier_min_fde_before': table[0]['brier_min_fde'][m],
-                            'brier_min_fde_after': table[chosen]['brier_min_fde'][m]}
-                        for m in methods})
+            validation=validation)
         if progress is not None:
-            progress.write(f'chosen for {", ".join(methods)} at M={selection_modes}: '
-                           f'{name}\n')
+            progress.write(f'chosen for {", ".join(methods)} at M={selection_modes} '
+                           f'({objective}): {name}\n')
     entry = results.get(name, {'entropy_nats': 0.0, 'epochs': 0, 'target': None})
     training['target'] = entry['target']  # None: the identity
     head.config.training = training

@@ -157,12 +157,17 @@ def displacement_errors(modes: np.ndarray, ground_truth: np.ndarray,
     return ade, fde
 
 
+def closest_by_fde(fde: np.ndarray) -> np.ndarray:
+    """Return the index (N,) of the mode closest to the truth at its end, ties to the first."""
+    return np.argmin(np.where(np.isfinite(fde), fde, np.inf), axis=1)
+
+
 def evaluate(modes: np.ndarray, probabilities: np.ndarray, ground_truth: np.ndarray,
              valid: np.ndarray, miss_threshold: float = MISS_THRESHOLD_M) -> AgentMetrics:
     """minADE_M, minFDE_M, brier-minFDE_M and miss (minFDE_M > threshold) per agent."""
     ade, fde = displacement_errors(modes, ground_truth, valid)
     has_valid = valid.any(axis=1)
-    best = np.argmin(np.where(np.isfinite(fde), fde, np.inf), axis=1)
+    best = closest_by_fde(fde)
     min_fde = np.take_along_axis(fde, best[:, None], axis=1)[:, 0]
     best_probability = np.take_along_axis(probabilities, best[:, None], axis=1)[:, 0]
     min_ade = np.where(has_valid, np.nanmin(np.where(has_valid[:, None], ade, 0.0), axis=1),
@@ -433,7 +438,7 @@ def calibration_counts(modes: np.ndarray, probabilities: np.ndarray, truth: np.n
     weights = normalize_probabilities(probabilities)
     _, fde = displacement_errors(modes, truth, valid)
     has_valid = np.asarray(valid, dtype=bool).any(axis=1)
-    best = np.argmin(np.where(np.isfinite(fde), fde, np.inf), axis=1)
+    best = closest_by_fde(fde)
     hits = np.zeros(weights.shape)
     np.put_along_axis(hits, best[:, None], 1.0, axis=1)
     index = np.minimum((weights * bins).astype(np.int64), bins - 1)

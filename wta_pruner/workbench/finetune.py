@@ -8,8 +8,9 @@ the mode logits (:meth:`WtaForecaster.add_em_head`), trained with the soft
 cross-entropy against the E-step responsibilities w_k of the model's own Gaussians on
 the training windows (temperature dividing the log-likelihood, as in
 :mod:`wta_pruner.workbench.em`). Which temperature, if any, is kept is chosen as for
-the message-only head: by the served methods' brier-minFDE_M on the validation
-windows, never worse than no head (:func:`wta_pruner.workbench.em_fit.pick_admissible`).
+the message-only head: under the same objective on the validation windows, by default
+the best brier-minFDE_M of those not worse than no head in brier-minFDE_M, minFDE_M and
+the top-M NLL for any served method (:func:`wta_pruner.workbench.em_fit.pick_admissible`).
 
 Unlike the node's head this one sees the forecaster's internal features, which a
 ForecastArray does not carry: the comparison says what the message-only restriction
@@ -21,9 +22,10 @@ import copy
 import numpy as np
 import torch
 
-from wta_pruner.pruner.em_head import soft_cross_entropy
+from wta_pruner.pruner.em_head import GUARDED, soft_cross_entropy
 from wta_pruner.workbench.em import posterior
-from wta_pruner.workbench.em_fit import HeadData, pick_admissible, selection_scores
+from wta_pruner.workbench.em_fit import (candidate_row, DEFAULT_TOLERANCE, HeadData,
+                                         pick_admissible)
 from wta_pruner.workbench.forecaster import gaussian_nll, predict, prepare, WtaForecaster
 from wta_pruner.workbench.reproducible import deterministic_training
 
@@ -81,10 +83,12 @@ def finetune_em(model: WtaForecaster, train_windows, temperature: float = 1.0,
 def finetune_for_selection(model: WtaForecaster, train_windows, val_windows, methods,
                            num_modes: int = 5, nms_distance: float = 1.0,
                            temperatures=DEFAULT_TEMPERATURES, hidden: int = 64,
-                           epochs: int = 10, seed: int = 0) -> tuple:
+                           epochs: int = 10, seed: int = 0, objective: str = GUARDED,
+                           tolerance: float = DEFAULT_TOLERANCE) -> tuple:
     """
     Finetune at every temperature, keep what serves ``methods`` best on validation.
 
+    Chosen under ``objective`` (:func:`~wta_pruner.workbench.em_fit.pick_admissible`).
     Returns (model, record): the model (the input one when no finetune helped every
     method) and what was chosen, with every candidate's validation scores.
     """
@@ -94,11 +98,11 @@ def finetune_for_selection(model: WtaForecaster, train_windows, val_windows, met
         candidates.append((f'temperature {temperature:g}',
                            finetune_em(model, train_windows, temperature, hidden, epochs,
                                        seed=seed)))
-    table = [{'name': name, 'brier_min_fde': selection_scores(
-        val, predict(tuned, val_windows[0])[2], methods, num_modes, nms_distance)}
-        for name, tuned in candidates]
-    chosen = pick_admissible(table, methods)
-    record = {'chosen': candidates[chosen][0], 'candidates': table,
+    table = [candidate_row(name, val, predict(tuned, val_windows[0])[2], methods, num_modes,
+                           nms_distance) for name, tuned in candidates]
+    chosen = pick_admissible(table, methods, objective, tolerance)
+    record = {'chosen': candidates[chosen][0], 'candidates': table, 'objective': objective,
+              'tolerance': float(tolerance) if objective == GUARDED else 0.0,
               'validated_for': {'methods': list(methods), 'num_modes': int(num_modes),
                                 'nms_distance_m': float(nms_distance)},
               'temperatures': [float(t) for t in temperatures], 'em_hidden': int(hidden),

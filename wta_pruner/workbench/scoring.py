@@ -16,10 +16,12 @@ Choices made here:
 - Merge seeding ``nms`` seeds merging with the NMS picks at the NMS threshold (as the
   merge method does); ``greedy`` with the top-M modes (NMS at 0 m).
 - EM rows cover the agents the head could rescore; a head that does not fit a batch's
-  K or T leaves those agents out of the EM rows and the count is reported.
+  K or T leaves those agents out of the EM rows and the count is reported. Their kept
+  modes' probabilities are calibrated as the node calibrates them (the head's
+  temperature for the method, :func:`~wta_pruner.pruner.em_head.calibrate_kept`).
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Iterable, Optional
 
 import numpy as np
@@ -203,6 +205,10 @@ def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
                 kept = select(positions, these, covariances, method=method.name,
                               num_modes=num_modes, nms_distance=distance,
                               merge_max_iterations=merge_max_iterations)
+                if suffix:  # as the node publishes them: after the head's calibration
+                    from wta_pruner.pruner.em_head import calibrate_kept
+                    kept = replace(kept, probabilities=calibrate_kept(
+                        head.config, method.name, kept.probabilities))
                 metrics = _metrics(kept, truth, valid, context)
                 rows[label + suffix].add(metrics, groups,
                                          rescored_flags if not suffix else None)
@@ -282,6 +288,7 @@ def summarise(collected: Collected, num_resamples: int = 1000, seed: int = 0,
         ece, low, high = ece_ci(counts, groups, num_resamples, seed, level)
         rows[-1]['ece'] = {'mean': ece, 'low': low, 'high': high}
         rows[-1]['reliability'] = reliability(counts)
+    add_changes(rows)
     settings = dict(collected.settings)
     settings.update({'bootstrap_resamples': int(num_resamples), 'bootstrap_seed': int(seed),
                      'ci_level': float(level), 'ci_unit': 'track'})
@@ -298,6 +305,34 @@ def summarise(collected: Collected, num_resamples: int = 1000, seed: int = 0,
                        + ', '.join(f'{a} ~ {b}' for a, b in pairs))
     return {'settings': settings, 'counts': dict(collected.counts),
             'notices': list(collected.notices), 'caveats': caveats, 'rows': rows}
+
+
+# What a +EM row's ``change`` covers: every column of the table, and the median NLL.
+CHANGE_KEYS = COLUMN_KEYS + ('ece', 'nll_median')
+
+
+def add_changes(rows: list) -> None:
+    """
+    Give each +EM row a ``change`` against the row of its method without the head.
+
+    {key: {'absolute': after - before, 'relative': (after - before) / |before| or None
+    when before is 0 or not finite}} for every key of :data:`CHANGE_KEYS`.
+    """
+    by_name = {row['method']: row for row in rows}
+    for row in rows:
+        base = by_name.get(row['method'][:-len(EM_SUFFIX)]) if row['method'].endswith(
+            EM_SUFFIX) else None
+        if base is None:
+            continue
+        change = {}
+        for key in CHANGE_KEYS:
+            before, after = (r[key]['mean'] if isinstance(r[key], dict) else r[key]
+                             for r in (base, row))
+            difference = after - before
+            relative = (difference / abs(before) if np.isfinite(before) and before != 0
+                        else None)
+            change[key] = {'absolute': difference, 'relative': relative}
+        row['change'] = change
 
 
 def overlapping_rows(rows: list, key: str) -> list:

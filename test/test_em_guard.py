@@ -1,0 +1,302 @@
+"""The head's choice guards the kept set; the kept set's probabilities are calibrated."""
+
+import numpy as np
+import pytest
+
+from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
+                                       save_head)
+from wta_pruner.pruner.pipeline import AgentBatch, prune, PruningConfig
+from wta_pruner.pruner.weights import temperature_scaled
+from wta_pruner.ros.log_data import logs_with_truth
+from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench.em_fit import (candidate_row, fit_head, fit_temperature,
+                                         GUARDED_METRICS, head_data, passes_guard,
+                                         pick_admissible, split_by_track)
+from wta_pruner.workbench.evaluation import calibration_counts, expected_calibration_error
+from wta_pruner.workbench.simulation import SimulationConfig
+from wta_pruner.workbench.synthetic import synthetic_forecasts
+
+SIM = SimulationConfig(seed=1, duration_s=40.0)
+METHODS = ['greedy', 'nms']
+
+
+def row(name, **figures):
+    """Build a candidate row: figures as metric=(greedy, nms), or metric=value for NMS alone."""
+    out = {'name': name}
+    for metric, values in figures.items():
+        values = values if isinstance(values, tuple) else (values,)
+        out[metric] = dict(zip(METHODS if len(values) == 2 else ['nms'], values))
+    return out
+
+
+def test_the_guard_refuses_a_head_that_trades_the_set_for_its_score():
+    table = [row('identity', brier_min_fde=1.0, min_fde=0.50, nll=40.0),
+             row('sharp', brier_min_fde=0.85, min_fde=0.60, nll=30.0),  # the set worse
+             row('small', brier_min_fde=0.98, min_fde=0.502, nll=40.1),  # within 0.5 %
+             row('nll worse', brier_min_fde=0.90, min_fde=0.49, nll=40.3)]  # NLL beyond
+    assert pick_admissible(table, ['nms']) == 2
+    assert pick_admissible(table, ['nms'], 'guarded', tolerance=0.0) == 0
+    # One figure alone, never worse than no head in it: brier alone is the old choice.
+    assert pick_admissible(table, ['nms'], 'brier_min_fde') == 1
+    assert pick_admissible(table, ['nms'], 'min_fde') == 3
+    assert pick_admissible(table, ['nms'], 'nll') == 1
+    with pytest.raises(ValueError, match='objective'):
+        pick_admissible(table, ['nms'], 'miss_rate')
+    # Not better than no head in brier-minFDE: no head stays (ties go to it).
+    assert pick_admissible([table[0], row('same', brier_min_fde=1.0, min_fde=0.5,
+                                          nll=40.0)], ['nms']) == 0
+    # Every served method must pass: better for NMS, its set worse for greedy.
+    two = [row('identity', brier_min_fde=(1.2, 1.0), min_fde=(0.6, 0.5), nll=(90.0, 40.0)),
+           row('for nms', brier_min_fde=(1.1, 0.8), min_fde=(0.65, 0.5), nll=(80.0, 35.0)),
+           row('for both', brier_min_fde=(1.15, 0.95), min_fde=(0.6, 0.5), nll=(85.0, 39.0))]
+    assert pick_admissible(two, METHODS) == 2
+    assert pick_admissible(two, ['nms']) == 1
+
+
+def test_the_nll_tolerance_is_relative_to_at_least_one_nat():
+    base = {'brier_min_fde': 1.0, 'min_fde': 0.5, 'nll': -4.0}
+    assert passes_guard(dict(base, nll=-3.99), base)  # 0.01 worse, slack 0.02
+    assert not passes_guard(dict(base, nll=-3.9), base)
+    near_zero = dict(base, nll=0.1)
+    assert passes_guard(dict(near_zero, nll=0.104), near_zero)  # slack 0.005 nats
+    assert not passes_guard(dict(near_zero, nll=0.11), near_zero)
+    assert not passes_guard(dict(base, min_fde=0.5026), base)
+    assert passes_guard(dict(base, min_fde=0.5024), base)
+
+
+@pytest.fixture(scope='module')
+def data(tmp_path_factory):
+    log = str(tmp_path_factory.mktemp('guard') / 'sim.mcap')
+    write_simulated_log(log, SIM)
+    all_data, _ = head_data(logs_with_truth([log]))
+    train, val = split_by_track(all_data, 0.3, seed=0)
+    return train, val, log
+
+
+def fit(data, **options):
+    train, val, _ = data
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    return fit_head(train, val, config, temperatures=(1.0, 30.0), epochs=4, methods=METHODS,
+                    selection_modes=5, nms_distance=2.5, progress=None,
+                    targets=('posterior', 'clustered'), **options)
+
+
+@pytest.fixture(scope='module')
+def guarded(data):
+    return fit(data)
+
+
+def test_the_default_choice_passes_the_guard_and_is_the_best_that_does(data, guarded):
+    _, val, _ = data
+    head, report = guarded
+    training = head.config.training
+    assert training['objective'] == 'guarded' and training['tolerance'] == 0.005
+    table = training['candidates']
+    assert [r['name'] for r in table][0] == 'identity' and len(table) == 5
+    baseline = {m: {k: table[0][k][m] for k in GUARDED_METRICS} for m in METHODS}
+    chosen = next(r for r in table if r['name'] == report.chosen)
+    # The head's figures, scored again from its saved weights, are the ones it was chosen by.
+    again = candidate_row('again', val, val.rescored(head), METHODS, 5, 2.5)
+    for metric in GUARDED_METRICS:
+        for m in METHODS:
+            assert again[metric][m] == pytest.approx(chosen[metric][m], rel=1e-6)
+    for m in METHODS:
+        assert passes_guard({k: again[k][m] for k in GUARDED_METRICS}, baseline[m])
+    # No candidate that passes has a lower mean brier-minFDE.
+    for candidate in table:
+        if all(passes_guard({k: candidate[k][m] for k in GUARDED_METRICS}, baseline[m])
+               for m in METHODS):
+            assert np.mean([candidate['brier_min_fde'][m] for m in METHODS]) >= np.mean(
+                [chosen['brier_min_fde'][m] for m in METHODS])
+    # On these scenes the clustered heads buy brier-minFDE with a worse set for a method;
+    # the guard must have refused at least one candidate brier alone would keep.
+    refused = [c['name'] for c in table[1:] if not all(
+        passes_guard({k: c[k][m] for k in GUARDED_METRICS}, baseline[m]) for m in METHODS)]
+    assert refused
+
+
+def test_brier_alone_reproduces_the_choice_before_the_guard(data, guarded):
+    head, report = fit(data, objective='brier_min_fde', calibrate=False)
+    table = head.config.training['candidates']
+    # Training is reproducible: the same candidates as the guarded fit, chosen otherwise.
+    assert [r['name'] for r in table] == [r['name'] for r in guarded[0].config.training[
+        'candidates']]
+    for mine, theirs in zip(table, guarded[0].config.training['candidates']):
+        assert mine['brier_min_fde'] == theirs['brier_min_fde']
+    # The rule before the guard: not worse in brier for any method, best mean brier.
+    base = table[0]['brier_min_fde']
+    best = 0
+    for index, candidate in enumerate(table[1:], start=1):
+        scores = candidate['brier_min_fde']
+        if all(scores[m] <= base[m] for m in METHODS) and np.mean(
+                [scores[m] for m in METHODS]) < np.mean(
+                    [table[best]['brier_min_fde'][m] for m in METHODS]):
+            best = index
+    assert report.chosen == table[best]['name']
+    assert head.config.training['objective'] == 'brier_min_fde'
+    assert head.config.calibration == {}
+
+
+def test_head_json_records_objective_figures_and_calibration(data, guarded, tmp_path):
+    head, report = guarded
+    save_head(head, str(tmp_path / 'head'))
+    loaded = load_head(str(tmp_path / 'head'))
+    assert loaded.config.calibration == head.config.calibration
+    training = loaded.config.training
+    assert training['objective'] == 'guarded' and training['chosen'] == report.chosen
+    for m in METHODS:
+        figures = training['validation'][m]
+        for metric in GUARDED_METRICS + ('ece',):
+            for when in ('before', 'head', 'after'):
+                assert np.isfinite(figures[f'{metric}_{when}'])
+        assert figures['temperature'] == head.config.calibration.get(m, 1.0)
+        # Calibration never moves a kept mode: the set's minFDE is the head's.
+        assert figures['min_fde_after'] == figures['min_fde_head']
+        if m in head.config.calibration:
+            assert figures['ece_after'] < figures['ece_head']
+        else:
+            assert figures['ece_after'] == figures['ece_head']
+    for bad in ({'objective': 'best'}, {'tolerance': -0.1},
+                {'validation': {'nms': {'nll_after': float('nan')}}},
+                {'validation': {'nms': 0.5}}):
+        with pytest.raises(ValueError, match='training'):
+            HeadConfig(training=bad)
+    for calibration in ({'nms': 0.0}, {'nms': float('inf')}, {'top5': 2.0}, {'nms': 'warm'},
+                        ['nms']):
+        with pytest.raises(ValueError, match='calibration'):
+            HeadConfig(calibration=calibration)
+    # Tampered in the file (the hash covers the weights only): refused on load.
+    import json
+    path = tmp_path / 'head' / 'head.json'
+    record = json.loads(path.read_text())
+    record['config']['calibration'] = {'nms': -1.0}
+    path.write_text(json.dumps(record))
+    with pytest.raises(HeadError, match='calibration'):
+        load_head(str(tmp_path / 'head'))
+
+
+def test_temperature_scaling_keeps_the_order_and_the_zeros():
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        probabilities = rng.dirichlet(np.full(6, 0.5), 30)
+        probabilities[rng.random(probabilities.shape) < 0.2] = 0.0
+        probabilities[0] = 0.0  # all zero: uniform
+        temperature = float(np.exp(rng.uniform(-2, 2)))
+        scaled = temperature_scaled(probabilities, temperature)
+        np.testing.assert_allclose(scaled.sum(axis=1), 1.0)
+        np.testing.assert_allclose(scaled[0], 1.0 / 6)
+        assert (scaled[1:][probabilities[1:] == 0] == 0).all()
+        order = np.argsort(-probabilities[1:], axis=1, kind='stable')
+        np.testing.assert_array_equal(np.argsort(-scaled[1:], axis=1, kind='stable'), order)
+    np.testing.assert_allclose(temperature_scaled(probabilities[1:], 1.0),
+                               probabilities[1:] / probabilities[1:].sum(axis=1, keepdims=True))
+
+
+def known_outcomes(rng, count=4000, modes=5, power=3.0):
+    """Kept sets whose true chances q are known; reported q^power renormalised."""
+    true = rng.dirichlet(np.ones(modes), count)
+    outcome = np.minimum((rng.random((count, 1)) > np.cumsum(true, axis=1)).sum(axis=1),
+                         modes - 1)
+    reported = temperature_scaled(true, 1.0 / power)
+    positions = np.zeros((count, modes, 1, 2))
+    positions[:, :, 0, 0] = 10.0 * np.arange(modes)  # mode m ends at x = 10 m
+    truth = np.zeros((count, 1, 2))
+    truth[:, 0, 0] = 10.0 * outcome  # the outcome's mode is the closest
+    return reported, outcome, positions, truth, np.ones((count, 1), bool)
+
+
+@pytest.mark.parametrize('power', [3.0, 0.4])
+def test_temperature_scaling_lowers_the_ece_of_miscalibrated_kept_sets(power):
+    reported, outcome, positions, truth, valid = known_outcomes(np.random.default_rng(2),
+                                                                power=power)
+    temperature = fit_temperature(reported, outcome)
+    assert temperature == pytest.approx(power, rel=0.2)  # undoes the distortion
+    before = expected_calibration_error(calibration_counts(positions, reported, truth, valid))
+    after = expected_calibration_error(calibration_counts(
+        positions, temperature_scaled(reported, temperature), truth, valid))
+    assert before > 0.05 and after < 0.5 * before
+    # Calibrated weights need no temperature.
+    calibrated = temperature_scaled(reported, power)
+    assert fit_temperature(calibrated, outcome) == pytest.approx(1.0, rel=0.15)
+
+
+def calibration_batch(num_agents=6, num_modes=16, num_steps=6):
+    positions, probabilities, covariances, current, headings = synthetic_forecasts(
+        np.random.default_rng(3), num_agents, num_modes=num_modes, num_steps=num_steps)
+    poses = np.column_stack([current, np.zeros((num_agents, 3)), np.sin(headings / 2),
+                             np.cos(headings / 2)])
+    modes = [num_modes] * (num_agents - 2) + [8, 8]  # the last two do not fit the head
+    return AgentBatch(
+        agent_ids=[f'a{i}' for i in range(num_agents)], num_modes=modes,
+        num_steps=[num_steps] * num_agents, step_s=np.full(num_agents, 0.1), poses=poses,
+        positions=[p[:k].ravel() for p, k in zip(positions, modes)],
+        covariances=[c[:k].ravel() for c, k in zip(covariances, modes)],
+        probabilities=[p[:k] for p, k in zip(probabilities, modes)])
+
+
+def test_the_pipeline_calibrates_after_selection_and_keeps_the_set():
+    batch = calibration_batch()
+    plain = ProbabilityHead(HeadConfig(num_modes=16, num_steps=6, step_s=0.1))
+    calibrated = ProbabilityHead(HeadConfig(num_modes=16, num_steps=6, step_s=0.1,
+                                            calibration={'nms': 2.5, 'greedy': 0.5}))
+    for method, temperature in (('nms', 2.5), ('greedy', 0.5), ('merge', None)):
+        config = PruningConfig(selection=method, num_modes=4, nms_distance_m=1.0)
+        before, after = prune(batch, config, plain), prune(batch, config, calibrated)
+        assert after.selection == before.selection and after.errors == []
+        for index in range(len(batch)):
+            (paths, weights, covariances, sources), (paths_c, weights_c, covariances_c,
+                                                     sources_c) = (before.kept[index],
+                                                                   after.kept[index])
+            np.testing.assert_array_equal(paths_c, paths)
+            np.testing.assert_array_equal(covariances_c, covariances)
+            if sources is not None:
+                np.testing.assert_array_equal(sources_c, sources)
+            if temperature is None or index >= 4:  # no temperature, or not rescored
+                np.testing.assert_array_equal(weights_c, weights)
+            else:
+                np.testing.assert_allclose(weights_c, temperature_scaled(weights, temperature),
+                                           rtol=1e-9)
+                assert (np.diff(weights_c) <= 0).all()
+    # The floor applies to the calibrated probabilities: softened, more modes stay.
+    config = PruningConfig(selection='nms', num_modes=4, nms_distance_m=1.0,
+                           min_probability=0.2)
+    floored = prune(batch, config, calibrated)
+    full = prune(batch, PruningConfig(selection='nms', num_modes=4, nms_distance_m=1.0),
+                 calibrated)
+    for index in range(4):
+        weights = full.kept[index][1]
+        expected = max(int((weights >= 0.2).sum()), 1)
+        assert len(floored.kept[index][1]) == expected
+        np.testing.assert_array_equal(floored.kept[index][0], full.kept[index][0][:expected])
+
+
+def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tmp_path):
+    from wta_pruner.cli.evaluate import evaluate_logs, format_evaluation
+    _, _, log = data
+    save_head(ProbabilityHead(HeadConfig(num_modes=64, num_steps=SIM.num_steps,
+                                         step_s=SIM.forecast_step_s,
+                                         calibration={'nms': 3.0})), str(tmp_path / 'head'))
+    result = evaluate_logs([log], head=str(tmp_path / 'head'), num_modes=5, nms_distance=2.5,
+                           num_resamples=50, methods=['greedy', 'nms'])
+    rows = {r['method']: r for r in result['rows']}
+    nms, em = rows['NMS'], rows['NMS+EM']
+    # The kept set is the same; its probabilities are softened, so the ECE moves.
+    for key in ('min_ade', 'min_fde', 'miss'):
+        assert em[key]['mean'] == pytest.approx(nms[key]['mean'], rel=1e-9)
+        assert em['change'][key]['absolute'] == pytest.approx(0.0, abs=1e-9)
+    assert em['ece']['mean'] != pytest.approx(nms['ece']['mean'], abs=1e-4)
+    for key in ('brier_min_fde', 'nll', 'ece'):
+        assert em['change'][key]['absolute'] == pytest.approx(
+            em[key]['mean'] - nms[key]['mean'])
+    assert em['change']['brier_min_fde']['relative'] == pytest.approx(
+        (em['brier_min_fde']['mean'] - nms['brier_min_fde']['mean'])
+        / nms['brier_min_fde']['mean'])
+    # Without a temperature for greedy, its +EM row is its row.
+    assert rows['greedy+EM']['ece']['mean'] == pytest.approx(rows['greedy']['ece']['mean'])
+    assert 'change' not in nms
+    text = format_evaluation(result)
+    line = next(t for t in text.splitlines() if t.startswith('NMS+EM'))
+    change = em['change']['brier_min_fde']['relative']
+    assert f'{em["brier_min_fde"]["mean"]:.3f} [' in line and f'{100 * change:+.1f}%' in line
+    assert '+0.0%' in line  # minADE and minFDE unchanged
+    assert f'{em["change"]["ece"]["absolute"]:+.3f}' in line
