@@ -300,3 +300,36 @@ def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tm
     assert f'{em["brier_min_fde"]["mean"]:.3f} [' in line and f'{100 * change:+.1f}%' in line
     assert '+0.0%' in line  # minADE and minFDE unchanged
     assert f'{em["change"]["ece"]["absolute"]:+.3f}' in line
+
+
+def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
+    # The demo generator's weights are WTA-like: each behaviour's prior shared by its
+    # modes with noise, so greedy keeps duplicates and NMS noisy representatives. A head
+    # fitted on other seeds' scenes, chosen by the default guard, must make both keep
+    # better modes of the demo's own log: the paper's effect, trajectories unchanged.
+    from wta_pruner.pruner.methods import select
+    for seed, duration in ((0, 20.0), (1, 60.0), (2, 60.0)):
+        write_simulated_log(str(tmp_path / f'{seed}.mcap'),
+                            SimulationConfig(seed=seed, duration_s=duration))
+    demo, _ = head_data(logs_with_truth([str(tmp_path / '0.mcap')]))
+    held_out, _ = head_data(logs_with_truth([str(tmp_path / '1.mcap'),
+                                             str(tmp_path / '2.mcap')]))
+    train, val = split_by_track(held_out, 0.2, seed=0)
+    head, report = fit_head(train, val, HeadConfig(num_modes=64, num_steps=25, step_s=0.2),
+                            temperatures=(3.0,), targets=('clustered',), epochs=25,
+                            patience=10, methods=METHODS, selection_modes=6, nms_distance=2.5,
+                            progress=None)
+    assert report.chosen != 'identity'
+    rescored = demo.rescored(head)
+    for method, gain in (('greedy', 0.10), ('nms', 0.05)):
+        before, after = (select(demo.positions, weights, demo.covariances, method=method,
+                                num_modes=6, nms_distance=2.5)
+                         for weights in (demo.probabilities, rescored))
+        fde = [candidate_row('', demo, weights, [method], 6, 2.5)['min_fde'][method]
+               for weights in (demo.probabilities, rescored)]
+        assert fde[1] < (1.0 - gain) * fde[0], (method, fde)
+        # The kept modes are input modes, as they were: only which ones changed.
+        for kept in (before, after):
+            np.testing.assert_array_equal(kept.positions, np.take_along_axis(
+                demo.positions, kept.source_indices[:, :, None, None], axis=1))
+        assert not np.array_equal(after.source_indices, before.source_indices)

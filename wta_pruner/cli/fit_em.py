@@ -164,3 +164,71 @@ def _tolerance(text: str) -> float:
     if not (value >= 0 and value < float('inf')):
         raise argparse.ArgumentTypeError(f'must be a finite number >= 0, got {text}')
     return value
+
+
+def run_em_diagnose(args, out=sys.stdout) -> dict:
+    """Run ``em-diagnose``: what limits the head, on held-out logs, scored on test logs."""
+    from wta_pruner.cli.evaluate import json_ready
+    from wta_pruner.ros.log_data import logs_with_truth
+    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.workbench.em_diagnosis import diagnose
+    from wta_pruner.workbench.em_fit import head_data
+    try:
+        data, _ = head_data(logs_with_truth(args.logs))
+        test, _ = head_data(logs_with_truth(args.test))
+    except ValueError:
+        raise LogError('no forecasts with ground truth in the logs') from None
+    diagnosis = diagnose(data, test, args.modes, args.nms_distance, args.methods,
+                         args.experiments, args.checkpoints, args.seed, progress=sys.stderr)
+    print(format_diagnosis(diagnosis), file=out)
+    result = {'settings': diagnosis.settings, 'rows': diagnosis.rows}
+    if args.json:
+        import json
+        with open(args.json, 'w', encoding='utf-8') as stream:
+            json.dump(json_ready(result), stream, indent=2)
+    return result
+
+
+def format_diagnosis(diagnosis) -> str:
+    """Lay out a diagnosis: test figures per method, and whether the guard passes a head."""
+    from wta_pruner.cli.tables import format_table
+    from wta_pruner.workbench.em_diagnosis import DIAGNOSIS_COLUMNS
+    methods = diagnosis.settings['methods']
+    header = ['row'] + [f'{m} {title}' for m in methods for _, title, _ in DIAGNOSIS_COLUMNS]
+    header += [f'{m} guard' for m in methods]
+    lines = []
+    for name, row in diagnosis.rows.items():
+        cells = [name] + [f'{row["test"][m][key]:{spec}}' for m in methods
+                          for key, _, spec in DIAGNOSIS_COLUMNS]
+        cells += [('-' if row['passes'] is None else 'pass' if row['passes'][m] else 'fail')
+                  for m in methods]
+        lines.append(cells)
+    settings = diagnosis.settings
+    return '\n'.join([
+        format_table(header, lines),
+        f'test figures of the kept {settings["num_modes"]} modes (NMS '
+        f'{settings["nms_distance_m"]:g} m): brier-minFDE, minFDE (m), top-M NLL (nats), ECE; '
+        f'guard: whether the default guard passes the head on validation; heads trained on '
+        f'{settings["train_forecasts"]} forecasts, validated on {settings["val_forecasts"]}, '
+        f'tested on {settings["test_forecasts"]}, no early stopping, @epochs'])
+
+
+def add_em_diagnose_command(sub) -> None:
+    """Register ``em-diagnose`` on the ``wta_pruner`` parser."""
+    from wta_pruner.workbench.em_diagnosis import CHECKPOINTS, EXPERIMENTS
+    parser = sub.add_parser('em-diagnose', help='what limits the EM head: heads of each '
+                            'target, size, amount of data and input weights, and the oracle')
+    parser.add_argument('logs', nargs='+', help='held-out forecast logs with ground truth '
+                        '(as for fit-em)')
+    parser.add_argument('--test', nargs='+', required=True, help='logs to score on')
+    parser.add_argument('--methods', nargs='+', choices=registry.names(),
+                        default=list(DEFAULT_METHODS))
+    parser.add_argument('--modes', type=int, default=5)
+    parser.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    parser.add_argument('--experiments', nargs='+', choices=EXPERIMENTS,
+                        default=list(EXPERIMENTS))
+    parser.add_argument('--checkpoints', type=int, nargs='+', default=list(CHECKPOINTS),
+                        help='epochs at which each head is scored')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--json', help='also write the rows here')
+    parser.set_defaults(func=run_em_diagnose)

@@ -400,6 +400,9 @@ def em_experiment(args, parts: dict, scene_dir: str, logs: dict, seed: int, out)
         em_rows += [row for row in with_head['rows']
                     if row['method'].endswith(scoring.EM_SUFFIX)]
         result['chosen'][method] = head.config.training.get('chosen')
+        # What the fit saw on validation (no head, the head, as served) and its calibration.
+        result.setdefault('validation', {})[method] = head.config.training.get(
+            'validation', {}).get(method)
     direct = [row for row in result['rows'] if row['method'].startswith('direct')]
     result['rows'] = [row for row in result['rows'] if row not in direct] + em_rows + direct
     if args.finetune:

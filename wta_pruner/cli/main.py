@@ -149,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
     from wta_pruner.bench.command import add_bench_command
     from wta_pruner.cli.evaluate import add_evaluate_command
-    from wta_pruner.cli.fit_em import add_fit_em_command
+    from wta_pruner.cli.fit_em import add_em_diagnose_command, add_fit_em_command
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.ros.log_data import DEFAULT_TRACK_TOPIC
     from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC
@@ -202,6 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_forecasting_commands(sub)
     add_fit_em_command(sub)
+    add_em_diagnose_command(sub)
     add_evaluate_command(sub)
     add_bench_command(sub)
     return parser

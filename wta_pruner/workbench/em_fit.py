@@ -165,15 +165,25 @@ class FitReport:
     chosen: str = ''  # the chosen candidate's name: 'identity', 'temperature T', ...
 
 
-def _train_one(config, features, log_p, targets, val_features, val_log_p, score,
-               epochs, batch_size, learning_rate, patience, seed):
+def train_head(config, features, log_p, targets, val_features, val_log_p, score,
+               epochs, batch_size, learning_rate, patience, seed, on_epoch=None):
+    """
+    Train one head on (features, log_p) towards ``targets``; return (head, score, epochs).
+
+    Each epoch the validation ``score`` of the new log-weights (lower is better) is
+    measured; training stops ``patience`` epochs after the best, and the best epoch's
+    weights (epoch 0: the identity) are kept. ``on_epoch(epoch, head)``, when given, is
+    called after every epoch (the head as trained so far, for checkpoints).
+    Reproducible for a seed (:func:`~.reproducible.deterministic_training`).
+    """
     with deterministic_training(seed):
         return _train_one_seeded(config, features, log_p, targets, val_features, val_log_p,
-                                 score, epochs, batch_size, learning_rate, patience, seed)
+                                 score, epochs, batch_size, learning_rate, patience, seed,
+                                 on_epoch)
 
 
 def _train_one_seeded(config, features, log_p, targets, val_features, val_log_p, score,
-                      epochs, batch_size, learning_rate, patience, seed):
+                      epochs, batch_size, learning_rate, patience, seed, on_epoch=None):
     rng = np.random.default_rng(seed)
     head = ProbabilityHead(config)
     optimiser = torch.optim.Adam(head.parameters(), lr=learning_rate)
@@ -187,6 +197,8 @@ def _train_one_seeded(config, features, log_p, targets, val_features, val_log_p,
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
+        if on_epoch is not None:
+            on_epoch(epoch, head)
         with torch.no_grad():
             new_log_p = torch.log_softmax(head(val_features, val_log_p), dim=1).numpy()
         val_nll = score(new_log_p)
@@ -386,6 +398,13 @@ def parse_feature_set(text: str) -> tuple:
     return tuple(g for g in GROUPS if g in groups)
 
 
+def measured_config(train: HeadData, config: HeadConfig) -> HeadConfig:
+    """Return ``config`` with the position scale (RMS local final point) and hash of ``train``."""
+    finals = train.positions[:, :, -1, :] - train.current[:, None, :]
+    return replace(config, position_scale=float(max(np.sqrt(np.mean(finals ** 2)), 1e-2)),
+                   data_hash=train.digest())
+
+
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              temperatures=DEFAULT_TEMPERATURES, epochs: int = 30, batch_size: int = 256,
              learning_rate: float = 1e-2, patience: int = 5, seed: int = 0,
@@ -433,9 +452,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     started = time.monotonic()
     if len(train) == 0 or len(val) == 0:
         raise ValueError('need forecasts with ground truth in both train and validation')
-    finals = train.positions[:, :, -1, :] - train.current[:, None, :]
-    config = replace(config, position_scale=float(max(np.sqrt(np.mean(finals ** 2)), 1e-2)),
-                     data_hash=train.digest())
+    config = measured_config(train, config)
     feature_sets = [config.feature_groups] if not feature_sets else [
         tuple(g for g in GROUPS if g in groups) for groups in feature_sets]
     hidden_sizes = [config.hidden] if not hidden_sizes else list(hidden_sizes)
@@ -481,7 +498,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
             for (target, temperature), wanted in wanted_by.items():
                 variant = replace(config, temperature=temperature, feature_groups=groups,
                                   hidden=int(hidden))
-                head, _, ran = _train_one(
+                head, _, ran = train_head(
                     variant, features, log_p, torch.from_numpy(wanted.astype(np.float32)),
                     val_features, val_log_p, stopping[target], epochs, batch_size,
                     learning_rate, patience, seed)
