@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from wta_pruner.pruner.em_head import (HeadConfig, HeadError, load_head, ProbabilityHead,
-                                       save_head)
+from wta_pruner.pruner.em_head import EmHead, HeadConfig, HeadError, load_head, save_head
 from wta_pruner.pruner.pipeline import AgentBatch, prune, PruningConfig
 from wta_pruner.pruner.weights import temperature_scaled
 from wta_pruner.ros.log_data import logs_with_truth
@@ -236,8 +235,8 @@ def calibration_batch(num_agents=6, num_modes=16, num_steps=6):
 
 def test_the_pipeline_calibrates_after_selection_and_keeps_the_set():
     batch = calibration_batch()
-    plain = ProbabilityHead(HeadConfig(num_modes=16, num_steps=6, step_s=0.1))
-    calibrated = ProbabilityHead(HeadConfig(num_modes=16, num_steps=6, step_s=0.1,
+    plain = EmHead.identity(HeadConfig(num_modes=16, num_steps=6, step_s=0.1))
+    calibrated = EmHead.identity(HeadConfig(num_modes=16, num_steps=6, step_s=0.1,
                                             calibration={'nms': 2.5, 'greedy': 0.5}))
     for method, temperature in (('nms', 2.5), ('greedy', 0.5), ('merge', None)):
         config = PruningConfig(selection=method, num_modes=4, nms_distance_m=1.0)
@@ -273,7 +272,7 @@ def test_the_pipeline_calibrates_after_selection_and_keeps_the_set():
 def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tmp_path):
     from wta_pruner.cli.evaluate import evaluate_logs, format_evaluation
     _, _, log = data
-    save_head(ProbabilityHead(HeadConfig(num_modes=64, num_steps=SIM.num_steps,
+    save_head(EmHead.identity(HeadConfig(num_modes=64, num_steps=SIM.num_steps,
                                          step_s=SIM.forecast_step_s,
                                          calibration={'nms': 3.0})), str(tmp_path / 'head'))
     result = evaluate_logs([log], head=str(tmp_path / 'head'), num_modes=5, nms_distance=2.5,

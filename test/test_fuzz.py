@@ -18,10 +18,11 @@ from test_robustness import assert_planner_ready, CapturedNode
 import torch
 
 from wta_pruner.cli.main import main
-from wta_pruner.pruner.em_head import HeadConfig, ProbabilityHead, save_head
+from wta_pruner.pruner.em_head import HeadConfig, save_head
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
 from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.workbench.head_model import ProbabilityHead
 from wta_pruner.workbench.simulation import SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
@@ -36,7 +37,7 @@ def head_folder(tmp_path_factory):
     for parameter in head.parameters():
         torch.nn.init.normal_(parameter, std=0.5)
     folder = str(tmp_path_factory.mktemp('fuzz') / 'head')
-    save_head(head, folder)
+    save_head(head.to_head(), folder)
     return folder
 
 
@@ -99,6 +100,12 @@ def test_the_node_answers_every_legal_message_with_planner_ready_modes(ros_conte
             assert [a.agent_id for a in output.agents] == [a.agent_id for a in msg.agents]
             for sent, kept in zip(msg.agents, output.agents):
                 assert kept.num_modes == min(num_modes, sent.num_modes)
+                if selection != 'merge':  # kept input modes: their offsets, bit for bit
+                    modes = np.frombuffer(sent.offsets, np.float32).reshape(
+                        sent.num_modes, -1).view(np.uint32)
+                    for mode in np.frombuffer(kept.offsets, np.float32).reshape(
+                            kept.num_modes, -1).view(np.uint32):
+                        assert (modes == mode).all(axis=1).any()
             assert node.diagnostics()['exceptions'] == '0'
         check()
         values = node.diagnostics()
@@ -142,7 +149,7 @@ def same_message(ours, theirs) -> bool:
         if got.current_pose != ((p.x, p.y, p.z), (q.x, q.y, q.z, q.w)) and not any(
                 np.isnan([p.x, p.y, p.z, q.x, q.y, q.z, q.w])):
             return False
-        for name in ('positions', 'covariances', 'probabilities'):
+        for name in ('offsets', 'covariances', 'probabilities'):
             theirs_values = np.frombuffer(getattr(sent, name), dtype=np.float32)
             if getattr(got, name).tobytes() != theirs_values.tobytes():
                 return False

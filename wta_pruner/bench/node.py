@@ -14,18 +14,18 @@ from wta_pruner.workbench.synthetic import synthetic_forecasts
 def bare_ros_cost(data: bytes, num_modes: int = NUM_KEPT) -> None:
     """Do what any node must with a message: deserialize, arrays, output built, serialized."""
     from rclpy.serialization import deserialize_message, serialize_message
-    from wta_pruner.ros.conversions import agent_forecast, float32_values
+    from wta_pruner.ros.conversions import agent_forecast_from_offsets, float32_values
     from wta_pruner_msgs.msg import ForecastArray
     msg = deserialize_message(data, ForecastArray)
     agents = []
     for agent in msg.agents:
         shape = (agent.num_modes, agent.num_steps)
-        positions = float32_values(agent.positions).reshape(shape + (2,))
+        offsets = float32_values(agent.offsets).reshape(shape + (2,))
         covariances = float32_values(agent.covariances).reshape(shape + (3,))
         probabilities = float32_values(agent.probabilities)
-        agents.append(agent_forecast(agent.agent_id, agent.agent_type, agent.current_pose,
-                                     agent.time_step, positions[:num_modes],
-                                     probabilities[:num_modes], covariances[:num_modes]))
+        agents.append(agent_forecast_from_offsets(
+            agent.agent_id, agent.agent_type, agent.current_pose, agent.time_step,
+            offsets[:num_modes], probabilities[:num_modes], covariances[:num_modes]))
     serialize_message(ForecastArray(header=msg.header, agents=agents, selection='bare'))
 
 
@@ -120,9 +120,11 @@ def bench_worst_case(messages: int, seed: int, log) -> dict:
     import rclpy
     from rclpy.context import Context
     from rclpy.parameter import Parameter
-    from wta_pruner.ros.node import PARAMETERS, WtaPrunerNode
-    num_agents, num_modes = PARAMETERS['max_agents'][0], PARAMETERS['max_input_modes'][0]
-    num_steps = PARAMETERS['max_mode_steps'][0] // num_modes
+    from wta_pruner.ros.node import WtaPrunerNode
+    from wta_pruner.ros.parameters import defaults
+    limits = defaults()
+    num_agents, num_modes = limits['max_agents'], limits['max_input_modes']
+    num_steps = limits['max_mode_steps'] // num_modes
     data = worst_case_message(num_agents, num_modes, num_steps, seed)
     rows = []
     context = Context()

@@ -49,6 +49,14 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_parameters(args) -> int:
+    """Print the node's parameters: config/wta_pruner.yaml, or the README's table."""
+    from wta_pruner.ros import parameters
+    print(parameters.params_yaml() if args.format == 'yaml' else parameters.markdown_table(),
+          end='')
+    return 0
+
+
 def cmd_replay(args) -> int:
     """Publish a log's topics at recorded timing."""
     from rclpy.node import Node
@@ -148,6 +156,7 @@ def cmd_toy(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser of every subcommand."""
     from wta_pruner.bench.command import add_bench_command
+    from wta_pruner.cli.convert_head import add_convert_head_command
     from wta_pruner.cli.evaluate import add_evaluate_command
     from wta_pruner.cli.fit_em import add_em_diagnose_command, add_fit_em_command
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
@@ -195,6 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument('--rate', type=_positive_float, default=2.0, help='replay speed factor')
     demo.set_defaults(func=cmd_demo)
 
+    table = sub.add_parser('parameters', help="print the node's parameter table as the "
+                           'params file or as the README table')
+    table.add_argument('--format', choices=('yaml', 'markdown'), default='yaml')
+    table.set_defaults(func=cmd_parameters)
+
     toy = sub.add_parser('toy', help="the paper's minimal 2D example (Figure 3)")
     toy.add_argument('--out', default='toy.png', help='PNG to write')
     toy.add_argument('--seed', type=int, default=0)
@@ -203,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_forecasting_commands(sub)
     add_fit_em_command(sub)
     add_em_diagnose_command(sub)
+    add_convert_head_command(sub)
     add_evaluate_command(sub)
     add_bench_command(sub)
     return parser

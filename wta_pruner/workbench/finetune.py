@@ -22,11 +22,12 @@ import copy
 import numpy as np
 import torch
 
-from wta_pruner.pruner.em_head import GUARDED, soft_cross_entropy
+from wta_pruner.pruner.em_head import GUARDED
 from wta_pruner.workbench.em import posterior
 from wta_pruner.workbench.em_fit import (candidate_row, DEFAULT_TOLERANCE, HeadData,
                                          pick_admissible)
 from wta_pruner.workbench.forecaster import gaussian_nll, predict, prepare, WtaForecaster
+from wta_pruner.workbench.head_model import soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
 
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0)
