@@ -10,7 +10,7 @@ from wta_pruner.ros.log_data import logs_with_truth
 from wta_pruner.ros.simulated_log import write_simulated_log
 from wta_pruner.workbench.em_fit import (candidate_row, fit_head, fit_temperature,
                                          GUARDED_METRICS, head_data, passes_guard,
-                                         pick_admissible, split_by_track)
+                                         pick_admissible, split_by_track, worse_bounds)
 from wta_pruner.workbench.evaluation import calibration_counts, expected_calibration_error
 from wta_pruner.workbench.simulation import SimulationConfig
 from wta_pruner.workbench.synthetic import synthetic_forecasts
@@ -63,6 +63,37 @@ def test_the_nll_tolerance_is_relative_to_at_least_one_nat():
     assert passes_guard(dict(base, min_fde=0.5024), base)
 
 
+def test_the_guard_holds_a_head_to_its_bound_not_its_luck():
+    rng = np.random.default_rng(7)
+    tracks = np.repeat(np.arange(40), 25).astype(str)  # 40 tracks of 25 forecasts
+    base = {'brier_min_fde': rng.uniform(0.5, 1.5, 1000), 'min_fde': rng.uniform(0.2, 1, 1000),
+            'nll': rng.normal(20.0, 5.0, 1000)}
+    means = {k: float(v.mean()) for k, v in base.items()}
+    # Better on average, from one lucky track: mean within the slack, bound beyond it.
+    lucky = {k: v.copy() for k, v in base.items()}
+    lucky['min_fde'][tracks == '3'] -= 2.0
+    lucky['min_fde'][tracks != '3'] += 0.02
+    figures = {k: float(v.mean()) for k, v in lucky.items()}
+    assert figures['min_fde'] < means['min_fde']
+    assert passes_guard(figures, means)  # the mean alone lets it through
+    bounds = worse_bounds(lucky, base, tracks)
+    assert bounds['min_fde'] > 0.005 * means['min_fde']
+    assert not passes_guard(figures, means, bounds=bounds)
+    # Better on every track: the bound is below zero and it passes.
+    steady = {k: v - 0.01 for k, v in base.items()}
+    bounds = worse_bounds(steady, base, tracks)
+    assert all(bound < 0 for bound in bounds.values())
+    assert passes_guard({k: float(v.mean()) for k, v in steady.items()}, means, bounds=bounds)
+    # In a table: the lucky row is refused, the steady one kept.
+    table = [{'name': 'identity', **{k: {'nms': means[k]} for k in means}},
+             {'name': 'lucky', **{k: {'nms': figures[k] - (0.5 if k == 'brier_min_fde' else 0)}
+                                  for k in figures},
+              'bound': {k: {'nms': v} for k, v in worse_bounds(lucky, base, tracks).items()}},
+             {'name': 'steady', **{k: {'nms': float(v.mean())} for k, v in steady.items()},
+              'bound': {k: {'nms': v} for k, v in bounds.items()}}]
+    assert pick_admissible(table, ['nms']) == 2
+
+
 @pytest.fixture(scope='module')
 def data(tmp_path_factory):
     log = str(tmp_path_factory.mktemp('guard') / 'sim.mcap')
@@ -90,6 +121,7 @@ def test_the_default_choice_passes_the_guard_and_is_the_best_that_does(data, gua
     head, report = guarded
     training = head.config.training
     assert training['objective'] == 'guarded' and training['tolerance'] == 0.005
+    assert training['confidence'] == 0.95
     table = training['candidates']
     assert [r['name'] for r in table][0] == 'identity' and len(table) == 5
     baseline = {m: {k: table[0][k][m] for k in GUARDED_METRICS} for m in METHODS}
@@ -99,18 +131,22 @@ def test_the_default_choice_passes_the_guard_and_is_the_best_that_does(data, gua
     for metric in GUARDED_METRICS:
         for m in METHODS:
             assert again[metric][m] == pytest.approx(chosen[metric][m], rel=1e-6)
+
+    def passes(candidate, m):
+        if candidate is table[0]:
+            return True
+        return passes_guard({k: candidate[k][m] for k in GUARDED_METRICS}, baseline[m],
+                            bounds={k: candidate['bound'][k][m] for k in GUARDED_METRICS})
     for m in METHODS:
+        assert passes(chosen, m)
         assert passes_guard({k: again[k][m] for k in GUARDED_METRICS}, baseline[m])
     # No candidate that passes has a lower mean brier-minFDE.
     for candidate in table:
-        if all(passes_guard({k: candidate[k][m] for k in GUARDED_METRICS}, baseline[m])
-               for m in METHODS):
+        if all(passes(candidate, m) for m in METHODS):
             assert np.mean([candidate['brier_min_fde'][m] for m in METHODS]) >= np.mean(
                 [chosen['brier_min_fde'][m] for m in METHODS])
-    # On these scenes the clustered heads buy brier-minFDE with a worse set for a method;
-    # the guard must have refused at least one candidate brier alone would keep.
-    refused = [c['name'] for c in table[1:] if not all(
-        passes_guard({k: c[k][m] for k in GUARDED_METRICS}, baseline[m]) for m in METHODS)]
+    # The guard must have refused at least one candidate brier alone would keep.
+    refused = [c['name'] for c in table[1:] if not all(passes(c, m) for m in METHODS)]
     assert refused
 
 
@@ -155,7 +191,7 @@ def test_head_json_records_objective_figures_and_calibration(data, guarded, tmp_
             assert figures['ece_after'] < figures['ece_head']
         else:
             assert figures['ece_after'] == figures['ece_head']
-    for bad in ({'objective': 'best'}, {'tolerance': -0.1},
+    for bad in ({'objective': 'best'}, {'tolerance': -0.1}, {'confidence': 1.0},
                 {'validation': {'nms': {'nll_after': float('nan')}}},
                 {'validation': {'nms': 0.5}}):
         with pytest.raises(ValueError, match='training'):
@@ -304,8 +340,10 @@ def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tm
 def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
     # The demo generator's weights are WTA-like: each behaviour's prior shared by its
     # modes with noise, so greedy keeps duplicates and NMS noisy representatives. A head
-    # fitted on other seeds' scenes, chosen by the default guard, must make both keep
-    # better modes of the demo's own log: the paper's effect, trajectories unchanged.
+    # fitted on other seeds' scenes and chosen for minFDE must make both keep better
+    # modes of the demo's own log: the paper's effect, trajectories unchanged. (The
+    # default guard keeps no head here: on a few tracks the NMS top-6 NLL gets much
+    # worse, so its bound is beyond the tolerance; docs/research.md.)
     from wta_pruner.pruner.methods import select
     for seed, duration in ((0, 20.0), (1, 60.0), (2, 60.0)):
         write_simulated_log(str(tmp_path / f'{seed}.mcap'),
@@ -317,7 +355,7 @@ def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
     head, report = fit_head(train, val, HeadConfig(num_modes=64, num_steps=25, step_s=0.2),
                             temperatures=(3.0,), targets=('clustered',), epochs=25,
                             patience=10, methods=METHODS, selection_modes=6, nms_distance=2.5,
-                            progress=None)
+                            progress=None, objective='min_fde')
     assert report.chosen != 'identity'
     rescored = demo.rescored(head)
     for method, gain in (('greedy', 0.10), ('nms', 0.05)):

@@ -11,8 +11,9 @@ chosen for the selection methods it will serve (``--methods``, at ``--modes`` an
 ``--nms-distance``) among those heads and the identity (no change to the weights). By
 default (``--objective guarded``) a head qualifies only when, for each of those
 methods, its kept set is not worse than no head's on validation in brier-minFDE_M,
-minFDE_M and the top-M NLL, each within ``--tolerance`` (relative, 0.5 %); the
-qualifying one with the best brier-minFDE_M is kept, the identity when none qualifies.
+minFDE_M and the top-M NLL, each within ``--tolerance`` (relative, 0.5 %) at 95 %
+confidence (a paired bootstrap over validation tracks); the qualifying one with the best
+brier-minFDE_M is kept, the identity when none qualifies.
 ``--objective brier_min_fde`` (or ``min_fde``, ``nll``) chooses on that figure alone,
 never worse than no head in it (``brier_min_fde`` is the choice before the guard).
 Then each method gets a temperature for its kept modes' probabilities, fitted on
@@ -150,8 +151,8 @@ def add_fit_em_command(sub) -> None:
                              'brier-minFDE, minFDE and NLL for any method; or one of these '
                              'alone (brier_min_fde: the choice before the guard)')
     parser.add_argument('--tolerance', type=_tolerance, default=DEFAULT_TOLERANCE,
-                        help='the guard: how much worse than no head a figure may be, '
-                             'relative (0.005: 0.5 %%; for NLL of at least 1 nat)')
+                        help='the guard: how much worse than no head a figure may be at 95 %% '
+                             'confidence, relative (0.005: 0.5 %%; for NLL of at least 1 nat)')
     parser.add_argument('--no-calibration', dest='calibrate', action='store_false',
                         help="fit no temperature for the kept modes' probabilities")
     parser.add_argument('--epochs', type=int, default=30)

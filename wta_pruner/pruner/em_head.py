@@ -141,6 +141,9 @@ def _check_selection_record(training: dict, calibration) -> None:
     tolerance = training.get('tolerance')
     if tolerance is not None and not (_finite(tolerance) and tolerance >= 0):
         raise ValueError(f'training.tolerance must be a finite number >= 0, got {tolerance!r}')
+    confidence = training.get('confidence')
+    if confidence is not None and not (_finite(confidence) and 0 < confidence < 1):
+        raise ValueError(f'training.confidence must be a number in (0, 1), got {confidence!r}')
     figures = training.get('validation')
     if figures is not None and not (
             isinstance(figures, dict) and all(
@@ -294,8 +297,10 @@ def describe_objective(training: dict) -> str:
     if objective is None:
         return 'brier-minFDE (before the guard)'
     if objective == GUARDED:
+        confidence = training.get('confidence')
         return (f'best brier-minFDE of those not worse than no head in brier-minFDE, minFDE '
-                f'and NLL within {100 * training.get("tolerance", 0.0):g} %')
+                f'and NLL within {100 * training.get("tolerance", 0.0):g} %'
+                + (f' at {100 * confidence:g} % confidence' if confidence else ''))
     return f'{objective} alone'
 
 

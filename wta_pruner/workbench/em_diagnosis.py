@@ -31,9 +31,10 @@ import torch
 from wta_pruner.pruner.em_head import HeadConfig
 from wta_pruner.pruner.weights import log_weights
 from wta_pruner.workbench.em import clustered, posterior, trajectory_log_likelihood
-from wta_pruner.workbench.em_fit import (GUARDED_METRICS, HeadData, kept_figures, kept_sets,
-                                         measured_config, passes_guard, split_by_track,
-                                         train_head)
+from wta_pruner.workbench.em_fit import (GUARDED_METRICS, HeadData, kept_columns,
+                                         kept_figures, kept_sets, measured_config,
+                                         passes_guard, split_by_track, train_head,
+                                         worse_bounds)
 
 EXPERIMENTS = ('room', 'targets', 'capacity', 'size', 'weights')
 CHECKPOINTS = (3, 10, 25)
@@ -88,10 +89,28 @@ def with_weights(data: HeadData, kind: str, seed: int = 0) -> HeadData:
 
 
 def figures_of(data: HeadData, probabilities: np.ndarray, methods, num_modes: int,
-               nms_distance: float, sigma_m: float = 1.0) -> dict:
-    """Return {method: {metric: figure}} of the kept sets of ``probabilities``."""
-    return {method: kept_figures(data, kept, sigma_m) for method, kept in kept_sets(
-        data, probabilities, methods, num_modes, nms_distance).items()}
+               nms_distance: float, sigma_m: float = 1.0, baseline: Optional[dict] = None):
+    """
+    Return {method: {metric: figure}} of the kept sets of ``probabilities``.
+
+    With ``baseline`` ({method: per-forecast figures}, :func:`columns_of`), return
+    (figures, {method: the guard's bounds}) (:func:`~.em_fit.worse_bounds`).
+    """
+    figures, bounds = {}, {}
+    for method, kept in kept_sets(data, probabilities, methods, num_modes,
+                                  nms_distance).items():
+        columns = kept_columns(data, kept, sigma_m)
+        figures[method] = kept_figures(data, kept, sigma_m, columns=columns)
+        if baseline is not None:
+            bounds[method] = worse_bounds(columns, baseline[method], data.groups)
+    return figures if baseline is None else (figures, bounds)
+
+
+def columns_of(data: HeadData, methods, num_modes: int, nms_distance: float,
+               sigma_m: float = 1.0) -> dict:
+    """Return no head's per-forecast figures {method: {metric: (N,)}} on ``data``."""
+    return {method: kept_columns(data, kept, sigma_m) for method, kept in kept_sets(
+        data, data.probabilities, methods, num_modes, nms_distance).items()}
 
 
 @dataclass
@@ -102,11 +121,12 @@ class Diagnosis:
     rows: dict = field(default_factory=dict)
 
     def add(self, name: str, test: dict, val: Optional[dict] = None,
-            baseline: Optional[dict] = None) -> None:
-        """Add a row; with ``val`` and no head's validation figures, the guard's verdict."""
+            baseline: Optional[dict] = None, bounds: Optional[dict] = None) -> None:
+        """Add a row; with ``val``, no head's figures there and the bounds: the guard."""
         passes = None
         if val is not None and baseline is not None:
-            passes = {m: bool(passes_guard(val[m], baseline[m])) for m in val}
+            passes = {m: bool(passes_guard(val[m], baseline[m], bounds=bounds[m]))
+                      for m in val}
         self.rows[name] = {'test': test, 'val': val, 'passes': passes}
 
 
@@ -130,7 +150,7 @@ def diagnose(data: HeadData, test: HeadData, num_modes: int = 5, nms_distance: f
                                     'test_forecasts': len(test), 'forecasts': len(data)})
     train_all, val_all = split_by_track(data, val_fraction, seed)
     diagnosis.settings.update(train_forecasts=len(train_all), val_forecasts=len(val_all))
-    baselines = {}  # weights kind -> (val figures, test figures) of no head
+    baselines = {}  # weights kind -> (val figures, test figures, val columns) of no head
 
     def baseline(kind):
         if kind not in baselines:
@@ -138,7 +158,8 @@ def diagnose(data: HeadData, test: HeadData, num_modes: int = 5, nms_distance: f
             baselines[kind] = (figures_of(val, val.probabilities, methods, num_modes,
                                           nms_distance),
                                figures_of(tested, tested.probabilities, methods, num_modes,
-                                          nms_distance))
+                                          nms_distance),
+                               columns_of(val, methods, num_modes, nms_distance))
         return baselines[kind]
     diagnosis.add('no head', baseline('as given')[1], baseline('as given')[0])
     if 'room' in experiments:
@@ -159,15 +180,20 @@ def diagnose(data: HeadData, test: HeadData, num_modes: int = 5, nms_distance: f
     for run in runs_of(experiments):
         if progress is not None:
             progress.write(f'diagnosis: {run.name}\n')
-        _train_run(run, train_all, val_all, test, baseline(run.weights)[0], diagnosis,
+        _train_run(run, train_all, val_all, test, baseline(run.weights), diagnosis,
                    methods, num_modes, nms_distance, checkpoints, seed)
     return diagnosis
 
 
 def _train_run(run: Run, train_all: HeadData, val_all: HeadData, test: HeadData,
-               val_baseline: dict, diagnosis: Diagnosis, methods, num_modes: int,
+               baseline: tuple, diagnosis: Diagnosis, methods, num_modes: int,
                nms_distance: float, checkpoints, seed: int) -> None:
-    """Train ``run``'s head for the last checkpoint; add a row at every checkpoint."""
+    """
+    Train ``run``'s head for the last checkpoint; add a row at every checkpoint.
+
+    ``baseline``: no head's (val figures, test figures, val per-forecast figures).
+    """
+    val_baseline, _, val_columns = baseline
     train = with_weights(train_all, run.weights, seed)
     val = with_weights(val_all, run.weights, seed + 1)
     tested = with_weights(test, run.weights, seed + 2)
@@ -194,10 +220,13 @@ def _train_run(run: Run, train_all: HeadData, val_all: HeadData, test: HeadData,
         with torch.no_grad():
             val_p = torch.softmax(head(val_features, val_log_p), dim=1).numpy()
             test_p = torch.softmax(head(test_features, test_log_p), dim=1).numpy()
+        val_figures, bounds = figures_of(val, val_p, methods, num_modes, nms_distance,
+                                         baseline=val_columns)
         diagnosis.add(f'{run.name} @{epoch}',
                       figures_of(tested, test_p, methods, num_modes, nms_distance),
-                      figures_of(val, val_p, methods, num_modes, nms_distance),
-                      {m: {k: val_baseline[m][k] for k in GUARDED_METRICS} for m in methods})
+                      val_figures,
+                      {m: {k: val_baseline[m][k] for k in GUARDED_METRICS} for m in methods},
+                      bounds)
     last = max(checkpoints)
     # No stopping: the score never improves and the patience outlasts the epochs.
     train_head(config, features, torch.from_numpy(log_p.astype(np.float32)),

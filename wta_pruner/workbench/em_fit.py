@@ -25,8 +25,8 @@ from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp, temperature_scaled
 from wta_pruner.workbench.em import clustered, entropy, posterior, trajectory_log_likelihood
-from wta_pruner.workbench.evaluation import (calibration_counts, closest_by_fde,
-                                             displacement_errors, evaluate,
+from wta_pruner.workbench.evaluation import (bootstrap_ci, calibration_counts,
+                                             closest_by_fde, displacement_errors, evaluate,
                                              expected_calibration_error, gmm_nll)
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
@@ -44,6 +44,13 @@ DEFAULT_TOLERANCE = 0.005
 # The NLL is in nats and can be near zero or negative: its tolerance is relative to at
 # least this much (0.5 % of 1 nat).
 NLL_TOLERANCE_FLOOR = 1.0
+# The guard holds a head to the upper bound, at this one-sided confidence, of how much
+# worse than no head it is on validation (paired per forecast, bootstrap over tracks),
+# not to the mean alone: the best of many candidates on a few hundred forecasts is
+# partly the luckiest, and without this the highway's NMS head, 2 % better than none on
+# validation, was 3 % worse on test.
+GUARD_CONFIDENCE = 0.95
+GUARD_RESAMPLES = 1000
 # The calibration's temperatures tried (log-spaced), fitted by the kept set's
 # cross-entropy of which kept mode is the closest.
 CALIBRATION_TEMPERATURES = tuple(np.exp(np.linspace(np.log(0.02), np.log(100.0), 171)))
@@ -223,22 +230,49 @@ def selection_scores(data: HeadData, probabilities: np.ndarray, methods, num_mod
     return scores
 
 
-def kept_figures(data: HeadData, kept, sigma_m: float = 1.0,
+def kept_columns(data: HeadData, kept, sigma_m: float = 1.0,
                  probabilities: Optional[np.ndarray] = None) -> dict:
+    """
+    Score one selection's kept set per forecast: {metric of GUARDED_METRICS: (N,)}.
+
+    ``nll`` is the top-M mixture NLL (nats per trajectory). ``probabilities`` (N, M)
+    replace the kept set's own (a calibration).
+    """
+    weights = kept.probabilities if probabilities is None else probabilities
+    metrics = evaluate(kept.positions, weights, data.truth, data.valid)
+    return {'brier_min_fde': metrics.brier_min_fde, 'min_fde': metrics.min_fde,
+            'nll': gmm_nll(kept.positions, weights, kept.covariances, data.truth, data.valid,
+                           sigma_m)}
+
+
+def kept_figures(data: HeadData, kept, sigma_m: float = 1.0,
+                 probabilities: Optional[np.ndarray] = None, columns=None) -> dict:
     """
     Score one selection's kept set on ``data``: {brier_min_fde, min_fde, nll, ece}.
 
-    Means over the agents; ``nll`` the top-M mixture NLL (nats per trajectory), ``ece``
-    of the kept modes' probabilities (:mod:`~wta_pruner.workbench.evaluation`).
+    Means over the agents of :func:`kept_columns` (given as ``columns``, or computed),
+    and the ECE of the kept modes' probabilities (:mod:`~wta_pruner.workbench.evaluation`).
     ``probabilities`` (N, M) replace the kept set's own (a calibration).
     """
     weights = kept.probabilities if probabilities is None else probabilities
-    means = evaluate(kept.positions, weights, data.truth, data.valid).means()
-    nll = gmm_nll(kept.positions, weights, kept.covariances, data.truth, data.valid, sigma_m)
-    return {'brier_min_fde': means['brier_min_fde'], 'min_fde': means['min_fde'],
-            'nll': float(np.nanmean(nll)),
-            'ece': expected_calibration_error(calibration_counts(
-                kept.positions, weights, data.truth, data.valid))}
+    columns = kept_columns(data, kept, sigma_m, weights) if columns is None else columns
+    figures = {metric: float(np.nanmean(values)) for metric, values in columns.items()}
+    figures['ece'] = expected_calibration_error(calibration_counts(
+        kept.positions, weights, data.truth, data.valid))
+    return figures
+
+
+def worse_bounds(columns: dict, baseline: dict, groups: np.ndarray) -> dict:
+    """
+    Return how much worse than no head a kept set may be on these data, per metric.
+
+    The upper one-sided :data:`GUARD_CONFIDENCE` bound of the mean paired difference
+    (this kept set's per-forecast figure minus no head's, :func:`kept_columns`), by the
+    bootstrap over tracks (``groups``) of :func:`~.evaluation.bootstrap_ci`.
+    """
+    level = 2.0 * GUARD_CONFIDENCE - 1.0  # a two-sided interval's upper end
+    return {metric: bootstrap_ci(columns[metric] - baseline[metric], groups, GUARD_RESAMPLES,
+                                 0, level)[2] for metric in GUARDED_METRICS}
 
 
 def kept_sets(data: HeadData, probabilities: np.ndarray, methods, num_modes: int,
@@ -262,20 +296,37 @@ def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: in
     """
     if not candidates or candidates[0][1] is not None:
         raise ValueError('the identity (name, None) must be the first candidate')
+    baseline = {}
     table = [candidate_row(name, val, val.probabilities if head is None
-                           else val.rescored(head), methods, num_modes, nms_distance, sigma_m)
+                           else val.rescored(head), methods, num_modes, nms_distance, sigma_m,
+                           baseline)
              for name, head in candidates]
     return pick_admissible(table, methods, objective, tolerance), table
 
 
 def candidate_row(name: str, data: HeadData, probabilities: np.ndarray, methods,
-                  num_modes: int, nms_distance: float, sigma_m: float = 1.0) -> dict:
-    """Score weights ``probabilities`` on ``data``: {name, metric: {method: figure}}."""
+                  num_modes: int, nms_distance: float, sigma_m: float = 1.0,
+                  baseline: Optional[dict] = None) -> dict:
+    """
+    Score weights ``probabilities`` on ``data``: {name, metric: {method: figure}}.
+
+    ``baseline``: an empty dict for no head's row, which it fills with that row's
+    per-forecast figures; the same dict for every later row, which then gets ``bound``
+    ({metric: {method: bound}}, :func:`worse_bounds`). None: no bounds.
+    """
     row = {'name': name}
+    first = baseline is not None and not baseline
     for method, kept in kept_sets(data, probabilities, methods, num_modes,
                                   nms_distance).items():
-        for metric, value in kept_figures(data, kept, sigma_m).items():
+        columns = kept_columns(data, kept, sigma_m)
+        for metric, value in kept_figures(data, kept, sigma_m, columns=columns).items():
             row.setdefault(metric, {})[method] = value
+        if first:
+            baseline[method] = columns
+        elif baseline is not None:
+            for metric, bound in worse_bounds(columns, baseline[method],
+                                              data.groups).items():
+                row.setdefault('bound', {}).setdefault(metric, {})[method] = bound
     return row
 
 
@@ -286,17 +337,19 @@ def guard_slack(metric: str, baseline: float, tolerance: float) -> float:
 
 
 def passes_guard(figures: dict, baseline: dict, objective: str = GUARDED,
-                 tolerance: float = DEFAULT_TOLERANCE) -> bool:
+                 tolerance: float = DEFAULT_TOLERANCE, bounds: Optional[dict] = None) -> bool:
     """
     Say whether one method's ``figures`` are not worse than no head's ``baseline``.
 
     Both are {metric: figure}. Under ``'guarded'`` every metric of
-    :data:`GUARDED_METRICS`, each within ``tolerance`` (:func:`guard_slack`); under a
-    single objective that metric alone, with no tolerance.
+    :data:`GUARDED_METRICS` must be worse by at most ``tolerance`` (:func:`guard_slack`):
+    by the upper bound of ``bounds`` ({metric: bound}, :func:`worse_bounds`) when given,
+    else by the mean. Under a single objective that metric's mean alone, with no
+    tolerance.
     """
     if objective == GUARDED:
-        return all(figures[m] <= baseline[m] + guard_slack(m, baseline[m], tolerance)
-                   for m in GUARDED_METRICS)
+        return all((figures[m] - baseline[m] if bounds is None else bounds[m])
+                   <= guard_slack(m, baseline[m], tolerance) for m in GUARDED_METRICS)
     return figures[objective] <= baseline[objective]
 
 
@@ -305,9 +358,10 @@ def pick_admissible(table: list, methods, objective: str = GUARDED,
     """
     Return the index of the row of ``table`` to keep: never worse than row 0 (no head).
 
-    Rows are {name, metric: {method: figure}}. A row is admissible when, for every
-    method, it passes the guard against row 0 (:func:`passes_guard`); of those, the one
-    with the lowest mean over the methods of the ranking figure (brier-minFDE_M under
+    Rows are {name, metric: {method: figure}} and, for the guard's bounds, ``bound``
+    ({metric: {method: bound}}, :func:`candidate_row`). A row is admissible when, for
+    every method, it passes the guard against row 0 (:func:`passes_guard`); of those, the
+    one with the lowest mean over the methods of the ranking figure (brier-minFDE_M under
     ``'guarded'``, else the objective) wins, ties to the earlier (row 0, no head).
     """
     if objective not in OBJECTIVES:
@@ -315,12 +369,16 @@ def pick_admissible(table: list, methods, objective: str = GUARDED,
     ranking = 'brier_min_fde' if objective == GUARDED else objective
     metrics = GUARDED_METRICS if objective == GUARDED else (objective,)
 
-    def per_method(row, method):
+    def per_method(row, method, key=None):
+        if key is not None:
+            return {metric: row[key][metric][method] for metric in metrics} \
+                if key in row else None
         return {metric: row[metric][method] for metric in metrics}
     best = 0
     for index, row in enumerate(table[1:], start=1):
         admissible = all(passes_guard(per_method(row, m), per_method(table[0], m),
-                                      objective, tolerance) for m in methods)
+                                      objective, tolerance, per_method(row, m, 'bound'))
+                         for m in methods)
         if admissible and np.mean([row[ranking][m] for m in methods]) < np.mean(
                 [table[best][ranking][m] for m in methods]):
             best = index
@@ -349,15 +407,18 @@ def fit_temperature(probabilities: np.ndarray, closest: np.ndarray,
 
 def fit_calibration(val: HeadData, probabilities: np.ndarray, methods, num_modes: int,
                     nms_distance: float, baseline: dict, objective: str = GUARDED,
-                    tolerance: float = DEFAULT_TOLERANCE, sigma_m: float = 1.0) -> tuple:
+                    tolerance: float = DEFAULT_TOLERANCE, sigma_m: float = 1.0,
+                    baseline_columns: Optional[dict] = None) -> tuple:
     """
     Fit a temperature per method for the kept sets of ``probabilities`` on ``val``.
 
-    ``baseline`` is no head's {metric: {method: figure}}. A method keeps its temperature
-    when it lowers the kept set's ECE on ``val`` and the calibrated figures still pass
-    the guard against no head (:func:`passes_guard`); else it gets none. Returns
-    ({method: temperature}, {method: {metric: figure}} uncalibrated,
-    {method: {metric: figure}} as served, calibrated or not).
+    ``baseline`` is no head's {metric: {method: figure}}, ``baseline_columns`` its
+    per-forecast figures {method: {metric: (N,)}} (:func:`kept_columns`; None: the guard
+    on the means). A method keeps its temperature when it lowers the kept set's ECE on
+    ``val`` and the calibrated figures still pass the guard against no head
+    (:func:`passes_guard`); else it gets none. Returns ({method: temperature},
+    {method: {metric: figure}} uncalibrated, {method: {metric: figure}} as served,
+    calibrated or not).
     """
     calibration, uncalibrated, served = {}, {}, {}
     for method, kept in kept_sets(val, probabilities, methods, num_modes,
@@ -367,10 +428,14 @@ def fit_calibration(val: HeadData, probabilities: np.ndarray, methods, num_modes
         temperature = fit_temperature(kept.probabilities, closest_by_fde(fde))
         if temperature == 1.0:
             continue
-        figures = kept_figures(val, kept, sigma_m,
-                               temperature_scaled(kept.probabilities, temperature))
+        scaled = temperature_scaled(kept.probabilities, temperature)
+        columns = kept_columns(val, kept, sigma_m, scaled)
+        figures = kept_figures(val, kept, sigma_m, scaled, columns)
+        bounds = None if baseline_columns is None else worse_bounds(
+            columns, baseline_columns[method], val.groups)
         if figures['ece'] < uncalibrated[method]['ece'] and passes_guard(
-                figures, {m: baseline[m][method] for m in baseline}, objective, tolerance):
+                figures, {m: baseline[m][method] for m in GUARDED_METRICS + ('ece',)},
+                objective, tolerance, bounds):
             calibration[method], served[method] = temperature, figures
     return calibration, uncalibrated, served
 
@@ -534,15 +599,19 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         val_nll = results[name]['val_nll'] if head is not None else before
         if head is None:  # no candidate helps every method: the weights as they are
             head = EmHead.identity(replace(config, temperature=1.0))
-        baseline = {metric: table[0][metric] for metric in table[0] if metric != 'name'}
+        baseline = {metric: table[0][metric] for metric in GUARDED_METRICS + ('ece',)}
         calibration = {}
         served = {m: {metric: table[chosen][metric][m] for metric in baseline}
                   for m in methods}
         if calibrate:
+            baseline_columns = {method: kept_columns(val, kept, config.sigma_m)
+                                for method, kept in kept_sets(
+                                    val, val.probabilities, methods, selection_modes,
+                                    nms_distance).items()}
             calibration, _, served = fit_calibration(
                 val, val.probabilities if chosen == 0 else val.rescored(head), methods,
                 selection_modes, nms_distance, baseline, objective, tolerance,
-                config.sigma_m)
+                config.sigma_m, baseline_columns)
         head.config.calibration = calibration
         validation = {}
         for m in methods:
@@ -556,6 +625,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         training.update(
             val_nll_after=val_nll, chosen=name, candidates=table, objective=objective,
             tolerance=float(tolerance) if objective == GUARDED else 0.0,
+            confidence=GUARD_CONFIDENCE if objective == GUARDED else None,
             validated_for={'methods': methods, 'num_modes': int(selection_modes),
                            'nms_distance_m': float(nms_distance)},
             validation=validation)

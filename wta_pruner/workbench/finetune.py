@@ -99,8 +99,9 @@ def finetune_for_selection(model: WtaForecaster, train_windows, val_windows, met
         candidates.append((f'temperature {temperature:g}',
                            finetune_em(model, train_windows, temperature, hidden, epochs,
                                        seed=seed)))
+    baseline = {}  # no head's per-window figures, for the guard's bounds
     table = [candidate_row(name, val, predict(tuned, val_windows[0])[2], methods, num_modes,
-                           nms_distance) for name, tuned in candidates]
+                           nms_distance, baseline=baseline) for name, tuned in candidates]
     chosen = pick_admissible(table, methods, objective, tolerance)
     record = {'chosen': candidates[chosen][0], 'candidates': table, 'objective': objective,
               'tolerance': float(tolerance) if objective == GUARDED else 0.0,
