@@ -342,8 +342,8 @@ def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
     # modes with noise, so greedy keeps duplicates and NMS noisy representatives. A head
     # fitted on other seeds' scenes and chosen for minFDE must make both keep better
     # modes of the demo's own log: the paper's effect, trajectories unchanged. (The
-    # default guard keeps no head here: on a few tracks the NMS top-6 NLL gets much
-    # worse, so its bound is beyond the tolerance; docs/research.md.)
+    # default guard keeps no head here: with a few validation tracks its bounds are
+    # beyond the tolerance; docs/research.md.)
     from wta_pruner.pruner.methods import select
     for seed, duration in ((0, 20.0), (1, 60.0), (2, 60.0)):
         write_simulated_log(str(tmp_path / f'{seed}.mcap'),
