@@ -5,9 +5,9 @@ import pytest
 
 from wta_pruner.pruner import validation
 from wta_pruner.pruner.methods import select
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
+from wta_pruner.tooling.tracks import TrackHistory
 from wta_pruner.workbench.evaluation import displacement_errors, evaluate
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
-from wta_pruner.workbench.tracks import TrackHistory
 
 
 def arrays(num_modes=2, num_steps=3, covariances=True):
@@ -39,6 +39,17 @@ def test_each_bad_forecast_has_its_reason(change, reason):
     fields.update(change)
     assert validation.check_forecast(**fields) == reason
     assert reason in validation.REASON_TEXT
+
+
+def test_existence_probabilities_outside_zero_to_one_are_invalid():
+    values = np.float32([0.0, 1.0, 0.5, -0.0, -7.0, 3e38, -1e-7, 1.0000001, np.nan, np.inf,
+                         -np.inf])
+    assert validation.valid_existence_probabilities(values).tolist() == [
+        True, True, True, True, False, False, False, False, False, False, False]
+    assert validation.valid_existence_probabilities(0.25) and not (
+        validation.valid_existence_probabilities(-7.0))
+    reason = validation.INVALID_EXISTENCE_PROBABILITY
+    assert reason in validation.REJECTION_REASONS and reason in validation.REASON_TEXT
 
 
 def test_valid_forecasts_pass_with_or_without_covariances_and_with_zero_weights():

@@ -6,14 +6,14 @@ import pytest
 from wta_pruner.pruner.em_head import EmHead, HeadConfig, HeadError, load_head, save_head
 from wta_pruner.pruner.pipeline import AgentBatch, prune, PruningConfig
 from wta_pruner.pruner.weights import temperature_scaled
-from wta_pruner.ros.log_data import logs_with_truth
-from wta_pruner.ros.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
+from wta_pruner.tooling.synthetic import synthetic_forecasts
 from wta_pruner.workbench.em_fit import (candidate_row, fit_head, fit_temperature,
                                          GUARDED_METRICS, head_data, passes_guard,
                                          pick_admissible, split_by_track, worse_bounds)
 from wta_pruner.workbench.evaluation import calibration_counts, expected_calibration_error
-from wta_pruner.workbench.simulation import SimulationConfig
-from wta_pruner.workbench.synthetic import synthetic_forecasts
+from wta_pruner.workbench.log_truth import logs_with_truth
 
 SIM = SimulationConfig(seed=1, duration_s=40.0)
 METHODS = ['greedy', 'nms']

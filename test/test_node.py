@@ -14,11 +14,12 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.ros.conversions import (agent_forecast, float32_field, float32_values,
                                         forecast_frame_to_msg, pose_from_xy_heading)
-from wta_pruner.ros.log_data import read_forecasts
-from wta_pruner.ros.mcap_log import LogReader
-from wta_pruner.ros.node import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC, WtaPrunerNode
-from wta_pruner.ros.simulated_log import write_simulated_log
-from wta_pruner.workbench.simulation import simulate, SimulationConfig
+from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC
+from wta_pruner.ros.node import WtaPrunerNode
+from wta_pruner.tooling.log_data import read_forecasts
+from wta_pruner.tooling.mcap_log import LogReader
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import simulate, SimulationConfig
 from wta_pruner_msgs.msg import ForecastArray
 
 SMALL = SimulationConfig(seed=2, duration_s=10.0)
@@ -244,7 +245,7 @@ def test_inputs_overwritten_in_the_input_queue_are_counted(ros, ros_context):
 
 
 def test_a_second_publisher_does_not_count_as_skipped_inputs(ros, ros_context):
-    from wta_pruner.ros.node import forecast_qos
+    from wta_pruner.ros.interfaces import forecast_qos
     msg = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
     with hand_spun_node(ros_context, input_queue_depth=50) as (node, executor):
         def spin_until(predicate):
@@ -287,3 +288,34 @@ def test_a_message_that_does_not_deserialize_is_counted_not_fatal(ros, ros_conte
         values = ros.diagnostic_values(diagnostics)
         return values.get('messages_malformed') == '1' and values.get('messages_published') == '1'
     ros.wait_for(counted, what='the malformed message on diagnostics')
+
+
+def test_a_publisher_with_incompatible_qos_is_warned_about_while_it_stays(ros, ros_context):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    node = ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter('diagnostics_period_s', value=0.1)]))
+    diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+    ros.wait_for_publishers()
+    best_effort = ros.node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+    ros.wait_for(lambda: node.count_publishers(DEFAULT_INPUT_TOPIC) == 1,
+                 what='the best-effort publisher in the graph')
+
+    def last_status():
+        return diagnostics[-1].status[0] if diagnostics else None
+
+    def warned():
+        status = last_status()
+        values = {kv.key: kv.value for kv in status.values} if status else {}
+        return (values.get('input_qos_incompatible') == '1' and status.level == status.WARN
+                and '1 input publishers with incompatible QoS' in status.message)
+    ros.wait_for(warned, what='WARN for the incompatible publisher')
+    # Still there several reports later: still WARN, still counted once.
+    time.sleep(0.5)
+    ros.wait_for(warned, what='WARN while the publisher stays')
+    best_effort.publish(forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map'))
+    time.sleep(0.3)
+    assert node.message_counts()['received'] == 0  # it delivers nothing: why it is a WARN
+    ros.node.destroy_publisher(best_effort)
+    ros.wait_for(lambda: last_status() is not None and last_status().level == last_status().OK,
+                 what='OK once the publisher is gone')

@@ -25,9 +25,9 @@ validation figures of no head, of the head and as served.
 import argparse
 import sys
 
-from wta_pruner.cli.tables import format_candidates
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.methods import GREEDY, NMS
+from wta_pruner.tooling.tables import format_candidates
 
 DEFAULT_METHODS = (GREEDY, NMS)  # what a head is for: rescoring, then picking
 
@@ -44,24 +44,26 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     ``objective`` and ``tolerance``: None for the guarded choice at the default tolerance.
     """
     from wta_pruner.pruner.em_head import describe_objective, GUARDED, HeadConfig, save_head
-    from wta_pruner.ros.log_data import logs_with_truth
-    from wta_pruner.ros.mcap_log import LogError
-    from wta_pruner.workbench.em_fit import (DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, fit_head,
-                                             head_data, parse_feature_set, split_by_track)
+    from wta_pruner.workbench.log_truth import logs_with_truth
+    from wta_pruner.tooling.mcap_log import LogError
+    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES
+    from wta_pruner.workbench.em_fit import (DEFAULT_TOLERANCE, fit_head, head_data,
+                                             parse_feature_set, split_by_track)
+    from wta_pruner.workbench.evaluation import describe_counts
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     objective = GUARDED if objective is None else objective
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     counts = {}
-    try:
-        data, left_out = head_data(logs_with_truth(logs, counts=counts))
-    except ValueError:
-        raise LogError(f'no forecasts with ground truth in {", ".join(logs)}') from None
-    skipped = left_out + counts['skipped_no_truth'] + counts['skipped_invalid']
+    batches = list(logs_with_truth(logs, counts=counts))
+    if not batches:
+        raise LogError(f'no forecasts with ground truth in {", ".join(logs)} '
+                       f'({describe_counts(counts)})')
+    data, left_out = head_data(batches)
     train, val = split_by_track(data, val_fraction, seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
-          f'(K={num_modes}, T={num_steps}; {skipped} forecasts skipped: no ground truth, '
-          f'another K/T or invalid values)', file=out)
+          f'(K={num_modes}, T={num_steps}; {left_out} of another K, T or time step left '
+          f'out; read {describe_counts(counts)})', file=out)
     hidden = [hidden] if isinstance(hidden, int) else list(hidden)
     config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
                         hidden=hidden[0], sigma_m=sigma)
@@ -121,7 +123,8 @@ def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.em_head import GUARDED, OBJECTIVES
     from wta_pruner.pruner.head_features import GROUPS
-    from wta_pruner.workbench.em_fit import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
+    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, TARGETS
+    from wta_pruner.workbench.em_fit import DEFAULT_TOLERANCE
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
     parser.add_argument('--out', required=True, help='head folder to write')
@@ -170,8 +173,8 @@ def _tolerance(text: str) -> float:
 def run_em_diagnose(args, out=sys.stdout) -> dict:
     """Run ``em-diagnose``: what limits the head, on held-out logs, scored on test logs."""
     from wta_pruner.cli.evaluate import json_ready
-    from wta_pruner.ros.log_data import logs_with_truth
-    from wta_pruner.ros.mcap_log import LogError
+    from wta_pruner.workbench.log_truth import logs_with_truth
+    from wta_pruner.tooling.mcap_log import LogError
     from wta_pruner.workbench.em_diagnosis import diagnose
     from wta_pruner.workbench.em_fit import head_data
     try:
@@ -192,7 +195,7 @@ def run_em_diagnose(args, out=sys.stdout) -> dict:
 
 def format_diagnosis(diagnosis) -> str:
     """Lay out a diagnosis: test figures per method, and whether the guard passes a head."""
-    from wta_pruner.cli.tables import format_table
+    from wta_pruner.tooling.tables import format_table
     from wta_pruner.workbench.em_diagnosis import DIAGNOSIS_COLUMNS
     methods = diagnosis.settings['methods']
     header = ['row'] + [f'{m} {title}' for m in methods for _, title, _ in DIAGNOSIS_COLUMNS]

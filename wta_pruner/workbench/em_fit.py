@@ -24,15 +24,14 @@ from wta_pruner.pruner.em_head import EmHead, GUARDED, head_features, HeadConfig
 from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp, temperature_scaled
-from wta_pruner.workbench.em import clustered, entropy, posterior, trajectory_log_likelihood
+from wta_pruner.workbench.em import (clustered, DEFAULT_TEMPERATURES, entropy, posterior,
+                                     TARGETS, trajectory_log_likelihood)
 from wta_pruner.workbench.evaluation import (bootstrap_ci, calibration_counts,
                                              closest_by_fde, displacement_errors, evaluate,
                                              expected_calibration_error, gmm_nll)
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
 
-DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)
-TARGETS = ('posterior', 'clustered')
 # The kept set's figures the guard holds a head to, each per served method.
 GUARDED_METRICS = ('brier_min_fde', 'min_fde', 'nll')
 # The guard's tolerance, relative to no head's figure: 0.5 %. Below the spread over

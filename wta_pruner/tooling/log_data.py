@@ -1,10 +1,9 @@
 """
-What tools read out of logs: track histories, forecasts as arrays, ground truth.
+What tools read out of logs: track histories and forecasts as arrays.
 
-One log-evaluation pipeline for every tool that scores logs (demo, wta-report, fit-em,
-evaluate): :func:`batches_with_truth` / :func:`logs_with_truth`, logs in, batches of
-arrays with their ground truth out (:class:`~wta_pruner.workbench.evaluation.TruthBatch`).
-Ground-truth futures follow from the log alone, from its ``AgentStateArray`` track topic.
+Forecasts are read as the node reads them (views of the CDR bytes, the node's limits
+first) and split into batches of arrays; ground truth is joined to them by
+:mod:`wta_pruner.workbench.log_truth`.
 """
 
 from collections import Counter
@@ -13,17 +12,21 @@ from typing import Iterator, List, Optional
 
 import numpy as np
 
-from wta_pruner.pruner.validation import (check_forecast, check_sizes, INVALID_POSE, valid_poses,
-                                          valid_value_rows)
+from wta_pruner.pruner.pipeline import PruningConfig
+from wta_pruner.pruner.validation import (check_forecast, check_limits, check_sizes,
+                                          check_time_step, DUPLICATE_AGENT_ID, INVALID_POSE,
+                                          valid_poses, valid_value_rows)
 from wta_pruner.ros.conversions import (agent_state_positions, float32_values, heading_of,
                                         pose_values, stamp_to_ns)
-from wta_pruner.ros.mcap_log import LogError, LogReader
-from wta_pruner.workbench.evaluation import TruthBatch
-from wta_pruner.workbench.tracks import TrackHistory
+from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array, is_little_endian_cdr
+from wta_pruner.tooling.mcap_log import LogError, LogReader
+from wta_pruner.tooling.tracks import TrackHistory
 
 FORECAST_TYPE = 'wta_pruner_msgs/msg/ForecastArray'
 TRACK_TYPE = 'wta_pruner_msgs/msg/AgentStateArray'
 DEFAULT_TRACK_TOPIC = '/tracks'
+# The node's per-message limits (its parameters' defaults), applied to logged forecasts.
+NODE_LIMITS = PruningConfig()
 
 
 def topics_of_type(reader: LogReader, type_name: str) -> list:
@@ -72,19 +75,32 @@ class ForecastBatch:
     agent_types: Optional[np.ndarray] = None  # (N,) AgentForecast constants
 
 
-def forecast_batches(msg, rejected: Optional[Counter] = None) -> List[ForecastBatch]:
+def forecast_batches(msg, rejected: Optional[Counter] = None,
+                     limits: PruningConfig = NODE_LIMITS) -> List[ForecastBatch]:
     """
     Split a ForecastArray into batches of agents with equal (M, T, time step, covs).
 
     Agents that the node would reject (the checks of :mod:`wta_pruner.pruner.validation`:
-    sizes, values, current_pose) are left out and counted by reason in ``rejected``.
+    the per-message limits of ``limits`` first, before any array is copied; a repeated
+    agent_id, the time step, sizes, values, current_pose) are left out and counted by
+    reason in ``rejected``.
     """
     rejected = Counter() if rejected is None else rejected
     groups = {}
-    for agent in msg.agents:
-        reason = check_sizes(agent.num_modes, agent.num_steps, float32_values(agent.offsets),
-                             float32_values(agent.covariances),
-                             float32_values(agent.probabilities))
+    seen_ids = set()
+    for index, agent in enumerate(msg.agents):
+        reason = check_limits(index, agent.num_modes, agent.num_steps, limits.max_agents,
+                              limits.max_input_modes, limits.max_mode_steps, agent.agent_id)
+        if reason is None and agent.agent_id in seen_ids:
+            reason = DUPLICATE_AGENT_ID
+        seen_ids.add(agent.agent_id)
+        if reason is None:
+            reason = check_time_step(agent.time_step.sec, agent.time_step.nanosec)
+        if reason is None:
+            reason = check_sizes(agent.num_modes, agent.num_steps,
+                                 float32_values(agent.offsets),
+                                 float32_values(agent.covariances),
+                                 float32_values(agent.probabilities))
         if reason is not None:
             rejected[reason] += 1
             continue
@@ -132,50 +148,21 @@ def read_forecasts(reader: LogReader, topic: Optional[str] = None) -> Iterator[t
     yield from reader.decoded([topic])
 
 
-def batches_with_truth(reader: LogReader, tracks: Optional[TrackHistory] = None,
-                       topic: Optional[str] = None, counts: Optional[dict] = None,
-                       group: str = '') -> Iterator[TruthBatch]:
+def forecast_arrays(reader: LogReader, topic: Optional[str] = None) -> Iterator:
     """
-    Yield the log's forecasts that have ground truth, batch by batch, as arrays.
+    Yield the log's ForecastArrays as the node reads them: arrays are views of the bytes.
 
-    The one log-evaluation reader: ForecastArrays of the log's forecast topic (or
-    ``topic``) are split by :func:`forecast_batches` (agents the node would reject left
-    out), and the ground truth comes from ``tracks``, by default the log's own track
-    topic. Agents without a valid future step are left out. ``counts`` (a dict) gets
-    ``messages``, ``forecasts`` (agents read), ``skipped_no_truth`` and
-    ``skipped_invalid`` added; track ids are ``f'{group}:{agent_id}'``.
+    Little-endian CDR goes through :func:`~wta_pruner.ros.forecast_cdr.decode_forecast_array`
+    (nothing is copied before the limits are checked), anything else through rclpy.
     """
-    tracks = load_tracks(reader) if tracks is None else tracks
-    counts = {} if counts is None else counts
-    for key in ('messages', 'forecasts', 'skipped_no_truth', 'skipped_invalid'):
-        counts.setdefault(key, 0)
-    for _, msg in read_forecasts(reader, topic):
-        counts['messages'] += 1
-        invalid = Counter()
-        batches = forecast_batches(msg, invalid)
-        counts['skipped_invalid'] += sum(invalid.values())
-        for batch in batches:
-            truth, valid = tracks.futures(batch.agent_ids, batch.stamp_ns, batch.step_ns,
-                                          batch.positions.shape[2])
-            keep = valid.any(axis=1)
-            counts['forecasts'] += keep.size
-            counts['skipped_no_truth'] += int((~keep).sum())
-            if not keep.any():
-                continue
-            ids = [agent_id for agent_id, kept in zip(batch.agent_ids, keep) if kept]
-            yield TruthBatch(
-                stamp_ns=batch.stamp_ns, step_ns=batch.step_ns, agent_ids=ids,
-                groups=np.array([f'{group}:{agent_id}' for agent_id in ids]),
-                positions=batch.positions[keep], probabilities=batch.probabilities[keep],
-                covariances=None if batch.covariances is None else batch.covariances[keep],
-                current=batch.current[keep], headings=batch.headings[keep],
-                truth=truth[keep], valid=valid[keep], tracks=tracks,
-                agent_types=None if batch.agent_types is None else batch.agent_types[keep])
-
-
-def logs_with_truth(paths, topic: Optional[str] = None, counts: Optional[dict] = None,
-                    prefix: str = '') -> Iterator[TruthBatch]:
-    """:func:`batches_with_truth` of each log in turn; track ids ``f'{prefix}{index}:id'``."""
-    for index, path in enumerate(paths):
-        yield from batches_with_truth(LogReader(path), topic=topic, counts=counts,
-                                      group=f'{prefix}{index}')
+    topic = only_topic_of_type(reader, FORECAST_TYPE, topic)
+    for message in reader.messages([topic]):
+        if not is_little_endian_cdr(message.data):
+            yield message.decode()
+            continue
+        try:
+            yield decode_forecast_array(message.data)
+        except CdrError as error:
+            raise LogError(f'{reader.path}: message on {message.topic} at '
+                           f'{message.log_time_ns} ns does not decode as {message.type_name} '
+                           f'({error})') from None
