@@ -370,3 +370,30 @@ def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
             np.testing.assert_array_equal(kept.positions, np.take_along_axis(
                 demo.positions, kept.source_indices[:, :, None, None], axis=1))
         assert not np.array_equal(after.source_indices, before.source_indices)
+
+
+def test_the_diagnosis_rows_say_what_they_measure(data):
+    from wta_pruner.workbench.em_diagnosis import diagnose
+    _, _, log = data
+    forecasts, _ = head_data(logs_with_truth([log]))
+    diagnosis = diagnose(forecasts, forecasts, num_modes=5, nms_distance=2.5,
+                         experiments=('room', 'weights'), checkpoints=(1,))
+    rows = diagnosis.rows
+    assert list(rows)[:4] == ['no head', 'oracle: responsibilities T=1',
+                              'oracle: responsibilities T=10', 'oracle: clustered T=1']
+    for m in METHODS:
+        # Weights from the truth keep closer modes than any the message can give.
+        assert rows['oracle: responsibilities T=1']['test'][m]['min_fde'] < 0.5 * rows[
+            'no head']['test'][m]['min_fde']
+        # Uniform kept probabilities are calibrated by construction: one hit in M modes.
+        assert rows['uniform weights, no head']['test'][m]['ece'] == pytest.approx(0.0,
+                                                                                   abs=1e-12)
+    head_rows = [name for name in rows if name.endswith('@1')]
+    assert head_rows == ['uniform weights, posterior T=10 @1', 'uniform weights, clustered T=3 @1',
+                         'noisy weights, posterior T=10 @1', 'noisy weights, clustered T=3 @1']
+    for name in head_rows:
+        assert set(rows[name]['passes']) == set(METHODS)
+        assert all(isinstance(v, bool) for v in rows[name]['passes'].values())
+    assert rows['no head']['passes'] is None
+    with pytest.raises(ValueError, match='unknown experiments'):
+        diagnose(forecasts, forecasts, experiments=('luck',))

@@ -46,9 +46,9 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     from wta_pruner.pruner.em_head import describe_objective, GUARDED, HeadConfig, save_head
     from wta_pruner.workbench.log_truth import logs_with_truth
     from wta_pruner.tooling.mcap_log import LogError
-    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES
-    from wta_pruner.workbench.em_fit import (DEFAULT_TOLERANCE, fit_head, head_data,
-                                             parse_feature_set, split_by_track)
+    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE
+    from wta_pruner.workbench.em_fit import (fit_head, head_data, parse_feature_set,
+                                             split_by_track)
     from wta_pruner.workbench.evaluation import describe_counts
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     objective = GUARDED if objective is None else objective
@@ -123,8 +123,7 @@ def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.em_head import GUARDED, OBJECTIVES
     from wta_pruner.pruner.head_features import GROUPS
-    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, TARGETS
-    from wta_pruner.workbench.em_fit import DEFAULT_TOLERANCE
+    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
     parser.add_argument('--out', required=True, help='head folder to write')

@@ -21,6 +21,13 @@ from wta_pruner.pruner.weights import log_weights, logsumexp, normalize_probabil
 LOG_TWO_PI = float(np.log(2.0 * np.pi))
 DEFAULT_TEMPERATURES = (1.0, 3.0, 10.0, 30.0)  # the grid the head is fitted over
 TARGETS = ('posterior', 'clustered')  # what the head trains towards: :func:`posterior`, ...
+# The guard's tolerance (:mod:`.em_fit`), relative to no head's figure: 0.5 %. Below the
+# spread over training seeds of the no-head rows on the test scenes (ETH/UCY NMS minFDE_5
+# 0.512-0.520 m, 1.6 %; brier-minFDE_5 1.019-1.028, 0.9 %), so what it lets through
+# cannot move a test figure by as much as a retraining does; above float32's rounding of
+# the rescored weights and the ties it breaks, so a head that changes nothing is not
+# refused. Here, not in em_fit: the command line's parser reads it without torch.
+DEFAULT_TOLERANCE = 0.005
 CLUSTER_CHUNK = 1024  # agents per block of :func:`clustered`
 
 

@@ -19,22 +19,18 @@ checkpoints, on validation (whether the default guard would let it through,
   recovers what the weights no longer say (the demo's case) where the reference
   forecaster's own weights leave nothing to recover.
 
-Torch (training) and numpy; no ROS.
+Torch (training, imported with :mod:`.em_fit` when a diagnosis runs, so that the
+command line's parser reads :data:`EXPERIMENTS` without it) and numpy; no ROS.
 """
 
 from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
-import torch
 
 from wta_pruner.pruner.em_head import HeadConfig
 from wta_pruner.pruner.weights import log_weights
 from wta_pruner.workbench.em import clustered, posterior, trajectory_log_likelihood
-from wta_pruner.workbench.em_fit import (GUARDED_METRICS, HeadData, kept_columns,
-                                         kept_figures, kept_sets, measured_config,
-                                         passes_guard, split_by_track, train_head,
-                                         worse_bounds)
 
 EXPERIMENTS = ('room', 'targets', 'capacity', 'size', 'weights')
 CHECKPOINTS = (3, 10, 25)
@@ -72,7 +68,7 @@ def runs_of(experiments) -> list:
     return runs
 
 
-def with_weights(data: HeadData, kind: str, seed: int = 0) -> HeadData:
+def with_weights(data, kind: str, seed: int = 0):
     """Return ``data`` with its weights as given, uniform, or with the demo's noise."""
     if kind == 'as given':
         return data
@@ -88,7 +84,7 @@ def with_weights(data: HeadData, kind: str, seed: int = 0) -> HeadData:
     return replace(data, probabilities=weights.astype(data.probabilities.dtype))
 
 
-def figures_of(data: HeadData, probabilities: np.ndarray, methods, num_modes: int,
+def figures_of(data, probabilities: np.ndarray, methods, num_modes: int,
                nms_distance: float, sigma_m: float = 1.0, baseline: Optional[dict] = None):
     """
     Return {method: {metric: figure}} of the kept sets of ``probabilities``.
@@ -96,6 +92,7 @@ def figures_of(data: HeadData, probabilities: np.ndarray, methods, num_modes: in
     With ``baseline`` ({method: per-forecast figures}, :func:`columns_of`), return
     (figures, {method: the guard's bounds}) (:func:`~.em_fit.worse_bounds`).
     """
+    from wta_pruner.workbench.em_fit import kept_columns, kept_figures, kept_sets, worse_bounds
     figures, bounds = {}, {}
     for method, kept in kept_sets(data, probabilities, methods, num_modes,
                                   nms_distance).items():
@@ -106,9 +103,10 @@ def figures_of(data: HeadData, probabilities: np.ndarray, methods, num_modes: in
     return figures if baseline is None else (figures, bounds)
 
 
-def columns_of(data: HeadData, methods, num_modes: int, nms_distance: float,
+def columns_of(data, methods, num_modes: int, nms_distance: float,
                sigma_m: float = 1.0) -> dict:
     """Return no head's per-forecast figures {method: {metric: (N,)}} on ``data``."""
+    from wta_pruner.workbench.em_fit import kept_columns, kept_sets
     return {method: kept_columns(data, kept, sigma_m) for method, kept in kept_sets(
         data, data.probabilities, methods, num_modes, nms_distance).items()}
 
@@ -123,6 +121,7 @@ class Diagnosis:
     def add(self, name: str, test: dict, val: Optional[dict] = None,
             baseline: Optional[dict] = None, bounds: Optional[dict] = None) -> None:
         """Add a row; with ``val``, no head's figures there and the bounds: the guard."""
+        from wta_pruner.workbench.em_fit import passes_guard
         passes = None
         if val is not None and baseline is not None:
             passes = {m: bool(passes_guard(val[m], baseline[m], bounds=bounds[m]))
@@ -130,7 +129,7 @@ class Diagnosis:
         self.rows[name] = {'test': test, 'val': val, 'passes': passes}
 
 
-def diagnose(data: HeadData, test: HeadData, num_modes: int = 5, nms_distance: float = 1.0,
+def diagnose(data, test, num_modes: int = 5, nms_distance: float = 1.0,
              methods=('greedy', 'nms'), experiments=EXPERIMENTS, checkpoints=CHECKPOINTS,
              seed: int = 0, val_fraction: float = 0.2, progress=None) -> Diagnosis:
     """
@@ -140,6 +139,7 @@ def diagnose(data: HeadData, test: HeadData, num_modes: int = 5, nms_distance: f
     minFDE_M, top-M NLL, ECE) and, for heads, their validation figures and whether the
     default guard passes them. Heads are named '<run> @<epochs>'.
     """
+    from wta_pruner.workbench.em_fit import split_by_track
     unknown = [e for e in experiments if e not in EXPERIMENTS]
     if unknown:
         raise ValueError(f'unknown experiments {unknown}; known: {", ".join(EXPERIMENTS)}')
@@ -185,7 +185,7 @@ def diagnose(data: HeadData, test: HeadData, num_modes: int = 5, nms_distance: f
     return diagnosis
 
 
-def _train_run(run: Run, train_all: HeadData, val_all: HeadData, test: HeadData,
+def _train_run(run: Run, train_all, val_all, test,
                baseline: tuple, diagnosis: Diagnosis, methods, num_modes: int,
                nms_distance: float, checkpoints, seed: int) -> None:
     """
@@ -193,6 +193,9 @@ def _train_run(run: Run, train_all: HeadData, val_all: HeadData, test: HeadData,
 
     ``baseline``: no head's (val figures, test figures, val per-forecast figures).
     """
+    import torch
+    from wta_pruner.workbench.em_fit import (GUARDED_METRICS, measured_config, split_by_track,
+                                             train_head)
     val_baseline, _, val_columns = baseline
     train = with_weights(train_all, run.weights, seed)
     val = with_weights(val_all, run.weights, seed + 1)

@@ -24,8 +24,8 @@ from wta_pruner.pruner.em_head import EmHead, GUARDED, head_features, HeadConfig
 from wta_pruner.pruner.head_features import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp, temperature_scaled
-from wta_pruner.workbench.em import (clustered, DEFAULT_TEMPERATURES, entropy, posterior,
-                                     TARGETS, trajectory_log_likelihood)
+from wta_pruner.workbench.em import (clustered, DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE,
+                                     entropy, posterior, TARGETS, trajectory_log_likelihood)
 from wta_pruner.workbench.evaluation import (bootstrap_ci, calibration_counts,
                                              closest_by_fde, displacement_errors, evaluate,
                                              expected_calibration_error, gmm_nll)
@@ -34,12 +34,6 @@ from wta_pruner.workbench.reproducible import deterministic_training
 
 # The kept set's figures the guard holds a head to, each per served method.
 GUARDED_METRICS = ('brier_min_fde', 'min_fde', 'nll')
-# The guard's tolerance, relative to no head's figure: 0.5 %. Below the spread over
-# training seeds of the no-head rows on the test scenes (ETH/UCY NMS minFDE_5 0.512-0.520
-# m, 1.6 %; brier-minFDE_5 1.019-1.028, 0.9 %), so what it lets through cannot move a
-# test figure by as much as a retraining does; above float32's rounding of the rescored
-# weights and the ties it breaks, so a head that changes nothing is not refused.
-DEFAULT_TOLERANCE = 0.005
 # The NLL is in nats and can be near zero or negative: its tolerance is relative to at
 # least this much (0.5 % of 1 nat).
 NLL_TOLERANCE_FLOOR = 1.0
