@@ -236,8 +236,12 @@ def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ro
         player = LogPlayer(ros.node, reader, rate=20.0, depth=50)
         assert player.wait_for_subscribers(20.0) and recorder.wait_for_publishers(20.0)
         player.play()
-        ros.wait_for(lambda: recorder.counts[DEFAULT_OUTPUT_TOPIC] >= expected,
-                     what='every output recorded')
+        # The tracks too: the truth of the last forecasts is in tracks replayed after them,
+        # and closing before they arrive cuts those futures short (a flaky mismatch).
+        tracks = reader.message_counts['/tracks']
+        ros.wait_for(lambda: recorder.counts[DEFAULT_OUTPUT_TOPIC] >= expected
+                     and recorder.counts.get('/tracks', 0) >= tracks,
+                     what='every output and track recorded')
         recorder.close()
     offline = evaluate_logs([log], head=head_path, direct_paths=[recorded], num_modes=5,
                             nms_distance=1.0, num_resamples=50)
