@@ -17,6 +17,9 @@ ROSDEP_KEYS = {
     'zstandard': 'mcap-ros2-support', 'lz4': 'mcap-ros2-support',
 }
 OWN = {'wta_pruner'}
+# The offline tools' engine (wta_pruner/workbench/engine.py), optional even for the tools
+# (--workers 0 runs without it): tools/requirements.txt, not in package.xml (test_fleet).
+OPTIONAL_TOOLS = {'distributed', 'dask'}
 
 
 def imported_modules(paths) -> set:
@@ -50,7 +53,7 @@ def test_the_node_needs_exactly_its_exec_dependencies():
 
 
 def test_what_only_the_tools_import_is_a_test_dependency():
-    tools = imported_modules(list((ROOT / 'wta_pruner').rglob('*.py')))
+    tools = imported_modules(list((ROOT / 'wta_pruner').rglob('*.py'))) - OPTIONAL_TOOLS
     keys = {ROSDEP_KEYS.get(name, name) for name in tools}
     assert keys - declared('exec_depend', 'depend', 'test_depend') == set()
     assert {'python3-torch', 'mcap-ros2-support', 'python3-matplotlib'} <= declared(

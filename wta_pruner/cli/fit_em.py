@@ -44,21 +44,22 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     ``objective`` and ``tolerance``: None for the guarded choice at the default tolerance.
     """
     from wta_pruner.pruner.em_head import describe_objective, GUARDED, HeadConfig, save_head
-    from wta_pruner.workbench.log_truth import logs_with_truth
     from wta_pruner.tooling.mcap_log import LogError
     from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE
-    from wta_pruner.workbench.em_fit import (fit_head, head_data, parse_feature_set,
+    from wta_pruner.workbench.em_fit import (fit_head, parse_feature_set,
                                              split_by_track)
     from wta_pruner.workbench.evaluation import describe_counts
+    from wta_pruner.workbench.fleet import head_data_of_logs
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     objective = GUARDED if objective is None else objective
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
     counts = {}
-    batches = list(logs_with_truth(logs, counts=counts))
-    if not batches:
-        raise LogError(f'no forecasts with ground truth in {", ".join(logs)} '
-                       f'({describe_counts(counts)})')
-    data, left_out = head_data(batches)
+    try:
+        data, left_out = head_data_of_logs(logs, counts)  # each log reduced on the engine
+    except ValueError:
+        named = ', '.join(logs) if len(logs) <= 3 else f'{len(logs)} logs'
+        raise LogError(f'no forecasts with ground truth in {named} '
+                       f'({describe_counts(counts)})') from None
     train, val = split_by_track(data, val_fraction, seed)
     num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
     print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
@@ -124,8 +125,11 @@ def add_fit_em_command(sub) -> None:
     from wta_pruner.pruner.em_head import GUARDED, OBJECTIVES
     from wta_pruner.pruner.head_features import GROUPS
     from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
+    from wta_pruner.workbench.engine import add_engine_options
+    from wta_pruner.workbench.fleet import on_engine
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
-    parser.add_argument('logs', nargs='+', help='forecast logs with ground truth')
+    parser.add_argument('logs', nargs='+', help='forecast logs with ground truth, folders of '
+                        'them or manifests (one path per line)')
     parser.add_argument('--out', required=True, help='head folder to write')
     parser.add_argument('--methods', nargs='+', choices=registry.names(),
                         default=list(DEFAULT_METHODS),
@@ -159,7 +163,11 @@ def add_fit_em_command(sub) -> None:
                         help="fit no temperature for the kept modes' probabilities")
     parser.add_argument('--epochs', type=int, default=30)
     parser.add_argument('--seed', type=int, default=0)
-    parser.set_defaults(func=run_fit_em)
+    parser.add_argument('--shards', metavar='DIR',
+                        help='keep the per-log shards of training data here (on a cluster: '
+                             'a folder every worker can write); default: a temporary folder')
+    add_engine_options(parser)
+    parser.set_defaults(func=on_engine(run_fit_em))
 
 
 def _tolerance(text: str) -> float:

@@ -171,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     from wta_pruner.cli.convert_head import add_convert_head_command
     from wta_pruner.cli.evaluate import add_evaluate_command
     from wta_pruner.cli.fit_em import add_em_diagnose_command, add_fit_em_command
+    from wta_pruner.cli.fleet import add_fleet_commands
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.tooling.log_data import DEFAULT_TRACK_TOPIC
     from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
@@ -237,6 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_convert_head_command(sub)
     add_evaluate_command(sub)
     add_bench_command(sub)
+    add_fleet_commands(sub)
     return parser
 
 
