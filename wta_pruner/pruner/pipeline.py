@@ -17,7 +17,7 @@ the cost model, budget or not. No ROS: the node's adapter
 ``emit`` receives.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import time
 from typing import Callable, List, Optional, Sequence, Tuple
 
@@ -88,7 +88,8 @@ class PruneResult:
     not_rescored: int = 0  # agents passed on with their own weights: the head did not fit
     rescore_failed: int = 0  # agents passed on with their own weights: rescoring failed
     outcomes: List[BatchOutcome] = field(default_factory=list)
-    # (stage, exception) of every unexpected error that was survived: 'rescore', 'select'.
+    # (stage, exception) of every unexpected error that was survived: 'rescore', 'select',
+    # 'calibrate', 'output'.
     errors: List[Tuple[str, BaseException]] = field(default_factory=list)
     modes_below_floor: int = 0  # kept modes dropped by min_probability
     values_out: int = 0  # float values of the kept modes: the size of the output
@@ -480,7 +481,7 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     remaining_values = sum(group.output_values(config.num_modes) for group in groups)
     for group in groups:
         planned_values = group.output_values(config.num_modes)
-        group, _ = rescore_group(group, head, config, tally, rejections, errors)
+        group, rescored_rows = rescore_group(group, head, config, tally, rejections, errors)
         if not len(group):
             remaining_values -= planned_values
             continue
@@ -495,6 +496,8 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
             continue
         selected_at = timing.clock()
         outcomes.append(outcome)
+        if rescored_rows is not None and rescored_rows.any():
+            selected = _calibrated(head, outcome.method, selected, rescored_rows, errors)
         emit_group(group, selected, config, emit, tally, rejections, errors)
         timing.costs.observe(STAGE_OUTPUT, (), values, timing.clock() - selected_at)
         remaining_values -= values
@@ -511,6 +514,25 @@ def prune(batch: AgentBatch, config: PruningConfig, head=None,
     result.rescored, result.not_rescored = tally.rescored, tally.not_rescored
     result.rescore_failed, result.outcomes, result.errors = tally.rescore_failed, outcomes, errors
     return result
+
+
+def _calibrated(head, method: str, selected, rows: np.ndarray, errors: list):
+    """
+    Return the selection with the head's calibration for ``method`` on the ``rows``.
+
+    Temperature scaling keeps the order of the kept modes, so which are kept and in
+    which order stay; only their probabilities change, before ``min_probability``. When
+    it raises, the selection stays as it is (the error goes to ``errors``).
+    """
+    from wta_pruner.pruner.em_head import calibrate_kept
+    try:
+        probabilities = calibrate_kept(head.config, method, selected.probabilities, rows)
+    except Exception as error:  # a bug here must cost the agents their calibration only
+        errors.append(('calibrate', error))
+        return selected
+    if probabilities is selected.probabilities:
+        return selected
+    return replace(selected, probabilities=probabilities)
 
 
 def _rescored(head, positions: np.ndarray, probabilities: np.ndarray,

@@ -51,7 +51,8 @@ from visualization_msgs.msg import MarkerArray
 
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, requested_method
-from wta_pruner.pruner.em_head import load_head, validated_for, validation_mismatch
+from wta_pruner.pruner.em_head import (describe_objective, describe_validation, load_head,
+                                       validated_for, validation_mismatch)
 from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.head_features import compile_kernels as compile_head_kernels
 from wta_pruner.pruner.merge_kernels import compile_kernels as compile_merge_kernels
@@ -66,6 +67,9 @@ from wta_pruner.ros.process import prepare_process, run_node
 from wta_pruner.ros.pruning import observe_publish, prune_forecast_array
 
 WARNING_THROTTLE_S = 2.0
+# What the pipeline did instead when a stage raised (PruneResult.errors), for the log.
+ERROR_ANSWERS = {'rescore': 'own weights', 'select': 'greedy',
+                 'calibrate': 'uncalibrated probabilities', 'output': 'the agent rejected'}
 
 
 def check_frame_id(frame_id: str) -> None:
@@ -421,7 +425,7 @@ class PrunerNodeCore:
         finished = self._processing_clock()
         observe_publish(timing, result, finished - publishing)
         for stage, error in result.errors:
-            answer = 'own weights' if stage == 'rescore' else 'greedy'
+            answer = ERROR_ANSWERS.get(stage, 'greedy')
             self.record_error(f'{stage} (answered with {answer})', error)
         elapsed_ms = 1000.0 * (finished - started)
         self._stats.record(result, elapsed_ms, config.latency_budget_ms)
@@ -453,7 +457,11 @@ class PrunerNodeCore:
                 f'{", ".join(record.get("methods", ()))}; M={record.get("num_modes")}; '
                 f'{record.get("nms_distance_m")} m')
         return [KeyValue(key='em_head_validated_for', value=text),
-                KeyValue(key='em_head_mismatch', value=mismatch or '')]
+                KeyValue(key='em_head_mismatch', value=mismatch or ''),
+                KeyValue(key='em_head_objective',
+                         value=describe_objective(self._head.config.training)),
+                KeyValue(key='em_head_validation', value=describe_validation(
+                    self._head.config))]
 
     def _node_values(self) -> list:
         """Return the key-value pairs only this kind of node reports (none here)."""
