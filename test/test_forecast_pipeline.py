@@ -105,7 +105,7 @@ def test_online_chain_tracks_forecaster_pruner(tmp_path, model_and_log, ros,
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     pruner = subprocess.Popen(
         [installed_executable('wta_pruner_node'), '--ros-args', '-p', 'num_modes:=3', '-p',
-         'qos_depth:=10', '-p', 'input_queue_depth:=10'],
+         'qos_depth:=10', '-p', 'input_queue_depth:=50'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         forecasts = ros.collect(ForecastArray, DEFAULT_INPUT_TOPIC)

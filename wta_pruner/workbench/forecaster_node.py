@@ -27,6 +27,9 @@ from wta_pruner.workbench.forecaster import CheckpointError, load_model
 from wta_pruner_msgs.msg import AgentStateArray, ForecastArray
 
 STEP_TOLERANCE = 0.25  # fraction of the model step two observations may be off by
+# Track messages are small and every one extends a history: a queue of them, so that a
+# forecast that takes longer than a track period (a loaded machine) loses none.
+TRACKS_QUEUE_DEPTH = 100
 
 
 class ForecasterNode(Node):
@@ -61,7 +64,7 @@ class ForecasterNode(Node):
             ForecastArray, self.get_parameter('forecasts_topic').value,
             forecast_qos(max(1, self.get_parameter('qos_depth').value)))
         self.create_subscription(AgentStateArray, self.get_parameter('tracks_topic').value,
-                                 self._on_tracks, forecast_qos(10))
+                                 self._on_tracks, forecast_qos(TRACKS_QUEUE_DEPTH))
         self.get_logger().info(
             f'forecasting {config.num_modes} modes x {config.future_steps} steps of '
             f'{config.step_s:g} s from {config.history_steps} observations ({path})')
