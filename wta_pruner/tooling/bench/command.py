@@ -46,6 +46,10 @@ def run_bench(args) -> int:
         head = os.path.join(folder, 'head')
         make_head(head, 80, args.em_hidden)
         gc.freeze()
+        if args.startup:
+            log('start-up and idle memory of the node process')
+            from wta_pruner.tooling.bench.startup import bench_startup
+            report['startup'] = bench_startup(args.startup, head, log)
         if not args.skip_node:
             log('node')
             variants = {GREEDY: {'selection': GREEDY}, NMS: {'selection': NMS},
@@ -160,6 +164,9 @@ def add_bench_command(sub) -> None:
                         help='objects per message of the PredictedObjects pipeline run')
     parser.add_argument('--worst-case', action='store_true',
                         help='also time the worst message the default limits accept')
+    parser.add_argument('--startup', type=int, default=0, metavar='RUNS',
+                        help='start the node process RUNS times without and with an EM '
+                             'head: time until it prunes, idle resident memory')
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
     parser.add_argument('--skip-node', action='store_true', help='no node part')
     parser.add_argument('--skip-interfaces', action='store_true',

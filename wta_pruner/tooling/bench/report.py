@@ -52,6 +52,17 @@ def format_tables(report: dict) -> str:
               f'{row["batched_warm_ms"]:.3f}', f'{row["per_agent_warm_ms"]:.3f}',
               f'{row["speedup_warm"]:.1f}x', 'yes' if row['same_result'] else 'NO')
              for row in report['kernels']]))
+    if report.get('startup'):
+        lines.append('')
+        lines.append('start-up: the installed node process, seconds until it prunes, resident '
+                     'MB after 2 s idle; median [min, max]')
+        lines.append(format_table(
+            ('variant', 'runs', 'ready s', 'idle RSS MB'),
+            [(row['variant'], row['runs'],
+              f'{row["ready_s"]["median"]:.2f} [{row["ready_s"]["min"]:.2f}, '
+              f'{row["ready_s"]["max"]:.2f}]',
+              f'{row["resident_mb"]["median"]:.0f} [{row["resident_mb"]["min"]:.0f}, '
+              f'{row["resident_mb"]["max"]:.0f}]') for row in report['startup']]))
     if report.get('node'):
         lines.append('')
         lines.append('node: N=64, K=64, T=80 with covariances (6.6 MB); ms per message, '
