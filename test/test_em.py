@@ -213,7 +213,7 @@ def test_node_rescores_with_a_head_and_handles_misfits(simulated_head, ros, ros_
 
 def test_evaluating_the_node_output_equals_offline_evaluation(simulated_head, ros, ros_context,
                                                               tmp_path):
-    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.workbench.log_commands import evaluate_logs
     from wta_pruner.tooling.mcap_log import LogReader, LogWriter
     from wta_pruner.tooling.transport import LogPlayer, TopicRecorder
     head, _, _, log = simulated_head

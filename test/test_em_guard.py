@@ -306,7 +306,7 @@ def test_the_pipeline_calibrates_after_selection_and_keeps_the_set():
 
 
 def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tmp_path):
-    from wta_pruner.cli.evaluate import evaluate_logs, format_evaluation
+    from wta_pruner.workbench.log_commands import evaluate_logs, format_evaluation
     _, _, log = data
     save_head(EmHead.identity(HeadConfig(num_modes=64, num_steps=SIM.num_steps,
                                          step_s=SIM.forecast_step_s,

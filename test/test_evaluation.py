@@ -313,13 +313,13 @@ def simulated(tmp_path_factory):
 @pytest.fixture(scope='module')
 def collected(simulated):
     """Score the simulated log with the identity head."""
-    from wta_pruner.cli.evaluate import collect_logs
+    from wta_pruner.workbench.log_commands import collect_logs
     return collect_logs([simulated['log']], head=simulated['head'], num_modes=5,
                         nms_distance=1.0)
 
 
 def test_evaluate_logs_rows_in_the_papers_layout(simulated):
-    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.workbench.log_commands import evaluate_logs
     result = evaluate_logs([simulated['log']], head=simulated['head'], num_resamples=200)
     rows = {row['method']: row for row in result['rows']}
     assert [row['method'] for row in result['rows']] == [
@@ -363,7 +363,7 @@ def test_identity_head_keeps_exactly_the_same_modes(collected):
 
 
 def test_a_head_that_does_not_fit_is_reported_not_fatal(simulated):
-    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.workbench.log_commands import evaluate_logs
     result = evaluate_logs([simulated['log']], head=simulated['wrong_head'], num_resamples=50)
     counts = result['counts']
     assert counts['rescored'] == 0 and counts['not_rescored'] == counts['agents'] > 0
@@ -374,7 +374,7 @@ def test_a_head_that_does_not_fit_is_reported_not_fatal(simulated):
 
 
 def test_miss_rate_choice_changes_only_the_miss_column(simulated):
-    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.workbench.log_commands import evaluate_logs
     results = {name: evaluate_logs([simulated['log']], miss_rate=name, num_resamples=20)
                for name in evaluation.MISS_RATES}
     greedy = {name: result['rows'][0] for name, result in results.items()}
@@ -415,7 +415,7 @@ def test_evaluate_command_prints_writes_json_figures_and_direct(simulated, capsy
 
 
 def test_invalid_settings_and_logs_without_forecasts(simulated):
-    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.workbench.log_commands import evaluate_logs
     from wta_pruner.tooling.log_data import FORECAST_TYPE, TRACK_TYPE
     from wta_pruner.tooling.mcap_log import LogWriter
     with pytest.raises(ValueError, match='unknown miss rate'):
@@ -477,7 +477,7 @@ def test_expected_calibration_error_on_cases_of_known_calibration():
 
 
 def test_the_seed_spread_of_saved_results(tmp_path):
-    from wta_pruner.cli.forecasting import seed_folder, SPREAD_METRICS, write_seed_spread
+    from wta_pruner.workbench.experiments import seed_folder, SPREAD_METRICS, write_seed_spread
     import io
 
     def cell(mean):
@@ -502,7 +502,7 @@ def test_the_seed_spread_of_saved_results(tmp_path):
 
 
 def test_the_ablation_spread_over_seeds(tmp_path):
-    from wta_pruner.cli.forecasting import write_seed_spread
+    from wta_pruner.workbench.experiments import write_seed_spread
     import io
 
     def average(offset):
@@ -526,7 +526,8 @@ def test_the_ablation_spread_over_seeds(tmp_path):
     assert write_seed_spread(str(tmp_path), wta, {seed: {} for seed in ablations},
                              io.StringIO(), {**ablations, 2: {}})['ablation'] is None
     # From the files the runs saved (seed 0 in the root, the others in seed_<n>).
-    from wta_pruner.cli.forecasting import seed_folder, seed_spread_command
+    from wta_pruner.cli.forecasting import seed_spread_command
+    from wta_pruner.workbench.experiments import seed_folder
     for seed in ablations:
         folder = seed_folder(str(tmp_path / 'runs'), seed)
         os.makedirs(folder, exist_ok=True)
@@ -538,7 +539,7 @@ def test_the_ablation_spread_over_seeds(tmp_path):
                                                    seeds=[0, 1, 2]), io.StringIO())
     assert saved['ablation'] == summary['ablation'] and saved['em'] is None
     # One seed's scene average, as ablation.json holds it.
-    from wta_pruner.cli.forecasting import format_ablation
+    from wta_pruner.workbench.experiments import format_ablation
     from wta_pruner.workbench.scoring import average_ablation
     scenes = average_ablation({'a': average(0.0), 'b': average(0.2)})
     assert scenes['all']['greedy+EM']['brier_min_fde'] == pytest.approx(1.0)
@@ -572,7 +573,7 @@ def _run_command(arguments):
 
 
 def test_non_finite_ground_truth_is_skipped_and_counted(simulated):
-    from wta_pruner.cli.evaluate import evaluate_logs, format_evaluation
+    from wta_pruner.workbench.log_commands import evaluate_logs, format_evaluation
 
     def quarter_nan(msg, index):  # a NaN coordinate for a quarter of the tracks
         values = np.array(msg.positions, dtype=np.float32).reshape(-1, 2)
@@ -609,7 +610,7 @@ def test_non_finite_ground_truth_is_skipped_and_counted(simulated):
 
 @pytest.mark.parametrize('step_s', [-0.2, 0.0])
 def test_forecasts_whose_time_step_is_not_positive_are_refused_by_name(simulated, step_s):
-    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.workbench.log_commands import evaluate_logs
     from wta_pruner.ros.conversions import duration_from_ns
 
     def every_other(msg, index):

@@ -116,7 +116,7 @@ def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs
 
 @SLOW
 def test_fit_em_gives_the_same_head_on_one_and_two_workers(logs, clusters, tmp_path):
-    from wta_pruner.cli.fit_em import fit_em_logs
+    from wta_pruner.workbench.log_commands import fit_em_logs
     from wta_pruner.pruner.checkpoint import WEIGHTS_FILE
     heads = {}
     for workers, engine in clusters.items():

@@ -85,7 +85,7 @@ def test_the_node_accepts_and_describes_a_registered_method(toy_method, ros_cont
 
 def test_the_command_line_and_the_evaluation_rows_list_a_registered_method(
         toy_method, tmp_path):
-    from wta_pruner.cli.evaluate import evaluate_logs
+    from wta_pruner.workbench.log_commands import evaluate_logs
     from wta_pruner.cli.main import build_parser
     from wta_pruner.tooling.simulated_log import write_simulated_log
     from wta_pruner.tooling.simulation import SimulationConfig

@@ -14,177 +14,20 @@ This module formats: the table, the JSON and the figures.
 """
 
 import json
-import math
 import os
 import sys
 
 import numpy as np
 
 from wta_pruner.pruner import methods as registry
-from wta_pruner.tooling.tables import format_table
 from wta_pruner.workbench.engine import add_engine_options
-from wta_pruner.workbench.evaluation import (describe_counts, expected_calibration_error,
-                                             MISS_RATES, reliability, TABLE_COLUMNS)
-from wta_pruner.workbench.fleet import last_summary, on_engine, score_logs
-from wta_pruner.workbench.scoring import (check_settings, Collected, EM_SUFFIX, MERGE_SEEDINGS,
-                                          RANKS_SHOWN, summarise)
+from wta_pruner.workbench.evaluation import expected_calibration_error, MISS_RATES, reliability
+from wta_pruner.workbench.fleet import last_summary, on_engine
+from wta_pruner.workbench.log_commands import collect_logs, format_evaluation, json_ready
+from wta_pruner.workbench.scoring import (Collected, EM_SUFFIX, MERGE_SEEDINGS, RANKS_SHOWN,
+                                          summarise)
 
 ASPECT_LIMIT = 4.0  # the example figure keeps equal axes up to this extent ratio
-
-
-def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
-                 nms_distance: float = 1.0, miss_rate: str = 'argoverse', sigma_m: float = 1.0,
-                 merge_max_iterations: int = 10, merge_seeding: str = 'nms',
-                 methods=None) -> Collected:
-    """
-    Read the logs and score every selection per agent (:func:`score_batches`).
-
-    Each log is read and scored alone on the active engine
-    (:func:`wta_pruner.workbench.fleet.score_logs`): a log that cannot be read is skipped
-    with its one-line error unless every one is.
-
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a
-    head folder. ValueError for invalid settings or logs without any forecast that has
-    ground truth; :class:`wta_pruner.tooling.mcap_log.LogError` for unreadable logs.
-    """
-    paths = list(paths)
-    direct_paths = list(direct_paths or [])
-    if not paths:
-        raise ValueError('give at least one log')
-    check_settings(num_modes, nms_distance, miss_rate, sigma_m, merge_max_iterations,
-                   merge_seeding)
-    head_path = None
-    if isinstance(head, (str, os.PathLike)):
-        from wta_pruner.pruner.em_head import load_head
-        head_path = os.fspath(head)
-        head = load_head(head_path)
-    collected, _ = score_logs(
-        paths, head=head, direct_paths=direct_paths, num_modes=num_modes,
-        nms_distance=nms_distance, miss_rate=miss_rate, sigma_m=sigma_m,
-        merge_max_iterations=merge_max_iterations, merge_seeding=merge_seeding,
-        methods=methods)
-    collected.settings.update(logs=paths, direct_logs=direct_paths,
-                              em_head=head_path or collected.settings['em_head'])
-    return collected
-
-
-def evaluate_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
-                  nms_distance: float = 1.0, miss_rate: str = 'argoverse', sigma_m: float = 1.0,
-                  merge_max_iterations: int = 10, merge_seeding: str = 'nms',
-                  num_resamples: int = 1000, seed: int = 0, methods=None) -> dict:
-    """
-    Score greedy, NMS and merging (and +EM, direct-M) at M modes on logs; return the rows.
-
-    ``head``: None, a loaded :class:`~wta_pruner.pruner.em_head.EmHead` or a head
-    folder. ``direct_paths``: logs of a model trained for M modes. The result has
-    ``rows`` (one dict per method: ``method``, ``agents``, ``tracks``, {mean, low, high}
-    per column of :data:`wta_pruner.workbench.evaluation.COLUMN_KEYS`, ``nll_median``,
-    ``nll_top1_median``), ``settings``, ``counts`` and ``notices``.
-    """
-    collected = collect_logs(paths, head=head, direct_paths=direct_paths, num_modes=num_modes,
-                             nms_distance=nms_distance, miss_rate=miss_rate, sigma_m=sigma_m,
-                             merge_max_iterations=merge_max_iterations,
-                             merge_seeding=merge_seeding, methods=methods)
-    return summarise(collected, num_resamples, seed)
-
-
-def _number(value: float, digits: int) -> str:
-    if value is None or not math.isfinite(value):
-        return '-'
-    if abs(value) >= 1000.0:
-        digits = min(digits, 1)
-    return f'{value:.{digits}f}'
-
-
-def format_cell(stats: dict) -> str:
-    """Format {'mean', 'low', 'high'} as ``1.234 [1.10, 1.35]``."""
-    return (f'{_number(stats["mean"], 3)} [{_number(stats["low"], 2)}, '
-            f'{_number(stats["high"], 2)}]')
-
-
-# Columns whose change a +EM row shows relative to its method's row (metres: %); the
-# others (rates, NLL in nats, weights, ECE) show the difference.
-RELATIVE_CHANGES = ('brier_min_fde', 'min_ade', 'min_fde')
-
-
-def format_change(change: dict, key: str) -> str:
-    """Format one column's change of a +EM row: '-12.3%' or '+0.018'; '' without one."""
-    if not change or key not in change:
-        return ''
-    cell = change[key]
-    if key in RELATIVE_CHANGES and cell['relative'] is not None:
-        return f'{100 * cell["relative"]:+.1f}%'
-    value = cell['absolute']
-    if value is None or not math.isfinite(value):
-        return ''
-    return f'{value:+.{1 if abs(value) >= 100 else 3}f}'
-
-
-def format_evaluation(result: dict) -> str:
-    """
-    Format the table of :func:`evaluate_logs` with its settings underneath.
-
-    Each +EM row shows beside every figure its change against its method's row without
-    the head (:func:`format_change`), so a trade-off is visible at a glance.
-    """
-    settings, counts = result['settings'], result['counts']
-    m = settings['num_modes']
-    header = ['method', 'agents', 'tracks']
-    for key, title in TABLE_COLUMNS:
-        header.append(title.format(m=m))
-        if key == 'nll':
-            header.append(f'NLL top-{m} median')
-    lines = []
-    for row in result['rows']:
-        line = [row['method'], str(row['agents']), str(row['tracks'])]
-        change = row.get('change')
-
-        def beside(text, key):
-            extra = format_change(change, key)
-            return f'{text} {extra}' if extra else text
-        for key, _ in TABLE_COLUMNS:
-            line.append(beside(format_cell(row[key]), key))
-            if key == 'nll':
-                line.append(beside(_number(row['nll_median'], 3), 'nll_median'))
-        lines.append(line)
-    out = [format_table(header, lines)]
-    seeding = (f'NMS picks at {settings["nms_distance_m"]:g} m'
-               if settings['merge_seeding'] == 'nms' else 'the top-M modes')
-    level = round(100 * settings['ci_level'])
-    out += [
-        f'miss rate: {settings["miss_rate_definition"]}',
-        f'NMS threshold {settings["nms_distance_m"]:g} m on final-point distance; merge '
-        f'seeding {settings["merge_seeding"]} ({seeding}), at most '
-        f'{settings["merge_max_iterations"]} iterations',
-        f'NLL in nats per trajectory, from the forecast covariances (isotropic '
-        f'{settings["sigma_m"]:g} m where none); mass: weight of the kept modes ending '
-        f'within 2 m of the truth',
-        f'{counts["agents"]} agent forecasts scored on {counts["tracks"]} tracks from '
-        f'{counts["logs"]} log(s); read {describe_counts(counts)}; '
-        f'[{level} % bootstrap CI over tracks, {settings["bootstrap_resamples"]} resamples, '
-        f'seed {settings["bootstrap_seed"]}]',
-    ]
-    if settings.get('em_head'):
-        out.append(f'EM head {settings["em_head"]}: rescored {counts["rescored"]} of '
-                   f'{counts["agents"]} agent forecasts; beside each +EM figure its change '
-                   f'against the row without the head (% for metres, else the difference)')
-    if 'direct_agents' in counts:
-        out.append(f'direct: {counts["direct_agents"]} agent forecasts on '
-                   f'{counts["direct_tracks"]} tracks from {len(settings["direct_logs"])} '
-                   f'log(s)')
-    out += [f'note: {notice}' for notice in result['notices'] + result.get('caveats', [])]
-    return '\n'.join(out)
-
-
-def json_ready(value):
-    """Replace non-finite floats by None, recursively, for JSON."""
-    if isinstance(value, dict):
-        return {key: json_ready(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_ready(item) for item in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def write_figures(collected: Collected, directory: str) -> list:

@@ -26,81 +26,7 @@ import argparse
 import sys
 
 from wta_pruner.pruner import methods as registry
-from wta_pruner.pruner.methods import GREEDY, NMS
-from wta_pruner.tooling.tables import format_candidates
-
-DEFAULT_METHODS = (GREEDY, NMS)  # what a head is for: rescoring, then picking
-
-
-def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
-                sigma: float = 1.0, temperatures=None, val_fraction: float = 0.2,
-                hidden=(64,), epochs: int = 30, seed: int = 0, out=sys.stdout,
-                methods=DEFAULT_METHODS, feature_sets=('all',),
-                targets=('posterior', 'clustered'), objective: str = None,
-                tolerance: float = None, calibrate: bool = True) -> dict:
-    """
-    Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record.
-
-    ``objective`` and ``tolerance``: None for the guarded choice at the default tolerance.
-    """
-    from wta_pruner.pruner.em_head import describe_objective, GUARDED, HeadConfig, save_head
-    from wta_pruner.tooling.mcap_log import LogError
-    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE
-    from wta_pruner.workbench.em_fit import (fit_head, parse_feature_set,
-                                             split_by_track)
-    from wta_pruner.workbench.evaluation import describe_counts
-    from wta_pruner.workbench.fleet import head_data_of_logs
-    temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
-    objective = GUARDED if objective is None else objective
-    tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
-    counts = {}
-    try:
-        data, left_out = head_data_of_logs(logs, counts)  # each log reduced on the engine
-    except ValueError:
-        named = ', '.join(logs) if len(logs) <= 3 else f'{len(logs)} logs'
-        raise LogError(f'no forecasts with ground truth in {named} '
-                       f'({describe_counts(counts)})') from None
-    train, val = split_by_track(data, val_fraction, seed)
-    num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
-    print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
-          f'(K={num_modes}, T={num_steps}; {left_out} of another K, T or time step left '
-          f'out; read {describe_counts(counts)})', file=out)
-    hidden = [hidden] if isinstance(hidden, int) else list(hidden)
-    config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
-                        hidden=hidden[0], sigma_m=sigma)
-    head, report = fit_head(train, val, config, temperatures=temperatures,
-                            epochs=epochs, seed=seed, selection_modes=modes,
-                            nms_distance=nms_distance, methods=list(methods),
-                            feature_sets=[parse_feature_set(f) for f in feature_sets],
-                            hidden_sizes=hidden, targets=targets, objective=objective,
-                            tolerance=tolerance, calibrate=calibrate)
-    save_head(head, out_dir)
-    training = head.config.training
-    print(f'validation figures of the kept {modes} modes per candidate (NMS '
-          f'{nms_distance:g} m; brier: brier-minFDE_{modes}, NLL: top-{modes} NLL, nats):',
-          file=out)
-    print(format_candidates(training['candidates'], methods, report.chosen), file=out)
-    print(f'chosen ({describe_objective(training)}): {report.chosen}; '
-          f'{report.seconds:.0f} s; saved {out_dir}', file=out)
-    print(format_validation(training['validation']), file=out)
-    if report.chosen == 'identity':
-        print('note: no head qualified for every method on validation, so the saved head '
-              'leaves the weights as they are (before its calibration)', file=sys.stderr)
-    return training
-
-
-def format_validation(validation: dict) -> str:
-    """One line per method: no head -> head -> as served, and the calibration."""
-    lines = []
-    for method, figures in validation.items():
-        def cell(metric, spec):
-            values = [figures.get(f'{metric}_{when}') for when in ('before', 'head', 'after')]
-            return '/'.join('-' if v is None else f'{v:{spec}}' for v in values)
-        lines.append(f'  {method}: brier {cell("brier_min_fde", ".3f")}, minFDE '
-                     f'{cell("min_fde", ".3f")}, NLL {cell("nll", ".2f")}, ECE '
-                     f'{cell("ece", ".3f")} (no head/head/served), calibration temperature '
-                     f'{figures.get("temperature", 1.0):.3g}')
-    return 'validation:\n' + '\n'.join(lines)
+from wta_pruner.workbench.log_commands import DEFAULT_METHODS, fit_em_logs
 
 
 def run_fit_em(args, out=sys.stdout) -> dict:
@@ -179,7 +105,7 @@ def _tolerance(text: str) -> float:
 
 def run_em_diagnose(args, out=sys.stdout) -> dict:
     """Run ``em-diagnose``: what limits the head, on held-out logs, scored on test logs."""
-    from wta_pruner.cli.evaluate import json_ready
+    from wta_pruner.workbench.log_commands import json_ready
     from wta_pruner.workbench.log_truth import logs_with_truth
     from wta_pruner.tooling.mcap_log import LogError
     from wta_pruner.workbench.em_diagnosis import diagnose
