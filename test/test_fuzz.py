@@ -156,6 +156,8 @@ def test_the_node_rejects_every_illegal_time_step_and_long_id_by_name(ros_contex
         @given(legal=legal_agents(0), illegal=st.lists(
             st.integers(1, 10 ** 6).flatmap(illegal_agents), min_size=1, max_size=4))
         def check(legal, illegal):
+            for number, (agent, _) in enumerate(illegal):  # unique ids: no duplicate_agent_id
+                agent.agent_id = f'#{number}' + agent.agent_id
             before = dict(node.diagnostics())
             msg = ForecastArray(agents=[legal] + [agent for agent, _ in illegal])
             msg.header.frame_id = 'map'

@@ -64,12 +64,14 @@ KERNEL_STATS = """
 import json
 import rclpy
 from wta_pruner.pruner import head_features, kernel_cache, merge_kernels
+from wta_pruner.ros import markers, predicted_objects_cdr
 from wta_pruner.ros.node import WtaPrunerNode
 rclpy.init()
 WtaPrunerNode().destroy_node()  # a start: the node compiles (or loads) every kernel
+predicted_objects_cdr.compile_kernels()  # what a PredictedObjects node compiles too
 hits = misses = 0
 paths = set()
-for module in (head_features, merge_kernels):
+for module in (head_features, merge_kernels, markers, predicted_objects_cdr):
     for value in vars(module).values():
         if hasattr(value, 'py_func') and hasattr(value, 'stats'):
             hits += sum(value.stats.cache_hits.values())
@@ -117,7 +119,9 @@ def test_a_restart_loads_every_kernel_from_the_cache_even_from_a_read_only_insta
     assert first['chosen'] == (cache if prefix else None)
     assert glob.glob(os.path.join(cache, '**', '*.nbi'), recursive=True)
     second, _ = run_python(prefix or [], KERNEL_STATS, env)
-    assert second['misses'] == 0 and second['hits'] == first['misses']
+    # Nothing compiled at the restart. (Helpers a kernel calls are compiled on their own
+    # the first time, then come inside their caller from the cache: fewer hits.)
+    assert second['misses'] == 0 and 0 < second['hits'] <= first['misses']
 
 
 def test_with_nowhere_to_write_the_kernels_still_load(tmp_path):

@@ -93,6 +93,14 @@ def test_the_node_rejects_bad_time_steps_long_ids_and_long_frame_ids(captured):
     assert [a.agent_id for a in output.agents] == ['agent_6'], values
     assert values['rejected_invalid_time_step'] == '4'
     assert values['rejected_agent_id_too_long'] == '2'
+    # No modes and no time step (a PredictedObject without paths): zero_modes, first.
+    empty = forecast_message(2, STEPS, seed=2)
+    empty.agents[0].num_modes, empty.agents[0].time_step = 0, Duration(sec=0, nanosec=0)
+    empty.agents[0].offsets = empty.agents[0].offsets[:0]
+    empty.agents[0].probabilities = empty.agents[0].probabilities[:0]
+    empty.agents[0].covariances = empty.agents[0].covariances[:0]
+    assert [a.agent_id for a in node.prune(empty).agents] == ['agent_1']
+    assert node.diagnostics()['rejected_zero_modes'] == '1'
     # An id at the limit is fine.
     msg = forecast_message(1, STEPS, seed=2)
     msg.agents[0].agent_id = 'y' * MAX_AGENT_ID_BYTES

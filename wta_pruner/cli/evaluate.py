@@ -3,7 +3,7 @@ The ``evaluate`` command: the paper's table of M-mode selections, scored on logs
 
 ``wta_pruner evaluate LOG... [--em-head HEAD] [--direct LOG...]`` reads forecast logs
 that carry their own ground truth (the ``AgentStateArray`` track topic,
-:func:`wta_pruner.tooling.log_data.logs_with_truth`), scores every registered selection
+:func:`wta_pruner.workbench.log_truth.logs_with_truth`), scores every registered selection
 method at M modes, and with an EM head again after rescoring
 (:func:`wta_pruner.workbench.scoring.score_batches`); ``--direct`` adds a model trained
 for M modes, its modes as they are. Each row gives brier-minFDE_M, minADE_M, minFDE_M,

@@ -108,7 +108,8 @@ class HeadConfig:
                 and not isinstance(record.get('num_modes'), bool) and record['num_modes'] >= 1
                 and isinstance(record.get('nms_distance_m'), (int, float))
                 and not isinstance(record['nms_distance_m'], bool)
-                and _positive_finite(record['nms_distance_m'] + 1.0)):
+                and math.isfinite(record['nms_distance_m'])
+                and record['nms_distance_m'] >= 0):
             raise ValueError('training.validated_for must hold methods (names), num_modes '
                              f'(>= 1) and nms_distance_m (>= 0), got {record!r}')
         _check_selection_record(self.training, self.calibration)

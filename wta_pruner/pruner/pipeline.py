@@ -239,7 +239,7 @@ def screen(batch: AgentBatch, config: PruningConfig) -> Tuple[dict, list]:
     Check each agent before any array is stacked; group the ones that pass by shape.
 
     In order: the per-message limits (before any array is read), what the decoder found,
-    the time step, a repeated agent_id (the first wins), the array sizes. Return
+    a repeated agent_id (the first wins), the array sizes, the time step. Return
     ({(K, T, has covariances): [input index, ...]}, [(input index, reason), ...]).
     """
     members, rejections, seen_ids = {}, [], set()
@@ -250,14 +250,14 @@ def screen(batch: AgentBatch, config: PruningConfig) -> Tuple[dict, list]:
                               config.max_input_modes, config.max_mode_steps, agent_id)
         if reason is None and batch.rejections is not None:
             reason = batch.rejections[index]  # what the decoder already found wrong
-        if reason is None and not steps_ok[index]:
-            reason = INVALID_TIME_STEP
         if reason is None and agent_id in seen_ids:
             reason = DUPLICATE_AGENT_ID
         seen_ids.add(agent_id)
         if reason is None:  # values are checked per group, in stack_groups
             reason = check_sizes(num_modes, num_steps, batch.positions[index],
                                  batch.covariances[index], batch.probabilities[index])
+        if reason is None and not steps_ok[index]:  # K = 0 is zero_modes, whatever its step
+            reason = INVALID_TIME_STEP
         if reason is not None:
             rejections.append((index, reason))
             continue

@@ -19,7 +19,10 @@ from typing import Sequence
 import numba
 import numpy as np
 
+from wta_pruner.pruner.kernel_cache import configure_kernel_cache
 from wta_pruner.ros.forecast_cdr import CDR_LE
+
+configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 
 LINE_STRIP, ADD, DELETEALL = 4, 0, 3  # Marker.type and Marker.action constants
 _EMPTY = np.zeros(0, np.uint8)

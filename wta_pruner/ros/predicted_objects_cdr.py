@@ -46,9 +46,12 @@ import numba
 import numpy as np
 
 from wta_pruner.pruner import validation
+from wta_pruner.pruner.kernel_cache import configure_kernel_cache
 from wta_pruner.ros.forecast_cdr import (_HEADER_BYTES, _Reader, _TIME, CDR_LE, CdrError,
                                          Duration, Header, is_little_endian_cdr, Point, Pose,
                                          Quaternion, Time)
+
+configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 
 UNKNOWN, VEHICLE, PEDESTRIAN, CYCLIST = 0, 1, 2, 3  # AgentForecast.agent_type
 # ObjectClassification labels: UNKNOWN 0, CAR 1, TRUCK 2, BUS 3, TRAILER 4, MOTORCYCLE 5,

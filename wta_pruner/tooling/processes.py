@@ -18,6 +18,28 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_client import AsyncParameterClient
 
 
+def local_cores() -> int:
+    """Return the cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def resident_mb(pid: int) -> dict:
+    """Return a process's resident and peak resident memory, MB (None where unknown)."""
+    values = {}
+    try:
+        with open(f'/proc/{pid}/status', encoding='ascii') as stream:
+            for line in stream:
+                key, _, rest = line.partition(':')
+                if key in ('VmRSS', 'VmHWM'):
+                    values[key] = int(rest.split()[0]) / 1024.0
+    except OSError:
+        pass
+    return {'rss_mb': values.get('VmRSS'), 'peak_rss_mb': values.get('VmHWM')}
+
+
 def node_executable() -> str:
     """Where ``ros2 run wta_pruner wta_pruner_node`` finds the node."""
     return os.path.join(get_package_prefix('wta_pruner'), 'lib', 'wta_pruner',

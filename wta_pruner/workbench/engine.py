@@ -25,12 +25,15 @@ summary reports per worker.
 
 from contextlib import contextmanager
 from dataclasses import dataclass
+import importlib.util
 import logging
 import os
 import resource
 import sys
 import time
 from typing import Any, Callable, List, Optional
+
+from wta_pruner.tooling.processes import local_cores
 
 MISSING = ("the engine for --workers/--scheduler is Dask's distributed scheduler, which is "
            'not installed: pip install distributed (or --workers 0 to run in this process)')
@@ -44,14 +47,6 @@ WORKER_ENVIRONMENT = {'OMP_NUM_THREADS': 1, 'MKL_NUM_THREADS': 1, 'OPENBLAS_NUM_
 
 class EngineError(ValueError):
     """The engine cannot start or is not installed; one line for the user."""
-
-
-def local_cores() -> int:
-    """Return the cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
 
 
 @dataclass
@@ -71,8 +66,8 @@ class TaskResult:
         return self.error is None
 
 
-def one_line(error: BaseException) -> str:
-    """Return an exception as one line: a LogError's own line (it names the file first)."""
+def task_error_line(error: BaseException) -> str:
+    """Return a task's exception as one line: a LogError's own line (it names the file)."""
     from wta_pruner.pruner.errors import one_line as typed_line
     from wta_pruner.tooling.mcap_log import LogError
     text = str(error).strip().splitlines()
@@ -87,7 +82,7 @@ def run_task(func: Callable, index: int, item, reraise: bool = False) -> TaskRes
     except Exception as caught:  # noqa: B902 - every failure of one item is that item's
         if reraise:
             raise
-        value, error = None, one_line(caught)
+        value, error = None, task_error_line(caught)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     return TaskResult(index=index, value=value, error=error,
                       worker=f'{os.uname().nodename}:{os.getpid()}', peak_rss_mib=peak,
@@ -190,7 +185,7 @@ class Engine:
         except (OSError, TimeoutError) as error:
             self.close()
             raise EngineError(f'cannot start or reach the Dask cluster '
-                              f'({self.scheduler or "local"}): {one_line(error)}') from None
+                              f'({self.scheduler or "local"}): {task_error_line(error)}') from None
         self.started_s = time.perf_counter() - started
         return self
 
@@ -247,7 +242,7 @@ class Engine:
                     results[index] = future.result()
                 except Exception as error:  # noqa: B902 - KilledWorker, lost connection
                     results[index] = TaskResult(index=index, error=f'worker lost: '
-                                                f'{one_line(error)}')
+                                                f'{task_error_line(error)}')
                 future.release()  # the result is here now: a later death cannot lose it
                 progress.advance(failures(results[index]), sizes[index])
         for result in results:
@@ -305,4 +300,9 @@ def engine_for(args, tasks: int, min_tasks: int = MIN_TASKS_FOR_CLUSTER) -> Engi
     scheduler = getattr(args, 'scheduler', None)
     if workers is None and not scheduler:
         workers = min(local_cores(), tasks) if tasks >= min_tasks else 0
+        if workers and importlib.util.find_spec('distributed') is None:
+            # Not asked for: the engine is optional (a rosdep install has no Dask).
+            print('note: Dask is not installed, so the logs are read in this process '
+                  '(pip install distributed for one worker per core)', file=sys.stderr)
+            workers = 0
     return Engine(workers=workers, scheduler=scheduler, scratch=getattr(args, 'shards', None))

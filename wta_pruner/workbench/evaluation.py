@@ -124,7 +124,7 @@ def describe_counts(counts: dict) -> str:
     """
     Say what a log reader read and left out, from the ``counts`` it filled.
 
-    The keys are those of :func:`wta_pruner.tooling.log_data.batches_with_truth`; missing
+    The keys are those of :func:`wta_pruner.workbench.log_truth.batches_with_truth`; missing
     ones count as 0.
     """
     parts = [f'{counts.get("messages", 0)} forecast messages, '

@@ -178,7 +178,7 @@ def run_batch(batch: LogBatch) -> list:
         try:
             results.append((batch.func(item), None))
         except Exception as error:  # noqa: B902 - a log that fails, fails alone
-            results.append((None, engines.one_line(error)))
+            results.append((None, engines.task_error_line(error)))
     return results
 
 

@@ -19,12 +19,8 @@ import sys
 import tempfile
 import time
 
+from wta_pruner.tooling.processes import local_cores
 from wta_pruner.tooling.tables import format_table
-
-
-def local_cores() -> int:
-    """Return the cores this process may run on."""
-    return len(os.sched_getaffinity(0))
 
 
 SUMMARY = re.compile(r'^(?P<command>[\w-]+): (?P<read>\d+) of (?P<logs>\d+) logs read.*?; '

@@ -9,20 +9,8 @@ from typing import Optional
 
 from wta_pruner.tooling.bench.node import _percentiles
 from wta_pruner.tooling.bench.settings import MERGE, NUM_KEPT
+from wta_pruner.tooling.processes import resident_mb
 from wta_pruner.tooling.simulated_log import forecast_message
-
-
-def _resident_mb(pid: int) -> dict:
-    values = {}
-    try:
-        with open(f'/proc/{pid}/status', encoding='ascii') as stream:
-            for line in stream:
-                key, _, rest = line.partition(':')
-                if key in ('VmRSS', 'VmHWM'):
-                    values[key] = int(rest.split()[0]) / 1024.0
-    except OSError:
-        pass
-    return {'rss_mb': values.get('VmRSS'), 'peak_rss_mb': values.get('VmHWM')}
 
 
 class _Pipeline:
@@ -226,7 +214,7 @@ def bench_objects_pipeline(rate_hz: float, seconds: float, num_objects: int, see
     with _running_pipeline(parameters, seed, objects=True, num_agents=num_objects) as (
             pipeline, process, _):
         run = pipeline.run(rate_hz, seconds)
-        run.update(_resident_mb(process.pid))
+        run.update(resident_mb(process.pid))
         with pipeline.lock:  # where inputs were lost: the node counts gaps it saw
             run['diagnostics'] = {k: v for k, v in pipeline.diagnostics.items()
                                   if k.startswith(('messages_', 'processing_time'))}
@@ -256,7 +244,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
         highest = None
         for rate, seconds in plan:
             run = pipeline.run(rate, seconds)
-            run.update(_resident_mb(process.pid))
+            run.update(resident_mb(process.pid))
             result['runs'].append(run)
             log(f'  {rate:5.0f} Hz: sent {run["sent"]}, received {run["received"]}, e2e p50 '
                 f'{run["e2e_ms"]["p50"] or float("nan"):.1f} p99 '
@@ -270,7 +258,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
         if sustain:
             rate, seconds = sustain
             run = pipeline.run(rate, seconds)
-            run.update(_resident_mb(process.pid))
+            run.update(resident_mb(process.pid))
             run['sustained'] = True
             result['sustained_run'] = run
             log(f'  sustained {rate:g} Hz for {seconds:g} s: sent {run["sent"]}, received '
@@ -285,7 +273,7 @@ def bench_pipeline(rates, first_seconds: float, sweep_seconds: float, seed: int,
             time.sleep(0.6)  # one more diagnostics report
             with pipeline.lock:
                 diagnostics = dict(pipeline.diagnostics)
-            run.update(_resident_mb(process.pid))
+            run.update(resident_mb(process.pid))
             run['parameters'] = budget_run['parameters']
             run['diagnostics'] = {k: v for k, v in diagnostics.items()
                                   if k.startswith(('budget_', 'applied_', 'processing_time'))}

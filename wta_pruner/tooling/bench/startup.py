@@ -4,17 +4,10 @@ import os
 import statistics
 import time
 
-from wta_pruner.tooling.processes import isolated_ros_environment, start_node, stop_node
+from wta_pruner.tooling.processes import (isolated_ros_environment, resident_mb, start_node,
+                                          stop_node)
 
 IDLE_S = 2.0  # idle after start before resident memory is read
-
-
-def _resident_mb(pid: int) -> float:
-    with open(f'/proc/{pid}/status', encoding='ascii') as stream:
-        for line in stream:
-            if line.startswith('VmRSS:'):
-                return int(line.split()[1]) / 1024.0
-    return float('nan')
 
 
 def time_to_ready(parameters: dict) -> tuple:
@@ -29,7 +22,7 @@ def time_to_ready(parameters: dict) -> tuple:
                 ready = time.monotonic() - started
                 break
         time.sleep(IDLE_S)
-        resident = _resident_mb(process.pid)
+        resident = resident_mb(process.pid)['rss_mb']
     finally:
         stop_node(process)
     return ready, resident
