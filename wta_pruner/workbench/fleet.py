@@ -596,7 +596,7 @@ def report_log(task: ReportTask) -> tuple:
 def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
                        counts: Optional[dict] = None) -> dict:
     """
-    :func:`~wta_pruner.workbench.scoring.wta_report` of logs, one task per log.
+    Return the WTA failure report of logs (per-agent columns, one task per log).
 
     ``counts`` gets the readers' counts, summed. ValueError when no log has a forecast
     with ground truth.

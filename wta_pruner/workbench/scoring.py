@@ -348,20 +348,6 @@ def _mean(values) -> float:
     return float(np.mean(values)) if values.size else float('nan')
 
 
-def wta_report(batches: Iterable[TruthBatch], num_modes: int = 5,
-               nms_distance: float = 1.0, counts: Optional[dict] = None,
-               source: str = 'the input') -> dict:
-    """
-    Measure the WTA failure: the K modes (oracle) and every method at M, per mean.
-
-    Also how many of the K modes end within 1 m of a higher-weighted one (redundancy)
-    and the weight of the modes ending within 2 m of the truth. ``counts``: the dict
-    the batches' reader fills, for the error. ValueError when there is no batch.
-    """
-    return wta_report_from_columns([wta_report_columns(batches, num_modes, nms_distance)],
-                                   num_modes, nms_distance, counts, source)
-
-
 def wta_report_columns(batches: Iterable[TruthBatch], num_modes: int = 5,
                        nms_distance: float = 1.0) -> dict:
     """Return the per-agent columns :func:`wta_report` averages, of these batches."""
