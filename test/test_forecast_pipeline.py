@@ -173,7 +173,7 @@ def test_commands_train_and_forecast_from_csv(tmp_path, installed_executable):
 
 @pytest.mark.skipif(not ETH_UCY.is_dir(), reason=f'ETH/UCY data not found at {ETH_UCY}')
 def test_real_eth_split_trains_and_shows_redundant_modes(tmp_path):
-    from wta_pruner.workbench.experiments import wta_report_of_logs
+    from wta_pruner.workbench.fleet import wta_report_of_logs
     from wta_pruner.workbench.datasets import eth_ucy_split, make_windows
     parts = eth_ucy_split(str(ETH_UCY), 'eth')
     train = make_windows(parts['train'], 8, 12)

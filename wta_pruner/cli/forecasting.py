@@ -19,9 +19,8 @@ from wta_pruner.workbench.experiments import (eth_ucy_experiment, finetune_model
                                               forecast_tracks, format_wta_reports,
                                               highway_experiment, read_tracks,
                                               saved_seed_results, split_parts, train_model,
-                                              UsageError, write_seed_spread,
-                                              wta_report_of_logs)
-from wta_pruner.workbench.fleet import on_engine
+                                              UsageError, write_seed_spread)
+from wta_pruner.workbench.fleet import on_engine, wta_report_of_logs
 
 
 def train(args, out=sys.stdout) -> dict:

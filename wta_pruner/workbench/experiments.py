@@ -25,6 +25,7 @@ import numpy as np
 from wta_pruner.pruner import methods as registry
 from wta_pruner.tooling.tables import format_candidates, format_table
 from wta_pruner.workbench import datasets, engine as engines, scoring
+from wta_pruner.workbench.fleet import wta_report_of_logs
 
 
 @dataclass(frozen=True)
@@ -183,13 +184,6 @@ def forecast_tracks(model_dir: str, tracks: list, out_path: str, out=sys.stdout,
           f'({counts["agent_forecasts"]} agent forecasts, K={model.config.num_modes}) and '
           f'{counts["track_messages"]} track messages from {counts["scenes"]} scenes', file=out)
     return counts
-
-
-def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
-                       counts: Optional[dict] = None) -> dict:
-    """Oracle, every method at M, redundancy and mass near the truth: one task per log."""
-    from wta_pruner.workbench.fleet import wta_report_of_logs as report_of_logs
-    return report_of_logs(paths, num_modes, nms_distance, counts)
 
 
 def format_wta_reports(reports: dict) -> str:
