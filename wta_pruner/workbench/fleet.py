@@ -337,11 +337,6 @@ def score_log(task: ScoreTask) -> LogScores:
     return LogScores(counts=counts, collected=collected)
 
 
-_HEAD_PROBLEM = re.compile(r'^EM head does not fit (\d+) agent forecasts \((.*)\); they are '
-                           r'left out of the \+EM rows$')
-_PER_LOG_NOTICES = ('EM head could rescore no agent', '+EM rows cover ')
-
-
 def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
     """
     Score every log on the active engine and gather the rows in log order.
@@ -352,7 +347,8 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
     """
     from wta_pruner.pruner import methods as registry
     from wta_pruner.workbench.evaluation import describe_counts
-    from wta_pruner.workbench.scoring import _Row, Collected, EM_SUFFIX, RANKS_SHOWN
+    from wta_pruner.workbench.scoring import (_Row, Collected, em_row_notices, EM_SUFFIX,
+                                              RANKS_SHOWN)
     paths, direct_paths = list(paths), list(direct_paths or [])
     pairs = tuple(sorted(dict(settings, methods=methods).items(),
                          key=lambda item: item[0]))
@@ -388,12 +384,12 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
         if scored.example is not None and (example is None
                                            or scored.example['score'] > example['score']):
             example = scored.example
-        for notice in scored.notices:
-            match = _HEAD_PROBLEM.match(notice)
-            if match:
-                problems[match.group(2)] = problems.get(match.group(2), 0) + int(match.group(1))
-            elif not notice.startswith(_PER_LOG_NOTICES) and notice not in notices:
-                notices.append(notice)
+        for problem, number in scored.head_problems.items():
+            problems[problem] = problems.get(problem, 0) + number
+        # The log's own +EM notices are worded again for all logs, below.
+        own = set(em_row_notices(scored.head_problems, scored.counts)) if head else set()
+        notices += [notice for notice in scored.notices
+                    if notice not in own and notice not in notices]
     for key in ('agents', 'tracks', 'rescored', 'not_rescored', 'messages', 'forecasts',
                 'skipped_no_truth', 'skipped_invalid'):
         counts.setdefault(key, 0)
@@ -402,14 +398,11 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
         raise ValueError(f'no agent forecasts with a ground-truth future in {named} '
                          f'({describe_counts(counts)})')
     if head is not None:
-        notices = [f'EM head does not fit {number} agent forecasts ({problem}); they are left '
-                   f'out of the +EM rows' for problem, number in problems.items()] + notices
+        head_notices = em_row_notices(problems, counts)
+        notices = head_notices[:len(problems)] + notices + head_notices[len(problems):]
         if counts['rescored'] == 0:
-            notices.append('EM head could rescore no agent: no +EM rows')
             for method in chosen:
                 rows.pop(method.label + EM_SUFFIX)
-        elif counts['not_rescored']:
-            notices.append(f'+EM rows cover {counts["rescored"]} of {counts["agents"]} agents')
     if direct_paths:
         if not direct_row.groups:
             raise ValueError('no agent forecasts with a ground-truth future in the direct-M '
@@ -424,7 +417,8 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
         counts['direct_tracks'] = int(np.unique(groups).size)
         counts['direct_skipped_no_truth'] = direct_counts.get('skipped_no_truth', 0)
     return Collected(settings=dict(collected_settings), rows=rows, counts=counts,
-                     notices=notices, rank_weights=rank_weights, example=example), summary
+                     notices=notices, rank_weights=rank_weights, example=example,
+                     head_problems=problems), summary
 
 
 def add_counts(total: dict, part: dict) -> dict:

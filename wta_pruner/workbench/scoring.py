@@ -78,6 +78,24 @@ class Collected:
     notices: list
     rank_weights: dict  # 'before' / 'after' -> [sum over agents (R,), count]
     example: Optional[dict] = None
+    # Why the EM head did not fit some agent forecasts: {the head's reason: forecasts}.
+    head_problems: dict = field(default_factory=dict)
+
+
+def em_row_notices(head_problems: dict, counts: dict) -> list:
+    """
+    Say what the +EM rows cover: the forecasts the head does not fit, and why.
+
+    ``counts`` has ``agents``, ``rescored`` and ``not_rescored``; every reader of logs
+    (in turn, or log by log on the engine) words it with this one function.
+    """
+    notices = [f'EM head does not fit {number} agent forecasts ({problem}); they are left '
+               f'out of the +EM rows' for problem, number in head_problems.items()]
+    if counts['rescored'] == 0:
+        notices.append('EM head could rescore no agent: no +EM rows')
+    elif counts['not_rescored']:
+        notices.append(f'+EM rows cover {counts["rescored"]} of {counts["agents"]} agents')
+    return notices
 
 
 def check_settings(num_modes, nms_distance, miss_rate, sigma_m, merge_max_iterations,
@@ -227,15 +245,10 @@ def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
                          f'{source} ({describe_counts(counts)})')
     counts['tracks'] = len(groups_seen)
     if head is not None:
-        for problem, number in head_problems.items():
-            notices.append(f'EM head does not fit {number} agent forecasts ({problem}); '
-                           f'they are left out of the +EM rows')
+        notices += em_row_notices(head_problems, counts)
         if counts['rescored'] == 0:
-            notices.append('EM head could rescore no agent: no +EM rows')
             for method in methods:
                 rows.pop(method.label + EM_SUFFIX)
-        elif counts['not_rescored']:
-            notices.append(f'+EM rows cover {counts["rescored"]} of {counts["agents"]} agents')
     if direct_batches is not None:
         _score_direct(direct_batches, direct_counts if direct_counts is not None else {},
                       num_modes, miss_rate, sigma_m, rows, counts, notices)
@@ -246,7 +259,7 @@ def score_batches(batches: Iterable[TruthBatch], counts: dict, head=None,
         'merge_max_iterations': int(merge_max_iterations), 'miss_rate': miss_rate,
         'miss_rate_definition': MISS_RATE_DEFINITIONS[miss_rate], 'sigma_m': float(sigma_m)}
     return Collected(settings=settings, rows=rows, counts=counts, notices=notices,
-                     rank_weights=rank_weights, example=example)
+                     rank_weights=rank_weights, example=example, head_problems=head_problems)
 
 
 def _score_direct(batches, direct_counts: dict, num_modes, miss_rate, sigma_m, rows, counts,
