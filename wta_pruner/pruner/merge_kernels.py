@@ -1,39 +1,61 @@
 """
-The compiled parts of probability-weighted merging (:func:`.selection.merge_modes`).
+The two passes of probability-weighted merging (:func:`.selection.merge_modes`), in numpy.
 
-Two numba kernels, each one loop over agents (one thread):
+Both run over all agents at once, with no Python loop over agents or input modes:
 
 - :func:`kmeans_step`: one K-means iteration on final points: assign every mode to the
   nearest centre (ties to the lower centre), refill empty clusters (the scikit-learn
   relocation rule), and move the centres to their members' weighted mean final point.
 - :func:`merged_moments`: the merged trajectories and their moment-matched covariances
-  for the final assignment, in two passes over the modes' trajectories (the centres,
-  then the spread about them with the covariances), accumulated in float64.
+  for the final assignment (the centres, then the spread about them with the
+  covariances), in float64.
 
-The iterations run without fast-math: assignments follow exact comparisons of
-distances, ties to the lower centre, as in the numpy version these replaced. The
-moments, which decide nothing, may reassociate their sums. Cached on disk
-(:mod:`.kernel_cache`). No ROS.
+Assignments follow exact comparisons of float64 distances, ties to the lower centre, and
+a centre's weighted sums are accumulated in the modes' order (``np.bincount``): the
+iterations give the same assignments, bit for bit, as the compiled loops these replaced.
+numpy, not numba: the node without an EM head loads no compiler (tens of MB resident,
+docs/performance.md). No ROS.
 """
 
-import math
-
-import numba
 import numpy as np
 
-from wta_pruner.pruner.kernel_cache import configure_kernel_cache
-
-configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 # Bounds of a merged covariance (sigma > 0, -1 < rho < 1 in float32, as inputs must be).
 SIGMA_FLOOR = 1e-18  # metres; its square is still a normal float32
 RHO_LIMIT = 1.0 - 1e-6  # the largest |rho| published, < 1 in float32
-# Reassociation and fused multiply-adds; no-NaN/no-inf are not assumed.
-_FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
 
 
-@numba.njit(cache=True, nogil=True)
-def kmeans_step(final_x, final_y, weights, centres, assignment, active,
-                first):  # pragma: no cover (compiled)
+def _cluster_sums(cells: np.ndarray, values, num_cells: int) -> np.ndarray:
+    """Return the sums of ``values`` per flat (agent, cluster) cell, in the modes' order."""
+    return np.bincount(cells.ravel(), None if values is None else values.ravel(),
+                       minlength=num_cells)
+
+
+def _refill_empty(new: np.ndarray, own: np.ndarray, counts: np.ndarray) -> None:
+    """
+    Give every empty cluster a mode, in place: the scikit-learn relocation rule.
+
+    An empty cluster takes the mode farthest from its own centre among the modes of
+    clusters with more than one member (first of equals), so refilling one cluster never
+    empties another; clusters are refilled in order. With fewer modes than clusters
+    (K < M: the methods never merge those) the ones left empty keep their centres.
+    Loops over the clusters that are empty in some agent, never over agents or modes.
+    """
+    for cluster in np.flatnonzero((counts == 0).any(axis=0)):
+        agents = np.flatnonzero(counts[:, cluster] == 0)
+        members = new[agents]
+        donors = np.take_along_axis(counts[agents], members, axis=1) > 1
+        can_move = donors.any(axis=1)
+        agents, members, donors = agents[can_move], members[can_move], donors[can_move]
+        if agents.size == 0:
+            continue
+        mover = np.where(donors, own[agents], -np.inf).argmax(axis=1)
+        counts[agents, members[np.arange(agents.size), mover]] -= 1
+        counts[agents, cluster] = 1
+        new[agents, mover] = cluster
+        own[agents, mover] = 0.0
+
+
+def kmeans_step(final_x, final_y, weights, centres, assignment, active, first) -> int:
     """
     Run one iteration for every ``active`` agent; return how many agents changed.
 
@@ -45,87 +67,53 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active,
     uniformly. With K >= M no cluster stays empty; with fewer modes than clusters
     (which the methods never merge) the empty ones keep their centres.
     """
-    num_agents, num_input = final_x.shape
+    rows = np.flatnonzero(active)
+    if rows.size == 0:
+        return 0
     num_clusters = centres.shape[1]
-    counts = np.empty(num_clusters, dtype=np.int64)
-    new = np.empty(num_input, dtype=np.int64)
-    own = np.empty(num_input, dtype=np.float64)
-    mass = np.empty(num_clusters, dtype=np.float64)
-    sum_x = np.empty(num_clusters, dtype=np.float64)
-    sum_y = np.empty(num_clusters, dtype=np.float64)
-    changed_agents = 0
-    for n in range(num_agents):
-        if not active[n]:
-            continue
-        counts[:] = 0
-        for k in range(num_input):
-            nearest = 0
-            nearest_squared = np.inf
-            for m in range(num_clusters):
-                dx = final_x[n, k] - centres[n, m, 0]
-                dy = final_y[n, k] - centres[n, m, 1]
-                squared = dx * dx + dy * dy
-                if squared < nearest_squared:  # strict: ties stay with the lower centre
-                    nearest_squared = squared
-                    nearest = m
-            new[k] = nearest
-            own[k] = nearest_squared
-            counts[nearest] += 1
-        # An empty cluster takes the mode farthest from its own centre among the modes
-        # of clusters with more than one member (ties to the lowest index), so refilling
-        # one cluster never empties another.
-        for m in range(num_clusters):
-            if counts[m] > 0:
-                continue
-            mover = -1
-            for k in range(num_input):
-                if counts[new[k]] > 1 and (mover < 0 or own[k] > own[mover]):
-                    mover = k
-            if mover < 0:  # fewer modes than clusters (K < M): nothing to move
-                continue
-            counts[new[mover]] -= 1
-            counts[m] = 1
-            new[mover] = m
-            own[mover] = 0.0
-        if not first:
-            changed = False
-            for k in range(num_input):
-                if new[k] != assignment[n, k]:
-                    changed = True
-                    break
-            if not changed:
-                active[n] = False
-                continue
-        changed_agents += 1
-        mass[:] = 0.0
-        sum_x[:] = 0.0
-        sum_y[:] = 0.0
-        for k in range(num_input):
-            m = new[k]
-            assignment[n, k] = m
-            weight = weights[n, k]
-            mass[m] += weight
-            sum_x[m] += weight * final_x[n, k]
-            sum_y[m] += weight * final_y[n, k]
-        for m in range(num_clusters):
-            if mass[m] > 0.0:
-                centres[n, m, 0] = sum_x[m] / mass[m]
-                centres[n, m, 1] = sum_y[m] / mass[m]
-            elif counts[m] > 0:  # massless: the members' plain mean
-                x = 0.0
-                y = 0.0
-                for k in range(num_input):
-                    if new[k] == m:
-                        x += final_x[n, k]
-                        y += final_y[n, k]
-                centres[n, m, 0] = x / counts[m]
-                centres[n, m, 1] = y / counts[m]
-    return changed_agents
+    x, y = final_x[rows], final_y[rows]
+    dx = x[:, :, None] - centres[rows, None, :, 0]
+    dy = y[:, :, None] - centres[rows, None, :, 1]
+    squared = dx * dx + dy * dy  # (n, K, M), as exact as the scalar sum
+    new = squared.argmin(axis=2)  # first of equals: ties stay with the lower centre
+    own = np.take_along_axis(squared, new[:, :, None], axis=2)[:, :, 0]
+    base = (np.arange(rows.size) * num_clusters)[:, None]
+    counts = _cluster_sums(new + base, None, rows.size * num_clusters).reshape(
+        rows.size, num_clusters)
+    if (counts == 0).any():
+        _refill_empty(new, own, counts)
+    if not first:
+        moved = (new != assignment[rows]).any(axis=1)
+        active[rows[~moved]] = False
+        rows, new, x, y, counts = rows[moved], new[moved], x[moved], y[moved], counts[moved]
+        if rows.size == 0:
+            return 0
+        base = (np.arange(rows.size) * num_clusters)[:, None]
+    assignment[rows] = new
+    cells, size = new + base, rows.size * num_clusters
+    weight = weights[rows]
+    mass = _cluster_sums(cells, weight, size).reshape(counts.shape)
+    sum_x = _cluster_sums(cells, weight * x, size).reshape(counts.shape)
+    sum_y = _cluster_sums(cells, weight * y, size).reshape(counts.shape)
+    heavy = mass > 0.0
+    massless = ~heavy & (counts > 0)  # members of zero weight: their plain mean
+    with np.errstate(invalid='ignore', divide='ignore'):
+        mean_x = np.where(heavy, sum_x / mass, 0.0)
+        mean_y = np.where(heavy, sum_y / mass, 0.0)
+        if massless.any():
+            plain_x = _cluster_sums(cells, x, size).reshape(counts.shape) / counts
+            plain_y = _cluster_sums(cells, y, size).reshape(counts.shape) / counts
+            mean_x = np.where(massless, plain_x, mean_x)
+            mean_y = np.where(massless, plain_y, mean_y)
+    moved_centres = heavy | massless
+    old = centres[rows]
+    centres[rows, :, 0] = np.where(moved_centres, mean_x, old[:, :, 0])
+    centres[rows, :, 1] = np.where(moved_centres, mean_y, old[:, :, 1])
+    return int(rows.size)
 
 
-@numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def merged_moments(positions, covariances, weights, assignment, centres, masses,
-                   merged):  # pragma: no cover (compiled)
+                   merged) -> None:
     """
     Fill the merged trajectories, masses and (with covariances) their covariances.
 
@@ -140,83 +128,39 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
     define it: sigma at least :data:`SIGMA_FLOOR` (a variance can underflow to 0) and
     |rho| at most :data:`RHO_LIMIT` (modes far apart give correlations that round to 1).
     """
-    num_agents, num_input, num_steps = positions.shape[0], positions.shape[1], \
-        positions.shape[2]
+    num_agents, num_input, num_steps = positions.shape[:3]
     num_clusters = centres.shape[1]
-    has_covariances = covariances.shape[0] > 0
-    counts = np.empty(num_clusters, dtype=np.int64)
-    member = np.empty(num_input, dtype=np.float64)
-    moment_xx = np.empty((num_clusters, num_steps), dtype=np.float64)
-    moment_yy = np.empty((num_clusters, num_steps), dtype=np.float64)
-    moment_xy = np.empty((num_clusters, num_steps), dtype=np.float64)
+    base = (np.arange(num_agents) * num_clusters)[:, None]
+    cells, size = assignment + base, num_agents * num_clusters
+    counts = _cluster_sums(cells, None, size).reshape(num_agents, num_clusters)
+    masses[:] = _cluster_sums(cells, weights, size).reshape(num_agents, num_clusters)
+    mass = np.take_along_axis(masses, assignment, axis=1)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        member = np.where(mass > 0.0, weights / mass,
+                          1.0 / np.take_along_axis(counts, assignment, axis=1))
+    # (N, M, K): each cluster's member weights, so that one matmul sums its members.
+    share = np.zeros((num_agents, num_clusters, num_input))
+    share[np.arange(num_agents)[:, None], assignment, np.arange(num_input)] = member
+    wide = positions.astype(np.float64, copy=False)
+    centres[:] = np.matmul(share, wide.reshape(num_agents, num_input, num_steps * 2)).reshape(
+        centres.shape)
+    if covariances.shape[0] == 0:
+        return
+    # Each mode's offset from its own centre; a fancy gather (take_along_axis is slower
+    # here), then x and y planes, so that the products below run on contiguous arrays.
+    offset = wide - centres[np.arange(num_agents)[:, None], assignment]
+    dx, dy = np.ascontiguousarray(offset[..., 0]), np.ascontiguousarray(offset[..., 1])
+    sigma = np.moveaxis(covariances, -1, 0).astype(np.float64)  # (3, N, K, T)
+    sigma_x, sigma_y = sigma[0], sigma[1]
+    moment_xx = np.matmul(share, sigma_x * sigma_x + dx * dx)
+    moment_yy = np.matmul(share, sigma_y * sigma_y + dy * dy)
+    moment_xy = np.matmul(share, sigma[2] * sigma_x * sigma_y + dx * dy)
     floor = SIGMA_FLOOR * SIGMA_FLOOR
-    for n in range(num_agents):
-        counts[:] = 0
-        for m in range(num_clusters):
-            masses[n, m] = 0.0
-        for k in range(num_input):
-            counts[assignment[n, k]] += 1
-            masses[n, assignment[n, k]] += weights[n, k]
-        for k in range(num_input):
-            m = assignment[n, k]
-            member[k] = (weights[n, k] / masses[n, m] if masses[n, m] > 0.0
-                         else 1.0 / counts[m])
-        centres[n] = 0.0
-        for k in range(num_input):
-            m = assignment[n, k]
-            w = member[k]
-            for t in range(num_steps):
-                centres[n, m, t, 0] += w * positions[n, k, t, 0]
-                centres[n, m, t, 1] += w * positions[n, k, t, 1]
-        if not has_covariances:
-            continue
-        moment_xx[:] = 0.0
-        moment_yy[:] = 0.0
-        moment_xy[:] = 0.0
-        for k in range(num_input):
-            m = assignment[n, k]
-            w = member[k]
-            xx = moment_xx[m]
-            yy = moment_yy[m]
-            xy = moment_xy[m]
-            centre = centres[n, m]
-            mode = positions[n, k]
-            sigma = covariances[n, k]
-            for t in range(num_steps):
-                sigma_x = np.float64(sigma[t, 0])
-                sigma_y = np.float64(sigma[t, 1])
-                dx = mode[t, 0] - centre[t, 0]
-                dy = mode[t, 1] - centre[t, 1]
-                xx[t] += w * (sigma_x * sigma_x + dx * dx)
-                yy[t] += w * (sigma_y * sigma_y + dy * dy)
-                xy[t] += w * (sigma[t, 2] * sigma_x * sigma_y + dx * dy)
-        for m in range(num_clusters):
-            for t in range(num_steps):
-                sigma_x = math.sqrt(max(moment_xx[m, t], floor))
-                sigma_y = math.sqrt(max(moment_yy[m, t], floor))
-                scale = sigma_x * sigma_y
-                rho = moment_xy[m, t] / scale if scale > 0.0 else 0.0
-                merged[n, m, t, 0] = sigma_x
-                merged[n, m, t, 1] = sigma_y
-                merged[n, m, t, 2] = min(max(rho, -RHO_LIMIT), RHO_LIMIT)
-
-
-def compile_kernels() -> None:
-    """
-    Compile both kernels (or load them from numba's cache) for float32 and float64 input.
-
-    The node calls this when it starts, so that no message pays for compiling.
-    """
-    for dtype in (np.float32, np.float64):
-        positions = np.zeros((1, 2, 1, 2), dtype=dtype)
-        positions[0, 1] = 1.0
-        weights = np.full((1, 2), 0.5)
-        centres = np.zeros((1, 1, 2))
-        assignment = np.zeros((1, 2), dtype=np.int64)
-        kmeans_step(positions[:, :, -1, 0].astype(np.float64),
-                    positions[:, :, -1, 1].astype(np.float64), weights, centres, assignment,
-                    np.ones(1, dtype=bool), True)
-        for covariances in (np.full((1, 2, 1, 3), 0.5, dtype=dtype),
-                            np.zeros((0, 1, 1, 3), dtype=dtype)):
-            merged_moments(positions, covariances, weights, assignment,
-                           np.empty((1, 1, 1, 2)), np.empty((1, 1)), np.empty((1, 1, 1, 3)))
+    merged_x = np.sqrt(np.maximum(moment_xx, floor))
+    merged_y = np.sqrt(np.maximum(moment_yy, floor))
+    scale = merged_x * merged_y
+    with np.errstate(invalid='ignore', divide='ignore'):
+        rho = np.where(scale > 0.0, moment_xy / scale, 0.0)
+    merged[..., 0] = merged_x
+    merged[..., 1] = merged_y
+    merged[..., 2] = np.clip(rho, -RHO_LIMIT, RHO_LIMIT)

@@ -8,7 +8,7 @@ Every function works on a batch of agents that share K (modes) and T (steps):
 - ``covariances``: None, or (N, K, T, 3) float as [sigma_x, sigma_y, rho] per step.
 
 In numpy, loops run over the M output modes, never over agents or the K input modes;
-merging's iterations and merged moments are compiled loops (:mod:`.merge_kernels`). The
+merging's iterations and merged moments are vectorised over agents (:mod:`.merge_kernels`). The
 methods are registered, and called, in :mod:`wta_pruner.pruner.methods`.
 """
 
@@ -172,8 +172,8 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
 
     Only final points decide assignments, and a centre's final point is the weighted
     mean of its members' final points, so the iterations run on final points alone and
-    whole trajectories are averaged once, for the final assignment. Both are compiled
-    loops (:mod:`.merge_kernels`), accumulated in float64; the results come back in the
+    whole trajectories are averaged once, for the final assignment. Both run over all
+    agents at once (:mod:`.merge_kernels`), in float64; the results come back in the
     dtype of ``positions`` (float32 stays float32).
 
     Returns (centres (N, M, T, 2), masses (N, M), covariances (N, M, T, 3) or None,
@@ -202,10 +202,10 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
         return (_gather(positions, seed_indices), _gather(weights, seed_indices),
                 None if seeds_covariances is None else _narrowed(seeds_covariances, dtype),
                 None, 0)
-    # The kernel reads positions and covariances in one dtype, float32 or float64 (the
-    # wider of the two: float64 covariances are not narrowed, a huge sigma would be lost).
+    # Positions and covariances are read in one dtype, float32 or float64 (the wider of
+    # the two: float64 covariances are not narrowed, a huge sigma would be lost).
     read_as = dtype if covariances is None else np.result_type(dtype, covariances.dtype)
-    if read_as not in (np.float32, np.float64):  # longdouble: numba has no such type
+    if read_as not in (np.float32, np.float64):  # longdouble: the moments are float64
         read_as = np.float64
     num_steps = positions.shape[2]
     centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)

@@ -55,7 +55,6 @@ from wta_pruner.pruner.em_head import (describe_objective, describe_validation, 
                                        validated_for, validation_mismatch)
 from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.head_features import compile_kernels as compile_head_kernels
-from wta_pruner.pruner.merge_kernels import compile_kernels as compile_merge_kernels
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT
 from wta_pruner.ros import markers
@@ -138,7 +137,6 @@ class PrunerNodeCore:
 
     def _init_core(self, clock) -> None:
         # Here (from numba's cache: tens of ms), not in a message's latency or a head swap.
-        compile_merge_kernels()
         compile_head_kernels()
         self._processing_clock = clock
         self._costs = CostModel()
