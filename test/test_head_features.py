@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from wta_pruner.pruner.em_head import head_features, HeadConfig, rescore
-from wta_pruner.pruner.head_features import (group_columns, group_widths, GROUPS, mode_features,
-                                             sample_steps)
+from wta_pruner.pruner.feature_layout import group_columns, group_widths, GROUPS
+from wta_pruner.pruner.head_features import mode_features, sample_steps
 from wta_pruner.pruner.weights import log_weights, normalize_probabilities
 from wta_pruner.workbench.head_model import ProbabilityHead
 

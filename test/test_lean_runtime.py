@@ -1,4 +1,4 @@
-"""The node's runtime: no torch, no workbench, and numba kernels loaded from a cache."""
+"""The node's runtime: no torch, no workbench, numba only to rescore, its kernels cached."""
 
 import glob
 import json
@@ -60,18 +60,62 @@ def test_the_node_and_its_rescoring_load_neither_torch_nor_the_workbench(
     assert loaded == [], f'the node loaded {loaded}'
 
 
+LAZY_NUMBA = """
+import json, sys, time
+import rclpy
+from rclpy.parameter import Parameter
+from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head
+from wta_pruner.ros import markers
+from wta_pruner.ros.node import WtaPrunerNode
+folder, message = sys.argv[1], open(sys.argv[2], 'rb').read()
+save_head(EmHead.identity(HeadConfig(num_modes=64, num_steps=%d, step_s=0.1)), folder)
+rclpy.init()
+node = WtaPrunerNode()  # the defaults: merge, markers, no head
+node.process_serialized(message)
+before = {'numba': 'numba' in sys.modules, 'published': node._stats.published}
+(result,) = node.set_parameters([Parameter('em_head_path', value=folder)])
+waiting = node._heads.waiting_path  # numba takes a good part of a second to load
+waited = 0
+deadline = time.monotonic() + 120
+while node._stats.rescored == 0 and time.monotonic() < deadline:
+    node.process_serialized(message)  # pruned with the weights as they are meanwhile
+    waited += 1
+print(json.dumps({'before': before, 'accepted': result.successful, 'waiting': waiting,
+                  'waited': waited, 'rescored': node._stats.rescored,
+                  'published': node._stats.published, 'numba': 'numba' in sys.modules,
+                  'path': node._heads.path}))
+""" % STEPS
+
+
+def test_a_node_without_a_head_loads_no_numba_and_serves_a_later_head_without_stopping(
+        tmp_path, ros_domain):
+    message = tmp_path / 'message.cdr'
+    message.write_bytes(serialize_message(forecast_message(3, STEPS, seed=0)))
+    folder = str(tmp_path / 'head')
+    run = subprocess.run([sys.executable, '-c', LAZY_NUMBA, folder, str(message)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    # Merging and the markers are numpy: without a head, no compiler in the process.
+    assert result['before'] == {'numba': False, 'published': 1}
+    # The change is accepted at once; the head waits for its kernels on another thread
+    # while every message is still pruned and published, then serves.
+    assert result['accepted'] and result['waiting'] == folder and result['path'] == folder
+    assert result['rescored'] == 3 and result['numba']
+    assert result['published'] == 1 + result['waited']
+    assert 'loaded: rescoring' in run.stderr
+
+
 KERNEL_STATS = """
 import json
-import rclpy
-from wta_pruner.pruner import head_features, kernel_cache, merge_kernels
-from wta_pruner.ros import markers, predicted_objects_cdr
-from wta_pruner.ros.node import WtaPrunerNode
-rclpy.init()
-WtaPrunerNode().destroy_node()  # a start: the node compiles (or loads) every kernel
+from wta_pruner.pruner import head_features, kernel_cache
+from wta_pruner.pruner.em_head import rescoring_kernels
+from wta_pruner.ros import predicted_objects_cdr
+rescoring_kernels()  # what a node with a head loads before it serves it
 predicted_objects_cdr.compile_kernels()  # what a PredictedObjects node compiles too
 hits = misses = 0
 paths = set()
-for module in (head_features, merge_kernels, markers, predicted_objects_cdr):
+for module in (head_features, predicted_objects_cdr):
     for value in vars(module).values():
         if hasattr(value, 'py_func') and hasattr(value, 'stats'):
             hits += sum(value.stats.cache_hits.values())
@@ -131,9 +175,9 @@ def test_with_nowhere_to_write_the_kernels_still_load(tmp_path):
     package = os.path.dirname(os.path.realpath(wta_pruner.__file__))
     env = {k: v for k, v in os.environ.items() if k != kernel_cache.CACHE_ENVIRONMENT}
     env.update(HOME=package, XDG_CACHE_HOME=package)  # read-only too
-    script = ('import json; from wta_pruner.pruner import head_features, kernel_cache, '
-              'merge_kernels; print(json.dumps({"chosen": kernel_cache.configure_kernel_cache()'
-              ', "path": head_features._features.stats.cache_path}))')
+    script = ('import json; from wta_pruner.pruner import head_features, kernel_cache; '
+              'print(json.dumps({"chosen": kernel_cache.configure_kernel_cache(), '
+              '"path": head_features._features.stats.cache_path}))')
     result, stderr = run_python(prefix, script, env)
     assert result['chosen'].startswith(os.path.join(tempfile.gettempdir(),
                                                     'wta_pruner-numba-'))

@@ -49,7 +49,7 @@ def _feature_set(text: str) -> str:
 def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.em_head import GUARDED, OBJECTIVES
-    from wta_pruner.pruner.head_features import GROUPS
+    from wta_pruner.pruner.feature_layout import GROUPS
     from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
     from wta_pruner.workbench.engine import add_engine_options
     from wta_pruner.workbench.fleet import on_engine

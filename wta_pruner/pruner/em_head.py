@@ -14,12 +14,14 @@ E-step responsibilities w (:mod:`wta_pruner.workbench.head_model`,
 :mod:`wta_pruner.workbench.em_fit`); what is saved, loaded and served is an
 :class:`EmHead`: the config and the float32 numpy arrays of the weights. The node runs
 it without torch, in float32 numpy and numba (:func:`rescore`), to float32 precision
-the torch module's. No ROS, no torch.
+the torch module's. Loading and checking a head is numpy only; numba loads with the
+first rescoring (:func:`rescoring_kernels`). No ROS, no torch.
 """
 
 from dataclasses import asdict, dataclass, field
 import math
 import os
+import threading
 from typing import Optional
 
 import numpy as np
@@ -27,8 +29,7 @@ import numpy as np
 from wta_pruner.pruner.checkpoint import (CheckpointError, DTYPE, load_checkpoint,
                                           save_checkpoint)
 from wta_pruner.pruner.errors import one_line
-from wta_pruner.pruner.head_features import (features_and_log_weights, first_layer_matrix,
-                                             group_columns, GROUPS, mlp_corrections)
+from wta_pruner.pruner.feature_layout import first_layer_matrix, group_columns, GROUPS
 
 # Format 2: the feature groups of :mod:`.head_features` (format 1 had Gaussian densities).
 FORMAT_VERSION = 2
@@ -168,6 +169,34 @@ class HeadError(CheckpointError):
     """A head file that is missing, corrupt, tampered with, or does not fit a forecast."""
 
 
+_kernels_lock = threading.Lock()
+_kernels = []  # the compiled module, once loaded
+
+
+def rescoring_kernels():
+    """
+    Return :mod:`.head_features` with its kernels compiled (or loaded from numba's cache).
+
+    numba and the kernels load on the first call, in some 0.5 s and 50-90 MB resident
+    (docs/em-head-format.md); later calls return at once. Loading a head does not call
+    this, so a process that never rescores never loads numba; the node calls it before
+    it serves its first head, off the thread that prunes (:class:`~wta_pruner.ros.node.
+    HeadSlot`). Thread-safe.
+    """
+    if not _kernels:
+        with _kernels_lock:
+            if not _kernels:
+                from wta_pruner.pruner import head_features
+                head_features.compile_kernels()
+                _kernels.append(head_features)
+    return _kernels[0]
+
+
+def rescoring_kernels_loaded() -> bool:
+    """Return whether :func:`rescoring_kernels` has loaded them in this process."""
+    return bool(_kernels)
+
+
 def head_features(positions: np.ndarray, probabilities: np.ndarray, current: np.ndarray,
                   headings: np.ndarray, config: HeadConfig, covariances=None,
                   agent_types=None) -> np.ndarray:
@@ -188,7 +217,7 @@ def _inputs(positions, probabilities, current, headings, config, covariances,
 
     With ``bias_column``, the features end in a column of ones (for :func:`rescore`).
     """
-    features, logs = features_and_log_weights(
+    features, logs = rescoring_kernels().features_and_log_weights(
         positions, probabilities, current, headings, config.density_radii_m,
         config.position_scale, config.step_s, covariances, agent_types, bias_column)
     if len(config.feature_groups) < len(GROUPS):
@@ -398,7 +427,7 @@ def rescore(head: EmHead, positions: np.ndarray, probabilities: np.ndarray,
         raise HeadError(problem)
     features, logits = _inputs(positions, probabilities, current, headings, head.config,
                                covariances, agent_types, bias_column=True)
-    logits += mlp_corrections(features, *head.serving)
+    logits += rescoring_kernels().mlp_corrections(features, *head.serving)
     logits -= logits.max(axis=1, keepdims=True)
     np.exp(logits, out=logits)
     logits /= logits.sum(axis=1, keepdims=True)

@@ -3,7 +3,7 @@ What the EM head sees of each mode: message-only features, in one compiled pass.
 
 Everything comes from what a forecast message carries, per agent: the modes'
 positions and weights, their covariances when present, ``current_pose``, ``agent_type``
-and the time step. Columns come in groups (:data:`GROUPS`), in this order:
+and the time step. Columns come in groups (:data:`~.feature_layout.GROUPS`), in this order:
 
 - ``trajectory``: the mode at :data:`TRAJECTORY_SAMPLES` evenly spaced steps (always the
   last) in the agent's frame (``current_pose``), divided by the head's position scale;
@@ -37,50 +37,16 @@ import math
 import numba
 import numpy as np
 
+from wta_pruner.pruner.feature_layout import (group_widths, MOTION_WIDTH, NUM_AGENT_TYPES,
+                                              TRAJECTORY_SAMPLES, UNCERTAINTY_WIDTH)
 from wta_pruner.pruner.kernel_cache import configure_kernel_cache
 from wta_pruner.pruner.weights import normalize_probabilities
 
 configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 
-TRAJECTORY_SAMPLES = 6
 # A zero weight is legal input (a float32 softmax gives it) and its log is -inf; the
 # features take log-weights from this floor up, so that centring them stays finite.
 LOG_WEIGHT_FLOOR = -69.0  # log(1e-30)
-NUM_AGENT_TYPES = 4
-
-TRAJECTORY = 'trajectory'
-WEIGHT = 'weight'
-DENSITY = 'density'
-SET = 'set'
-UNCERTAINTY = 'uncertainty'
-MOTION = 'motion'
-AGENT_TYPE = 'agent_type'
-GROUPS = (TRAJECTORY, WEIGHT, DENSITY, SET, UNCERTAINTY, MOTION, AGENT_TYPE)
-# What a head of format 1 saw: the first four groups without the set features.
-FIRST_GROUPS = (TRAJECTORY, WEIGHT, DENSITY)
-
-_UNCERTAINTY_WIDTH = 3
-_MOTION_WIDTH = 7
-
-
-def group_widths(num_radii: int) -> dict:
-    """Return the number of columns of every group {name: width} for this many radii."""
-    return {TRAJECTORY: 2 * TRAJECTORY_SAMPLES, WEIGHT: 2, DENSITY: num_radii,
-            SET: num_radii + 1, UNCERTAINTY: _UNCERTAINTY_WIDTH, MOTION: _MOTION_WIDTH,
-            AGENT_TYPE: NUM_AGENT_TYPES}
-
-
-def group_columns(groups, num_radii: int) -> np.ndarray:
-    """Return the columns of the full layout that ``groups`` select, in layout order."""
-    unknown = set(groups) - set(GROUPS)
-    if unknown:
-        raise ValueError(f'unknown feature groups {sorted(unknown)}; known: {GROUPS}')
-    columns, start = [], 0
-    for name, width in group_widths(num_radii).items():
-        if name in groups:
-            columns.extend(range(start, start + width))
-        start += width
-    return np.asarray(columns, dtype=np.int64)
 
 
 @functools.lru_cache(maxsize=64)
@@ -190,8 +156,8 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
     density_column = weight_column + 2
     set_column = density_column + num_radii
     uncertainty_column = set_column + num_radii + 1
-    motion_column = uncertainty_column + _UNCERTAINTY_WIDTH
-    type_column = motion_column + _MOTION_WIDTH
+    motion_column = uncertainty_column + UNCERTAINTY_WIDTH
+    type_column = motion_column + MOTION_WIDTH
     zero = np.float32(0.0)
     one = np.float32(1.0)
     log_scale = math.log(scale)
@@ -325,16 +291,6 @@ def _features(positions, weights, current, headings, covariances, agent_types, s
             k = order[i]
             for r in range(num_radii):
                 out[n, k, density_column + r] = heavier[r, i] + sorted_w[i] + lighter[r, i]
-
-
-def first_layer_matrix(first_weight: np.ndarray, first_bias: np.ndarray) -> np.ndarray:
-    """
-    Return [W1^T; b1] (F + 1, H) float32, C-ordered, for :func:`mlp_corrections`.
-
-    ``first_weight`` (H, F) and ``first_bias`` (H,) as torch's ``nn.Linear`` keeps them.
-    """
-    return np.ascontiguousarray(np.vstack([np.asarray(first_weight, dtype=np.float32).T,
-                                           np.asarray(first_bias, dtype=np.float32)[None]]))
 
 
 def mlp_corrections(features: np.ndarray, first_layer: np.ndarray, second_weight: np.ndarray,

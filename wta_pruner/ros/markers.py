@@ -8,102 +8,98 @@ coordinates).
 
 rclpy's Marker takes one ``geometry_msgs/Point`` object per point; an output of 64
 objects of 6 paths of 80 poses is 31,000 of them. :func:`line_strip_markers` writes the
-same MarkerArray (a DELETEALL, then one LINE_STRIP per path) from numpy arrays in one
-compiled pass, as little-endian CDR (XCDR1, as rmw_fastrtps writes it), for a raw
-publisher. The field order is Jazzy's ``visualization_msgs/Marker``;
-``test/test_predicted_objects_cdr.py`` checks the bytes against rclpy's serializer.
+same MarkerArray (a DELETEALL, then one LINE_STRIP per path) from numpy arrays, every
+offset a cumulative sum and every field one scatter, as little-endian CDR (XCDR1, as
+rmw_fastrtps writes it), for a raw publisher. The field order is Jazzy's
+``visualization_msgs/Marker``; ``test/test_predicted_objects_cdr.py`` checks the bytes
+against rclpy's serializer. numpy only: the node loads no compiler to draw.
 """
 
 from typing import Sequence
 
-import numba
 import numpy as np
 
-from wta_pruner.pruner.kernel_cache import configure_kernel_cache
 from wta_pruner.ros.forecast_cdr import CDR_LE
-
-configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 
 LINE_STRIP, ADD, DELETEALL = 4, 0, 3  # Marker.type and Marker.action constants
 _EMPTY = np.zeros(0, np.uint8)
+# Bytes of a Marker from its pose (8-aligned) to its point count: pose 56, scale 24,
+# color 16, lifetime 8, frame_locked 1, padding 3; then the count, and the points.
+_POSE_TO_COUNT = 108
+# From the end of the points (8-aligned) to the end of the Marker: colors (none), the
+# texture's resource, header and format, its data and uv_coordinates (none), text,
+# mesh_resource, mesh_file (empty), mesh_use_embedded_materials. Empty strings are a
+# length word of 1 (the NUL) at these offsets.
+_TAIL_BYTES = 73
+_TAIL_EMPTY_STRINGS = (4, 20, 28, 44, 52, 60)
 
 
-@numba.njit(cache=True, nogil=True)
-def _align(offset, alignment):  # pragma: no cover (compiled)
-    return (offset + alignment - 1) // alignment * alignment
+def _align4(size):
+    return (size + 3) // 4 * 4
 
 
-@numba.njit(cache=True, nogil=True)
-def _put_string(octets, words, o, text, start, end, write):  # pragma: no cover (compiled)
-    o = _align(o, 4)
-    length = end - start
-    if write:
-        words[o >> 2] = length + 1  # with the NUL, which the zeroed buffer has
-        octets[o + 4:o + 4 + length] = text[start:end]
-    return o + 4 + length + 1
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> tuple:
+    """Return (index of each element in its range, the range it belongs to), flat."""
+    owner = np.repeat(np.arange(lengths.shape[0]), lengths)
+    firsts = np.cumsum(lengths) - lengths
+    return np.arange(owner.shape[0]) - firsts[owner] + starts[owner], owner
 
 
-@numba.njit(cache=True, nogil=True)
-def _write_markers(octets, words, singles, doubles, write, sec, nanosec, frame_id, texts,
-                   text_starts, text_ends, types, actions, ids, scales, colors, points,
-                   point_starts):  # pragma: no cover (compiled)
+def _write_markers(sec, nanosec, frame_id, texts, text_starts, text_ends, types, actions,
+                   ids, scales, colors, points, point_starts) -> np.ndarray:
     """
-    Write (or with ``write`` false, only measure) a MarkerArray; return its size in bytes.
+    Return the CDR bytes (from the origin) of a MarkerArray: no loop over markers.
 
-    ``octets``, ``words``, ``singles``, ``doubles``: views of one zeroed buffer from the
-    CDR origin (aligned: the buffer has 8 bytes before it). Marker m has namespace
-    ``texts[text_starts[m]:text_ends[m]]``, ``types[m]``, ``actions[m]``,
-    ``ids[m]``, ``scales[m]`` (scale.x), ``colors[m]`` (r, g, b, a) and the points
-    ``points[point_starts[m]:point_starts[m + 1]]`` (x, y, z); the pose is the identity,
-    everything else empty.
+    Marker m has namespace ``texts[text_starts[m]:text_ends[m]]``, ``types[m]``,
+    ``actions[m]``, ``ids[m]``, ``scales[m]`` (scale.x), ``colors[m]`` (r, g, b, a) and
+    the points ``points[point_starts[m]:point_starts[m + 1]]`` (x, y, z); the pose is the
+    identity, everything else empty.
+
+    Every marker starts 4 bytes past a multiple of 8: the array's count takes the first
+    4, and a marker's bytes after its 8-aligned pose are 188 + 24 n long up to the next
+    one (4 of them padding). So each marker's padding before its pose follows from its
+    own string lengths, and every offset is a cumulative sum.
     """
     count = types.shape[0]
-    if write:
-        words[0] = count
-    o = 4
-    for m in range(count):
-        o = _align(o, 4)  # header
-        if write:
-            words[o >> 2] = sec & 0xFFFFFFFF
-            words[(o >> 2) + 1] = nanosec
-        o = _put_string(octets, words, o + 8, frame_id, 0, frame_id.shape[0], write)
-        o = _put_string(octets, words, o, texts, text_starts[m], text_ends[m], write)
-        o = _align(o, 4)
-        if write:
-            words[o >> 2] = ids[m] & 0xFFFFFFFF
-            words[(o >> 2) + 1] = types[m]
-            words[(o >> 2) + 2] = actions[m]
-        o = _align(o + 12, 8)  # pose: the identity
-        if write:
-            doubles[(o >> 3) + 6] = 1.0
-            doubles[(o >> 3) + 7] = scales[m]  # scale.x; y, z zero
-            for c in range(4):
-                singles[((o + 80) >> 2) + c] = colors[m, c]
-        o += 56 + 24 + 16 + 8 + 1  # pose, scale, color, lifetime, frame_locked
-        o = _align(o, 4)
-        num_points = point_starts[m + 1] - point_starts[m]
-        if write:
-            words[o >> 2] = num_points
-        o += 4
-        if num_points > 0:
-            o = _align(o, 8)
-            if write:
-                base = o >> 3
-                for p in range(num_points):
-                    for c in range(3):
-                        doubles[base + 3 * p + c] = points[point_starts[m] + p, c]
-            o += 24 * num_points
-        o = _align(o, 4) + 4  # colors: none
-        o = _put_string(octets, words, o, texts, 0, 0, write)  # texture_resource
-        o = _align(o, 4) + 8  # texture: header stamp
-        o = _put_string(octets, words, o, texts, 0, 0, write)  # texture frame_id
-        o = _put_string(octets, words, o, texts, 0, 0, write)  # format
-        o = _align(o, 4) + 4 + 4  # texture data, uv_coordinates: none
-        o = _put_string(octets, words, o, texts, 0, 0, write)  # text
-        o = _put_string(octets, words, o, texts, 0, 0, write)  # mesh_resource
-        o = _put_string(octets, words, o, texts, 0, 0, write)  # mesh_file.filename
-        o = _align(o, 4) + 4 + 1  # mesh_file.data: none; mesh_use_embedded_materials
-    return o
+    name_lengths = text_ends - text_starts
+    num_points = np.diff(point_starts)
+    frame_bytes = _align4(13 + frame_id.shape[0])  # stamp 8, length 4, text and NUL
+    name_bytes = _align4(5 + name_lengths)
+    pad = (frame_bytes + name_bytes) % 8  # 0 or 4: what aligns the pose to 8
+    sizes = frame_bytes + name_bytes + 12 + pad + _POSE_TO_COUNT + 4 + 24 * num_points \
+        + _TAIL_BYTES + 3
+    starts = 4 + np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    names = starts + frame_bytes
+    fields = names + name_bytes  # id, type, action
+    poses = fields + 12 + pad
+    firsts = poses + _POSE_TO_COUNT + 4  # the first point, or the tail without points
+    tails = firsts + 24 * num_points
+    size = int(tails[-1]) + _TAIL_BYTES if count else 4
+    buffer = np.zeros(size + (-size) % 8, np.uint8)
+    octets, words = buffer, buffer.view(np.uint32)
+    singles, doubles = buffer.view(np.float32), buffer.view(np.float64)
+    words[0] = count
+    words[starts >> 2] = sec & 0xFFFFFFFF
+    words[(starts >> 2) + 1] = nanosec
+    words[(starts >> 2) + 2] = frame_id.shape[0] + 1
+    octets[(starts[:, None] + 12 + np.arange(frame_id.shape[0])).ravel()] = np.tile(
+        frame_id, count)
+    words[names >> 2] = name_lengths + 1
+    source, owner = _ranges(text_starts, name_lengths)
+    octets[names[owner] + 4 + source - text_starts[owner]] = texts[source]
+    words[fields >> 2] = ids & 0xFFFFFFFF
+    words[(fields >> 2) + 1] = types
+    words[(fields >> 2) + 2] = actions
+    doubles[(poses >> 3) + 6] = 1.0  # orientation.w
+    doubles[(poses >> 3) + 7] = scales  # scale.x; y, z zero
+    singles[((poses + 80) >> 2)[:, None] + np.arange(4)] = colors
+    words[(poses + _POSE_TO_COUNT) >> 2] = num_points
+    point, owner = _ranges(point_starts[:-1], num_points)
+    place = (firsts[owner] >> 3) + 3 * (point - point_starts[owner])
+    doubles[place[:, None] + np.arange(3)] = points[point]
+    for offset in _TAIL_EMPTY_STRINGS:
+        words[(tails + offset) >> 2] = 1
+    return buffer[:size]
 
 
 def probability_colors(probabilities: np.ndarray) -> np.ndarray:
@@ -149,24 +145,8 @@ def line_strip_markers(header, namespaces: Sequence[str], strips_per_namespace: 
     arguments = (int(header.stamp.sec), int(header.stamp.nanosec), frame_id, texts,
                  text_starts, text_ends, types, actions, ids, scales, rgba, points,
                  point_starts)
-    probe = np.zeros(8, np.uint8)
-    size = _write_markers(probe, probe.view(np.uint32), probe.view(np.float32),
-                          probe.view(np.float64), False, *arguments)
-    # 8 bytes before the CDR origin (the encapsulation header is the last 4 of them), so
-    # that the views from the origin are aligned.
-    buffer = np.zeros(8 + size + (-size) % 8, np.uint8)
-    cdr = buffer[8:]
-    _write_markers(cdr, cdr.view(np.uint32), cdr.view(np.float32), cdr.view(np.float64),
-                   True, *arguments)
-    buffer[4:6] = np.frombuffer(CDR_LE, np.uint8)
-    return buffer[4:8 + size].tobytes()
-
-
-def compile_kernels() -> None:
-    """Compile the writer (or load it from numba's cache); the node calls it at start."""
-    from wta_pruner.ros.forecast_cdr import Header, Time
-    line_strip_markers(Header(Time(0, 0), ''), ['a'], [1], np.ones((1, 4)), np.zeros((1, 3)),
-                       [0, 1])
+    cdr = _write_markers(*arguments)
+    return CDR_LE + b'\x00\x00' + cdr.tobytes()  # the encapsulation header, then CDR
 
 
 def _strips(header, agents, num_paths, points, probabilities, line_width_m) -> bytes:

@@ -36,6 +36,7 @@ plain here or managed (:mod:`~wta_pruner.ros.lifecycle_node`).
 """
 
 import sys
+import threading
 import time
 import traceback
 
@@ -52,9 +53,9 @@ from visualization_msgs.msg import MarkerArray
 from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.budget import CostModel, requested_method
 from wta_pruner.pruner.em_head import (describe_objective, describe_validation, load_head,
+                                       rescoring_kernels, rescoring_kernels_loaded,
                                        validated_for, validation_mismatch)
 from wta_pruner.pruner.errors import one_line
-from wta_pruner.pruner.head_features import compile_kernels as compile_head_kernels
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT
 from wta_pruner.ros import markers
@@ -83,40 +84,87 @@ def load_em_head(path: str):
     """
     Load the EM head of ``em_head_path``; None for an empty path. HeadError if bad.
 
-    numpy only (no torch) and bounded reads of about a megabyte at most, and its kernels
-    were compiled when the node started: a swap takes milliseconds, the first included.
+    numpy only (no torch, no numba) and bounded reads of about a megabyte at most: a
+    check takes milliseconds.
     """
     return load_head(path) if path else None
 
 
 class HeadSlot:
     """
-    The EM head the node runs, and the one a parameter check loaded for the change.
+    The EM head the node runs, the one a parameter check loaded, and one waiting to run.
 
     rclpy checks a change (:meth:`check`: a bad file is refused with its reason) before
-    it applies it (:meth:`apply`): the head is loaded once, in the check.
+    it applies it (:meth:`apply`): the head is loaded once, in the check. Rescoring needs
+    numba's kernels, which a node without a head never loads (50-90 MB resident). So the
+    first head of a node started without one waits while another thread loads them (some
+    0.5 s), and the node goes on pruning with what it ran before: :meth:`current` serves
+    the new head from the first message after they are loaded. At start (``wait``) they
+    load before the node subscribes.
     """
 
     def __init__(self) -> None:
         self.path, self.head = '', None
         self._checked = None  # (path, head) loaded by the last check
+        self._waiting = None  # (path, head) to serve once the kernels are loaded
+        self._loader = None
+        self.loader_error = None  # why the kernels could not be loaded, if they could not
+        self._reported_error = None
 
     def check(self, path: str) -> None:
         """Load the head of ``path`` unless it runs already; HeadError if it is bad."""
         if path != self.path:
             self._checked = (path, load_em_head(path))
 
-    def apply(self, path: str) -> None:
-        """Run the head of ``path`` from now on (the one its check loaded)."""
+    def apply(self, path: str, wait: bool = False) -> None:
+        """Serve the head of ``path`` (the one its check loaded), now or once it can run."""
         if path == self.path:
+            self._waiting = None  # back to the head that runs: nothing to wait for
             return
         checked, self._checked = self._checked, None
-        self.head = checked[1] if checked and checked[0] == path else load_em_head(path)
-        self.path = path
+        head = checked[1] if checked and checked[0] == path else load_em_head(path)
+        if head is None or wait or rescoring_kernels_loaded():
+            if head is not None:
+                rescoring_kernels()
+            self.path, self.head, self._waiting = path, head, None
+            return
+        self._waiting = (path, head)
+        if self._loader is None or not self._loader.is_alive():
+            self._loader = threading.Thread(target=self._load_kernels, daemon=True,
+                                            name='wta_pruner_kernels')
+            self._loader.start()
+
+    def _load_kernels(self) -> None:
+        try:
+            rescoring_kernels()
+            self.loader_error = None
+        except Exception as error:  # reported by the node; the head keeps waiting
+            self.loader_error = error
+
+    def new_loader_error(self):
+        """Return the loader's error the first time it is asked for, else None."""
+        error = self.loader_error
+        if error is None or error is self._reported_error:
+            return None
+        self._reported_error = error
+        return error
+
+    @property
+    def waiting_path(self) -> str:
+        """Return the path of the head waiting for its kernels, or ''."""
+        return self._waiting[0] if self._waiting is not None else ''
+
+    def current(self) -> tuple:
+        """Return (the head to rescore the next message with, whether it just started)."""
+        waiting = self._waiting
+        if waiting is not None and rescoring_kernels_loaded():
+            (self.path, self.head), self._waiting = waiting, None
+            return self.head, True
+        return self.head, False
 
     def clear(self) -> None:
         """Run no head (a managed node cleaned up)."""
-        self.path, self.head, self._checked = '', None, None
+        self.path, self.head, self._checked, self._waiting = '', None, None, None
 
 
 def _shown_id(agent_id: str, limit: int = 64) -> str:
@@ -136,8 +184,6 @@ class PrunerNodeCore:
     """
 
     def _init_core(self, clock) -> None:
-        # Here (from numba's cache: tens of ms), not in a message's latency or a head swap.
-        compile_head_kernels()
         self._processing_clock = clock
         self._costs = CostModel()
         self._heads = HeadSlot()
@@ -164,7 +210,7 @@ class PrunerNodeCore:
                                           for name in self._parameter_specs])
         if not verdict.successful:
             raise ConfigurationError(verdict.reason)
-        self._configure()
+        self._configure(starting=True)
         if not self._parameter_callbacks_added:
             self.add_on_set_parameters_callback(self._check_parameters)
             self.add_post_set_parameters_callback(self._apply_parameters)
@@ -175,7 +221,6 @@ class PrunerNodeCore:
         depth = self.get_parameter('qos_depth').value
         self._output_interface = INTERFACES[self.get_parameter('output_type').value]
         self._output_interface.compile_kernels()  # here, not in the first message
-        markers.compile_kernels()
         self._output_builder = self._output_interface.output_builder()
         self._output = create_publisher(self._output_interface.message_class(),
                                         self._output_interface.output_topic,
@@ -240,7 +285,11 @@ class PrunerNodeCore:
     @property
     def _head(self):
         """Return the EM head the next message is rescored with, or None."""
-        return self._heads.head
+        head, started = self._heads.current()
+        if started:  # a head that waited for its kernels runs from this message on
+            self.get_logger().info(f'EM head {self._heads.path} loaded: rescoring')
+            self._check_head_validation()
+        return head
 
     @property
     def _head_path(self) -> str:
@@ -316,7 +365,7 @@ class PrunerNodeCore:
         except Exception as error:  # keeps the previous configuration
             self.record_error('parameter update', error)
 
-    def _configure(self) -> None:
+    def _configure(self, starting: bool = False) -> None:
         value = {name: self.get_parameter(name).value for name in self._parameter_specs}
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
@@ -327,7 +376,7 @@ class PrunerNodeCore:
             class_nms_distance_m=tuple(value[f'nms_distance_{name}_m'] for name in CLASS_NAMES),
             min_probability=value['min_probability'])
         self._publish_markers = value['publish_markers']
-        self._heads.apply(value['em_head_path'])
+        self._heads.apply(value['em_head_path'], wait=starting)
         self._check_head_validation()
 
     def _check_head_validation(self) -> None:
@@ -448,13 +497,20 @@ class PrunerNodeCore:
             self.record_error('diagnostics', error)
 
     def _head_values(self, mismatch) -> list:
+        waiting = []
+        if self._heads.waiting_path:  # served once numba's kernels are loaded
+            error = self._heads.loader_error
+            waiting = [KeyValue(key='em_head_waiting', value=self._heads.waiting_path + (
+                f' (kernels failed to load: {one_line(error)})' if error is not None
+                else ' (loading the rescoring kernels)'))]
         if self._head is None:
-            return []
+            return waiting
         record = validated_for(self._head.config)
         text = ('nothing' if record is None else
                 f'{", ".join(record.get("methods", ()))}; M={record.get("num_modes")}; '
                 f'{record.get("nms_distance_m")} m')
-        return [KeyValue(key='em_head_validated_for', value=text),
+        return waiting + [
+                KeyValue(key='em_head_validated_for', value=text),
                 KeyValue(key='em_head_mismatch', value=mismatch or ''),
                 KeyValue(key='em_head_objective',
                          value=describe_objective(self._head.config.training)),
@@ -466,6 +522,9 @@ class PrunerNodeCore:
         return []
 
     def _report(self) -> None:
+        error = self._heads.new_loader_error()
+        if error is not None:  # counted (WARN) and logged once; the head keeps waiting
+            self.record_error('loading the rescoring kernels', error)
         # An incompatible publisher stays unmatched: WARN for as long as one is left.
         unmatched = self._unmatched_input_publishers() if self._stats.qos_incompatible else 0
         status = pruning_status(

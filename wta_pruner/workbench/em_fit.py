@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from wta_pruner.pruner.em_head import EmHead, GUARDED, head_features, HeadConfig, OBJECTIVES
-from wta_pruner.pruner.head_features import GROUPS
+from wta_pruner.pruner.feature_layout import GROUPS
 from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp, temperature_scaled
 from wta_pruner.workbench.em import (clustered, DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE,
