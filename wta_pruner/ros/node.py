@@ -58,7 +58,6 @@ from wta_pruner.pruner.em_head import (describe_objective, describe_validation, 
 from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT
-from wta_pruner.ros import markers
 from wta_pruner.ros.diagnostics import pruning_status, PruningStats
 from wta_pruner.ros.interfaces import forecast_qos, INTERFACES, MARKER_TOPIC, PROCESSING_TIME_TOPIC
 from wta_pruner.ros.parameters import (check_value, CLASS_NAMES, ConfigurationError, descriptor,
