@@ -50,6 +50,10 @@ def run_bench(args) -> int:
             log('start-up and idle memory of the node process')
             from wta_pruner.tooling.bench.startup import bench_startup
             report['startup'] = bench_startup(args.startup, head, log)
+        if args.head_swap:
+            log('head swaps while the node prunes')
+            from wta_pruner.tooling.bench.startup import bench_head_swap
+            report['head_swap'] = bench_head_swap(args.head_swap, folder, log, args.em_hidden)
         if not args.skip_node:
             log('node')
             variants = {GREEDY: {'selection': GREEDY}, NMS: {'selection': NMS},
@@ -164,6 +168,10 @@ def add_bench_command(sub) -> None:
                         help='objects per message of the PredictedObjects pipeline run')
     parser.add_argument('--worst-case', action='store_true',
                         help='also time the worst message the default limits accept')
+    parser.add_argument('--head-swap', type=int, default=0, metavar='RUNS',
+                        help='start a node without a head RUNS times and swap its head '
+                        'twice while it prunes 16 agents at 20 Hz: answer, longest output '
+                        'gap, time until rescoring, inputs lost')
     parser.add_argument('--startup', type=int, default=0, metavar='RUNS',
                         help='start the node process RUNS times without and with an EM '
                              'head: time until it prunes, idle resident memory')

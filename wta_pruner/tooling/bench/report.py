@@ -63,6 +63,17 @@ def format_tables(report: dict) -> str:
               f'{row["ready_s"]["max"]:.2f}]',
               f'{row["resident_mb"]["median"]:.0f} [{row["resident_mb"]["min"]:.0f}, '
               f'{row["resident_mb"]["max"]:.0f}]') for row in report['startup']]))
+    if report.get('head_swap'):
+        lines.append('')
+        lines.append('head swaps: a node started without a head, 16 agents (K=64, T=12) at '
+                     '20 Hz; ms after the parameter call, min-max over runs')
+        lines.append(format_table(
+            ('swap', 'runs', 'answer', 'longest gap', 'rescoring from', 'lost of published'),
+            [(row['swap'], row['runs'], _span(row['answer_ms']), _span(row['longest_gap_ms']),
+              _span(row['first_rescored_ms']),
+              ', '.join(f'{lost}/{sent}'
+                        for lost, sent in zip(row['lost'], row['published'])))
+             for row in report['head_swap']]))
     if report.get('node'):
         lines.append('')
         lines.append('node: N=64, K=64, T=80 with covariances (6.6 MB); ms per message, '
@@ -161,3 +172,7 @@ def format_tables(report: dict) -> str:
         lines.append(f'highest rate with no drops: '
                      f'{pipeline["highest_rate_without_drops_hz"]} Hz (rates tried: {tried})')
     return '\n'.join(lines)
+
+
+def _span(values) -> str:
+    return 'n/a' if values is None else f'{values["min"]:.0f}-{values["max"]:.0f}'

@@ -1,8 +1,10 @@
-"""The node's start-up and idle memory: what a vehicle pays per node, with and without a head."""
+"""The node's start-up, idle memory and head swaps: what a vehicle pays per node."""
 
 import os
 import statistics
 import time
+
+import numpy as np
 
 from wta_pruner.tooling.processes import (isolated_ros_environment, resident_mb, start_node,
                                           stop_node)
@@ -45,3 +47,117 @@ def bench_startup(runs: int, head: str, log) -> list:
             f'[{min(ready):.2f}, {max(ready):.2f}], idle RSS {statistics.median(resident):.0f} MB '
             f'[{min(resident):.0f}, {max(resident):.0f}] over {runs} runs')
     return rows
+
+
+SWAP_RATE_HZ = 20.0  # inputs per second while the head is swapped
+SWAP_AGENTS, SWAP_STEPS = 16, 12
+SWAP_TIMES_S = (2.0, 4.0)  # the first head, then another, after the stream starts
+SWAP_END_S = 6.0
+SWAP_WINDOW_S = 1.5  # how long after a swap the longest output gap is looked for
+
+
+def _head_swap_run(heads: tuple) -> dict:
+    """Stream inputs to a node started without a head; swap to ``heads`` in turn."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rclpy.serialization import serialize_message
+    from wta_pruner.ros.interfaces import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
+                                           forecast_qos)
+    from wta_pruner.ros.parameters import NODE_NAME
+    from wta_pruner.tooling.simulated_log import forecast_message
+    from wta_pruner_msgs.msg import ForecastArray
+    env = isolated_ros_environment()
+    process = start_node({'selection': 'nms', 'num_modes': 6}, env)
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        for line in process.stdout:
+            if 'pruning' in line:
+                break
+        node = Node('head_swap_bench', context=context)
+        arrivals = []
+        node.create_subscription(ForecastArray, DEFAULT_OUTPUT_TOPIC,
+                                 lambda m: arrivals.append((time.monotonic(), m.selection)),
+                                 forecast_qos(100))
+        publisher = node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(100))
+        client = AsyncParameterClient(node, NODE_NAME)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        data = serialize_message(forecast_message(SWAP_AGENTS, SWAP_STEPS, seed=0))
+        deadline = time.monotonic() + 20.0
+        while (publisher.get_subscription_count() == 0 or not client.services_are_ready()) \
+                and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        started = time.monotonic()
+        published, swaps, pending = 0, [], list(zip(SWAP_TIMES_S, heads))
+        while time.monotonic() - started < SWAP_END_S:
+            now = time.monotonic()
+            if pending and now - started >= pending[0][0]:
+                _, path = pending.pop(0)
+                swaps.append({'path': path, 'called': now, 'answered': None,
+                              'future': client.set_parameters(
+                                  [Parameter('em_head_path', value=path)])})
+            if now >= started + published / SWAP_RATE_HZ:
+                publisher.publish(data)
+                published += 1
+            for swap in swaps:
+                if swap['answered'] is None and swap['future'].done():
+                    swap['answered'] = time.monotonic()
+            executor.spin_once(timeout_sec=0.002)
+        end = time.monotonic() + 1.0  # the last outputs
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+        stop_node(process)
+    times = [t for t, _ in arrivals]
+    rows = []
+    for swap in swaps:
+        called = swap['called']
+        window = [t for t in times if called - 1.0 / SWAP_RATE_HZ <= t <= called + SWAP_WINDOW_S]
+        rescored = [t for t, selection in arrivals if t >= called and selection.startswith('em+')]
+        rows.append({
+            'answer_ms': None if swap['answered'] is None else 1e3 * (swap['answered'] - called),
+            'longest_gap_ms': 1e3 * float(np.diff(window).max()) if len(window) > 1 else None,
+            'first_rescored_ms': 1e3 * (rescored[0] - called) if rescored else None})
+    return {'published': published, 'received': len(arrivals),
+            'lost': published - len(arrivals), 'swaps': rows}
+
+
+def bench_head_swap(runs: int, folder: str, log, hidden: int = 64) -> list:
+    """
+    Swap the EM head of a node streaming 16 agents at 20 Hz: its first head, then another.
+
+    Per run: the parameter call's answer, the longest gap between outputs after each
+    swap (the period is 50 ms), the time until the first output rescored by the new
+    head, and the inputs that never came out.
+    """
+    from wta_pruner.tooling.bench.kernels import make_head
+    head, other = os.path.join(folder, 'swap_head'), os.path.join(folder, 'swap_head_other')
+    make_head(head, SWAP_STEPS, hidden)
+    make_head(other, SWAP_STEPS, hidden)
+    measured = [_head_swap_run((head, other)) for _ in range(runs)]
+    rows = []
+    for index, name in enumerate(('first head', 'another head')):
+        values = {key: [m['swaps'][index][key] for m in measured
+                        if index < len(m['swaps']) and m['swaps'][index][key] is not None]
+                  for key in ('answer_ms', 'longest_gap_ms', 'first_rescored_ms')}
+        rows.append({'swap': name, 'runs': runs, **{
+            key: {'min': min(v), 'max': max(v)} if v else None for key, v in values.items()},
+            'lost': [m['lost'] for m in measured],
+            'published': [m['published'] for m in measured]})
+        answer, gap, served = (values[k] for k in ('answer_ms', 'longest_gap_ms',
+                                                   'first_rescored_ms'))
+        log(f'  head swap, {name}: answer {_span(answer)} ms, longest output gap '
+            f'{_span(gap)} ms, rescoring from {_span(served)} ms, lost '
+            f'{[m["lost"] for m in measured]} of {[m["published"] for m in measured]}')
+    return rows
+
+
+def _span(values) -> str:
+    return f'{min(values):.0f}-{max(values):.0f}' if values else 'n/a'
