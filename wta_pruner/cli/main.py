@@ -73,6 +73,11 @@ def cmd_replay(args) -> int:
 
     reader = LogReader(args.log)
     remap = _parse_pairs(args.remap, '--remap')
+    # Which signal stopped the replay, for its exit status (130 or 143): rclpy's handlers,
+    # installed next, shut the context down and then call these.
+    received = []
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, lambda signum, _: received.append(signum))
     _init_ros(args.ros_args)  # rclpy's handlers shut the context down on SIGINT and SIGTERM
     import rclpy
     node = Node('wta_pruner_replay')
@@ -95,7 +100,9 @@ def cmd_replay(args) -> int:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    return EXIT_TERMINATED if stopped else 0
+    if not stopped:
+        return 0
+    return 128 + received[0] if received else EXIT_TERMINATED
 
 
 def cmd_record(args) -> int:
