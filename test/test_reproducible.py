@@ -82,8 +82,13 @@ def test_forecaster_and_head_training_are_bitwise_reproducible(tmp_path,
             run([command, 'train-forecaster', '--tracks', str(tracks), '--out', str(model),
                  '--split', 'agent', '--history', '8', '--future', '12', '--step', '0.4',
                  '--modes', '16', '--hidden', '64', '--epochs', '3', '--seed', '0'], environment)
+            # A trained head, not the identity the guard falls back to on a log this
+            # short: chosen by brier-minFDE for NMS, where both candidates beat no head.
             run([command, 'fit-em', log, '--out', str(head), '--epochs', '4',
-                 '--temperatures', '1', '3', '--seed', '0'], environment)
+                 '--temperatures', '1', '3', '--targets', 'posterior', '--methods', 'nms',
+                 '--objective', 'brier_min_fde', '--seed', '0'], environment)
+        training = json.loads((head / 'head.json').read_text())['config']['training']
+        assert training['chosen'] != 'identity', training['chosen']
         hashes[name] = (weights_hash(model, 'config.json'), weights_hash(head, 'head.json'))
     assert len(set(hashes.values())) == 1, hashes
     # And the seed matters: another seed, another model.
