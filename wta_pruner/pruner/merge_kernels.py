@@ -128,39 +128,48 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
     define it: sigma at least :data:`SIGMA_FLOOR` (a variance can underflow to 0) and
     |rho| at most :data:`RHO_LIMIT` (modes far apart give correlations that round to 1).
     """
-    num_agents, num_input, num_steps = positions.shape[:3]
+    num_agents, num_input = positions.shape[:2]
     num_clusters = centres.shape[1]
-    base = (np.arange(num_agents) * num_clusters)[:, None]
-    cells, size = assignment + base, num_agents * num_clusters
+    rows = np.arange(num_agents)[:, None]
+    cells, size = assignment + rows * num_clusters, num_agents * num_clusters
     counts = _cluster_sums(cells, None, size).reshape(num_agents, num_clusters)
     masses[:] = _cluster_sums(cells, weights, size).reshape(num_agents, num_clusters)
     mass = np.take_along_axis(masses, assignment, axis=1)
-    with np.errstate(invalid='ignore', divide='ignore'):
-        member = np.where(mass > 0.0, weights / mass,
-                          1.0 / np.take_along_axis(counts, assignment, axis=1))
+    member = np.where(mass > 0.0, weights / np.where(mass > 0.0, mass, 1.0),
+                      1.0 / np.take_along_axis(counts, assignment, axis=1))
     # (N, M, K): each cluster's member weights, so that one matmul sums its members.
     share = np.zeros((num_agents, num_clusters, num_input))
-    share[np.arange(num_agents)[:, None], assignment, np.arange(num_input)] = member
-    wide = positions.astype(np.float64, copy=False)
-    centres[:] = np.matmul(share, wide.reshape(num_agents, num_input, num_steps * 2)).reshape(
-        centres.shape)
+    share[rows, assignment, np.arange(num_input)] = member
+    # x and y planes (N, K, T) in float64, then in place: each mode's offset from its
+    # own centre, and the moments' terms.
+    x = positions[..., 0].astype(np.float64)
+    y = positions[..., 1].astype(np.float64)
+    centre_x, centre_y = np.matmul(share, x), np.matmul(share, y)
+    centres[..., 0] = centre_x
+    centres[..., 1] = centre_y
     if covariances.shape[0] == 0:
         return
-    # Each mode's offset from its own centre; a fancy gather (take_along_axis is slower
-    # here), then x and y planes, so that the products below run on contiguous arrays.
-    offset = wide - centres[np.arange(num_agents)[:, None], assignment]
-    dx, dy = np.ascontiguousarray(offset[..., 0]), np.ascontiguousarray(offset[..., 1])
-    sigma = np.moveaxis(covariances, -1, 0).astype(np.float64)  # (3, N, K, T)
-    sigma_x, sigma_y = sigma[0], sigma[1]
-    moment_xx = np.matmul(share, sigma_x * sigma_x + dx * dx)
-    moment_yy = np.matmul(share, sigma_y * sigma_y + dy * dy)
-    moment_xy = np.matmul(share, sigma[2] * sigma_x * sigma_y + dx * dy)
+    x -= centre_x[rows, assignment]
+    y -= centre_y[rows, assignment]
+    sigma_x = covariances[..., 0].astype(np.float64)
+    sigma_y = covariances[..., 1].astype(np.float64)
+    cross = covariances[..., 2].astype(np.float64)
+    cross *= sigma_x
+    cross *= sigma_y  # rho sigma_x sigma_y
+    cross += x * y
+    x *= x
+    sigma_x *= sigma_x
+    x += sigma_x
+    y *= y
+    sigma_y *= sigma_y
+    y += sigma_y
+    moment_xx, moment_yy = np.matmul(share, x), np.matmul(share, y)
+    moment_xy = np.matmul(share, cross)
     floor = SIGMA_FLOOR * SIGMA_FLOOR
     merged_x = np.sqrt(np.maximum(moment_xx, floor))
     merged_y = np.sqrt(np.maximum(moment_yy, floor))
     scale = merged_x * merged_y
-    with np.errstate(invalid='ignore', divide='ignore'):
-        rho = np.where(scale > 0.0, moment_xy / scale, 0.0)
+    rho = np.divide(moment_xy, scale, out=np.zeros_like(moment_xy), where=scale > 0.0)
     merged[..., 0] = merged_x
     merged[..., 1] = merged_y
     merged[..., 2] = np.clip(rho, -RHO_LIMIT, RHO_LIMIT)
