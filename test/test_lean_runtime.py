@@ -202,3 +202,62 @@ def test_the_cache_folder_is_chosen_by_what_can_be_written(tmp_path):
                                                {'XDG_CACHE_HOME': str(blocked / 'xdg')})
     assert os.path.basename(chosen).startswith('wta_pruner-numba-') and os.path.isdir(chosen)
     os.rmdir(chosen)
+
+
+def test_a_waiting_head_is_kept_replaced_dropped_and_retried_as_the_parameter_says(
+        monkeypatch, captured, tmp_path):
+    import shutil
+    import threading
+    import time
+    from rclpy.parameter import Parameter
+    from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head
+    from wta_pruner.ros import node as node_module
+    release, loaded, failures = threading.Event(), [], []
+
+    def kernels():  # numba's import and the kernels' load, held until released
+        if not loaded:
+            release.wait(30)
+            if failures:
+                raise RuntimeError(failures.pop())
+            loaded.append(True)
+    monkeypatch.setattr(node_module, 'rescoring_kernels', kernels)
+    monkeypatch.setattr(node_module, 'rescoring_kernels_loaded', lambda: bool(loaded))
+    first, second = str(tmp_path / 'first'), str(tmp_path / 'second')
+    for folder in (first, second):
+        save_head(EmHead.identity(HeadConfig(num_modes=64, num_steps=STEPS, step_s=0.1)),
+                  folder)
+    node = captured().node
+    heads = node._heads
+
+    def set_parameter(name, value):
+        (result,) = node.set_parameters([Parameter(name, value=value)])
+        assert result.successful, result.reason
+
+    def wait_for(condition):
+        deadline = time.monotonic() + 30
+        while not condition() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert condition()
+
+    set_parameter('em_head_path', first)
+    assert node._head is None and heads.waiting_path == first
+    # Another parameter changes while it waits: the checked head stays, not read again.
+    shutil.move(first, first + '.moved')
+    set_parameter('num_modes', 5)
+    assert heads.waiting_path == first and not node._stats.exceptions
+    shutil.move(first + '.moved', first)
+    set_parameter('em_head_path', '')
+    assert heads.waiting_path == '' and node._head is None
+    set_parameter('em_head_path', second)
+    failures.append('no compiler')
+    release.set()
+    wait_for(lambda: heads.loader_error is not None)
+    assert node._head is None and heads.waiting_path == second
+    node._report()  # the failure counted and logged once; the head still waits
+    assert dict(node._stats.exceptions) == {'RuntimeError': 1}
+    release.clear()
+    set_parameter('em_head_path', first)  # a new attempt
+    assert heads.loader_error is None and heads.waiting_path == first
+    release.set()
+    wait_for(lambda: bool(loaded))
+    assert node._head is not None and heads.path == first and heads.waiting_path == ''

@@ -180,8 +180,8 @@ def rescoring_kernels():
     numba and the kernels load on the first call, in some 0.5 s and 50-90 MB resident
     (docs/em-head-format.md); later calls return at once. Loading a head does not call
     this, so a process that never rescores never loads numba; the node calls it before
-    it serves its first head, off the thread that prunes (:class:`~wta_pruner.ros.node.
-    HeadSlot`). Thread-safe.
+    it serves its first head, off the thread that prunes
+    (:class:`~wta_pruner.ros.node.HeadSlot`). Thread-safe.
     """
     if not _kernels:
         with _kernels_lock:

@@ -30,6 +30,28 @@ def _cluster_sums(cells: np.ndarray, values, num_cells: int) -> np.ndarray:
                        minlength=num_cells)
 
 
+def _member_sums(share: np.ndarray, assignment: np.ndarray, member: np.ndarray,
+                 term: np.ndarray) -> np.ndarray:
+    """
+    Return each cluster's weighted sum of ``term`` (N, K, T) over its members: (N, M, T).
+
+    One matrix product of the (N, M, K) member weights ``share``; where a term is not
+    finite (a float64 sigma of 1e200 squares to inf), that agent's sums again over its
+    members alone, since the product's 0 * inf would spoil the other clusters.
+    """
+    sums = np.matmul(share, term)
+    spoiled = np.flatnonzero(~np.isfinite(sums).all(axis=(1, 2)))
+    if spoiled.size:
+        num_clusters, num_steps = share.shape[1], term.shape[2]
+        cells = assignment[spoiled] + (np.arange(spoiled.size) * num_clusters)[:, None]
+        steps = (cells[:, :, None] * num_steps + np.arange(num_steps)).ravel()
+        sums[spoiled] = np.bincount(
+            steps, (member[spoiled, :, None] * term[spoiled]).ravel(),
+            minlength=spoiled.size * num_clusters * num_steps).reshape(
+                spoiled.size, num_clusters, num_steps)
+    return sums
+
+
 def _refill_empty(new: np.ndarray, own: np.ndarray, counts: np.ndarray) -> None:
     """
     Give every empty cluster a mode, in place: the scikit-learn relocation rule.
@@ -75,6 +97,9 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active, first) -
     dx = x[:, :, None] - centres[rows, None, :, 0]
     dy = y[:, :, None] - centres[rows, None, :, 1]
     squared = dx * dx + dy * dy  # (n, K, M), as exact as the scalar sum
+    unknown = np.isnan(squared)
+    if unknown.any():  # never nearest, as a strict comparison skips NaN
+        squared[unknown] = np.inf
     new = squared.argmin(axis=2)  # first of equals: ties stay with the lower centre
     own = np.take_along_axis(squared, new[:, :, None], axis=2)[:, :, 0]
     base = (np.arange(rows.size) * num_clusters)[:, None]
@@ -144,7 +169,8 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
     # own centre, and the moments' terms.
     x = positions[..., 0].astype(np.float64)
     y = positions[..., 1].astype(np.float64)
-    centre_x, centre_y = np.matmul(share, x), np.matmul(share, y)
+    centre_x = _member_sums(share, assignment, member, x)
+    centre_y = _member_sums(share, assignment, member, y)
     centres[..., 0] = centre_x
     centres[..., 1] = centre_y
     if covariances.shape[0] == 0:
@@ -163,8 +189,9 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
     y *= y
     sigma_y *= sigma_y
     y += sigma_y
-    moment_xx, moment_yy = np.matmul(share, x), np.matmul(share, y)
-    moment_xy = np.matmul(share, cross)
+    moment_xx = _member_sums(share, assignment, member, x)
+    moment_yy = _member_sums(share, assignment, member, y)
+    moment_xy = _member_sums(share, assignment, member, cross)
     floor = SIGMA_FLOOR * SIGMA_FLOOR
     merged_x = np.sqrt(np.maximum(moment_xx, floor))
     merged_y = np.sqrt(np.maximum(moment_yy, floor))

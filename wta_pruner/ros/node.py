@@ -120,6 +120,8 @@ class HeadSlot:
         if path == self.path:
             self._waiting = None  # back to the head that runs: nothing to wait for
             return
+        if self._waiting is not None and path == self._waiting[0] and not wait:
+            return  # another parameter changed: the head that waits, as it was checked
         checked, self._checked = self._checked, None
         head = checked[1] if checked and checked[0] == path else load_em_head(path)
         if head is None or wait or rescoring_kernels_loaded():
@@ -129,6 +131,7 @@ class HeadSlot:
             return
         self._waiting = (path, head)
         if self._loader is None or not self._loader.is_alive():
+            self.loader_error = None  # a new attempt
             self._loader = threading.Thread(target=self._load_kernels, daemon=True,
                                             name='wta_pruner_kernels')
             self._loader.start()
@@ -284,6 +287,10 @@ class PrunerNodeCore:
     @property
     def _head(self):
         """Return the EM head the next message is rescored with, or None."""
+        return self._serving_head()
+
+    def _serving_head(self):
+        """Return the head that runs; a waiting head whose kernels loaded starts here."""
         head, started = self._heads.current()
         if started:  # a head that waited for its kernels runs from this message on
             self.get_logger().info(f'EM head {self._heads.path} loaded: rescoring')
@@ -496,31 +503,31 @@ class PrunerNodeCore:
             self.record_error('diagnostics', error)
 
     def _head_values(self, mismatch) -> list:
+        head = self._heads.head
         waiting = []
         if self._heads.waiting_path:  # served once numba's kernels are loaded
             error = self._heads.loader_error
             waiting = [KeyValue(key='em_head_waiting', value=self._heads.waiting_path + (
                 f' (kernels failed to load: {one_line(error)})' if error is not None
                 else ' (loading the rescoring kernels)'))]
-        if self._head is None:
+        if head is None:
             return waiting
-        record = validated_for(self._head.config)
+        record = validated_for(head.config)
         text = ('nothing' if record is None else
                 f'{", ".join(record.get("methods", ()))}; M={record.get("num_modes")}; '
                 f'{record.get("nms_distance_m")} m')
         return waiting + [
-                KeyValue(key='em_head_validated_for', value=text),
-                KeyValue(key='em_head_mismatch', value=mismatch or ''),
-                KeyValue(key='em_head_objective',
-                         value=describe_objective(self._head.config.training)),
-                KeyValue(key='em_head_validation', value=describe_validation(
-                    self._head.config))]
+            KeyValue(key='em_head_validated_for', value=text),
+            KeyValue(key='em_head_mismatch', value=mismatch or ''),
+            KeyValue(key='em_head_objective', value=describe_objective(head.config.training)),
+            KeyValue(key='em_head_validation', value=describe_validation(head.config))]
 
     def _node_values(self) -> list:
         """Return the key-value pairs only this kind of node reports (none here)."""
         return []
 
     def _report(self) -> None:
+        self._serving_head()  # a head whose kernels loaded runs, and is reported so
         error = self._heads.new_loader_error()
         if error is not None:  # counted (WARN) and logged once; the head keeps waiting
             self.record_error('loading the rescoring kernels', error)

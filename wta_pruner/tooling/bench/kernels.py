@@ -57,7 +57,7 @@ def _agree(batched, reference) -> bool:
                 and np.allclose(batched.covariances, covariances, atol=1e-3))
 
 
-def make_head(folder: str, num_steps: int, hidden: int = 64):
+def make_head(folder: str, num_steps: int, hidden: int = 64, seed: int = 0):
     """
     Build an EM head for K = 64, ``num_steps`` and ``hidden`` with random weights; save it.
 
@@ -66,7 +66,7 @@ def make_head(folder: str, num_steps: int, hidden: int = 64):
     from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head, weight_shapes
     config = HeadConfig(num_modes=NUM_INPUT, num_steps=num_steps, step_s=STEP_S,
                         hidden=hidden)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     head = EmHead(config, {name: rng.normal(0.0, 0.1, shape).astype(np.float32)
                            for name, shape in weight_shapes(config).items()})
     save_head(head, folder)

@@ -68,12 +68,12 @@ def format_tables(report: dict) -> str:
         lines.append('head swaps: a node started without a head, 16 agents (K=64, T=12) at '
                      '20 Hz; ms after the parameter call, min-max over runs')
         lines.append(format_table(
-            ('swap', 'runs', 'answer', 'longest gap', 'rescoring from', 'lost of published'),
+            ('swap', 'runs', 'answer', 'longest gap', 'rescoring from'),
             [(row['swap'], row['runs'], _span(row['answer_ms']), _span(row['longest_gap_ms']),
-              _span(row['first_rescored_ms']),
-              ', '.join(f'{lost}/{sent}'
-                        for lost, sent in zip(row['lost'], row['published'])))
-             for row in report['head_swap']]))
+              _span(row['first_rescored_ms'])) for row in report['head_swap']]))
+        first = report['head_swap'][0]
+        lines.append('inputs lost per run (both swaps): ' + ', '.join(
+            f'{lost} of {sent}' for lost, sent in zip(first['lost'], first['published'])))
     if report.get('node'):
         lines.append('')
         lines.append('node: N=64, K=64, T=80 with covariances (6.6 MB); ms per message, '
@@ -175,4 +175,5 @@ def format_tables(report: dict) -> str:
 
 
 def _span(values) -> str:
+    """Return a {'min', 'max'} figure as min-max, or n/a."""
     return 'n/a' if values is None else f'{values["min"]:.0f}-{values["max"]:.0f}'

@@ -80,17 +80,17 @@ def _head_swap_run(heads: tuple) -> dict:
                 break
         node = Node('head_swap_bench', context=context)
         arrivals = []
-        node.create_subscription(ForecastArray, DEFAULT_OUTPUT_TOPIC,
-                                 lambda m: arrivals.append((time.monotonic(), m.selection)),
-                                 forecast_qos(100))
+        subscription = node.create_subscription(
+            ForecastArray, DEFAULT_OUTPUT_TOPIC,
+            lambda m: arrivals.append((time.monotonic(), m.selection)), forecast_qos(100))
         publisher = node.create_publisher(ForecastArray, DEFAULT_INPUT_TOPIC, forecast_qos(100))
         client = AsyncParameterClient(node, NODE_NAME)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         data = serialize_message(forecast_message(SWAP_AGENTS, SWAP_STEPS, seed=0))
         deadline = time.monotonic() + 20.0
-        while (publisher.get_subscription_count() == 0 or not client.services_are_ready()) \
-                and time.monotonic() < deadline:
+        while (publisher.get_subscription_count() == 0 or not client.services_are_ready()
+               or subscription.get_publisher_count() == 0) and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
         started = time.monotonic()
         published, swaps, pending = 0, [], list(zip(SWAP_TIMES_S, heads))
@@ -117,14 +117,17 @@ def _head_swap_run(heads: tuple) -> dict:
         stop_node(process)
     times = [t for t, _ in arrivals]
     rows = []
-    for swap in swaps:
+    for index, swap in enumerate(swaps):
         called = swap['called']
         window = [t for t in times if called - 1.0 / SWAP_RATE_HZ <= t <= called + SWAP_WINDOW_S]
+        # Only the first swap shows when rescoring starts (from no head); a later head
+        # serves from its answer on, and the outputs do not say which head rescored them.
         rescored = [t for t, selection in arrivals if t >= called and selection.startswith('em+')]
         rows.append({
             'answer_ms': None if swap['answered'] is None else 1e3 * (swap['answered'] - called),
             'longest_gap_ms': 1e3 * float(np.diff(window).max()) if len(window) > 1 else None,
-            'first_rescored_ms': 1e3 * (rescored[0] - called) if rescored else None})
+            'first_rescored_ms': 1e3 * (rescored[0] - called) if rescored and index == 0
+            else None})
     return {'published': published, 'received': len(arrivals),
             'lost': published - len(arrivals), 'swaps': rows}
 
@@ -134,13 +137,14 @@ def bench_head_swap(runs: int, folder: str, log, hidden: int = 64) -> list:
     Swap the EM head of a node streaming 16 agents at 20 Hz: its first head, then another.
 
     Per run: the parameter call's answer, the longest gap between outputs after each
-    swap (the period is 50 ms), the time until the first output rescored by the new
-    head, and the inputs that never came out.
+    swap (the period is 50 ms), the time until the first rescored output (first head
+    only), and the inputs of the whole run that never came out. The two heads differ
+    (random weights of two seeds), K = 64 and T = 12 as the stream's.
     """
     from wta_pruner.tooling.bench.kernels import make_head
     head, other = os.path.join(folder, 'swap_head'), os.path.join(folder, 'swap_head_other')
-    make_head(head, SWAP_STEPS, hidden)
-    make_head(other, SWAP_STEPS, hidden)
+    make_head(head, SWAP_STEPS, hidden, seed=0)
+    make_head(other, SWAP_STEPS, hidden, seed=1)
     measured = [_head_swap_run((head, other)) for _ in range(runs)]
     rows = []
     for index, name in enumerate(('first head', 'another head')):
@@ -149,15 +153,17 @@ def bench_head_swap(runs: int, folder: str, log, hidden: int = 64) -> list:
                   for key in ('answer_ms', 'longest_gap_ms', 'first_rescored_ms')}
         rows.append({'swap': name, 'runs': runs, **{
             key: {'min': min(v), 'max': max(v)} if v else None for key, v in values.items()},
+            # per run, the whole stream (both swaps)
             'lost': [m['lost'] for m in measured],
             'published': [m['published'] for m in measured]})
         answer, gap, served = (values[k] for k in ('answer_ms', 'longest_gap_ms',
                                                    'first_rescored_ms'))
-        log(f'  head swap, {name}: answer {_span(answer)} ms, longest output gap '
-            f'{_span(gap)} ms, rescoring from {_span(served)} ms, lost '
-            f'{[m["lost"] for m in measured]} of {[m["published"] for m in measured]}')
+        log(f'  head swap, {name}: answer {_range_text(answer)} ms, longest output gap '
+            f'{_range_text(gap)} ms, rescoring from {_range_text(served)} ms')
+    log(f'  inputs lost per run: {[m["lost"] for m in measured]} of '
+        f'{[m["published"] for m in measured]}')
     return rows
 
 
-def _span(values) -> str:
+def _range_text(values) -> str:
     return f'{min(values):.0f}-{max(values):.0f}' if values else 'n/a'
