@@ -108,14 +108,14 @@ def test_a_node_without_a_head_loads_no_numba_and_serves_a_later_head_without_st
 
 KERNEL_STATS = """
 import json
-from wta_pruner.pruner import head_features, kernel_cache
+from wta_pruner.pruner import head_features, kernel_cache, merge_compiled
 from wta_pruner.pruner.em_head import rescoring_kernels
 from wta_pruner.ros import predicted_objects_cdr
-rescoring_kernels()  # what a node with a head loads before it serves it
+rescoring_kernels()  # what a node with a head loads before it serves it: merging's too
 predicted_objects_cdr.compile_kernels()  # what a PredictedObjects node compiles too
 hits = misses = 0
 paths = set()
-for module in (head_features, predicted_objects_cdr):
+for module in (head_features, merge_compiled, predicted_objects_cdr):
     for value in vars(module).values():
         if hasattr(value, 'py_func') and hasattr(value, 'stats'):
             hits += sum(value.stats.cache_hits.values())

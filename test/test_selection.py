@@ -351,3 +351,54 @@ def test_merge_of_longdouble_positions():
     assert wide.positions.dtype == np.longdouble
     np.testing.assert_allclose(wide.positions.astype(np.float64), expected.positions,
                                rtol=1e-12)
+
+
+def test_merging_in_numpy_and_compiled_gives_the_same_assignments_and_centres():
+    # The node without a head merges in numpy; once numba is loaded for rescoring, compiled.
+    from wta_pruner.pruner import merge_compiled, merge_kernels
+    rng = np.random.default_rng(21)
+    for trial in range(300):
+        num_agents, num_input = int(rng.integers(0, 12)), int(rng.integers(1, 30))
+        num_clusters, num_steps = int(rng.integers(1, 8)), int(rng.integers(1, 5))
+        positions = rng.normal(size=(num_agents, num_input, num_steps, 2)) * rng.choice(
+            [1.0, 10.0, 1e6])
+        if trial % 3 == 0:  # stacked modes: empty clusters, refilled
+            positions[:, 1::2] = positions[:, :1]
+        if trial % 5 == 0:  # ties
+            positions = np.round(positions)
+        if trial % 11 == 0 and num_agents:
+            positions[0, 0, -1, 0] = np.nan
+        weights = rng.random((num_agents, num_input)) * (rng.random((num_agents, num_input))
+                                                         > 0.2)
+        weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
+        covariances = np.abs(rng.normal(size=(num_agents, num_input, num_steps, 3)))
+        covariances[..., 2] = np.tanh(covariances[..., 2])
+        dtype = (np.float32, np.float64)[trial % 2]
+        positions, covariances = positions.astype(dtype), covariances.astype(dtype)
+        seeds = rng.integers(0, num_input, size=(num_agents, num_clusters))
+        final_x = positions[:, :, -1, 0].astype(np.float64)
+        final_y = positions[:, :, -1, 1].astype(np.float64)
+        rows = np.arange(num_agents)[:, None]
+        results = []
+        for kernels in (merge_kernels, merge_compiled):
+            centres = np.stack([final_x[rows, seeds], final_y[rows, seeds]], -1).reshape(
+                num_agents, num_clusters, 2)
+            assignment = np.zeros((num_agents, num_input), dtype=np.int64)
+            active = np.ones(num_agents, dtype=bool)
+            changes = [kernels.kmeans_step(final_x, final_y, weights, centres, assignment,
+                                           active, step == 0) for step in range(6)]
+            moments = [np.empty((num_agents, num_clusters, num_steps, 2)),
+                       np.empty((num_agents, num_clusters)),
+                       np.empty((num_agents, num_clusters, num_steps, 3))]
+            if num_input >= num_clusters and not np.isnan(positions).any():
+                kernels.merged_moments(positions, covariances, weights, assignment, *moments)
+            else:
+                moments = []
+            results.append((centres, assignment, active, changes, moments))
+        (centres, assignment, active, changes, moments), compiled = results
+        assert np.array_equal(assignment, compiled[1]), trial
+        assert np.array_equal(centres, compiled[0], equal_nan=True), trial
+        assert np.array_equal(active, compiled[2]) and changes == compiled[3], trial
+        for ours, theirs in zip(moments, compiled[4]):
+            np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-9 * max(
+                1.0, np.abs(theirs).max(initial=0.0)), err_msg=str(trial))

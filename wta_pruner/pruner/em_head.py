@@ -187,7 +187,9 @@ def rescoring_kernels():
         with _kernels_lock:
             if not _kernels:
                 from wta_pruner.pruner import head_features
+                from wta_pruner.pruner.selection import use_compiled_merging
                 head_features.compile_kernels()
+                use_compiled_merging()  # numba is here now: merging compiled too
                 _kernels.append(head_features)
     return _kernels[0]
 

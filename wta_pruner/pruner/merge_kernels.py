@@ -13,8 +13,10 @@ Both run over all agents at once, with no Python loop over agents or input modes
 Assignments follow exact comparisons of float64 distances, ties to the lower centre, and
 a centre's weighted sums are accumulated in the modes' order (``np.bincount``): the
 iterations give the same assignments, bit for bit, as the compiled loops these replaced.
-numpy, not numba: the node without an EM head loads no compiler (tens of MB resident,
-docs/performance.md). No ROS.
+numpy, not numba: the node without an EM head loads no compiler (some 110 MB resident,
+docs/performance.md). Once numba is loaded for rescoring anyway, merging switches to the
+same passes compiled (:mod:`.merge_compiled`,
+:func:`.selection.use_compiled_merging`). No ROS.
 """
 
 import numpy as np

@@ -13,12 +13,32 @@ methods are registered, and called, in :mod:`wta_pruner.pruner.methods`.
 """
 
 from dataclasses import dataclass
+import threading
 from typing import Callable, Optional
 
 import numpy as np
 
-from wta_pruner.pruner.merge_kernels import kmeans_step, merged_moments
+from wta_pruner.pruner import merge_kernels
 from wta_pruner.pruner.weights import normalize_probabilities
+
+
+_compiled_lock = threading.Lock()
+_merge_passes = [merge_kernels]  # numpy; the compiled kernels once numba is loaded anyway
+
+
+def use_compiled_merging() -> None:
+    """
+    Merge with the compiled kernels (:mod:`.merge_compiled`) from now on, compiled here.
+
+    For a process that loads numba anyway (the EM head's kernels call this); later calls
+    return at once. Thread-safe: a merge under way finishes with the passes it began with.
+    """
+    if _merge_passes[0] is merge_kernels:
+        with _compiled_lock:
+            if _merge_passes[0] is merge_kernels:
+                from wta_pruner.pruner import merge_compiled
+                merge_compiled.compile_kernels()
+                _merge_passes[0] = merge_compiled
 
 
 @dataclass(frozen=True)
@@ -190,9 +210,10 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     # point (same assignment, same centres) and drops out.
     active = np.ones(num_agents, dtype=bool)
     iterations = 0
+    steps = _merge_passes[0]  # numpy, or compiled where numba is loaded anyway
     while iterations < max_iterations and not (should_stop is not None and should_stop()):
-        changed = kmeans_step(final_x, final_y, weights, centre_finals, assignment, active,
-                              iterations == 0)
+        changed = steps.kmeans_step(final_x, final_y, weights, centre_finals, assignment,
+                                    active, iterations == 0)
         if iterations > 0 and changed == 0:
             break
         iterations += 1
@@ -211,10 +232,10 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)
     mass = np.empty((num_agents, num_clusters), dtype=np.float64)
     merged = np.empty((num_agents, num_clusters, num_steps, 3), dtype=np.float64)
-    merged_moments(np.ascontiguousarray(positions, dtype=read_as),
-                   np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
-                   else np.ascontiguousarray(covariances, dtype=read_as),
-                   weights, assignment, centres, mass, merged)
+    steps.merged_moments(np.ascontiguousarray(positions, dtype=read_as),
+                         np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
+                         else np.ascontiguousarray(covariances, dtype=read_as),
+                         weights, assignment, centres, mass, merged)
     return (centres.astype(dtype), mass,
             None if covariances is None else _narrowed(merged, dtype), assignment, iterations)
 
