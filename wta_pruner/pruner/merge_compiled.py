@@ -28,17 +28,7 @@ _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
 @numba.njit(cache=True, nogil=True)
 def kmeans_step(final_x, final_y, weights, centres, assignment, active,
                 first):  # pragma: no cover (compiled)
-    """
-    Run one iteration for every ``active`` agent; return how many agents changed.
-
-    ``final_x``, ``final_y``, ``weights`` (N, K) float64 (weights normalised);
-    ``centres`` (N, M, 2) float64 and ``assignment`` (N, K) int64 are updated in place
-    for the agents whose assignment changed (all active ones on the ``first``
-    iteration); an agent whose assignment did not change is at a fixed point and is
-    marked inactive. A cluster whose members all have zero weight averages them
-    uniformly. With K >= M no cluster stays empty; with fewer modes than clusters
-    (which the methods never merge) the empty ones keep their centres.
-    """
+    """Compiled :func:`.merge_kernels.kmeans_step`: its arguments, its results bit for bit."""
     num_agents, num_input = final_x.shape
     num_clusters = centres.shape[1]
     counts = np.empty(num_clusters, dtype=np.int64)
@@ -120,20 +110,7 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active,
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def merged_moments(positions, covariances, weights, assignment, centres, masses,
                    merged):  # pragma: no cover (compiled)
-    """
-    Fill the merged trajectories, masses and (with covariances) their covariances.
-
-    ``positions`` (N, K, T, 2), ``covariances`` (N, K, T, 3) [sigma_x, sigma_y, rho] or
-    an empty (0, 1, 1, 3) array, ``weights`` (N, K) normalised, ``assignment`` (N, K)
-    with no empty cluster. Out: ``centres`` (N, M, T, 2) float64, ``masses`` (N, M),
-    ``merged`` (N, M, T, 3) float64 (untouched without covariances).
-
-    Sigma_m = sum_k w_km (Sigma_k + d_k d_k^T) with d_k = y_k - c_m, per step: the spread
-    about the centre itself, not sum w y y^T - c c^T, which cancels far from the origin
-    (map coordinates). The result is a valid covariance as the messages
-    define it: sigma at least :data:`SIGMA_FLOOR` (a variance can underflow to 0) and
-    |rho| at most :data:`RHO_LIMIT` (modes far apart give correlations that round to 1).
-    """
+    """Compiled :func:`.merge_kernels.merged_moments`: its arguments, its results to rounding."""
     num_agents, num_input, num_steps = positions.shape[0], positions.shape[1], \
         positions.shape[2]
     num_clusters = centres.shape[1]
