@@ -56,11 +56,12 @@ def run_bench(args) -> int:
             report['head_swap'] = bench_head_swap(args.head_swap, folder, log, args.em_hidden)
         if not args.skip_node:
             log('node')
+            # The head's row last: its kernels switch merging to compiled for the process.
             variants = {GREEDY: {'selection': GREEDY}, NMS: {'selection': NMS},
                         MERGE: {'selection': MERGE},
-                        'em+merge': {'selection': MERGE, 'em_head_path': head},
                         f'auto, {args.node_budget_ms:g} ms': {
-                            'selection': 'auto', 'latency_budget_ms': args.node_budget_ms}}
+                            'selection': 'auto', 'latency_budget_ms': args.node_budget_ms},
+                        'em+merge': {'selection': MERGE, 'em_head_path': head}}
             report['node'] = bench_node(variants, 8 if quick else args.node_messages,
                                         args.seed, log,
                                         0.0 if quick else args.node_pause_ms / 1000.0)
