@@ -177,7 +177,7 @@ def rescoring_kernels():
     """
     Return :mod:`.head_features` with its kernels compiled (or loaded from numba's cache).
 
-    numba and the kernels load on the first call, in some 0.5 s and 50-90 MB resident
+    numba and the kernels load on the first call, in some 0.4 s and 110 MB resident
     (docs/em-head-format.md); later calls return at once. Loading a head does not call
     this, so a process that never rescores never loads numba; the node calls it before
     it serves its first head, off the thread that prunes

@@ -95,7 +95,7 @@ class HeadSlot:
 
     rclpy checks a change (:meth:`check`: a bad file is refused with its reason) before
     it applies it (:meth:`apply`): the head is loaded once, in the check. Rescoring needs
-    numba's kernels, which a node without a head never loads (50-90 MB resident). So the
+    numba's kernels, which a node without a head never loads (some 110 MB resident). So the
     first head of a node started without one waits while another thread loads them (some
     0.5 s), and the node goes on pruning with what it ran before: :meth:`current` serves
     the new head from the first message after they are loaded. At start (``wait``) they
