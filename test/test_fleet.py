@@ -253,6 +253,10 @@ def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
             '--out', str(tmp_path / workers), '--workers', workers], capture_output=True,
             text=True, timeout=600)
         assert run.returncode == 0, run.stderr[-2000:]
+        if workers == '2':  # one progress line; each run's training in its own log
+            assert 'epoch 1/1' not in run.stderr and 'runs (scene, seed)' in run.stderr
+            for log in ('highway.log', 'seed_1/highway.log'):
+                assert 'epoch 1/1' in (tmp_path / workers / log).read_text(), log
     for name in ('wta_failure.json', 'seed_1/wta_failure.json',
                  'highway/model_wta/weights.npz', 'seed_1/highway/model_wta/weights.npz',
                  'seed_1/highway/model_direct/weights.npz'):

@@ -10,9 +10,12 @@ command's ``run_scene``, ``eth_ucy_scene``); the runs share nothing but files in
 own folders, so each is one task. Each trains on one thread
 (:mod:`wta_pruner.workbench.reproducible`) with the settings the command pinned, which
 the workers inherit, so a run gives the same models and numbers on a worker as in turn
-in one process; a machine with C cores runs C of them at once.
+in one process; a machine with C cores runs C of them at once. On a worker, what a run
+writes to stderr (its training's epoch lines) goes to ``<scene>.log`` in its seed's
+folder, so that the command shows one progress line over the runs.
 """
 
+import contextlib
 from dataclasses import dataclass, replace
 import io
 import json
@@ -41,13 +44,33 @@ class SceneTask:
     shape: dict
 
 
+@contextlib.contextmanager
+def stderr_to_file(path: str):
+    """Send this process's stderr (file descriptor 2, so C libraries' too) to ``path``."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(path, 'a') as log:
+            os.dup2(log.fileno(), 2)
+            try:
+                yield
+            finally:
+                sys.stderr.flush()
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)
+
+
 def run_scene(task: SceneTask) -> tuple:
     """Run one (scene, seed) (a task: runs on a worker); return its results and text."""
     from wta_pruner.workbench.reproducible import pin_math_libraries
     pin_math_libraries()  # as the command did before torch first computes
     text = io.StringIO()
-    report, em_result, ablation = task.run(task.args, task.seed, task.folder, task.scene,
-                                           task.make_parts, task.shape, text)
+    os.makedirs(task.folder, exist_ok=True)
+    # A worker runs one task at a time (one thread), so its stderr is this run's alone.
+    with stderr_to_file(os.path.join(task.folder, f'{task.scene}.log')):
+        report, em_result, ablation = task.run(task.args, task.seed, task.folder,
+                                               task.scene, task.make_parts, task.shape, text)
     return report, em_result, ablation, text.getvalue()
 
 
