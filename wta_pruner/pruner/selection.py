@@ -8,8 +8,10 @@ Every function works on a batch of agents that share K (modes) and T (steps):
 - ``covariances``: None, or (N, K, T, 3) float as [sigma_x, sigma_y, rho] per step.
 
 In numpy, loops run over the M output modes, never over agents or the K input modes;
-merging's iterations and merged moments are vectorised over agents (:mod:`.merge_kernels`). The
-methods are registered, and called, in :mod:`wta_pruner.pruner.methods`.
+merging's iterations and merged moments are vectorised over agents
+(:mod:`.merge_kernels`), and compiled once numba is loaded anyway
+(:func:`use_compiled_merging`). The methods are registered, and called, in
+:mod:`wta_pruner.pruner.methods`.
 """
 
 from dataclasses import dataclass
