@@ -23,6 +23,7 @@ import math
 import os
 import threading
 from typing import Optional
+import warnings
 
 import numpy as np
 
@@ -180,16 +181,28 @@ def rescoring_kernels():
     numba and the kernels load on the first call, in some 0.4 s and 110 MB resident
     (docs/em-head-format.md); later calls return at once. Loading a head does not call
     this, so a process that never rescores never loads numba; the node calls it before
-    it serves its first head, off the thread that prunes
-    (:class:`~wta_pruner.ros.node.HeadSlot`). Thread-safe.
+    it serves a head, off the thread that prunes
+    (:class:`~wta_pruner.ros.node.HeadSlot`). With numba loaded, merging runs compiled
+    from here on (:func:`~.selection.use_compiled_merging`); if those kernels cannot be
+    compiled, merging stays numpy and rescoring goes on. Thread-safe.
     """
+    module = _head_kernels()
+    from wta_pruner.pruner.selection import use_compiled_merging
+    try:
+        use_compiled_merging()
+    except Exception as error:  # merging has its numpy passes; rescoring needs none
+        warnings.warn(f'merging stays in numpy: its kernels did not compile '
+                      f'({one_line(error)})', RuntimeWarning)
+    return module
+
+
+def _head_kernels():
+    """Return :mod:`.head_features` with its kernels compiled, once a process."""
     if not _kernels:
         with _kernels_lock:
             if not _kernels:
                 from wta_pruner.pruner import head_features
-                from wta_pruner.pruner.selection import use_compiled_merging
                 head_features.compile_kernels()
-                use_compiled_merging()  # numba is here now: merging compiled too
                 _kernels.append(head_features)
     return _kernels[0]
 
@@ -219,7 +232,7 @@ def _inputs(positions, probabilities, current, headings, config, covariances,
 
     With ``bias_column``, the features end in a column of ones (for :func:`rescore`).
     """
-    features, logs = rescoring_kernels().features_and_log_weights(
+    features, logs = _head_kernels().features_and_log_weights(
         positions, probabilities, current, headings, config.density_radii_m,
         config.position_scale, config.step_s, covariances, agent_types, bias_column)
     if len(config.feature_groups) < len(GROUPS):
@@ -429,7 +442,7 @@ def rescore(head: EmHead, positions: np.ndarray, probabilities: np.ndarray,
         raise HeadError(problem)
     features, logits = _inputs(positions, probabilities, current, headings, head.config,
                                covariances, agent_types, bias_column=True)
-    logits += rescoring_kernels().mlp_corrections(features, *head.serving)
+    logits += _head_kernels().mlp_corrections(features, *head.serving)
     logits -= logits.max(axis=1, keepdims=True)
     np.exp(logits, out=logits)
     logits /= logits.sum(axis=1, keepdims=True)

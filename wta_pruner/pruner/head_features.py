@@ -39,7 +39,7 @@ import numpy as np
 
 from wta_pruner.pruner.feature_layout import (group_widths, MOTION_WIDTH, NUM_AGENT_TYPES,
                                               TRAJECTORY_SAMPLES, UNCERTAINTY_WIDTH)
-from wta_pruner.pruner.kernel_cache import configure_kernel_cache
+from wta_pruner.pruner.kernel_cache import configure_kernel_cache, frozen, matching_flags
 from wta_pruner.pruner.weights import normalize_probabilities
 
 configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
@@ -93,16 +93,19 @@ def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
         if covariances.dtype != positions.dtype:
             covariances = covariances.astype(positions.dtype)
     types = (np.zeros(num_agents, dtype=np.int64) if agent_types is None
-             else np.asarray(agent_types, dtype=np.int64).reshape(num_agents))
+             else np.array(agent_types, dtype=np.int64).reshape(num_agents))
     weights = normalize_probabilities(probabilities)
     widths = group_widths(len(radii_m))
     out = np.empty((num_agents, num_modes, sum(widths.values()) + bool(bias_column)),
                    dtype=np.float32)
     logs = np.empty((num_agents, num_modes), dtype=np.float64)
-    _features(np.ascontiguousarray(positions), weights,
-              np.ascontiguousarray(current, dtype=np.float64).reshape(num_agents, 2),
-              np.ascontiguousarray(headings, dtype=np.float64).reshape(num_agents),
-              np.ascontiguousarray(covariances), types, sample_steps(num_steps),
+    positions, covariances = matching_flags(np.ascontiguousarray(positions),
+                                            np.ascontiguousarray(covariances))
+    # The small arrays copied: writable, as the kernel was warmed up for.
+    _features(positions, np.array(weights, dtype=np.float64, order='C'),
+              np.array(current, dtype=np.float64, order='C').reshape(num_agents, 2),
+              np.array(headings, dtype=np.float64, order='C').reshape(num_agents),
+              covariances, types, sample_steps(num_steps),
               np.array([1.0 / (r * r) for r in radii_m], dtype=np.float32),
               float(position_scale), float(step_s), out, logs)
     return out, logs
@@ -117,10 +120,14 @@ def compile_kernels() -> None:
     """
     for dtype in (np.float32, np.float64):
         positions = np.zeros((1, 2, 2, 2), dtype=dtype)
-        features = mode_features(positions, np.ones((1, 2)), np.zeros((1, 2)), np.zeros(1),
-                                 (1.0,), 1.0, 0.1, np.ones((1, 2, 2, 3), dtype=dtype) * 0.5)
-    mlp_corrections(features, np.zeros((features.shape[-1], 1), dtype=np.float32),
-                    np.zeros(1, dtype=np.float32), 0.0)
+        covariances = np.ones((1, 2, 2, 3), dtype=dtype) * 0.5
+        for read in (lambda array: array, frozen):  # writable, and read-only (decoded)
+            for given in (read(covariances), None):
+                features = mode_features(read(positions), np.ones((1, 2)), np.zeros((1, 2)),
+                                         np.zeros(1), (1.0,), 1.0, 0.1, given)
+    for read in (lambda array: array, frozen):  # a served head's weights are read-only
+        mlp_corrections(features, read(np.zeros((features.shape[-1], 1), dtype=np.float32)),
+                        read(np.zeros(1, dtype=np.float32)), 0.0)
 
 
 # Reassociation lets the sums over modes vectorise; no-NaN/no-inf are not assumed.

@@ -81,3 +81,29 @@ def configure_kernel_cache():
         if config is not None:
             config.CACHE_DIR = folder
     return folder
+
+
+def frozen(array):
+    """
+    Return a read-only view of ``array``, for warming kernels up.
+
+    numba compiles a read-only array (a decoded message's, a served head's) as a type of
+    its own, so the kernels are warmed up with both; see :func:`matching_flags`.
+    """
+    view = array.view()
+    view.setflags(write=False)
+    return view
+
+
+def matching_flags(first, second) -> tuple:
+    """
+    Return two arrays a kernel takes together, both writable or both read-only.
+
+    The kernels are warmed up for those two combinations only (and an empty ``second``
+    with either): where they differ, the read-only one is copied, rather than compiled
+    for in the middle of a message.
+    """
+    if second.size == 0 or first.flags.writeable == second.flags.writeable:
+        return first, second
+    return (first if first.flags.writeable else first.copy(),
+            second if second.flags.writeable else second.copy())

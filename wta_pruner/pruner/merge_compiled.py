@@ -17,7 +17,7 @@ import math
 import numba
 import numpy as np
 
-from wta_pruner.pruner.kernel_cache import configure_kernel_cache
+from wta_pruner.pruner.kernel_cache import configure_kernel_cache, frozen
 from wta_pruner.pruner.merge_kernels import RHO_LIMIT, SIGMA_FLOOR
 
 configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
@@ -187,7 +187,9 @@ def compile_kernels() -> None:
         kmeans_step(positions[:, :, -1, 0].astype(np.float64),
                     positions[:, :, -1, 1].astype(np.float64), weights, centres, assignment,
                     np.ones(1, dtype=bool), True)
-        for covariances in (np.full((1, 2, 1, 3), 0.5, dtype=dtype),
-                            np.zeros((0, 1, 1, 3), dtype=dtype)):
-            merged_moments(positions, covariances, weights, assignment,
-                           np.empty((1, 1, 1, 2)), np.empty((1, 1)), np.empty((1, 1, 1, 3)))
+        covariances = np.full((1, 2, 1, 3), 0.5, dtype=dtype)
+        for read in (lambda array: array, frozen):  # writable, and read-only (decoded)
+            for given in (read(covariances), np.zeros((0, 1, 1, 3), dtype=dtype)):
+                merged_moments(read(positions), given, weights, assignment,
+                               np.empty((1, 1, 1, 2)), np.empty((1, 1)),
+                               np.empty((1, 1, 1, 3)))

@@ -21,6 +21,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from wta_pruner.pruner import merge_kernels
+from wta_pruner.pruner.kernel_cache import matching_flags
 from wta_pruner.pruner.weights import normalize_probabilities
 
 
@@ -41,6 +42,11 @@ def use_compiled_merging() -> None:
                 from wta_pruner.pruner import merge_compiled
                 merge_compiled.compile_kernels()
                 _merge_passes[0] = merge_compiled
+
+
+def use_numpy_merging() -> None:
+    """Merge in numpy again (benchmarks and tests; a node switches only to compiled)."""
+    _merge_passes[0] = merge_kernels
 
 
 @dataclass(frozen=True)
@@ -234,10 +240,11 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)
     mass = np.empty((num_agents, num_clusters), dtype=np.float64)
     merged = np.empty((num_agents, num_clusters, num_steps, 3), dtype=np.float64)
-    steps.merged_moments(np.ascontiguousarray(positions, dtype=read_as),
-                         np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
-                         else np.ascontiguousarray(covariances, dtype=read_as),
-                         weights, assignment, centres, mass, merged)
+    steps.merged_moments(*matching_flags(
+        np.ascontiguousarray(positions, dtype=read_as),
+        np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
+        else np.ascontiguousarray(covariances, dtype=read_as)),
+        weights, assignment, centres, mass, merged)
     return (centres.astype(dtype), mass,
             None if covariances is None else _narrowed(merged, dtype), assignment, iterations)
 

@@ -10,9 +10,10 @@ command's ``run_scene``, ``eth_ucy_scene``); the runs share nothing but files in
 own folders, so each is one task. Each trains on one thread
 (:mod:`wta_pruner.workbench.reproducible`) with the settings the command pinned, which
 the workers inherit, so a run gives the same models and numbers on a worker as in turn
-in one process; a machine with C cores runs C of them at once. On a worker, what a run
-writes to stderr (its training's epoch lines) goes to ``<scene>.log`` in its seed's
-folder, so that the command shows one progress line over the runs.
+in one process; a machine with C cores runs C of them at once. On a worker of one
+thread, what a run writes to stderr (its training's epoch lines) goes to
+``<scene>.log`` in its seed's folder, so that the command shows one progress line over
+the runs.
 """
 
 import contextlib
@@ -67,11 +68,25 @@ def run_scene(task: SceneTask) -> tuple:
     pin_math_libraries()  # as the command did before torch first computes
     text = io.StringIO()
     os.makedirs(task.folder, exist_ok=True)
-    # A worker runs one task at a time (one thread), so its stderr is this run's alone.
-    with stderr_to_file(os.path.join(task.folder, f'{task.scene}.log')):
+    # Only where the worker runs one task at a time (one thread, as the engine's local
+    # workers do) is its stderr this run's alone.
+    alone = _worker_threads() == 1
+    with stderr_to_file(os.path.join(task.folder, f'{task.scene}.log')) if alone \
+            else contextlib.nullcontext():
         report, em_result, ablation = task.run(task.args, task.seed, task.folder,
                                                task.scene, task.make_parts, task.shape, text)
     return report, em_result, ablation, text.getvalue()
+
+
+def _worker_threads() -> int:
+    """Return how many tasks the Dask worker running this one runs at once (0: none)."""
+    try:
+        from distributed import get_worker
+        worker = get_worker()
+    except (ImportError, ValueError):  # not on a worker
+        return 0
+    state = getattr(worker, 'state', worker)
+    return int(getattr(state, 'nthreads', getattr(worker, 'nthreads', 0)) or 0)
 
 
 def run_scene_tasks(run, args, splits: dict, shape: dict, folders: dict):
