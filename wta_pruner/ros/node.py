@@ -97,7 +97,7 @@ class HeadSlot:
     it applies it (:meth:`apply`): the head is loaded once, in the check. Rescoring needs
     numba's kernels, which a node without a head never loads (some 110 MB resident). So the
     first head of a node started without one waits while another thread loads them (some
-    0.5 s), and the node goes on pruning with what it ran before: :meth:`current` serves
+    0.4 s), and the node goes on pruning with what it ran before: :meth:`current` serves
     the new head from the first message after they are loaded. At start (``wait``) they
     load before the node subscribes.
     """
