@@ -7,9 +7,9 @@ import sys
 import tempfile
 import time
 
+from wta_pruner.pruner.selection import use_numpy_merging
 from wta_pruner.tooling.bench.interfaces import bench_interfaces
 from wta_pruner.tooling.bench.kernels import bench_kernels, make_head
-from wta_pruner.pruner.selection import use_numpy_merging
 from wta_pruner.tooling.bench.node import bench_node, bench_worst_case
 from wta_pruner.tooling.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
                                                use_large_shm_transport)
