@@ -111,6 +111,12 @@ def test_online_chain_tracks_forecaster_pruner(tmp_path, model_and_log, ros,
         forecasts = ros.collect(ForecastArray, DEFAULT_INPUT_TOPIC)
         pruned = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
         ros.wait_for_publishers(timeout_s=30.0)
+        # The pruner's subscription to the forecasts discovered too (they are volatile:
+        # on a loaded machine the first ones went by before it matched).
+        ros.wait_for(lambda: any(info.node_name == 'wta_pruner' for info in
+                                 ros.node.get_subscriptions_info_by_topic(
+                                     DEFAULT_INPUT_TOPIC)),
+                     timeout_s=30.0, what="the pruner's subscription to the forecasts")
         replay = subprocess.run(
             [installed_executable('wta_pruner'), 'replay', log, '--topics', '/tracks',
              '--rate', '4', '--wait-for-subscribers', '30'],
