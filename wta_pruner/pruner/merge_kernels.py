@@ -37,11 +37,13 @@ def _member_sums(share: np.ndarray, assignment: np.ndarray, member: np.ndarray,
     """
     Return each cluster's weighted sum of ``term`` (N, K, T) over its members: (N, M, T).
 
-    One matrix product of the (N, M, K) member weights ``share``; where a term is not
-    finite (a float64 sigma of 1e200 squares to inf), that agent's sums again over its
-    members alone, since the product's 0 * inf would spoil the other clusters.
+    One product of the (N, M, K) member weights ``share`` with the terms, by einsum's
+    own loops rather than BLAS, whose order of summation (and so the last bit) depends
+    on its threads: a run gives the same bytes on one thread or on several. Where a term
+    is not finite (a float64 sigma of 1e200 squares to inf), that agent's sums again
+    over its members alone, since the product's 0 * inf would spoil the other clusters.
     """
-    sums = np.matmul(share, term)
+    sums = np.einsum('nmk,nkt->nmt', share, term)
     spoiled = np.flatnonzero(~np.isfinite(sums).all(axis=(1, 2)))
     if spoiled.size:
         num_clusters, num_steps = share.shape[1], term.shape[2]
