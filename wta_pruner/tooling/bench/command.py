@@ -1,7 +1,6 @@
 """The ``bench`` command: run the parts, print the tables, write the JSON."""
 
 import gc
-import json
 import os
 import sys
 import tempfile
@@ -13,7 +12,7 @@ from wta_pruner.tooling.bench.kernels import bench_kernels, make_head
 from wta_pruner.tooling.bench.node import bench_node, bench_worst_case
 from wta_pruner.tooling.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
                                                use_large_shm_transport)
-from wta_pruner.tooling.bench.report import format_tables, machine_info
+from wta_pruner.tooling.bench.report import format_tables, machine_info, write_report
 from wta_pruner.tooling.bench.settings import GREEDY, MERGE, NMS
 
 
@@ -109,9 +108,7 @@ def run_bench(args) -> int:
     text = format_tables(report)
     print(text)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, 'w', encoding='utf-8') as stream:
-            json.dump(report | {'table': text}, stream, indent=2)
+        write_report(args.out, report, text)
         print(f'\nwrote {args.out} ({report["seconds"]:.0f} s)')
     return 0
 

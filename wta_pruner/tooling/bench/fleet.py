@@ -11,7 +11,6 @@ of the largest process of the run (``wait4``), which for ``fit-em`` is the train
 after the gathering.
 """
 
-import json
 import os
 import re
 import subprocess
@@ -19,6 +18,7 @@ import sys
 import tempfile
 import time
 
+from wta_pruner.tooling.bench.report import write_report
 from wta_pruner.tooling.processes import local_cores
 from wta_pruner.tooling.tables import format_table
 
@@ -125,9 +125,7 @@ def run_bench_fleet(args) -> int:
     text = format_fleet(report)
     print(text)
     if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, 'w', encoding='utf-8') as stream:
-            json.dump(report | {'table': text}, stream, indent=2)
+        write_report(args.out, report, text)
         print(f'wrote {args.out}')
     return 0
 

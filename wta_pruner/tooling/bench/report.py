@@ -1,5 +1,6 @@
 """Where the bench ran, and its tables."""
 
+import json
 import os
 import platform
 
@@ -69,8 +70,9 @@ def format_tables(report: dict) -> str:
                      '20 Hz; ms after the parameter call, min-max over runs')
         lines.append(format_table(
             ('swap', 'runs', 'answer', 'longest gap', 'rescoring from'),
-            [(row['swap'], row['runs'], _span(row['answer_ms']), _span(row['longest_gap_ms']),
-              _span(row['first_rescored_ms'])) for row in report['head_swap']]))
+            [(row['swap'], row['runs'], span_text(row['answer_ms']),
+              span_text(row['longest_gap_ms']), span_text(row['first_rescored_ms']))
+             for row in report['head_swap']]))
         first = report['head_swap'][0]
         lines.append('inputs lost per run (both swaps): ' + ', '.join(
             f'{lost} of {sent}' for lost, sent in zip(first['lost'], first['published'])))
@@ -174,6 +176,13 @@ def format_tables(report: dict) -> str:
     return '\n'.join(lines)
 
 
-def _span(values) -> str:
+def span_text(values) -> str:
     """Return a {'min', 'max'} figure as min-max, or n/a."""
     return 'n/a' if values is None else f'{values["min"]:.0f}-{values["max"]:.0f}'
+
+
+def write_report(path: str, report: dict, text: str) -> None:
+    """Write ``report`` and its printed tables (``text``) as JSON to ``path``."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, 'w', encoding='utf-8') as stream:
+        json.dump(report | {'table': text}, stream, indent=2)

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 
+from wta_pruner.tooling.bench.report import span_text
 from wta_pruner.tooling.processes import (isolated_ros_environment, resident_mb, start_node,
                                           stop_node)
 
@@ -156,14 +157,10 @@ def bench_head_swap(runs: int, folder: str, log, hidden: int = 64) -> list:
             # per run, the whole stream (both swaps)
             'lost': [m['lost'] for m in measured],
             'published': [m['published'] for m in measured]})
-        answer, gap, served = (values[k] for k in ('answer_ms', 'longest_gap_ms',
-                                                   'first_rescored_ms'))
-        log(f'  head swap, {name}: answer {_range_text(answer)} ms, longest output gap '
-            f'{_range_text(gap)} ms, rescoring from {_range_text(served)} ms')
+        row = rows[-1]
+        log(f'  head swap, {name}: answer {span_text(row["answer_ms"])} ms, longest output '
+            f'gap {span_text(row["longest_gap_ms"])} ms, rescoring from '
+            f'{span_text(row["first_rescored_ms"])} ms')
     log(f'  inputs lost per run: {[m["lost"] for m in measured]} of '
         f'{[m["published"] for m in measured]}')
     return rows
-
-
-def _range_text(values) -> str:
-    return f'{min(values):.0f}-{max(values):.0f}' if values else 'n/a'
