@@ -34,7 +34,8 @@ def run_fit_em(args, out=sys.stdout) -> dict:
     return fit_em_logs(args.logs, args.out, args.modes, args.nms_distance, args.sigma,
                        args.temperatures, args.val_fraction, args.hidden, args.epochs,
                        args.seed, out, args.methods, args.features, args.targets,
-                       args.objective, args.tolerance, args.calibrate)
+                       args.objective, args.tolerance, args.calibrate,
+                       memory_mb=args.memory)
 
 
 def _feature_set(text: str) -> str:
@@ -52,7 +53,7 @@ def add_fit_em_command(sub) -> None:
     from wta_pruner.pruner.feature_layout import GROUPS
     from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
     from wta_pruner.workbench.engine import add_engine_options
-    from wta_pruner.workbench.fleet import on_engine
+    from wta_pruner.workbench.fleet import DEFAULT_FIT_MEMORY_MB, on_engine
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth, folders of '
                         'them or manifests (one path per line)')
@@ -92,8 +93,21 @@ def add_fit_em_command(sub) -> None:
     parser.add_argument('--shards', metavar='DIR',
                         help='keep the per-log shards of training data here (on a cluster: '
                              'a folder every worker can write); default: a temporary folder')
+    parser.add_argument('--memory', type=_memory_mb, default=DEFAULT_FIT_MEMORY_MB,
+                        metavar='MB',
+                        help='the most of the training or validation forecasts the fit holds '
+                             'at once; a larger set is read from the shards a chunk at a '
+                             'time and trained on a window of rows at a time (default '
+                             '%(default)s)')
     add_engine_options(parser)
     parser.set_defaults(func=on_engine(run_fit_em))
+
+
+def _memory_mb(text: str) -> float:
+    value = float(text)
+    if not (value > 0 and value < float('inf')):
+        raise argparse.ArgumentTypeError(f'must be a number of MB > 0, got {text!r}')
+    return value
 
 
 def _tolerance(text: str) -> float:

@@ -11,11 +11,15 @@ near-one-hot temperature 1, which the top-M NLL on the test scenes showed was no
 best.) Torch and numpy; no ROS.
 """
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 import hashlib
+import math
+import os
+import shutil
 import sys
+import tempfile
 import time
-from typing import Iterable, Optional
+from typing import Iterable, Iterator, Optional
 
 import numpy as np
 import torch
@@ -26,11 +30,13 @@ from wta_pruner.pruner.methods import select
 from wta_pruner.pruner.weights import log_weights, logsumexp, temperature_scaled
 from wta_pruner.workbench.em import (clustered, DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE,
                                      entropy, posterior, TARGETS, trajectory_log_likelihood)
-from wta_pruner.workbench.evaluation import (bootstrap_ci, calibration_counts,
+from wta_pruner.workbench.evaluation import (AgentMetrics, bootstrap_ci, calibration_counts,
                                              closest_by_fde, displacement_errors, evaluate,
                                              expected_calibration_error, gmm_nll)
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
+from wta_pruner.workbench.training_columns import (ColumnStore, epoch_windows,
+                                                   sequential_windows)
 
 # The kept set's figures the guard holds a head to, each per served method.
 GUARDED_METRICS = ('brier_min_fde', 'min_fde', 'nll')
@@ -67,6 +73,26 @@ class HeadData:
     def __len__(self) -> int:
         """Count the agent forecasts."""
         return len(self.probabilities)
+
+    @property
+    def shape(self) -> tuple:
+        """(K, T) of the forecasts."""
+        return self.positions.shape[1:3]
+
+    def chunks(self) -> Iterator[tuple]:
+        """
+        Yield (first row, HeadData) in row order: here, the whole set at once.
+
+        Everything :func:`fit_head` reads of a set goes through this, so that a set
+        held in shards (:class:`~wta_pruner.workbench.fleet.ShardedHeadData`) is read a
+        chunk of rows at a time; every figure is per forecast, so chunks change no
+        result.
+        """
+        yield 0, self
+
+    def in_memory(self) -> 'HeadData':
+        """Return the set in memory: itself."""
+        return self
 
     def subset(self, rows: np.ndarray) -> 'HeadData':
         """Select rows."""
@@ -140,15 +166,33 @@ def mixture_nll(log_probabilities: np.ndarray, log_likelihood: np.ndarray) -> np
     return -logsumexp(log_probabilities + log_likelihood, axis=1)
 
 
-def selected_nll(data: HeadData, probabilities: np.ndarray, num_modes: int,
+def chunk_weights(weights, start: int, chunk: HeadData) -> np.ndarray:
+    """
+    Return the weights (n, K) of one chunk of a set, from rows ``start``.
+
+    ``weights``: None for the forecasts' own, an array (N, K) over the whole set, or a
+    head (:class:`~wta_pruner.pruner.em_head.EmHead`) to rescore the chunk with.
+    """
+    if weights is None:
+        return chunk.probabilities
+    if isinstance(weights, np.ndarray):
+        return weights[start:start + len(chunk)]
+    return chunk.rescored(weights)
+
+
+def selected_nll(data: HeadData, probabilities, num_modes: int,
                  nms_distance: float, sigma_m: float, method: str = 'nms') -> float:
     """Return the mean NLL of the truth under the M modes ``method`` keeps."""
-    kept = select(data.positions, probabilities, data.covariances, method=method,
-                  num_modes=num_modes, nms_distance=nms_distance)
-    loglik = trajectory_log_likelihood(kept.positions, kept.covariances, data.truth,
-                                       data.valid, sigma_m)
-    with np.errstate(divide='ignore'):
-        return float(np.mean(mixture_nll(np.log(kept.probabilities), loglik)))
+    parts = []
+    for start, chunk in data.chunks():
+        kept = select(chunk.positions, chunk_weights(probabilities, start, chunk),
+                      chunk.covariances, method=method, num_modes=num_modes,
+                      nms_distance=nms_distance)
+        loglik = trajectory_log_likelihood(kept.positions, kept.covariances, chunk.truth,
+                                           chunk.valid, sigma_m)
+        with np.errstate(divide='ignore'):
+            parts.append(mixture_nll(np.log(kept.probabilities), loglik))
+    return float(np.mean(np.concatenate(parts)))
 
 
 @dataclass
@@ -176,32 +220,116 @@ def train_head(config, features, log_p, targets, val_features, val_log_p, score,
     called after every epoch (the head as trained so far, for checkpoints).
     Reproducible for a seed (:func:`~.reproducible.deterministic_training`).
     """
+    batches = TrainingBatches.of_tensors(features, log_p, targets, batch_size)
+    validation = ValidationInputs.of_tensors(val_features, val_log_p)
     with deterministic_training(seed):
-        return _train_one_seeded(config, features, log_p, targets, val_features, val_log_p,
-                                 score, epochs, batch_size, learning_rate, patience, seed,
-                                 on_epoch)
+        return _train_one_seeded(config, batches, validation, score, epochs, learning_rate,
+                                 patience, seed, on_epoch)
 
 
-def _train_one_seeded(config, features, log_p, targets, val_features, val_log_p, score,
-                      epochs, batch_size, learning_rate, patience, seed, on_epoch=None):
+class TrainingBatches:
+    """
+    One epoch's minibatches (features, log_p, targets) of a training set.
+
+    The rows come from a :class:`~.training_columns.ColumnStore` in the order of
+    :func:`~.training_columns.epoch_windows`: one permutation of every row when the set
+    fits in ``window_rows``, else a window of permuted blocks at a time. ``columns``
+    chooses the feature set's columns of the stored features.
+    """
+
+    def __init__(self, store: ColumnStore, target: str, columns, window_rows: int,
+                 batch_size: int, cache: Optional[dict] = None) -> None:
+        self.store, self.target, self.window_rows = store, target, window_rows
+        self.columns = torch.as_tensor(np.asarray(columns))
+        self.batch_size = batch_size
+        # A set in one window: its tensors are made once per feature set, as before.
+        self.cache = {} if cache is None else cache
+
+    @classmethod
+    def of_tensors(cls, features, log_p, targets, batch_size: int) -> 'TrainingBatches':
+        """Make batches of tensors in memory (every feature column)."""
+        store = ColumnStore()
+        for name, tensor in (('features', features), ('log_p', log_p), ('target', targets)):
+            store.append(name, tensor.numpy())
+        return cls(store, 'target', np.arange(features.shape[2]), len(store), batch_size)
+
+    def _window(self, ranges) -> tuple:
+        whole = ranges == [(0, len(self.store))]
+        key = tuple(self.columns.tolist())
+        if whole and key in self.cache:
+            features = self.cache[key]
+        else:
+            features = torch.from_numpy(self.store.read('features', ranges))
+            features = features[:, :, self.columns].contiguous()
+            if whole:
+                self.cache[key] = features
+        return (features, torch.from_numpy(self.store.read('log_p', ranges)),
+                torch.from_numpy(self.store.read(self.target, ranges)))
+
+    def epoch(self, rng: np.random.Generator) -> Iterator[tuple]:
+        """Yield the minibatches of one epoch, drawing the order from ``rng``."""
+        for ranges, order in epoch_windows(rng, len(self.store), self.window_rows):
+            features, log_p, targets = self._window(ranges)
+            order = torch.as_tensor(order)
+            for start in range(0, len(order), self.batch_size):
+                index = order[start:start + self.batch_size]
+                yield features[index], log_p[index], targets[index]
+
+
+class ValidationInputs:
+    """What a head sees of the validation set, read in order a window at a time."""
+
+    def __init__(self, store: ColumnStore, columns, window_rows: int) -> None:
+        self.store = store
+        self.columns = torch.as_tensor(np.asarray(columns))
+        self.windows = sequential_windows(len(store), window_rows)
+        self.log_p = store.whole('log_p')  # (N, K) float32: what every epoch starts from
+        self._features = None
+
+    @classmethod
+    def of_tensors(cls, features, log_p) -> 'ValidationInputs':
+        """Make inputs of tensors in memory (every feature column)."""
+        store = ColumnStore()
+        store.append('features', features.numpy())
+        store.append('log_p', log_p.numpy())
+        return cls(store, np.arange(features.shape[2]), len(store))
+
+    def log_weights(self, head=None) -> np.ndarray:
+        """Return the head's new log-weights (N, K) of the validation set (None: as given)."""
+        if head is None:
+            return self.log_p
+        parts = []
+        with torch.no_grad():
+            for start, stop in self.windows:
+                if len(self.windows) == 1 and self._features is not None:
+                    features = self._features
+                else:
+                    features = torch.from_numpy(self.store.read('features', [(start, stop)]))
+                    features = features[:, :, self.columns].contiguous()
+                    if len(self.windows) == 1:
+                        self._features = features
+                log_p = torch.from_numpy(self.log_p[start:stop])
+                parts.append(torch.log_softmax(head(features, log_p), dim=1).numpy())
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+def _train_one_seeded(config, batches: TrainingBatches, validation: ValidationInputs, score,
+                      epochs, learning_rate, patience, seed, on_epoch=None):
     rng = np.random.default_rng(seed)
     head = ProbabilityHead(config)
     optimiser = torch.optim.Adam(head.parameters(), lr=learning_rate)
-    best = (score(val_log_p.numpy()), 0, {k: v.clone() for k, v in head.state_dict().items()})
+    best = (score(validation.log_weights()), 0,
+            {k: v.clone() for k, v in head.state_dict().items()})
     epoch = 0
     for epoch in range(1, epochs + 1):
-        order = torch.as_tensor(rng.permutation(len(features)))
-        for start in range(0, len(order), batch_size):
-            index = order[start:start + batch_size]
-            loss = soft_cross_entropy(head(features[index], log_p[index]), targets[index])
+        for features, log_p, targets in batches.epoch(rng):
+            loss = soft_cross_entropy(head(features, log_p), targets)
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
         if on_epoch is not None:
             on_epoch(epoch, head)
-        with torch.no_grad():
-            new_log_p = torch.log_softmax(head(val_features, val_log_p), dim=1).numpy()
-        val_nll = score(new_log_p)
+        val_nll = score(validation.log_weights(head))
         if val_nll < best[0]:
             best = (val_nll, epoch, {k: v.clone() for k, v in head.state_dict().items()})
         elif epoch - best[1] >= patience:
@@ -211,16 +339,24 @@ def _train_one_seeded(config, features, log_p, targets, val_features, val_log_p,
     return head, best[0], epoch
 
 
-def selection_scores(data: HeadData, probabilities: np.ndarray, methods, num_modes: int,
+def selection_scores(data: HeadData, probabilities, methods, num_modes: int,
                      nms_distance: float) -> dict:
-    """Return brier-minFDE_M per method {name: float} of ``probabilities`` on ``data``."""
-    scores = {}
-    for method in methods:
-        kept = select(data.positions, probabilities, data.covariances, method=method,
-                      num_modes=num_modes, nms_distance=nms_distance)
-        scores[method] = evaluate(kept.positions, kept.probabilities, data.truth,
-                                  data.valid).means()['brier_min_fde']
-    return scores
+    """
+    Return brier-minFDE_M per method {name: float} of ``probabilities`` on ``data``.
+
+    ``probabilities`` as :func:`chunk_weights` takes them.
+    """
+    parts = {method: [] for method in methods}
+    for start, chunk in data.chunks():
+        weights = chunk_weights(probabilities, start, chunk)
+        for method in methods:
+            kept = select(chunk.positions, weights, chunk.covariances, method=method,
+                          num_modes=num_modes, nms_distance=nms_distance)
+            parts[method].append(evaluate(kept.positions, kept.probabilities, chunk.truth,
+                                          chunk.valid))
+    return {method: AgentMetrics(*(np.concatenate([getattr(part, field.name) for part in ps])
+                                   for field in fields(AgentMetrics))).means()['brier_min_fde']
+            for method, ps in parts.items()}
 
 
 def kept_columns(data: HeadData, kept, sigma_m: float = 1.0,
@@ -249,10 +385,50 @@ def kept_figures(data: HeadData, kept, sigma_m: float = 1.0,
     """
     weights = kept.probabilities if probabilities is None else probabilities
     columns = kept_columns(data, kept, sigma_m, weights) if columns is None else columns
-    figures = {metric: float(np.nanmean(values)) for metric, values in columns.items()}
-    figures['ece'] = expected_calibration_error(calibration_counts(
-        kept.positions, weights, data.truth, data.valid))
+    return figures_of(dict(columns, counts=calibration_counts(kept.positions, weights,
+                                                              data.truth, data.valid)))
+
+
+def figures_of(outcome: dict) -> dict:
+    """
+    Return a kept set's figures {brier_min_fde, min_fde, nll, ece} from its outcomes.
+
+    ``outcome`` holds the per-forecast figures of :func:`kept_columns` and the
+    calibration counts (N, B, 3) (``counts``) of :func:`kept_outcomes`: the means over
+    the agents, and the ECE of the counts summed.
+    """
+    figures = {metric: float(np.nanmean(outcome[metric])) for metric in GUARDED_METRICS}
+    figures['ece'] = expected_calibration_error(outcome['counts'])
     return figures
+
+
+def kept_outcomes(data: HeadData, weights, methods, num_modes: int, nms_distance: float,
+                  sigma_m: float = 1.0, temperatures: Optional[dict] = None) -> dict:
+    """
+    Score each method's kept set of ``weights`` per forecast of ``data``, chunk by chunk.
+
+    ``weights`` as :func:`chunk_weights` takes them; ``temperatures`` {method: T} scale
+    a method's kept probabilities (a calibration). Returns {method: {metric of
+    :data:`GUARDED_METRICS`: (N,), 'counts': (N, B, 3) calibration counts,
+    'probabilities': (N, M) as scored, 'closest': (N,) the kept mode closest to the
+    truth}}, gathered in row order: a few numbers per forecast, never the modes.
+    """
+    temperatures = temperatures or {}
+    parts = {method: [] for method in methods}
+    for start, chunk in data.chunks():
+        for method, kept in kept_sets(chunk, chunk_weights(weights, start, chunk), methods,
+                                      num_modes, nms_distance).items():
+            temperature = temperatures.get(method, 1.0)
+            scored = kept.probabilities if temperature == 1.0 else temperature_scaled(
+                kept.probabilities, temperature)
+            outcome = kept_columns(chunk, kept, sigma_m, scored)
+            _, fde = displacement_errors(kept.positions, chunk.truth, chunk.valid)
+            outcome.update(counts=calibration_counts(kept.positions, scored, chunk.truth,
+                                                     chunk.valid),
+                           probabilities=scored, closest=closest_by_fde(fde))
+            parts[method].append(outcome)
+    return {method: {key: np.concatenate([part[key] for part in ps]) for key in ps[0]}
+            for method, ps in parts.items()}
 
 
 def worse_bounds(columns: dict, baseline: dict, groups: np.ndarray) -> dict:
@@ -290,29 +466,29 @@ def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: in
     if not candidates or candidates[0][1] is not None:
         raise ValueError('the identity (name, None) must be the first candidate')
     baseline = {}
-    table = [candidate_row(name, val, val.probabilities if head is None
-                           else val.rescored(head), methods, num_modes, nms_distance, sigma_m,
+    table = [candidate_row(name, val, head, methods, num_modes, nms_distance, sigma_m,
                            baseline)
              for name, head in candidates]
     return pick_admissible(table, methods, objective, tolerance), table
 
 
-def candidate_row(name: str, data: HeadData, probabilities: np.ndarray, methods,
+def candidate_row(name: str, data: HeadData, probabilities, methods,
                   num_modes: int, nms_distance: float, sigma_m: float = 1.0,
                   baseline: Optional[dict] = None) -> dict:
     """
     Score weights ``probabilities`` on ``data``: {name, metric: {method: figure}}.
 
+    ``probabilities`` as :func:`chunk_weights` takes them (None, an array or a head).
     ``baseline``: an empty dict for no head's row, which it fills with that row's
     per-forecast figures; the same dict for every later row, which then gets ``bound``
     ({metric: {method: bound}}, :func:`worse_bounds`). None: no bounds.
     """
     row = {'name': name}
     first = baseline is not None and not baseline
-    for method, kept in kept_sets(data, probabilities, methods, num_modes,
-                                  nms_distance).items():
-        columns = kept_columns(data, kept, sigma_m)
-        for metric, value in kept_figures(data, kept, sigma_m, columns=columns).items():
+    for method, outcome in kept_outcomes(data, probabilities, methods, num_modes,
+                                         nms_distance, sigma_m).items():
+        columns = {metric: outcome[metric] for metric in GUARDED_METRICS}
+        for metric, value in figures_of(outcome).items():
             row.setdefault(metric, {})[method] = value
         if first:
             baseline[method] = columns
@@ -398,13 +574,14 @@ def fit_temperature(probabilities: np.ndarray, closest: np.ndarray,
     return float(grid[order[np.argmin(losses[order])]])
 
 
-def fit_calibration(val: HeadData, probabilities: np.ndarray, methods, num_modes: int,
+def fit_calibration(val: HeadData, probabilities, methods, num_modes: int,
                     nms_distance: float, baseline: dict, objective: str = GUARDED,
                     tolerance: float = DEFAULT_TOLERANCE, sigma_m: float = 1.0,
                     baseline_columns: Optional[dict] = None) -> tuple:
     """
     Fit a temperature per method for the kept sets of ``probabilities`` on ``val``.
 
+    ``probabilities`` as :func:`chunk_weights` takes them (None, an array or a head).
     ``baseline`` is no head's {metric: {method: figure}}, ``baseline_columns`` its
     per-forecast figures {method: {metric: (N,)}} (:func:`kept_columns`; None: the guard
     on the means). A method keeps its temperature when it lowers the kept set's ECE on
@@ -413,17 +590,18 @@ def fit_calibration(val: HeadData, probabilities: np.ndarray, methods, num_modes
     {method: {metric: figure}} uncalibrated, {method: {metric: figure}} as served,
     calibrated or not).
     """
-    calibration, uncalibrated, served = {}, {}, {}
-    for method, kept in kept_sets(val, probabilities, methods, num_modes,
-                                  nms_distance).items():
-        uncalibrated[method] = served[method] = kept_figures(val, kept, sigma_m)
-        _, fde = displacement_errors(kept.positions, val.truth, val.valid)
-        temperature = fit_temperature(kept.probabilities, closest_by_fde(fde))
-        if temperature == 1.0:
-            continue
-        scaled = temperature_scaled(kept.probabilities, temperature)
-        columns = kept_columns(val, kept, sigma_m, scaled)
-        figures = kept_figures(val, kept, sigma_m, scaled, columns)
+    calibration, uncalibrated, served, temperatures = {}, {}, {}, {}
+    for method, outcome in kept_outcomes(val, probabilities, methods, num_modes,
+                                         nms_distance, sigma_m).items():
+        uncalibrated[method] = served[method] = figures_of(outcome)
+        temperature = fit_temperature(outcome['probabilities'], outcome['closest'])
+        if temperature != 1.0:
+            temperatures[method] = temperature
+    scaled = kept_outcomes(val, probabilities, list(temperatures), num_modes, nms_distance,
+                           sigma_m, temperatures) if temperatures else {}
+    for method, temperature in temperatures.items():
+        columns = {metric: scaled[method][metric] for metric in GUARDED_METRICS}
+        figures = figures_of(scaled[method])
         bounds = None if baseline_columns is None else worse_bounds(
             columns, baseline_columns[method], val.groups)
         if figures['ece'] < uncalibrated[method]['ece'] and passes_guard(
@@ -458,9 +636,77 @@ def parse_feature_set(text: str) -> tuple:
 
 def measured_config(train: HeadData, config: HeadConfig) -> HeadConfig:
     """Return ``config`` with the position scale (RMS local final point) and hash of ``train``."""
-    finals = train.positions[:, :, -1, :] - train.current[:, None, :]
-    return replace(config, position_scale=float(max(np.sqrt(np.mean(finals ** 2)), 1e-2)),
+    sums, count = [], 0
+    for _, chunk in train.chunks():
+        finals = chunk.positions[:, :, -1, :] - chunk.current[:, None, :]
+        sums.append(np.square(finals).reshape(len(chunk), -1).sum(axis=1))
+        count += finals.size
+    # Per forecast, then exactly over forecasts: the same figure however it is chunked.
+    mean_square = math.fsum(np.concatenate(sums)) / count
+    return replace(config, position_scale=float(max(np.sqrt(mean_square), 1e-2)),
                    data_hash=train.digest())
+
+
+def target_column(key: tuple) -> str:
+    """Name the training column of one (target, temperature)."""
+    return f'target {key[0]} {key[1]!r}'
+
+
+def training_columns(train: HeadData, everything: HeadConfig, wanted_keys: list,
+                     nms_distance: float, folder: Optional[str]) -> tuple:
+    """
+    Compute the head's training columns of ``train``, a chunk at a time.
+
+    Columns: ``features`` (N, K, F) of every feature group, ``log_p`` (N, K), and per
+    (target, temperature) of ``wanted_keys`` the responsibilities to train towards
+    (:func:`target_column`), all float32, in ``folder`` (None: memory). Returns (store,
+    {key: (N,) the responsibilities' entropy}).
+    """
+    store = ColumnStore(folder)
+    entropies = {key: [] for key in wanted_keys}
+    for _, chunk in train.chunks():
+        store.append('features', chunk.features(everything))
+        log_p = log_weights(chunk.probabilities).astype(np.float32)
+        store.append('log_p', log_p)
+        loglik = trajectory_log_likelihood(chunk.positions, chunk.covariances, chunk.truth,
+                                           chunk.valid, everything.sigma_m)
+        weights_by = {}
+        for key in wanted_keys:
+            target, temperature = key
+            if temperature not in weights_by:
+                weights_by[temperature] = posterior(log_p, loglik, temperature)
+            wanted = weights_by[temperature] if target == 'posterior' else clustered(
+                weights_by[temperature], chunk.positions, chunk.probabilities, nms_distance)
+            store.append(target_column(key), wanted.astype(np.float32))
+            entropies[key].append(entropy(wanted))
+    return store, {key: np.concatenate(parts) for key, parts in entropies.items()}
+
+
+def validation_columns(val: HeadData, everything: HeadConfig, sigma_m: Optional[float],
+                       folder: Optional[str]) -> tuple:
+    """
+    Compute what the head sees of ``val``, a chunk at a time: (store, log-likelihoods).
+
+    The store (in ``folder``, None: memory) has ``features`` and ``log_p`` as
+    :func:`training_columns`; with ``sigma_m``, the trajectories' log-likelihoods (N, K)
+    are returned too, for the mixture NLL (else None).
+    """
+    store = ColumnStore(folder)
+    loglik = []
+    for _, chunk in val.chunks():
+        store.append('features', chunk.features(everything))
+        store.append('log_p', log_weights(chunk.probabilities).astype(np.float32))
+        if sigma_m is not None:
+            loglik.append(trajectory_log_likelihood(chunk.positions, chunk.covariances,
+                                                    chunk.truth, chunk.valid, sigma_m))
+    return store, np.concatenate(loglik) if loglik else None
+
+
+def window_rows_of(data, store: ColumnStore) -> int:
+    """Rows of ``store`` to hold at once: all for a set in memory, else its memory limit's."""
+    if isinstance(data, HeadData):
+        return len(store)
+    return max(1, int(data.memory_bytes // max(1, store.row_bytes())))
 
 
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
@@ -470,9 +716,16 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              criterion: str = 'selected', progress=sys.stderr, methods=None,
              feature_sets=None, hidden_sizes=None, targets=('posterior',),
              objective: str = GUARDED, tolerance: float = DEFAULT_TOLERANCE,
-             calibrate: bool = True) -> tuple:
+             calibrate: bool = True, scratch: Optional[str] = None) -> tuple:
     """
     Fit the head; return (head, report), the head an :class:`~wta_pruner.pruner.em_head.EmHead`.
+
+    ``train`` and ``val`` are :class:`HeadData` in memory, or sets held in shards
+    (:class:`~wta_pruner.workbench.fleet.ShardedHeadData`), read a chunk at a time
+    within their memory limit: then the training columns go to files in a temporary
+    folder under ``scratch`` (default: the system's), removed afterwards, and
+    training reads them a window at a time (:mod:`~.training_columns`). A set that fits
+    its limit is read into memory once and trains as a :class:`HeadData` does.
 
     ``config.position_scale`` is measured on ``train`` (RMS of the local final points).
     A head is trained for every feature set of ``feature_sets`` (tuples of groups of
@@ -510,127 +763,134 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     started = time.monotonic()
     if len(train) == 0 or len(val) == 0:
         raise ValueError('need forecasts with ground truth in both train and validation')
+    train, val = train.in_memory(), val.in_memory()  # a set that fits is read once
     config = measured_config(train, config)
     feature_sets = [config.feature_groups] if not feature_sets else [
         tuple(g for g in GROUPS if g in groups) for groups in feature_sets]
     hidden_sizes = [config.hidden] if not hidden_sizes else list(hidden_sizes)
     # Every group's columns once; each feature set is a choice of columns.
     everything = replace(config, feature_groups=GROUPS)
-    all_features = torch.from_numpy(train.features(everything))
-    all_val_features = torch.from_numpy(val.features(everything))
-    log_p = torch.from_numpy(log_weights(train.probabilities).astype(np.float32))
-    val_log_p = torch.from_numpy(log_weights(val.probabilities).astype(np.float32))
-    loglik = trajectory_log_likelihood(train.positions, train.covariances, train.truth,
-                                       train.valid, config.sigma_m)
-    val_loglik = trajectory_log_likelihood(val.positions, val.covariances, val.truth,
-                                           val.valid, config.sigma_m)
+    # (target, temperature): the responsibilities to train towards, a column each
+    wanted_keys = list(dict.fromkeys((target, float(temperature))
+                                     for temperature in temperatures for target in targets))
+    streamed = [data for data in (train, val) if not isinstance(data, HeadData)]
+    folder = tempfile.mkdtemp(prefix='wta_pruner_columns_', dir=scratch) if streamed else None
+    try:
+        store, entropies = training_columns(
+            train, everything, wanted_keys, nms_distance,
+            None if isinstance(train, HeadData) else os.path.join(folder, 'train'))
+        val_store, val_loglik = validation_columns(
+            val, everything, config.sigma_m if criterion == 'mixture' else None,
+            None if isinstance(val, HeadData) else os.path.join(folder, 'val'))
+        window_rows = window_rows_of(train, store)
+        val_window_rows = window_rows_of(val, val_store)
 
-    def score(new_log_p):
-        if criterion == 'mixture':
-            return float(np.mean(mixture_nll(new_log_p, val_loglik)))
-        return selected_nll(val, np.exp(new_log_p), selection_modes, nms_distance,
-                            config.sigma_m)
-    stopping_methods = list(methods) if methods else ['nms']
+        def score(new_log_p):
+            if criterion == 'mixture':
+                return float(np.mean(mixture_nll(new_log_p, val_loglik)))
+            return selected_nll(val, np.exp(new_log_p), selection_modes, nms_distance,
+                                config.sigma_m)
+        stopping_methods = list(methods) if methods else ['nms']
 
-    def selection_score(new_log_p):
-        return float(np.mean(list(selection_scores(
-            val, np.exp(new_log_p), stopping_methods, selection_modes, nms_distance).values())))
-    # Each target stops on what it trains for: the E-step's likelihood on the NLL, the
-    # clustered target on the selection's brier-minFDE_M (its NLL only grows).
-    stopping = {'posterior': score, 'clustered': selection_score}
-    before = score(val_log_p.numpy())
-    wanted_by = {}  # (target, temperature): the responsibilities to train towards
-    for temperature in temperatures:
-        weights = posterior(log_p.numpy(), loglik, temperature)
-        for target in targets:
-            wanted_by[target, float(temperature)] = weights if target == 'posterior' else \
-                clustered(weights, train.positions, train.probabilities, nms_distance)
-    several = len(feature_sets) > 1 or len(hidden_sizes) > 1
-    results = {}
-    trained = []  # (name, head, validation score)
-    for groups in feature_sets:
-        columns = torch.as_tensor(replace(config, feature_groups=groups).columns)
-        features = all_features[:, :, columns].contiguous()
-        val_features = all_val_features[:, :, columns].contiguous()
-        for hidden in hidden_sizes:
-            for (target, temperature), wanted in wanted_by.items():
-                variant = replace(config, temperature=temperature, feature_groups=groups,
-                                  hidden=int(hidden))
-                head, _, ran = train_head(
-                    variant, features, log_p, torch.from_numpy(wanted.astype(np.float32)),
-                    val_features, val_log_p, stopping[target], epochs, batch_size,
-                    learning_rate, patience, seed)
-                with torch.no_grad():
-                    val_nll = score(torch.log_softmax(head(val_features, val_log_p),
-                                                      dim=1).numpy())
-                name = f'temperature {temperature:g}'
-                if len(targets) > 1:
-                    name = f'{target}, {name}'
-                if several:
-                    name = f'{feature_set_label(groups)}, hidden {hidden}, {name}'
-                results[name] = {'val_nll': val_nll,
-                                 'entropy_nats': float(np.mean(entropy(wanted))),
-                                 'epochs': ran, 'temperature': temperature, 'target': target,
-                                 'feature_groups': list(groups), 'hidden': int(hidden)}
-                if progress is not None:
-                    progress.write(f'{name}: responsibility entropy '
-                                   f'{results[name]["entropy_nats"]:.2f} nats, validation '
-                                   f'NLL {val_nll:.3f} (before {before:.3f}), {ran} epochs\n')
-                trained.append((name, head.to_head(), val_nll))
-    name, head, val_nll = min(trained, key=lambda entry: entry[2])  # ties to the earlier
-    training = {'criterion': criterion, 'by_candidate': results,
-                'val_nll_before': before, 'val_nll_after': val_nll,
-                'train_forecasts': len(train), 'val_forecasts': len(val)}
-    if methods:
-        methods = list(methods)
-        candidates = [('identity', None)] + [(n, h) for n, h, _ in trained]
-        chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
-                                             nms_distance, objective, tolerance,
-                                             config.sigma_m)
-        name, head = candidates[chosen]
-        # Its validation NLL was scored when it was trained; the identity's is ``before``.
-        val_nll = results[name]['val_nll'] if head is not None else before
-        if head is None:  # no candidate helps every method: the weights as they are
-            head = EmHead.identity(replace(config, temperature=1.0))
-        baseline = {metric: table[0][metric] for metric in GUARDED_METRICS + ('ece',)}
-        calibration = {}
-        served = {m: {metric: table[chosen][metric][m] for metric in baseline}
-                  for m in methods}
-        if calibrate:
-            baseline_columns = {method: kept_columns(val, kept, config.sigma_m)
-                                for method, kept in kept_sets(
-                                    val, val.probabilities, methods, selection_modes,
-                                    nms_distance).items()}
-            calibration, _, served = fit_calibration(
-                val, val.probabilities if chosen == 0 else val.rescored(head), methods,
-                selection_modes, nms_distance, baseline, objective, tolerance,
-                config.sigma_m, baseline_columns)
-        head.config.calibration = calibration
-        validation = {}
-        for m in methods:
-            validation[m] = {}
-            for metric in baseline:
-                validation[m].update({
-                    f'{metric}_before': _figure(table[0][metric][m]),
-                    f'{metric}_head': _figure(table[chosen][metric][m]),
-                    f'{metric}_after': _figure(served[m][metric])})
-            validation[m]['temperature'] = calibration.get(m, 1.0)
-        training.update(
-            val_nll_after=val_nll, chosen=name, candidates=table, objective=objective,
-            tolerance=float(tolerance) if objective == GUARDED else 0.0,
-            confidence=GUARD_CONFIDENCE if objective == GUARDED else None,
-            validated_for={'methods': methods, 'num_modes': int(selection_modes),
-                           'nms_distance_m': float(nms_distance)},
-            validation=validation)
-        if progress is not None:
-            progress.write(f'chosen for {", ".join(methods)} at M={selection_modes} '
-                           f'({objective}): {name}\n')
-    entry = results.get(name, {'entropy_nats': 0.0, 'epochs': 0, 'target': None})
-    training['target'] = entry['target']  # None: the identity
-    head.config.training = training
-    report = FitReport(temperature=head.config.temperature,
-                       entropy_nats=entry['entropy_nats'],
-                       val_nll_before=before, val_nll_after=val_nll, by_candidate=results,
-                       epochs=entry['epochs'], seconds=time.monotonic() - started,
-                       chosen=name)
-    return head, report
+        def selection_score(new_log_p):
+            return float(np.mean(list(selection_scores(
+                val, np.exp(new_log_p), stopping_methods, selection_modes,
+                nms_distance).values())))
+        # Each target stops on what it trains for: the E-step's likelihood on the NLL, the
+        # clustered target on the selection's brier-minFDE_M (its NLL only grows).
+        stopping = {'posterior': score, 'clustered': selection_score}
+        before = score(val_store.whole('log_p'))
+        several = len(feature_sets) > 1 or len(hidden_sizes) > 1
+        results = {}
+        trained = []  # (name, head, validation score)
+        for groups in feature_sets:
+            columns = replace(config, feature_groups=groups).columns
+            val_inputs = ValidationInputs(val_store, columns, val_window_rows)
+            cache = {}  # the feature set's training features, when they are one window
+            for hidden in hidden_sizes:
+                for key in wanted_keys:
+                    target, temperature = key
+                    variant = replace(config, temperature=temperature, feature_groups=groups,
+                                      hidden=int(hidden))
+                    batches = TrainingBatches(store, target_column(key), columns,
+                                              window_rows, batch_size, cache)
+                    with deterministic_training(seed):
+                        head, _, ran = _train_one_seeded(
+                            variant, batches, val_inputs, stopping[target], epochs,
+                            learning_rate, patience, seed)
+                    val_nll = score(val_inputs.log_weights(head))
+                    name = f'temperature {temperature:g}'
+                    if len(targets) > 1:
+                        name = f'{target}, {name}'
+                    if several:
+                        name = f'{feature_set_label(groups)}, hidden {hidden}, {name}'
+                    results[name] = {'val_nll': val_nll,
+                                     'entropy_nats': float(np.mean(entropies[key])),
+                                     'epochs': ran, 'temperature': temperature,
+                                     'target': target,
+                                     'feature_groups': list(groups), 'hidden': int(hidden)}
+                    if progress is not None:
+                        progress.write(f'{name}: responsibility entropy '
+                                       f'{results[name]["entropy_nats"]:.2f} nats, validation '
+                                       f'NLL {val_nll:.3f} (before {before:.3f}), {ran} epochs\n')
+                    trained.append((name, head.to_head(), val_nll))
+        name, head, val_nll = min(trained, key=lambda entry: entry[2])  # ties to the earlier
+        training = {'criterion': criterion, 'by_candidate': results,
+                    'val_nll_before': before, 'val_nll_after': val_nll,
+                    'train_forecasts': len(train), 'val_forecasts': len(val)}
+        if methods:
+            methods = list(methods)
+            candidates = [('identity', None)] + [(n, h) for n, h, _ in trained]
+            chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
+                                                 nms_distance, objective, tolerance,
+                                                 config.sigma_m)
+            name, head = candidates[chosen]
+            # Its validation NLL was scored when it was trained; the identity's is ``before``.
+            val_nll = results[name]['val_nll'] if head is not None else before
+            if head is None:  # no candidate helps every method: the weights as they are
+                head = EmHead.identity(replace(config, temperature=1.0))
+            baseline = {metric: table[0][metric] for metric in GUARDED_METRICS + ('ece',)}
+            calibration = {}
+            served = {m: {metric: table[chosen][metric][m] for metric in baseline}
+                      for m in methods}
+            if calibrate:
+                baseline_columns = {
+                    method: {metric: outcome[metric] for metric in GUARDED_METRICS}
+                    for method, outcome in kept_outcomes(val, None, methods, selection_modes,
+                                                         nms_distance, config.sigma_m).items()}
+                calibration, _, served = fit_calibration(
+                    val, None if chosen == 0 else head, methods,
+                    selection_modes, nms_distance, baseline, objective, tolerance,
+                    config.sigma_m, baseline_columns)
+            head.config.calibration = calibration
+            validation = {}
+            for m in methods:
+                validation[m] = {}
+                for metric in baseline:
+                    validation[m].update({
+                        f'{metric}_before': _figure(table[0][metric][m]),
+                        f'{metric}_head': _figure(table[chosen][metric][m]),
+                        f'{metric}_after': _figure(served[m][metric])})
+                validation[m]['temperature'] = calibration.get(m, 1.0)
+            training.update(
+                val_nll_after=val_nll, chosen=name, candidates=table, objective=objective,
+                tolerance=float(tolerance) if objective == GUARDED else 0.0,
+                confidence=GUARD_CONFIDENCE if objective == GUARDED else None,
+                validated_for={'methods': methods, 'num_modes': int(selection_modes),
+                               'nms_distance_m': float(nms_distance)},
+                validation=validation)
+            if progress is not None:
+                progress.write(f'chosen for {", ".join(methods)} at M={selection_modes} '
+                               f'({objective}): {name}\n')
+        entry = results.get(name, {'entropy_nats': 0.0, 'epochs': 0, 'target': None})
+        training['target'] = entry['target']  # None: the identity
+        head.config.training = training
+        report = FitReport(temperature=head.config.temperature,
+                           entropy_nats=entry['entropy_nats'],
+                           val_nll_before=before, val_nll_after=val_nll, by_candidate=results,
+                           epochs=entry['epochs'], seconds=time.monotonic() - started,
+                           chosen=name)
+        return head, report
+    finally:
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)

@@ -24,7 +24,9 @@ fails alone with its one-line error naming the file, and the rest go on; the sum
 counts what was skipped and why.
 """
 
+import contextlib
 from dataclasses import dataclass, field
+import hashlib
 import os
 import re
 import resource
@@ -497,16 +499,22 @@ def _save_npz(path: str, arrays: dict) -> None:
     os.replace(temporary, path)
 
 
-def head_data_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str] = None):
-    """
-    Reduce every log to head shards on the active engine; read them back in log order.
+# What fit-em may hold of its training or validation set at once, by default.
+DEFAULT_FIT_MEMORY_MB = 1024
 
-    Returns (HeadData, forecasts left out for another (K, T, step)) as
-    :func:`~wta_pruner.workbench.em_fit.head_data` of the logs read in turn: the most
-    common shape wins, ties to the one seen first. ``counts`` gets the readers' counts
-    summed. ``folder`` keeps the shards (it must be readable by every worker); by default
-    they go to a temporary folder, removed afterwards. ValueError when there is no
-    forecast with ground truth.
+
+@contextlib.contextmanager
+def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str] = None,
+                        memory_mb: float = DEFAULT_FIT_MEMORY_MB):
+    """
+    Reduce every log to head shards on the active engine; give the set of one shape.
+
+    Yields (:class:`ShardedHeadData` of the most common (K, T, step), ties to the one
+    seen first, read ``memory_mb`` at a time; forecasts left out for another shape),
+    as :func:`~wta_pruner.workbench.em_fit.head_data` of the logs read in turn.
+    ``counts`` gets the readers' counts summed. ``folder`` keeps the shards (it must be
+    readable by every worker); by default they go to a temporary folder, removed when
+    the block ends. ValueError when there is no forecast with ground truth.
     """
     paths = list(paths)
     counts = {} if counts is None else counts
@@ -533,33 +541,101 @@ def head_data_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str
         if not totals:
             raise ValueError('no forecasts with ground truth')
         key = max(totals, key=totals.get)
-        data = read_head_shards([s for s in shards if s.key == key], key)
-        return data, sum(n for k, n in totals.items() if k != key)
+        yield (ShardedHeadData([s for s in shards if s.key == key], key, memory_mb * 2 ** 20),
+               sum(n for k, n in totals.items() if k != key))
     finally:
         if not keep:
             shutil.rmtree(folder, ignore_errors=True)
 
 
-def read_head_shards(shards: list, key: tuple):
-    """Concatenate shards of one shape, in the order given, into HeadData (one copy)."""
-    from wta_pruner.workbench.em_fit import HeadData
-    total = sum(shard.count for shard in shards)
-    present = [name for name in HEAD_FIELDS if all(name in s.fields for s in shards)]
-    arrays = {}
-    offset = 0
-    for shard in shards:
-        with np.load(shard.path) as stored:
-            for name in present:
-                part = stored[name]
-                if name not in arrays:
-                    arrays[name] = np.empty((total,) + part.shape[1:], dtype=part.dtype)
-                elif part.dtype != arrays[name].dtype:  # strings: the widest of them
-                    wider = np.result_type(arrays[name].dtype, part.dtype)
-                    arrays[name] = arrays[name].astype(wider)
-                arrays[name][offset:offset + shard.count] = part
-        offset += shard.count
-    return HeadData(**{name: arrays.get(name) for name in HEAD_FIELDS},
-                    step_s=key[2] * 1e-9)
+def head_data_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str] = None):
+    """Return :func:`head_shards_of_logs`'s set read into memory, as HeadData."""
+    with head_shards_of_logs(paths, counts, folder) as (data, left_out):
+        return data.load(), left_out
+
+
+class ShardedHeadData:
+    """
+    Forecasts with ground truth in head shards of one shape, read a chunk of rows at a time.
+
+    What :func:`~wta_pruner.workbench.em_fit.fit_head` takes in place of a HeadData
+    when the set need not fit in memory: it holds the shards' names and each forecast's
+    track id (``groups``, for the split by track and the bootstrap), and gives the
+    forecasts in row order (the shards' order, then theirs) as HeadData chunks of at
+    most ``memory_bytes``. A subset (:meth:`subset`) is a choice of rows of the same
+    shards.
+    """
+
+    def __init__(self, shards: list, key: tuple, memory_bytes: float,
+                 rows: Optional[np.ndarray] = None, groups: Optional[np.ndarray] = None,
+                 row_bytes: Optional[int] = None) -> None:
+        """Hold ``shards`` of shape ``key`` (K, T, step_ns); ``rows``: a subset of them."""
+        self.shards, self.key, self.memory_bytes = list(shards), tuple(key), memory_bytes
+        self.step_s = self.key[2] * 1e-9
+        self.fields = [name for name in HEAD_FIELDS
+                       if all(name in shard.fields for shard in self.shards)]
+        self._offsets = np.cumsum([0] + [shard.count for shard in self.shards])
+        self.rows = np.arange(self._offsets[-1]) if rows is None else np.asarray(rows)
+        self.groups = self._read(self.rows, ['groups'])['groups'] if groups is None \
+            else groups
+        if row_bytes is None:
+            with np.load(self.shards[0].path) as stored:
+                row_bytes = sum(stored[name][:1].nbytes for name in self.fields)
+        self.row_bytes = int(row_bytes)
+        self.chunk_rows = max(1, int(memory_bytes // self.row_bytes))
+
+    def __len__(self) -> int:
+        """Count the forecasts."""
+        return len(self.rows)
+
+    @property
+    def shape(self) -> tuple:
+        """(K, T) of the forecasts."""
+        return self.key[:2]
+
+    def subset(self, rows: np.ndarray) -> 'ShardedHeadData':
+        """Select rows (indices into this set, in increasing order)."""
+        return ShardedHeadData(self.shards, self.key, self.memory_bytes, self.rows[rows],
+                               self.groups[rows], self.row_bytes)
+
+    def _read(self, rows: np.ndarray, names) -> dict:
+        """Read fields ``names`` of the shards' rows ``rows`` (increasing), in that order."""
+        shard_of = np.searchsorted(self._offsets, rows, side='right') - 1
+        parts = {name: [] for name in names}
+        for shard in np.unique(shard_of):
+            local = rows[shard_of == shard] - self._offsets[shard]
+            with np.load(self.shards[shard].path) as stored:
+                for name in names:
+                    parts[name].append(stored[name][local])
+        return {name: np.concatenate(values) for name, values in parts.items()}
+
+    def _head_data(self, rows: np.ndarray):
+        from wta_pruner.workbench.em_fit import HeadData
+        arrays = self._read(rows, self.fields)
+        return HeadData(**{name: arrays.get(name) for name in HEAD_FIELDS},
+                        step_s=self.step_s)
+
+    def chunks(self):
+        """Yield (first row, HeadData) of at most ``chunk_rows`` forecasts, in row order."""
+        for start in range(0, len(self), self.chunk_rows):
+            yield start, self._head_data(self.rows[start:start + self.chunk_rows])
+
+    def load(self):
+        """Read every forecast into one HeadData."""
+        return self._head_data(self.rows)
+
+    def in_memory(self):
+        """Return the set as HeadData when it fits in one chunk, else itself."""
+        return self.load() if len(self) <= self.chunk_rows else self
+
+    def digest(self) -> str:
+        """Hash the data as :meth:`HeadData.digest <.em_fit.HeadData.digest>` does."""
+        sha = hashlib.sha256()
+        for name in ('positions', 'probabilities', 'truth', 'valid'):  # a field at a time
+            for start in range(0, len(self), self.chunk_rows):
+                part = self._read(self.rows[start:start + self.chunk_rows], [name])[name]
+                sha.update(np.ascontiguousarray(part).tobytes())
+        return sha.hexdigest()
 
 
 # --- wta-report: per-agent columns ----------------------------------------------------

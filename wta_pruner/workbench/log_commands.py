@@ -9,9 +9,11 @@ are their tables. The ``evaluate`` and ``fit-em`` commands and the experiments c
 them.
 """
 
+import contextlib
 import math
 import os
 import sys
+from typing import Optional
 
 from wta_pruner.pruner.methods import GREEDY, NMS
 from wta_pruner.tooling.tables import format_candidates, format_table
@@ -182,11 +184,15 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 hidden=(64,), epochs: int = 30, seed: int = 0, out=sys.stdout,
                 methods=DEFAULT_METHODS, feature_sets=('all',),
                 targets=('posterior', 'clustered'), objective: str = None,
-                tolerance: float = None, calibrate: bool = True) -> dict:
+                tolerance: float = None, calibrate: bool = True,
+                shards: Optional[str] = None, memory_mb: Optional[float] = None) -> dict:
     """
     Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record.
 
     ``objective`` and ``tolerance``: None for the guarded choice at the default tolerance.
+    Each log is reduced to shards on the active engine (in ``shards``, default a
+    temporary folder), and the fit reads the training and validation sets ``memory_mb``
+    at a time (default :data:`~wta_pruner.workbench.fleet.DEFAULT_FIT_MEMORY_MB`).
     """
     from wta_pruner.pruner.em_head import describe_objective, GUARDED, HeadConfig, save_head
     from wta_pruner.tooling.mcap_log import LogError
@@ -194,31 +200,37 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     from wta_pruner.workbench.em_fit import (fit_head, parse_feature_set,
                                              split_by_track)
     from wta_pruner.workbench.evaluation import describe_counts
-    from wta_pruner.workbench.fleet import head_data_of_logs
+    from wta_pruner.workbench.fleet import DEFAULT_FIT_MEMORY_MB, head_shards_of_logs
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     objective = GUARDED if objective is None else objective
     tolerance = DEFAULT_TOLERANCE if tolerance is None else tolerance
+    memory_mb = DEFAULT_FIT_MEMORY_MB if memory_mb is None else memory_mb
     counts = {}
-    try:
-        data, left_out = head_data_of_logs(logs, counts)  # each log reduced on the engine
-    except ValueError:
-        named = ', '.join(logs) if len(logs) <= 3 else f'{len(logs)} logs'
-        raise LogError(f'no forecasts with ground truth in {named} '
-                       f'({describe_counts(counts)})') from None
-    train, val = split_by_track(data, val_fraction, seed)
-    num_modes, num_steps = data.probabilities.shape[1], data.positions.shape[2]
-    print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
-          f'(K={num_modes}, T={num_steps}; {left_out} of another K, T or time step left '
-          f'out; read {describe_counts(counts)})', file=out)
-    hidden = [hidden] if isinstance(hidden, int) else list(hidden)
-    config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
-                        hidden=hidden[0], sigma_m=sigma)
-    head, report = fit_head(train, val, config, temperatures=temperatures,
-                            epochs=epochs, seed=seed, selection_modes=modes,
-                            nms_distance=nms_distance, methods=list(methods),
-                            feature_sets=[parse_feature_set(f) for f in feature_sets],
-                            hidden_sizes=hidden, targets=targets, objective=objective,
-                            tolerance=tolerance, calibrate=calibrate)
+    with contextlib.ExitStack() as stack:
+        try:  # each log reduced on the engine
+            data, left_out = stack.enter_context(
+                head_shards_of_logs(logs, counts, shards, memory_mb))
+        except ValueError:
+            named = ', '.join(logs) if len(logs) <= 3 else f'{len(logs)} logs'
+            raise LogError(f'no forecasts with ground truth in {named} '
+                           f'({describe_counts(counts)})') from None
+        train, val = split_by_track(data, val_fraction, seed)
+        num_modes, num_steps = data.shape
+        held = 'in memory' if len(data) <= data.chunk_rows else \
+            f'{data.chunk_rows} at a time (--memory {memory_mb:g} MB)'
+        print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
+              f'(K={num_modes}, T={num_steps}; {left_out} of another K, T or time step '
+              f'left out; read {describe_counts(counts)}; forecasts {held})', file=out)
+        hidden = [hidden] if isinstance(hidden, int) else list(hidden)
+        config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
+                            hidden=hidden[0], sigma_m=sigma)
+        head, report = fit_head(train, val, config, temperatures=temperatures,
+                                epochs=epochs, seed=seed, selection_modes=modes,
+                                nms_distance=nms_distance, methods=list(methods),
+                                feature_sets=[parse_feature_set(f) for f in feature_sets],
+                                hidden_sizes=hidden, targets=targets, objective=objective,
+                                tolerance=tolerance, calibrate=calibrate,
+                                scratch=shards)
     save_head(head, out_dir)
     training = head.config.training
     print(f'validation figures of the kept {modes} modes per candidate (NMS '
