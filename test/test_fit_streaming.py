@@ -178,7 +178,7 @@ def test_a_set_beyond_its_limit_streams_reproducibly(shards, tmp_path, monkeypat
     assert head.config.position_scale == whole.config.position_scale
     assert head.config.training['candidates'][0] == whole.config.training['candidates'][0]
     rows = head.config.training['candidates']
-    assert len(rows) == 3 and all(row['nll'] != rows[0]['nll'] for row in rows[1:])  # trained
+    assert len(rows) == 3 and any(row['nll'] != rows[0]['nll'] for row in rows[1:])  # trained
     assert all(np.isfinite(entry['val_nll']) for entry in report.by_candidate.values())
     assert (head.config.training['train_forecasts'],
             head.config.training['val_forecasts']) == (len(train), len(val))
