@@ -58,6 +58,37 @@ def _manifest_lines(manifest: str) -> list:
     return [line if os.path.isabs(line) else os.path.join(base, line) for line in lines]
 
 
+def _part(folder: str, name: str, lines: list, fraction: float) -> tuple:
+    """Write the first ``fraction`` of ``lines`` as a manifest; return (path, logs)."""
+    part = os.path.join(folder, f'{name}_{fraction:g}.txt')
+    number = max(1, int(round(fraction * len(lines))))
+    with open(part, 'w', encoding='utf-8') as stream:
+        stream.write(''.join(f'{line}\n' for line in lines[:number]))
+    return part, number
+
+
+def bench_fit_memory(manifest: str, memory_limits: list, fit_options: list, workers: int,
+                     fractions=(0.25, 0.5, 1.0), log=print) -> list:
+    """
+    Run ``fit-em`` on growing parts of ``manifest`` under each ``--memory`` limit.
+
+    What the fit's process holds as the set grows: with a limit it reads the shards a
+    chunk at a time, so its peak follows the limit, not the set.
+    """
+    lines = _manifest_lines(manifest)
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for fraction in fractions:
+            part, number = _part(folder, 'fit', lines, fraction)
+            for limit in memory_limits:
+                log(f'fit-em, {number} logs, --memory {limit:g}, {workers} worker(s)')
+                rows.append(dict(run_command(
+                    ['fit-em', part, '--workers', str(workers), '--memory', f'{limit:g}',
+                     '--out', os.path.join(folder, 'head')] + fit_options),
+                    logs_given=number, workers=workers, memory_mb=limit))
+    return rows
+
+
 def bench_fleet(manifest: str, workers: list, fit_options: list, fractions=(0.2, 0.5, 1.0),
                 log=print, scaling_manifest=None) -> dict:
     """Run the fleet bench on ``manifest`` (the cost per log on ``scaling_manifest``)."""
@@ -76,10 +107,7 @@ def bench_fleet(manifest: str, workers: list, fit_options: list, fractions=(0.2,
                              command='fit-em', workers=count, logs_given=len(lines)))
         scaling = []
         for fraction in fractions:
-            part = os.path.join(folder, f'part_{fraction:g}.txt')
-            number = max(1, int(round(fraction * len(scaling_lines))))
-            with open(part, 'w', encoding='utf-8') as stream:
-                stream.write(''.join(f'{line}\n' for line in scaling_lines[:number]))
+            part, number = _part(folder, 'part', scaling_lines, fraction)
             log(f'evaluate, {number} logs, {max(workers)} worker(s)')
             scaling.append(dict(run_command(['evaluate', part, '--workers', str(max(workers)),
                                              '--bootstrap', '200']),
@@ -112,15 +140,36 @@ def format_fleet(report: dict) -> str:
         [[str(row['logs_given']), str(row['workers']), f'{row["seconds"]:.1f}',
           f'{row["tasks_seconds"]:.1f}', f'{1000 * row["tasks_seconds"] / row["logs_given"]:.0f}',
           mib(row.get('worker_peak_mib'))] for row in report['scaling']]))
+    if report.get('fit_memory'):
+        text.append('')
+        text.append(format_table(
+            ['fit-em logs', '--memory MB', 'workers', 'wall s', 'tasks s', 'worker peak MiB',
+             'largest process MiB'],
+            [[str(row['logs_given']), f'{row["memory_mb"]:g}', str(row['workers']),
+              f'{row["seconds"]:.1f}', f'{row.get("tasks_seconds", float("nan")):.1f}',
+              mib(row.get('worker_peak_mib')), mib(row['largest_process_mib'])]
+             for row in report['fit_memory']]))
+        text.append('largest process: the fit itself, training after the gathering.')
     return '\n'.join(text)
 
 
 def run_bench_fleet(args) -> int:
     """Run ``bench-fleet``; print the tables, write the JSON."""
     workers = args.workers or sorted({1, 2, local_cores()})
-    report = bench_fleet(args.manifest, workers, args.fit_options.split(),
-                         log=lambda text: print(text, file=sys.stderr, flush=True),
-                         scaling_manifest=args.scaling)
+
+    def log(text):
+        print(text, file=sys.stderr, flush=True)
+    if args.fit_memory_only:
+        report = {'manifest': args.manifest, 'cores': local_cores(), 'runs': [],
+                  'scaling': [], 'fit_options': args.fit_options.split()}
+    else:
+        report = bench_fleet(args.manifest, workers, args.fit_options.split(), log=log,
+                             scaling_manifest=args.scaling)
+    if args.fit_memory:
+        report['fit_memory_manifest'] = args.fit_memory_manifest or args.manifest
+        report['fit_memory'] = bench_fit_memory(report['fit_memory_manifest'],
+                                                args.fit_memory, args.fit_options.split(),
+                                                max(workers), log=log)
     report['load_average_end'] = list(os.getloadavg())
     text = format_fleet(report)
     print(text)
@@ -142,5 +191,12 @@ def add_bench_fleet_command(sub) -> None:
     parser.add_argument('--scaling', metavar='MANIFEST',
                         help='logs for the cost per log (default: the manifest); of one kind, '
                              'so that 20, 50 and 100 %% of them differ only in number')
+    parser.add_argument('--fit-memory', type=float, nargs='+', metavar='MB',
+                        help='also run fit-em on 25, 50 and 100 %% of the logs under each of '
+                             'these --memory limits: what the fit holds as the set grows')
+    parser.add_argument('--fit-memory-manifest', metavar='MANIFEST',
+                        help='logs for --fit-memory (default: the manifest); of one shape')
+    parser.add_argument('--fit-memory-only', action='store_true',
+                        help='run only the --fit-memory part')
     parser.add_argument('--out', default='out/bench/fleet.json', help='JSON file to write')
     parser.set_defaults(func=run_bench_fleet)
