@@ -1,6 +1,7 @@
 """fit-em from shards: chunked reading changes no figure, a window bounds what training holds."""
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -27,9 +28,13 @@ def shards(tmp_path_factory):
     for seed in (4, 5, 6):
         paths.append(str(root / f'sim_{seed}.mcap'))
         write_simulated_log(paths[-1], dataclasses.replace(SIM, seed=seed))
-    with fleet.head_shards_of_logs(paths, folder=str(root / 'shards')) as (sharded, _):
-        direct, _ = head_data(logs_with_truth(paths))
-        yield sharded, direct, root
+    rows, fleet.SHARD_ROWS = fleet.SHARD_ROWS, 16  # a log's forecasts in several files
+    try:
+        with fleet.head_shards_of_logs(paths, folder=str(root / 'shards')) as (sharded, _):
+            direct, _ = head_data(logs_with_truth(paths))
+            yield sharded, direct, root
+    finally:
+        fleet.SHARD_ROWS = rows
 
 
 def _limited(sharded, rows):
@@ -88,7 +93,10 @@ def test_a_column_store_in_files_reads_back_what_memory_holds(tmp_path):
 
 
 def test_sharded_data_read_in_chunks_is_the_data_read_whole(shards):
-    sharded, direct, _ = shards
+    sharded, direct, root = shards
+    files = sorted(os.listdir(root / 'shards'))
+    assert len(files) == len(sharded.shards) > 3 and '0000000_0_0001.npz' in files
+    assert max(shard.count for shard in sharded.shards) == 16
     _assert_same_data(sharded.load(), direct)
     limited = _limited(sharded, 37)
     assert limited.chunk_rows == 37 and len(direct) > 3 * 37

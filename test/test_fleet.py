@@ -145,7 +145,7 @@ def test_fit_em_gives_the_same_head_on_one_and_two_workers(logs, clusters, tmp_p
     for name in fleet.HEAD_FIELDS:
         a, b = getattr(direct, name), getattr(sharded, name)
         assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b))
-    assert sorted(os.listdir(tmp_path / 'shards')) == [f'{i:07d}_0.npz' for i in range(3)]
+    assert sorted(os.listdir(tmp_path / 'shards')) == [f'{i:07d}_0_0000.npz' for i in range(3)]
 
 
 def test_consecutive_small_logs_share_a_task_up_to_a_size(tmp_path, monkeypatch):

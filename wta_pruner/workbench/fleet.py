@@ -447,6 +447,12 @@ HEAD_FIELDS = ('positions', 'probabilities', 'covariances', 'truth', 'valid', 'c
                'headings', 'groups', 'agent_types')
 
 
+# Forecasts per shard file: a log's forecasts of one shape are split into files of this
+# many (about 30 MB at K = 64, T = 12), so that reading a chunk of rows reads at most
+# this much more than the chunk, however large the log.
+SHARD_ROWS = 1024
+
+
 @dataclass(frozen=True)
 class ShardTask:
     """One log to reduce to head shards in ``folder``."""
@@ -458,7 +464,7 @@ class ShardTask:
 
 @dataclass(frozen=True)
 class HeadShard:
-    """One log's forecasts of one (K, T, step) with ground truth, in an npz file."""
+    """Up to :data:`SHARD_ROWS` of one log's forecasts of one (K, T, step), in an npz file."""
 
     key: tuple  # (K, T, step_ns)
     count: int
@@ -484,10 +490,14 @@ def reduce_log_for_head(task: ShardTask) -> tuple:
                 arrays[name] = np.concatenate([np.asarray(b.agent_ids) for b in parts])
             elif all(getattr(b, name) is not None for b in parts):
                 arrays[name] = np.concatenate([getattr(b, name) for b in parts])
-        path = os.path.join(task.folder, f'{task.index:07d}_{number}.npz')
-        _save_npz(path, arrays)
-        shards.append(HeadShard(key=tuple(int(k) for k in key), count=len(arrays['groups']),
-                                path=path, fields=tuple(arrays)))
+        total = len(arrays['groups'])
+        for piece, start in enumerate(range(0, total, SHARD_ROWS)):
+            path = os.path.join(task.folder, f'{task.index:07d}_{number}_{piece:04d}.npz')
+            _save_npz(path, {name: array[start:start + SHARD_ROWS]
+                             for name, array in arrays.items()})
+            shards.append(HeadShard(key=tuple(int(k) for k in key),
+                                    count=min(SHARD_ROWS, total - start), path=path,
+                                    fields=tuple(arrays)))
     return counts, shards
 
 

@@ -12,6 +12,7 @@ them.
 import contextlib
 import math
 import os
+import resource
 import sys
 from typing import Optional
 
@@ -215,6 +216,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
             raise LogError(f'no forecasts with ground truth in {named} '
                            f'({describe_counts(counts)})') from None
         train, val = split_by_track(data, val_fraction, seed)
+        training_forecasts = len(data)
         num_modes, num_steps = data.shape
         held = 'in memory' if len(data) <= data.chunk_rows else \
             f'{data.chunk_rows} at a time (--memory {memory_mb:g} MB)'
@@ -232,6 +234,9 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                                 tolerance=tolerance, calibrate=calibrate,
                                 scratch=shards)
     save_head(head, out_dir)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    print(f'fit-em: the fit of {training_forecasts} forecasts peaked at {peak:.0f} MiB in this '
+          'process', file=sys.stderr)
     training = head.config.training
     print(f'validation figures of the kept {modes} modes per candidate (NMS '
           f'{nms_distance:g} m; brier: brier-minFDE_{modes}, NLL: top-{modes} NLL, nats):',

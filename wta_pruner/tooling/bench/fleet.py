@@ -29,6 +29,10 @@ SUMMARY = re.compile(r'^(?P<command>[\w-]+): (?P<read>\d+) of (?P<logs>\d+) logs
                      r'(?P<caller>\d+) MiB$')
 
 
+FIT_PEAK = re.compile(r'^fit-em: the fit of (?P<forecasts>\d+) forecasts peaked at '
+                      r'(?P<peak>\d+) MiB in this process$')
+
+
 def run_command(argv: list) -> dict:
     """Run ``wta_pruner ARGV`` in its own process; return its times and memory."""
     started = time.perf_counter()
@@ -43,6 +47,10 @@ def run_command(argv: list) -> dict:
     summary = next((SUMMARY.match(line) for line in stderr.splitlines()
                     if SUMMARY.match(line)), None)
     result = {'seconds': seconds, 'largest_process_mib': usage.ru_maxrss / 1024.0}
+    fit = next((FIT_PEAK.match(line) for line in stderr.splitlines() if FIT_PEAK.match(line)),
+               None)
+    if fit:
+        result.update(fit_peak_mib=float(fit['peak']), forecasts=int(fit['forecasts']))
     if summary:
         result.update(logs=int(summary['logs']), read=int(summary['read']),
                       tasks_seconds=float(summary['seconds']),
@@ -143,13 +151,15 @@ def format_fleet(report: dict) -> str:
     if report.get('fit_memory'):
         text.append('')
         text.append(format_table(
-            ['fit-em logs', '--memory MB', 'workers', 'wall s', 'tasks s', 'worker peak MiB',
-             'largest process MiB'],
-            [[str(row['logs_given']), f'{row["memory_mb"]:g}', str(row['workers']),
-              f'{row["seconds"]:.1f}', f'{row.get("tasks_seconds", float("nan")):.1f}',
-              mib(row.get('worker_peak_mib')), mib(row['largest_process_mib'])]
+            ['fit-em logs', 'forecasts', '--memory MB', 'workers', 'wall s', 'tasks s',
+             'worker peak MiB', 'fit peak MiB'],
+            [[str(row['logs_given']), str(row.get('forecasts', '-')), f'{row["memory_mb"]:g}',
+              str(row['workers']), f'{row["seconds"]:.1f}',
+              f'{row.get("tasks_seconds", float("nan")):.1f}',
+              mib(row.get('worker_peak_mib')), mib(row.get('fit_peak_mib'))]
              for row in report['fit_memory']]))
-        text.append('largest process: the fit itself, training after the gathering.')
+        text.append('fit peak: the fit-em process itself (gathering, then training), its '
+                    'ru_maxrss; forecasts: with ground truth, of the shape trained on.')
     return '\n'.join(text)
 
 
