@@ -39,7 +39,8 @@ def shards(tmp_path_factory):
 
 def _limited(sharded, rows):
     """Return the same shards, read ``rows`` forecasts at a time."""
-    return fleet.ShardedHeadData(sharded.shards, sharded.key, rows * sharded.row_bytes)
+    return fleet.ShardedHeadData(sharded.shards, sharded.key,
+                                 rows * fleet.WORKING_FACTOR * sharded.row_bytes)
 
 
 def _assert_same_data(a: HeadData, b: HeadData):

@@ -119,22 +119,22 @@ def test_fit_em_gives_the_same_head_on_one_and_two_workers(logs, clusters, tmp_p
     from wta_pruner.workbench.log_commands import fit_em_logs
     from wta_pruner.pruner.checkpoint import WEIGHTS_FILE
     heads = {}
-    # In memory, and read from the shards a chunk at a time (0.5 MB: some 15 forecasts).
+    # In memory, and read from the shards a chunk at a time (4 MB: some 15 forecasts).
     for workers, engine in clusters.items():
-        for memory_mb in (None, 0.5):
+        for memory_mb in (None, 4):
             folder = tmp_path / f'head_{workers}_{memory_mb}'
             out = io.StringIO()
             with engines.using(engine):
                 fit_em_logs(logs['good'], str(folder), epochs=2, temperatures=[3.0],
                             targets=['posterior'], out=out, memory_mb=memory_mb)
-            assert ('at a time (--memory 0.5 MB)' in out.getvalue()) == bool(memory_mb)
+            assert ('at a time (--memory 4 MB)' in out.getvalue()) == bool(memory_mb)
             config = json.loads((folder / 'head.json').read_text())['config']
             heads[workers, memory_mb] = (config['data_hash'],
                                          (folder / WEIGHTS_FILE).read_bytes(),
                                          config['training']['chosen'])
-    for memory_mb in (None, 0.5):
+    for memory_mb in (None, 4):
         assert heads[1, memory_mb][0] and heads[1, memory_mb] == heads[2, memory_mb]
-    assert heads[1, None][0] == heads[1, 0.5][0]  # the same data, whatever the limit
+    assert heads[1, None][0] == heads[1, 4][0]  # the same data, whatever the limit
     # The shards read back are the data a single process stacks from the logs in turn.
     from wta_pruner.workbench.em_fit import head_data
     direct, left_out = head_data(logs_with_truth(logs['good']))

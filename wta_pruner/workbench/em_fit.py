@@ -53,6 +53,7 @@ GUARD_RESAMPLES = 1000
 # The calibration's temperatures tried (log-spaced), fitted by the kept set's
 # cross-entropy of which kept mode is the closest.
 CALIBRATION_TEMPERATURES = tuple(np.exp(np.linspace(np.log(0.02), np.log(100.0), 171)))
+CALIBRATION_CELLS = 1 << 20  # of the (temperatures, N, M) array scored at once
 
 
 @dataclass
@@ -565,10 +566,15 @@ def fit_temperature(probabilities: np.ndarray, closest: np.ndarray,
     """
     logs = log_weights(probabilities)
     grid = np.asarray(temperatures, dtype=np.float64)
-    scaled = logs[None] / grid[:, None, None]  # (G, N, M)
-    picked = np.take_along_axis(scaled, closest[None, :, None], axis=2)[..., 0]
-    with np.errstate(invalid='ignore'):
-        losses = np.nanmean(logsumexp(scaled, axis=2) - picked, axis=1)
+    losses = np.empty(len(grid))
+    # A few temperatures at a time: (G, N, M) at once grows with the set, 171 times it.
+    step = max(1, CALIBRATION_CELLS // max(1, logs.size))
+    for first in range(0, len(grid), step):
+        scaled = logs[None] / grid[first:first + step, None, None]  # (g, N, M)
+        picked = np.take_along_axis(scaled, closest[None, :, None], axis=2)[..., 0]
+        with np.errstate(invalid='ignore'):
+            losses[first:first + step] = np.nanmean(logsumexp(scaled, axis=2) - picked,
+                                                    axis=1)
     losses = np.where(np.isfinite(losses), losses, np.inf)
     order = np.argsort(np.abs(np.log(grid)), kind='stable')  # ties: nearest 1 first
     return float(grid[order[np.argmin(losses[order])]])
@@ -706,7 +712,8 @@ def window_rows_of(data, store: ColumnStore) -> int:
     """Rows of ``store`` to hold at once: all for a set in memory, else its memory limit's."""
     if isinstance(data, HeadData):
         return len(store)
-    return max(1, int(data.memory_bytes // max(1, store.row_bytes())))
+    from wta_pruner.workbench.fleet import WORKING_FACTOR
+    return max(1, int(data.memory_bytes // (WORKING_FACTOR * max(1, store.row_bytes()))))
 
 
 def fit_head(train: HeadData, val: HeadData, config: HeadConfig,

@@ -10,13 +10,14 @@ it on a worker, so that no process holds more than one log's forecasts at a time
   (:func:`~wta_pruner.workbench.scoring.score_batches` on that log alone), gathered in
   log order into one :class:`~wta_pruner.workbench.scoring.Collected`; the bootstrap
   runs on the gathered rows as before.
-- ``fit-em``: :func:`head_data_of_logs`, to the head's inputs and targets (the
+- ``fit-em``: :func:`head_shards_of_logs`, to the head's inputs and targets (the
   :class:`~wta_pruner.workbench.em_fit.HeadData` fields of every forecast with ground
-  truth), one shard per log and shape, read back in log order.
+  truth), in shards of one log and shape, read back in log order a chunk at a time
+  (:class:`ShardedHeadData`).
 - ``wta-report``: :func:`wta_report_of_logs`, to the per-agent columns of the report.
 
 Shards are ``.npz`` files (numpy's own container: no dependency, no pickle, float64
-bit for bit, one file per log written to a temporary name and renamed, so a task run
+bit for bit, each file written to a temporary name and renamed, so a task run
 again after a worker died overwrites it whole). Everything gathered is concatenated in
 the logs' order, never in the order tasks finish, so one worker, two, or a cluster
 give the same rows bit for bit, and one seed the same head. A log that cannot be read
@@ -509,8 +510,13 @@ def _save_npz(path: str, arrays: dict) -> None:
     os.replace(temporary, path)
 
 
-# What fit-em may hold of its training or validation set at once, by default.
-DEFAULT_FIT_MEMORY_MB = 1024
+# What fit-em's working arrays may take, by default (above the interpreter's ~260 MiB).
+DEFAULT_FIT_MEMORY_MB = 2048
+# What a fit's working arrays take over the forecasts, or the training columns, they
+# are made from (measured, docs/performance.md): a chunk's features, likelihoods and
+# selections; a window's copies for the feature set and the head's hidden activations
+# over validation rows. A chunk or window is this many times smaller than the limit.
+WORKING_FACTOR = 8
 
 
 @contextlib.contextmanager
@@ -592,7 +598,7 @@ class ShardedHeadData:
             with np.load(self.shards[0].path) as stored:
                 row_bytes = sum(stored[name][:1].nbytes for name in self.fields)
         self.row_bytes = int(row_bytes)
-        self.chunk_rows = max(1, int(memory_bytes // self.row_bytes))
+        self.chunk_rows = max(1, int(memory_bytes // (WORKING_FACTOR * self.row_bytes)))
 
     def __len__(self) -> int:
         """Count the forecasts."""
