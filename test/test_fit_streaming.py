@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from wta_pruner.pruner.em_head import HeadConfig
+from wta_pruner.pruner.em_head import EmHead, HeadConfig, weight_shapes
 from wta_pruner.tooling.simulated_log import write_simulated_log
 from wta_pruner.tooling.simulation import SimulationConfig
 from wta_pruner.workbench import em_fit, fleet
@@ -112,6 +112,10 @@ def test_sharded_data_read_in_chunks_is_the_data_read_whole(shards):
         _assert_same_data(a.load(), b)
         assert isinstance(a.in_memory(), fleet.ShardedHeadData)
     assert isinstance(sharded.in_memory(), HeadData)  # the default limit holds it
+    with pytest.raises(ValueError, match='increasing'):
+        limited.subset(np.array([40, 3]))
+    with pytest.raises(TypeError, match='an array over the whole set'):
+        selected_nll(limited, direct.probabilities[:-1], 5, 2.5, 1.0)
 
 
 def test_every_validation_figure_is_the_same_read_in_chunks(shards):
@@ -120,14 +124,18 @@ def test_every_validation_figure_is_the_same_read_in_chunks(shards):
     _, val_chunked = split_by_track(_limited(sharded, 23), 0.4, 0)
     rng = np.random.default_rng(1)
     weights = rng.dirichlet(np.ones(val.probabilities.shape[1]), size=len(val))
-    for given in (None, weights):
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    head = EmHead(config, {name: rng.normal(scale=0.3, size=shape).astype(np.float32)
+                           for name, shape in weight_shapes(config).items()})
+    assert not np.allclose(val.rescored(head), val.probabilities)
+    for given in (None, weights, head):
         baseline, baseline_chunked = {}, {}
         for name in ('first', 'second'):  # the second row gets the guard's bounds
             row = candidate_row(name, val, given, METHODS, 5, 2.5, 1.0, baseline)
             assert row == candidate_row(name, val_chunked, given, METHODS, 5, 2.5, 1.0,
                                         baseline_chunked)
         assert 'bound' in row
-        assert selected_nll(val, given if given is not None else val.probabilities, 5, 2.5,
+        assert selected_nll(val, val.probabilities if given is None else given, 5, 2.5,
                             1.0) == selected_nll(val_chunked, given, 5, 2.5, 1.0)
         assert selection_scores(val, given, METHODS, 5, 2.5) == selection_scores(
             val_chunked, given, METHODS, 5, 2.5)

@@ -176,9 +176,12 @@ def chunk_weights(weights, start: int, chunk: HeadData) -> np.ndarray:
     """
     if weights is None:
         return chunk.probabilities
-    if isinstance(weights, np.ndarray):
-        return weights[start:start + len(chunk)]
-    return chunk.rescored(weights)
+    if isinstance(weights, EmHead):
+        return chunk.rescored(weights)
+    if not isinstance(weights, np.ndarray) or len(weights) < start + len(chunk):
+        raise TypeError('weights must be None, an EmHead or an array over the whole set, '
+                        f'got {type(weights).__name__} {getattr(weights, "shape", "")}')
+    return weights[start:start + len(chunk)]
 
 
 def selected_nll(data: HeadData, probabilities, num_modes: int,

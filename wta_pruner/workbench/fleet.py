@@ -611,6 +611,9 @@ class ShardedHeadData:
 
     def subset(self, rows: np.ndarray) -> 'ShardedHeadData':
         """Select rows (indices into this set, in increasing order)."""
+        rows = np.asarray(rows)
+        if rows.size > 1 and not np.all(np.diff(rows) > 0):
+            raise ValueError('a subset of shards takes rows in increasing order')
         return ShardedHeadData(self.shards, self.key, self.memory_bytes, self.rows[rows],
                                self.groups[rows], self.row_bytes)
 
@@ -618,12 +621,17 @@ class ShardedHeadData:
         """Read fields ``names`` of the shards' rows ``rows`` (increasing), in that order."""
         shard_of = np.searchsorted(self._offsets, rows, side='right') - 1
         parts = {name: [] for name in names}
-        for shard in np.unique(shard_of):
-            local = rows[shard_of == shard] - self._offsets[shard]
+        # Rows are increasing, so each shard's rows are one run of them.
+        shards, starts = np.unique(shard_of, return_index=True)
+        for shard, start, stop in zip(shards, starts, list(starts[1:]) + [len(rows)]):
+            local = rows[start:stop] - self._offsets[shard]
             with np.load(self.shards[shard].path) as stored:
                 for name in names:
                     parts[name].append(stored[name][local])
-        return {name: np.concatenate(values) for name, values in parts.items()}
+        arrays = {}
+        for name in names:  # one field's parts at a time: the read costs one copy more
+            arrays[name] = np.concatenate(parts.pop(name))
+        return arrays
 
     def _head_data(self, rows: np.ndarray):
         from wta_pruner.workbench.em_fit import HeadData

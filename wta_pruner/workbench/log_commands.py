@@ -201,6 +201,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     from wta_pruner.workbench.em_fit import (fit_head, parse_feature_set,
                                              split_by_track)
     from wta_pruner.workbench.evaluation import describe_counts
+    from wta_pruner.workbench import engine as engines
     from wta_pruner.workbench.fleet import DEFAULT_FIT_MEMORY_MB, head_shards_of_logs
     temperatures = DEFAULT_TEMPERATURES if temperatures is None else temperatures
     objective = GUARDED if objective is None else objective
@@ -218,7 +219,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
         train, val = split_by_track(data, val_fraction, seed)
         training_forecasts = len(data)
         num_modes, num_steps = data.shape
-        held = 'in memory' if len(data) <= data.chunk_rows else \
+        held = 'in memory' if max(len(train), len(val)) <= data.chunk_rows else \
             f'{data.chunk_rows} at a time (--memory {memory_mb:g} MB)'
         print(f'fitting the EM head on {len(train)} forecasts, validating on {len(val)} '
               f'(K={num_modes}, T={num_steps}; {left_out} of another K, T or time step '
@@ -232,7 +233,7 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                                 feature_sets=[parse_feature_set(f) for f in feature_sets],
                                 hidden_sizes=hidden, targets=targets, objective=objective,
                                 tolerance=tolerance, calibrate=calibrate,
-                                scratch=shards)
+                                scratch=shards or engines.active().scratch)
     save_head(head, out_dir)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f'fit-em: the fit of {training_forecasts} forecasts peaked at {peak:.0f} MiB in this '
