@@ -36,7 +36,7 @@ from wta_pruner.workbench.evaluation import (AgentMetrics, bootstrap_ci, calibra
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
 from wta_pruner.workbench.training_columns import (ColumnStore, epoch_windows,
-                                                   sequential_windows)
+                                                   release_free_memory, sequential_windows)
 
 # The kept set's figures the guard holds a head to, each per served method.
 GUARDED_METRICS = ('brier_min_fde', 'min_fde', 'nll')
@@ -314,6 +314,9 @@ class ValidationInputs:
                         self._features = features
                 log_p = torch.from_numpy(self.log_p[start:stop])
                 parts.append(torch.log_softmax(head(features, log_p), dim=1).numpy())
+                if len(self.windows) > 1:
+                    del features
+                    release_free_memory()
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 

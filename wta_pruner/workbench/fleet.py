@@ -641,8 +641,10 @@ class ShardedHeadData:
 
     def chunks(self):
         """Yield (first row, HeadData) of at most ``chunk_rows`` forecasts, in row order."""
+        from wta_pruner.workbench.training_columns import release_free_memory
         for start in range(0, len(self), self.chunk_rows):
             yield start, self._head_data(self.rows[start:start + self.chunk_rows])
+            release_free_memory()  # what the chunk's reader made of it is gone
 
     def load(self):
         """Read every forecast into one HeadData."""

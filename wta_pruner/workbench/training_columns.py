@@ -11,6 +11,8 @@ one window, not what the page cache keeps of the files. Both orders come from th
 seed's generator alone, so one seed and one memory limit give one head. Numpy only.
 """
 
+import ctypes
+import ctypes.util
 import os
 from typing import Iterator, Optional
 
@@ -20,6 +22,28 @@ import numpy as np
 # the set (logs are stored in order, so neighbouring rows are one scene), large enough
 # that a block is one read of a few hundred kB.
 BLOCK_ROWS = 256
+_LIBC = []  # glibc, loaded on first use; empty: not loaded yet; [None]: not there
+
+
+def release_free_memory() -> None:
+    """
+    Hand the heap's free pages back to the system (glibc's ``malloc_trim``).
+
+    A fit's chunks and windows allocate and free arrays of a few MB to tens of MB; glibc
+    serves those from its heap once the first large ones are freed (its mmap threshold
+    rises), and keeps the freed pages, so the process's resident memory grew by about
+    2 kB per forecast of the set with no array alive to show for it. Called after each
+    chunk and window; does nothing where there is no glibc.
+    """
+    if not _LIBC:
+        name = ctypes.util.find_library('c')
+        try:
+            _LIBC.append(ctypes.CDLL(name) if name else None)
+        except OSError:
+            _LIBC.append(None)
+    libc = _LIBC[0]
+    if libc is not None and hasattr(libc, 'malloc_trim'):
+        libc.malloc_trim(0)
 
 
 class ColumnStore:
@@ -109,6 +133,7 @@ def epoch_windows(rng: np.random.Generator, num_rows: int, window_rows: int,
         ranges = [(int(b) * block_rows, min(num_rows, (int(b) + 1) * block_rows))
                   for b in blocks[first:first + per_window]]
         yield ranges, rng.permutation(sum(stop - start for start, stop in ranges))
+        release_free_memory()  # the window's arrays are gone
 
 
 def sequential_windows(num_rows: int, window_rows: int) -> list:
