@@ -14,9 +14,11 @@ from wta_pruner.workbench.em_fit import (candidate_row, fit_calibration, fit_hea
                                          HeadData, selected_nll, selection_scores,
                                          split_by_track)
 from wta_pruner.workbench.log_truth import logs_with_truth
-from wta_pruner.workbench.training_columns import BLOCK_ROWS, ColumnStore, epoch_windows
+from wta_pruner.workbench.training_columns import (BLOCK_ROWS, ColumnStore, epoch_windows,
+                                                   WORKING_FACTOR)
 
 METHODS = ['greedy', 'nms']
+SLOW = pytest.mark.slow  # training
 SIM = SimulationConfig(seed=4, duration_s=8.0)
 
 
@@ -40,7 +42,7 @@ def shards(tmp_path_factory):
 def _limited(sharded, rows):
     """Return the same shards, read ``rows`` forecasts at a time."""
     return fleet.ShardedHeadData(sharded.shards, sharded.key,
-                                 rows * fleet.WORKING_FACTOR * sharded.row_bytes)
+                                 rows * WORKING_FACTOR * sharded.row_bytes)
 
 
 def _assert_same_data(a: HeadData, b: HeadData):
@@ -164,6 +166,7 @@ def _same_head(a, b):
     assert a.config.training['candidates'] == b.config.training['candidates']
 
 
+@SLOW
 def test_a_set_within_its_limit_trains_the_head_of_memory(shards):
     sharded, direct, _ = shards
     head, _ = _fit(*split_by_track(direct, 0.3, 0))
@@ -171,6 +174,7 @@ def test_a_set_within_its_limit_trains_the_head_of_memory(shards):
     _same_head(head, from_shards)
 
 
+@SLOW
 def test_a_set_beyond_its_limit_streams_reproducibly(shards, tmp_path, monkeypatch):
     sharded, direct, _ = shards
     limited = _limited(sharded, 9)

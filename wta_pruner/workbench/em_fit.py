@@ -36,7 +36,8 @@ from wta_pruner.workbench.evaluation import (AgentMetrics, bootstrap_ci, calibra
 from wta_pruner.workbench.head_model import ProbabilityHead, soft_cross_entropy
 from wta_pruner.workbench.reproducible import deterministic_training
 from wta_pruner.workbench.training_columns import (ColumnStore, epoch_windows,
-                                                   release_free_memory, sequential_windows)
+                                                   release_free_memory, sequential_windows,
+                                                   WORKING_FACTOR)
 
 # The kept set's figures the guard holds a head to, each per served method.
 GUARDED_METRICS = ('brier_min_fde', 'min_fde', 'nll')
@@ -718,7 +719,6 @@ def window_rows_of(data, store: ColumnStore) -> int:
     """Rows of ``store`` to hold at once: all for a set in memory, else its memory limit's."""
     if isinstance(data, HeadData):
         return len(store)
-    from wta_pruner.workbench.fleet import WORKING_FACTOR
     return max(1, int(data.memory_bytes // (WORKING_FACTOR * max(1, store.row_bytes()))))
 
 

@@ -40,6 +40,7 @@ from typing import List, Optional
 import numpy as np
 
 from wta_pruner.workbench import engine as engines
+from wta_pruner.workbench.training_columns import release_free_memory, WORKING_FACTOR
 
 LOG_SUFFIX = '.mcap'
 MCAP_MAGIC = b'\x89MCAP'
@@ -512,11 +513,6 @@ def _save_npz(path: str, arrays: dict) -> None:
 
 # What fit-em's working arrays may take, by default (above the interpreter's ~260 MiB).
 DEFAULT_FIT_MEMORY_MB = 2048
-# What a fit's working arrays take over the forecasts, or the training columns, they
-# are made from (measured, docs/performance.md): a chunk's features, likelihoods and
-# selections; a window's copies for the feature set and the head's hidden activations
-# over validation rows. A chunk or window is this many times smaller than the limit.
-WORKING_FACTOR = 8
 
 
 @contextlib.contextmanager
@@ -641,7 +637,6 @@ class ShardedHeadData:
 
     def chunks(self):
         """Yield (first row, HeadData) of at most ``chunk_rows`` forecasts, in row order."""
-        from wta_pruner.workbench.training_columns import release_free_memory
         for start in range(0, len(self), self.chunk_rows):
             yield start, self._head_data(self.rows[start:start + self.chunk_rows])
             release_free_memory()  # what the chunk's reader made of it is gone

@@ -22,6 +22,11 @@ import numpy as np
 # the set (logs are stored in order, so neighbouring rows are one scene), large enough
 # that a block is one read of a few hundred kB.
 BLOCK_ROWS = 256
+# What a fit's working arrays take over the forecasts, or the training columns, they
+# are made from (measured, docs/performance.md): a chunk's features, likelihoods and
+# selections; a window's copies for the feature set and the head's hidden activations
+# over validation rows. A chunk or window is this many times smaller than the limit.
+WORKING_FACTOR = 8
 _LIBC = []  # glibc, loaded on first use; empty: not loaded yet; [None]: not there
 
 
