@@ -337,6 +337,7 @@ def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tm
     assert f'{em["change"]["ece"]["absolute"]:+.3f}' in line
 
 
+@pytest.mark.slow  # training on 140 s of scenes: the fast subset's largest test
 def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
     # The demo generator's weights are WTA-like: each behaviour's prior shared by its
     # modes with noise, so greedy keeps duplicates and NMS noisy representatives. A head
