@@ -275,3 +275,60 @@ def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
         tmp_path / workers / 'seed_1/highway/test_forecasts_wta.mcap')).decoded()]
         for workers in ('0', '2')]
     assert logs[0] == logs[1] and len(logs[0]) > 10
+
+
+def _free_port() -> int:
+    import socket
+    with socket.socket() as probe:
+        probe.bind(('127.0.0.1', 0))
+        return probe.getsockname()[1]
+
+
+@SLOW
+def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
+    # A scheduler and two workers started as a team starts them (Dask's own commands),
+    # on loopback: evaluate and fit-em join them by --scheduler and give what this
+    # process gives alone.
+    from wta_pruner.cli.main import main
+    from wta_pruner.pruner.checkpoint import WEIGHTS_FILE
+    address = f'tcp://127.0.0.1:{_free_port()}'
+    cli = [sys.executable, '-m', 'distributed.cli.']
+    quiet = {'stdout': subprocess.DEVNULL, 'stderr': subprocess.DEVNULL}
+    started = [subprocess.Popen(cli[:2] + [cli[2] + 'dask_scheduler', '--host', '127.0.0.1',
+                                           '--port', address.rsplit(':', 1)[1],
+                                           '--no-dashboard'], **quiet)]
+    try:
+        for _ in range(2):
+            started.append(subprocess.Popen(
+                cli[:2] + [cli[2] + 'dask_worker', address, '--nthreads', '1', '--nworkers',
+                           '1', '--no-dashboard', '--host', '127.0.0.1'], **quiet))
+        import distributed
+        with distributed.Client(address, timeout='60s') as client:
+            client.wait_for_workers(2, timeout=120)
+        results = {}
+        for name, options in (('alone', ['--workers', '0']), ('cluster', [
+                '--scheduler', address])):
+            errors = io.StringIO()
+            # A cluster's workers write fit-em's shards where this process reads them.
+            shards = ['--shards', str(tmp_path / 'shards')] if name == 'cluster' else []
+            with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(errors):
+                assert main(['evaluate', *logs['good'], '--bootstrap', '20', '--json',
+                             str(tmp_path / f'{name}.json')] + options) == 0
+                assert main(['fit-em', *logs['good'], '--out', str(tmp_path / name),
+                             '--epochs', '2', '--temperatures', '3', '--targets',
+                             'posterior', '--memory', '4'] + options + shards) == 0
+            result = json.loads((tmp_path / f'{name}.json').read_text())
+            summary = result.pop('fleet')
+            assert summary['skipped'] == 0 and summary['logs'] == len(logs['good']), summary
+            results[name] = (json.dumps(result, sort_keys=True),
+                             (tmp_path / name / WEIGHTS_FILE).read_bytes(),
+                             json.loads((tmp_path / name / 'head.json').read_text())[
+                                 'config']['data_hash'])
+            if name == 'cluster':
+                assert f'2 worker(s) of the cluster at {address}' in errors.getvalue()
+        assert results['alone'] == results['cluster']
+    finally:
+        for process in reversed(started):
+            process.terminate()
+        for process in started:
+            process.wait(timeout=30)
