@@ -196,7 +196,7 @@ def test_a_set_beyond_its_limit_streams_reproducibly(shards, tmp_path, monkeypat
     # same validation figures (the identity's row is the in-memory one's, bit for bit).
     whole, _ = _fit(*split_by_track(direct, 0.3, 0))
     assert head.config.data_hash == whole.config.data_hash
-    assert head.config.position_scale == whole.config.position_scale
+    assert head.config.position_scale == pytest.approx(whole.config.position_scale, rel=1e-15)
     assert head.config.training['candidates'][0] == whole.config.training['candidates'][0]
     rows = head.config.training['candidates']
     assert len(rows) == 3 and any(row['nll'] != rows[0]['nll'] for row in rows[1:])  # trained

@@ -649,13 +649,18 @@ def parse_feature_set(text: str) -> tuple:
 
 def measured_config(train: HeadData, config: HeadConfig) -> HeadConfig:
     """Return ``config`` with the position scale (RMS local final point) and hash of ``train``."""
-    sums, count = [], 0
-    for _, chunk in train.chunks():
-        finals = chunk.positions[:, :, -1, :] - chunk.current[:, None, :]
-        sums.append(np.square(finals).reshape(len(chunk), -1).sum(axis=1))
-        count += finals.size
-    # Per forecast, then exactly over forecasts: the same figure however it is chunked.
-    mean_square = math.fsum(np.concatenate(sums)) / count
+    if isinstance(train, HeadData):  # in memory: as it always was, bit for bit
+        finals = train.positions[:, :, -1, :] - train.current[:, None, :]
+        mean_square = float(np.mean(finals ** 2))
+    else:
+        # Per forecast, then exactly over forecasts: the same figure however the set is
+        # chunked (it may differ from the in-memory mean in the last bit).
+        sums, count = [], 0
+        for _, chunk in train.chunks():
+            finals = chunk.positions[:, :, -1, :] - chunk.current[:, None, :]
+            sums.append(np.square(finals).reshape(len(chunk), -1).sum(axis=1))
+            count += finals.size
+        mean_square = math.fsum(np.concatenate(sums)) / count
     return replace(config, position_scale=float(max(np.sqrt(mean_square), 1e-2)),
                    data_hash=train.digest())
 
