@@ -302,9 +302,8 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
             started.append(subprocess.Popen(
                 cli[:2] + [cli[2] + 'dask_worker', address, '--nthreads', '1', '--nworkers',
                            '1', '--no-dashboard', '--host', '127.0.0.1'], **quiet))
-        import distributed
-        with distributed.Client(address, timeout='60s') as client:
-            client.wait_for_workers(2, timeout=120)
+        with engines.Engine(scheduler=address) as engine:  # no import of Dask here
+            engine.client.wait_for_workers(2, timeout=120)
         results = {}
         for name, options in (('alone', ['--workers', '0']), ('cluster', [
                 '--scheduler', address])):
