@@ -450,8 +450,9 @@ HEAD_FIELDS = ('positions', 'probabilities', 'covariances', 'truth', 'valid', 'c
 
 
 # Forecasts per shard file: a log's forecasts of one shape are split into files of this
-# many (about 30 MB at K = 64, T = 12), so that reading a chunk of rows reads at most
-# this much more than the chunk, however large the log.
+# many (about 30 MB at K = 64, T = 12), so that a chunk of rows never loads a whole
+# large log: at most the files its rows touch (for the split's train or validation
+# rows, the files they share with the other set too).
 SHARD_ROWS = 1024
 
 
