@@ -95,9 +95,9 @@ def add_fit_em_command(sub) -> None:
                              'a folder every worker can write); default: a temporary folder')
     parser.add_argument('--memory', type=_memory_mb, default=DEFAULT_FIT_MEMORY_MB,
                         metavar='MB',
-                        help='the most of the training or validation forecasts the fit holds '
-                             'at once; a larger set is read from the shards a chunk at a '
-                             'time and trained on a window of rows at a time (default '
+                        help="what the fit's working arrays may take above the interpreter; "
+                             'a set beyond an eighth of it is read from the shards a chunk '
+                             'at a time and trained on a window of rows at a time (default '
                              '%(default)s)')
     add_engine_options(parser)
     parser.set_defaults(func=on_engine(run_fit_em))
