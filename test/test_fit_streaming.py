@@ -116,6 +116,9 @@ def test_sharded_data_read_in_chunks_is_the_data_read_whole(shards):
     assert isinstance(sharded.in_memory(), HeadData)  # the default limit holds it
     with pytest.raises(ValueError, match='increasing'):
         limited.subset(np.array([40, 3]))
+    mask = np.zeros(len(direct), dtype=bool)
+    mask[[1, 2, 40]] = True  # a mask selects as HeadData.subset does
+    _assert_same_data(limited.subset(mask).load(), direct.subset(mask))
     with pytest.raises(TypeError, match='an array over the whole set'):
         selected_nll(limited, direct.probabilities[:-1], 5, 2.5, 1.0)
 

@@ -9,6 +9,7 @@ import pathlib
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -277,11 +278,15 @@ def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
     assert logs[0] == logs[1] and len(logs[0]) > 10
 
 
-def _free_port() -> int:
-    import socket
-    with socket.socket() as probe:
-        probe.bind(('127.0.0.1', 0))
-        return probe.getsockname()[1]
+def _scheduler_address(scheduler_file: pathlib.Path, scheduler, timeout_s: float = 60.0):
+    """Return the address a scheduler started with --scheduler-file wrote, once written."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and scheduler.poll() is None:
+        try:
+            return json.loads(scheduler_file.read_text())['address']
+        except (OSError, ValueError, KeyError):  # not there yet, or half written
+            time.sleep(0.1)
+    raise AssertionError(f'the scheduler wrote no address (exit {scheduler.poll()})')
 
 
 @SLOW
@@ -291,15 +296,18 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
     # process gives alone.
     from wta_pruner.cli.main import main
     from wta_pruner.pruner.checkpoint import WEIGHTS_FILE
-    address = f'tcp://127.0.0.1:{_free_port()}'
     cli = [sys.executable, '-m', 'distributed.cli.']
     quiet = {'stdout': subprocess.DEVNULL, 'stderr': subprocess.DEVNULL}
-    started = [subprocess.Popen(cli[:2] + [cli[2] + 'dask_scheduler', '--host', '127.0.0.1',
-                                           '--port', address.rsplit(':', 1)[1],
-                                           '--no-dashboard'], **quiet)]
+    # Port 0: the scheduler picks a free one and writes its address to the file.
+    scheduler_file = tmp_path / 'scheduler.json'
+    scheduler = subprocess.Popen(cli[:2] + [cli[2] + 'dask_scheduler', '--host', '127.0.0.1',
+                                            '--port', '0', '--no-dashboard',
+                                            '--scheduler-file', str(scheduler_file)], **quiet)
+    workers = []
     try:
+        address = _scheduler_address(scheduler_file, scheduler)
         for _ in range(2):
-            started.append(subprocess.Popen(
+            workers.append(subprocess.Popen(
                 cli[:2] + [cli[2] + 'dask_worker', address, '--nthreads', '1', '--nworkers',
                            '1', '--no-dashboard', '--host', '127.0.0.1'], **quiet))
         with engines.Engine(scheduler=address) as engine:  # no import of Dask here
@@ -327,7 +335,13 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
                 assert f'2 worker(s) of the cluster at {address}' in errors.getvalue()
         assert results['alone'] == results['cluster']
     finally:
-        for process in reversed(started):
-            process.terminate()
-        for process in started:
-            process.wait(timeout=30)
+        # The workers first: a worker whose scheduler is gone takes seconds to close.
+        for group in (workers, [scheduler]):
+            for process in group:
+                process.terminate()
+            for process in group:
+                try:
+                    process.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()

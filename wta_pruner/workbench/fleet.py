@@ -589,6 +589,8 @@ class ShardedHeadData:
                        if all(name in shard.fields for shard in self.shards)]
         self._offsets = np.cumsum([0] + [shard.count for shard in self.shards])
         self.rows = np.arange(self._offsets[-1]) if rows is None else np.asarray(rows)
+        if self.rows.size > 1 and not np.all(np.diff(self.rows) > 0):
+            raise ValueError('a set of shards takes rows in increasing order')
         self.groups = self._read(self.rows, ['groups'])['groups'] if groups is None \
             else groups
         if row_bytes is None:
@@ -609,6 +611,8 @@ class ShardedHeadData:
     def subset(self, rows: np.ndarray) -> 'ShardedHeadData':
         """Select rows (indices into this set, in increasing order)."""
         rows = np.asarray(rows)
+        if rows.dtype == bool:  # a mask, as HeadData.subset takes
+            rows = np.flatnonzero(rows)
         if rows.size > 1 and not np.all(np.diff(rows) > 0):
             raise ValueError('a subset of shards takes rows in increasing order')
         return ShardedHeadData(self.shards, self.key, self.memory_bytes, self.rows[rows],
@@ -640,7 +644,7 @@ class ShardedHeadData:
         """Yield (first row, HeadData) of at most ``chunk_rows`` forecasts, in row order."""
         for start in range(0, len(self), self.chunk_rows):
             yield start, self._head_data(self.rows[start:start + self.chunk_rows])
-            release_free_memory()  # what the chunk's reader made of it is gone
+            release_free_memory()  # what reading and using the chunks before made is freed
 
     def load(self):
         """Read every forecast into one HeadData."""

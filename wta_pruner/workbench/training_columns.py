@@ -138,7 +138,7 @@ def epoch_windows(rng: np.random.Generator, num_rows: int, window_rows: int,
         ranges = [(int(b) * block_rows, min(num_rows, (int(b) + 1) * block_rows))
                   for b in blocks[first:first + per_window]]
         yield ranges, rng.permutation(sum(stop - start for start, stop in ranges))
-        release_free_memory()  # the window's arrays are gone
+        release_free_memory()  # what the windows before this one made is freed
 
 
 def sequential_windows(num_rows: int, window_rows: int) -> list:
