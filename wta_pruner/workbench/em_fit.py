@@ -55,6 +55,8 @@ GUARD_RESAMPLES = 1000
 # cross-entropy of which kept mode is the closest.
 CALIBRATION_TEMPERATURES = tuple(np.exp(np.linspace(np.log(0.02), np.log(100.0), 171)))
 CALIBRATION_CELLS = 1 << 20  # of the (temperatures, N, M) array scored at once
+# What a set's digest hashes, a field at a time in this order (the data hash of a head).
+DIGEST_FIELDS = ('positions', 'probabilities', 'truth', 'valid')
 
 
 @dataclass
@@ -117,8 +119,8 @@ class HeadData:
     def digest(self) -> str:
         """Hash the data the head is trained on (positions, weights, truth)."""
         sha = hashlib.sha256()
-        for array in (self.positions, self.probabilities, self.truth, self.valid):
-            sha.update(np.ascontiguousarray(array).tobytes())
+        for name in DIGEST_FIELDS:
+            sha.update(np.ascontiguousarray(getattr(self, name)).tobytes())
         return sha.hexdigest()
 
 
@@ -232,6 +234,23 @@ def train_head(config, features, log_p, targets, val_features, val_log_p, score,
                                  patience, seed, on_epoch)
 
 
+def feature_window(store: ColumnStore, columns: torch.Tensor, ranges, cache: dict):
+    """
+    Return a feature set's ``columns`` of the stored features in ``ranges``, a tensor.
+
+    The whole set's (a set in one window) is made once and kept in ``cache``, by its
+    columns; a window of a larger set is read each time it is asked for.
+    """
+    whole = ranges == [(0, len(store))]
+    key = tuple(columns.tolist())
+    if whole and key in cache:
+        return cache[key]
+    features = torch.from_numpy(store.read('features', ranges))[:, :, columns].contiguous()
+    if whole:
+        cache[key] = features
+    return features
+
+
 class TrainingBatches:
     """
     One epoch's minibatches (features, log_p, targets) of a training set.
@@ -259,16 +278,8 @@ class TrainingBatches:
         return cls(store, 'target', np.arange(features.shape[2]), len(store), batch_size)
 
     def _window(self, ranges) -> tuple:
-        whole = ranges == [(0, len(self.store))]
-        key = tuple(self.columns.tolist())
-        if whole and key in self.cache:
-            features = self.cache[key]
-        else:
-            features = torch.from_numpy(self.store.read('features', ranges))
-            features = features[:, :, self.columns].contiguous()
-            if whole:
-                self.cache[key] = features
-        return (features, torch.from_numpy(self.store.read('log_p', ranges)),
+        return (feature_window(self.store, self.columns, ranges, self.cache),
+                torch.from_numpy(self.store.read('log_p', ranges)),
                 torch.from_numpy(self.store.read(self.target, ranges)))
 
     def epoch(self, rng: np.random.Generator) -> Iterator[tuple]:
@@ -289,7 +300,7 @@ class ValidationInputs:
         self.columns = torch.as_tensor(np.asarray(columns))
         self.windows = sequential_windows(len(store), window_rows)
         self.log_p = store.whole('log_p')  # (N, K) float32: what every epoch starts from
-        self._features = None
+        self._cache = {}
 
     @classmethod
     def of_tensors(cls, features, log_p) -> 'ValidationInputs':
@@ -306,13 +317,8 @@ class ValidationInputs:
         parts = []
         with torch.no_grad():
             for start, stop in self.windows:
-                if len(self.windows) == 1 and self._features is not None:
-                    features = self._features
-                else:
-                    features = torch.from_numpy(self.store.read('features', [(start, stop)]))
-                    features = features[:, :, self.columns].contiguous()
-                    if len(self.windows) == 1:
-                        self._features = features
+                features = feature_window(self.store, self.columns, [(start, stop)],
+                                          self._cache)
                 log_p = torch.from_numpy(self.log_p[start:stop])
                 parts.append(torch.log_softmax(head(features, log_p), dim=1).numpy())
                 if len(self.windows) > 1:
@@ -791,7 +797,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     # (target, temperature): the responsibilities to train towards, a column each
     wanted_keys = list(dict.fromkeys((target, float(temperature))
                                      for temperature in temperatures for target in targets))
-    streamed = [data for data in (train, val) if not isinstance(data, HeadData)]
+    streamed = not (isinstance(train, HeadData) and isinstance(val, HeadData))
     folder = tempfile.mkdtemp(prefix='wta_pruner_columns_', dir=scratch) if streamed else None
     try:
         store, entropies = training_columns(

@@ -656,8 +656,9 @@ class ShardedHeadData:
 
     def digest(self) -> str:
         """Hash the data as :meth:`HeadData.digest <.em_fit.HeadData.digest>` does."""
+        from wta_pruner.workbench.em_fit import DIGEST_FIELDS
         sha = hashlib.sha256()
-        for name in ('positions', 'probabilities', 'truth', 'valid'):  # a field at a time
+        for name in DIGEST_FIELDS:  # a field at a time, each over every chunk
             for start in range(0, len(self), self.chunk_rows):
                 part = self._read(self.rows[start:start + self.chunk_rows], [name])[name]
                 sha.update(np.ascontiguousarray(part).tobytes())
