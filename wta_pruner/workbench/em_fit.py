@@ -468,7 +468,8 @@ def kept_sets(data: HeadData, probabilities: np.ndarray, methods, num_modes: int
 
 def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: int,
                          nms_distance: float, objective: str = GUARDED,
-                         tolerance: float = DEFAULT_TOLERANCE, sigma_m: float = 1.0) -> tuple:
+                         tolerance: float = DEFAULT_TOLERANCE, sigma_m: float = 1.0,
+                         baseline: Optional[dict] = None) -> tuple:
     """
     Choose the head candidate a planner is best served by, never one worse than none.
 
@@ -476,10 +477,12 @@ def choose_for_selection(val: HeadData, candidates: list, methods, num_modes: in
     they are) and is always first. Each is scored on ``val`` per method of ``methods``
     (:func:`kept_figures`) and chosen by :func:`pick_admissible` under ``objective``.
     Returns (index of the chosen candidate, [{name, metric: {method: figure}}]).
+    ``baseline``, an empty dict when given, gets the identity's per-forecast figures
+    {method: {metric: (N,)}} (:func:`candidate_row`), for the calibration's guard.
     """
     if not candidates or candidates[0][1] is not None:
         raise ValueError('the identity (name, None) must be the first candidate')
-    baseline = {}
+    baseline = {} if baseline is None else baseline
     table = [candidate_row(name, val, head, methods, num_modes, nms_distance, sigma_m,
                            baseline)
              for name, head in candidates]
@@ -865,9 +868,10 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         if methods:
             methods = list(methods)
             candidates = [('identity', None)] + [(n, h) for n, h, _ in trained]
+            baseline_columns = {}  # the identity's per-forecast figures, for the calibration
             chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
                                                  nms_distance, objective, tolerance,
-                                                 config.sigma_m)
+                                                 config.sigma_m, baseline_columns)
             name, head = candidates[chosen]
             # Its validation NLL was scored when it was trained; the identity's is ``before``.
             val_nll = results[name]['val_nll'] if head is not None else before
@@ -878,10 +882,6 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
             served = {m: {metric: table[chosen][metric][m] for metric in baseline}
                       for m in methods}
             if calibrate:
-                baseline_columns = {
-                    method: {metric: outcome[metric] for metric in GUARDED_METRICS}
-                    for method, outcome in kept_outcomes(val, None, methods, selection_modes,
-                                                         nms_distance, config.sigma_m).items()}
                 calibration, _, served = fit_calibration(
                     val, None if chosen == 0 else head, methods,
                     selection_modes, nms_distance, baseline, objective, tolerance,
