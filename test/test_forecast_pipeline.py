@@ -99,13 +99,16 @@ def test_online_chain_tracks_forecaster_pruner(tmp_path, model_and_log, ros,
                                                installed_executable):
     _, model_dir, log, _, counts = model_and_log
     offline = [msg for _, msg in read_forecasts(LogReader(log))]
+    # Keep-last histories deeper than the replay's 39 forecasts: on a loaded machine a
+    # reader ran more than 10 behind and the writer's history of 10 dropped the rest
+    # (CI, 22 of 39 pruned); every forecast must still be pruned.
     forecaster = subprocess.Popen(
         [installed_executable('forecaster_node'), '--ros-args', '-p',
-         f'model_path:={model_dir}', '-p', 'qos_depth:=10'],
+         f'model_path:={model_dir}', '-p', 'qos_depth:=64'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     pruner = subprocess.Popen(
         [installed_executable('wta_pruner_node'), '--ros-args', '-p', 'num_modes:=3', '-p',
-         'qos_depth:=10', '-p', 'input_queue_depth:=50'],
+         'qos_depth:=64', '-p', 'input_queue_depth:=64'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         forecasts = ros.collect(ForecastArray, DEFAULT_INPUT_TOPIC)
