@@ -9,6 +9,10 @@
 #   tools/dev.sh setup                            only install and build
 #   tools/dev.sh shell CMD...                     run CMD inside the built environment
 #
+# WTA_PRUNER_CPU=x86-64-v3 (or x86-64-v2) before any of them restricts numpy, torch,
+# numba and glibc to that CPU level's code paths (wta_pruner/tooling/cpu_dispatch.py), so
+# this machine computes as an AVX2-only (or SSE4.2) CPU would.
+#
 # Every step is idempotent: a second run reinstalls and rebuilds only what changed.
 set -euo pipefail
 
@@ -43,6 +47,12 @@ activate() {
     # All DDS traffic stays on this machine.
     export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
     export MPLBACKEND=Agg
+    if [ -n "${WTA_PRUNER_CPU:-}" ]; then
+        local exports
+        exports=$(python "$root/wta_pruner/tooling/cpu_dispatch.py" exports "$WTA_PRUNER_CPU")
+        eval "$exports"
+        log "restricted to the code paths of $WTA_PRUNER_CPU"
+    fi
 }
 
 colcon_build() {
@@ -96,5 +106,5 @@ case "$cmd" in
     test) setup; build_test_fixtures; cd "$root"
           exec python -m pytest -n "${WTA_PRUNER_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
     shell) setup; exec "$@" ;;
-    *) sed -n '2,12p' "$0" >&2; exit 2 ;;
+    *) sed -n '2,17p' "$0" >&2; exit 2 ;;
 esac

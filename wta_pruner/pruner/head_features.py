@@ -305,29 +305,48 @@ def mlp_corrections(features: np.ndarray, first_layer: np.ndarray, second_weight
     """
     Return the two-layer MLP's output relu(x W1^T + b1) w2 + b2 per mode (N, K), float32.
 
-    ``features`` (N, K, F + 1) end in the column of ones (``bias_column`` of
-    :func:`features_and_log_weights`) and ``first_layer`` is
-    :func:`first_layer_matrix`, so the first bias comes with the product instead of a
-    pass of its own over the (N K, H) hidden units; ``second_weight`` (H,). The first
-    layer is one float32 matrix product (BLAS), the ReLU and the second layer one
-    compiled pass over the hidden units: the torch module's numbers to float32
-    rounding, without its per-call overhead.
+    Parameters
+    ----------
+    features : (N, K, F + 1) array
+        The head's features, ending in the column of ones (``bias_column`` of
+        :func:`features_and_log_weights`).
+    first_layer : (F + 1, H) float32 array
+        :func:`~.feature_layout.first_layer_matrix`: the first bias comes with the
+        product instead of a pass of its own.
+    second_weight : (H,) array
+    second_bias : float
+
+    Returns
+    -------
+    (N, K) float32 array
+        The torch module's numbers to float32 rounding.
+
+    One compiled pass, a row at a time in a fixed order of sums and without fast-math,
+    so that a mode's output is the same whatever the batch it comes in (a BLAS product's
+    rows are not: its kernels block the rows by their count) and on every CPU (no fused
+    multiply-add, no reassociation), and no BLAS thread waits between messages.
     """
     rows = np.ascontiguousarray(features, dtype=np.float32).reshape(-1, features.shape[-1])
-    hidden = rows @ first_layer
-    out = np.empty(hidden.shape[0], dtype=np.float32)
-    _relu_dot(hidden, np.ascontiguousarray(second_weight, dtype=np.float32).reshape(-1),
-              np.float32(second_bias), out)
+    out = np.empty(rows.shape[0], dtype=np.float32)
+    _mlp(rows, np.ascontiguousarray(first_layer, dtype=np.float32),
+         np.ascontiguousarray(second_weight, dtype=np.float32).reshape(-1),
+         np.float32(second_bias), out)
     return out.reshape(features.shape[:-1])
 
 
-@numba.njit(cache=True, nogil=True, fastmath=_FAST)
-def _relu_dot(hidden, weight, bias, out):  # pragma: no cover (compiled)
-    """Set out_i = sum_h relu(hidden_ih) weight_h + bias: one read of the hidden units."""
+@numba.njit(cache=True, nogil=True)  # strict IEEE float32: the same sums on any CPU
+def _mlp(rows, first_layer, weight, bias, out):  # pragma: no cover (compiled)
+    """Set out_i = sum_h relu(sum_f rows_if first_layer_fh) weight_h + bias, in order."""
     zero = np.float32(0.0)
-    for i in range(hidden.shape[0]):
+    units = np.empty(first_layer.shape[1], dtype=np.float32)
+    for i in range(rows.shape[0]):
+        units[:] = zero
+        for f in range(first_layer.shape[0]):
+            value = rows[i, f]
+            for h in range(first_layer.shape[1]):
+                units[h] += value * first_layer[f, h]
         total = zero
-        for h in range(hidden.shape[1]):
-            value = hidden[i, h]
-            total += (zero if value <= zero else value) * weight[h]  # NaN stays NaN
+        for h in range(first_layer.shape[1]):
+            unit = units[h]
+            total += (zero if unit <= zero else unit) * weight[h]  # NaN stays NaN
         out[i] = total + bias
