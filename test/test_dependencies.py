@@ -18,7 +18,7 @@ ROSDEP_KEYS = {
 }
 OWN = {'wta_pruner'}
 # The offline tools' engine (wta_pruner/workbench/engine.py), optional even for the tools
-# (--workers 0 runs without it): tools/requirements.txt, not in package.xml (test_fleet).
+# (--workers 0 runs without it): tools/requirements.in, not in package.xml (test_fleet).
 OPTIONAL_TOOLS = {'distributed', 'dask'}
 
 

@@ -230,7 +230,7 @@ def test_the_engine_is_an_optional_dependency_of_the_tools_only():
                                             'wta_pruner.workbench.fleet')), path
     package = (ROOT / 'package.xml').read_text()
     assert 'dask' not in package and 'distributed' not in package
-    requirements = (ROOT / 'tools' / 'requirements.txt').read_text().split()
+    requirements = (ROOT / 'tools' / 'requirements.in').read_text().split()
     assert 'distributed' in requirements
 
 

@@ -8,6 +8,9 @@
 #                                                 packages); -m fast: the fast tests only
 #   tools/dev.sh setup                            only install and build
 #   tools/dev.sh shell CMD...                     run CMD inside the built environment
+#   tools/dev.sh lock                             resolve tools/requirements.in again into
+#                                                 the lock tools/requirements.txt (every
+#                                                 transitive pin, with hashes)
 #
 # WTA_PRUNER_CPU=x86-64-v3 (or x86-64-v2) before any of them restricts numpy, torch,
 # numba and glibc to that CPU level's code paths (wta_pruner/tooling/cpu_dispatch.py), so
@@ -31,6 +34,8 @@ install_venv() {
     local stamp="$venv/.requirements.sha"
     local want
     want=$(cat "$root/tools/requirements.txt" "$root/tools/patch_ros_wheels.py" | sha256sum)
+    # tools/requirements.txt is the lock: exact versions of everything, with hashes, so
+    # pip checks every file it installs (tools/dev.sh lock makes it).
     if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
         log "installing tools/requirements.txt (ROS 2 Jazzy wheels, torch, mcap, ...)"
         "$venv/bin/python" -m pip install --quiet --disable-pip-version-check \
@@ -96,6 +101,26 @@ build_test_fixtures() {
         --install-base test_install
 }
 
+lock() {
+    # pip-tools in a venv of its own (pinned), resolving with this machine's pip
+    # configuration (the CPU build of torch on disk); index options stay out of the lock.
+    local tools="$root/.venv-lock"
+    [ -x "$tools/bin/pip-compile" ] || {
+        "$python_bin" -m venv "$tools"
+        "$tools/bin/python" -m pip install --quiet --disable-pip-version-check pip-tools==7.6.2
+    }
+    local body
+    body=$(mktemp)
+    (cd "$root" && "$tools/bin/pip-compile" --quiet --generate-hashes --allow-unsafe \
+        --strip-extras --no-header --no-emit-index-url --no-emit-find-links \
+        -o "$body" tools/requirements.in)
+    { printf '%s\n' '# The lock of tools/requirements.in: every package tools/dev.sh installs, with' \
+          '# hashes. Made by `tools/dev.sh lock`; edit tools/requirements.in, never this.'
+      cat "$body"; } > "$root/tools/requirements.txt"
+    rm -f "$body"
+    log "wrote tools/requirements.txt"
+}
+
 cmd=${1:-}
 [ $# -gt 0 ] && shift
 case "$cmd" in
@@ -106,5 +131,6 @@ case "$cmd" in
     test) setup; build_test_fixtures; cd "$root"
           exec python -m pytest -n "${WTA_PRUNER_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
     shell) setup; exec "$@" ;;
-    *) sed -n '2,17p' "$0" >&2; exit 2 ;;
+    lock) lock ;;
+    *) sed -n '2,20p' "$0" >&2; exit 2 ;;
 esac

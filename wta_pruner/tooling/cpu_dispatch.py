@@ -58,6 +58,12 @@ RESTRICTED = {
 }
 
 
+# How far a figure computed on one CPU level may be from another level's (relative): the
+# means of the kept sets' figures differed by at most 6e-9 between x86-64-v3 and -v2
+# (docs/testing.md); on one level they are the same bit for bit.
+ACROSS_CPU_RELATIVE_TOLERANCE = 1e-6
+
+
 def restricted_environment(level: str) -> dict:
     """Return the environment variables that restrict every library to ``level``."""
     if level not in RESTRICTED:

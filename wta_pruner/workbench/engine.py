@@ -10,7 +10,7 @@ and ``dask worker`` on the team's machines, dask-jobqueue on SLURM/PBS, dask-kub
 whose workers must have this package installed and see the same paths. ``--workers 0``
 runs the tasks one after another in the calling process, with no engine at all.
 
-Dask is an optional dependency of the tools (tools/requirements.txt), never of the node:
+Dask is an optional dependency of the tools (tools/requirements.in), never of the node:
 it is imported here only when a cluster is asked for, and its absence is one line
 (:data:`MISSING`). Why Dask and not Ray: docs/fleet.md.
 

@@ -1,0 +1,115 @@
+"""The same results on every CPU: the dispatch switches work, figures agree, the lock holds."""
+
+import json
+import os
+import pathlib
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from wta_pruner.tooling.cpu_dispatch import (ACROSS_CPU_RELATIVE_TOLERANCE, RESTRICTED,
+                                             restricted_environment)
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _run(code: str, level=None, *args) -> str:
+    environment = dict(os.environ)
+    for name in RESTRICTED['x86-64-v2']:  # this process's own restriction, if any, is off
+        environment.pop(name, None)
+    if level is not None:
+        environment.update(restricted_environment(level))
+    run = subprocess.run([sys.executable, '-c', code, *args], capture_output=True,
+                         text=True, timeout=600, env=environment)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return run.stdout
+
+
+SHOW = 'import json; from wta_pruner.tooling.cpu_dispatch import dispatch; ' \
+       'print(json.dumps(dispatch()))'
+
+
+@pytest.mark.skipif(os.uname().machine != 'x86_64', reason='the levels are x86-64 levels')
+def test_each_restricted_level_takes_that_levels_code_paths():
+    native = json.loads(_run(SHOW).splitlines()[-1])
+    for level, ceiling in (('x86-64-v3', 3), ('x86-64-v2', 2)):
+        paths = json.loads(_run(SHOW, level).splitlines()[-1])
+        numpy_targets = set(paths['numpy'].values())
+        assert not any('V4' in target or 'AVX512' in target for target in numpy_targets)
+        assert paths['numba']['cpu'] == level and not paths['numba']['zmm']
+        assert paths['torch'] in ({'AVX2', 'DEFAULT'} if ceiling == 3 else {'DEFAULT'})
+        assert 0 < paths['glibc'] <= ceiling
+        if ceiling == 2:  # below this machine's own level: each switch moved its library
+            assert numpy_targets == {'baseline(X86_V2)'}
+            assert not paths['numba']['ymm'] and not paths['numba']['fma']
+    if native['glibc'] >= 3:  # an AVX2 machine: the numbers below prove the v2 switches
+        assert native['numpy']['exp'] != 'baseline(X86_V2)' and native['numba']['fma']
+
+
+FIGURES = """
+import dataclasses, json, sys
+import numpy as np
+from wta_pruner.pruner.em_head import EmHead, HeadConfig, weight_shapes
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
+from wta_pruner.workbench.em_fit import candidate_row, head_data
+from wta_pruner.workbench.log_truth import logs_with_truth
+simulation = SimulationConfig(seed=4, duration_s=8.0)
+write_simulated_log(sys.argv[1], simulation)
+data, _ = head_data(logs_with_truth([sys.argv[1]]))
+config = HeadConfig(num_modes=64, num_steps=simulation.num_steps,
+                    step_s=simulation.forecast_step_s)
+rng = np.random.default_rng(1)
+head = EmHead(config, {name: rng.normal(scale=0.3, size=shape).astype(np.float32)
+                       for name, shape in weight_shapes(config).items()})
+rows = [candidate_row(name, data, weights, ['greedy', 'nms', 'merge'], 5, 2.5, 1.0)
+        for name, weights in (('own', None), ('head', head))]
+print(json.dumps(rows))
+"""
+
+
+@pytest.mark.slow  # a simulated log, numba compiled for another CPU
+@pytest.mark.skipif(os.uname().machine != 'x86_64', reason='the levels are x86-64 levels')
+def test_figures_agree_across_cpu_levels_within_the_stated_tolerance(tmp_path):
+    # Features (numba's vectorised sums), merging's means and numpy's exp and log differ
+    # in their last bits between levels (docs/testing.md); the figures agree within
+    # the tolerance the docs state, and on one level they are the same bit for bit.
+    log = str(tmp_path / 'sim.mcap')
+    native, again = (json.loads(_run(FIGURES, None, log).splitlines()[-1]) for _ in range(2))
+    assert native == again
+    for level in RESTRICTED:
+        other = json.loads(_run(FIGURES, level, log).splitlines()[-1])
+        for mine, theirs in zip(native, other):
+            for metric in ('brier_min_fde', 'min_fde', 'nll', 'ece'):
+                for method, value in mine[metric].items():
+                    assert theirs[metric][method] == pytest.approx(
+                        value, rel=ACROSS_CPU_RELATIVE_TOLERANCE, abs=1e-12), \
+                        (level, mine['name'], metric, method)
+
+
+def _names(lines):
+    return {re.split(r'[=<>\[ ;]', line, maxsplit=1)[0].lower().replace('_', '-')
+            for line in lines if line.strip() and not line.startswith(('#', ' ', '-'))}
+
+
+def test_the_lock_pins_every_requirement_and_its_dependencies_with_hashes():
+    wanted = _names((ROOT / 'tools' / 'requirements.in').read_text().splitlines())
+    lock = (ROOT / 'tools' / 'requirements.txt').read_text()
+    entries = re.findall(r'^([A-Za-z0-9_.-]+)==(\S+) \\\n((?:    --hash=sha256:[0-9a-f]{64}'
+                         r'(?: \\)?\n)+)', lock, flags=re.MULTILINE)
+    pinned = {name.lower().replace('_', '-') for name, _, _ in entries}
+    assert wanted <= pinned, wanted - pinned
+    # Every requirement line of the lock is a pin with its hashes: nothing unpinned.
+    requirement_lines = [line for line in lock.splitlines()
+                         if line and not line.startswith((' ', '#'))]
+    assert len(requirement_lines) == len(entries) > 2 * len(wanted)
+    # The pins the ROS wheels need stay as tools/requirements.in pins them.
+    for line in (ROOT / 'tools' / 'requirements.in').read_text().splitlines():
+        if line.startswith('ros-jazzy-') and '==' in line:
+            name, version = line.split('==')
+            assert re.search(rf'^{re.escape(name.split("[")[0])}=={re.escape(version)} ', lock,
+                             flags=re.MULTILINE), line
+    assert np.__version__ in re.findall(r'^numpy==(\S+)', lock, flags=re.MULTILINE)
