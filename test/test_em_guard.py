@@ -337,11 +337,27 @@ def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tm
     assert f'{em["change"]["ece"]["absolute"]:+.3f}' in line
 
 
-@pytest.mark.slow  # training on 140 s of scenes: the fast subset's largest test
-def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
+# The demo test's thresholds, measured with tools/demo_gain_seeds.py (docs/testing.md,
+# "Thresholds with margins"): over 8 training seeds on each CPU level, one head's
+# relative minFDE gain on the demo log was, for greedy, mean 0.135 (sd 0.065) on
+# x86-64-v3 and 0.155 (sd 0.059) on x86-64-v2, and for NMS 0.049 (sd 0.071) and 0.071
+# (0.065). Another CPU moves a training as much as another seed does (seed 0 gave
+# greedy 0.081 on v3 and 0.203 on v2), so one head's gain can be anything from 3 % to
+# 21 %: the test averages three heads (seeds 0-2), whose mean has an sd of sd / sqrt(3).
+# Greedy's threshold is at most the mean minus 3 sd of that mean on every level (0.023
+# on v3, 0.052 on v2), and still a gain. NMS's mean minus 3 sd is below zero on every
+# level (-0.073, -0.042): the demo cannot show an NMS gain at this confidence, so the
+# test asks only that it is not worse than that.
+DEMO_GREEDY_GAIN = 0.02
+DEMO_NMS_GAIN = -0.08
+DEMO_SEEDS = (0, 1, 2)
+
+
+@pytest.mark.slow  # training on 140 s of scenes, three times
+def test_on_the_demo_heads_lower_greedys_min_fde_and_not_nms_beyond_its_spread(tmp_path):
     # The demo generator's weights are WTA-like: each behaviour's prior shared by its
-    # modes with noise, so greedy keeps duplicates and NMS noisy representatives. A head
-    # fitted on other seeds' scenes and chosen for minFDE must make both keep better
+    # modes with noise, so greedy keeps duplicates and NMS noisy representatives. Heads
+    # fitted on other seeds' scenes and chosen for minFDE must make greedy keep better
     # modes of the demo's own log: the paper's effect, trajectories unchanged. (The
     # default guard keeps no head here: with a few validation tracks its bounds are
     # beyond the tolerance; docs/research.md.)
@@ -353,24 +369,29 @@ def test_on_the_demo_a_head_lowers_greedys_and_nms_min_fde(tmp_path):
     held_out, _ = head_data(logs_with_truth([str(tmp_path / '1.mcap'),
                                              str(tmp_path / '2.mcap')]))
     train, val = split_by_track(held_out, 0.2, seed=0)
-    head, report = fit_head(train, val, HeadConfig(num_modes=64, num_steps=25, step_s=0.2),
-                            temperatures=(3.0,), targets=('clustered',), epochs=25,
-                            patience=10, methods=METHODS, selection_modes=6, nms_distance=2.5,
-                            progress=None, objective='min_fde')
-    assert report.chosen != 'identity'
-    rescored = demo.rescored(head)
-    for method, gain in (('greedy', 0.10), ('nms', 0.05)):
-        before, after = (select(demo.positions, weights, demo.covariances, method=method,
-                                num_modes=6, nms_distance=2.5)
-                         for weights in (demo.probabilities, rescored))
-        fde = [candidate_row('', demo, weights, [method], 6, 2.5)['min_fde'][method]
-               for weights in (demo.probabilities, rescored)]
-        assert fde[1] < (1.0 - gain) * fde[0], (method, fde)
-        # The kept modes are input modes, as they were: only which ones changed.
-        for kept in (before, after):
-            np.testing.assert_array_equal(kept.positions, np.take_along_axis(
-                demo.positions, kept.source_indices[:, :, None, None], axis=1))
-        assert not np.array_equal(after.source_indices, before.source_indices)
+    gains = {'greedy': [], 'nms': []}
+    for training_seed in DEMO_SEEDS:
+        head, report = fit_head(train, val, HeadConfig(num_modes=64, num_steps=25, step_s=0.2),
+                                temperatures=(3.0,), targets=('clustered',), epochs=25,
+                                patience=10, methods=METHODS, selection_modes=6,
+                                nms_distance=2.5, progress=None, objective='min_fde',
+                                seed=training_seed)
+        assert report.chosen != 'identity'
+        rescored = demo.rescored(head)
+        for method in gains:
+            before, after = (select(demo.positions, weights, demo.covariances, method=method,
+                                    num_modes=6, nms_distance=2.5)
+                             for weights in (demo.probabilities, rescored))
+            fde = [candidate_row('', demo, weights, [method], 6, 2.5)['min_fde'][method]
+                   for weights in (demo.probabilities, rescored)]
+            gains[method].append(1.0 - fde[1] / fde[0])
+            # The kept modes are input modes, as they were: only which ones changed.
+            for kept in (before, after):
+                np.testing.assert_array_equal(kept.positions, np.take_along_axis(
+                    demo.positions, kept.source_indices[:, :, None, None], axis=1))
+            assert not np.array_equal(after.source_indices, before.source_indices)
+    assert np.mean(gains['greedy']) >= DEMO_GREEDY_GAIN, gains
+    assert np.mean(gains['nms']) >= DEMO_NMS_GAIN, gains
 
 
 def test_the_diagnosis_rows_say_what_they_measure(data):
