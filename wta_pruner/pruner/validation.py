@@ -32,6 +32,8 @@ DUPLICATE_OBJECT_ID = 'duplicate_object_id'
 INVALID_TIME_STEP = 'invalid_time_step'
 AGENT_ID_TOO_LONG = 'agent_id_too_long'
 INVALID_EXISTENCE_PROBABILITY = 'invalid_existence_probability'
+# A whole message refused (counted as messages_<reason>, not per agent).
+UNSUPPORTED_ENCAPSULATION = 'unsupported_encapsulation'
 
 REJECTION_REASONS = (
     ZERO_MODES, ZERO_STEPS, POSITIONS_LENGTH, COVARIANCES_LENGTH, PROBABILITIES_LENGTH,
@@ -41,6 +43,7 @@ REJECTION_REASONS = (
     INCONSISTENT_TIME_STEPS, DUPLICATE_OBJECT_ID, INVALID_TIME_STEP, AGENT_ID_TOO_LONG,
     INVALID_EXISTENCE_PROBABILITY,
 )
+MESSAGE_REASONS = (UNSUPPORTED_ENCAPSULATION,)
 
 # A forecast's time step: positive, at most this (forecasters step 0.05 s to 1 s), and a
 # normalised Duration (nanosec < 1e9).
@@ -82,6 +85,8 @@ REASON_TEXT = {
                        f'beyond {MAX_TIME_STEP_S:g} s',
     AGENT_ID_TOO_LONG: f'agent_id is longer than {MAX_AGENT_ID_BYTES} bytes',
     INVALID_EXISTENCE_PROBABILITY: 'a PredictedObject existence_probability is not in [0, 1]',
+    UNSUPPORTED_ENCAPSULATION: 'the message is not plain CDR (encapsulation 00 00 or 00 01): '
+                               'XCDR2, a parameter list or unknown',
 }
 
 

@@ -3,7 +3,8 @@ What the node reports on /diagnostics: its counters, and one status built from t
 
 :class:`PruningStats` counts since start (and since the last report, for the level);
 :func:`pruning_status` makes the DiagnosticStatus of one report: WARN while anything
-went wrong since the last one (agents rejected, messages late or lost before the node,
+went wrong since the last one (agents rejected, messages refused by name (an
+unsupported encapsulation), late or lost before the node,
 survived errors, agents the EM head failed on, publishers with QoS the input cannot
 match, a head used outside what it was validated for), OK otherwise.
 """
@@ -14,7 +15,7 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 import numpy as np
 
 from wta_pruner.pruner import methods as registry
-from wta_pruner.pruner.validation import REJECTION_REASONS
+from wta_pruner.pruner.validation import MESSAGE_REASONS, REJECTION_REASONS
 
 PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
 
@@ -27,6 +28,8 @@ class PruningStats:
         self.skipped = 0  # never taken: lost before the node (publisher sequence gaps)
         self.skipped_since_report = 0
         self.malformed = 0
+        self.refused = Counter()  # whole messages, by reason (MESSAGE_REASONS)
+        self.refused_since_report = 0
         self.published = 0
         self.agents_in = 0
         self.agents_out = 0
@@ -74,6 +77,11 @@ class PruningStats:
         self.times_ms.append(elapsed_ms)
         self.last_ms = elapsed_ms
 
+    def refuse(self, reason: str) -> None:
+        """Count one message refused as a whole, by its reason (``MESSAGE_REASONS``)."""
+        self.refused[reason] += 1
+        self.refused_since_report += 1
+
     def report_values(self) -> list:
         """Return key-value pairs for diagnostics and clear the per-report window."""
         window = np.array(self.times_ms)
@@ -88,6 +96,7 @@ class PruningStats:
             'messages_received': self.received,
             'messages_skipped': self.skipped,
             'messages_malformed': self.malformed,
+            **{f'messages_{reason}': self.refused.get(reason, 0) for reason in MESSAGE_REASONS},
             'messages_published': self.published,
             'messages_failed': self.failed,
             'agents_received': self.agents_in,
@@ -130,6 +139,7 @@ class PruningStats:
                 (self.rescore_failed_since_report, 'agents not rescored (the EM head failed)'),
                 (incompatible_publishers, 'input publishers with incompatible QoS'),
                 (self.rejected_since_report, 'agents rejected'),
+                (self.refused_since_report, 'messages in an unsupported encapsulation'),
                 (self.overruns_since_report, 'messages over the latency budget'),
                 (self.skipped_since_report, 'input messages skipped')):
             if count:
@@ -139,6 +149,7 @@ class PruningStats:
     def start_report(self) -> None:
         """Clear the counts since the last report."""
         self.rejected_since_report = self.overruns_since_report = 0
+        self.refused_since_report = 0
         self.skipped_since_report = self.exceptions_since_report = 0
         self.rescore_failed_since_report = self.qos_incompatible_since_report = 0
 

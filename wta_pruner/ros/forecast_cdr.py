@@ -3,14 +3,20 @@ ForecastArray straight between CDR bytes and numpy, for the node's hot path.
 
 rclpy turns a 6.6 MB ForecastArray into Python objects field by field, and a pruned
 one back the same way: measured here, that is more time than the pruning itself.
-This module reads the little-endian CDR (XCDR1) that rmw_fastrtps writes into numpy
-views of the received bytes (one Python step per agent, none per mode or value), and
-writes the output in the same encoding from the selected arrays.
+This module reads plain CDR (XCDR1) into numpy arrays of the received bytes (one Python
+step per agent, none per mode or value): little-endian, as rmw_fastrtps writes it (views
+of the bytes), and big-endian (the same reads, byte-swapped; float arrays are copied to
+native order). It writes the output as little-endian CDR from the selected arrays.
+
+Alignment counts from the end of the 4-byte encapsulation header in both byte orders,
+so a big-endian message has the layout of its little-endian twin, each value's bytes
+reversed. Any other encapsulation (XCDR2, parameter lists, anything else) is refused by
+name (:class:`UnsupportedEncapsulation`): this node never hands input to rclpy, whose
+generated code reads on, with a warning, past a nested count that does not fit.
 
 The layout follows ``msg_schemas/msg/*.msg``; ``test/test_forecast_cdr.py`` checks it
 field by field against rclpy's own serializer, so a change to the messages that this
-module does not follow fails there. Bytes in any other encapsulation are not this
-module's: :func:`is_little_endian_cdr` tells the node to use rclpy for them.
+module does not follow fails there.
 """
 
 from collections import namedtuple
@@ -22,6 +28,17 @@ import numpy as np
 from wta_pruner.ros.conversions import pose_values
 
 CDR_LE = b'\x00\x01'  # encapsulation kind of plain little-endian CDR, as rmw_fastrtps writes
+CDR_BE = b'\x00\x00'  # plain big-endian CDR: read too
+# The encapsulation kinds this node does not read, by the names the RTPS and DDS-XTypes
+# specifications (and Fast CDR) give them.
+UNSUPPORTED_ENCAPSULATIONS = {
+    b'\x00\x02': 'PL_CDR big-endian (parameter list)',
+    b'\x00\x03': 'PL_CDR little-endian (parameter list)',
+    b'\x00\x06': 'XCDR2 plain big-endian', b'\x00\x07': 'XCDR2 plain little-endian',
+    b'\x00\x08': 'XCDR2 delimited big-endian', b'\x00\x09': 'XCDR2 delimited little-endian',
+    b'\x00\x0a': 'XCDR2 parameter list big-endian',
+    b'\x00\x0b': 'XCDR2 parameter list little-endian',
+}
 _HEADER_BYTES = 4  # encapsulation kind (2) and options (2); alignment counts from after it
 
 Time = namedtuple('Time', 'sec nanosec')
@@ -38,7 +55,11 @@ AGENT_FIELDS = ('agent_id', 'agent_type', 'current_pose', 'num_modes', 'num_step
 
 
 class CdrError(ValueError):
-    """Bytes that are not a well-formed little-endian CDR ForecastArray."""
+    """Bytes that are not a well-formed plain CDR message of the type read."""
+
+
+class UnsupportedEncapsulation(CdrError):
+    """Bytes in an encapsulation this module does not read (named in the message)."""
 
 
 class DecodedAgent:
@@ -72,20 +93,51 @@ class DecodedForecastArray:
 
 
 def is_little_endian_cdr(data: bytes) -> bool:
-    """Return true for bytes in the encapsulation this module reads."""
+    """Return true for bytes in plain little-endian CDR (what rclpy writes)."""
     return data[:2] == CDR_LE
+
+
+def encapsulation_name(kind: bytes) -> str:
+    """Return the name of a 2-byte encapsulation kind, with its hex digits."""
+    name = {CDR_LE: 'plain CDR little-endian', CDR_BE: 'plain CDR big-endian',
+            **UNSUPPORTED_ENCAPSULATIONS}.get(bytes(kind), 'unknown')
+    return f'{bytes(kind).hex(" ")} ({name})'
+
+
+def big_endian(data: bytes) -> bool:
+    """
+    Return whether bytes of plain CDR are big-endian (else little-endian).
+
+    CdrError when there is no encapsulation header; :class:`UnsupportedEncapsulation`
+    when it is one this module does not read.
+    """
+    if len(data) < _HEADER_BYTES:
+        raise CdrError(f'{len(data)} bytes: no encapsulation header')
+    kind = bytes(data[:2])
+    if kind not in (CDR_LE, CDR_BE):
+        raise UnsupportedEncapsulation(f'encapsulation {encapsulation_name(kind)} is not '
+                                       'plain CDR')
+    return kind == CDR_BE
 
 
 _UINT32 = struct.Struct('<I')
 _TIME = struct.Struct('<iI')
 _POSE = struct.Struct('<7d')
 _SIZES_AND_STEP = struct.Struct('<IIiI')
+# The reader's layouts per byte order (the writer writes little-endian only).
+_LAYOUTS = {order: tuple(struct.Struct(order + layout.format[1:])
+                         for layout in (_UINT32, _TIME, _POSE, _SIZES_AND_STEP))
+            for order in '<>'}
 
 
 class _Reader:
-    """Sequential reads with CDR alignment and bounds checks."""
+    """Sequential reads with CDR alignment and bounds checks, in the message's byte order."""
 
     def __init__(self, data: bytes) -> None:
+        self.swapped = big_endian(data)
+        order = '>' if self.swapped else '<'
+        self.uint32, self.time, self.pose, self.sizes_and_step = _LAYOUTS[order]
+        self.float32 = np.dtype(order + 'f4')
         self.data = data
         self.offset = _HEADER_BYTES
         self.size = len(data)
@@ -104,7 +156,7 @@ class _Reader:
         return values
 
     def count(self, item_bytes: int) -> int:
-        (count,) = self.unpack(_UINT32, 4)
+        (count,) = self.unpack(self.uint32, 4)
         if count * item_bytes > self.size - self.offset:
             raise CdrError(f'a sequence of {count} items at byte {self.offset} runs past the '
                            f'end of the {self.size}-byte message')
@@ -130,25 +182,29 @@ class _Reader:
 
     def float32s(self) -> np.ndarray:
         count = self.count(4)  # the count is 4-aligned, and so are the floats after it
-        values = np.frombuffer(self.data, dtype='<f4', count=count, offset=self.offset)
+        values = np.frombuffer(self.data, dtype=self.float32, count=count, offset=self.offset)
         self.offset += 4 * count
+        if self.swapped:  # native order, bit for bit (NaN payloads too)
+            values = values.byteswap().view('<f4')
         return values
 
 
 def decode_forecast_array(data: bytes) -> DecodedForecastArray:
-    """Read a little-endian CDR ForecastArray; CdrError with where it went wrong if bad."""
-    if not is_little_endian_cdr(data):
-        raise CdrError(f'encapsulation {bytes(data[:2]).hex()} is not little-endian CDR')
+    """
+    Read a plain CDR ForecastArray, either byte order; CdrError with where it went wrong.
+
+    :class:`UnsupportedEncapsulation` (a CdrError) for another encapsulation.
+    """
     reader = _Reader(data)
-    stamp = Time(*reader.unpack(_TIME, 4))
+    stamp = Time(*reader.unpack(reader.time, 4))
     header = Header(stamp, reader.string())
     agents = []
     for _ in range(reader.count(1)):
         agent_id = reader.string()
         agent_type = reader.uint8()
-        values = reader.unpack(_POSE, 8)
+        values = reader.unpack(reader.pose, 8)
         pose = Pose(Point(*values[:3]), Quaternion(*values[3:]))
-        num_modes, num_steps, step_sec, step_nanosec = reader.unpack(_SIZES_AND_STEP, 4)
+        num_modes, num_steps, step_sec, step_nanosec = reader.unpack(reader.sizes_and_step, 4)
         agents.append(DecodedAgent(agent_id, agent_type, pose, num_modes, num_steps,
                                    Duration(step_sec, step_nanosec), reader.float32s(),
                                    reader.float32s(), reader.float32s()))

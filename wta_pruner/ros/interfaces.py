@@ -5,18 +5,18 @@ An :class:`Interface` knows its message class, its topics, how to read its seria
 bytes into what :func:`~wta_pruner.ros.pruning.prune_forecast_array` takes, how to
 build its output as bytes, and how to draw that output as markers; the node asks the
 registry (:data:`INTERFACES`) by ``input_type`` and ``output_type`` and never branches
-on the type. Both are read from and written to little-endian CDR without a Python
-object per pose; bytes in another encoding are converted by rclpy first.
+on the type. Both are read from plain CDR of either byte order and written to
+little-endian CDR without a Python object per pose; input never goes through rclpy,
+and another encapsulation is refused by name
+(:class:`~wta_pruner.ros.forecast_cdr.UnsupportedEncapsulation`).
 
 :func:`forecast_qos` is the one QoS of forecast topics, in and out, here and in the
 tools: reliable, volatile, keep-last, as planners subscribe.
 """
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message
-
 from wta_pruner.ros import markers
-from wta_pruner.ros.forecast_cdr import decode_forecast_array, is_little_endian_cdr
+from wta_pruner.ros.forecast_cdr import decode_forecast_array
 from wta_pruner.ros.parameters import FORECAST_ARRAY, NODE_NAME, PREDICTED_OBJECTS
 from wta_pruner.ros.pruning import CdrOutput
 from wta_pruner_msgs.msg import ForecastArray
@@ -76,10 +76,8 @@ class ForecastArrayInterface(Interface):
         return ForecastArray
 
     def decode(self, data: bytes, limits):
-        """Read the bytes into numpy views (CdrError), or through rclpy if not LE CDR."""
-        if is_little_endian_cdr(data):
-            return decode_forecast_array(data)
-        return deserialize_message(data, ForecastArray)
+        """Read the bytes into numpy arrays (CdrError); plain CDR, either byte order."""
+        return decode_forecast_array(data)
 
     def output_builder(self):
         """Return the CDR builder: arrays written straight to bytes."""
@@ -112,10 +110,7 @@ class PredictedObjectsInterface(Interface):
 
     def decode(self, data: bytes, limits):
         """Read the bytes, the per-message limits applied before any pose is read."""
-        from wta_pruner.ros.predicted_objects_cdr import (decode_predicted_objects,
-                                                          to_little_endian)
-        if not is_little_endian_cdr(data):  # rclpy writes what this reads
-            data = to_little_endian(data, self.message_class())
+        from wta_pruner.ros.predicted_objects_cdr import decode_predicted_objects
         return decode_predicted_objects(data, limits)
 
     def output_builder(self):

@@ -57,8 +57,10 @@ from wta_pruner.pruner.em_head import (describe_objective, describe_validation, 
                                        validated_for, validation_mismatch)
 from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
-from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT
+from wta_pruner.pruner.validation import (MAX_FRAME_ID_BYTES, REASON_TEXT,
+                                          UNSUPPORTED_ENCAPSULATION)
 from wta_pruner.ros.diagnostics import pruning_status, PruningStats
+from wta_pruner.ros.forecast_cdr import UnsupportedEncapsulation
 from wta_pruner.ros.interfaces import forecast_qos, INTERFACES, MARKER_TOPIC, PROCESSING_TIME_TOPIC
 from wta_pruner.ros.parameters import (check_value, CLASS_NAMES, ConfigurationError, descriptor,
                                        NODE_NAME, parameter_specs)
@@ -454,13 +456,21 @@ class PrunerNodeCore:
     def _process_serialized(self, data: bytes) -> float:
         started = self._processing_clock()
         self._stats.received += 1
-        # Little-endian CDR (what rmw_fastrtps writes) is read into numpy views and the
-        # output written back as bytes: rclpy's conversion of every field to and from
-        # Python objects cost more than the pruning. The limits act before any pose.
+        # Plain CDR of either byte order is read into numpy arrays and the output written
+        # back as bytes: rclpy's conversion of every field to and from Python objects cost
+        # more than the pruning, and it reads on past a nested count that does not fit.
+        # The limits act before any pose.
         try:
             msg = self._input_interface.decode(data, self._config)
             check_frame_id(msg.header.frame_id)
-        except Exception as error:  # CdrError, or rclpy's plain exceptions on bad CDR
+        except UnsupportedEncapsulation as error:
+            self._stats.refuse(UNSUPPORTED_ENCAPSULATION)
+            self.get_logger().warning(
+                f'dropped a message of {len(data)} bytes ({UNSUPPORTED_ENCAPSULATION}: '
+                f'{error}; the node reads plain CDR, either byte order)',
+                throttle_duration_sec=WARNING_THROTTLE_S)
+            return float('nan')
+        except Exception as error:  # CdrError (or a bug, counted the same way)
             self._stats.malformed += 1
             self.get_logger().warning(
                 f'dropped a message that is not a '

@@ -47,8 +47,8 @@ import numpy as np
 
 from wta_pruner.pruner import validation
 from wta_pruner.pruner.kernel_cache import configure_kernel_cache
-from wta_pruner.ros.forecast_cdr import (_HEADER_BYTES, _Reader, _TIME, CDR_LE, CdrError,
-                                         Duration, Header, is_little_endian_cdr, Point, Pose,
+from wta_pruner.ros.forecast_cdr import (_HEADER_BYTES, _Reader, _TIME, big_endian, CDR_BE,
+                                         CDR_LE, CdrError, Duration, Header, Point, Pose,
                                          Quaternion, Time)
 
 configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
@@ -92,21 +92,53 @@ def _align(offset, alignment):  # pragma: no cover (compiled)
 
 
 @numba.njit(cache=True, nogil=True)
-def _scan_objects(words, size, offset, records, max_agents, max_modes,
-                  max_mode_steps):  # pragma: no cover (compiled)
+def _word(words, index, swap):  # pragma: no cover (compiled)
+    """Return uint32 ``words[index]`` as int64, its bytes reversed if ``swap``."""
+    value = np.int64(words[index])
+    if swap:
+        value = (((value & 0xFF) << 24) | ((value & 0xFF00) << 8) | ((value >> 8) & 0xFF00)
+                 | (value >> 24))
+    return value
+
+
+@numba.njit(cache=True, nogil=True)
+def _swap_words(source, target, first, count):  # pragma: no cover (compiled)
+    """Write ``count`` uint32 from word ``first`` of ``source`` into ``target``, swapped."""
+    for i in range(first, first + count):
+        value = np.int64(source[i])
+        target[i] = (((value & 0xFF) << 24) | ((value & 0xFF00) << 8)
+                     | ((value >> 8) & 0xFF00) | (value >> 24))
+
+
+@numba.njit(cache=True, nogil=True)
+def _swap_quads(source, target, first, count):  # pragma: no cover (compiled)
+    """Write ``count`` uint64 from quad ``first`` of ``source`` into ``target``, swapped."""
+    for i in range(first, first + count):
+        value = source[i]
+        swapped = np.uint64(0)
+        for _ in range(8):
+            swapped = (swapped << np.uint64(8)) | (value & np.uint64(0xFF))
+            value >>= np.uint64(8)
+        target[i] = swapped
+
+
+@numba.njit(cache=True, nogil=True)
+def _scan_objects(words, size, offset, records, max_agents, max_modes, max_mode_steps,
+                  swap):  # pragma: no cover (compiled)
     """
     Walk the objects from ``offset``, reading only sequence lengths and time steps.
 
-    ``words`` is the message as uint32 from the CDR origin, ``size`` its length in bytes
-    from there; ``records`` (N, columns) int64 is filled per object. Return (status, at):
-    ``_OK`` and the offset after the objects, or what is wrong and where.
+    ``words`` is the message as uint32 from the CDR origin (little-endian; ``swap``: the
+    message is big-endian, each word is byte-swapped as it is read), ``size`` its length
+    in bytes from there; ``records`` (N, columns) int64 is filled per object. Return
+    (status, at): ``_OK`` and the offset after the objects, or what is wrong and where.
     """
     for n in range(records.shape[0]):
         record = records[n]
         record[START] = offset
         if offset + 24 > size:  # object_id, existence_probability, classification count
             return _TRUNCATED, offset
-        classes = np.int64(words[(offset + 20) >> 2])
+        classes = _word(words, (offset + 20) >> 2, swap)
         o = offset + 24
         if classes * _CLASSIFICATION_BYTES > size - o:
             return _PAST_END, offset + 20
@@ -116,7 +148,7 @@ def _scan_objects(words, size, offset, records, max_agents, max_modes,
         o += _KINEMATICS_BYTES
         if o + 4 > size:
             return _TRUNCATED, o
-        paths = np.int64(words[o >> 2])
+        paths = _word(words, o >> 2, swap)
         o += 4
         if paths * (4 + _PATH_TAIL_BYTES) > size - o:
             return _PAST_END, o - 4
@@ -130,7 +162,7 @@ def _scan_objects(words, size, offset, records, max_agents, max_modes,
         for k in range(paths):
             if o + 4 > size:
                 return _TRUNCATED, o
-            count = np.int64(words[o >> 2])
+            count = _word(words, o >> 2, swap)
             o += 4
             if count > 0:
                 o = _align(o, 8)
@@ -139,8 +171,8 @@ def _scan_objects(words, size, offset, records, max_agents, max_modes,
                 o += count * _POSE_BYTES
             if o + _PATH_TAIL_BYTES > size:
                 return _TRUNCATED, o
-            sec = np.int64(words[o >> 2])
-            nanosec = np.int64(words[(o + 4) >> 2])
+            sec = _word(words, o >> 2, swap)
+            nanosec = _word(words, (o + 4) >> 2, swap)
             if k == 0:
                 steps, step_sec, step_nanosec = count, sec, nanosec
             else:
@@ -154,7 +186,7 @@ def _scan_objects(words, size, offset, records, max_agents, max_modes,
         o = _align(o + 1, 4)  # type, then the footprint's point count
         if o + 4 > size:
             return _TRUNCATED, o
-        points = np.int64(words[o >> 2])
+        points = _word(words, o >> 2, swap)
         o += 4
         if points * 12 > size - o:
             return _PAST_END, o - 4
@@ -179,6 +211,44 @@ def _scan_objects(words, size, offset, records, max_agents, max_modes,
         else:
             record[REASON] = 0
     return _OK, offset
+
+
+@numba.njit(cache=True, nogil=True)
+def _swap_objects(words, quads, octets, target_words, target_quads, target_octets, records,
+                  swap, every_path):  # pragma: no cover (compiled)
+    """
+    Write the scanned objects into ``target`` in the other byte order, value by value.
+
+    The views are from the CDR origin, as :class:`MessageViews` makes them; ``swap``: the
+    source is big-endian (its counts are read swapped). Every field is written but the
+    paths of the objects the scan refused (``REASON`` not 0), unless ``every_path``: the
+    limits bound what is swapped. Padding is left as it is in ``target``.
+    """
+    for n in range(records.shape[0]):
+        record = records[n]
+        start = record[START]
+        target_octets[start:start + 16] = octets[start:start + 16]  # object_id
+        _swap_words(words, target_words, (start + 16) >> 2, 2)  # existence, class count
+        for c in range(record[CLASSES]):
+            at = start + 24 + c * _CLASSIFICATION_BYTES
+            target_octets[at] = octets[at]  # label, then 3 padding bytes
+            _swap_words(words, target_words, (at + 4) >> 2, 1)
+        _swap_quads(quads, target_quads, record[KINEMATICS] >> 3, KINEMATICS_DOUBLES)
+        _swap_words(words, target_words, (record[KINEMATICS] + _KINEMATICS_BYTES) >> 2, 1)
+        if every_path or record[REASON] == 0:
+            o = record[FIRST_PATH]
+            for _ in range(record[PATHS]):
+                count = _word(words, o >> 2, swap)
+                _swap_words(words, target_words, o >> 2, 1)
+                o += 4  # 8-aligned: paths start at 4 mod 8
+                _swap_quads(quads, target_quads, o >> 3, 7 * count)
+                o += _POSE_BYTES * count
+                _swap_words(words, target_words, o >> 2, 3)  # time step, confidence
+                o += _PATH_TAIL_BYTES
+        shape = record[SHAPE]  # 4 mod 8: the type, 3 padding bytes, the point count
+        target_octets[shape] = octets[shape]
+        _swap_words(words, target_words, (shape + 4) >> 2, 1 + 3 * record[POINTS])
+        _swap_quads(quads, target_quads, record[DIMENSIONS] >> 3, 3)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -349,6 +419,28 @@ class DecodedPredictedObjects:
             agent_types=self.agent_types, rejections=self.rejections)
 
 
+def _swapped(views: 'MessageViews', records: np.ndarray, start: int, swap: bool,
+             every_path: bool = False) -> np.ndarray:
+    """
+    Return a scanned message in the other byte order, as a read-only uint8 array.
+
+    ``start``: where the objects start (after the header). The paths of the objects the
+    scan refused are left zero unless ``every_path``; bytes after the last object too.
+    """
+    source = np.frombuffer(views.data, np.uint8)
+    target = np.zeros(len(source), np.uint8)  # calloc: pages never written cost nothing
+    target[:4] = np.frombuffer((CDR_LE if swap else CDR_BE) + bytes(source[2:4]), np.uint8)
+    out = MessageViews(target)
+    _swap_words(views.words, out.words, 0, 3)  # stamp, frame_id length
+    length = int(_word(views.words, 2, swap))
+    out.octets[12:12 + length] = views.octets[12:12 + length]
+    _swap_words(views.words, out.words, (start - 4) >> 2, 1)  # the object count
+    _swap_objects(views.words, views.quads, views.octets, out.words, out.quads, out.octets,
+                  records, swap, every_path)
+    target.flags.writeable = False  # as received bytes are: the kernels' types are theirs
+    return target
+
+
 def _read_header(data: bytes):
     """Return the header, the object count and where the objects start."""
     reader = _Reader(data)
@@ -371,8 +463,12 @@ _SCAN_ERRORS = {_TRUNCATED: 'message ends at byte {size}, inside an object field
 
 def decode_predicted_objects(data: bytes, limits=None) -> DecodedPredictedObjects:
     """
-    Read little-endian CDR PredictedObjects; CdrError with where, if malformed.
+    Read plain CDR PredictedObjects, either byte order; CdrError with where, if malformed.
 
+    :class:`~wta_pruner.ros.forecast_cdr.UnsupportedEncapsulation` (a CdrError) for
+    another encapsulation. A big-endian message is scanned as it is (the same scan, its
+    counts byte-swapped), then what the scan accepted is written in native order, and
+    the rest is read from that: the limits bound the work before anything is swapped.
     ``limits`` has ``max_agents``, ``max_input_modes`` and ``max_mode_steps`` (a
     :class:`~wta_pruner.pruner.pipeline.PruningConfig`; None: its defaults): objects
     beyond them, and objects whose paths differ in length or time step, are rejected
@@ -381,16 +477,17 @@ def decode_predicted_objects(data: bytes, limits=None) -> DecodedPredictedObject
     if limits is None:
         from wta_pruner.pruner.pipeline import PruningConfig
         limits = PruningConfig()
-    if not is_little_endian_cdr(data):
-        raise CdrError(f'encapsulation {bytes(data[:2]).hex()} is not little-endian CDR')
+    swap = big_endian(data)
     header, count, start = _read_header(data)
     views = MessageViews(data)
     records = np.zeros((count, _COLUMNS), np.int64)
     status, at = _scan_objects(views.words, views.size, start, records,
                                int(limits.max_agents), int(limits.max_input_modes),
-                               int(limits.max_mode_steps))
+                               int(limits.max_mode_steps), swap)
     if status != _OK:
         raise CdrError(_SCAN_ERRORS[status].format(size=len(data), at=at + _HEADER_BYTES))
+    if swap:
+        views = MessageViews(_swapped(views, records, start, swap))
     reasons = records[:, REASON]
     accepted = np.flatnonzero(reasons == 0)
     values = records[accepted, PATHS] * records[accepted, STEPS]
@@ -420,12 +517,6 @@ def decode_predicted_objects(data: bytes, limits=None) -> DecodedPredictedObject
             rejections[index] = validation.NON_FINITE_OBJECT
     return DecodedPredictedObjects(header, views, records, _object_ids(views, records[:, START]),
                                    agent_types, rejections, positions, probabilities)
-
-
-def to_little_endian(data: bytes, message_class) -> bytes:
-    """Return the bytes of a message in another CDR encapsulation as little-endian CDR."""
-    from rclpy.serialization import deserialize_message, serialize_message
-    return serialize_message(deserialize_message(data, message_class))
 
 
 def agent_id_to_uuid_bytes(agent_id: str) -> bytes:
@@ -787,6 +878,26 @@ def _object_parts(source) -> tuple:
     return head, kinematics.tobytes(), _DEFAULT_SHAPE
 
 
+def swap_byte_order(data: bytes) -> bytes:
+    """
+    Return PredictedObjects bytes in the other byte order: every value's bytes reversed.
+
+    Its big-endian twin of a little-endian message, and back (tests and benchmarks make
+    big-endian input with it; the node reads big-endian, it never writes it).
+    """
+    from wta_pruner.pruner.pipeline import PruningConfig
+    swap = big_endian(data)
+    _, count, start = _read_header(data)
+    views = MessageViews(data)
+    records = np.zeros((count, _COLUMNS), np.int64)
+    limits = PruningConfig()
+    status, at = _scan_objects(views.words, views.size, start, records, limits.max_agents,
+                               limits.max_input_modes, limits.max_mode_steps, swap)
+    if status != _OK:
+        raise CdrError(_SCAN_ERRORS[status].format(size=len(data), at=at + _HEADER_BYTES))
+    return _swapped(views, records, start, swap, every_path=True).tobytes()
+
+
 # An agent forecast's fields that an output object is made from (a ForecastArray's agent
 # has them, and more).
 AgentSource = namedtuple('AgentSource', 'agent_id agent_type current_pose time_step')
@@ -801,8 +912,9 @@ def compile_kernels() -> None:
     probe = AgentSource('probe', UNKNOWN, Pose(Point(0.0, 0.0, 0.0),
                                                Quaternion(0.0, 0.0, 0.0, 1.0)), Duration(0, 0))
     probe = AutowareOutput().agent(probe, np.zeros((1, 1, 2)), np.ones(1), None)
-    decoded = decode_predicted_objects(encode_predicted_objects(Header(Time(0, 0), ''),
-                                                                [probe]))
+    data = encode_predicted_objects(Header(Time(0, 0), ''), [probe])
+    decode_predicted_objects(swap_byte_order(data))  # the big-endian path's kernels
+    decoded = decode_predicted_objects(data)
     kept = AutowareOutput().agent(decoded.agents[0], np.zeros((1, 1, 2)), np.ones(1), None,
                                   np.zeros(1, np.int64))
     encode_predicted_objects(decoded.header, [kept])

@@ -15,7 +15,7 @@ import numpy as np
 from wta_pruner.pruner.pipeline import PruningConfig, validated_groups
 from wta_pruner.pruner.poses import yaw
 from wta_pruner.ros.conversions import agent_state_positions, stamp_to_ns
-from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array, is_little_endian_cdr
+from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
 from wta_pruner.ros.pruning import agent_batch
 from wta_pruner.tooling.mcap_log import LogError, LogReader
 from wta_pruner.tooling.tracks import TrackHistory
@@ -117,14 +117,12 @@ def forecast_arrays(reader: LogReader, topic: Optional[str] = None) -> Iterator:
     """
     Yield the log's ForecastArrays as the node reads them: arrays are views of the bytes.
 
-    Little-endian CDR goes through :func:`~wta_pruner.ros.forecast_cdr.decode_forecast_array`
-    (nothing is copied before the limits are checked), anything else through rclpy.
+    Plain CDR of either byte order goes through
+    :func:`~wta_pruner.ros.forecast_cdr.decode_forecast_array` (nothing is copied before
+    the limits are checked, little-endian); another encapsulation is a LogError naming it.
     """
     topic = only_topic_of_type(reader, FORECAST_TYPE, topic)
     for message in reader.messages([topic]):
-        if not is_little_endian_cdr(message.data):
-            yield message.decode()
-            continue
         try:
             yield decode_forecast_array(message.data)
         except CdrError as error:
