@@ -1,12 +1,14 @@
 """The node's CDR reader and writer for ForecastArray, against rclpy's serializer."""
 
 import array
+import struct
 
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
 from wta_pruner.pruner.pipeline import PruningConfig
+from wta_pruner.ros import forecast_cdr
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.forecast_cdr import (AGENT_FIELDS, CdrError, decode_forecast_array,
                                          encode_forecast_array, is_little_endian_cdr, OutputAgent)
@@ -35,6 +37,51 @@ def random_message(rng, max_agents=6):
         agent.current_pose.orientation.x = float(rng.normal())
         msg.agents.append(agent)
     return msg
+
+
+_PRIMITIVES = {'boolean': '?', 'octet': 'B', 'uint8': 'B', 'int8': 'b', 'int16': 'h',
+               'uint16': 'H', 'int32': 'i', 'uint32': 'I', 'int64': 'q', 'uint64': 'Q',
+               'float': 'f', 'double': 'd'}
+
+
+def write_cdr(msg, big_endian: bool) -> bytes:
+    """
+    Serialise any message as plain CDR, field by field from its type description.
+
+    Independent of the codecs under test (and slow: a struct call per value): the test
+    source of big-endian input. Alignment counts from after the 4-byte header.
+    """
+    order = '>' if big_endian else '<'
+    out = bytearray()
+
+    def primitive(kind, value):
+        layout = struct.Struct(order + _PRIMITIVES[kind])
+        out.extend(b'\x00' * (-len(out) % layout.size))
+        out.extend(layout.pack(value))
+
+    def field(kind, value):
+        if kind.startswith('sequence<'):
+            primitive('uint32', len(value))
+            kind = kind[len('sequence<'):-1].split(',')[0]
+            for item in value:
+                field(kind, item)
+        elif kind.endswith(']'):
+            for item in value:
+                field(kind[:kind.index('[')], item)
+        elif kind.startswith('string'):
+            encoded = value.encode('utf-8') + b'\x00'
+            primitive('uint32', len(encoded))
+            out.extend(encoded)
+        elif kind in _PRIMITIVES:
+            primitive(kind, value)
+        else:
+            message(value)
+
+    def message(value):
+        for name, kind in value.get_fields_and_field_types().items():
+            field(kind, getattr(value, name))
+    message(msg)
+    return (forecast_cdr.CDR_BE if big_endian else forecast_cdr.CDR_LE) + b'\x00\x00' + out
 
 
 def values(field):
@@ -110,8 +157,8 @@ def test_truncated_or_corrupted_bytes_raise_cdr_error_only(seed):
     corrupted[12:16] = (2**31).to_bytes(4, 'little')  # an absurd count or length
     with pytest.raises(CdrError, match='runs past the end'):
         decode_forecast_array(bytes(corrupted))
-    with pytest.raises(CdrError, match='not little-endian CDR'):
-        decode_forecast_array(b'\x00\x00' + data[2:])
+    with pytest.raises(forecast_cdr.UnsupportedEncapsulation, match='PL_CDR little-endian'):
+        decode_forecast_array(b'\x00\x03' + data[2:])
     for _ in range(200):  # random byte damage: decodes or says why, never anything else
         damaged = bytearray(data)
         damaged[rng.integers(4, len(data))] = rng.integers(0, 256)
@@ -145,3 +192,52 @@ def test_a_string_ends_at_its_first_nul_as_rclpy_reads_it():
     assert patched != data
     assert decode_forecast_array(patched).agents[0].agent_id == 'a'
     assert deserialize_message(patched, ForecastArray).agents[0].agent_id == 'a'
+
+
+def test_the_test_writer_writes_what_rclpy_writes_and_reads_in_both_byte_orders():
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        msg = random_message(rng)
+        theirs, ours = serialize_message(msg), write_cdr(msg, big_endian=False)
+        assert len(ours) == len(theirs)
+        differ = np.flatnonzero(np.frombuffer(ours, np.uint8) != np.frombuffer(theirs, np.uint8))
+        assert all(ours[i] == 0 for i in differ)  # rclpy leaves its padding as it was
+        assert deserialize_message(write_cdr(msg, big_endian=True), ForecastArray) == msg
+
+
+def test_a_big_endian_message_is_read_and_pruned_as_its_little_endian_twin():
+    rng = np.random.default_rng(4)
+    for trial in range(40):
+        msg = random_message(rng)
+        little = decode_forecast_array(serialize_message(msg))
+        big = decode_forecast_array(write_cdr(msg, big_endian=True))
+        assert (big.header, big.selection) == (little.header, little.selection)
+        assert len(big.agents) == len(little.agents)
+        for ours, twin in zip(big.agents, little.agents):
+            for name in AGENT_FIELDS:
+                got, expected = getattr(ours, name), getattr(twin, name)
+                if isinstance(expected, np.ndarray):  # native order, bit for bit
+                    assert got.dtype == expected.dtype and got.tobytes() == expected.tobytes()
+                else:
+                    assert got == expected, name
+    msg = forecast_message(6, 12, seed=5, stamp_ns=987_654_321)
+    for selection in ('greedy', 'nms', 'merge'):
+        config = PruningConfig(selection=selection, num_modes=3)
+        outputs = [prune_forecast_array(decode_forecast_array(data), config,
+                                        output=CdrOutput).output.data
+                   for data in (serialize_message(msg), write_cdr(msg, big_endian=True))]
+        assert outputs[0] == outputs[1], selection
+
+
+@pytest.mark.parametrize('kind', sorted(forecast_cdr.UNSUPPORTED_ENCAPSULATIONS) + [
+    b'\x00\x04', b'\x01\x01', b'\xff\xff'])
+def test_other_encapsulations_are_refused_by_name(kind):
+    msg = forecast_message(2, 4, seed=6)
+    for body in (serialize_message(msg)[2:], write_cdr(msg, big_endian=True)[2:]):
+        with pytest.raises(forecast_cdr.UnsupportedEncapsulation) as refused:
+            decode_forecast_array(kind + body)
+        name = forecast_cdr.UNSUPPORTED_ENCAPSULATIONS.get(kind, 'unknown')
+        assert str(refused.value) == (f'encapsulation {kind.hex(" ")} ({name}) is not plain '
+                                      'CDR')
+    with pytest.raises(CdrError, match='no encapsulation header'):
+        decode_forecast_array(b'\x00\x01\x00')

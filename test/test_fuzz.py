@@ -5,6 +5,7 @@ The node's processing over random legal and borderline messages, the CDR reader
 against rclpy, and damaged logs through every command that reads logs.
 """
 
+from collections import Counter
 import contextlib
 import io
 
@@ -14,13 +15,14 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
-from test_forecast_cdr import random_message
+from test_forecast_cdr import random_message, write_cdr
 import torch
 
 from wta_pruner.cli.main import main
 from wta_pruner.pruner.em_head import HeadConfig, save_head
 from wta_pruner.pruner.validation import MAX_AGENT_ID_BYTES, MAX_TIME_STEP_S
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
+from wta_pruner.ros import forecast_cdr
 from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
 from wta_pruner.tooling.simulated_log import write_simulated_log
 from wta_pruner.tooling.simulation import SimulationConfig
@@ -176,7 +178,12 @@ def test_the_node_rejects_every_illegal_time_step_and_long_id_by_name(ros_contex
 
 
 def mutations(data: bytes, rng: np.random.Generator, count: int):
-    """Yield damaged copies: flipped bytes, absurd or small counts, cuts and extensions."""
+    """
+    Yield damaged copies: flipped bytes, absurd or small counts, cuts and extensions.
+
+    Counts are written in the message's byte order (plain CDR: 00 00 is big-endian).
+    """
+    order = 'big' if data[:2] == forecast_cdr.CDR_BE else 'little'
     for index in range(count):
         damaged = bytearray(data)
         kind = index % 4
@@ -186,7 +193,7 @@ def mutations(data: bytes, rng: np.random.Generator, count: int):
         elif kind == 1:  # a count or length field: small, zero or huge
             offset = 4 + 4 * rng.integers(0, (len(damaged) - 8) // 4)
             value = int(rng.choice([0, 1, 2, 3, 5, 255, 2 ** 31, 2 ** 32 - 1]))
-            damaged[offset:offset + 4] = value.to_bytes(4, 'little')
+            damaged[offset:offset + 4] = value.to_bytes(4, order)
         elif kind == 2:
             damaged = damaged[:rng.integers(0, len(damaged))]
         else:
@@ -232,47 +239,85 @@ def c_stderr(captured: list):
             captured.append(sink.read().decode(errors='replace'))
 
 
-def compare_with_rclpy(payloads, message_class, decode, same, outcomes: dict) -> None:
-    """
-    Decode damaged little-endian CDR with ``decode`` and with rclpy; count in ``outcomes``.
+def rclpy_reads(data: bytes, message_class) -> tuple:
+    """Return rclpy's message of ``data`` (None: refused), and whether it warned of a count."""
+    warnings = []
+    with c_stderr(warnings):
+        try:
+            theirs = deserialize_message(data, message_class)
+        except Exception:
+            theirs = None
+    # rclpy's generated code ignores a nested message's failure on a count past the end
+    # and reads on from there: a garbled message.
+    return theirs, 'sequence size exceeds remaining buffer' in warnings[0]
 
+
+def compare_with_rclpy(payloads, message_class, decode, same, outcomes: Counter) -> None:
+    """
+    Decode damaged plain CDR with ``decode`` and with rclpy; count in ``outcomes``.
+
+    Either byte order (outcomes of big-endian bytes are counted as 'big-endian ...').
     Both read the same message (``same(ours, theirs)``), or both refuse, or rclpy reads
     a sequence past the end (and garbles the rest) where ``decode`` refuses with CdrError;
-    anything else fails.
+    anything else fails. Another encapsulation is refused by name.
     """
     for damaged in payloads:
-        if damaged[:2] != b'\x00\x01':
-            continue  # another encapsulation: the node hands it to rclpy
-        warnings = []
-        with c_stderr(warnings):
-            try:
-                theirs = deserialize_message(damaged, message_class)
-            except Exception:
-                theirs = None
+        kind = damaged[:2]
+        if len(kind) == 2 and kind not in (forecast_cdr.CDR_LE, forecast_cdr.CDR_BE):
+            with pytest.raises(forecast_cdr.UnsupportedEncapsulation):
+                decode(damaged)
+            outcomes['refused by name'] += 1
+            continue
+        prefix = 'big-endian ' if kind == forecast_cdr.CDR_BE else ''
+        theirs, garbled = rclpy_reads(damaged, message_class)
         try:
             ours = decode(damaged)
         except CdrError as error:
-            if theirs is not None and 'sequence size exceeds remaining buffer' in warnings[0]:
-                # rclpy's generated code ignores a nested message's failure on a count
-                # past the end and reads on from there: a garbled message. Refused here.
-                outcomes['rclpy reads a sequence past the end'] += 1
+            if theirs is not None and garbled:
+                outcomes[prefix + 'rclpy reads a sequence past the end'] += 1  # refused here
                 continue
             assert theirs is None, f'rclpy reads what we refuse ({error}): {damaged!r}'
-            outcomes['both refuse'] += 1
+            outcomes[prefix + 'both refuse'] += 1
             continue
         assert theirs is not None, f'we read what rclpy refuses: {damaged!r}'
         assert same(ours, theirs), damaged
-        outcomes['both read'] += 1
+        outcomes[prefix + 'both read'] += 1
 
 
 def test_the_cdr_reader_agrees_with_rclpy_on_damaged_bytes():
     rng = np.random.default_rng(11)
-    outcomes = {'both read': 0, 'both refuse': 0, 'rclpy reads a sequence past the end': 0}
+    outcomes = Counter()
     for _ in range(40):
         msg = random_message(rng, max_agents=4)
-        compare_with_rclpy(mutations(serialize_message(msg), rng, 50), ForecastArray,
-                           decode_forecast_array, same_message, outcomes)
-    assert outcomes['both read'] > 200 and outcomes['both refuse'] > 200, outcomes
+        for data in (serialize_message(msg), write_cdr(msg, big_endian=True)):
+            compare_with_rclpy(mutations(data, rng, 50), ForecastArray, decode_forecast_array,
+                               same_message, outcomes)
+    for prefix in ('', 'big-endian '):
+        assert outcomes[prefix + 'both read'] > 200, outcomes
+        assert outcomes[prefix + 'both refuse'] > 200, outcomes
+    assert outcomes['big-endian rclpy reads a sequence past the end'] > 0, outcomes
+
+
+def test_the_node_publishes_no_big_endian_message_that_rclpy_reads_garbled(ros_context):
+    # rclpy warns of a count past the end, then reads on: the node used to publish that.
+    node = CapturedNode(ros_context)
+    rng = np.random.default_rng(12)
+    garbled = 0
+    try:
+        for _ in range(30):
+            for damaged in mutations(write_cdr(random_message(rng, max_agents=4), True), rng,
+                                     20):
+                theirs, warned = rclpy_reads(damaged, ForecastArray)
+                if theirs is None or not warned:
+                    continue
+                garbled += 1
+                before = len(node.published)
+                node.node.process_serialized(damaged)
+                assert len(node.published) == before, damaged
+        assert garbled > 5
+        assert node.node.message_counts()['malformed'] == garbled
+    finally:
+        node.node.destroy_node()
 
 
 @pytest.fixture(scope='module')

@@ -12,7 +12,8 @@ from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
 from wta_pruner.pruner.pipeline import prune, PruningConfig
-from wta_pruner.ros import autoware
+from wta_pruner.ros import autoware, forecast_cdr
+from wta_pruner.ros import predicted_objects_cdr as objects_cdr
 from wta_pruner.ros.forecast_cdr import CdrError, Header as CdrHeader, Time
 from wta_pruner.ros.markers import (line_strip_markers, predicted_objects_markers,
                                     probability_colors)
@@ -21,6 +22,7 @@ from wta_pruner.ros.predicted_objects_cdr import (AutowareOutput, decode_predict
                                                   LABEL_TO_AGENT_TYPE, MIN_OBJECT_BYTES, SHAPE,
                                                   START)
 from wta_pruner.ros.pruning import prune_forecast_array
+from test_forecast_cdr import write_cdr  # noqa: I100 (a test module)
 
 if not autoware.available():  # tools/dev.sh test builds the fixture package
     pytest.skip('autoware_perception_msgs is not built (run tools/dev.sh test)',
@@ -252,13 +254,14 @@ def test_one_object_of_100000_poses_and_10000_objects_are_rejected_from_their_le
     source = decoded.agents[0]
     long = output.agent(source, np.zeros((1, 100_000, 2)), np.ones(1), None)
     data = encode_predicted_objects(decoded.header, [long])
-    result = decode_predicted_objects(data)
-    assert result.rejections == ['too_many_points'] and result.positions[0].size == 0
     many = output.agent(source, np.zeros((1, 5, 2)), np.ones(1), None)
-    data = encode_predicted_objects(decoded.header, [many] * 10_000)
-    result = decode_predicted_objects(data)
-    assert result.rejections.count('too_many_agents') == 10_000 - 256
-    assert sum(p.size for p in result.positions) == 256 * 5 * 2
+    crowd = encode_predicted_objects(decoded.header, [many] * 10_000)
+    for swap in (lambda data: data, objects_cdr.swap_byte_order):  # and big-endian
+        result = decode_predicted_objects(swap(data))
+        assert result.rejections == ['too_many_points'] and result.positions[0].size == 0
+        result = decode_predicted_objects(swap(crowd))
+        assert result.rejections.count('too_many_agents') == 10_000 - 256
+        assert sum(p.size for p in result.positions) == 256 * 5 * 2
 
 
 def count_offsets(data: bytes) -> dict:
@@ -269,24 +272,74 @@ def count_offsets(data: bytes) -> dict:
             'poses': kinematics + 1020, 'points': 4 + int(record[SHAPE]) + 4}
 
 
-def test_truncated_bytes_and_count_bombs_raise_cdr_error_only():
+@pytest.mark.parametrize('big_endian', [False, True])
+def test_truncated_bytes_and_count_bombs_raise_cdr_error_only(big_endian):
     rng = np.random.default_rng(6)
     msg = random_objects(rng, max_objects=0)
     msg.objects = [random_object(rng, num_paths=1, num_steps=2)]
-    data = serialize_message(msg)
+    data = write_cdr(msg, big_endian)
     for end in range(len(data)):
         with pytest.raises(CdrError):
             decode_predicted_objects(data[:end])
-    where = count_offsets(data)
+    where = count_offsets(serialize_message(msg))  # the same offsets in both byte orders
     for name, offset in where.items():
         for count in (2 ** 31, 2 ** 32 - 1, len(data)):
             bomb = bytearray(data)
-            bomb[offset:offset + 4] = count.to_bytes(4, 'little')
+            bomb[offset:offset + 4] = count.to_bytes(4, 'big' if big_endian else 'little')
             with pytest.raises(CdrError, match='runs past the end'):
                 decode_predicted_objects(bytes(bomb))
     assert MIN_OBJECT_BYTES * 2 > len(data) - where['objects']  # so 2 objects cannot fit
-    with pytest.raises(CdrError, match='not little-endian CDR'):
-        decode_predicted_objects(b'\x00\x00' + data[2:])
+    with pytest.raises(forecast_cdr.UnsupportedEncapsulation, match='XCDR2 plain little'):
+        decode_predicted_objects(b'\x00\x07' + data[2:])
+
+
+def footprint_bomb(big_endian: bool) -> tuple:
+    """Return 2 objects, and them with the last one's footprint point count set to 2^31."""
+    rng = np.random.default_rng(21)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=2, num_steps=3) for _ in range(2)]
+    data = write_cdr(msg, big_endian)
+    at = 4 + int(decode_predicted_objects(data).records[1, SHAPE]) + 4
+    bomb = bytearray(data)
+    bomb[at:at + 4] = (2 ** 31).to_bytes(4, 'big' if big_endian else 'little')
+    return msg, bytes(bomb)
+
+
+def test_a_big_endian_message_is_read_and_pruned_as_its_little_endian_twin():
+    rng = np.random.default_rng(22)
+    limits = PruningConfig(max_agents=4, max_input_modes=3, max_mode_steps=9)
+    for _ in range(40):
+        msg = random_objects(rng, max_objects=5)
+        # Twins: each value's bytes reversed, the same (zero) padding. rclpy's padding is
+        # what its buffer held, and kept paths, shapes and classifications leave as bytes.
+        little, big = write_cdr(msg, big_endian=False), write_cdr(msg, big_endian=True)
+        assert deserialize_message(big, PredictedObjects) == msg  # the test's writer is right
+        decoded = decode_predicted_objects(big, limits)
+        assert same_objects(decoded, msg, limits)
+        twin = decode_predicted_objects(little, limits)
+        assert decoded.rejections == twin.rejections
+        for selection in ('greedy', 'merge'):
+            config = PruningConfig(selection=selection, num_modes=2, max_agents=4,
+                                   max_input_modes=3, max_mode_steps=9)
+            outputs = [prune_forecast_array(message, config, output=AutowareOutput()).output
+                       for message in (decoded, twin)]
+            assert outputs[0].data == outputs[1].data, selection
+        # The codec's own swap (benchmarks use it) writes what the test's writer does.
+        swapped = objects_cdr.swap_byte_order(little)
+        assert deserialize_message(swapped, PredictedObjects) == msg
+        assert swapped == big and objects_cdr.swap_byte_order(big) == little
+
+
+def test_a_footprint_count_past_the_end_is_refused_in_both_byte_orders():
+    # rclpy reads the big-endian bomb with a warning and returns shifted values (the
+    # node published them); the decoder refuses it as it does the little-endian one.
+    from test_fuzz import rclpy_reads
+    for big_endian in (False, True):
+        msg, bomb = footprint_bomb(big_endian)
+        with pytest.raises(CdrError, match='runs past the end'):
+            decode_predicted_objects(bomb)
+    theirs, warned = rclpy_reads(bomb, PredictedObjects)
+    assert warned and theirs is not None and theirs != msg
 
 
 def test_merged_paths_are_placed_from_the_initial_pose_in_float64():
@@ -458,16 +511,22 @@ def same_objects(decoded, msg, limits) -> bool:
 
 
 def test_the_decoder_agrees_with_rclpy_on_damaged_bytes():
+    from collections import Counter
     from test_fuzz import compare_with_rclpy, mutations
     rng = np.random.default_rng(12)
     limits = PruningConfig(max_agents=3, max_input_modes=3, max_mode_steps=9)
-    outcomes = {'both read': 0, 'both refuse': 0, 'rclpy reads a sequence past the end': 0}
+    outcomes = Counter()
     for _ in range(30):
         msg = random_objects(rng, max_objects=4)
-        compare_with_rclpy(mutations(serialize_message(msg), rng, 40), PredictedObjects,
-                           lambda data: decode_predicted_objects(data, limits),
-                           lambda ours, theirs: same_objects(ours, theirs, limits), outcomes)
-    assert outcomes['both read'] > 150 and outcomes['both refuse'] > 150, outcomes
+        for data in (serialize_message(msg), write_cdr(msg, big_endian=True)):
+            compare_with_rclpy(mutations(data, rng, 40), PredictedObjects,
+                               lambda data: decode_predicted_objects(data, limits),
+                               lambda ours, theirs: same_objects(ours, theirs, limits),
+                               outcomes)
+    for prefix in ('', 'big-endian '):
+        assert outcomes[prefix + 'both read'] > 150, outcomes
+        assert outcomes[prefix + 'both refuse'] > 150, outcomes
+    assert outcomes['big-endian rclpy reads a sequence past the end'] > 0, outcomes
 
 
 def test_random_legal_objects_get_the_reasons_of_a_per_pose_reference():
@@ -521,15 +580,16 @@ def test_the_node_survives_damaged_objects_and_publishes_only_finite_sorted_path
         for _ in range(12):
             msg = random_objects(rng, max_objects=3, num_paths=int(rng.integers(1, 5)),
                                  num_steps=int(rng.integers(1, 4)))
-            for damaged in mutations(serialize_message(msg), rng, 25):
-                node.node.process_serialized(damaged)
-                sent += 1
+            for data in (serialize_message(msg), write_cdr(msg, big_endian=True)):
+                for damaged in mutations(data, rng, 25):
+                    node.node.process_serialized(damaged)
+                    sent += 1
         counts = node.node.message_counts()
         values = node.diagnostics()
         assert counts['received'] == sent
         assert counts['malformed'] + counts['published'] == sent
         assert values['exceptions'] == '0' and values['messages_failed'] == '0'
-        assert counts['published'] > 50 and counts['malformed'] > 50
+        assert counts['published'] > 100 and counts['malformed'] > 100
         for data in published:
             for obj in deserialize_message(data, PredictedObjects).objects:
                 confidences = [p.confidence for p in obj.kinematics.predicted_paths]
@@ -539,6 +599,37 @@ def test_the_node_survives_damaged_objects_and_publishes_only_finite_sorted_path
                           for v in (pose.position.x, pose.position.y, pose.position.z,
                                     pose.orientation.z, pose.orientation.w)]
                 assert np.isfinite(values).all()
+    finally:
+        node.node.destroy_node()
+
+
+def test_the_node_reads_big_endian_as_its_twin_and_refuses_other_encapsulations_by_name(
+        ros_context):
+    from test_fuzz import c_stderr
+    rng = np.random.default_rng(23)
+    msg = random_objects(rng, max_objects=0)
+    msg.objects = [random_object(rng, num_paths=4, num_steps=3) for _ in range(3)]
+    node, published = captured_node(ros_context, num_modes=2)
+    try:
+        node.node.process_serialized(serialize_message(msg))
+        node.node.process_serialized(write_cdr(msg, big_endian=True))
+        assert len(published) == 2 and published[0] == published[1]
+        for big_endian in (False, True):  # the issue's bomb: refused, never published
+            node.node.process_serialized(footprint_bomb(big_endian)[1])
+        assert len(published) == 2 and node.node.message_counts()['malformed'] == 2
+        kinds = sorted(forecast_cdr.UNSUPPORTED_ENCAPSULATIONS) + [b'\x00\x04', b'\xca\xfe']
+        logged = []
+        with c_stderr(logged):
+            for kind in kinds:
+                node.node.process_serialized(kind + serialize_message(msg)[2:])
+        assert len(published) == 2
+        assert 'unsupported_encapsulation: encapsulation 00 02 (PL_CDR big-endian' in logged[0]
+        status = node.node._stats
+        values = node.diagnostics()
+        assert values['messages_unsupported_encapsulation'] == str(len(kinds))
+        assert values['messages_malformed'] == '2' and values['agents_rejected'] == '0'
+        assert f'{len(kinds)} messages in an unsupported encapsulation' in ', '.join(
+            status.problems())
     finally:
         node.node.destroy_node()
 

@@ -222,7 +222,7 @@ def _swap_objects(words, quads, octets, target_words, target_quads, target_octet
     The views are from the CDR origin, as :class:`MessageViews` makes them; ``swap``: the
     source is big-endian (its counts are read swapped). Every field is written but the
     paths of the objects the scan refused (``REASON`` not 0), unless ``every_path``: the
-    limits bound what is swapped. Padding is left as it is in ``target``.
+    limits bound what is swapped. Padding is copied: the twin is exact.
     """
     for n in range(records.shape[0]):
         record = records[n]
@@ -231,8 +231,10 @@ def _swap_objects(words, quads, octets, target_words, target_quads, target_octet
         _swap_words(words, target_words, (start + 16) >> 2, 2)  # existence, class count
         for c in range(record[CLASSES]):
             at = start + 24 + c * _CLASSIFICATION_BYTES
-            target_octets[at] = octets[at]  # label, then 3 padding bytes
+            target_octets[at:at + 4] = octets[at:at + 4]  # label, then 3 padding bytes
             _swap_words(words, target_words, (at + 4) >> 2, 1)
+        at = start + 24 + record[CLASSES] * _CLASSIFICATION_BYTES  # padding: 0 or 4 bytes
+        target_octets[at:record[KINEMATICS]] = octets[at:record[KINEMATICS]]
         _swap_quads(quads, target_quads, record[KINEMATICS] >> 3, KINEMATICS_DOUBLES)
         _swap_words(words, target_words, (record[KINEMATICS] + _KINEMATICS_BYTES) >> 2, 1)
         if every_path or record[REASON] == 0:
@@ -246,8 +248,10 @@ def _swap_objects(words, quads, octets, target_words, target_quads, target_octet
                 _swap_words(words, target_words, o >> 2, 3)  # time step, confidence
                 o += _PATH_TAIL_BYTES
         shape = record[SHAPE]  # 4 mod 8: the type, 3 padding bytes, the point count
-        target_octets[shape] = octets[shape]
+        target_octets[shape:shape + 4] = octets[shape:shape + 4]
         _swap_words(words, target_words, (shape + 4) >> 2, 1 + 3 * record[POINTS])
+        at = shape + 8 + 12 * record[POINTS]  # padding: 0 or 4 bytes
+        target_octets[at:record[DIMENSIONS]] = octets[at:record[DIMENSIONS]]
         _swap_quads(quads, target_quads, record[DIMENSIONS] >> 3, 3)
 
 
@@ -432,8 +436,7 @@ def _swapped(views: 'MessageViews', records: np.ndarray, start: int, swap: bool,
     target[:4] = np.frombuffer((CDR_LE if swap else CDR_BE) + bytes(source[2:4]), np.uint8)
     out = MessageViews(target)
     _swap_words(views.words, out.words, 0, 3)  # stamp, frame_id length
-    length = int(_word(views.words, 2, swap))
-    out.octets[12:12 + length] = views.octets[12:12 + length]
+    out.octets[12:start - 4] = views.octets[12:start - 4]  # frame_id and padding
     _swap_words(views.words, out.words, (start - 4) >> 2, 1)  # the object count
     _swap_objects(views.words, views.quads, views.octets, out.words, out.quads, out.octets,
                   records, swap, every_path)
@@ -444,7 +447,7 @@ def _swapped(views: 'MessageViews', records: np.ndarray, start: int, swap: bool,
 def _read_header(data: bytes):
     """Return the header, the object count and where the objects start."""
     reader = _Reader(data)
-    stamp = Time(*reader.unpack(_TIME, 4))
+    stamp = Time(*reader.unpack(reader.time, 4))
     header = Header(stamp, reader.string())
     count = reader.count(MIN_OBJECT_BYTES)
     return header, count, reader.offset - _HEADER_BYTES
