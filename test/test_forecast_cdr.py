@@ -81,7 +81,7 @@ def write_cdr(msg, big_endian: bool) -> bytes:
         for name, kind in value.get_fields_and_field_types().items():
             field(kind, getattr(value, name))
     message(msg)
-    return (forecast_cdr.CDR_BE if big_endian else forecast_cdr.CDR_LE) + b'\x00\x00' + out
+    return (b'\x00\x00' if big_endian else b'\x00\x01') + b'\x00\x00' + out
 
 
 def values(field):
@@ -229,9 +229,14 @@ def test_a_big_endian_message_is_read_and_pruned_as_its_little_endian_twin():
         assert outputs[0] == outputs[1], selection
 
 
-@pytest.mark.parametrize('kind', sorted(forecast_cdr.UNSUPPORTED_ENCAPSULATIONS) + [
-    b'\x00\x04', b'\x01\x01', b'\xff\xff'])
+# Encapsulation kinds (RTPS, DDS-XTypes) that are not plain CDR: PL_CDR BE and LE, then
+# XCDR2 plain, delimited and parameter-list, BE and LE.
+OTHER_KINDS = [bytes((0, kind)) for kind in (2, 3, 6, 7, 8, 9, 10, 11)]
+
+
+@pytest.mark.parametrize('kind', OTHER_KINDS + [b'\x00\x04', b'\x01\x01', b'\xff\xff'])
 def test_other_encapsulations_are_refused_by_name(kind):
+    assert sorted(forecast_cdr.UNSUPPORTED_ENCAPSULATIONS) == OTHER_KINDS
     msg = forecast_message(2, 4, seed=6)
     for body in (serialize_message(msg)[2:], write_cdr(msg, big_endian=True)[2:]):
         with pytest.raises(forecast_cdr.UnsupportedEncapsulation) as refused:

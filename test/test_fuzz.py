@@ -183,7 +183,7 @@ def mutations(data: bytes, rng: np.random.Generator, count: int):
 
     Counts are written in the message's byte order (plain CDR: 00 00 is big-endian).
     """
-    order = 'big' if data[:2] == forecast_cdr.CDR_BE else 'little'
+    order = 'big' if data[:2] == b'\x00\x00' else 'little'
     for index in range(count):
         damaged = bytearray(data)
         kind = index % 4
@@ -263,12 +263,12 @@ def compare_with_rclpy(payloads, message_class, decode, same, outcomes: Counter)
     """
     for damaged in payloads:
         kind = damaged[:2]
-        if len(kind) == 2 and kind not in (forecast_cdr.CDR_LE, forecast_cdr.CDR_BE):
+        if len(kind) == 2 and kind not in (b'\x00\x00', b'\x00\x01'):  # plain CDR, BE, LE
             with pytest.raises(forecast_cdr.UnsupportedEncapsulation):
                 decode(damaged)
             outcomes['refused by name'] += 1
             continue
-        prefix = 'big-endian ' if kind == forecast_cdr.CDR_BE else ''
+        prefix = 'big-endian ' if kind == b'\x00\x00' else ''
         theirs, garbled = rclpy_reads(damaged, message_class)
         try:
             ours = decode(damaged)

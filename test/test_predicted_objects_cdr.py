@@ -22,7 +22,7 @@ from wta_pruner.ros.predicted_objects_cdr import (AutowareOutput, decode_predict
                                                   LABEL_TO_AGENT_TYPE, MIN_OBJECT_BYTES, SHAPE,
                                                   START)
 from wta_pruner.ros.pruning import prune_forecast_array
-from test_forecast_cdr import write_cdr  # noqa: I100 (a test module)
+from test_forecast_cdr import OTHER_KINDS, write_cdr  # noqa: I100 (a test module)
 
 if not autoware.available():  # tools/dev.sh test builds the fixture package
     pytest.skip('autoware_perception_msgs is not built (run tools/dev.sh test)',
@@ -617,7 +617,7 @@ def test_the_node_reads_big_endian_as_its_twin_and_refuses_other_encapsulations_
         for big_endian in (False, True):  # the bomb: refused, never published
             node.node.process_serialized(footprint_bomb(big_endian)[1])
         assert len(published) == 2 and node.node.message_counts()['malformed'] == 2
-        kinds = sorted(forecast_cdr.UNSUPPORTED_ENCAPSULATIONS) + [b'\x00\x04', b'\xca\xfe']
+        kinds = OTHER_KINDS + [b'\x00\x04', b'\xca\xfe']
         logged = []
         with c_stderr(logged):
             for kind in kinds:
