@@ -21,8 +21,8 @@ import torch
 from wta_pruner.cli.main import main
 from wta_pruner.pruner.em_head import HeadConfig, save_head
 from wta_pruner.pruner.validation import MAX_AGENT_ID_BYTES, MAX_TIME_STEP_S
-from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros import forecast_cdr
+from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.forecast_cdr import CdrError, decode_forecast_array
 from wta_pruner.tooling.simulated_log import write_simulated_log
 from wta_pruner.tooling.simulation import SimulationConfig

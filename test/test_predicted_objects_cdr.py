@@ -611,7 +611,7 @@ def test_the_node_reads_big_endian_as_its_twin_and_refuses_other_encapsulations_
     msg.objects = [random_object(rng, num_paths=4, num_steps=3) for _ in range(3)]
     node, published = captured_node(ros_context, num_modes=2)
     try:
-        node.node.process_serialized(serialize_message(msg))
+        node.node.process_serialized(write_cdr(msg, big_endian=False))  # twins, to the padding
         node.node.process_serialized(write_cdr(msg, big_endian=True))
         assert len(published) == 2 and published[0] == published[1]
         for big_endian in (False, True):  # the bomb: refused, never published
