@@ -113,13 +113,12 @@ def _swap_words(source, target, first, count):  # pragma: no cover (compiled)
 @numba.njit(cache=True, nogil=True)
 def _swap_quads(source, target, first, count):  # pragma: no cover (compiled)
     """Write ``count`` uint64 from quad ``first`` of ``source`` into ``target``, swapped."""
-    for i in range(first, first + count):
+    bytes_, halves = np.uint64(0x00FF00FF00FF00FF), np.uint64(0x0000FFFF0000FFFF)
+    for i in range(first, first + count):  # swaps of bytes, pairs, halves: one bswap
         value = source[i]
-        swapped = np.uint64(0)
-        for _ in range(8):
-            swapped = (swapped << np.uint64(8)) | (value & np.uint64(0xFF))
-            value >>= np.uint64(8)
-        target[i] = swapped
+        value = ((value & bytes_) << np.uint64(8)) | ((value >> np.uint64(8)) & bytes_)
+        value = ((value & halves) << np.uint64(16)) | ((value >> np.uint64(16)) & halves)
+        target[i] = (value << np.uint64(32)) | (value >> np.uint64(32))
 
 
 @numba.njit(cache=True, nogil=True)

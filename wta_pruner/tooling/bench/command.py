@@ -76,7 +76,8 @@ def run_bench(args) -> int:
             report['interfaces'] = bench_interfaces(
                 (2,) if quick else tuple(args.interface_sizes), variants,
                 3 if quick else args.interface_messages, 2 if quick else args.bare_messages,
-                args.seed, log, 0.0 if quick else args.node_pause_ms / 1000.0)
+                args.seed, log, 0.0 if quick else args.node_pause_ms / 1000.0,
+                args.interface_steps, args.big_endian)
             report['interfaces']['pause_ms'] = 0.0 if quick else args.node_pause_ms
         if not args.skip_objects_pipeline:
             log('PredictedObjects pipeline')
@@ -158,12 +159,18 @@ def add_bench_command(sub) -> None:
                         '(shared memory only, 64 MB segment) for this process and the node')
     parser.add_argument('--interface-sizes', type=int, nargs='+', default=[16, 32, 64],
                         help='objects (agents) per message of the interfaces part, each of '
-                        '64 paths of 80 poses')
+                        '64 paths of --interface-steps poses')
+    parser.add_argument('--interface-steps', type=int, default=80,
+                        help='poses per path of the interfaces part (80; 256 with 256 objects '
+                        'is the largest PredictedObjects the default limits accept)')
+    parser.add_argument('--big-endian', action='store_true',
+                        help='interfaces part: also a node on the big-endian twins of the '
+                        'PredictedObjects messages')
     parser.add_argument('--interface-messages', type=int, default=100,
                         help='messages per interface, size and selection')
     parser.add_argument('--bare-messages', type=int, default=10,
                         help="calls of rclpy's bare PredictedObjects cost per size (seconds "
-                        'each at 64 objects)')
+                        'each at 64 objects; 0: not timed)')
     parser.add_argument('--objects-pipeline-hz', type=float, default=10.0,
                         help='rate of the PredictedObjects pipeline run (EM head, merge)')
     parser.add_argument('--objects-pipeline-seconds', type=float, default=60.0,

@@ -98,22 +98,29 @@ def format_tables(report: dict) -> str:
         first = interfaces['rows'][0]
         lines.append('')
         lines.append(
-            'interfaces: objects x 64 paths x 80 poses, M=6; node ms per message, serialized '
+            'interfaces: objects x 64 paths x steps poses, M=6; node ms per message, serialized '
             'in to published: ForecastArray (with covariances) and PredictedObjects, '
             f'{first["messages"]} messages each, alternating, {interfaces["pause_ms"]:g} ms '
             'idle before each; bare = rclpy deserialize_message, keep 6 paths per object, '
             f'serialize_message of the same PredictedObjects, {first["bare_messages"]} calls')
+        swapped = 'predicted_objects_big_endian_ms' in first
         lines.append(format_table(
-            ('selection', 'objects', 'MB in', 'FA p50', 'FA p99', 'PO p50', 'PO p99',
-             'PO/FA p99', 'bare p50', 'bare p99', 'PO/bare p99'),
-            [(row['variant'], row['objects'],
+            ('selection', 'objects', 'steps', 'MB in', 'FA p50', 'FA p99', 'PO p50', 'PO p99',
+             'PO/FA p99', 'bare p50', 'bare p99', 'PO/bare p99')
+            + (('PO BE p50', 'PO BE p99', 'BE/LE p99') if swapped else ()),
+            [(row['variant'], row['objects'], row.get('steps', 80),
               f'{row["bytes"]["predicted_objects"] / 1e6:.1f}',
               *(f'{value:.2f}' for value in (
                   row['forecast_array_ms']['p50'], row['forecast_array_ms']['p99'],
                   row['predicted_objects_ms']['p50'], row['predicted_objects_ms']['p99'])),
               f'{row["objects_over_forecasts_p99"]:.2f}',
-              f'{row["bare_rclpy_ms"]["p50"]:.0f}', f'{row["bare_rclpy_ms"]["p99"]:.0f}',
-              f'{row["objects_over_bare_p99"]:.4f}') for row in interfaces['rows']]))
+              *((f'{row["bare_rclpy_ms"]["p50"]:.0f}', f'{row["bare_rclpy_ms"]["p99"]:.0f}',
+                 f'{row["objects_over_bare_p99"]:.4f}') if row['objects_over_bare_p99']
+                else ('n/a',) * 3))
+             + ((f'{row["predicted_objects_big_endian_ms"]["p50"]:.2f}',
+                 f'{row["predicted_objects_big_endian_ms"]["p99"]:.2f}',
+                 f'{row["big_over_little_endian_p99"]:.2f}') if swapped else ())
+             for row in interfaces['rows']]))
     objects_run = report.get('objects_pipeline')
     if objects_run and objects_run.get('skipped'):
         lines.append(f'PredictedObjects pipeline: skipped: {objects_run["skipped"]}')
