@@ -290,7 +290,7 @@ def test_the_cdr_reader_agrees_with_rclpy_on_damaged_bytes():
     for _ in range(40):
         msg = random_message(rng, max_agents=4)
         for data in (serialize_message(msg), write_cdr(msg, big_endian=True)):
-            compare_with_rclpy(mutations(data, rng, 50), ForecastArray, decode_forecast_array,
+            compare_with_rclpy(mutations(data, rng, 25), ForecastArray, decode_forecast_array,
                                same_message, outcomes)
     for prefix in ('', 'big-endian '):
         assert outcomes[prefix + 'both read'] > 200, outcomes

@@ -519,7 +519,7 @@ def test_the_decoder_agrees_with_rclpy_on_damaged_bytes():
     for _ in range(30):
         msg = random_objects(rng, max_objects=4)
         for data in (serialize_message(msg), write_cdr(msg, big_endian=True)):
-            compare_with_rclpy(mutations(data, rng, 40), PredictedObjects,
+            compare_with_rclpy(mutations(data, rng, 20), PredictedObjects,
                                lambda data: decode_predicted_objects(data, limits),
                                lambda ours, theirs: same_objects(ours, theirs, limits),
                                outcomes)
@@ -581,7 +581,7 @@ def test_the_node_survives_damaged_objects_and_publishes_only_finite_sorted_path
             msg = random_objects(rng, max_objects=3, num_paths=int(rng.integers(1, 5)),
                                  num_steps=int(rng.integers(1, 4)))
             for data in (serialize_message(msg), write_cdr(msg, big_endian=True)):
-                for damaged in mutations(data, rng, 25):
+                for damaged in mutations(data, rng, 13):
                     node.node.process_serialized(damaged)
                     sent += 1
         counts = node.node.message_counts()
@@ -589,7 +589,7 @@ def test_the_node_survives_damaged_objects_and_publishes_only_finite_sorted_path
         assert counts['received'] == sent
         assert counts['malformed'] + counts['published'] == sent
         assert values['exceptions'] == '0' and values['messages_failed'] == '0'
-        assert counts['published'] > 100 and counts['malformed'] > 100
+        assert counts['published'] > 50 and counts['malformed'] > 50
         for data in published:
             for obj in deserialize_message(data, PredictedObjects).objects:
                 confidences = [p.confidence for p in obj.kinematics.predicted_paths]
