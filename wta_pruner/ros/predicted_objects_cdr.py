@@ -3,7 +3,8 @@ autoware_perception_msgs/PredictedObjects straight between CDR bytes and numpy.
 
 rclpy turns a PredictedObjects into one Python object per pose, and back: seconds for
 32 objects of 64 paths of 80 poses (``wta_pruner bench``, docs/performance.md). This
-module reads the little-endian CDR (XCDR1, as rmw_fastrtps writes it) in three steps:
+module reads plain CDR (XCDR1; little-endian as rmw_fastrtps writes it, or big-endian)
+in three steps:
 
 1. :func:`_scan_objects`, one compiled pass that reads only sequence lengths and time
    steps: per object where its parts start, its path count K and first path's pose
@@ -12,6 +13,10 @@ module reads the little-endian CDR (XCDR1, as rmw_fastrtps writes it) in three s
    different time steps). Every count is checked against the bytes left, so a
    truncated message or a count whose items cannot fit ("count bomb") is a
    :class:`~wta_pruner.ros.forecast_cdr.CdrError` at the cost of reading lengths.
+   Big-endian bytes are scanned the same way (each length byte-swapped as it is read),
+   then :func:`_swap_objects` writes what the scan accepted into a native-order copy
+   (every object's head, kinematics and shape, the accepted objects' paths), which the
+   next steps read: the limits bound the swap as they bound the reads.
 2. :func:`_gather_objects`, a compiled pass over the accepted objects only: path
    (x, y) minus the initial pose (x, y) in float64 (the pipeline's offsets), the
    confidences, the most probable label, and whether every value that is published as
@@ -26,16 +31,18 @@ probability, classification, initial pose, twist and acceleration with covarianc
 shape) is copied as bytes.
 
 Layout facts this relies on, from the CDR alignment rules (offsets count from after the
-4-byte encapsulation header; 8-byte values are 8-aligned): every object after the
-first starts 8-aligned (it follows the shape's float64 dimensions); its kinematics
-(127 float64) start 8-aligned, so its paths start at 4 mod 8, and a path of T poses
-is exactly 4 + 56 T + 12 bytes with no padding, leaving the next path at 4 mod 8. The
+4-byte encapsulation header in both byte orders; 8-byte values are 8-aligned): every
+object after the first starts 8-aligned (it follows the shape's float64 dimensions); its
+kinematics (127 float64) start 8-aligned, so its paths start at 4 mod 8, and a path of T
+poses is exactly 4 + 56 T + 12 bytes with no padding, leaving the next path at 4 mod 8. The
 paths of an object with one T are therefore evenly spaced, and its shape starts at
 4 mod 8 in any message. The field lists are the released autoware_msgs 1.x ones
 (``test/fixtures/autoware_perception_msgs``); ``test/test_predicted_objects_cdr.py``
 checks this module against rclpy's own (de)serialisation of that type, both ways.
 
 Hosts are assumed little-endian (x86-64, aarch64): the arrays are views of the bytes.
+The scan stays compiled: a numpy scan with a Python step per object measured 20-27x its
+cost at 16-64 objects of 64 x 80 (docs/performance.md).
 """
 
 from collections import namedtuple
