@@ -1,5 +1,6 @@
 """What one log can cost the offline tools: chunk bombs and forecasts beyond the node's limits."""
 
+import dataclasses
 import os
 import subprocess
 import tracemalloc
@@ -10,12 +11,14 @@ import pytest
 
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
-from wta_pruner.tooling.log_data import load_tracks
-from wta_pruner.tooling.mcap_log import LogReader, LogWriter, MAX_CHUNK_BYTES
+from wta_pruner.tooling.log_data import forecast_arrays, load_tracks
+from wta_pruner.tooling.mcap_log import LogError, LogReader, LogWriter, MAX_CHUNK_BYTES
 from wta_pruner.tooling.simulated_log import write_simulated_log
 from wta_pruner.tooling.simulation import SimulationConfig
 from wta_pruner.workbench.log_truth import batches_with_truth
 from wta_pruner_msgs.msg import ForecastArray
+
+from test_forecast_cdr import write_cdr  # noqa: I100 (a test module)
 
 BOMB_STEPS = 33_554_432  # K = 1: 268 MB of positions, a few KB of zstd
 # Run a command from a small process and write its peak resident memory (KB) to a file: a
@@ -63,6 +66,26 @@ def test_a_log_without_a_chunk_index_is_read_and_bounded_the_same(tmp_path, simu
     assert [(m.topic, m.log_time_ns) for m in reader.messages()] == [
         (m.topic, m.log_time_ns) for m in messages]
     assert reader.skipped_chunks == 1
+
+
+def test_big_endian_forecasts_are_read_as_their_twins_and_other_encapsulations_named(
+        tmp_path, simulated_log):
+    messages = list(LogReader(simulated_log).messages())
+    forecasts = [m for m in messages if m.topic == DEFAULT_INPUT_TOPIC][:3]
+    swapped = [dataclasses.replace(m, data=write_cdr(m.decode(), big_endian=True)) if m in
+               forecasts else m for m in messages]
+    path = str(tmp_path / 'big_endian.mcap')
+    write_chunked_log(path, swapped)
+    ours = list(forecast_arrays(LogReader(path)))[:3]
+    twins = list(forecast_arrays(LogReader(simulated_log)))[:3]
+    assert [m.header for m in ours] == [m.header for m in twins]
+    for got, twin in zip(ours, twins):  # decoded by the node's reader, not rclpy's
+        assert [a.offsets.tobytes() for a in got.agents] == [
+            a.offsets.tobytes() for a in twin.agents]
+    forecasts[1] = dataclasses.replace(forecasts[1], data=b'\x00\x07' + forecasts[1].data[2:])
+    write_chunked_log(path, forecasts)
+    with pytest.raises(LogError, match='encapsulation 00 07 .XCDR2 plain little-endian.'):
+        list(forecast_arrays(LogReader(path)))
 
 
 @pytest.mark.parametrize('command, options, says', [
