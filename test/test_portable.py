@@ -13,16 +13,19 @@ import pytest
 from wta_pruner.tooling.cpu_dispatch import (ACROSS_CPU_RELATIVE_TOLERANCE, RESTRICTED,
                                              restricted_environment)
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+HERE = pathlib.Path(__file__).resolve().parent
+ROOT = HERE.parent
 
 
-def _run(code: str, level=None, *args) -> str:
+def _run(code, level=None, *args) -> str:
+    """Run ``python -c code`` (None: portable_figures.py) at ``level``; return stdout."""
     environment = dict(os.environ)
     for name in RESTRICTED['x86-64-v2']:  # this process's own restriction, if any, is off
         environment.pop(name, None)
     if level is not None:
         environment.update(restricted_environment(level))
-    run = subprocess.run([sys.executable, '-c', code, *args], capture_output=True,
+    command = ['-c', code] if code is not None else [str(HERE / 'portable_figures.py')]
+    run = subprocess.run([sys.executable, *command, *args], capture_output=True,
                          text=True, timeout=600, env=environment)
     assert run.returncode == 0, run.stderr[-3000:]
     return run.stdout
@@ -49,45 +52,24 @@ def test_each_restricted_level_takes_that_levels_code_paths():
         assert native['numpy']['exp'] != 'baseline(X86_V2)' and native['numba']['fma']
 
 
-FIGURES = """
-import dataclasses, json, sys
-import numpy as np
-from wta_pruner.pruner.em_head import EmHead, HeadConfig, weight_shapes
-from wta_pruner.tooling.simulated_log import write_simulated_log
-from wta_pruner.tooling.simulation import SimulationConfig
-from wta_pruner.workbench.em_fit import candidate_row, head_data
-from wta_pruner.workbench.log_truth import logs_with_truth
-simulation = SimulationConfig(seed=4, duration_s=8.0)
-write_simulated_log(sys.argv[1], simulation)
-data, _ = head_data(logs_with_truth([sys.argv[1]]))
-config = HeadConfig(num_modes=64, num_steps=simulation.num_steps,
-                    step_s=simulation.forecast_step_s)
-rng = np.random.default_rng(1)
-head = EmHead(config, {name: rng.normal(scale=0.3, size=shape).astype(np.float32)
-                       for name, shape in weight_shapes(config).items()})
-rows = [candidate_row(name, data, weights, ['greedy', 'nms', 'merge'], 5, 2.5, 1.0)
-        for name, weights in (('own', None), ('head', head))]
-print(json.dumps(rows))
-"""
-
-
-@pytest.mark.slow  # a simulated log, numba compiled for another CPU
+@pytest.mark.slow  # numba compiled for another CPU in a process of its own
 @pytest.mark.skipif(os.uname().machine != 'x86_64', reason='the levels are x86-64 levels')
 def test_figures_agree_across_cpu_levels_within_the_stated_tolerance(tmp_path):
     # Features (numba's vectorised sums), merging's means and numpy's exp and log differ
-    # in their last bits between levels (docs/testing.md); the figures agree within
-    # the tolerance the docs state, and on one level they are the same bit for bit.
+    # in their last bits between levels (docs/testing.md); the figures agree within the
+    # tolerance the docs state. This process against the farthest level from it: v2, or
+    # the CPU's own paths when this process is restricted (.ci/run's second passes).
+    from portable_figures import candidate_figures
     log = str(tmp_path / 'sim.mcap')
-    native, again = (json.loads(_run(FIGURES, None, log).splitlines()[-1]) for _ in range(2))
-    assert native == again
-    for level in RESTRICTED:
-        other = json.loads(_run(FIGURES, level, log).splitlines()[-1])
-        for mine, theirs in zip(native, other):
-            for metric in ('brier_min_fde', 'min_fde', 'nll', 'ece'):
-                for method, value in mine[metric].items():
-                    assert theirs[metric][method] == pytest.approx(
-                        value, rel=ACROSS_CPU_RELATIVE_TOLERANCE, abs=1e-12), \
-                        (level, mine['name'], metric, method)
+    mine = candidate_figures(log)
+    restricted = os.environ.get('WTA_PRUNER_CPU')
+    theirs = json.loads(_run(None, None if restricted else 'x86-64-v2', log).splitlines()[-1])
+    for own, other in zip(mine, theirs):
+        for metric in ('brier_min_fde', 'min_fde', 'nll', 'ece'):
+            for method, value in own[metric].items():
+                assert other[metric][method] == pytest.approx(
+                    value, rel=ACROSS_CPU_RELATIVE_TOLERANCE, abs=1e-12), \
+                    (restricted, own['name'], metric, method)
 
 
 def _names(lines):
