@@ -8,6 +8,7 @@ portable_figures.py LOG``, in a process restricted to another CPU level.
 import json
 import sys
 
+
 def candidate_figures(log_path: str) -> list:
     """
     Write a small simulated log and score its kept sets, as fit-em's candidate rows do.
