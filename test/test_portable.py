@@ -37,7 +37,9 @@ SHOW = 'import json; from wta_pruner.tooling.cpu_dispatch import dispatch; ' \
 
 @pytest.mark.skipif(os.uname().machine != 'x86_64', reason='the levels are x86-64 levels')
 def test_each_restricted_level_takes_that_levels_code_paths():
-    native = json.loads(_run(SHOW).splitlines()[-1])
+    from wta_pruner.tooling.cpu_dispatch import dispatch
+    native = dispatch() if 'WTA_PRUNER_CPU' not in os.environ else json.loads(
+        _run(SHOW).splitlines()[-1])
     for level, ceiling in (('x86-64-v3', 3), ('x86-64-v2', 2)):
         paths = json.loads(_run(SHOW, level).splitlines()[-1])
         numpy_targets = set(paths['numpy'].values())
