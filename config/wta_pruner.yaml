@@ -70,3 +70,7 @@ wta_pruner:
     input_queue_depth: 3
     # Period of the /diagnostics report, seconds. Read only. Range: 0.05..60.
     diagnostics_period_s: 1.0
+    # Reports in a row in which input came and nothing was published before /diagnostics
+    # goes from WARN (from the first such report) to ERROR; the first output makes it OK.
+    # Range: 1..100000.
+    diagnostics_error_periods: 10

@@ -165,3 +165,40 @@ def test_a_transition_id_that_does_not_exist_in_the_state_does_not_end_the_proce
         log_text = stop_node(process)
     assert 'refused change_state to transition 3' in log_text
     assert 'Traceback' not in log_text and 'survived' not in log_text
+
+
+def test_an_inactive_node_reports_ok_and_says_it_is_inactive(ros, ros_context):
+    # Inactive by request is not broken: OK, "inactive", lifecycle_state; active and
+    # given only bad input, WARN; deactivated again, OK.
+    ros.add_node(WtaPrunerLifecycleNode(context=ros_context, parameter_overrides=[
+        Parameter('diagnostics_period_s', value=0.1)]))
+    manager = Manager(ros)
+    diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+    publisher = ros.node.create_publisher(ForecastArray, '/wta_pruner/input/forecasts', 10)
+
+    def statuses():
+        return [s for d in list(diagnostics) for s in d.status]
+
+    def state_of(status):
+        return {kv.key: kv.value for kv in status.values}['lifecycle_state']
+    assert manager.transition(Transition.TRANSITION_CONFIGURE)
+    ros.wait_for(lambda: statuses(), what='a report while inactive')
+    inactive = statuses()[-1]
+    assert inactive.level == inactive.OK and state_of(inactive) == 'inactive'
+    assert inactive.message.startswith('inactive: not taking input')
+    assert manager.transition(Transition.TRANSITION_ACTIVATE)
+    ros.wait_for(lambda: publisher.get_subscription_count() > 0, what='the input')
+    ros.wait_for(lambda: state_of(statuses()[-1]) == 'active', what='an active report')
+    assert statuses()[-1].message.startswith('waiting for input')
+    deadline = time.monotonic() + 20.0
+    while statuses()[-1].level != statuses()[-1].WARN:
+        assert time.monotonic() < deadline, 'no WARN for input without output'
+        publisher.publish(b'\x00\x01\x00\x00' + b'\xff' * 12)
+        time.sleep(0.03)
+    assert 'malformed' in statuses()[-1].message
+    assert manager.transition(Transition.TRANSITION_DEACTIVATE)
+    seen = len(statuses())
+    ros.wait_for(lambda: len(statuses()) > seen + 1, what='reports after deactivate')
+    after = statuses()[seen + 1]
+    assert after.level == after.OK and state_of(after) == 'inactive'
+    assert after.message.startswith('inactive')

@@ -287,3 +287,65 @@ def test_a_publisher_with_incompatible_qos_is_warned_about_while_it_stays(ros, r
     ros.node.destroy_publisher(best_effort)
     ros.wait_for(lambda: last_status() is not None and last_status().level == last_status().OK,
                  what='OK once the publisher is gone')
+
+
+def test_diagnostics_warn_then_error_while_input_gives_no_output(ros, ros_context):
+    # Every input dropped: WARN from the first report naming the reason counted most,
+    # ERROR after diagnostics_error_periods reports in a row, OK with the first output.
+    from rclpy.serialization import serialize_message
+    ros.add_node(WtaPrunerNode(context=ros_context, parameter_overrides=[
+        Parameter('diagnostics_period_s', value=0.1),
+        Parameter('diagnostics_error_periods', value=3)]))
+    outputs = ros.collect(ForecastArray, DEFAULT_OUTPUT_TOPIC)
+    diagnostics = ros.collect(DiagnosticArray, '/diagnostics')
+    publisher = ros.pruner_input_publisher(depth=10)
+    ros.wait_for_publishers()
+
+    def statuses():
+        return [s for d in list(diagnostics) for s in d.status]
+
+    def values(status):
+        return {kv.key: kv.value for kv in status.values}
+    ros.wait_for(lambda: statuses(), what='a report before any input')
+    idle = statuses()[-1]
+    assert idle.level == idle.OK and idle.message.startswith('waiting for input')
+    assert values(idle)['lifecycle_state'] == 'unmanaged'
+
+    valid = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'map')
+    long_frame = forecast_frame_to_msg(simulate(SMALL).forecasts[3], 'x' * 5000)
+    bytes_in = serialize_message(valid)
+    rng = np.random.default_rng(3)
+    bad = [bytes_in[:40], bytes_in[:len(bytes_in) // 2], rng.bytes(300)]
+
+    def feed_until(predicate, what, messages):
+        deadline = time.monotonic() + 20.0
+        while not predicate():
+            assert time.monotonic() < deadline, f'timed out waiting for {what}'
+            for message in messages:
+                publisher.publish(message)
+            time.sleep(0.03)
+    seen = len(statuses())
+    feed_until(lambda: any(s.level == s.ERROR for s in statuses()[seen:]), 'ERROR', bad)
+    reports = statuses()[seen:]
+    first = next(s for s in reports if s.level != s.OK)
+    assert first.level == first.WARN, [(s.level, s.message) for s in reports]
+    assert first.message.startswith('no output from ') and (
+        'the most counted reason: malformed (not the input type)') in first.message
+    error = next(s for s in reports if s.level == s.ERROR)
+    assert '(3 report(s) in a row)' in error.message and values(error)[
+        'reports_without_output'] == '3'
+    assert outputs == []
+    # Named by what is counted most often: long frame ids now outnumber the rest.
+    seen = len(statuses())
+    feed_until(lambda: any('header.frame_id too long' in s.message
+                           for s in statuses()[seen:]), 'the frame_id reason',
+               [serialize_message(long_frame)] * 4 + bad[:1])
+    assert all(s.level == s.ERROR for s in statuses()[seen + 1:])
+    # The first output: OK at the next report.
+    publisher.publish(valid)
+    ros.wait_for(lambda: outputs, what='an output')
+    seen = len(statuses())
+    ros.wait_for(lambda: len(statuses()) > seen + 1, what='two reports after the output')
+    after = statuses()[seen + 1]
+    assert after.level == after.OK and values(after)['reports_without_output'] == '0'
+    assert after.message.startswith('waiting for input'), after.message

@@ -2,10 +2,19 @@
 What the node reports on /diagnostics: its counters, and one status built from them.
 
 :class:`PruningStats` counts since start (and since the last report, for the level);
-:func:`pruning_status` makes the DiagnosticStatus of one report: WARN while anything
-went wrong since the last one (agents rejected, messages late or lost before the node,
-survived errors, agents the EM head failed on, publishers with QoS the input cannot
-match, a head used outside what it was validated for), OK otherwise.
+:func:`pruning_status` makes the DiagnosticStatus of one report:
+
+- ERROR after ``error_reports`` reports in a row in which input came and nothing was
+  published (every message dropped: malformed, failed); WARN from the first such
+  report, naming the reason counted most often; back to OK with the first output.
+  A report without input keeps the count (no output has come since) and adds none.
+- WARN while anything else went wrong since the last one (agents rejected, messages
+  late or lost before the node, survived errors, agents the EM head failed on,
+  publishers with QoS the input cannot match, a head used outside what it was
+  validated for).
+- OK otherwise; with no input since the last report the message says the node is
+  waiting for input. A managed node that is not active is OK and says so
+  (``lifecycle_state``): inactive by request is not broken.
 """
 
 from collections import Counter, deque
@@ -17,6 +26,11 @@ from wta_pruner.pruner import methods as registry
 from wta_pruner.pruner.validation import REJECTION_REASONS
 
 PERCENTILE_WINDOW = 1000  # messages behind the processing-time percentiles
+UNMANAGED = 'unmanaged'  # lifecycle_state of the plain node, which is always taking input
+# Why a received message gave no output (what PruningStats.drop is given), as reported.
+DROP_TEXT = {'malformed': 'malformed (not the input type)',
+             'frame_id_too_long': 'header.frame_id too long',
+             'failed': 'failed (an unexpected error)'}
 
 
 class PruningStats:
@@ -24,6 +38,12 @@ class PruningStats:
 
     def __init__(self) -> None:
         self.received = 0
+        self.received_since_report = 0
+        self.published_since_report = 0
+        self.dropped_since_report = Counter()  # reason -> received messages without output
+        self.dropped_unanswered = Counter()  # the same, since the last output
+        self.last_drop = {}  # reason -> the last one's one-line detail
+        self.silent_reports = 0  # reports in a row with input and no output
         self.skipped = 0  # never taken: lost before the node (publisher sequence gaps)
         self.skipped_since_report = 0
         self.malformed = 0
@@ -52,9 +72,27 @@ class PruningStats:
         self.overruns = 0
         self.overruns_since_report = 0
 
+    def take(self) -> None:
+        """Count one input message taken."""
+        self.received += 1
+        self.received_since_report += 1
+
+    def drop(self, reason: str, detail: str) -> None:
+        """Count a taken message that gives no output: ``reason`` (a DROP_TEXT key), why."""
+        self.dropped_since_report[reason] += 1
+        self.dropped_unanswered[reason] += 1
+        self.last_drop[reason] = detail
+
+    def restart(self) -> None:
+        """Forget the reports without output (a managed node activated again)."""
+        self.silent_reports = 0
+        self.dropped_unanswered.clear()
+
     def record(self, result, elapsed_ms: float, budget_ms: float = 0.0) -> None:
         """Count one processed message; ``budget_ms`` > 0 counts it late past that."""
         self.published += 1
+        self.published_since_report += 1
+        self.dropped_unanswered.clear()
         self.applied.update(outcome.method for outcome in result.outcomes)
         self.fallbacks += result.fallback
         self.merges_stopped += result.stopped
@@ -100,6 +138,7 @@ class PruningStats:
             'outputs_cut_to_type_bounds': self.truncated,
             'input_qos_incompatible': self.qos_incompatible,
             'exceptions': sum(self.exceptions.values()),
+            'reports_without_output': self.silent_reports,
             'processing_time_ms_last': f'{self.last_ms:.3f}',
             'processing_time_ms_mean': summary(np.mean),
             'processing_time_ms_max': summary(np.max),
@@ -136,8 +175,36 @@ class PruningStats:
                 found.append(f'{count} {text}')
         return found
 
+    def no_output(self) -> str:
+        """
+        Count this report in a run without output; return what it says, or '' (output).
+
+        A report whose input all gave no output adds one; one with an output ends the
+        run; one without input keeps it. The reason named is the one counted most often
+        since the last report (without input: since the last output).
+        """
+        if self.published_since_report:
+            self.silent_reports = 0
+        elif self.dropped_since_report:
+            self.silent_reports += 1
+        if not self.silent_reports:
+            return ''
+        counts = self.dropped_since_report or self.dropped_unanswered
+        if not counts:  # a managed node activated again, nothing taken since
+            return ''
+        reason, count = counts.most_common(1)[0]
+        detail = self.last_drop.get(reason, '')
+        head = (f'no output from {self.received_since_report} input messages since last '
+                'report' if self.received_since_report else
+                'no input since last report and no output since the input before')
+        return (f'{head} ({self.silent_reports} report(s) in a row); the most counted '
+                f'reason: {DROP_TEXT.get(reason, reason)}, {count} message(s)'
+                + (f', the last: {detail}' if detail else ''))
+
     def start_report(self) -> None:
         """Clear the counts since the last report."""
+        self.received_since_report = self.published_since_report = 0
+        self.dropped_since_report.clear()
         self.rejected_since_report = self.overruns_since_report = 0
         self.skipped_since_report = self.exceptions_since_report = 0
         self.rescore_failed_since_report = self.qos_incompatible_since_report = 0
@@ -145,21 +212,38 @@ class PruningStats:
 
 def pruning_status(name: str, hardware_id: str, stats: PruningStats, idle_text: str,
                    unmatched_publishers: int = 0, head_mismatch: str = '',
-                   extra_values=()) -> DiagnosticStatus:
+                   extra_values=(), error_reports: int = 10,
+                   lifecycle_state: str = UNMANAGED) -> DiagnosticStatus:
     """
     Build one report's status and clear the per-report counts of ``stats``.
 
     ``unmatched_publishers``: publishers of the input topic left unmatched after an
     incompatible-QoS event (WARN for as long as one is left); ``head_mismatch``: how the
-    EM head runs outside what it was validated for; ``extra_values``: more KeyValues.
+    EM head runs outside what it was validated for; ``extra_values``: more KeyValues;
+    ``error_reports``: reports in a row with input and no output that make an ERROR;
+    ``lifecycle_state``: a managed node's state label (OK unless 'active').
     """
     incompatible = stats.qos_incompatible_since_report or unmatched_publishers
     problems = stats.problems(incompatible)
+    silent = stats.no_output()
     status = DiagnosticStatus(name=name, hardware_id=hardware_id)
-    status.level = DiagnosticStatus.WARN if problems or head_mismatch else DiagnosticStatus.OK
-    status.message = ', '.join(problems) + ' since last report' if problems else idle_text
-    if head_mismatch:
-        status.message += f'; EM head not validated for this selection: {head_mismatch}'
+    if lifecycle_state not in (UNMANAGED, 'active'):
+        status.level = DiagnosticStatus.OK  # not taking input, by request
+        status.message = f'{lifecycle_state}: not taking input ({idle_text})'
+    else:
+        status.level = DiagnosticStatus.WARN if problems or head_mismatch or silent \
+            else DiagnosticStatus.OK
+        if silent and stats.silent_reports >= error_reports:
+            status.level = DiagnosticStatus.ERROR
+        if not stats.received_since_report:
+            idle_text = f'waiting for input ({idle_text})'
+        status.message = '; '.join(
+            ([silent] if silent else [])
+            + ([', '.join(problems) + ' since last report'] if problems else [])) or idle_text
+        if head_mismatch:
+            status.message += f'; EM head not validated for this selection: {head_mismatch}'
     stats.start_report()
-    status.values = stats.report_values() + list(extra_values)
+    status.values = (stats.report_values() + [KeyValue(key='lifecycle_state',
+                                                       value=lifecycle_state)]
+                     + list(extra_values))
     return status

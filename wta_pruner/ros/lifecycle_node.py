@@ -9,7 +9,8 @@ under the ROS 2 node lifecycle (``rclpy.lifecycle``):
   transition with the reason logged, and the node stays unconfigured.
 - activate: subscribe to the input and enable the publishers.
 - deactivate: unsubscribe and disable the publishers; counters, the cost model and
-  the head are kept, so activating again carries on.
+  the head are kept, so activating again carries on. While inactive, /diagnostics is
+  OK and says so (``lifecycle_state`` inactive): stopped by request, not broken.
 - cleanup and shutdown: release the subscription, publishers, timer and head.
 
 A ``change_state`` request for a transition that does not exist in the current state
@@ -39,6 +40,7 @@ class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
         LifecycleNode.__init__(self, NODE_NAME, **kwargs)
         self._init_core(clock)
         self._refused_transitions = 0
+        self._state_label = 'unconfigured'  # what /diagnostics reports as lifecycle_state
         self._answer_every_change_state()
 
     def _answer_every_change_state(self) -> None:
@@ -73,32 +75,41 @@ class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
             self._release()
             return TransitionCallbackReturn.FAILURE
         self.get_logger().info(f'configured: {self._config}')
+        self._state_label = 'inactive'
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Subscribe to the input and enable the publishers."""
         self._create_input()
+        self._stats.restart()  # reports without output count from here again
+        self._state_label = 'active'
         self.get_logger().info(self._describe())
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Stop taking and publishing messages; keep counters, cost model and head."""
         self._destroy_input()
+        self._state_label = 'inactive'
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Release everything configure created."""
         self._release()
+        self._state_label = 'unconfigured'
         return super().on_cleanup(state)
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
         """Release everything, from any state."""
         self._release()
+        self._state_label = 'finalized'
         return super().on_shutdown(state)
 
     def _node_values(self) -> list:
         return [KeyValue(key='lifecycle_transitions_refused',
                          value=str(self._refused_transitions))]
+
+    def _lifecycle_state(self) -> str:
+        return self._state_label
 
     def _release(self) -> None:
         self._destroy_input()

@@ -58,7 +58,7 @@ from wta_pruner.pruner.em_head import (describe_objective, describe_validation, 
 from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
 from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT
-from wta_pruner.ros.diagnostics import pruning_status, PruningStats
+from wta_pruner.ros.diagnostics import pruning_status, PruningStats, UNMANAGED
 from wta_pruner.ros.interfaces import forecast_qos, INTERFACES, MARKER_TOPIC, PROCESSING_TIME_TOPIC
 from wta_pruner.ros.parameters import (check_value, CLASS_NAMES, ConfigurationError, descriptor,
                                        NODE_NAME, parameter_specs)
@@ -71,12 +71,18 @@ ERROR_ANSWERS = {'rescore': 'own weights', 'select': 'greedy',
                  'calibrate': 'uncalibrated probabilities', 'output': 'the agent rejected'}
 
 
+class FrameIdError(ValueError):
+    """A header.frame_id beyond MAX_FRAME_ID_BYTES (``reason``: what /diagnostics names)."""
+
+    reason = 'frame_id_too_long'
+
+
 def check_frame_id(frame_id: str) -> None:
-    """Raise ValueError when a header's frame_id is beyond MAX_FRAME_ID_BYTES."""
+    """Raise FrameIdError when a header's frame_id is beyond MAX_FRAME_ID_BYTES."""
     if len(frame_id) > MAX_FRAME_ID_BYTES or len(frame_id.encode('utf-8', 'replace')) \
             > MAX_FRAME_ID_BYTES:
-        raise ValueError(f'header.frame_id is {len(frame_id.encode("utf-8", "replace"))} '
-                         f'bytes, more than {MAX_FRAME_ID_BYTES}')
+        raise FrameIdError(f'header.frame_id is {len(frame_id.encode("utf-8", "replace"))} '
+                           f'bytes, more than {MAX_FRAME_ID_BYTES}')
 
 
 def load_em_head(path: str):
@@ -448,12 +454,13 @@ class PrunerNodeCore:
                 return self._process_serialized(data)
         except Exception as error:
             self._stats.failed += 1
+            self._stats.drop('failed', one_line(error))
             self.record_error('forecast callback', error)
             return float('nan')
 
     def _process_serialized(self, data: bytes) -> float:
         started = self._processing_clock()
-        self._stats.received += 1
+        self._stats.take()
         # Little-endian CDR (what rmw_fastrtps writes) is read into numpy views and the
         # output written back as bytes: rclpy's conversion of every field to and from
         # Python objects cost more than the pruning. The limits act before any pose.
@@ -462,11 +469,14 @@ class PrunerNodeCore:
             check_frame_id(msg.header.frame_id)
         except Exception as error:  # CdrError, or rclpy's plain exceptions on bad CDR
             self._stats.malformed += 1
+            detail = str(error).splitlines()[0] if str(error) else type(error).__name__
+            # A decoder's error may name its reason (FrameIdError does); else malformed.
+            reason = getattr(error, 'reason', None)
+            self._stats.drop(reason if isinstance(reason, str) else 'malformed', detail)
             self.get_logger().warning(
                 f'dropped a message that is not a '
                 f'{self._input_interface.message_class().__name__} ({len(data)} bytes: '
-                f'{str(error).splitlines()[0] if str(error) else type(error).__name__})',
-                throttle_duration_sec=WARNING_THROTTLE_S)
+                f'{detail})', throttle_duration_sec=WARNING_THROTTLE_S)
             return float('nan')
         config = self._config
         budget_s = config.latency_budget_ms / 1000.0
@@ -526,6 +536,10 @@ class PrunerNodeCore:
         """Return the key-value pairs only this kind of node reports (none here)."""
         return []
 
+    def _lifecycle_state(self) -> str:
+        """Return the lifecycle state /diagnostics reports: a plain node is unmanaged."""
+        return UNMANAGED
+
     def _report(self) -> None:
         self._serving_head()  # a head whose kernels loaded runs, and is reported so
         error = self._heads.new_loader_error()
@@ -537,7 +551,8 @@ class PrunerNodeCore:
             f'{self.get_name()}: forecast pruning', self.get_fully_qualified_name(),
             self._stats, f'{self._config.selection}, {self._config.num_modes} modes',
             unmatched, self._head_mismatch or '',
-            self._head_values(self._head_mismatch) + self._node_values())
+            self._head_values(self._head_mismatch) + self._node_values(),
+            self.get_parameter('diagnostics_error_periods').value, self._lifecycle_state())
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self._diagnostics.publish(array)

@@ -129,6 +129,10 @@ def parameter_specs() -> Tuple[ParameterSpec, ...]:
                       read_only=True),
         ParameterSpec('diagnostics_period_s', 1.0, 'Period of the /diagnostics report, '
                       'seconds.', 0.05, 60.0, read_only=True),
+        ParameterSpec('diagnostics_error_periods', 10, 'Reports in a row in which input '
+                      'came and nothing was published before /diagnostics goes from WARN '
+                      '(from the first such report) to ERROR; the first output makes it OK.',
+                      1, 100000),
     )
 
 
