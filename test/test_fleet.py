@@ -345,3 +345,63 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
                 except subprocess.TimeoutExpired:
                     process.kill()
                     process.wait()
+
+
+def _main(argv):
+    from wta_pruner.cli.main import main
+    out, errors = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(errors):
+        code = main(argv)
+    return code, out.getvalue(), errors.getvalue()
+
+
+def test_a_log_named_several_ways_is_read_once(logs, tmp_path, monkeypatch):
+    # One file through its name, ./, an absolute path and a symlink (and a relative path
+    # from elsewhere): one log, and the summary says how many entries were dropped.
+    root = logs['root']
+    link = tmp_path / 'link.mcap'
+    link.symlink_to(logs['good'][0])
+    copy = tmp_path / 'copy.mcap'  # the same bytes at another real path: another log
+    copy.write_bytes(pathlib.Path(logs['good'][0]).read_bytes())
+    monkeypatch.chdir(tmp_path)
+    relative = os.path.relpath(logs['good'][0], tmp_path)
+    manifest = root / 'thrice.txt'
+    manifest.write_text(f'sim_1.mcap\n./sim_1.mcap\n{logs["good"][0]}\n{link}\n')
+    results = {}
+    for name, entries in (('once', [logs['good'][0]]), ('named 5 times', [str(manifest),
+                                                                          relative])):
+        code, _, errors = _main(['evaluate', *entries, '--workers', '0', '--bootstrap', '5',
+                                 '--json', str(tmp_path / 'result.json')])
+        assert code == 0, errors
+        results[name] = json.loads((tmp_path / 'result.json').read_text())
+    assert results['named 5 times']['counts'] == results['once']['counts']
+    assert results['named 5 times']['fleet']['duplicate_entries_dropped'] == 4
+    assert 'evaluate: 1 of 1 logs read, 4 duplicate entries dropped; in this process' in errors
+    assert results['named 5 times']['settings']['logs'] == [str(root / 'sim_1.mcap')]
+    with engines.using(engines.Engine(workers=0)):
+        single = fleet.wta_report_of_logs([logs['good'][0]])
+        repeated = fleet.wta_report_of_logs([logs['good'][0], str(link), relative])
+        assert repeated == single
+        with fleet.head_shards_of_logs([logs['good'][0]]) as (data, _):
+            once = len(data)
+        with fleet.head_shards_of_logs([logs['good'][0], str(link), relative]) as (data, _):
+            assert len(data) == once > 0
+        with fleet.head_shards_of_logs([logs['good'][0], str(copy)]) as (data, _):
+            assert len(data) == 2 * once  # a copy is another log
+    assert fleet.last_summary()['duplicate_entries_dropped'] == 0
+
+
+def test_skipped_logs_are_counted_after_dropping_duplicates(logs, tmp_path):
+    root = logs['root']
+    manifest = tmp_path / 'missing_thrice.txt'
+    missing = root / 'missing.mcap'
+    manifest.write_text(f'{logs["good"][1]}\n{missing}\n{root}/./missing.mcap\n'
+                        f'{root}/../{root.name}/missing.mcap\n')
+    code, _, errors = _main(['evaluate', str(manifest), '--workers', '0', '--bootstrap', '5'])
+    assert code == 0, errors
+    lines = errors.splitlines()
+    assert [line for line in lines if 'skipped' in line][0] == (
+        f'wta_pruner evaluate: skipped {missing}: no such file')
+    assert any(line.startswith('evaluate: 1 of 2 logs read, skipped 1 no such file, '
+                               '2 duplicate entries dropped; in this process')
+               for line in lines), lines

@@ -22,7 +22,9 @@ again after a worker died overwrites it whole). Everything gathered is concatena
 the logs' order, never in the order tasks finish, so one worker, two, or a cluster
 give the same rows bit for bit, and one seed the same head. A log that cannot be read
 fails alone with its one-line error naming the file, and the rest go on; the summary
-counts what was skipped and why.
+counts what was skipped and why. A file named twice (through a symlink, ``./``, an
+absolute or a relative path: the same real path) is read once (:func:`distinct_logs`),
+and the summary says how many entries were dropped.
 """
 
 import contextlib
@@ -105,6 +107,27 @@ def _read_manifest(path: str) -> list:
     return logs
 
 
+def distinct_logs(paths) -> tuple:
+    """
+    Return (``paths`` with each file once, in first-named order; entries dropped).
+
+    One file is one log however it is named: by a symlink, with ``./``, absolutely or
+    relatively (the same real path). Byte-identical copies at different real paths are
+    different logs. A missing path is one log too (it fails once, later).
+    """
+    seen, kept = set(), []
+    for path in paths:
+        real = os.path.realpath(os.fspath(path))
+        if real not in seen:
+            seen.add(real)
+            kept.append(path)
+    return kept, len(paths) - len(kept)
+
+
+def _entries(count: int) -> str:
+    return f'{count} duplicate entr{"y" if count == 1 else "ies"} dropped'
+
+
 # --- what was skipped, and the summary ------------------------------------------------
 
 
@@ -115,6 +138,7 @@ class FleetSummary:
     command: str
     logs: int = 0
     skipped: dict = field(default_factory=dict)  # path -> one-line error
+    duplicates: int = 0  # entries naming a file named before, dropped
     engine: str = ''
     workers: int = 0
     seconds: float = 0.0
@@ -137,6 +161,8 @@ class FleetSummary:
         if self.skipped:
             text += ', skipped ' + ', '.join(f'{n} {reason}'
                                              for reason, n in self.reasons().items())
+        if self.duplicates:
+            text += ', ' + _entries(self.duplicates)
         text += f'; {self.engine}; {self.seconds:.1f} s'
         if self.peak_rss_mib:
             peaks = sorted(self.peak_rss_mib.values())
@@ -146,6 +172,7 @@ class FleetSummary:
     def as_dict(self) -> dict:
         """Return the summary for JSON."""
         return {'logs': self.logs, 'skipped': len(self.skipped),
+                'duplicate_entries_dropped': self.duplicates,
                 'skipped_by_reason': self.reasons(), 'skipped_logs': dict(self.skipped),
                 'engine': self.engine, 'workers': self.workers,
                 'seconds': round(self.seconds, 3),
@@ -203,9 +230,13 @@ def log_batches(paths: list, workers: int) -> list:
     return batches + ([current] if current else [])
 
 
-def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> tuple:
+def run_over_logs(func, tasks: list, paths: list, command: str, stream=None,
+                  duplicates: int = 0) -> tuple:
     """
     Run ``func`` on the tasks (one per log of ``paths``) on the active engine.
+
+    ``paths`` are distinct files (:func:`distinct_logs`); ``duplicates``, the entries
+    dropped for naming one of them again, is reported in the summary.
 
     On a cluster, consecutive small logs share a task (:func:`log_batches`), read one
     after another; each still fails alone. Returns (values of the logs that were read,
@@ -229,7 +260,8 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
             label=f'{command}: logs', sizes=[len(group) for group in groups],
             failures=lambda result: len(groups[result.index]) if not result.ok else sum(
                 error is not None for _, error in result.value))
-    summary = FleetSummary(command=command, logs=len(paths), engine=engine.describe(),
+    summary = FleetSummary(command=command, logs=len(paths), duplicates=duplicates,
+                           engine=engine.describe(),
                            workers=engine.workers or 0,
                            seconds=time.perf_counter() - started)
     summary.caller_peak_rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -251,7 +283,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
                        f'every one of {len(paths)} logs failed; the first: {first}')
     for path, error in summary.skipped.items():
         print(f'wta_pruner {command}: skipped {error}', file=stream)
-    if summary.skipped or not engine.in_process:
+    if summary.skipped or summary.duplicates or not engine.in_process:
         print(summary.line(), file=stream)
     _LAST_SUMMARY[:] = [summary]
     return values, summary
@@ -268,7 +300,9 @@ def on_engine(command):
         args.logs = expand_logs(args.logs)
         if getattr(args, 'direct', None):
             args.direct = expand_logs(args.direct)
-        tasks = len(args.logs) + len(getattr(args, 'direct', None) or [])
+        # Duplicates are dropped (and counted) where the logs are run; not tasks here.
+        tasks = len(distinct_logs(args.logs)[0]) + len(
+            distinct_logs(getattr(args, 'direct', None) or [])[0])
         with engines.using(engines.engine_for(args, tasks)):
             return command(args, *rest, **options)
     run.__doc__ = command.__doc__
@@ -353,13 +387,15 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
     from wta_pruner.workbench.evaluation import describe_counts
     from wta_pruner.workbench.scoring import (_Row, Collected, em_row_notices, EM_SUFFIX,
                                               RANKS_SHOWN)
-    paths, direct_paths = list(paths), list(direct_paths or [])
+    paths, duplicates = distinct_logs(list(paths))
+    direct_paths, direct_duplicates = distinct_logs(list(direct_paths or []))
     pairs = tuple(sorted(dict(settings, methods=methods).items(),
                          key=lambda item: item[0]))
     tasks = [ScoreTask(path, str(index), pairs, head) for index, path in enumerate(paths)]
     tasks += [ScoreTask(path, f'direct{index}', pairs, None, direct=True)
               for index, path in enumerate(direct_paths)]
-    values, summary = run_over_logs(score_log, tasks, paths + direct_paths, 'evaluate')
+    values, summary = run_over_logs(score_log, tasks, paths + direct_paths, 'evaluate',
+                                    duplicates=duplicates + direct_duplicates)
     chosen = registry.methods() if methods is None else tuple(map(registry.get, methods))
     rows = {method.label: _Row() for method in chosen}
     if head is not None:
@@ -529,7 +565,7 @@ def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[s
     readable by every worker); by default they go to a temporary folder, removed when
     the block ends. ValueError when there is no forecast with ground truth.
     """
-    paths = list(paths)
+    paths, duplicates = distinct_logs(list(paths))
     counts = {} if counts is None else counts
     engine = engines.active()
     folder = folder or engine.scratch
@@ -541,7 +577,8 @@ def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[s
     os.makedirs(folder, exist_ok=True)
     try:
         tasks = [ShardTask(path, index, folder) for index, path in enumerate(paths)]
-        values, _ = run_over_logs(reduce_log_for_head, tasks, paths, 'fit-em')
+        values, _ = run_over_logs(reduce_log_for_head, tasks, paths, 'fit-em',
+                                  duplicates=duplicates)
         totals = {}  # key -> forecasts, in the order the keys were first seen
         shards = []
         for _, (log_counts, log_shards) in values:
@@ -699,11 +736,12 @@ def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
     with ground truth.
     """
     from wta_pruner.workbench.scoring import wta_report_from_columns
-    paths = list(paths)
+    paths, duplicates = distinct_logs(list(paths))
     counts = {} if counts is None else counts
     tasks = [ReportTask(path, index, num_modes, nms_distance)
              for index, path in enumerate(paths)]
-    values, _ = run_over_logs(report_log, tasks, paths, 'wta-report')
+    values, _ = run_over_logs(report_log, tasks, paths, 'wta-report',
+                              duplicates=duplicates)
     for _, (_, log_counts) in values:
         add_counts(counts, log_counts)
     named = ', '.join(paths) if len(paths) <= 3 else f'{len(paths)} logs'

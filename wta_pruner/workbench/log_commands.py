@@ -19,7 +19,7 @@ from typing import Optional
 from wta_pruner.pruner.methods import GREEDY, NMS
 from wta_pruner.tooling.tables import format_candidates, format_table
 from wta_pruner.workbench.evaluation import describe_counts, TABLE_COLUMNS
-from wta_pruner.workbench.fleet import score_logs
+from wta_pruner.workbench.fleet import distinct_logs, score_logs
 from wta_pruner.workbench.scoring import check_settings, Collected, summarise
 
 # Columns whose change a +EM row shows relative to its method's row (metres: %); the
@@ -58,7 +58,9 @@ def collect_logs(paths, head=None, direct_paths=None, num_modes: int = 5,
         nms_distance=nms_distance, miss_rate=miss_rate, sigma_m=sigma_m,
         merge_max_iterations=merge_max_iterations, merge_seeding=merge_seeding,
         methods=methods)
-    collected.settings.update(logs=paths, direct_logs=direct_paths,
+    # As read: a file named twice is one log (fleet.distinct_logs).
+    collected.settings.update(logs=distinct_logs(paths)[0],
+                              direct_logs=distinct_logs(direct_paths)[0],
                               em_head=head_path or collected.settings['em_head'])
     return collected
 
