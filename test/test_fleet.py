@@ -405,3 +405,136 @@ def test_skipped_logs_are_counted_after_dropping_duplicates(logs, tmp_path):
     assert any(line.startswith('evaluate: 1 of 2 logs read, skipped 1 no such file, '
                                '2 duplicate entries dropped; in this process')
                for line in lines), lines
+
+
+@contextlib.contextmanager
+def _tcp_server(answer):
+    """Serve TCP on loopback, not as Dask: ``answer(connection)`` for each client."""
+    import socket
+    import threading
+    server = socket.create_server(('127.0.0.1', 0))
+    connections = []
+
+    def serve():
+        while True:
+            try:
+                connection, _ = server.accept()
+            except OSError:  # closed: the test is over
+                return
+            connections.append(connection)
+            threading.Thread(target=answer, args=(connection,), daemon=True).start()
+    threading.Thread(target=serve, daemon=True).start()
+    try:
+        yield f'tcp://127.0.0.1:{server.getsockname()[1]}'
+    finally:
+        server.close()
+        for connection in connections:
+            connection.close()
+
+
+def _one_error_line(argv, command='evaluate'):
+    started = time.monotonic()
+    code, _, errors = _main(argv)
+    lines = errors.splitlines()
+    assert code == 2 and len(lines) == 1, errors
+    assert lines[0].startswith(f'wta_pruner {command}: error: '), lines
+    return lines[0], time.monotonic() - started
+
+
+def test_a_scheduler_address_where_nothing_listens_fails_at_once(logs):
+    import socket
+    with socket.socket() as unused:  # bound, never listening: connections are refused
+        unused.bind(('127.0.0.1', 0))
+        address = f'tcp://127.0.0.1:{unused.getsockname()[1]}'
+        line, seconds = _one_error_line(['evaluate', logs['good'][0], '--scheduler', address])
+    assert line.endswith(f'cannot reach the Dask scheduler at {address}: Connection refused '
+                         '(is a scheduler running there?)'), line
+    assert seconds < 5.0  # it waited 61 s
+
+
+def test_a_server_that_speaks_first_and_not_dask_is_one_line(logs):
+    def banner(connection):
+        connection.sendall(b'SSH-2.0-OpenSSH_9.6\r\n')
+    with _tcp_server(banner) as address:
+        line, _ = _one_error_line(['wta-report', logs['good'][0], '--scheduler', address],
+                                  'wta-report')
+    assert line.endswith(f'{address} answered, but not as a Dask scheduler (its first '
+                         "bytes: b'SSH-2.0-')"), line
+
+
+@SLOW
+def test_a_server_that_answers_dask_with_something_else_is_one_line(logs, monkeypatch):
+    # An HTTP server: Dask's handshake gets a 400, whose first 8 bytes read as a frame
+    # length of 3 EiB (the 47-line traceback, rc 1). One that never answers: a limit.
+    def http(connection):
+        connection.recv(4096)
+        connection.sendall(b'HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n')
+    with _tcp_server(http) as address:
+        line, _ = _one_error_line(['evaluate', logs['good'][0], '--scheduler', address])
+    assert line.endswith(f'{address} answered, but not as a Dask scheduler (its reply is '
+                         "not Dask's protocol)"), line
+    monkeypatch.setattr(engines, 'SCHEDULER_TIMEOUT_S', 3.0)
+    with _tcp_server(lambda connection: None) as address:
+        line, seconds = _one_error_line(['evaluate', logs['good'][0], '--scheduler',
+                                         address])
+    assert line.endswith(f'no answer from the Dask scheduler at {address} within 3 s (busy '
+                         'for that long, or not a Dask scheduler)'), line
+    assert seconds < 30.0  # it waited for ever
+
+
+@SLOW
+def test_a_busy_scheduler_is_waited_for(tmp_path):
+    # A scheduler stopped for 6 s (its kernel still accepts connections) is joined once
+    # it goes on: the fast failure is for a port where nothing listens.
+    scheduler_file = tmp_path / 'scheduler.json'
+    scheduler = subprocess.Popen(
+        [sys.executable, '-m', 'distributed.cli.dask_scheduler', '--host', '127.0.0.1',
+         '--port', '0', '--no-dashboard', '--scheduler-file', str(scheduler_file)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        address = _scheduler_address(scheduler_file, scheduler)
+        scheduler.send_signal(signal.SIGSTOP)
+        started = time.monotonic()
+        import threading
+        timer = threading.Timer(6.0, scheduler.send_signal, (signal.SIGCONT,))
+        timer.start()
+        with engines.Engine(scheduler=address) as engine:
+            assert engine.workers == 0 and engine.client is not None
+        assert time.monotonic() - started >= 6.0
+        timer.join()
+    finally:
+        scheduler.send_signal(signal.SIGCONT)
+        scheduler.terminate()
+        try:
+            scheduler.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            scheduler.kill()
+            scheduler.wait()
+
+
+def test_local_workers_are_capped_at_the_cores_and_memory(monkeypatch):
+    from wta_pruner.tooling.processes import local_cores
+    notes = io.StringIO()
+    engine = engines.Engine(workers=64, progress=notes)
+    most, why = engines.local_worker_limit()
+    assert engine.workers == most <= local_cores()
+    assert notes.getvalue() == f'note: --workers 64 capped at {most}: {why}\n'
+    assert engines.Engine(workers=most, progress=notes).workers == most
+    assert notes.getvalue().count('\n') == 1  # said once, where it capped
+    # Memory for one worker only.
+    monkeypatch.setattr(engines, 'WORKER_MEMORY_MIB', engines.available_memory_mib() * 0.6)
+    notes = io.StringIO()
+    assert engines.Engine(workers=2, progress=notes).workers == 1
+    assert notes.getvalue().startswith('note: --workers 2 capped at 1: memory for 1 (')
+
+
+@SLOW
+def test_many_more_workers_than_cores_run_without_tracebacks_or_leaks(tmp_path):
+    run = subprocess.run([sys.executable, '-m', 'wta_pruner.cli.main', 'simulate-fleet',
+                          '--out', str(tmp_path), '--logs', '2', '--duration', '7',
+                          '--workers', '64'], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert 'note: --workers 64 capped at ' in run.stderr
+    for bad in ('Traceback', 'leaked semaphore', 'CommClosedError', 'Error'):
+        assert bad not in run.stderr, run.stderr
+    assert 'wrote 2 simulated logs' in run.stdout

@@ -29,10 +29,14 @@ import importlib.util
 import logging
 import os
 import resource
+import socket
+import struct
 import sys
+import threading
 import time
 from typing import Any, Callable, List, Optional
 
+from wta_pruner.pruner.errors import one_line
 from wta_pruner.tooling.processes import local_cores
 
 MISSING = ("the engine for --workers/--scheduler is Dask's distributed scheduler, which is "
@@ -43,10 +47,132 @@ MIN_TASKS_FOR_CLUSTER = 8
 ALLOWED_FAILURES = 3
 # Set in each worker process before it starts (its math libraries read them then).
 WORKER_ENVIRONMENT = {'OMP_NUM_THREADS': 1, 'MKL_NUM_THREADS': 1, 'OPENBLAS_NUM_THREADS': 1}
+# How long a scheduler that answers may take to complete the handshake (a busy one).
+SCHEDULER_TIMEOUT_S = 60.0
+# How long to wait for a TCP connection to the scheduler's port: nothing listening is
+# refused at once; this bounds a host that drops the connection silently.
+CONNECT_PROBE_S = 4.0
+DASK_PORT = 8786  # Dask's default scheduler port, for an address without one
+# A Dask server writes its handshake first: a few hundred bytes, framed by their length
+# (8 bytes). How long to wait for them before Dask's client writes its own, and the
+# most a handshake's length may say.
+HANDSHAKE_GRACE_S = 2.0
+HANDSHAKE_MAX_BYTES = 1 << 20
+# What one local worker is given room for: its process and nanny, and one log's work
+# (evaluate of 20 s simulated logs peaked at 108 MiB a worker; a large log takes more).
+WORKER_MEMORY_MIB = 512
 
 
 class EngineError(ValueError):
     """The engine cannot start or is not installed; one line for the user."""
+
+
+def available_memory_mib() -> Optional[float]:
+    """Return the memory this process could still take, MiB (cgroup limit too), or None."""
+    found = []
+    try:
+        with open('/proc/meminfo', encoding='ascii') as stream:
+            for line in stream:
+                if line.startswith('MemAvailable:'):
+                    found.append(int(line.split()[1]) / 1024.0)
+    except (OSError, ValueError, IndexError):
+        pass
+    try:  # cgroup v2: the container's limit, less what it uses
+        with open('/sys/fs/cgroup/memory.max', encoding='ascii') as stream:
+            limit = stream.read().strip()
+        with open('/sys/fs/cgroup/memory.current', encoding='ascii') as stream:
+            used = int(stream.read().strip())
+        if limit != 'max':
+            found.append((int(limit) - used) / 2 ** 20)
+    except (OSError, ValueError):
+        pass
+    return min(found) if found else None
+
+
+def local_worker_limit() -> tuple:
+    """Return (most local workers worth starting, why): one per core, within memory."""
+    cores = local_cores()
+    memory = available_memory_mib()
+    by_memory = cores if memory is None else max(1, int(memory // WORKER_MEMORY_MIB))
+    if by_memory < cores:
+        return by_memory, (f'memory for {by_memory} ({memory:.0f} MiB available, '
+                           f'{WORKER_MEMORY_MIB} MiB a worker) on {cores} cores')
+    return cores, f'{cores} core(s)'
+
+
+def _probe_scheduler(address: str) -> None:
+    """
+    Fail at once, in one line, when nothing listens at ``address`` or it is not Dask.
+
+    A host where nothing listens refuses the connection at once, while a busy
+    scheduler's kernel still accepts it: only the first is cut short here. A server
+    that writes first, and not a Dask handshake (an SSH banner), or closes the
+    connection, is no scheduler; one that is silent may be a busy scheduler, and is left
+    to Dask's client.
+    """
+    scheme, _, location = address.rpartition('://')
+    if scheme not in ('', 'tcp', 'tls'):
+        return  # another transport (inproc, ucx): Dask's own connect decides
+    host, _, port = location.rpartition(':')
+    if not host or not port.isdigit():  # no port: Dask's default
+        host, port = location, str(DASK_PORT)
+    host = host.strip('[]')
+    try:
+        connection = socket.create_connection((host, int(port)), timeout=CONNECT_PROBE_S)
+    except socket.timeout:
+        raise EngineError(f'cannot reach the Dask scheduler at {address}: no answer to '
+                          f'a connection within {CONNECT_PROBE_S:g} s') from None
+    except OSError as error:
+        reason = error.strerror or one_line(error)
+        raise EngineError(f'cannot reach the Dask scheduler at {address}: {reason} '
+                          '(is a scheduler running there?)') from None
+    with connection:
+        if scheme == 'tls':
+            return  # the server waits for the TLS hello: nothing to read yet
+        first = b''
+        connection.settimeout(HANDSHAKE_GRACE_S)
+        try:
+            while len(first) < 8:
+                part = connection.recv(8 - len(first))
+                if not part:
+                    break
+                first += part
+        except socket.timeout:
+            if not first:
+                return  # silent: busy, or waiting for the client to speak
+        except OSError:
+            pass  # reset: as closed
+    if len(first) < 8 or struct.unpack('<Q', first)[0] > HANDSHAKE_MAX_BYTES:
+        raise EngineError(f'{address} answered, but not as a Dask scheduler ('
+                          + ('it closed the connection' if not first else
+                             f'its first bytes: {first!r}') + ')')
+
+
+def _connect_client(distributed, address: str):
+    """
+    Return a Dask client of the scheduler at ``address``, or raise within the timeout.
+
+    Dask's client waits for the scheduler's handshake without a limit; a server that
+    accepts and never answers would hold the command for good. The client is made on
+    a thread of its own, given :data:`SCHEDULER_TIMEOUT_S` and a little more.
+    """
+    made = {}
+
+    def connect():
+        try:
+            made['client'] = distributed.Client(address, timeout=f'{SCHEDULER_TIMEOUT_S:g}s')
+        except BaseException as error:  # noqa: B902 - raised again in the caller
+            made['error'] = error
+    thread = threading.Thread(target=connect, daemon=True, name='wta_pruner_scheduler')
+    thread.start()
+    thread.join(SCHEDULER_TIMEOUT_S + HANDSHAKE_GRACE_S)
+    if thread.is_alive():
+        raise EngineError(f'no answer from the Dask scheduler at {address} within '
+                          f'{SCHEDULER_TIMEOUT_S:g} s (busy for that long, or not a Dask '
+                          'scheduler)')
+    if 'error' in made:
+        raise made['error']
+    return made['client']
 
 
 @dataclass
@@ -141,6 +267,14 @@ class Engine:
             raise EngineError(f'--workers must be >= 0, got {workers}')
         self.scheduler = scheduler
         self.workers = local_cores() if workers is None and not scheduler else workers
+        if self.workers and not scheduler:
+            # More worker processes than cores gain nothing and, past memory, fail;
+            # 64 on 2 cores hung in start-up and tore down with tracebacks.
+            most, why = local_worker_limit()
+            if self.workers > most:
+                print(f'note: --workers {self.workers} capped at {most}: {why}',
+                      file=sys.stderr if progress is None else progress)
+                self.workers = most
         self.memory_limit = memory_limit
         self.scratch = scratch  # a folder the workers and this process share, or None
         self.progress_stream = progress
@@ -164,8 +298,8 @@ class Engine:
             raise EngineError(MISSING) from None
         import dask
         dask.config.set({'distributed.scheduler.allowed-failures': ALLOWED_FAILURES,
-                         # Give a busy worker time to answer.
-                         'distributed.comm.timeouts.connect': '60s',
+                         # Give a busy worker or scheduler time to answer.
+                         'distributed.comm.timeouts.connect': f'{SCHEDULER_TIMEOUT_S:g}s',
                          # One thread per worker for the math libraries, as Dask sets, but
                          # not its MALLOC_TRIM_THRESHOLD_=65536: trimming the heap at every
                          # free made training page-fault ~50x as often here (126 million
@@ -174,7 +308,8 @@ class Engine:
                          'distributed.nanny.pre-spawn-environ': WORKER_ENVIRONMENT})
         try:
             if self.scheduler:
-                self.client = distributed.Client(self.scheduler, timeout='60s')
+                _probe_scheduler(self.scheduler)
+                self.client = _connect_client(distributed, self.scheduler)
                 self.workers = len(self.client.scheduler_info()['workers'])
             else:
                 self._cluster = distributed.LocalCluster(
@@ -182,10 +317,19 @@ class Engine:
                     dashboard_address=':0', worker_dashboard_address=None,
                     memory_limit=self.memory_limit or 'auto', silence_logs=logging.ERROR)
                 self.client = distributed.Client(self._cluster)
-        except (OSError, TimeoutError) as error:
+        except EngineError:
             self.close()
-            raise EngineError(f'cannot start or reach the Dask cluster '
-                              f'({self.scheduler or "local"}): {task_error_line(error)}') from None
+            raise
+        except MemoryError:  # the first bytes read as a frame length: EiB (HTTP, SSH)
+            self.close()
+            raise EngineError(f'{self.scheduler} answered, but not as a Dask scheduler '
+                              "(its reply is not Dask's protocol)") from None
+        except Exception as error:  # noqa: B902 - OSError, TimeoutError, comm errors
+            self.close()
+            where = f'the Dask scheduler at {self.scheduler}' if self.scheduler else \
+                'a local Dask cluster'
+            raise EngineError(f'cannot start or reach {where}: '
+                              f'{task_error_line(error)}') from None
         self.started_s = time.perf_counter() - started
         return self
 
