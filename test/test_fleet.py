@@ -538,3 +538,19 @@ def test_many_more_workers_than_cores_run_without_tracebacks_or_leaks(tmp_path):
     for bad in ('Traceback', 'leaked semaphore', 'CommClosedError', 'Error'):
         assert bad not in run.stderr, run.stderr
     assert 'wrote 2 simulated logs' in run.stdout
+
+
+def test_a_fleet_duration_that_yields_no_forecasts_is_refused(tmp_path):
+    from wta_pruner.tooling.simulation import shortest_scene_s, simulate, SimulationConfig
+    shortest = shortest_scene_s()
+    assert simulate(SimulationConfig(duration_s=shortest - 0.05)).forecasts == []
+    assert len(simulate(SimulationConfig(duration_s=shortest)).forecasts) >= 1
+    line, _ = _one_error_line(['simulate-fleet', '--out', str(tmp_path / 'fleet'), '--logs',
+                               '6', '--duration', '4', '--workers', '0'], 'simulate-fleet')
+    assert line.endswith('--duration 4 yields no forecasts: a forecast is made only with its '
+                         'whole 5 s future in the scene; give --duration 5 or more'), line
+    assert not (tmp_path / 'fleet').exists()
+    with engines.using(engines.Engine(workers=0)):
+        text = fleet.simulate_fleet(str(tmp_path / 'fleet'), 1, 0, shortest)
+    assert '(seeds 0..0, 5 s each, 1 forecast messages)' in text, text
+    assert (tmp_path / 'fleet' / 'manifest.txt').read_text() == 'sim_000000.mcap\n'

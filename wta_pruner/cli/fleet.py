@@ -7,9 +7,11 @@ from wta_pruner.workbench.engine import add_engine_options, engine_for, using
 
 def run_simulate_fleet(args, out=sys.stdout) -> int:
     """Write ``--logs`` simulated logs with seeds from ``--seed`` and their manifest."""
+    from wta_pruner.tooling.simulation import check_scene_duration
     from wta_pruner.workbench.fleet import simulate_fleet
     if args.logs < 1:
         raise ValueError(f'--logs must be >= 1, got {args.logs}')
+    check_scene_duration(args.duration)  # before a cluster starts
     with using(engine_for(args, args.logs)):
         print(simulate_fleet(args.out, args.logs, args.seed, args.duration), file=out)
     return 0

@@ -21,14 +21,17 @@ from wta_pruner_msgs.msg import ForecastArray
 
 def write_simulated_log(path: str, config: SimulationConfig = SimulationConfig(),
                         forecast_topic: str = DEFAULT_INPUT_TOPIC,
-                        track_topic: str = DEFAULT_TRACK_TOPIC) -> str:
+                        track_topic: str = DEFAULT_TRACK_TOPIC,
+                        counts: dict = None) -> str:
     """
     Simulate ``config`` and write tracks and forecasts in time order; returns a summary.
 
     Log and publish times equal header stamps, so a replay reproduces the timing the
-    forecasts were made at.
+    forecasts were made at. ``counts`` gets the forecast messages written.
     """
     sim = simulate(config)
+    if counts is not None:
+        counts['forecasts'] = len(sim.forecasts)
     frames = heapq.merge(
         ((frame.stamp_ns, 0, track_topic, frame) for frame in sim.tracks),
         ((frame.stamp_ns, 1, forecast_topic, frame) for frame in sim.forecasts))

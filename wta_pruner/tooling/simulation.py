@@ -182,6 +182,26 @@ def _mode_parameters(rng: np.random.Generator) -> tuple:
     return behaviours, acceleration, radius_scale, lateral, stop_shift
 
 
+def shortest_scene_s(config: SimulationConfig = SimulationConfig()) -> float:
+    """
+    Return the shortest duration whose scene holds a forecast: its whole horizon.
+
+    A forecast is made only where the log holds its whole future (the ground truth):
+    ``num_steps`` steps of ``forecast_step_s`` from the first track frame on.
+    """
+    return config.num_steps * config.forecast_step_s
+
+
+def check_scene_duration(duration_s: float,
+                         config: SimulationConfig = SimulationConfig()) -> None:
+    """Raise ValueError when a scene of ``duration_s`` can hold no forecast."""
+    shortest = shortest_scene_s(config)
+    if not duration_s >= shortest - 1e-9:
+        raise ValueError(f'--duration {duration_s:g} yields no forecasts: a forecast is made '
+                         f'only with its whole {shortest:g} s future in the scene; give '
+                         f'--duration {shortest:g} or more')
+
+
 def simulate(config: SimulationConfig = SimulationConfig()) -> Simulation:
     """Simulate the junction scene of ``config``; the same config gives the same arrays."""
     rng = np.random.default_rng(config.seed)

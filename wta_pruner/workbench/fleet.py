@@ -761,20 +761,29 @@ class SimulateTask:
     duration_s: float
 
 
-def simulate_log(task: SimulateTask) -> str:
-    """Write one simulated log (a task: runs on a worker)."""
+def simulate_log(task: SimulateTask) -> int:
+    """Write one simulated log (a task: runs on a worker); return its forecast messages."""
     from wta_pruner.tooling.simulated_log import write_simulated_log
     from wta_pruner.tooling.simulation import SimulationConfig
     temporary = task.path + '.tmp.mcap'
-    summary = write_simulated_log(temporary, SimulationConfig(seed=task.seed,
-                                                              duration_s=task.duration_s))
+    counts = {}
+    write_simulated_log(temporary, SimulationConfig(seed=task.seed, duration_s=task.duration_s),
+                        counts=counts)
     os.replace(temporary, task.path)
-    return summary
+    return counts['forecasts']
 
 
 def simulate_fleet(folder: str, logs: int, seed: int = 0, duration_s: float = 20.0,
                    stream=None) -> str:
-    """Write ``logs`` simulated logs (seeds ``seed``...) and ``manifest.txt`` into ``folder``."""
+    """
+    Write ``logs`` simulated logs (seeds ``seed``...) and ``manifest.txt`` into ``folder``.
+
+    ValueError for a duration whose scenes hold no forecast. A log that holds none
+    all the same (no vehicle with a whole future) is said, and left out of the
+    manifest: every command would refuse it.
+    """
+    from wta_pruner.tooling.simulation import check_scene_duration
+    check_scene_duration(duration_s)
     stream = sys.stderr if stream is None else stream
     os.makedirs(folder, exist_ok=True)
     names = [f'sim_{seed + number:06d}.mcap' for number in range(logs)]
@@ -786,9 +795,17 @@ def simulate_fleet(folder: str, logs: int, seed: int = 0, duration_s: float = 20
     failed = [(task.path, result.error) for task, result in zip(tasks, results) if not result.ok]
     for path, error in failed:
         print(f'wta_pruner simulate-fleet: failed {path}: {error}', file=stream)
+    empty = [name for name, result in zip(names, results) if result.ok and not result.value]
     manifest = os.path.join(folder, 'manifest.txt')
     with open(manifest, 'w', encoding='utf-8') as out:
-        out.write(''.join(f'{name}\n' for name, result in zip(names, results) if result.ok))
-    return (f'wrote {logs - len(failed)} simulated logs (seeds {seed}..{seed + logs - 1}, '
-            f'{duration_s:g} s each) and {manifest}; {len(failed)} failed; '
-            f'{engine.describe()}; {time.perf_counter() - started:.1f} s')
+        out.write(''.join(f'{name}\n' for name, result in zip(names, results)
+                          if result.ok and result.value))
+    forecasts = sum(result.value for result in results if result.ok)
+    text = (f'wrote {logs - len(failed)} simulated logs (seeds {seed}..{seed + logs - 1}, '
+            f'{duration_s:g} s each, {forecasts} forecast messages) and {manifest}; '
+            f'{len(failed)} failed; ')
+    if empty:
+        shown = ', '.join(empty[:3]) + (f' and {len(empty) - 3} more' if len(empty) > 3 else '')
+        text += (f'{len(empty)} hold no forecast ({shown}: no vehicle with its whole future '
+                 'in the scene), left out of the manifest; ')
+    return text + f'{engine.describe()}; {time.perf_counter() - started:.1f} s'
