@@ -203,6 +203,30 @@ def record_and_die_once(item) -> int:
     return index * index
 
 
+def record_and_stop_the_run(item) -> int:
+    """Record the item; the one marked raises StopRun (a full disk every task would hit)."""
+    folder, index, stopper = item
+    time.sleep(0.2)
+    open(os.path.join(folder, f'ran_{index}'), 'w').close()
+    if index == stopper:
+        raise engines.StopRun('the folder is full')
+    return index
+
+
+@SLOW
+def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, monkeypatch):
+    monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
+    items = [(str(tmp_path), index, 1) for index in range(12)]
+    with engines.Engine(workers=1) as engine:
+        results = engine.run_all(record_and_stop_the_run, items, show_progress=False)
+    assert results[0].value == 0 and results[1].stop and results[1].error == (
+        'the folder is full')
+    not_run = [r for r in results if r.error == 'stopped, not run: the folder is full']
+    assert len(not_run) >= 6, [r.error for r in results]
+    # At most the one task running when the run stopped ran unheard.
+    assert 12 - len(not_run) <= len(list(tmp_path.glob('ran_*'))) <= 13 - len(not_run)
+
+
 @SLOW
 def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, monkeypatch):
     # The workers import this module to run its function: put the tests on their path.
@@ -554,3 +578,36 @@ def test_a_fleet_duration_that_yields_no_forecasts_is_refused(tmp_path):
         text = fleet.simulate_fleet(str(tmp_path / 'fleet'), 1, 0, shortest)
     assert '(seeds 0..0, 5 s each, 1 forecast messages)' in text, text
     assert (tmp_path / 'fleet' / 'manifest.txt').read_text() == 'sim_000000.mcap\n'
+
+
+def test_a_full_shards_disk_stops_the_run_names_the_folder_and_leaves_no_shards(
+        logs, tmp_path, monkeypatch):
+    # The second shard's write runs out of space half way: the folder's failure, not the
+    # log's. The run stops there (the third log is not read), and no shard is left.
+    import errno
+    real_savez, calls = np.savez, []
+
+    def savez_on_a_full_disk(stream, **arrays):
+        calls.append(stream.name)
+        if len(calls) >= 2:
+            stream.write(b'\0' * 1000)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_savez(stream, **arrays)
+    monkeypatch.setattr(fleet.np, 'savez', savez_on_a_full_disk)
+    shards = tmp_path / 'shards'
+    line, _ = _one_error_line(['fit-em', *logs['good'], '--out', str(tmp_path / 'head'),
+                               '--shards', str(shards), '--workers', '0', '--epochs', '1'],
+                              'fit-em')
+    disk = fleet.describe_disk(str(shards)).split(',')[0]
+    assert line.startswith(f'wta_pruner fit-em: error: the shards folder {shards} cannot be '
+                           f'written: No space left on device (the disk: {disk}, '), line
+    assert line.endswith('MiB free); stopped at once, 1 shard(s) of this run removed'), line
+    assert len(calls) == 2 and os.listdir(shards) == []
+    assert not (tmp_path / 'head').exists()
+    # Without --shards, the temporary folder goes as before.
+    calls.clear()
+    line, _ = _one_error_line(['fit-em', *logs['good'], '--out', str(tmp_path / 'head'),
+                               '--workers', '0'], 'fit-em')
+    assert 'No space left on device' in line and line.endswith(
+        'stopped at once, no shard of this run left'), line
+    assert len(calls) == 2 and not os.path.exists(os.path.dirname(calls[0]))

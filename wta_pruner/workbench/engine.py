@@ -67,6 +67,15 @@ class EngineError(ValueError):
     """The engine cannot start or is not installed; one line for the user."""
 
 
+class StopRun(Exception):
+    """
+    A task's failure that every other task would meet too (its output folder is full).
+
+    Raised in a task, it ends the whole run at once: the tasks not yet run are not
+    started (on a cluster, cancelled), and the result says why (``TaskResult.stop``).
+    """
+
+
 def available_memory_mib() -> Optional[float]:
     """Return the memory this process could still take, MiB (cgroup limit too), or None."""
     found = []
@@ -185,6 +194,7 @@ class TaskResult:
     worker: str = ''
     peak_rss_mib: float = 0.0
     seconds: float = 0.0
+    stop: bool = False  # the error is a StopRun: the run ended at this task
 
     @property
     def ok(self) -> bool:
@@ -203,8 +213,11 @@ def task_error_line(error: BaseException) -> str:
 def run_task(func: Callable, index: int, item, reraise: bool = False) -> TaskResult:
     """Run ``func(item)`` and catch what it raises (unless ``reraise``); runs on the worker."""
     started = time.perf_counter()
+    stop = False
     try:
         value, error = func(item), None
+    except StopRun as caught:  # every other task would fail the same way
+        value, error, stop = None, str(caught).strip().splitlines()[0], True
     except Exception as caught:  # noqa: B902 - every failure of one item is that item's
         if reraise:
             raise
@@ -212,7 +225,7 @@ def run_task(func: Callable, index: int, item, reraise: bool = False) -> TaskRes
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     return TaskResult(index=index, value=value, error=error,
                       worker=f'{os.uname().nodename}:{os.getpid()}', peak_rss_mib=peak,
-                      seconds=time.perf_counter() - started)
+                      seconds=time.perf_counter() - started, stop=stop)
 
 
 class Progress:
@@ -359,7 +372,10 @@ class Engine:
         """
         Run ``func`` on every item; return the results in the items' order.
 
-        ``func`` must be importable by the workers (a module-level function). One
+        A task that raises :class:`StopRun` ends the run: the items not yet run are not
+        (on a cluster they are cancelled; one running then finishes unheard), and their
+        results say so. ``func`` must be importable by the workers (a
+        module-level function). One
         progress line (on a cluster by default, in process when ``show_progress``) over
         the items, or over what they hold: ``sizes`` (how many each item counts for)
         and ``failures`` (result -> how many of those failed).
@@ -375,6 +391,8 @@ class Engine:
             for index, item in enumerate(items):
                 results[index] = run_task(func, index, item, reraise=debug)
                 progress.advance(failures(results[index]), sizes[index])
+                if results[index].stop:
+                    break
         else:
             from distributed import as_completed
             futures = self.client.map(run_task, [func] * len(items), range(len(items)), items,
@@ -389,6 +407,15 @@ class Engine:
                                                 f'{task_error_line(error)}')
                 future.release()  # the result is here now: a later death cannot lose it
                 progress.advance(failures(results[index]), sizes[index])
+                if results[index].stop:
+                    self.client.cancel([f for i, f in enumerate(futures)
+                                        if results[i] is None])
+                    break
+        stopped = next((r for r in results if r is not None and r.stop), None)
+        for index, result in enumerate(results):
+            if result is None:  # not run, or cancelled: another task stopped the run
+                results[index] = TaskResult(index=index,
+                                            error=f'stopped, not run: {stopped.error}')
         for result in results:
             if result.worker:
                 self.peaks[result.worker] = max(self.peaks.get(result.worker, 0.0),

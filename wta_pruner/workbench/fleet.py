@@ -29,6 +29,8 @@ and the summary says how many entries were dropped.
 
 import contextlib
 from dataclasses import dataclass, field
+import errno
+import glob
 import hashlib
 import os
 import re
@@ -208,6 +210,8 @@ def run_batch(batch: LogBatch) -> list:
     for item in batch.items:
         try:
             results.append((batch.func(item), None))
+        except engines.StopRun:  # not the log's failure: the run's
+            raise
         except Exception as error:  # noqa: B902 - a log that fails, fails alone
             results.append((None, engines.task_error_line(error)))
     return results
@@ -228,6 +232,13 @@ def log_batches(paths: list, workers: int) -> list:
         current.append(index)
         size += length
     return batches + ([current] if current else [])
+
+
+def _raise_stopped(results) -> None:
+    """Raise FolderError when a task stopped the run: a folder every task writes is full."""
+    stopped = next((result for result in results if result.stop), None)
+    if stopped is not None:
+        raise FolderError(stopped.error)
 
 
 def run_over_logs(func, tasks: list, paths: list, command: str, stream=None,
@@ -251,6 +262,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None,
     if engine.in_process:
         groups = [[index] for index in range(len(paths))]
         results = engine.run_all(func, tasks, label=f'{command}: logs')
+        _raise_stopped(results)
         for result in results:  # the shape of a batch's result
             result.value, result.error = [(result.value, result.error)], None
     else:
@@ -260,6 +272,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None,
             label=f'{command}: logs', sizes=[len(group) for group in groups],
             failures=lambda result: len(groups[result.index]) if not result.ok else sum(
                 error is not None for _, error in result.value))
+        _raise_stopped(results)
     summary = FleetSummary(command=command, logs=len(paths), duplicates=duplicates,
                            engine=engine.describe(),
                            workers=engine.workers or 0,
@@ -540,12 +553,55 @@ def reduce_log_for_head(task: ShardTask) -> tuple:
     return counts, shards
 
 
+class FolderError(OSError):
+    """A folder the run writes to cannot take more (full, read-only); one line."""
+
+
+# Errors of writing that are the folder's, not the log's: every log would meet them.
+FOLDER_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM})
+
+
+def describe_disk(folder: str) -> str:
+    """Say which file system ``folder`` is on and how much it has free."""
+    mount = os.path.realpath(folder)
+    while not os.path.ismount(mount) and os.path.dirname(mount) != mount:
+        mount = os.path.dirname(mount)
+    device = '?'
+    with contextlib.suppress(OSError, ValueError):
+        with open('/proc/mounts', encoding='utf-8', errors='replace') as stream:
+            for line in stream:
+                fields = line.split()
+                if len(fields) > 1 and fields[1] == mount:
+                    device = fields[0]  # the last line for a mount point is the one in use
+    try:
+        stats = os.statvfs(mount)
+    except OSError:
+        return f'{device} mounted at {mount}'
+    free, total = stats.f_bavail * stats.f_frsize, stats.f_blocks * stats.f_frsize
+    return f'{device} mounted at {mount}, {free / 2 ** 20:.0f} of {total / 2 ** 20:.0f} MiB free'
+
+
 def _save_npz(path: str, arrays: dict) -> None:
-    """Write ``arrays`` to ``path`` whole or not at all (a temporary name, then renamed)."""
+    """
+    Write ``arrays`` to ``path`` whole or not at all (a temporary name, then renamed).
+
+    A write the folder refuses (full, read-only) raises :class:`~.engine.StopRun`
+    naming the folder and its disk: it is the folder's failure, not the log's.
+    """
     temporary = f'{path}.{os.getpid()}.tmp'
-    with open(temporary, 'wb') as stream:
-        np.savez(stream, **arrays)
-    os.replace(temporary, path)
+    try:
+        with open(temporary, 'wb') as stream:
+            np.savez(stream, **arrays)
+        os.replace(temporary, path)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            os.remove(temporary)  # no partial shard left behind
+        if isinstance(error, OSError) and error.errno in FOLDER_ERRNOS:
+            folder = os.path.dirname(path) or '.'
+            raise engines.StopRun(f'the shards folder {folder} cannot be written: '
+                                  f'{error.strerror} (the disk: {describe_disk(folder)})'
+                                  ) from None
+        raise
 
 
 # What fit-em's working arrays may take, by default (above the interpreter's ~260 MiB).
@@ -577,8 +633,15 @@ def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[s
     os.makedirs(folder, exist_ok=True)
     try:
         tasks = [ShardTask(path, index, folder) for index, path in enumerate(paths)]
-        values, _ = run_over_logs(reduce_log_for_head, tasks, paths, 'fit-em',
-                                  duplicates=duplicates)
+        try:
+            values, _ = run_over_logs(reduce_log_for_head, tasks, paths, 'fit-em',
+                                      duplicates=duplicates)
+        except FolderError as error:
+            # The run's shards would be a part of the set: none are kept.
+            removed = _remove_shards(folder, len(paths)) if keep else 0
+            raise FolderError(f'{error}; stopped at once, '
+                              + (f'{removed} shard(s) of this run removed' if removed
+                                 else 'no shard of this run left')) from None
         totals = {}  # key -> forecasts, in the order the keys were first seen
         shards = []
         for _, (log_counts, log_shards) in values:
@@ -596,6 +659,18 @@ def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[s
     finally:
         if not keep:
             shutil.rmtree(folder, ignore_errors=True)
+
+
+def _remove_shards(folder: str, logs: int) -> int:
+    """Remove the shards (and temporary files) that a run over ``logs`` logs writes."""
+    removed = 0
+    for path in glob.glob(os.path.join(glob.escape(folder), '[0-9]' * 7 + '_*.npz*')):
+        index = os.path.basename(path)[:7]
+        if int(index) < logs and (path.endswith('.npz') or path.endswith('.tmp')):
+            with contextlib.suppress(OSError):
+                os.remove(path)
+                removed += 1
+    return removed
 
 
 def head_data_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str] = None):
