@@ -86,15 +86,20 @@ def available_memory_mib() -> Optional[float]:
                     found.append(int(line.split()[1]) / 1024.0)
     except (OSError, ValueError, IndexError):
         pass
-    try:  # cgroup v2: the container's limit, less what it uses
-        with open('/sys/fs/cgroup/memory.max', encoding='ascii') as stream:
-            limit = stream.read().strip()
-        with open('/sys/fs/cgroup/memory.current', encoding='ascii') as stream:
-            used = int(stream.read().strip())
-        if limit != 'max':
+    # A container's limit, less what it uses: cgroup v2, then v1 (no limit: huge).
+    for limit_file, used_file in (('memory.max', 'memory.current'),
+                                  ('memory/memory.limit_in_bytes',
+                                   'memory/memory.usage_in_bytes')):
+        try:
+            with open(f'/sys/fs/cgroup/{limit_file}', encoding='ascii') as stream:
+                limit = stream.read().strip()
+            with open(f'/sys/fs/cgroup/{used_file}', encoding='ascii') as stream:
+                used = int(stream.read().strip())
+        except (OSError, ValueError):
+            continue
+        if limit.isdigit() and int(limit) < 1 << 60:
             found.append((int(limit) - used) / 2 ** 20)
-    except (OSError, ValueError):
-        pass
+        break
     return min(found) if found else None
 
 
