@@ -170,6 +170,37 @@ def test_convert_head_refuses_weights_that_do_not_survive_float32(tmp_path, labe
     assert [p for p in os.listdir(tmp_path) if p.startswith('.converting')] == []
 
 
+def test_convert_head_refuses_a_legacy_pickle_in_one_line(tmp_path, installed_executable):
+    # A plain pickle (torch's legacy format) of an object that would run code: torch warns
+    # about its protocol in two lines before the refusal; the refusal alone is shown.
+    old_format_head(tmp_path / 'old')
+    data = pickle.dumps({'x': _Exploit()}, protocol=4)
+    (tmp_path / 'old' / 'weights.pt').write_bytes(data)
+    record = json.loads((tmp_path / 'old' / 'head.json').read_text())
+    record['weights_sha256'] = hashlib.sha256(data).hexdigest()
+    (tmp_path / 'old' / 'head.json').write_text(json.dumps(record))
+    run = subprocess.run([installed_executable('wta_pruner'), 'convert-head',
+                          str(tmp_path / 'old'), '--out', str(tmp_path / 'new')],
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2 and 'code ran' not in run.stdout + run.stderr
+    assert run.stderr.splitlines() == [
+        f'wta_pruner convert-head: error: {tmp_path / "old" / "weights.pt"}: refused to load '
+        '(UnpicklingError: Weights only load failed): not a plain state dict of tensors']
+    assert not (tmp_path / 'new').exists()
+
+
+def test_convert_head_names_the_out_path_it_cannot_write(tmp_path):
+    # /proc takes no new folders, even from root: the error names --out, not the
+    # hidden folder the conversion is staged in.
+    from wta_pruner.workbench.torch_checkpoint import convert_checkpoint
+    old_format_head(tmp_path / 'old')
+    with pytest.raises(CheckpointError) as refused:
+        convert_checkpoint(str(tmp_path / 'old'), '/proc/wta_pruner_converted')
+    assert str(refused.value).startswith('/proc/wta_pruner_converted: cannot write the '
+                                         'converted EM head there ('), str(refused.value)
+    assert '.converting' not in str(refused.value)
+
+
 def bad_heads(tmp_path):
     """Write a good head and three it must refuse: float64 1e300, complex NaN, old format."""
     random_head(tmp_path / 'good')

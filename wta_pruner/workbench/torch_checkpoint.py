@@ -15,6 +15,7 @@ import io
 import os
 import shutil
 import tempfile
+import warnings
 
 import numpy as np
 import torch
@@ -81,20 +82,35 @@ def convert_checkpoint(old: str, new: str) -> tuple:
         raise CheckpointError(f'{weights}: contents do not match the hash in {config_file} '
                               '(modified or from another checkpoint)')
     try:
-        state = torch.load(io.BytesIO(data), map_location='cpu', weights_only=True)
+        # A legacy (plain pickle) file makes torch warn about its protocol before the
+        # refusal: the refusal is the answer, in one line.
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore', UserWarning)
+            state = torch.load(io.BytesIO(data), map_location='cpu', weights_only=True)
     except Exception as failure:  # weights_only refuses pickled code: UnpicklingError
-        raise CheckpointError(f'{weights}: refused to load ({one_line(failure)})') from None
+        # torch's text goes on to suggest weights_only=False: the first sentence only.
+        reason = one_line(failure).split('. ')[0].rstrip('.')
+        raise CheckpointError(f'{weights}: refused to load ({reason}): not a plain state '
+                              'dict of tensors') from None
     arrays = float32_arrays(state, weights)
     extra = {key: value for key, value in record.items()
              if key not in ('config', 'weights_sha256')}
     parent = os.path.dirname(os.path.abspath(new))
-    os.makedirs(parent, exist_ok=True)
-    staging = tempfile.mkdtemp(prefix='.converting-', dir=parent)
+    staging = None
     try:
+        os.makedirs(parent, exist_ok=True)
+        staging = tempfile.mkdtemp(prefix='.converting-', dir=parent)
         save_checkpoint(staging, config_file, record['config'], arrays, extra)
         load(staging)  # what the node (or the tools) will check, before it is there
         os.replace(staging, new)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
+    except BaseException as error:
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
+        # The hidden staging folder is ours: the user's error names the path they gave.
+        if isinstance(error, OSError):
+            raise CheckpointError(f'{new}: cannot write the converted {kind} there '
+                                  f'({error.strerror or one_line(error)})') from None
+        if isinstance(error, ValueError) and staging is not None and staging in str(error):
+            raise CheckpointError(str(error).replace(staging, new)) from None
         raise
     return kind, list(arrays)
