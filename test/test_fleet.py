@@ -345,9 +345,14 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(errors):
                 assert main(['evaluate', *logs['good'], '--bootstrap', '20', '--json',
                              str(tmp_path / f'{name}.json')] + options) == 0
-                assert main(['fit-em', *logs['good'], '--out', str(tmp_path / name),
-                             '--epochs', '2', '--temperatures', '3', '--targets',
-                             'posterior', '--memory', '4'] + options + shards) == 0
+                # 4 MB (some 15 forecasts a chunk: read from the shards), below the
+                # command's floor: through the function the command calls.
+                from wta_pruner.workbench.log_commands import fit_em_logs
+                with engines.using(engines.Engine(workers=0) if name == 'alone' else
+                                   engines.Engine(scheduler=address)):
+                    fit_em_logs(logs['good'], str(tmp_path / name), epochs=2,
+                                temperatures=[3.0], targets=['posterior'], out=io.StringIO(),
+                                shards=shards[1] if shards else None, memory_mb=4)
             result = json.loads((tmp_path / f'{name}.json').read_text())
             summary = result.pop('fleet')
             assert summary['skipped'] == 0 and summary['logs'] == len(logs['good']), summary
@@ -611,3 +616,16 @@ def test_a_full_shards_disk_stops_the_run_names_the_folder_and_leaves_no_shards(
     assert 'No space left on device' in line and line.endswith(
         'stopped at once, no shard of this run left'), line
     assert len(calls) == 2 and not os.path.exists(os.path.dirname(calls[0]))
+
+
+def test_fit_em_refuses_a_memory_below_its_floor_in_one_line(logs, tmp_path):
+    for value in ('1', '1e-300', '255'):
+        line, seconds = _one_error_line(['fit-em', logs['good'][0], '--out',
+                                         str(tmp_path / 'head'), '--memory', value], 'fit-em')
+        assert line == (f'wta_pruner fit-em: error: --memory {float(value):g} MB is below the '
+                        'floor of 256 MB: chunks that small make the fit several times '
+                        'slower (give 256 or more)'), line
+    line, _ = _one_error_line(['fit-em', logs['good'][0], '--out', str(tmp_path / 'head'),
+                               '--memory', 'nan'], 'fit-em')
+    assert line.endswith('--memory must be a number of MB, got nan')
+    assert not (tmp_path / 'head').exists()

@@ -53,7 +53,8 @@ def add_fit_em_command(sub) -> None:
     from wta_pruner.pruner.feature_layout import GROUPS
     from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
     from wta_pruner.workbench.engine import add_engine_options
-    from wta_pruner.workbench.fleet import DEFAULT_FIT_MEMORY_MB, on_engine
+    from wta_pruner.workbench.fleet import (check_fit_memory, DEFAULT_FIT_MEMORY_MB,
+                                            MIN_FIT_MEMORY_MB, on_engine)
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
     parser.add_argument('logs', nargs='+', help='forecast logs with ground truth, folders of '
                         'them or manifests (one path per line)')
@@ -93,21 +94,20 @@ def add_fit_em_command(sub) -> None:
     parser.add_argument('--shards', metavar='DIR',
                         help='keep the per-log shards of training data here (on a cluster: '
                              'a folder every worker can write); default: a temporary folder')
-    parser.add_argument('--memory', type=_memory_mb, default=DEFAULT_FIT_MEMORY_MB,
+    parser.add_argument('--memory', type=float, default=DEFAULT_FIT_MEMORY_MB,
                         metavar='MB',
                         help="what the fit's working arrays may take above the interpreter; "
                              'a set beyond an eighth of it is read from the shards a chunk '
                              'at a time and trained on a window of rows at a time (default '
-                             '%(default)s)')
+                             f'%(default)s, at least {MIN_FIT_MEMORY_MB})')
     add_engine_options(parser)
-    parser.set_defaults(func=on_engine(run_fit_em))
+    on_logs = on_engine(run_fit_em)
 
-
-def _memory_mb(text: str) -> float:
-    value = float(text)
-    if not (value > 0 and value < float('inf')):
-        raise argparse.ArgumentTypeError(f'must be a number of MB > 0, got {text!r}')
-    return value
+    def checked(args, *rest, **options):
+        check_fit_memory(args.memory)  # one line, before the logs or a cluster
+        return on_logs(args, *rest, **options)
+    checked.__doc__ = run_fit_em.__doc__
+    parser.set_defaults(func=checked)
 
 
 def _tolerance(text: str) -> float:

@@ -606,6 +606,22 @@ def _save_npz(path: str, arrays: dict) -> None:
 
 # What fit-em's working arrays may take, by default (above the interpreter's ~260 MiB).
 DEFAULT_FIT_MEMORY_MB = 2048
+# The least --memory fit-em takes. Below it, chunks are so small that each reads far
+# more of its shards than it uses: --memory 1 took 10 times the default's time and
+# 1e-300 never ended. At 256 MB a fit took 33 s against 39-46 s by default on the same
+# data (8 simulated logs, 2877 forecasts, K = 64, T = 25); at 128, 96 and 64 MB
+# 103-130 s (docs/fleet.md).
+MIN_FIT_MEMORY_MB = 256
+
+
+def check_fit_memory(memory_mb: float) -> None:
+    """Raise ValueError (one line) for a ``--memory`` that is below the floor or not finite."""
+    if not (MIN_FIT_MEMORY_MB <= memory_mb < float('inf')):
+        raise ValueError(f'--memory {memory_mb:g} MB is below the floor of '
+                         f'{MIN_FIT_MEMORY_MB} MB: chunks that small make the fit several '
+                         f'times slower (give {MIN_FIT_MEMORY_MB} or more)'
+                         if memory_mb < MIN_FIT_MEMORY_MB else
+                         f'--memory must be a number of MB, got {memory_mb:g}')
 
 
 @contextlib.contextmanager
