@@ -608,9 +608,9 @@ def _save_npz(path: str, arrays: dict) -> None:
 DEFAULT_FIT_MEMORY_MB = 2048
 # The least --memory fit-em takes. Below it, chunks are so small that each reads far
 # more of its shards than it uses: --memory 1 took 10 times the default's time and
-# 1e-300 never ended. At 256 MB a fit took 33 s against 39-46 s by default on the same
-# data (8 simulated logs, 2877 forecasts, K = 64, T = 25); at 128, 96 and 64 MB
-# 103-130 s (docs/fleet.md).
+# 1e-300 never ended. On 8 simulated logs (2877 forecasts, K = 64, T = 25) a fit at
+# 256 MB took 9.5 s of CPU against 9.3-13.3 s by default, at 128 MB 23.8 s, over twice
+# (docs/fleet.md).
 MIN_FIT_MEMORY_MB = 256
 
 
