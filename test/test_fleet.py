@@ -203,6 +203,30 @@ def record_and_die_once(item) -> int:
     return index * index
 
 
+def record_and_stop_the_run(item) -> int:
+    """Record the item; the one marked raises StopRun (a full disk every task would hit)."""
+    folder, index, stopper = item
+    time.sleep(0.2)
+    open(os.path.join(folder, f'ran_{index}'), 'w').close()
+    if index == stopper:
+        raise engines.StopRun('the folder is full')
+    return index
+
+
+@SLOW
+def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, monkeypatch):
+    monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
+    items = [(str(tmp_path), index, 1) for index in range(12)]
+    with engines.Engine(workers=1) as engine:
+        results = engine.run_all(record_and_stop_the_run, items, show_progress=False)
+    assert results[0].value == 0 and results[1].stop and results[1].error == (
+        'the folder is full')
+    not_run = [r for r in results if r.error == 'stopped, not run: the folder is full']
+    assert len(not_run) >= 6, [r.error for r in results]
+    # At most the one task running when the run stopped ran unheard.
+    assert 12 - len(not_run) <= len(list(tmp_path.glob('ran_*'))) <= 13 - len(not_run)
+
+
 @SLOW
 def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, monkeypatch):
     # The workers import this module to run its function: put the tests on their path.
@@ -321,9 +345,14 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
             with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(errors):
                 assert main(['evaluate', *logs['good'], '--bootstrap', '20', '--json',
                              str(tmp_path / f'{name}.json')] + options) == 0
-                assert main(['fit-em', *logs['good'], '--out', str(tmp_path / name),
-                             '--epochs', '2', '--temperatures', '3', '--targets',
-                             'posterior', '--memory', '4'] + options + shards) == 0
+                # 4 MB (some 15 forecasts a chunk: read from the shards), below the
+                # command's floor: through the function the command calls.
+                from wta_pruner.workbench.log_commands import fit_em_logs
+                with engines.using(engines.Engine(workers=0) if name == 'alone' else
+                                   engines.Engine(scheduler=address)):
+                    fit_em_logs(logs['good'], str(tmp_path / name), epochs=2,
+                                temperatures=[3.0], targets=['posterior'], out=io.StringIO(),
+                                shards=shards[1] if shards else None, memory_mb=4)
             result = json.loads((tmp_path / f'{name}.json').read_text())
             summary = result.pop('fleet')
             assert summary['skipped'] == 0 and summary['logs'] == len(logs['good']), summary
@@ -345,3 +374,258 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
                 except subprocess.TimeoutExpired:
                     process.kill()
                     process.wait()
+
+
+def _main(argv):
+    from wta_pruner.cli.main import main
+    out, errors = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(errors):
+        code = main(argv)
+    return code, out.getvalue(), errors.getvalue()
+
+
+def test_a_log_named_several_ways_is_read_once(logs, tmp_path, monkeypatch):
+    # One file through its name, ./, an absolute path and a symlink (and a relative path
+    # from elsewhere): one log, and the summary says how many entries were dropped.
+    root = logs['root']
+    link = tmp_path / 'link.mcap'
+    link.symlink_to(logs['good'][0])
+    copy = tmp_path / 'copy.mcap'  # the same bytes at another real path: another log
+    copy.write_bytes(pathlib.Path(logs['good'][0]).read_bytes())
+    monkeypatch.chdir(tmp_path)
+    relative = os.path.relpath(logs['good'][0], tmp_path)
+    manifest = root / 'thrice.txt'
+    manifest.write_text(f'sim_1.mcap\n./sim_1.mcap\n{logs["good"][0]}\n{link}\n')
+    results = {}
+    for name, entries in (('once', [logs['good'][0]]), ('named 5 times', [str(manifest),
+                                                                          relative])):
+        code, _, errors = _main(['evaluate', *entries, '--workers', '0', '--bootstrap', '5',
+                                 '--json', str(tmp_path / 'result.json')])
+        assert code == 0, errors
+        results[name] = json.loads((tmp_path / 'result.json').read_text())
+    assert results['named 5 times']['counts'] == results['once']['counts']
+    assert results['named 5 times']['fleet']['duplicate_entries_dropped'] == 4
+    assert 'evaluate: 1 of 1 logs read, 4 duplicate entries dropped; in this process' in errors
+    assert results['named 5 times']['settings']['logs'] == [str(root / 'sim_1.mcap')]
+    with engines.using(engines.Engine(workers=0)):
+        single = fleet.wta_report_of_logs([logs['good'][0]])
+        repeated = fleet.wta_report_of_logs([logs['good'][0], str(link), relative])
+        assert repeated == single
+        with fleet.head_shards_of_logs([logs['good'][0]]) as (data, _):
+            once = len(data)
+        with fleet.head_shards_of_logs([logs['good'][0], str(link), relative]) as (data, _):
+            assert len(data) == once > 0
+        with fleet.head_shards_of_logs([logs['good'][0], str(copy)]) as (data, _):
+            assert len(data) == 2 * once  # a copy is another log
+    assert fleet.last_summary()['duplicate_entries_dropped'] == 0
+
+
+def test_skipped_logs_are_counted_after_dropping_duplicates(logs, tmp_path):
+    root = logs['root']
+    manifest = tmp_path / 'missing_thrice.txt'
+    missing = root / 'missing.mcap'
+    manifest.write_text(f'{logs["good"][1]}\n{missing}\n{root}/./missing.mcap\n'
+                        f'{root}/../{root.name}/missing.mcap\n')
+    code, _, errors = _main(['evaluate', str(manifest), '--workers', '0', '--bootstrap', '5'])
+    assert code == 0, errors
+    lines = errors.splitlines()
+    assert [line for line in lines if 'skipped' in line][0] == (
+        f'wta_pruner evaluate: skipped {missing}: no such file')
+    assert any(line.startswith('evaluate: 1 of 2 logs read, skipped 1 no such file, '
+                               '2 duplicate entries dropped; in this process')
+               for line in lines), lines
+
+
+@contextlib.contextmanager
+def _tcp_server(answer):
+    """Serve TCP on loopback, not as Dask: ``answer(connection)`` for each client."""
+    import socket
+    import threading
+    server = socket.create_server(('127.0.0.1', 0))
+    connections = []
+
+    def serve():
+        while True:
+            try:
+                connection, _ = server.accept()
+            except OSError:  # closed: the test is over
+                return
+            connections.append(connection)
+            threading.Thread(target=answer, args=(connection,), daemon=True).start()
+    threading.Thread(target=serve, daemon=True).start()
+    try:
+        yield f'tcp://127.0.0.1:{server.getsockname()[1]}'
+    finally:
+        server.close()
+        for connection in connections:
+            connection.close()
+
+
+def _one_error_line(argv, command='evaluate'):
+    started = time.monotonic()
+    code, _, errors = _main(argv)
+    lines = errors.splitlines()
+    assert code == 2 and len(lines) == 1, errors
+    assert lines[0].startswith(f'wta_pruner {command}: error: '), lines
+    return lines[0], time.monotonic() - started
+
+
+def test_a_scheduler_address_where_nothing_listens_fails_at_once(logs):
+    import socket
+    with socket.socket() as unused:  # bound, never listening: connections are refused
+        unused.bind(('127.0.0.1', 0))
+        address = f'tcp://127.0.0.1:{unused.getsockname()[1]}'
+        line, seconds = _one_error_line(['evaluate', logs['good'][0], '--scheduler', address])
+    assert line.endswith(f'cannot reach the Dask scheduler at {address}: Connection refused '
+                         '(is a scheduler running there?)'), line
+    assert seconds < 5.0  # it waited 61 s
+
+
+def test_a_server_that_speaks_first_and_not_dask_is_one_line(logs):
+    def banner(connection):
+        connection.sendall(b'SSH-2.0-OpenSSH_9.6\r\n')
+    with _tcp_server(banner) as address:
+        line, _ = _one_error_line(['wta-report', logs['good'][0], '--scheduler', address],
+                                  'wta-report')
+    assert line.endswith(f'{address} answered, but not as a Dask scheduler (its first '
+                         "bytes: b'SSH-2.0-')"), line
+
+
+@SLOW
+def test_a_server_that_answers_dask_with_something_else_is_one_line(logs, monkeypatch):
+    # An HTTP server: Dask's handshake gets a 400, whose first 8 bytes read as a frame
+    # length of 3 EiB (the 47-line traceback, rc 1). One that never answers: a limit.
+    def http(connection):
+        connection.recv(4096)
+        connection.sendall(b'HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n')
+    with _tcp_server(http) as address:
+        line, _ = _one_error_line(['evaluate', logs['good'][0], '--scheduler', address])
+    assert line.endswith(f'{address} answered, but not as a Dask scheduler (its reply is '
+                         "not Dask's protocol)"), line
+    monkeypatch.setattr(engines, 'SCHEDULER_TIMEOUT_S', 3.0)
+    with _tcp_server(lambda connection: None) as address:
+        line, seconds = _one_error_line(['evaluate', logs['good'][0], '--scheduler',
+                                         address])
+    assert line.endswith(f'no answer from the Dask scheduler at {address} within 3 s (busy '
+                         'for that long, or not a Dask scheduler)'), line
+    assert seconds < 30.0  # it waited for ever
+
+
+@SLOW
+def test_a_busy_scheduler_is_waited_for(tmp_path):
+    # A scheduler stopped for 6 s (its kernel still accepts connections) is joined once
+    # it goes on: the fast failure is for a port where nothing listens.
+    scheduler_file = tmp_path / 'scheduler.json'
+    scheduler = subprocess.Popen(
+        [sys.executable, '-m', 'distributed.cli.dask_scheduler', '--host', '127.0.0.1',
+         '--port', '0', '--no-dashboard', '--scheduler-file', str(scheduler_file)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        address = _scheduler_address(scheduler_file, scheduler)
+        scheduler.send_signal(signal.SIGSTOP)
+        started = time.monotonic()
+        import threading
+        timer = threading.Timer(6.0, scheduler.send_signal, (signal.SIGCONT,))
+        timer.start()
+        with engines.Engine(scheduler=address) as engine:
+            assert engine.workers == 0 and engine.client is not None
+        assert time.monotonic() - started >= 6.0
+        timer.join()
+    finally:
+        scheduler.send_signal(signal.SIGCONT)
+        scheduler.terminate()
+        try:
+            scheduler.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            scheduler.kill()
+            scheduler.wait()
+
+
+def test_local_workers_are_capped_at_the_cores_and_memory(monkeypatch):
+    from wta_pruner.tooling.processes import local_cores
+    notes = io.StringIO()
+    engine = engines.Engine(workers=64, progress=notes)
+    most, why = engines.local_worker_limit()
+    assert engine.workers == most <= local_cores()
+    assert notes.getvalue() == f'note: --workers 64 capped at {most}: {why}\n'
+    assert engines.Engine(workers=most, progress=notes).workers == most
+    assert notes.getvalue().count('\n') == 1  # said once, where it capped
+    # Memory for one worker only.
+    monkeypatch.setattr(engines, 'WORKER_MEMORY_MIB', engines.available_memory_mib() * 0.6)
+    notes = io.StringIO()
+    assert engines.Engine(workers=2, progress=notes).workers == 1
+    assert notes.getvalue().startswith('note: --workers 2 capped at 1: memory for 1 (')
+
+
+@SLOW
+def test_many_more_workers_than_cores_run_without_tracebacks_or_leaks(tmp_path):
+    run = subprocess.run([sys.executable, '-m', 'wta_pruner.cli.main', 'simulate-fleet',
+                          '--out', str(tmp_path), '--logs', '2', '--duration', '7',
+                          '--workers', '64'], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert 'note: --workers 64 capped at ' in run.stderr
+    for bad in ('Traceback', 'leaked semaphore', 'CommClosedError', 'Error'):
+        assert bad not in run.stderr, run.stderr
+    assert 'wrote 2 simulated logs' in run.stdout
+
+
+def test_a_fleet_duration_that_yields_no_forecasts_is_refused(tmp_path):
+    from wta_pruner.tooling.simulation import shortest_scene_s, simulate, SimulationConfig
+    shortest = shortest_scene_s()
+    assert simulate(SimulationConfig(duration_s=shortest - 0.05)).forecasts == []
+    assert len(simulate(SimulationConfig(duration_s=shortest)).forecasts) >= 1
+    line, _ = _one_error_line(['simulate-fleet', '--out', str(tmp_path / 'fleet'), '--logs',
+                               '6', '--duration', '4', '--workers', '0'], 'simulate-fleet')
+    assert line.endswith('--duration 4 yields no forecasts: a forecast is made only with its '
+                         'whole 5 s future in the scene; give --duration 5 or more'), line
+    assert not (tmp_path / 'fleet').exists()
+    with engines.using(engines.Engine(workers=0)):
+        text = fleet.simulate_fleet(str(tmp_path / 'fleet'), 1, 0, shortest)
+    assert '(seeds 0..0, 5 s each, 1 forecast messages)' in text, text
+    assert (tmp_path / 'fleet' / 'manifest.txt').read_text() == 'sim_000000.mcap\n'
+
+
+def test_a_full_shards_disk_stops_the_run_names_the_folder_and_leaves_no_shards(
+        logs, tmp_path, monkeypatch):
+    # The second shard's write runs out of space half way: the folder's failure, not the
+    # log's. The run stops there (the third log is not read), and no shard is left.
+    import errno
+    real_savez, calls = np.savez, []
+
+    def savez_on_a_full_disk(stream, **arrays):
+        calls.append(stream.name)
+        if len(calls) >= 2:
+            stream.write(b'\0' * 1000)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_savez(stream, **arrays)
+    monkeypatch.setattr(fleet.np, 'savez', savez_on_a_full_disk)
+    shards = tmp_path / 'shards'
+    line, _ = _one_error_line(['fit-em', *logs['good'], '--out', str(tmp_path / 'head'),
+                               '--shards', str(shards), '--workers', '0', '--epochs', '1'],
+                              'fit-em')
+    disk = fleet.describe_disk(str(shards)).split(',')[0]
+    assert line.startswith(f'wta_pruner fit-em: error: the shards folder {shards} cannot be '
+                           f'written: No space left on device (the disk: {disk}, '), line
+    assert line.endswith('MiB free); stopped at once, 1 shard(s) of this run removed'), line
+    assert len(calls) == 2 and os.listdir(shards) == []
+    assert not (tmp_path / 'head').exists()
+    # Without --shards, the temporary folder goes as before.
+    calls.clear()
+    line, _ = _one_error_line(['fit-em', *logs['good'], '--out', str(tmp_path / 'head'),
+                               '--workers', '0'], 'fit-em')
+    assert 'No space left on device' in line and line.endswith(
+        'stopped at once, no shard of this run left'), line
+    assert len(calls) == 2 and not os.path.exists(os.path.dirname(calls[0]))
+
+
+def test_fit_em_refuses_a_memory_below_its_floor_in_one_line(logs, tmp_path):
+    for value in ('1', '1e-300', '255'):
+        line, seconds = _one_error_line(['fit-em', logs['good'][0], '--out',
+                                         str(tmp_path / 'head'), '--memory', value], 'fit-em')
+        assert line == (f'wta_pruner fit-em: error: --memory {float(value):g} MB is below the '
+                        'floor of 256 MB: chunks that small make the fit several times '
+                        'slower (give 256 or more)'), line
+    line, _ = _one_error_line(['fit-em', logs['good'][0], '--out', str(tmp_path / 'head'),
+                               '--memory', 'nan'], 'fit-em')
+    assert line.endswith('--memory must be a number of MB, got nan')
+    assert not (tmp_path / 'head').exists()

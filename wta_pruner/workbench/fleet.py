@@ -22,11 +22,15 @@ again after a worker died overwrites it whole). Everything gathered is concatena
 the logs' order, never in the order tasks finish, so one worker, two, or a cluster
 give the same rows bit for bit, and one seed the same head. A log that cannot be read
 fails alone with its one-line error naming the file, and the rest go on; the summary
-counts what was skipped and why.
+counts what was skipped and why. A file named twice (through a symlink, ``./``, an
+absolute or a relative path: the same real path) is read once (:func:`distinct_logs`),
+and the summary says how many entries were dropped.
 """
 
 import contextlib
 from dataclasses import dataclass, field
+import errno
+import glob
 import hashlib
 import os
 import re
@@ -105,6 +109,27 @@ def _read_manifest(path: str) -> list:
     return logs
 
 
+def distinct_logs(paths) -> tuple:
+    """
+    Return (``paths`` with each file once, in first-named order; entries dropped).
+
+    One file is one log however it is named: by a symlink, with ``./``, absolutely or
+    relatively (the same real path). Byte-identical copies at different real paths are
+    different logs. A missing path is one log too (it fails once, later).
+    """
+    seen, kept = set(), []
+    for path in paths:
+        real = os.path.realpath(os.fspath(path))
+        if real not in seen:
+            seen.add(real)
+            kept.append(path)
+    return kept, len(paths) - len(kept)
+
+
+def _entries(count: int) -> str:
+    return f'{count} duplicate entr{"y" if count == 1 else "ies"} dropped'
+
+
 # --- what was skipped, and the summary ------------------------------------------------
 
 
@@ -115,6 +140,7 @@ class FleetSummary:
     command: str
     logs: int = 0
     skipped: dict = field(default_factory=dict)  # path -> one-line error
+    duplicates: int = 0  # entries naming a file named before, dropped
     engine: str = ''
     workers: int = 0
     seconds: float = 0.0
@@ -137,6 +163,8 @@ class FleetSummary:
         if self.skipped:
             text += ', skipped ' + ', '.join(f'{n} {reason}'
                                              for reason, n in self.reasons().items())
+        if self.duplicates:
+            text += ', ' + _entries(self.duplicates)
         text += f'; {self.engine}; {self.seconds:.1f} s'
         if self.peak_rss_mib:
             peaks = sorted(self.peak_rss_mib.values())
@@ -146,6 +174,7 @@ class FleetSummary:
     def as_dict(self) -> dict:
         """Return the summary for JSON."""
         return {'logs': self.logs, 'skipped': len(self.skipped),
+                'duplicate_entries_dropped': self.duplicates,
                 'skipped_by_reason': self.reasons(), 'skipped_logs': dict(self.skipped),
                 'engine': self.engine, 'workers': self.workers,
                 'seconds': round(self.seconds, 3),
@@ -181,6 +210,8 @@ def run_batch(batch: LogBatch) -> list:
     for item in batch.items:
         try:
             results.append((batch.func(item), None))
+        except engines.StopRun:  # not the log's failure: the run's
+            raise
         except Exception as error:  # noqa: B902 - a log that fails, fails alone
             results.append((None, engines.task_error_line(error)))
     return results
@@ -203,9 +234,20 @@ def log_batches(paths: list, workers: int) -> list:
     return batches + ([current] if current else [])
 
 
-def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> tuple:
+def _raise_stopped(results) -> None:
+    """Raise FolderError when a task stopped the run: a folder every task writes is full."""
+    stopped = next((result for result in results if result.stop), None)
+    if stopped is not None:
+        raise FolderError(stopped.error)
+
+
+def run_over_logs(func, tasks: list, paths: list, command: str, stream=None,
+                  duplicates: int = 0) -> tuple:
     """
     Run ``func`` on the tasks (one per log of ``paths``) on the active engine.
+
+    ``paths`` are distinct files (:func:`distinct_logs`); ``duplicates``, the entries
+    dropped for naming one of them again, is reported in the summary.
 
     On a cluster, consecutive small logs share a task (:func:`log_batches`), read one
     after another; each still fails alone. Returns (values of the logs that were read,
@@ -220,6 +262,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
     if engine.in_process:
         groups = [[index] for index in range(len(paths))]
         results = engine.run_all(func, tasks, label=f'{command}: logs')
+        _raise_stopped(results)
         for result in results:  # the shape of a batch's result
             result.value, result.error = [(result.value, result.error)], None
     else:
@@ -229,7 +272,9 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
             label=f'{command}: logs', sizes=[len(group) for group in groups],
             failures=lambda result: len(groups[result.index]) if not result.ok else sum(
                 error is not None for _, error in result.value))
-    summary = FleetSummary(command=command, logs=len(paths), engine=engine.describe(),
+        _raise_stopped(results)
+    summary = FleetSummary(command=command, logs=len(paths), duplicates=duplicates,
+                           engine=engine.describe(),
                            workers=engine.workers or 0,
                            seconds=time.perf_counter() - started)
     summary.caller_peak_rss_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -251,7 +296,7 @@ def run_over_logs(func, tasks: list, paths: list, command: str, stream=None) -> 
                        f'every one of {len(paths)} logs failed; the first: {first}')
     for path, error in summary.skipped.items():
         print(f'wta_pruner {command}: skipped {error}', file=stream)
-    if summary.skipped or not engine.in_process:
+    if summary.skipped or summary.duplicates or not engine.in_process:
         print(summary.line(), file=stream)
     _LAST_SUMMARY[:] = [summary]
     return values, summary
@@ -268,7 +313,9 @@ def on_engine(command):
         args.logs = expand_logs(args.logs)
         if getattr(args, 'direct', None):
             args.direct = expand_logs(args.direct)
-        tasks = len(args.logs) + len(getattr(args, 'direct', None) or [])
+        # Duplicates are dropped (and counted) where the logs are run; not tasks here.
+        tasks = len(distinct_logs(args.logs)[0]) + len(
+            distinct_logs(getattr(args, 'direct', None) or [])[0])
         with engines.using(engines.engine_for(args, tasks)):
             return command(args, *rest, **options)
     run.__doc__ = command.__doc__
@@ -353,13 +400,15 @@ def score_logs(paths, head=None, direct_paths=(), methods=None, **settings):
     from wta_pruner.workbench.evaluation import describe_counts
     from wta_pruner.workbench.scoring import (_Row, Collected, em_row_notices, EM_SUFFIX,
                                               RANKS_SHOWN)
-    paths, direct_paths = list(paths), list(direct_paths or [])
+    paths, duplicates = distinct_logs(list(paths))
+    direct_paths, direct_duplicates = distinct_logs(list(direct_paths or []))
     pairs = tuple(sorted(dict(settings, methods=methods).items(),
                          key=lambda item: item[0]))
     tasks = [ScoreTask(path, str(index), pairs, head) for index, path in enumerate(paths)]
     tasks += [ScoreTask(path, f'direct{index}', pairs, None, direct=True)
               for index, path in enumerate(direct_paths)]
-    values, summary = run_over_logs(score_log, tasks, paths + direct_paths, 'evaluate')
+    values, summary = run_over_logs(score_log, tasks, paths + direct_paths, 'evaluate',
+                                    duplicates=duplicates + direct_duplicates)
     chosen = registry.methods() if methods is None else tuple(map(registry.get, methods))
     rows = {method.label: _Row() for method in chosen}
     if head is not None:
@@ -504,16 +553,75 @@ def reduce_log_for_head(task: ShardTask) -> tuple:
     return counts, shards
 
 
+class FolderError(OSError):
+    """A folder the run writes to cannot take more (full, read-only); one line."""
+
+
+# Errors of writing that are the folder's, not the log's: every log would meet them.
+FOLDER_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM})
+
+
+def describe_disk(folder: str) -> str:
+    """Say which file system ``folder`` is on and how much it has free."""
+    mount = os.path.realpath(folder)
+    while not os.path.ismount(mount) and os.path.dirname(mount) != mount:
+        mount = os.path.dirname(mount)
+    device = '?'
+    with contextlib.suppress(OSError, ValueError):
+        with open('/proc/mounts', encoding='utf-8', errors='replace') as stream:
+            for line in stream:
+                fields = line.split()
+                if len(fields) > 1 and fields[1] == mount:
+                    device = fields[0]  # the last line for a mount point is the one in use
+    try:
+        stats = os.statvfs(mount)
+    except OSError:
+        return f'{device} mounted at {mount}'
+    free, total = stats.f_bavail * stats.f_frsize, stats.f_blocks * stats.f_frsize
+    return f'{device} mounted at {mount}, {free / 2 ** 20:.0f} of {total / 2 ** 20:.0f} MiB free'
+
+
 def _save_npz(path: str, arrays: dict) -> None:
-    """Write ``arrays`` to ``path`` whole or not at all (a temporary name, then renamed)."""
+    """
+    Write ``arrays`` to ``path`` whole or not at all (a temporary name, then renamed).
+
+    A write the folder refuses (full, read-only) raises :class:`~.engine.StopRun`
+    naming the folder and its disk: it is the folder's failure, not the log's.
+    """
     temporary = f'{path}.{os.getpid()}.tmp'
-    with open(temporary, 'wb') as stream:
-        np.savez(stream, **arrays)
-    os.replace(temporary, path)
+    try:
+        with open(temporary, 'wb') as stream:
+            np.savez(stream, **arrays)
+        os.replace(temporary, path)
+    except BaseException as error:
+        with contextlib.suppress(OSError):
+            os.remove(temporary)  # no partial shard left behind
+        if isinstance(error, OSError) and error.errno in FOLDER_ERRNOS:
+            folder = os.path.dirname(path) or '.'
+            raise engines.StopRun(f'the shards folder {folder} cannot be written: '
+                                  f'{error.strerror} (the disk: {describe_disk(folder)})'
+                                  ) from None
+        raise
 
 
 # What fit-em's working arrays may take, by default (above the interpreter's ~260 MiB).
 DEFAULT_FIT_MEMORY_MB = 2048
+# The least --memory fit-em takes. Below it, chunks are so small that each reads far
+# more of its shards than it uses: --memory 1 took 10 times the default's time and
+# 1e-300 never ended. On 8 simulated logs (2877 forecasts, K = 64, T = 25) a fit at
+# 256 MB took 9.5 s of CPU against 9.3-13.3 s by default, at 128 MB 23.8 s, over twice
+# (docs/fleet.md).
+MIN_FIT_MEMORY_MB = 256
+
+
+def check_fit_memory(memory_mb: float) -> None:
+    """Raise ValueError (one line) for a ``--memory`` that is below the floor or not finite."""
+    if not (MIN_FIT_MEMORY_MB <= memory_mb < float('inf')):
+        raise ValueError(f'--memory {memory_mb:g} MB is below the floor of '
+                         f'{MIN_FIT_MEMORY_MB} MB: chunks that small make the fit several '
+                         f'times slower (give {MIN_FIT_MEMORY_MB} or more)'
+                         if memory_mb < MIN_FIT_MEMORY_MB else
+                         f'--memory must be a number of MB, got {memory_mb:g}')
 
 
 @contextlib.contextmanager
@@ -529,7 +637,7 @@ def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[s
     readable by every worker); by default they go to a temporary folder, removed when
     the block ends. ValueError when there is no forecast with ground truth.
     """
-    paths = list(paths)
+    paths, duplicates = distinct_logs(list(paths))
     counts = {} if counts is None else counts
     engine = engines.active()
     folder = folder or engine.scratch
@@ -541,7 +649,15 @@ def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[s
     os.makedirs(folder, exist_ok=True)
     try:
         tasks = [ShardTask(path, index, folder) for index, path in enumerate(paths)]
-        values, _ = run_over_logs(reduce_log_for_head, tasks, paths, 'fit-em')
+        try:
+            values, _ = run_over_logs(reduce_log_for_head, tasks, paths, 'fit-em',
+                                      duplicates=duplicates)
+        except FolderError as error:
+            # The run's shards would be a part of the set: none are kept.
+            removed = _remove_shards(folder, len(paths)) if keep else 0
+            raise FolderError(f'{error}; stopped at once, '
+                              + (f'{removed} shard(s) of this run removed' if removed
+                                 else 'no shard of this run left')) from None
         totals = {}  # key -> forecasts, in the order the keys were first seen
         shards = []
         for _, (log_counts, log_shards) in values:
@@ -559,6 +675,18 @@ def head_shards_of_logs(paths, counts: Optional[dict] = None, folder: Optional[s
     finally:
         if not keep:
             shutil.rmtree(folder, ignore_errors=True)
+
+
+def _remove_shards(folder: str, logs: int) -> int:
+    """Remove the shards (and temporary files) that a run over ``logs`` logs writes."""
+    removed = 0
+    for path in glob.glob(os.path.join(glob.escape(folder), '[0-9]' * 7 + '_*.npz*')):
+        index = os.path.basename(path)[:7]
+        if int(index) < logs and (path.endswith('.npz') or path.endswith('.tmp')):
+            with contextlib.suppress(OSError):
+                os.remove(path)
+                removed += 1
+    return removed
 
 
 def head_data_of_logs(paths, counts: Optional[dict] = None, folder: Optional[str] = None):
@@ -699,11 +827,12 @@ def wta_report_of_logs(paths, num_modes: int = 5, nms_distance: float = 1.0,
     with ground truth.
     """
     from wta_pruner.workbench.scoring import wta_report_from_columns
-    paths = list(paths)
+    paths, duplicates = distinct_logs(list(paths))
     counts = {} if counts is None else counts
     tasks = [ReportTask(path, index, num_modes, nms_distance)
              for index, path in enumerate(paths)]
-    values, _ = run_over_logs(report_log, tasks, paths, 'wta-report')
+    values, _ = run_over_logs(report_log, tasks, paths, 'wta-report',
+                              duplicates=duplicates)
     for _, (_, log_counts) in values:
         add_counts(counts, log_counts)
     named = ', '.join(paths) if len(paths) <= 3 else f'{len(paths)} logs'
@@ -723,20 +852,29 @@ class SimulateTask:
     duration_s: float
 
 
-def simulate_log(task: SimulateTask) -> str:
-    """Write one simulated log (a task: runs on a worker)."""
+def simulate_log(task: SimulateTask) -> int:
+    """Write one simulated log (a task: runs on a worker); return its forecast messages."""
     from wta_pruner.tooling.simulated_log import write_simulated_log
     from wta_pruner.tooling.simulation import SimulationConfig
     temporary = task.path + '.tmp.mcap'
-    summary = write_simulated_log(temporary, SimulationConfig(seed=task.seed,
-                                                              duration_s=task.duration_s))
+    counts = {}
+    write_simulated_log(temporary, SimulationConfig(seed=task.seed, duration_s=task.duration_s),
+                        counts=counts)
     os.replace(temporary, task.path)
-    return summary
+    return counts['forecasts']
 
 
 def simulate_fleet(folder: str, logs: int, seed: int = 0, duration_s: float = 20.0,
                    stream=None) -> str:
-    """Write ``logs`` simulated logs (seeds ``seed``...) and ``manifest.txt`` into ``folder``."""
+    """
+    Write ``logs`` simulated logs (seeds ``seed``...) and ``manifest.txt`` into ``folder``.
+
+    ValueError for a duration whose scenes hold no forecast. A log that holds none
+    all the same (no vehicle with a whole future) is said, and left out of the
+    manifest: every command would refuse it.
+    """
+    from wta_pruner.tooling.simulation import check_scene_duration
+    check_scene_duration(duration_s)
     stream = sys.stderr if stream is None else stream
     os.makedirs(folder, exist_ok=True)
     names = [f'sim_{seed + number:06d}.mcap' for number in range(logs)]
@@ -748,9 +886,17 @@ def simulate_fleet(folder: str, logs: int, seed: int = 0, duration_s: float = 20
     failed = [(task.path, result.error) for task, result in zip(tasks, results) if not result.ok]
     for path, error in failed:
         print(f'wta_pruner simulate-fleet: failed {path}: {error}', file=stream)
+    empty = [name for name, result in zip(names, results) if result.ok and not result.value]
     manifest = os.path.join(folder, 'manifest.txt')
     with open(manifest, 'w', encoding='utf-8') as out:
-        out.write(''.join(f'{name}\n' for name, result in zip(names, results) if result.ok))
-    return (f'wrote {logs - len(failed)} simulated logs (seeds {seed}..{seed + logs - 1}, '
-            f'{duration_s:g} s each) and {manifest}; {len(failed)} failed; '
-            f'{engine.describe()}; {time.perf_counter() - started:.1f} s')
+        out.write(''.join(f'{name}\n' for name, result in zip(names, results)
+                          if result.ok and result.value))
+    forecasts = sum(result.value for result in results if result.ok)
+    text = (f'wrote {logs - len(failed)} simulated logs (seeds {seed}..{seed + logs - 1}, '
+            f'{duration_s:g} s each, {forecasts} forecast messages) and {manifest}; '
+            f'{len(failed)} failed; ')
+    if empty:
+        shown = ', '.join(empty[:3]) + (f' and {len(empty) - 3} more' if len(empty) > 3 else '')
+        text += (f'{len(empty)} hold no forecast ({shown}: no vehicle with its whole future '
+                 'in the scene), left out of the manifest; ')
+    return text + f'{engine.describe()}; {time.perf_counter() - started:.1f} s'
