@@ -25,8 +25,8 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'wta_pruner_node = wta_pruner.ros.node:main',
-            'wta_pruner_lifecycle_node = wta_pruner.ros.lifecycle_node:main',
+            'wta_pruner_node = wta_pruner.ros.entry:pruner_node',
+            'wta_pruner_lifecycle_node = wta_pruner.ros.entry:lifecycle_node',
             'forecaster_node = wta_pruner.workbench.forecaster_node:main',
             'wta_pruner = wta_pruner.cli.main:main',
         ],

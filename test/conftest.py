@@ -30,13 +30,6 @@ def pytest_collection_modifyitems(items):
             item.add_marker(pytest.mark.fast)
 
 
-@pytest.fixture(autouse=True)
-def numpy_merging():
-    """Start every test merging in numpy, as a node without a head, whatever ran before."""
-    from wta_pruner.pruner.selection import use_numpy_merging
-    use_numpy_merging()
-
-
 def _next_domain() -> int:
     # Spread over 1..100 by process id so that concurrent suites rarely meet either.
     return 1 + (os.getpid() * 7 + next(_domains)) % 100

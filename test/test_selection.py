@@ -353,52 +353,198 @@ def test_merge_of_longdouble_positions():
                                rtol=1e-12)
 
 
-def test_merging_in_numpy_and_compiled_gives_the_same_assignments_and_centres():
-    # The node without a head merges in numpy; once numba is loaded for rescoring, compiled.
-    from wta_pruner.pruner import merge_compiled, merge_kernels
+def _random_case(rng, trial):
+    num_agents, num_input = int(rng.integers(0, 8)), int(rng.integers(1, 24))
+    num_clusters, num_steps = int(rng.integers(1, 7)), int(rng.integers(1, 4))
+    positions = rng.normal(size=(num_agents, num_input, num_steps, 2)) * rng.choice(
+        [1.0, 10.0, 1e6])
+    if trial % 3 == 0:  # stacked modes: empty clusters, refilled
+        positions[:, 1::2] = positions[:, :1]
+    if trial % 5 == 0:  # ties
+        positions = np.round(positions)
+    if trial % 11 == 0 and num_agents:
+        positions[0, 0, -1, 0] = np.nan
+    weights = rng.random((num_agents, num_input)) * (rng.random((num_agents, num_input))
+                                                     > 0.2)
+    weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
+    covariances = np.abs(rng.normal(size=(num_agents, num_input, num_steps, 3)))
+    covariances[..., 2] = np.tanh(covariances[..., 2])
+    dtype = (np.float32, np.float64)[trial % 2]
+    return (positions.astype(dtype), weights, covariances.astype(dtype),
+            rng.integers(0, num_input, size=(num_agents, num_clusters)))
+
+
+@pytest.mark.parametrize('kernels', ['numpy', 'compiled'])
+@pytest.mark.parametrize('split', [False, True], ids=['merge', 'aggregate'])
+def test_the_passes_equal_a_plain_loop_reference(kernels, split):
+    # Both kernels against plain loops (test/clustering_reference.py): the same
+    # assignments, final-point centres and iteration counts bit for bit (ordered sums),
+    # the whole-path moments to rounding. Aggregation's K-means (split) averages
+    # plainly: weights of one.
+    from clustering_reference import kmeans, moments
+    from wta_pruner.pruner.selection import merge_passes
+    passes = merge_passes(kernels)
     rng = np.random.default_rng(21)
-    for trial in range(300):
-        num_agents, num_input = int(rng.integers(0, 12)), int(rng.integers(1, 30))
-        num_clusters, num_steps = int(rng.integers(1, 8)), int(rng.integers(1, 5))
-        positions = rng.normal(size=(num_agents, num_input, num_steps, 2)) * rng.choice(
-            [1.0, 10.0, 1e6])
-        if trial % 3 == 0:  # stacked modes: empty clusters, refilled
-            positions[:, 1::2] = positions[:, :1]
-        if trial % 5 == 0:  # ties
-            positions = np.round(positions)
-        if trial % 11 == 0 and num_agents:
-            positions[0, 0, -1, 0] = np.nan
-        weights = rng.random((num_agents, num_input)) * (rng.random((num_agents, num_input))
-                                                         > 0.2)
-        weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
-        covariances = np.abs(rng.normal(size=(num_agents, num_input, num_steps, 3)))
-        covariances[..., 2] = np.tanh(covariances[..., 2])
-        dtype = (np.float32, np.float64)[trial % 2]
-        positions, covariances = positions.astype(dtype), covariances.astype(dtype)
-        seeds = rng.integers(0, num_input, size=(num_agents, num_clusters))
+    for trial in range(120):
+        positions, weights, covariances, seeds = _random_case(rng, trial)
+        if split:
+            weights = np.ones_like(weights)
+        num_agents, num_input, num_steps = positions.shape[:3]
+        num_clusters = seeds.shape[1]
         final_x = positions[:, :, -1, 0].astype(np.float64)
         final_y = positions[:, :, -1, 1].astype(np.float64)
         rows = np.arange(num_agents)[:, None]
-        results = []
-        for kernels in (merge_kernels, merge_compiled):
-            centres = np.stack([final_x[rows, seeds], final_y[rows, seeds]], -1).reshape(
-                num_agents, num_clusters, 2)
-            assignment = np.zeros((num_agents, num_input), dtype=np.int64)
-            active = np.ones(num_agents, dtype=bool)
-            changes = [kernels.kmeans_step(final_x, final_y, weights, centres, assignment,
-                                           active, step == 0) for step in range(6)]
-            moments = [np.empty((num_agents, num_clusters, num_steps, 2)),
-                       np.empty((num_agents, num_clusters)),
-                       np.empty((num_agents, num_clusters, num_steps, 3))]
-            if num_input >= num_clusters and not np.isnan(positions).any():
-                kernels.merged_moments(positions, covariances, weights, assignment, *moments)
-            else:
-                moments = []
-            results.append((centres, assignment, active, changes, moments))
-        (centres, assignment, active, changes, moments), compiled = results
-        assert np.array_equal(assignment, compiled[1]), trial
-        assert np.array_equal(centres, compiled[0], equal_nan=True), trial
-        assert np.array_equal(active, compiled[2]) and changes == compiled[3], trial
-        for ours, theirs in zip(moments, compiled[4]):
-            np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-9 * max(
-                1.0, np.abs(theirs).max(initial=0.0)), err_msg=str(trial))
+        centres = np.stack([final_x[rows, seeds], final_y[rows, seeds]], -1).reshape(
+            num_agents, num_clusters, 2)
+        assignment = np.zeros((num_agents, num_input), dtype=np.int64)
+        active = np.ones(num_agents, dtype=bool)
+        iterations = 0
+        while iterations < 6:
+            changed = passes.kmeans_step(final_x, final_y, weights, centres, assignment,
+                                         active, iterations == 0, split)
+            if iterations > 0 and changed == 0:
+                break
+            iterations += 1
+        expected_iterations = 0
+        for agent in range(num_agents):
+            ref_centres, ref_assignment, ref_iterations = kmeans(
+                final_x[agent].tolist(), final_y[agent].tolist(), weights[agent].tolist(),
+                centres_of_seeds(final_x[agent], final_y[agent], seeds[agent]), 6, split)
+            expected_iterations = max(expected_iterations, ref_iterations)
+            assert assignment[agent].tolist() == ref_assignment, trial
+            assert np.array_equal(centres[agent], np.array(ref_centres), equal_nan=True), trial
+        assert iterations == max(expected_iterations, 1), trial
+        if num_input < num_clusters or np.isnan(positions).any() or not num_agents:
+            continue
+        out = [np.empty((num_agents, num_clusters, num_steps, 2)),
+               np.empty((num_agents, num_clusters)),
+               np.empty((num_agents, num_clusters, num_steps, 3))]
+        masses_of = rng.random(weights.shape)
+        passes.merged_moments(positions, covariances, weights, assignment, *out, masses_of)
+        for agent in range(num_agents):
+            expected = moments(positions[agent].astype(np.float64).tolist(),
+                               covariances[agent].astype(np.float64).tolist(),
+                               weights[agent].tolist(), assignment[agent].tolist(),
+                               num_clusters)
+            for m, (path, cov) in enumerate(expected):
+                scale = max(1.0, np.abs(path).max())
+                np.testing.assert_allclose(out[0][agent, m], path, rtol=1e-12,
+                                           atol=1e-12 * scale, err_msg=str(trial))
+                np.testing.assert_allclose(out[2][agent, m], cov, rtol=1e-9,
+                                           atol=1e-9 * scale, err_msg=str(trial))
+                assert out[1][agent, m] == pytest.approx(
+                    masses_of[agent][assignment[agent] == m].sum(), rel=1e-12)
+
+
+def centres_of_seeds(final_x, final_y, seeds):
+    return [(float(final_x[k]), float(final_y[k])) for k in seeds]
+
+
+@pytest.mark.parametrize('kernels', ['numpy', 'compiled'])
+def test_coverage_seeds_equal_a_plain_loop_reference(kernels):
+    # Masses are integers (units of 2^-52), so a tie is exact whatever the order of the
+    # sums: the kernels and the plain loop pick the same seeds, ties to the lower index,
+    # and fall back to the most probable unpicked mode once everything is covered.
+    from clustering_reference import coverage_seeds
+    from wta_pruner.pruner.selection import merge_passes
+    seeds_of = merge_passes(kernels).coverage_seeds
+    rng = np.random.default_rng(5)
+    for trial in range(150):
+        num_agents, num_input = int(rng.integers(1, 6)), int(rng.integers(1, 30))
+        num_modes = int(rng.integers(1, num_input + 1))
+        finals = rng.normal(size=(2, num_agents, num_input)) * rng.choice([0.5, 3.0, 20.0])
+        if trial % 3 == 0:
+            finals = np.round(finals)  # stacked and tied final points
+        weights = rng.random((num_agents, num_input))
+        if trial % 4 == 0:
+            weights = rng.integers(0, 4, (num_agents, num_input)) / 64.0  # exact ties
+        weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
+        threshold = (rng.uniform(0.0, 5.0, num_agents) if trial % 2
+                     else float(rng.uniform(0.0, 5.0)))
+        picks = seeds_of(finals[0], finals[1], weights, num_modes, threshold)
+        for agent in range(num_agents):
+            limit = threshold[agent] if trial % 2 else threshold
+            assert picks[agent].tolist() == coverage_seeds(
+                finals[0, agent].tolist(), finals[1, agent].tolist(),
+                weights[agent].tolist(), num_modes, limit), trial
+            assert len(set(picks[agent].tolist())) == num_modes
+
+
+def test_aggregate_seeds_by_covered_mass_and_averages_plainly():
+    # Three modes near (10, 0) of 0.2 each, two near (20, 0) of 0.3 and 0.1. Seeds: mode
+    # 0 covers 0.6 (the first of three equal), then mode 3 covers 0.4 (tied with mode 4:
+    # the lower index). Aggregation's centres are plain means (merging's would weigh
+    # mode 3 three times mode 4); its weights the members' mass.
+    positions = straight_modes([[10, 0], [10, 1], [10, -1], [20, 0], [22, 0]])
+    probabilities = np.array([[0.2, 0.2, 0.2, 0.3, 0.1]])
+    result = select(positions, probabilities, None, method='aggregate', num_modes=2,
+                    nms_distance=2.5)
+    assert result.source_indices.tolist() == [[0, 3]]
+    assert result.assignment.tolist() == [[0, 0, 0, 1, 1]]
+    np.testing.assert_allclose(result.probabilities, [[0.6, 0.4]])
+    np.testing.assert_allclose(result.positions[0, :, -1], [[10, 0], [21, 0]])
+    merged = select(positions, probabilities, None, method='merge', num_modes=2,
+                    nms_distance=2.5)
+    np.testing.assert_allclose(merged.positions[0, :, -1], [[10, 0], [20.5, 0]])
+
+
+def test_aggregate_refills_an_empty_cluster_by_splitting_the_largest():
+    # Four modes on one final point: every mode is nearest the first centre (ties to the
+    # lower), the second is empty and takes the first half of the first's members.
+    positions = straight_modes([[5, 5]] * 4)
+    probabilities = np.array([[0.1, 0.2, 0.3, 0.4]])
+    result = select(positions, probabilities, None, method='aggregate', num_modes=2)
+    # Seeds: mode 0 covers everything, then the most probable unpicked mode, 3. After
+    # sorting by mass, cluster {2, 3} (0.7) comes first.
+    assert sorted(result.source_indices[0].tolist()) == [0, 3]
+    assert result.assignment.tolist() == [[1, 1, 0, 0]]
+    np.testing.assert_allclose(result.probabilities, [[0.7, 0.3]])
+
+
+@pytest.mark.parametrize('kernels', ['numpy', 'compiled'])
+def test_aggregate_equals_the_plain_loop_reference_end_to_end(kernels):
+    from clustering_reference import coverage_seeds, kmeans, moments
+    rng = np.random.default_rng(8)
+    positions, probabilities, covariances = random_batch(rng, num_agents=5, num_input=20,
+                                                         num_steps=4)
+    positions[1, 5:12] = positions[1, 0]  # stacked: a split refill
+    result = select(positions, probabilities, covariances, method='aggregate',
+                    num_modes=4, nms_distance=2.0, merge_max_iterations=8,
+                    merge_kernels=kernels)
+    for agent in range(5):
+        weights = probabilities[agent] / probabilities[agent].sum()
+        x, y = positions[agent, :, -1, 0].tolist(), positions[agent, :, -1, 1].tolist()
+        seeds = coverage_seeds(x, y, weights.tolist(), 4, 2.0)
+        _, assignment, _ = kmeans(x, y, [1.0] * 20, [(x[k], y[k]) for k in seeds], 8, True)
+        expected = moments(positions[agent].tolist(), covariances[agent].tolist(),
+                           [1.0] * 20, assignment, 4)
+        mass = np.array([weights[np.array(assignment) == m].sum() for m in range(4)])
+        order = np.argsort(-mass, kind='stable')
+        np.testing.assert_allclose(result.probabilities[agent], mass[order] / mass.sum(),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(result.positions[agent],
+                                   [expected[m][0] for m in order], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(result.covariances[agent],
+                                   [expected[m][1] for m in order], rtol=1e-9, atol=1e-12)
+        assert result.source_indices[agent].tolist() == [seeds[m] for m in order]
+
+
+def test_merge_kernels_are_a_choice_not_a_switch():
+    # Compiled passes give what numpy's give (the assignments exactly), and choosing
+    # them in one call leaves the next call's default alone: no process-global state.
+    rng = np.random.default_rng(9)
+    positions, probabilities, covariances = random_batch(rng, num_agents=6, num_input=30)
+    for method in ('merge', 'aggregate'):
+        numpy_result = select(positions, probabilities, covariances, method=method,
+                              num_modes=5)
+        compiled = select(positions, probabilities, covariances, method=method,
+                          num_modes=5, merge_kernels='compiled')
+        np.testing.assert_array_equal(numpy_result.assignment, compiled.assignment)
+        np.testing.assert_allclose(numpy_result.covariances, compiled.covariances,
+                                   rtol=1e-12, atol=1e-12)
+        again = select(positions, probabilities, covariances, method=method, num_modes=5)
+        assert again.positions.tobytes() == numpy_result.positions.tobytes()
+        assert again.covariances.tobytes() == numpy_result.covariances.tobytes()
+    with pytest.raises(ValueError, match='numpy, compiled'):
+        select(positions, probabilities, covariances, method='merge', num_modes=5,
+               merge_kernels='fast')

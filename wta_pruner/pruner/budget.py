@@ -142,8 +142,8 @@ def plan_selection(selection: str, time_left_s: Optional[float],
     wanted = requested_method(selection)
     if time_left_s is None:
         return Plan(wanted)
-    chain = registry.preference()
-    for method in chain[chain.index(wanted):]:
+    chain = registry.fallbacks(wanted)
+    for method in chain:
         cost = predict_cost(method)
         if (time_left_s > 0 and cost is None) or (cost is not None and cost <= time_left_s):
             return Plan(method, fallback=method != wanted)

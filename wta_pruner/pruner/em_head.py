@@ -23,7 +23,6 @@ import math
 import os
 import threading
 from typing import Optional
-import warnings
 
 import numpy as np
 
@@ -182,18 +181,10 @@ def rescoring_kernels():
     (docs/em-head-format.md); later calls return at once. Loading a head does not call
     this, so a process that never rescores never loads numba; the node calls it before
     it serves a head, off the thread that prunes
-    (:class:`~wta_pruner.ros.node.HeadSlot`). With numba loaded, merging runs compiled
-    from here on (:func:`~.selection.use_compiled_merging`); if those kernels cannot be
-    compiled, merging stays numpy and rescoring goes on. Thread-safe.
+    (:class:`~wta_pruner.ros.node.HeadSlot`). Merging's kernels are not its business:
+    the node's ``merge_kernels`` chooses them. Thread-safe.
     """
-    module = _head_kernels()
-    from wta_pruner.pruner.selection import use_compiled_merging
-    try:
-        use_compiled_merging()
-    except Exception as error:  # merging has its numpy passes; rescoring needs none
-        warnings.warn(f'merging stays in numpy: its kernels did not compile '
-                      f'({one_line(error)})', RuntimeWarning)
-    return module
+    return _head_kernels()
 
 
 def _head_kernels():

@@ -1,24 +1,26 @@
 """
-The numba kernels of merging: the same two passes as :mod:`.merge_kernels`, compiled.
+The numba kernels of merging and aggregation: :mod:`.merge_kernels`' passes, compiled.
 
-Used instead of the numpy ones once numba is loaded for rescoring anyway
-(:func:`.selection.use_compiled_merging`, which the EM head's kernels call): a node
-with a head merges in about half the time, and a node without one loads no compiler.
-Each is one loop over agents (one thread), with the numpy version's rules: ties to the
-lower centre, NaN distances never nearest (a strict comparison), the same refill of
-empty clusters, a centre's sums in the modes' order; ``test/test_selection.py`` checks
-that both give the same assignments, centres and iteration counts bit for bit, and the
-moments to rounding. The moments, which decide nothing, may reassociate their sums.
-Cached on disk (:mod:`.kernel_cache`). No ROS.
+Chosen explicitly, never by what else a process has loaded: ``merge_kernels:=compiled``
+(the node's parameter, read at configure time; :func:`.selection.merge_passes`). The
+numpy passes miss the speed target by some 3x at N = K = 64, T = 80 (docs/performance.md),
+and these cost numba's ~110 MB resident. Each is one loop over agents (one thread), with
+the numpy version's rules: ties to the lower centre, NaN distances never nearest (a
+strict comparison), the same refills of empty clusters, a centre's final point summed in
+the modes' order; ``test/test_selection.py`` holds both to a plain-loop reference: the
+same assignments, centres and iteration counts bit for bit, the moments to rounding (they
+decide nothing and may reassociate their sums). Cached on disk (:mod:`.kernel_cache`).
+No ROS.
 """
 
 import math
+import threading
 
 import numba
 import numpy as np
 
 from wta_pruner.pruner.kernel_cache import configure_kernel_cache, frozen
-from wta_pruner.pruner.merge_kernels import RHO_LIMIT, SIGMA_FLOOR
+from wta_pruner.pruner.merge_kernels import mass_units, RHO_LIMIT, SIGMA_FLOOR
 
 configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
 # Reassociation and fused multiply-adds; no-NaN/no-inf are not assumed.
@@ -27,8 +29,12 @@ _FAST = {'reassoc', 'contract', 'nsz', 'arcp'}
 
 @numba.njit(cache=True, nogil=True)
 def kmeans_step(final_x, final_y, weights, centres, assignment, active,
-                first):  # pragma: no cover (compiled)
-    """Compiled :func:`.merge_kernels.kmeans_step`: its arguments, its results bit for bit."""
+                first, split=False):  # pragma: no cover (compiled)
+    """
+    Compiled :func:`.merge_kernels.kmeans_step`: its arguments, its results bit for bit.
+
+    ``split``: aggregation's refill (:func:`.merge_kernels.refill_split`).
+    """
     num_agents, num_input = final_x.shape
     num_clusters = centres.shape[1]
     counts = np.empty(num_clusters, dtype=np.int64)
@@ -55,11 +61,28 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active,
             new[k] = nearest
             own[k] = nearest_squared
             counts[nearest] += 1
-        # An empty cluster takes the mode farthest from its own centre among the modes
-        # of clusters with more than one member (ties to the lowest index), so refilling
-        # one cluster never empties another.
+        # Merging: an empty cluster takes the mode farthest from its own centre among
+        # the modes of clusters with more than one member (ties to the lowest index), so
+        # refilling one cluster never empties another. Aggregation (split): it takes the
+        # first half of the members of the largest cluster (the lowest of equals).
         for m in range(num_clusters):
             if counts[m] > 0:
+                continue
+            if split:
+                largest = 0
+                for other in range(num_clusters):
+                    if counts[other] > counts[largest]:
+                        largest = other
+                half = counts[largest] // 2
+                moved = 0
+                for k in range(num_input):
+                    if moved == half:
+                        break
+                    if new[k] == largest:
+                        new[k] = m
+                        moved += 1
+                counts[largest] -= half
+                counts[m] = half
                 continue
             mover = -1
             for k in range(num_input):
@@ -109,13 +132,18 @@ def kmeans_step(final_x, final_y, weights, centres, assignment, active,
 
 @numba.njit(cache=True, nogil=True, fastmath=_FAST)
 def merged_moments(positions, covariances, weights, assignment, centres, masses,
-                   merged):  # pragma: no cover (compiled)
-    """Compiled :func:`.merge_kernels.merged_moments`: its arguments, its results to rounding."""
+                   merged, mass_weights):  # pragma: no cover (compiled)
+    """
+    Compiled :func:`.merge_kernels.merged_moments`: its results to rounding.
+
+    ``mass_weights`` is always an array here (``weights`` for merging's masses).
+    """
     num_agents, num_input, num_steps = positions.shape[0], positions.shape[1], \
         positions.shape[2]
     num_clusters = centres.shape[1]
     has_covariances = covariances.shape[0] > 0
     counts = np.empty(num_clusters, dtype=np.int64)
+    averaged = np.empty(num_clusters, dtype=np.float64)
     member = np.empty(num_input, dtype=np.float64)
     moment_xx = np.empty((num_clusters, num_steps), dtype=np.float64)
     moment_yy = np.empty((num_clusters, num_steps), dtype=np.float64)
@@ -123,14 +151,16 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
     floor = SIGMA_FLOOR * SIGMA_FLOOR
     for n in range(num_agents):
         counts[:] = 0
+        averaged[:] = 0.0
         for m in range(num_clusters):
             masses[n, m] = 0.0
         for k in range(num_input):
             counts[assignment[n, k]] += 1
-            masses[n, assignment[n, k]] += weights[n, k]
+            averaged[assignment[n, k]] += weights[n, k]
+            masses[n, assignment[n, k]] += mass_weights[n, k]
         for k in range(num_input):
             m = assignment[n, k]
-            member[k] = (weights[n, k] / masses[n, m] if masses[n, m] > 0.0
+            member[k] = (weights[n, k] / averaged[m] if averaged[m] > 0.0
                          else 1.0 / counts[m])
         centres[n] = 0.0
         for k in range(num_input):
@@ -172,24 +202,90 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
                 merged[n, m, t, 2] = min(max(rho, -RHO_LIMIT), RHO_LIMIT)
 
 
+@numba.njit(cache=True, nogil=True)
+def _coverage_seeds(final_x, final_y, units, num_modes,
+                    squared_threshold):  # pragma: no cover (compiled)
+    # Integer masses: kept up to date by subtraction, exactly the fresh sums.
+    num_agents, num_input = units.shape
+    picks = np.empty((num_agents, num_modes), dtype=np.int64)
+    near = np.empty((num_input, num_input), dtype=np.bool_)
+    mass = np.empty(num_input, dtype=np.int64)
+    uncovered = np.empty(num_input, dtype=np.bool_)
+    picked = np.empty(num_input, dtype=np.bool_)
+    for n in range(num_agents):
+        limit = squared_threshold[n]
+        mass[:] = 0
+        for k in range(num_input):
+            for j in range(num_input):
+                dx = final_x[n, k] - final_x[n, j]
+                dy = final_y[n, k] - final_y[n, j]
+                near[k, j] = dx * dx + dy * dy < limit
+                if near[k, j]:
+                    mass[k] += units[n, j]
+        uncovered[:] = True
+        picked[:] = False
+        for slot in range(num_modes):
+            choice = -1
+            for k in range(num_input):
+                if uncovered[k] and (choice < 0 or mass[k] > mass[choice]):
+                    choice = k  # strict: ties to the lower index
+            if choice < 0:  # everything covered: the most probable unpicked mode
+                for k in range(num_input):
+                    if not picked[k] and (choice < 0 or units[n, k] > units[n, choice]):
+                        choice = k
+            picks[n, slot] = choice
+            picked[choice] = True
+            for j in range(num_input):
+                if uncovered[j] and (near[choice, j] or j == choice):
+                    uncovered[j] = False
+                    for k in range(num_input):
+                        if near[k, j]:
+                            mass[k] -= units[n, j]
+    return picks
+
+
+def coverage_seeds(final_x, final_y, weights, num_modes, distance_threshold):
+    """Compiled :func:`.merge_kernels.coverage_seeds`: its arguments, its seeds exactly."""
+    threshold = np.asarray(distance_threshold, dtype=np.float64)
+    squared = np.broadcast_to(threshold * threshold, (weights.shape[0],)).copy()
+    return _coverage_seeds(np.ascontiguousarray(final_x), np.ascontiguousarray(final_y),
+                           mass_units(weights), int(num_modes), squared)
+
+
+_warmed = []  # true once compile_kernels has run in this process
+_warm_lock = threading.Lock()
+
+
 def compile_kernels() -> None:
     """
     Compile both kernels (or load them from numba's cache) for float32 and float64 input.
 
-    The node calls this when it starts, so that no message pays for compiling.
+    Once a process; later calls return at once. The node calls this when it configures
+    ``merge_kernels:=compiled``, so that no message pays for compiling. Thread-safe.
     """
+    if _warmed:
+        return
+    with _warm_lock:
+        if not _warmed:
+            _warm_up()
+            _warmed.append(True)
+
+
+def _warm_up() -> None:
     for dtype in (np.float32, np.float64):
         positions = np.zeros((1, 2, 1, 2), dtype=dtype)
         positions[0, 1] = 1.0
         weights = np.full((1, 2), 0.5)
         centres = np.zeros((1, 1, 2))
         assignment = np.zeros((1, 2), dtype=np.int64)
-        kmeans_step(positions[:, :, -1, 0].astype(np.float64),
-                    positions[:, :, -1, 1].astype(np.float64), weights, centres, assignment,
-                    np.ones(1, dtype=bool), True)
+        coverage_seeds(np.zeros((1, 2)), np.zeros((1, 2)), weights, 1, 1.0)
+        for split in (False, True):
+            kmeans_step(positions[:, :, -1, 0].astype(np.float64),
+                        positions[:, :, -1, 1].astype(np.float64), weights, centres,
+                        assignment, np.ones(1, dtype=bool), True, split)
         covariances = np.full((1, 2, 1, 3), 0.5, dtype=dtype)
         for read in (lambda array: array, frozen):  # writable, and read-only (decoded)
             for given in (read(covariances), np.zeros((0, 1, 1, 3), dtype=dtype)):
                 merged_moments(read(positions), given, weights, assignment,
                                np.empty((1, 1, 1, 2)), np.empty((1, 1)),
-                               np.empty((1, 1, 1, 3)))
+                               np.empty((1, 1, 1, 3)), weights)

@@ -16,13 +16,15 @@ from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
-from wta_pruner.pruner.selection import (greedy_selection, keep_modes, merge_selection,
-                                         nms_selection, order_by_probability, prepare_inputs,
-                                         Selection, SelectionSettings)
+from wta_pruner.pruner.selection import (aggregate_selection, greedy_selection, keep_modes,
+                                         merge_selection, nms_selection, NUMPY_KERNELS,
+                                         order_by_probability, prepare_inputs, Selection,
+                                         SelectionSettings)
 
 GREEDY = 'greedy'
 NMS = 'nms'
 MERGE = 'merge'
+AGGREGATE = 'aggregate'
 AUTO = 'auto'  # a selection value, not a method: the best method that fits the budget
 
 # Stages of the budget's cost model that belong to methods. A merge is its NMS seeds,
@@ -32,6 +34,9 @@ STAGE_GREEDY = 'greedy'
 STAGE_NMS = 'nms'
 STAGE_MERGE_ITERATION = 'merge_iteration'
 STAGE_MERGE_TAIL = 'merge_tail'
+STAGE_AGGREGATE_SEEDS = 'aggregate_seeds'
+STAGE_AGGREGATE_ITERATION = 'aggregate_iteration'
+STAGE_AGGREGATE_TAIL = 'aggregate_tail'
 
 # (positions, probabilities, covariances, num_modes, settings, should_stop) -> Selection,
 # called with checked inputs and K > M.
@@ -48,9 +53,10 @@ class Method:
     (seeds, one iteration, tail), measured by a
     :class:`~wta_pruner.pruner.budget.MergeMonitor`; otherwise one stage, the whole run.
     ``rank``: the budget falls back from higher to lower ranks (auto asks for the
-    highest). ``details(settings, iterations)``: what the output's ``selection`` text
-    shows in brackets. ``seeded``: seeded by NMS picks (an evaluation can change the
-    seeding distance).
+    highest). ``in_chain`` false: neither auto nor another method's fallback picks it;
+    requested itself, it falls back down the chain of the methods ranked below it.
+    ``details(settings, iterations)``: what the output's ``selection`` text shows in
+    brackets. ``seeded``: seeded at the NMS distance (an evaluation can change it).
     """
 
     name: str
@@ -61,6 +67,7 @@ class Method:
     rank: int
     anytime: bool = False
     seeded: bool = False
+    in_chain: bool = True
     details: Callable[[SelectionSettings, int], List[str]] = lambda settings, iterations: []
 
 
@@ -99,8 +106,16 @@ def selections() -> Tuple[str, ...]:
 
 
 def preference() -> Tuple[str, ...]:
-    """Return the method names best first (by rank): the budget's fallback chain."""
-    return tuple(m.name for m in sorted(_REGISTRY.values(), key=lambda m: -m.rank))
+    """Return the chain's method names best first (by rank): what auto and fallbacks pick."""
+    return tuple(m.name for m in sorted(_REGISTRY.values(), key=lambda m: -m.rank)
+                 if m.in_chain)
+
+
+def fallbacks(name: str) -> Tuple[str, ...]:
+    """Return ``name``, then the chain's methods ranked below it: what it may fall back to."""
+    method = get(name)
+    return (name,) + tuple(other for other in preference()
+                           if other != name and _REGISTRY[other].rank < method.rank)
 
 
 def get(name: str) -> Method:
@@ -115,6 +130,7 @@ def get(name: str) -> Method:
 def select(positions: np.ndarray, probabilities: np.ndarray,
            covariances: Optional[np.ndarray] = None, *, method: str, num_modes: int,
            nms_distance: float = 2.5, merge_max_iterations: int = 10,
+           merge_kernels: str = NUMPY_KERNELS,
            should_stop: Optional[Callable[[], bool]] = None) -> Selection:
     """
     Reduce every agent's K modes to M = min(num_modes, K) with the named method.
@@ -123,7 +139,9 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
     probability, renormalised over the kept modes, and carries the kept or merged
     covariances. An agent with K <= M passes through sorted and renormalised, whatever
     the method. Zero-sum weights count as uniform. ``should_stop`` makes an anytime
-    method (merge) stop between iterations; other methods ignore it.
+    method (merge, aggregate) stop between iterations; other methods ignore it.
+    ``merge_kernels`` names the passes merge and aggregate run
+    (:func:`~wta_pruner.pruner.selection.merge_passes`: numpy, or compiled).
     """
     spec = get(method)
     positions, probabilities = prepare_inputs(positions, probabilities, covariances,
@@ -132,7 +150,8 @@ def select(positions: np.ndarray, probabilities: np.ndarray,
         return keep_modes(method, positions, probabilities, covariances,
                           order_by_probability(probabilities))
     return spec.run(positions, probabilities, covariances, num_modes,
-                    SelectionSettings(nms_distance, merge_max_iterations), should_stop)
+                    SelectionSettings(nms_distance, merge_max_iterations, merge_kernels),
+                    should_stop)
 
 
 register(Method(
@@ -148,4 +167,13 @@ register(Method(
     description='probability-weighted K-means of the modes, seeded by the NMS picks',
     run=merge_selection, cost_stages=(STAGE_NMS, STAGE_MERGE_ITERATION, STAGE_MERGE_TAIL),
     rank=2, anytime=True, seeded=True,
+    details=lambda settings, iterations: [f'{iterations} it']))
+register(Method(
+    name=AGGREGATE, label='aggregation',
+    description='MultiPath++/Wayformer aggregation: seeds covering the most probability '
+                'mass within nms_distance_m, then plain K-means, the largest cluster '
+                'split to refill an empty one',
+    run=aggregate_selection,
+    cost_stages=(STAGE_AGGREGATE_SEEDS, STAGE_AGGREGATE_ITERATION, STAGE_AGGREGATE_TAIL),
+    rank=1.5, anytime=True, seeded=True, in_chain=False,
     details=lambda settings, iterations: [f'{iterations} it']))

@@ -43,6 +43,9 @@ class PruningConfig:
     num_modes: int = 6
     nms_distance_m: float = 2.5
     merge_max_iterations: int = 10
+    # The passes of merge and aggregate: 'numpy' or 'compiled' (numba), chosen at
+    # configure time (:func:`wta_pruner.pruner.selection.merge_passes`).
+    merge_kernels: str = 'numpy'
     strict: bool = False  # reject, rather than pass on unrescored, agents the head does not fit
     latency_budget_ms: float = 0.0  # received to published; 0: no budget
     # Per-message limits: the work one message can cause is bounded by them.
@@ -387,7 +390,8 @@ def select_group(group: AgentGroup, config: PruningConfig, timing: Timing,
         selected = registry.select(
             group.positions, group.probabilities, group.covariances, method=plan.method,
             num_modes=config.num_modes, nms_distance=config.nms_distances(group.agent_types),
-            merge_max_iterations=config.merge_max_iterations, should_stop=monitor)
+            merge_max_iterations=config.merge_max_iterations,
+            merge_kernels=config.merge_kernels, should_stop=monitor)
     except Exception as error:  # a bug must cost this group its method, not the node
         errors.append(('select', error))
         failed = True

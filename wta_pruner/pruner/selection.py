@@ -1,5 +1,5 @@
 """
-Mode selection for multi-modal forecasts: greedy, NMS and probability-weighted merging.
+Mode selection for multi-modal forecasts: greedy, NMS, merging and aggregation.
 
 Every function works on a batch of agents that share K (modes) and T (steps):
 
@@ -8,14 +8,12 @@ Every function works on a batch of agents that share K (modes) and T (steps):
 - ``covariances``: None, or (N, K, T, 3) float as [sigma_x, sigma_y, rho] per step.
 
 In numpy, loops run over the M output modes, never over agents or the K input modes;
-merging's iterations and merged moments are vectorised over agents
-(:mod:`.merge_kernels`), and compiled once numba is loaded anyway
-(:func:`use_compiled_merging`). The methods are registered, and called, in
-:mod:`wta_pruner.pruner.methods`.
+merging's and aggregation's iterations and merged moments are vectorised over agents
+(:mod:`.merge_kernels`, numpy, one implementation in every process). The methods are
+registered, and called, in :mod:`wta_pruner.pruner.methods`.
 """
 
 from dataclasses import dataclass
-import threading
 from typing import Callable, Optional
 
 import numpy as np
@@ -25,28 +23,28 @@ from wta_pruner.pruner.kernel_cache import matching_flags
 from wta_pruner.pruner.weights import normalize_probabilities
 
 
-_compiled_lock = threading.Lock()
-_merge_passes = [merge_kernels]  # numpy; the compiled kernels once numba is loaded anyway
+NUMPY_KERNELS = 'numpy'  # merging's and aggregation's passes: numpy (the default)
+COMPILED_KERNELS = 'compiled'  # or numba's (:mod:`.merge_compiled`), chosen explicitly
+KERNEL_CHOICES = (NUMPY_KERNELS, COMPILED_KERNELS)
 
 
-def use_compiled_merging() -> None:
+def merge_passes(kernels: str):
     """
-    Merge with the compiled kernels (:mod:`.merge_compiled`) from now on, compiled here.
+    Return the module of merging's passes that ``kernels`` names: numpy or compiled.
 
-    For a process that loads numba anyway (the EM head's kernels call this); later calls
-    return at once. Thread-safe: a merge under way finishes with the passes it began with.
+    A choice the caller makes (the node's ``merge_kernels``, read at configure time),
+    never something another import switches. ``compiled`` imports numba and compiles
+    (or loads from numba's cache) on its first use in a process; the node asks for it
+    when it configures, so that no message pays for it. ValueError for another name.
     """
-    if _merge_passes[0] is merge_kernels:
-        with _compiled_lock:
-            if _merge_passes[0] is merge_kernels:
-                from wta_pruner.pruner import merge_compiled
-                merge_compiled.compile_kernels()
-                _merge_passes[0] = merge_compiled
-
-
-def use_numpy_merging() -> None:
-    """Merge in numpy again (benchmarks and tests; a node switches only to compiled)."""
-    _merge_passes[0] = merge_kernels
+    if kernels == NUMPY_KERNELS:
+        return merge_kernels
+    if kernels != COMPILED_KERNELS:
+        raise ValueError(f'merge kernels must be one of {", ".join(KERNEL_CHOICES)}; '
+                         f'got {kernels!r}')
+    from wta_pruner.pruner import merge_compiled
+    merge_compiled.compile_kernels()
+    return merge_compiled
 
 
 @dataclass(frozen=True)
@@ -55,11 +53,11 @@ class Selection:
     The M kept modes of every agent, sorted by probability (highest first).
 
     ``source_indices`` (N, M) names the input mode each kept mode is, for greedy and
-    NMS; for merge it is the input mode that seeded the cluster. ``assignment`` (N, K)
-    is, for merge, the output mode (column of the result) every input mode was merged
-    into, and None otherwise (also for a merge stopped before its first iteration).
-    ``iterations`` counts the merge iterations (0 otherwise); ``stopped`` is true when
-    ``should_stop`` ended the merge before it converged or ran out of iterations.
+    NMS; for merge and aggregate it is the input mode that seeded the cluster.
+    ``assignment`` (N, K) is, for merge and aggregate, the output mode (column of the
+    result) every input mode was merged into, and None otherwise (also for one stopped
+    before its first iteration). ``iterations`` counts their iterations (0 otherwise); ``stopped`` is
+    true when ``should_stop`` ended them before they converged or ran out of iterations.
     """
 
     method: str
@@ -183,7 +181,8 @@ def covariance_matrices(covariances: np.ndarray) -> tuple:
 def merge_modes(positions: np.ndarray, weights: np.ndarray,
                 covariances: Optional[np.ndarray], seed_indices: np.ndarray,
                 max_iterations: int, should_stop: Optional[Callable[[], bool]] = None,
-                finals: Optional[tuple] = None) -> tuple:
+                finals: Optional[tuple] = None, plain_means: bool = False,
+                kernels: str = NUMPY_KERNELS) -> tuple:
     """
     Probability-weighted K-means of the K modes into M = seed_indices.shape[1] modes.
 
@@ -192,6 +191,12 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     weighted mean of its members' whole trajectories. It stops when no assignment
     changes or after ``max_iterations`` iterations; the centres returned are always
     the weighted means of the returned assignment.
+
+    ``plain_means`` gives aggregation's K-means instead (:func:`aggregate_selection`):
+    centres and moments are the members' plain means, empty clusters are refilled by
+    splitting the largest (:func:`.merge_kernels.refill_split`); the masses are still
+    the members' probability mass. ``kernels`` names the passes that run
+    (:func:`merge_passes`).
 
     Anytime: ``should_stop`` (no arguments, true to stop) is asked before every
     iteration, and a stop returns the current centres, a valid M-mode set. Stopped
@@ -211,6 +216,7 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     num_clusters = seed_indices.shape[1]
     final_x, final_y = final_points(positions) if finals is None else finals
     weights = np.ascontiguousarray(weights, dtype=np.float64)
+    means_of = np.ones_like(weights) if plain_means else weights
     rows = np.arange(num_agents)[:, None]
     centre_finals = np.stack([final_x[rows, seed_indices], final_y[rows, seed_indices]], -1)
     assignment = np.zeros((num_agents, num_input), dtype=np.int64)
@@ -218,10 +224,10 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     # point (same assignment, same centres) and drops out.
     active = np.ones(num_agents, dtype=bool)
     iterations = 0
-    steps = _merge_passes[0]  # numpy, or compiled where numba is loaded anyway
+    passes = merge_passes(kernels)
     while iterations < max_iterations and not (should_stop is not None and should_stop()):
-        changed = steps.kmeans_step(final_x, final_y, weights, centre_finals, assignment,
-                                    active, iterations == 0)
+        changed = passes.kmeans_step(final_x, final_y, means_of, centre_finals,
+                                     assignment, active, iterations == 0, plain_means)
         if iterations > 0 and changed == 0:
             break
         iterations += 1
@@ -240,11 +246,11 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)
     mass = np.empty((num_agents, num_clusters), dtype=np.float64)
     merged = np.empty((num_agents, num_clusters, num_steps, 3), dtype=np.float64)
-    steps.merged_moments(*matching_flags(
+    passes.merged_moments(*matching_flags(
         np.ascontiguousarray(positions, dtype=read_as),
         np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
         else np.ascontiguousarray(covariances, dtype=read_as)),
-        weights, assignment, centres, mass, merged)
+        means_of, assignment, centres, mass, merged, weights)
     return (centres.astype(dtype), mass,
             None if covariances is None else _narrowed(merged, dtype), assignment, iterations)
 
@@ -320,13 +326,15 @@ class _StopRecorder:
 @dataclass(frozen=True)
 class SelectionSettings:
     """
-    The settings a selection method may read: NMS threshold, merge iteration cap.
+    The settings a selection method may read: NMS threshold, merge iteration cap, kernels.
 
-    ``nms_distance`` is one distance in metres, or one per agent (N,).
+    ``nms_distance`` is one distance in metres, or one per agent (N,). ``merge_kernels``
+    names the passes of merge and aggregate (:func:`merge_passes`).
     """
 
     nms_distance: object = 2.5
     merge_max_iterations: int = 10
+    merge_kernels: str = NUMPY_KERNELS
 
 
 def prepare_inputs(positions, probabilities, covariances, num_modes) -> tuple:
@@ -381,12 +389,38 @@ def nms_selection(positions, probabilities, covariances, num_modes: int,
 def merge_selection(positions, probabilities, covariances, num_modes: int,
                     settings: SelectionSettings, should_stop=None) -> Selection:
     """Merge into weighted K-means clusters (:func:`merge_modes`) seeded by NMS picks."""
-    stop = None if should_stop is None else _StopRecorder(should_stop)
     finals = final_points(positions)
     kept = nms_indices(positions, probabilities, num_modes, settings.nms_distance, finals)
+    return _clustered('merge', positions, probabilities, covariances, kept, settings,
+                      should_stop, finals, plain_means=False)
+
+
+def aggregate_selection(positions, probabilities, covariances, num_modes: int,
+                        settings: SelectionSettings, should_stop=None) -> Selection:
+    """
+    Aggregate as MultiPath++ and Wayformer do: coverage seeds, then plain K-means.
+
+    Seeds: greedily the modes covering the most probability mass within
+    ``settings.nms_distance`` (:func:`.merge_kernels.coverage_seeds`). Then hard K-means
+    on final points whose centres are the members' plain means, empty clusters
+    refilled by splitting the largest; the merged weight is the members' mass, and the
+    covariances are moment-matched with the same plain weights. Anytime as merge.
+    """
+    finals = final_points(positions)
+    weights = normalize_probabilities(np.asarray(probabilities, dtype=np.float64))
+    kept = merge_passes(settings.merge_kernels).coverage_seeds(
+        finals[0], finals[1], weights, num_modes, settings.nms_distance)
+    return _clustered('aggregate', positions, probabilities, covariances, kept, settings,
+                      should_stop, finals, plain_means=True)
+
+
+def _clustered(method, positions, probabilities, covariances, kept, settings,
+               should_stop, finals, plain_means) -> Selection:
+    """Run :func:`merge_modes` from the seeds ``kept``; sort and renormalise the result."""
+    stop = None if should_stop is None else _StopRecorder(should_stop)
     out_positions, out_weights, out_covariances, assignment, iterations = merge_modes(
         positions, normalize_probabilities(probabilities), covariances, kept,
-        settings.merge_max_iterations, stop, finals)
+        settings.merge_max_iterations, stop, finals, plain_means, settings.merge_kernels)
     # Sort the merged modes by probability and renormalise over them.
     order = order_by_probability(out_weights)
     out_weights = normalize_probabilities(_gather(out_weights, order))
@@ -394,7 +428,7 @@ def merge_selection(positions, probabilities, covariances, num_modes: int,
         rank = np.argsort(order, axis=1)
         assignment = _gather(rank, assignment)
     return Selection(
-        method='merge',
+        method=method,
         positions=_gather(out_positions, order).astype(positions.dtype, copy=False),
         probabilities=out_weights,
         covariances=None if out_covariances is None else _gather(out_covariances, order),

@@ -104,11 +104,9 @@ class PredictedObjectsInterface(Interface):
         return autoware.PredictedObjects
 
     def compile_kernels(self) -> None:
-        """Compile the scan, gather and writer kernels; numba is here: merging compiled."""
-        from wta_pruner.pruner.selection import use_compiled_merging
+        """Compile the scan, gather and writer kernels (merging's are the node's choice)."""
         from wta_pruner.ros import predicted_objects_cdr
         predicted_objects_cdr.compile_kernels()
-        use_compiled_merging()
 
     def decode(self, data: bytes, limits):
         """Read the bytes, the per-message limits applied before any pose is read."""

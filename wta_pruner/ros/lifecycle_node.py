@@ -97,8 +97,8 @@ class WtaPrunerLifecycleNode(PrunerNodeCore, LifecycleNode):
         return super().on_shutdown(state)
 
     def _node_values(self) -> list:
-        return [KeyValue(key='lifecycle_transitions_refused',
-                         value=str(self._refused_transitions))]
+        return super()._node_values() + [KeyValue(key='lifecycle_transitions_refused',
+                                                  value=str(self._refused_transitions))]
 
     def _release(self) -> None:
         self._destroy_input()

@@ -57,6 +57,7 @@ from wta_pruner.pruner.em_head import (describe_objective, describe_validation, 
                                        validated_for, validation_mismatch)
 from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
+from wta_pruner.pruner.selection import merge_passes
 from wta_pruner.pruner.validation import MAX_FRAME_ID_BYTES, REASON_TEXT
 from wta_pruner.ros.diagnostics import pruning_status, PruningStats
 from wta_pruner.ros.interfaces import forecast_qos, INTERFACES, MARKER_TOPIC, PROCESSING_TIME_TOPIC
@@ -380,7 +381,8 @@ class PrunerNodeCore:
             latency_budget_ms=value['latency_budget_ms'], max_agents=value['max_agents'],
             max_input_modes=value['max_input_modes'], max_mode_steps=value['max_mode_steps'],
             class_nms_distance_m=tuple(value[f'nms_distance_{name}_m'] for name in CLASS_NAMES),
-            min_probability=value['min_probability'])
+            min_probability=value['min_probability'], merge_kernels=value['merge_kernels'])
+        merge_passes(self._config.merge_kernels)  # compiled at start, not by a message
         self._publish_markers = value['publish_markers']
         self._heads.apply(value['em_head_path'], wait=starting)
         self._check_head_validation()
@@ -523,8 +525,8 @@ class PrunerNodeCore:
             KeyValue(key='em_head_validation', value=describe_validation(head.config))]
 
     def _node_values(self) -> list:
-        """Return the key-value pairs only this kind of node reports (none here)."""
-        return []
+        """Return the key-value pairs only this kind of node reports: its merge kernels."""
+        return [KeyValue(key='merge_kernels', value=self._config.merge_kernels)]
 
     def _report(self) -> None:
         self._serving_head()  # a head whose kernels loaded runs, and is reported so
