@@ -8,9 +8,11 @@ wta_pruner:
   ros__parameters:
     # How each agent is pruned: greedy (the M modes of highest weight), nms (MTR
     # non-maximum suppression on final points at nms_distance_m), merge
-    # (probability-weighted K-means of the modes, seeded by the NMS picks), auto (the best
-    # of merge, nms, greedy whose predicted cost fits latency_budget_ms). Range: greedy,
-    # nms, merge, auto.
+    # (probability-weighted K-means of the modes, seeded by the NMS picks), aggregate
+    # (MultiPath++/Wayformer aggregation: seeds covering the most probability mass within
+    # nms_distance_m, then plain K-means, the largest cluster split to refill an empty
+    # one), auto (the best of merge, nms, greedy whose predicted cost fits
+    # latency_budget_ms). Range: greedy, nms, merge, aggregate, auto.
     selection: merge
     # M, the modes kept per agent. Agents with K <= M pass through sorted. Range: 1..1024.
     num_modes: 6
@@ -35,6 +37,11 @@ wta_pruner:
     min_probability: 0.0
     # Most K-means iterations per message for merge. Range: 1..1000.
     merge_max_iterations: 10
+    # The passes merge and aggregate run: numpy (no compiler loaded), or compiled (numba:
+    # some 3x faster at 64 agents of K = 64, T = 80, and some 110 MB more resident, loaded
+    # at start). Set at start only; an EM head changes nothing about it. Read only. Range:
+    # numpy, compiled.
+    merge_kernels: numpy
     # Deadline per message, received to published, ms; 0: none. Under a budget a method
     # whose predicted cost does not fit falls back (merge, nms, greedy) and merge stops
     # between iterations when time runs out (docs/latency-budget.md). Range: 0..10000.

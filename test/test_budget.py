@@ -157,7 +157,7 @@ def test_auto_picks_the_best_method_that_fits():
     # Never measured: tried while time is left, so that it gets measured.
     assert plan_selection(AUTO, 0.001, lambda method: None) == Plan('merge')
     assert plan_selection(AUTO, -0.001, lambda method: None) == Plan('greedy', True, True)
-    with pytest.raises(ValueError, match='greedy, nms, merge, auto'):
+    with pytest.raises(ValueError, match='greedy, nms, merge, aggregate, auto'):
         plan_selection('best', 1.0, costs.get)
 
 
@@ -304,7 +304,8 @@ def test_bench_quick_runs_and_writes_json(tmp_path, installed_executable, ros_do
                              str(out)], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     report = json.loads(out.read_text())
-    assert {row['kernel'] for row in report['kernels']} == {'greedy', 'nms', 'merge', 'em'}
+    assert {row['kernel'] for row in report['kernels']} == {
+        'greedy', 'nms', 'merge', 'merge/compiled', 'aggregate', 'aggregate/compiled', 'em'}
     assert all(row['same_result'] for row in report['kernels'])
     assert {row['variant'] for row in report['node']} >= {'greedy', 'nms', 'merge'}
     assert report['pipeline']['runs'][0]['sent'] > 0

@@ -323,7 +323,8 @@ def test_evaluate_logs_rows_in_the_papers_layout(simulated):
     result = evaluate_logs([simulated['log']], head=simulated['head'], num_resamples=200)
     rows = {row['method']: row for row in result['rows']}
     assert [row['method'] for row in result['rows']] == [
-        'greedy', 'NMS', 'merging', 'greedy+EM', 'NMS+EM', 'merging+EM']
+        'greedy', 'NMS', 'merging', 'aggregation', 'greedy+EM', 'NMS+EM', 'merging+EM',
+        'aggregation+EM']
     counts = result['counts']
     assert counts['agents'] > 20 and counts['tracks'] >= 3
     assert counts['rescored'] == counts['agents'] and counts['not_rescored'] == 0
@@ -367,7 +368,8 @@ def test_a_head_that_does_not_fit_is_reported_not_fatal(simulated):
     result = evaluate_logs([simulated['log']], head=simulated['wrong_head'], num_resamples=50)
     counts = result['counts']
     assert counts['rescored'] == 0 and counts['not_rescored'] == counts['agents'] > 0
-    assert [row['method'] for row in result['rows']] == ['greedy', 'NMS', 'merging']
+    assert [row['method'] for row in result['rows']] == ['greedy', 'NMS', 'merging',
+                                                         'aggregation']
     assert any(f'does not fit {counts["agents"]} agent forecasts' in notice
                and 'K=32' in notice for notice in result['notices'])
     assert any('no +EM rows' in notice for notice in result['notices'])

@@ -110,8 +110,10 @@ KERNEL_STATS = """
 import json
 from wta_pruner.pruner import head_features, kernel_cache, merge_compiled
 from wta_pruner.pruner.em_head import rescoring_kernels
+from wta_pruner.pruner.selection import merge_passes
 from wta_pruner.ros import predicted_objects_cdr
-rescoring_kernels()  # what a node with a head loads before it serves it: merging's too
+rescoring_kernels()  # what a node with a head loads before it serves it
+merge_passes('compiled')  # what merge_kernels:=compiled loads at start
 predicted_objects_cdr.compile_kernels()  # what a PredictedObjects node compiles too
 hits = misses = 0
 paths = set()

@@ -78,7 +78,7 @@ def test_the_node_accepts_and_describes_a_registered_method(toy_method, ros_cont
         assert output.selection == 'first(by index)'
         assert node.diagnostics()['applied_first'] == '1'
         (refused,) = node.node.set_parameters([Parameter('selection', value='second')])
-        assert not refused.successful and 'greedy, nms, merge, first, auto' in refused.reason
+        assert not refused.successful and 'greedy, nms, merge, aggregate, first, auto' in refused.reason
     finally:
         node.node.destroy_node()
 
@@ -96,4 +96,52 @@ def test_the_command_line_and_the_evaluation_rows_list_a_registered_method(
     log = str(tmp_path / 'sim.mcap')
     write_simulated_log(log, SimulationConfig(seed=1, duration_s=8.0))
     rows = [row['method'] for row in evaluate_logs([log], num_resamples=10)['rows']]
-    assert rows == ['greedy', 'NMS', 'merging', 'first-M']
+    assert rows == ['greedy', 'NMS', 'merging', 'aggregation', 'first-M']
+
+
+def test_aggregate_is_a_method_auto_never_picks_and_merge_never_falls_to():
+    # Registered as every method is, but outside the chain: auto requests merge, and a
+    # merge that does not fit falls to NMS, never to another method's clustering.
+    assert 'aggregate' in registry.selections() and 'aggregate' not in registry.preference()
+    assert requested_method('auto') == 'merge'
+    assert registry.fallbacks('aggregate') == ('aggregate', 'nms', 'greedy')
+    assert registry.fallbacks('merge') == ('merge', 'nms', 'greedy')
+    cost = {'merge': 0.010, 'aggregate': 0.002, 'nms': 0.005, 'greedy': 0.001}
+    assert plan_selection('merge', 0.006, cost.get).method == 'nms'
+    assert plan_selection('aggregate', 0.003, cost.get).method == 'aggregate'
+    plan = plan_selection('aggregate', 0.0015, cost.get)
+    assert (plan.method, plan.fallback) == ('greedy', True)
+
+
+def test_aggregate_under_a_budget_stops_between_iterations_like_merge():
+    positions, probabilities, covariances, _, _ = synthetic_forecasts(
+        np.random.default_rng(3), 4, num_modes=16, num_steps=5)
+    asked = []
+
+    def stop_after_two():
+        asked.append(1)
+        return len(asked) > 2
+    result = registry.select(positions, probabilities, covariances, method='aggregate',
+                             num_modes=3, should_stop=stop_after_two)
+    assert result.iterations == 2 and result.stopped and result.assignment is not None
+    seeds = registry.select(positions, probabilities, covariances, method='aggregate',
+                            num_modes=3, should_stop=lambda: True)
+    assert seeds.iterations == 0 and seeds.assignment is None
+    np.testing.assert_allclose(seeds.probabilities.sum(axis=1), 1.0)
+
+
+def test_the_node_merges_with_the_kernels_it_was_started_with(ros_context):
+    # merge_kernels is read at start: in the start-up line and /diagnostics, and set
+    # only there (nothing else, an EM head included, switches it).
+    from wta_pruner.tooling.simulated_log import forecast_message
+    node = CapturedNode(ros_context, merge_kernels='compiled', selection='aggregate')
+    try:
+        assert "merge_kernels='compiled'" in node.node._describe()
+        assert {kv.key: kv.value for kv in node.node._node_values()}['merge_kernels'] == (
+            'compiled')
+        assert node.prune(forecast_message(3, 8, seed=2)).selection.startswith('aggregate(')
+        (refused,) = node.node.set_parameters([Parameter('merge_kernels', value='numpy')])
+        assert not refused.successful
+        assert node.node.config.merge_kernels == 'compiled'
+    finally:
+        node.node.destroy_node()

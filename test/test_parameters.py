@@ -36,10 +36,10 @@ def test_descriptors_carry_type_range_and_read_only():
     distance = parameters.descriptor(specs['nms_distance_m'])
     assert distance.floating_point_range[0].to_value == 1000.0
     assert parameters.descriptor(specs['qos_depth']).read_only
-    assert 'One of: greedy, nms, merge, auto.' in parameters.descriptor(
+    assert 'One of: greedy, nms, merge, aggregate, auto.' in parameters.descriptor(
         specs['selection']).description
     assert parameters.check_value(specs['selection'], 'top5') == (
-        "selection must be one of greedy, nms, merge, auto; got 'top5'")
+        "selection must be one of greedy, nms, merge, aggregate, auto; got 'top5'")
     assert parameters.check_value(specs['selection'], 'nms') is None
     assert parameters.check_value(specs['input_type'], 'predicted_objects') is None
 
@@ -58,6 +58,6 @@ def test_the_node_declares_exactly_the_table(ros_context):
                                        Parameter('num_modes', value=0),
                                        Parameter('qos_depth', value=5)])
         assert [r.successful for r in results] == [False, False, False]
-        assert results[0].reason == "selection must be one of greedy, nms, merge, auto; got 'top5'"
+        assert results[0].reason == "selection must be one of greedy, nms, merge, aggregate, auto; got 'top5'"
     finally:
         node.destroy_node()

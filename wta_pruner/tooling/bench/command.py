@@ -6,14 +6,13 @@ import sys
 import tempfile
 import time
 
-from wta_pruner.pruner.selection import use_numpy_merging
 from wta_pruner.tooling.bench.interfaces import bench_interfaces
 from wta_pruner.tooling.bench.kernels import bench_kernels, make_head
 from wta_pruner.tooling.bench.node import bench_node, bench_worst_case
 from wta_pruner.tooling.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
                                                use_large_shm_transport)
 from wta_pruner.tooling.bench.report import format_tables, machine_info, write_report
-from wta_pruner.tooling.bench.settings import GREEDY, MERGE, NMS
+from wta_pruner.tooling.bench.settings import AGGREGATE, COMPILED, GREEDY, MERGE, NMS
 
 
 def run_bench(args) -> int:
@@ -56,10 +55,12 @@ def run_bench(args) -> int:
             report['head_swap'] = bench_head_swap(args.head_swap, folder, log, args.em_hidden)
         if not args.skip_node:
             log('node')
-            use_numpy_merging()  # as a node without a head; a head's row switches
-            # The head's row last: its kernels switch merging to compiled for the process.
             variants = {GREEDY: {'selection': GREEDY}, NMS: {'selection': NMS},
                         MERGE: {'selection': MERGE},
+                        'merge, compiled': {'selection': MERGE, 'merge_kernels': COMPILED},
+                        AGGREGATE: {'selection': AGGREGATE},
+                        'aggregate, compiled': {'selection': AGGREGATE,
+                                                'merge_kernels': COMPILED},
                         f'auto, {args.node_budget_ms:g} ms': {
                             'selection': 'auto', 'latency_budget_ms': args.node_budget_ms},
                         'em+merge': {'selection': MERGE, 'em_head_path': head}}
@@ -69,7 +70,6 @@ def run_bench(args) -> int:
             report['node_pause_ms'] = 0.0 if quick else args.node_pause_ms
         if not args.skip_interfaces:
             log('interfaces: PredictedObjects beside ForecastArray')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             variants = {NMS: {'selection': NMS}, MERGE: {'selection': MERGE},
                         'em+nms': {'selection': NMS, 'em_head_path': head},
                         'em+merge': {'selection': MERGE, 'em_head_path': head}}
@@ -80,17 +80,14 @@ def run_bench(args) -> int:
             report['interfaces']['pause_ms'] = 0.0 if quick else args.node_pause_ms
         if not args.skip_objects_pipeline:
             log('PredictedObjects pipeline')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             report['objects_pipeline'] = bench_objects_pipeline(
                 args.objects_pipeline_hz, 1.0 if quick else args.objects_pipeline_seconds,
                 2 if quick else args.objects_pipeline_objects, args.seed, head, log)
         if args.worst_case:
             log('worst case within the limits')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             report['worst_case'] = bench_worst_case(1 if quick else 3, args.seed, log)
         if not args.skip_pipeline:
             log('pipeline')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             rates = (10.0,) if quick else tuple(args.rates)
             budget_run = None if quick else {
                 'rate_hz': 20.0, 'seconds': args.sweep_seconds,

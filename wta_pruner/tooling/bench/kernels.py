@@ -7,8 +7,8 @@ import numpy as np
 
 from wta_pruner.pruner.methods import select
 from wta_pruner.tooling.bench.reference import reference_select
-from wta_pruner.tooling.bench.settings import (KERNELS, MERGE, MERGE_ITERATIONS, NMS_DISTANCE_M,
-                                               NUM_INPUT, NUM_KEPT, STEP_S)
+from wta_pruner.tooling.bench.settings import (AGGREGATE, KERNELS, MERGE, MERGE_ITERATIONS,
+                                               NMS_DISTANCE_M, NUM_INPUT, NUM_KEPT, STEP_S)
 from wta_pruner.tooling.synthetic import synthetic_forecasts
 
 
@@ -100,15 +100,19 @@ def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, s
                     agree = bool(np.allclose(batched(), np.concatenate(per_agent()),
                                              atol=1e-6))
                 else:
-                    def batched(kernel=kernel):
-                        return select(positions, probabilities, covariances, method=kernel,
-                                      num_modes=NUM_KEPT, nms_distance=NMS_DISTANCE_M,
-                                      merge_max_iterations=MERGE_ITERATIONS)
+                    method, _, passes = kernel.partition('/')
 
-                    def per_agent(kernel=kernel):
-                        return reference_select(positions, probabilities, covariances, kernel)
+                    def batched(method=method, passes=passes or 'numpy'):
+                        return select(positions, probabilities, covariances, method=method,
+                                      num_modes=NUM_KEPT, nms_distance=NMS_DISTANCE_M,
+                                      merge_max_iterations=MERGE_ITERATIONS,
+                                      merge_kernels=passes)
+
+                    def per_agent(method=method):
+                        return reference_select(positions, probabilities, covariances, method)
                     agree = _agree(batched(), per_agent())
-                iterations = batched().iterations if kernel == MERGE else None
+                iterations = (batched().iterations if kernel.startswith((MERGE, AGGREGATE))
+                              else None)
                 timed = _interleaved({'batched': batched, 'per_agent': per_agent,
                                       'floor': floor}, repeats, min_seconds)
                 warm = _interleaved({'batched': batched, 'per_agent': per_agent},

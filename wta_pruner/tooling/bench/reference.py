@@ -7,7 +7,7 @@ kernel row of the bench checks that the batched kernel gives the same answer.
 
 import numpy as np
 
-from wta_pruner.pruner.methods import GREEDY, NMS
+from wta_pruner.pruner.methods import AGGREGATE, GREEDY, NMS
 from wta_pruner.tooling.bench.settings import MERGE_ITERATIONS, NMS_DISTANCE_M, NUM_KEPT
 
 
@@ -39,12 +39,65 @@ def reference_nms_picks(goals: np.ndarray, weights: np.ndarray, num_modes: int,
     return order[picks]
 
 
-def reference_merge_one(positions, weights, covariances, seeds, max_iterations) -> tuple:
-    """Weighted K-means of one agent's modes, seeded with ``seeds``: centres, masses, covs."""
+def reference_coverage_seeds(goals: np.ndarray, weights: np.ndarray, num_modes: int,
+                             threshold: float) -> list:
+    """Aggregation's seeds of one agent: the most uncovered mass within the threshold."""
+    units = np.rint(np.clip(weights, 0.0, 1.0) * 2.0 ** 52).astype(np.int64)  # exact sums
+    goals = goals.astype(np.float64)
+    offset = goals[:, None, :] - goals[None, :, :]
+    near = offset[..., 0] ** 2 + offset[..., 1] ** 2 < threshold ** 2
+    uncovered = np.ones(len(weights), dtype=bool)
+    picks = []
+    for _ in range(num_modes):
+        if uncovered.any():
+            mass = np.where(uncovered, (near * (units * uncovered)).sum(axis=1), -1)
+            choice = int(np.argmax(mass))
+        else:
+            choice = int(np.argmax(np.where(np.isin(np.arange(len(units)), picks), -1,
+                                            units)))
+        picks.append(choice)
+        uncovered &= ~near[choice]
+        uncovered[choice] = False
+    return picks
+
+
+def reference_aggregate_one(positions, weights, covariances, seeds, max_iterations) -> tuple:
+    """Aggregation of one agent: plain K-means from ``seeds``, split refill; centres etc."""
     num_clusters = len(seeds)
     finals = positions[:, -1].astype(np.float64)
     centres = finals[seeds]
     assignment = None
+    for _ in range(max_iterations):
+        distances = ((finals[:, None, :] - centres[None]) ** 2).sum(axis=2)
+        new = distances.argmin(axis=1)
+        for cluster in range(num_clusters):
+            counts = np.bincount(new, minlength=num_clusters)
+            if counts[cluster] == 0:
+                largest = int(np.argmax(counts))
+                members = np.flatnonzero(new == largest)[:counts[largest] // 2]
+                new[members] = cluster
+        if assignment is not None and np.array_equal(new, assignment):
+            break
+        assignment = new
+        for cluster in range(num_clusters):
+            centres[cluster] = finals[assignment == cluster].mean(axis=0)
+    uniform = np.ones_like(weights)
+    merged, _, merged_covariances = reference_merge_one(
+        positions, uniform, covariances, seeds, 0, assignment)
+    mass = np.array([weights[assignment == c].sum() for c in range(num_clusters)])
+    return merged, mass, merged_covariances
+
+
+def reference_merge_one(positions, weights, covariances, seeds, max_iterations,
+                        assignment=None) -> tuple:
+    """
+    Weighted K-means of one agent's modes, seeded with ``seeds``: centres, masses, covs.
+
+    ``assignment`` given and ``max_iterations`` 0: the moments of that assignment.
+    """
+    num_clusters = len(seeds)
+    finals = positions[:, -1].astype(np.float64)
+    centres = finals[seeds]
     for _ in range(max_iterations):
         distances = ((finals[:, None, :] - centres[None]) ** 2).sum(axis=2)
         new = distances.argmin(axis=1)
@@ -95,6 +148,12 @@ def reference_select(positions, probabilities, covariances, method: str) -> tupl
             continue
         seeds = reference_nms_picks(positions[agent, :, -1], weights, NUM_KEPT,
                                     NMS_DISTANCE_M)
+        if method == AGGREGATE:
+            seeds = reference_coverage_seeds(positions[agent, :, -1], weights, NUM_KEPT,
+                                             NMS_DISTANCE_M)
+            rows.append(_sorted_output(*reference_aggregate_one(
+                positions[agent], weights, covariances[agent], seeds, MERGE_ITERATIONS)))
+            continue
         if method == NMS:
             rows.append(_sorted_output(positions[agent][seeds], weights[seeds],
                                        covariances[agent][seeds]))

@@ -1,9 +1,12 @@
 """What the bench runs on: methods, sizes and settings shared by its parts."""
 
-from wta_pruner.pruner.methods import GREEDY, MERGE, NMS
+from wta_pruner.pruner.methods import AGGREGATE, GREEDY, MERGE, NMS
+from wta_pruner.pruner.selection import COMPILED_KERNELS as COMPILED
 from wta_pruner.tooling.synthetic import STEP_S  # noqa: F401
 
-KERNELS = (GREEDY, NMS, MERGE, 'em')
+# Kernel rows: a method, or 'method/compiled' for its compiled passes (merge_kernels).
+KERNELS = (GREEDY, NMS, MERGE, f'{MERGE}/{COMPILED}', AGGREGATE, f'{AGGREGATE}/{COMPILED}',
+           'em')
 NUM_INPUT = 64
 NUM_KEPT = 6
 NMS_DISTANCE_M = 2.5
