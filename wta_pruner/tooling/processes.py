@@ -40,6 +40,74 @@ def resident_mb(pid: int) -> dict:
     return {'rss_mb': values.get('VmRSS'), 'peak_rss_mb': values.get('VmHWM')}
 
 
+def _stat_ticks(path: str) -> int:
+    """Return utime + stime (clock ticks) from a /proc stat file."""
+    with open(path, encoding='ascii') as stream:
+        fields = stream.read().rpartition(')')[2].split()
+    return int(fields[11]) + int(fields[12])  # utime, stime: fields 14 and 15
+
+
+def cpu_sample(pid: int) -> Optional[dict]:
+    """
+    Sample a process's CPU ticks and, per thread, its ticks and context switches.
+
+    From /proc/<pid>/stat and /proc/<pid>/task/*/{stat,status}: {'ticks': int,
+    'threads': {tid: (name, ticks, voluntary, involuntary)}, 'at': monotonic seconds};
+    None when the process is gone (or there is no /proc).
+    """
+    try:
+        threads = {}
+        for tid in os.listdir(f'/proc/{pid}/task'):
+            folder = f'/proc/{pid}/task/{tid}'
+            try:
+                status = {}
+                with open(f'{folder}/status', encoding='ascii') as stream:
+                    for line in stream:
+                        key, _, rest = line.partition(':')
+                        status[key] = rest.strip()
+                threads[int(tid)] = (status.get('Name', '?'), _stat_ticks(f'{folder}/stat'),
+                                     int(status.get('voluntary_ctxt_switches', 0)),
+                                     int(status.get('nonvoluntary_ctxt_switches', 0)))
+            except OSError:  # a thread that ended meanwhile
+                continue
+        return {'ticks': _stat_ticks(f'/proc/{pid}/stat'), 'threads': threads,
+                'at': time.monotonic()}
+    except OSError:
+        return None
+
+
+def cpu_use(before: Optional[dict], after: Optional[dict],
+            messages: Optional[int] = None) -> dict:
+    """
+    Return what a process spent between two :func:`cpu_sample`: cores, ms per message.
+
+    ``busiest_thread``: the thread of most CPU, with its voluntary context switches
+    (how often it went to sleep by itself); a thread that spins shows many ticks and
+    few. ``threads_busy_without_sleeping``: threads that ran over 10 % of a core and
+    slept (voluntarily) fewer times than the ``messages``, or than once a second.
+    """
+    if before is None or after is None:
+        return {}
+    tick = os.sysconf('SC_CLK_TCK')
+    seconds = max(after['at'] - before['at'], 1e-9)
+    cpu_s = (after['ticks'] - before['ticks']) / tick
+    threads = []
+    for tid, (name, ticks, voluntary, involuntary) in after['threads'].items():
+        old = before['threads'].get(tid, (name, 0, 0, 0))
+        threads.append({'tid': tid, 'name': name, 'cpu_s': (ticks - old[1]) / tick,
+                        'voluntary_switches': voluntary - old[2],
+                        'involuntary_switches': involuntary - old[3]})
+    busiest = max(threads, key=lambda t: t['cpu_s'], default=None)
+    wakeups = max(messages or 0, int(seconds))
+    spinning = [t for t in threads if t['cpu_s'] > 0.1 * seconds
+                and t['voluntary_switches'] < wakeups]
+    return {'seconds': seconds, 'cpu_s': cpu_s, 'cores': cpu_s / seconds,
+            'cpu_ms_per_message': 1e3 * cpu_s / messages if messages else None,
+            'threads': len(threads), 'busiest_thread': busiest,
+            'top_threads': sorted(threads, key=lambda t: -t['cpu_s'])[:4],
+            'threads_busy_without_sleeping': len(spinning)}
+
+
 def node_executable() -> str:
     """Where ``ros2 run wta_pruner wta_pruner_node`` finds the node."""
     return os.path.join(get_package_prefix('wta_pruner'), 'lib', 'wta_pruner',

@@ -9,7 +9,7 @@ from typing import Optional
 
 from wta_pruner.tooling.bench.node import _percentiles
 from wta_pruner.tooling.bench.settings import MERGE, NUM_KEPT
-from wta_pruner.tooling.processes import resident_mb
+from wta_pruner.tooling.processes import cpu_sample, cpu_use, resident_mb
 from wta_pruner.tooling.simulated_log import forecast_message
 
 
@@ -22,13 +22,15 @@ class _Pipeline:
     planner reads it in C++).
     """
 
-    def __init__(self, node, num_agents: int, seed: int, objects: bool = False) -> None:
+    def __init__(self, node, num_agents: int, seed: int, objects: bool = False,
+                 pid: Optional[int] = None) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64
         from wta_pruner.ros.interfaces import (DEFAULT_INPUT_TOPIC, DEFAULT_OUTPUT_TOPIC,
                                                DEFAULT_PROCESSING_TIME_TOPIC, forecast_qos)
         from wta_pruner.ros.parameters import NODE_NAME
         self.node = node
+        self.pid = pid  # the node process, whose CPU each run reads from /proc
         self.objects = objects
         if objects:
             from autoware_perception_msgs.msg import PredictedObjects as message_class
@@ -132,6 +134,7 @@ class _Pipeline:
             self.selections.clear()
             self.processing_ms.clear()
         period = 1.0 / rate_hz
+        cpu_before = cpu_sample(self.pid) if self.pid else None
         sent = []
         started = time.perf_counter()
         count = int(round(rate_hz * seconds))
@@ -152,6 +155,7 @@ class _Pipeline:
             latencies = [(self.received[s] - s) / 1e6 for s in sent if s in self.received]
             processing = list(self.processing_ms)
             selections = dict(self.selections)
+        cpu_after = cpu_sample(self.pid) if self.pid else None
         received_after, published_after = self._node_counts()
         node_in = node_out = None
         if received_before is not None and received_after is not None:
@@ -161,7 +165,8 @@ class _Pipeline:
                 'sent': len(sent), 'received': len(latencies),
                 'drops': len(sent) - len(latencies), 'node_received': node_in,
                 'node_published': node_out, 'e2e_ms': _percentiles(latencies),
-                'node_ms': _percentiles(processing), 'selections': selections}
+                'node_ms': _percentiles(processing), 'selections': selections,
+                'cpu': cpu_use(cpu_before, cpu_after, node_in if node_in else len(sent))}
 
 
 @contextlib.contextmanager
@@ -178,7 +183,7 @@ def _running_pipeline(parameters: dict, seed: int, objects: bool = False,
     node = Node('wta_pruner_bench')
     executor = spin_in_background(node)
     try:
-        pipeline = _Pipeline(node, num_agents, seed, objects)
+        pipeline = _Pipeline(node, num_agents, seed, objects, process.pid)
         deadline = time.monotonic() + 30.0
         while not pipeline.connected() and time.monotonic() < deadline:
             if process.poll() is not None:

@@ -173,6 +173,26 @@ def format_tables(report: dict) -> str:
         tried = ', '.join(f'{run["rate_hz"]:g}' for run in pipeline['runs'])
         lines.append(f'highest rate with no drops: '
                      f'{pipeline["highest_rate_without_drops_hz"]} Hz (rates tried: {tried})')
+        cpu_rows = []
+        for run in runs:
+            cpu = run.get('cpu') or {}
+            busiest = cpu.get('busiest_thread') or {}
+            if cpu:
+                cpu_rows.append((
+                    f'{run["rate_hz"]:.0f}', number(cpu['seconds']), number(cpu['cores'], 2),
+                    number(cpu['cpu_ms_per_message'], 2), cpu['threads'],
+                    f'{busiest.get("name", "?")} {busiest.get("tid", "")}',
+                    number(busiest.get('cpu_s'), 2), busiest.get('voluntary_switches', '-'),
+                    cpu['threads_busy_without_sleeping'],
+                    'sustained' if run.get('sustained') else run.get('parameters', '')))
+        if cpu_rows:
+            lines.append('node CPU per run, /proc/<pid>/stat and task/*/status; busiest '
+                         'thread = most CPU; busy without sleeping = threads over 10 % of a '
+                         'core with fewer voluntary switches than messages')
+            lines.append(format_table(
+                ('rate Hz', 'run s', 'cores', 'CPU ms/msg', 'threads', 'busiest thread',
+                 'its CPU s', 'its vol. switches', 'busy without sleeping', 'run'),
+                cpu_rows, left=0))
     return '\n'.join(lines)
 
 
