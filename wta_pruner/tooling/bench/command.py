@@ -38,7 +38,7 @@ def run_bench(args) -> int:
         report['kernels'] = bench_kernels(
             (1, 16) if quick else tuple(args.agents), (12,) if quick else tuple(args.steps),
             repeats=2 if quick else 5, min_seconds=0.0 if quick else 0.3, seed=args.seed,
-            log=log, em_hidden=args.em_hidden)
+            log=log, em_hidden=args.em_hidden, mtr_path=args.mtr)
     with tempfile.TemporaryDirectory() as folder:
         if args.transport == 'large-shm':
             report['transport_profile'] = use_large_shm_transport()
@@ -177,6 +177,10 @@ def add_bench_command(sub) -> None:
                         help='start the node process RUNS times without and with an EM '
                              'head: time until it prunes, idle resident memory')
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
+    parser.add_argument('--mtr', metavar='MOTION_UTILS_PY', default=None,
+                        help="MTR's mtr/utils/motion_utils.py (sshaoshuai/MTR, fetched beside "
+                        "the project, never part of it): the kernel part times its batch_nms "
+                        "(torch on one thread) beside ours, as the row mtr_nms"),
     parser.add_argument('--skip-node', action='store_true', help='no node part')
     parser.add_argument('--skip-interfaces', action='store_true',
                         help='no interfaces part: the node on PredictedObjects beside '

@@ -2,6 +2,7 @@
 
 import tempfile
 import time
+from typing import Optional
 
 import numpy as np
 
@@ -73,10 +74,27 @@ def make_head(folder: str, num_steps: int, hidden: int = 64, seed: int = 0):
     return head
 
 
+def load_mtr_nms(path: str):
+    """Return ``batch_nms`` of MTR's motion_utils.py at ``path`` (run from there, not copied)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location('mtr_motion_utils', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.batch_nms
+
+
 def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, seed: int,
-                  log, em_hidden: int = 64) -> list:
-    """Time the kernels against their per-agent references and a copy of the same bytes."""
+                  log, em_hidden: int = 64, mtr_path: Optional[str] = None) -> list:
+    """
+    Time the kernels against their per-agent references and a copy of the same bytes.
+
+    With ``mtr_path`` (MTR's motion_utils.py), also MTR's ``batch_nms`` on the same
+    forecasts (x, y, sigma_x, sigma_y, rho per step; torch, one thread), as the row
+    ``mtr_nms``, checked to pick the modes our NMS picks.
+    """
     from wta_pruner.pruner.em_head import rescore
+    kernels = KERNELS + (('mtr_nms',) if mtr_path else ())
+    mtr_nms = load_mtr_nms(mtr_path) if mtr_path else None
     rows = []
     for num_steps in step_counts:
         with tempfile.TemporaryDirectory() as folder:
@@ -86,8 +104,26 @@ def bench_kernels(agent_counts, step_counts, repeats: int, min_seconds: float, s
             positions, probabilities, covariances, current, headings = synthetic_forecasts(
                 rng, num_agents, num_steps=num_steps)
             floor = _copy_floor([positions, probabilities, covariances])
-            for kernel in KERNELS:
-                if kernel == 'em':
+            for kernel in kernels:
+                if kernel == 'mtr_nms':
+                    import torch
+                    torch.set_num_threads(1)
+                    trajectories = torch.from_numpy(np.ascontiguousarray(np.concatenate(
+                        [positions, covariances], axis=-1), dtype=np.float32))
+                    scores = torch.from_numpy(np.ascontiguousarray(
+                        probabilities / probabilities.sum(axis=1, keepdims=True),
+                        dtype=np.float32))
+
+                    def batched():
+                        return mtr_nms(trajectories, scores, NMS_DISTANCE_M, NUM_KEPT)
+
+                    def per_agent():
+                        return reference_select(positions, probabilities, covariances, 'nms')
+                    ours = select(positions, probabilities, covariances, method='nms',
+                                  num_modes=NUM_KEPT, nms_distance=NMS_DISTANCE_M)
+                    agree = bool(np.array_equal(np.sort(batched()[2].numpy(), axis=1),
+                                                np.sort(ours.source_indices, axis=1)))
+                elif kernel == 'em':
                     def batched():
                         return rescore(head, positions, probabilities, current, headings,
                                        covariances)
