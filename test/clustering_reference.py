@@ -117,7 +117,7 @@ def moments(path, sigmas, weights, assignment, num_clusters):
 def coverage_seeds(x, y, weights, num_modes, threshold):
     """Pick aggregation's seeds: most uncovered mass within the threshold, then weight."""
     units = [round(min(max(w, 0.0), 1.0) * MASS_UNITS) for w in weights]
-    near = [[(x[k] - x[j]) ** 2 + (y[k] - y[j]) ** 2 < threshold ** 2
+    near = [[(x[k] - x[j]) ** 2 + (y[k] - y[j]) ** 2 < threshold ** 2 or j == k
              for j in range(len(x))] for k in range(len(x))]
     uncovered = [True] * len(x)
     picks = []

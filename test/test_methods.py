@@ -78,7 +78,8 @@ def test_the_node_accepts_and_describes_a_registered_method(toy_method, ros_cont
         assert output.selection == 'first(by index)'
         assert node.diagnostics()['applied_first'] == '1'
         (refused,) = node.node.set_parameters([Parameter('selection', value='second')])
-        assert not refused.successful and 'greedy, nms, merge, aggregate, first, auto' in refused.reason
+        assert not refused.successful
+        assert 'greedy, nms, merge, aggregate, first, auto' in refused.reason
     finally:
         node.node.destroy_node()
 

@@ -58,6 +58,7 @@ def test_the_node_declares_exactly_the_table(ros_context):
                                        Parameter('num_modes', value=0),
                                        Parameter('qos_depth', value=5)])
         assert [r.successful for r in results] == [False, False, False]
-        assert results[0].reason == "selection must be one of greedy, nms, merge, aggregate, auto; got 'top5'"
+        assert results[0].reason == (
+            "selection must be one of greedy, nms, merge, aggregate, auto; got 'top5'")
     finally:
         node.destroy_node()

@@ -548,3 +548,16 @@ def test_merge_kernels_are_a_choice_not_a_switch():
     with pytest.raises(ValueError, match='numpy, compiled'):
         select(positions, probabilities, covariances, method='merge', num_modes=5,
                merge_kernels='fast')
+
+
+def test_aggregate_at_distance_zero_seeds_the_top_m():
+    # A mode covers itself at any threshold: at 0 m the seeds are the M heaviest modes,
+    # as merging's greedy seeding (evaluate --merge-seeding greedy) makes them.
+    rng = np.random.default_rng(12)
+    positions, probabilities, covariances = random_batch(rng, num_agents=4, num_input=16)
+    for kernels in ('numpy', 'compiled'):
+        result = select(positions, probabilities, covariances, method='aggregate',
+                        num_modes=4, nms_distance=0.0, merge_kernels=kernels,
+                        should_stop=lambda: True)
+        np.testing.assert_array_equal(result.source_indices,
+                                      greedy_indices(probabilities, 4))

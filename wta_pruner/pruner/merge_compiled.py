@@ -219,7 +219,7 @@ def _coverage_seeds(final_x, final_y, units, num_modes,
             for j in range(num_input):
                 dx = final_x[n, k] - final_x[n, j]
                 dy = final_y[n, k] - final_y[n, j]
-                near[k, j] = dx * dx + dy * dy < limit
+                near[k, j] = dx * dx + dy * dy < limit or j == k
                 if near[k, j]:
                     mass[k] += units[n, j]
         uncovered[:] = True

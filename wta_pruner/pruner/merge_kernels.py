@@ -314,6 +314,7 @@ def coverage_seeds(final_x: np.ndarray, final_y: np.ndarray, weights: np.ndarray
     dy *= dy
     dx += dy
     within = dx < squared_threshold  # (N, K, K), symmetric
+    within[:, np.arange(num_input), np.arange(num_input)] = True  # itself, at any threshold
     near = within.astype(np.int64)  # einsum of int64 with int64: its fastest loop here
     units = mass_units(weights)
     agents = np.arange(num_agents)

@@ -56,8 +56,9 @@ class Selection:
     NMS; for merge and aggregate it is the input mode that seeded the cluster.
     ``assignment`` (N, K) is, for merge and aggregate, the output mode (column of the
     result) every input mode was merged into, and None otherwise (also for one stopped
-    before its first iteration). ``iterations`` counts their iterations (0 otherwise); ``stopped`` is
-    true when ``should_stop`` ended them before they converged or ran out of iterations.
+    before its first iteration). ``iterations`` counts their iterations (0 otherwise);
+    ``stopped`` is true when ``should_stop`` ended them before they converged or ran out
+    of iterations.
     """
 
     method: str

@@ -178,9 +178,9 @@ def add_bench_command(sub) -> None:
                              'head: time until it prunes, idle resident memory')
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
     parser.add_argument('--mtr', metavar='MOTION_UTILS_PY', default=None,
-                        help="MTR's mtr/utils/motion_utils.py (sshaoshuai/MTR, fetched beside "
-                        "the project, never part of it): the kernel part times its batch_nms "
-                        "(torch on one thread) beside ours, as the row mtr_nms"),
+                        help='mtr/utils/motion_utils.py of MTR (sshaoshuai/MTR, fetched beside '
+                        'the project, never part of it): the kernel part times its batch_nms '
+                        '(torch on one thread) beside ours, as the row mtr_nms'),
     parser.add_argument('--skip-node', action='store_true', help='no node part')
     parser.add_argument('--skip-interfaces', action='store_true',
                         help='no interfaces part: the node on PredictedObjects beside '

@@ -41,11 +41,12 @@ def reference_nms_picks(goals: np.ndarray, weights: np.ndarray, num_modes: int,
 
 def reference_coverage_seeds(goals: np.ndarray, weights: np.ndarray, num_modes: int,
                              threshold: float) -> list:
-    """Aggregation's seeds of one agent: the most uncovered mass within the threshold."""
+    """Pick aggregation's seeds of one agent: the most uncovered mass within the threshold."""
     units = np.rint(np.clip(weights, 0.0, 1.0) * 2.0 ** 52).astype(np.int64)  # exact sums
     goals = goals.astype(np.float64)
     offset = goals[:, None, :] - goals[None, :, :]
     near = offset[..., 0] ** 2 + offset[..., 1] ** 2 < threshold ** 2
+    np.fill_diagonal(near, True)  # a mode covers itself at any threshold
     uncovered = np.ones(len(weights), dtype=bool)
     picks = []
     for _ in range(num_modes):
@@ -62,7 +63,7 @@ def reference_coverage_seeds(goals: np.ndarray, weights: np.ndarray, num_modes: 
 
 
 def reference_aggregate_one(positions, weights, covariances, seeds, max_iterations) -> tuple:
-    """Aggregation of one agent: plain K-means from ``seeds``, split refill; centres etc."""
+    """Aggregate one agent: plain K-means from ``seeds``, split refill; centres etc."""
     num_clusters = len(seeds)
     finals = positions[:, -1].astype(np.float64)
     centres = finals[seeds]
