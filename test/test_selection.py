@@ -561,3 +561,34 @@ def test_aggregate_at_distance_zero_seeds_the_top_m():
                         should_stop=lambda: True)
         np.testing.assert_array_equal(result.source_indices,
                                       greedy_indices(probabilities, 4))
+
+
+DIGEST = """
+import hashlib, sys
+import numpy as np
+from wta_pruner.pruner.methods import select
+from wta_pruner.tooling.synthetic import synthetic_forecasts
+positions, probabilities, covariances, _, _ = synthetic_forecasts(
+    np.random.default_rng(4), 64, num_modes=64, num_steps=80)
+digest = hashlib.sha256()
+for method in ('merge', 'aggregate'):
+    result = select(positions, probabilities, covariances, method=method, num_modes=6)
+    for array in (result.positions, result.probabilities, result.covariances):
+        digest.update(np.ascontiguousarray(array).tobytes())
+print(digest.hexdigest())
+"""
+
+
+def test_merging_gives_the_same_bytes_on_one_blas_thread_or_two():
+    # No BLAS reduction anywhere: the order of every sum is the same whatever the threads.
+    import os
+    import subprocess
+    import sys
+    digests = set()
+    for threads in ('1', '2'):
+        env = dict(os.environ, OPENBLAS_NUM_THREADS=threads, OMP_NUM_THREADS=threads)
+        run = subprocess.run([sys.executable, '-c', DIGEST], capture_output=True, text=True,
+                             env=env, timeout=120)
+        assert run.returncode == 0, run.stderr
+        digests.add(run.stdout.strip())
+    assert len(digests) == 1
