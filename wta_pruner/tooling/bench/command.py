@@ -63,7 +63,9 @@ def run_bench(args) -> int:
                                                 'merge_kernels': COMPILED},
                         f'auto, {args.node_budget_ms:g} ms': {
                             'selection': 'auto', 'latency_budget_ms': args.node_budget_ms},
-                        'em+merge': {'selection': MERGE, 'em_head_path': head}}
+                        'em+merge': {'selection': MERGE, 'em_head_path': head},
+                        'em+merge, compiled': {'selection': MERGE, 'em_head_path': head,
+                                               'merge_kernels': COMPILED}}
             report['node'] = bench_node(variants, 8 if quick else args.node_messages,
                                         args.seed, log,
                                         0.0 if quick else args.node_pause_ms / 1000.0)
