@@ -28,3 +28,18 @@ def test_the_entry_module_imports_no_numpy():
     run = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          timeout=60)
     assert run.stdout.strip() == 'False', run.stderr
+
+
+def test_a_running_process_can_limit_numpys_blas_unless_the_user_did():
+    import os
+    code = ('from wta_pruner.tooling.processes import limit_blas_threads as limit; '
+            'print(limit(1), limit(1))')
+    env = {k: v for k, v in os.environ.items()
+           if k not in ('OPENBLAS_NUM_THREADS', 'GOTO_NUM_THREADS', 'OMP_NUM_THREADS')}
+    run = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         env=env, timeout=60)
+    before, after = run.stdout.split()
+    assert after == '1', run.stderr  # the second call finds the limit the first set
+    run = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         env=dict(env, OMP_NUM_THREADS='2'), timeout=60)
+    assert run.stdout.split() == ['None', 'None'], run.stderr

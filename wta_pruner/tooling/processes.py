@@ -108,6 +108,37 @@ def cpu_use(before: Optional[dict], after: Optional[dict],
             'threads_busy_without_sleeping': len(spinning)}
 
 
+def limit_blas_threads(threads: int = 1) -> Optional[int]:
+    """
+    Set numpy's bundled OpenBLAS to ``threads`` in this process, numpy already loaded.
+
+    What the node programs do through the environment before numpy loads
+    (:mod:`wta_pruner.ros.entry`), for a process that measures the node in itself (the
+    bench): a user's OPENBLAS_NUM_THREADS, GOTO_NUM_THREADS or OMP_NUM_THREADS stays.
+    Return the thread count before, or None where there is no such library or a limit
+    was given.
+    """
+    import ctypes
+    import glob
+    import numpy
+    from wta_pruner.ros.entry import THREAD_LIMITS
+    _, _, deciding = THREAD_LIMITS[0]
+    if any(os.environ.get(name) for name in deciding):
+        return None
+    folder = os.path.join(os.path.dirname(numpy.__file__), os.pardir, 'numpy.libs')
+    for path in glob.glob(os.path.join(folder, '*openblas*.so*')):
+        try:
+            library = ctypes.CDLL(path)
+            get = getattr(library, 'scipy_openblas_get_num_threads64_')
+            set_threads = getattr(library, 'scipy_openblas_set_num_threads64_')
+        except (OSError, AttributeError):
+            continue
+        before = get()
+        set_threads(int(threads))
+        return before
+    return None
+
+
 def node_executable() -> str:
     """Where ``ros2 run wta_pruner wta_pruner_node`` finds the node."""
     return os.path.join(get_package_prefix('wta_pruner'), 'lib', 'wta_pruner',

@@ -26,11 +26,14 @@ def run_bench(args) -> int:
     # here measures the node: allocator thresholds, one torch thread, a frozen heap. The
     # bare ROS cost is measured in the same process, with the same settings.
     allocator_tuned = keep_freed_memory()
+    from wta_pruner.tooling.processes import limit_blas_threads
+    blas_threads_before = limit_blas_threads(1)  # one BLAS thread, as the node's process
     import torch
     torch.set_num_threads(1)
     quick = args.quick
     report = {'command': ' '.join(['wta_pruner'] + sys.argv[1:]),
               'machine': machine_info(), 'quick': quick, 'allocator_tuned': allocator_tuned,
+              'blas_threads_before': blas_threads_before,
               'transport': args.transport, 'kernels': []}
     started = time.perf_counter()
     if not args.skip_kernels:
