@@ -6,14 +6,13 @@ import sys
 import tempfile
 import time
 
-from wta_pruner.pruner.selection import use_numpy_merging
 from wta_pruner.tooling.bench.interfaces import bench_interfaces
 from wta_pruner.tooling.bench.kernels import bench_kernels, make_head
 from wta_pruner.tooling.bench.node import bench_node, bench_worst_case
 from wta_pruner.tooling.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
                                                use_large_shm_transport)
 from wta_pruner.tooling.bench.report import format_tables, machine_info, write_report
-from wta_pruner.tooling.bench.settings import GREEDY, MERGE, NMS
+from wta_pruner.tooling.bench.settings import AGGREGATE, COMPILED, GREEDY, MERGE, NMS
 
 
 def run_bench(args) -> int:
@@ -27,11 +26,14 @@ def run_bench(args) -> int:
     # here measures the node: allocator thresholds, one torch thread, a frozen heap. The
     # bare ROS cost is measured in the same process, with the same settings.
     allocator_tuned = keep_freed_memory()
+    from wta_pruner.tooling.processes import limit_blas_threads
+    blas_threads_before = limit_blas_threads(1)  # one BLAS thread, as the node's process
     import torch
     torch.set_num_threads(1)
     quick = args.quick
     report = {'command': ' '.join(['wta_pruner'] + sys.argv[1:]),
               'machine': machine_info(), 'quick': quick, 'allocator_tuned': allocator_tuned,
+              'blas_threads_before': blas_threads_before,
               'transport': args.transport, 'kernels': []}
     started = time.perf_counter()
     if not args.skip_kernels:
@@ -39,7 +41,7 @@ def run_bench(args) -> int:
         report['kernels'] = bench_kernels(
             (1, 16) if quick else tuple(args.agents), (12,) if quick else tuple(args.steps),
             repeats=2 if quick else 5, min_seconds=0.0 if quick else 0.3, seed=args.seed,
-            log=log, em_hidden=args.em_hidden)
+            log=log, em_hidden=args.em_hidden, mtr_path=args.mtr)
     with tempfile.TemporaryDirectory() as folder:
         if args.transport == 'large-shm':
             report['transport_profile'] = use_large_shm_transport()
@@ -56,20 +58,23 @@ def run_bench(args) -> int:
             report['head_swap'] = bench_head_swap(args.head_swap, folder, log, args.em_hidden)
         if not args.skip_node:
             log('node')
-            use_numpy_merging()  # as a node without a head; a head's row switches
-            # The head's row last: its kernels switch merging to compiled for the process.
             variants = {GREEDY: {'selection': GREEDY}, NMS: {'selection': NMS},
                         MERGE: {'selection': MERGE},
+                        'merge, compiled': {'selection': MERGE, 'merge_kernels': COMPILED},
+                        AGGREGATE: {'selection': AGGREGATE},
+                        'aggregate, compiled': {'selection': AGGREGATE,
+                                                'merge_kernels': COMPILED},
                         f'auto, {args.node_budget_ms:g} ms': {
                             'selection': 'auto', 'latency_budget_ms': args.node_budget_ms},
-                        'em+merge': {'selection': MERGE, 'em_head_path': head}}
+                        'em+merge': {'selection': MERGE, 'em_head_path': head},
+                        'em+merge, compiled': {'selection': MERGE, 'em_head_path': head,
+                                               'merge_kernels': COMPILED}}
             report['node'] = bench_node(variants, 8 if quick else args.node_messages,
                                         args.seed, log,
                                         0.0 if quick else args.node_pause_ms / 1000.0)
             report['node_pause_ms'] = 0.0 if quick else args.node_pause_ms
         if not args.skip_interfaces:
             log('interfaces: PredictedObjects beside ForecastArray')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             variants = {NMS: {'selection': NMS}, MERGE: {'selection': MERGE},
                         'em+nms': {'selection': NMS, 'em_head_path': head},
                         'em+merge': {'selection': MERGE, 'em_head_path': head}}
@@ -81,17 +86,14 @@ def run_bench(args) -> int:
             report['interfaces']['pause_ms'] = 0.0 if quick else args.node_pause_ms
         if not args.skip_objects_pipeline:
             log('PredictedObjects pipeline')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             report['objects_pipeline'] = bench_objects_pipeline(
                 args.objects_pipeline_hz, 1.0 if quick else args.objects_pipeline_seconds,
                 2 if quick else args.objects_pipeline_objects, args.seed, head, log)
         if args.worst_case:
             log('worst case within the limits')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             report['worst_case'] = bench_worst_case(1 if quick else 3, args.seed, log)
         if not args.skip_pipeline:
             log('pipeline')
-            use_numpy_merging()  # as a node without a head; a head's row switches
             rates = (10.0,) if quick else tuple(args.rates)
             budget_run = None if quick else {
                 'rate_hz': 20.0, 'seconds': args.sweep_seconds,
@@ -187,6 +189,10 @@ def add_bench_command(sub) -> None:
                         help='start the node process RUNS times without and with an EM '
                              'head: time until it prunes, idle resident memory')
     parser.add_argument('--skip-kernels', action='store_true', help='no kernel part')
+    parser.add_argument('--mtr', metavar='MOTION_UTILS_PY', default=None,
+                        help='mtr/utils/motion_utils.py of MTR (sshaoshuai/MTR, fetched beside '
+                        'the project, never part of it): the kernel part times its batch_nms '
+                        '(torch on one thread) beside ours, as the row mtr_nms'),
     parser.add_argument('--skip-node', action='store_true', help='no node part')
     parser.add_argument('--skip-interfaces', action='store_true',
                         help='no interfaces part: the node on PredictedObjects beside '
