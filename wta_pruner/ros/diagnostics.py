@@ -9,9 +9,9 @@ What the node reports on /diagnostics: its counters, and one status built from t
   report, naming the reason counted most often; back to OK with the first output.
   A report without input keeps the count (no output has come since) and adds none.
 - WARN while anything else went wrong since the last one (agents rejected, messages
-  refused by name (an unsupported encapsulation), late or lost before the node, survived errors, agents the EM head failed on,
-  publishers with QoS the input cannot match, a head used outside what it was
-  validated for).
+  refused by name (an unsupported encapsulation), late or lost before the node,
+  survived errors, agents the EM head failed on, publishers with QoS the input cannot
+  match, a head used outside what it was validated for).
 - OK otherwise; with no input since the last report the message says the node is
   waiting for input. A managed node that is not active is OK and says so
   (``lifecycle_state``): inactive by request is not broken.
