@@ -398,3 +398,30 @@ def test_the_diagnosis_rows_say_what_they_measure(data):
     assert rows['no head']['passes'] is None
     with pytest.raises(ValueError, match='unknown experiments'):
         diagnose(forecasts, forecasts, experiments=('luck',))
+
+
+@pytest.mark.parametrize('target, temperature', [('clustered', 3.0)])
+def test_a_trained_candidate_learns_its_target(data, target, temperature):
+    # The E-step's responsibilities differ from the demo's noisy weights; a candidate
+    # trained towards them must come closer to them than the weights it starts from,
+    # on forecasts it neither trained nor stopped on (the choice among candidates is
+    # the guard's business, not training's).
+    from wta_pruner.pruner.weights import log_weights
+    from wta_pruner.workbench.em import clustered, posterior, trajectory_log_likelihood
+    train, val, _ = data
+    train, held = split_by_track(train, 0.3, seed=1)
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    head, _ = fit_head(train, val, config, temperatures=(temperature,), epochs=4,
+                       targets=(target,), selection_modes=5, nms_distance=2.5,
+                       progress=None, calibrate=False)
+    log_p = log_weights(held.probabilities)
+    wanted = posterior(log_p, trajectory_log_likelihood(
+        held.positions, held.covariances, held.truth, held.valid, 1.0), temperature)
+    if target == 'clustered':
+        wanted = clustered(wanted, held.positions, held.probabilities, 2.5)
+    assert np.abs(wanted - held.probabilities).sum(axis=1).mean() > 0.5  # a target to learn
+
+    def loss(weights):
+        with np.errstate(divide='ignore', invalid='ignore'):
+            return float(-np.mean(np.where(wanted > 0, wanted * np.log(weights), 0.0).sum(1)))
+    assert loss(held.rescored(head)) < loss(held.probabilities) - 0.01

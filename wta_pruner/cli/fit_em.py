@@ -183,3 +183,55 @@ def add_em_diagnose_command(sub) -> None:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--json', help='also write the rows here')
     parser.set_defaults(func=run_em_diagnose)
+
+
+def run_guard_power(args, out=sys.stdout) -> dict:
+    """Run ``guard-power``: how often the guard keeps heads that help or hurt."""
+    from wta_pruner.workbench.guard_power import format_power, guard_power, VARIANTS
+    from wta_pruner.workbench.log_commands import json_ready
+    from wta_pruner.workbench.fleet import expand_logs
+    tests = args.tests or list(VARIANTS)
+    result = guard_power(expand_logs(args.train), expand_logs(args.pool),
+                         args.methods, args.modes, args.nms_distance, args.sizes, args.runs,
+                         args.held_out, args.tolerance, args.seed, tests, args.epochs,
+                         progress=sys.stderr)
+    settings = result['settings']
+    print(format_power(result, args.sizes, tests), file=out)
+    print(f'acceptance rate % [95 % Wilson interval] over {args.runs} validation sets per '
+          f'size, drawn by track from {result["rest"]} forecasts; true effect: change of '
+          f'the mean on {result["held_out"]} held-out forecasts ({result["held_out_tracks"]} '
+          f'tracks); hurts: worse than {100 * settings["tolerance"]:g} % in a figure; helps: '
+          'brier >= 5 % better, minFDE and NLL not worse', file=out)
+    if args.json:
+        import json
+        with open(args.json, 'w', encoding='utf-8') as stream:
+            json.dump(json_ready(result), stream, indent=2)
+    return result
+
+
+def add_guard_power_command(sub) -> None:
+    """Register ``guard-power`` on the ``wta_pruner`` parser."""
+    from wta_pruner.workbench.em import GUARD_VARIANTS as VARIANTS
+    parser = sub.add_parser('guard-power', help="measure the EM head's guard as a test: how "
+                            'often it keeps heads that help or hurt, on simulated logs')
+    parser.add_argument('--train', nargs='+', required=True,
+                        help='logs to train the heads on (as fit-em)')
+    parser.add_argument('--pool', nargs='+', required=True,
+                        help='other logs: the pool validation sets are drawn from and the '
+                             'true effects measured on')
+    parser.add_argument('--methods', nargs='+', choices=registry.names(),
+                        default=['greedy', 'nms'])
+    parser.add_argument('--modes', type=int, default=5)
+    parser.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    parser.add_argument('--sizes', type=int, nargs='+', default=[200, 800, 3000],
+                        help='validation forecasts per run')
+    parser.add_argument('--runs', type=int, default=200, help='validation sets per size')
+    parser.add_argument('--held-out', type=int, default=20000,
+                        help='forecasts held out to measure the true effects')
+    parser.add_argument('--tolerance', type=float, default=None)
+    parser.add_argument('--tests', nargs='+', choices=list(VARIANTS), default=None,
+                        help='the guards to measure (default: every one)')
+    parser.add_argument('--epochs', type=int, default=25)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--json', help='also write the rates here')
+    parser.set_defaults(func=run_guard_power)

@@ -177,7 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     from wta_pruner.tooling.bench.command import add_bench_command
     from wta_pruner.cli.convert_head import add_convert_head_command
     from wta_pruner.cli.evaluate import add_evaluate_command
-    from wta_pruner.cli.fit_em import add_em_diagnose_command, add_fit_em_command
+    from wta_pruner.cli.fit_em import (add_em_diagnose_command, add_fit_em_command,
+                                       add_guard_power_command)
     from wta_pruner.cli.fleet import add_fleet_commands
     from wta_pruner.cli.forecasting import add_commands as add_forecasting_commands
     from wta_pruner.tooling.log_data import DEFAULT_TRACK_TOPIC
@@ -242,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_forecasting_commands(sub)
     add_fit_em_command(sub)
     add_em_diagnose_command(sub)
+    add_guard_power_command(sub)
     add_convert_head_command(sub)
     add_evaluate_command(sub)
     add_bench_command(sub)

@@ -23,6 +23,7 @@ def format_table(header: Sequence[str], rows: Sequence[Sequence[str]], left: int
 # A fit's candidate figures shown per method: (key, title, format).
 CANDIDATE_FIGURES = (('brier_min_fde', 'brier', '.3f'), ('min_fde', 'minFDE', '.3f'),
                      ('nll', 'NLL', '.2f'), ('ece', 'ECE', '.3f'))
+GUARDED_FIGURES = ('brier_min_fde', 'min_fde', 'nll')  # the figures with a guard's bound
 
 
 def format_candidates(candidates: Sequence[dict], methods: Sequence[str],
@@ -31,9 +32,20 @@ def format_candidates(candidates: Sequence[dict], methods: Sequence[str],
     Lay out a fit's candidates ({name, metric: {method: figure}}): figures per method.
 
     A figure a candidate does not have shows as '-'; ``chosen`` marks that row with '*'.
+    Where rows have the guard's bounds ({'bound': {metric: {method: bound}}}), each
+    guarded figure has its bound beside it (how much worse than no head it may be at the
+    guard's confidence); where they have a ``verdict``, it is the last column.
     """
-    header = ['candidate'] + [f'{m} {title}' for m in methods for _, title, _ in
-                              CANDIDATE_FIGURES]
+    bounded = any('bound' in row for row in candidates)
+    verdicts = any('verdict' in row for row in candidates)
+    header = ['candidate']
+    for m in methods:
+        for key, title, _ in CANDIDATE_FIGURES:
+            header.append(f'{m} {title}')
+            if bounded and key in GUARDED_FIGURES:
+                header.append('bound')
+    if verdicts:
+        header.append('verdict')
     rows = []
     for row in candidates:
         cells = [('* ' if row['name'] == chosen else '  ') + row['name']]
@@ -41,5 +53,10 @@ def format_candidates(candidates: Sequence[dict], methods: Sequence[str],
             for key, _, spec in CANDIDATE_FIGURES:
                 value = row.get(key, {}).get(m)
                 cells.append('-' if value is None else f'{value:{spec}}')
+                if bounded and key in GUARDED_FIGURES:
+                    bound = row.get('bound', {}).get(key, {}).get(m)
+                    cells.append('-' if bound is None else f'{bound:+{spec}}')
+        if verdicts:
+            cells.append(row.get('verdict', ''))
         rows.append(cells)
     return format_table(header, rows)

@@ -11,7 +11,7 @@ near-one-hot temperature 1, which the top-M NLL on the test scenes showed was no
 best.) Torch and numpy; no ROS.
 """
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 import hashlib
 import math
 import os
@@ -51,6 +51,12 @@ NLL_TOLERANCE_FLOOR = 1.0
 # validation, was 3 % worse on test.
 GUARD_CONFIDENCE = 0.95
 GUARD_RESAMPLES = 1000
+# How the bound is computed (:func:`worse_bounds`), and whether a kept head must show a
+# brier-minFDE gain (:func:`pick_admissible`); docs/research.md measures the choice.
+GUARD_TESTS = ('bootstrap', 'tracks')
+GUARD_TEST = 'tracks'
+GUARD_REQUIRES_GAIN = True
+METRIC_TITLES = {'brier_min_fde': 'brier', 'min_fde': 'minFDE', 'nll': 'NLL'}
 # The calibration's temperatures tried (log-spaced), fitted by the kept set's
 # cross-entropy of which kept mode is the closest.
 CALIBRATION_TEMPERATURES = tuple(np.exp(np.linspace(np.log(0.02), np.log(100.0), 171)))
@@ -187,6 +193,13 @@ def chunk_weights(weights, start: int, chunk: HeadData) -> np.ndarray:
     return weights[start:start + len(chunk)]
 
 
+def target_loss(log_weights_: np.ndarray, targets: np.ndarray) -> float:
+    """Return the soft cross-entropy -mean_n sum_k w_nk log p'_nk of log-weights to targets."""
+    with np.errstate(invalid='ignore'):
+        terms = np.where(targets > 0, targets * log_weights_, 0.0)
+    return float(-np.mean(terms.sum(axis=1)))
+
+
 def selected_nll(data: HeadData, probabilities, num_modes: int,
                  nms_distance: float, sigma_m: float, method: str = 'nms') -> float:
     """Return the mean NLL of the truth under the M modes ``method`` keeps."""
@@ -214,6 +227,7 @@ class FitReport:
     epochs: int
     seconds: float
     chosen: str = ''  # the chosen candidate's name: 'identity', 'temperature T', ...
+    heads: dict = field(default_factory=dict)  # {name: EmHead} of every candidate trained
 
 
 def train_head(config, features, log_p, targets, val_features, val_log_p, score,
@@ -350,6 +364,7 @@ def _train_one_seeded(config, batches: TrainingBatches, validation: ValidationIn
             break
     head.load_state_dict(best[2])
     head.eval()
+    head.best_epoch = best[1]  # 0: no epoch beat the identity on ``score``
     return head, best[0], epoch
 
 
@@ -368,8 +383,8 @@ def selection_scores(data: HeadData, probabilities, methods, num_modes: int,
                           num_modes=num_modes, nms_distance=nms_distance)
             parts[method].append(evaluate(kept.positions, kept.probabilities, chunk.truth,
                                           chunk.valid))
-    return {method: AgentMetrics(*(np.concatenate([getattr(part, field.name) for part in ps])
-                                   for field in fields(AgentMetrics))).means()['brier_min_fde']
+    return {method: AgentMetrics(*(np.concatenate([getattr(part, item.name) for part in ps])
+                                   for item in fields(AgentMetrics))).means()['brier_min_fde']
             for method, ps in parts.items()}
 
 
@@ -445,17 +460,94 @@ def kept_outcomes(data: HeadData, weights, methods, num_modes: int, nms_distance
             for method, ps in parts.items()}
 
 
-def worse_bounds(columns: dict, baseline: dict, groups: np.ndarray) -> dict:
+def worse_bounds(columns: dict, baseline: dict, groups: np.ndarray,
+                 test: Optional[str] = None) -> dict:
     """
     Return how much worse than no head a kept set may be on these data, per metric.
 
     The upper one-sided :data:`GUARD_CONFIDENCE` bound of the mean paired difference
-    (this kept set's per-forecast figure minus no head's, :func:`kept_columns`), by the
-    bootstrap over tracks (``groups``) of :func:`~.evaluation.bootstrap_ci`.
+    (this kept set's per-forecast figure minus no head's, :func:`kept_columns`), by
+    ``test`` of :data:`GUARD_TESTS` (default :data:`GUARD_TEST`): ``'bootstrap'``, the
+    percentile bootstrap over tracks (``groups``) of :func:`~.evaluation.bootstrap_ci`;
+    ``'tracks'``, Student's t over the tracks' paired sums (:func:`track_t_bound`).
     """
-    level = 2.0 * GUARD_CONFIDENCE - 1.0  # a two-sided interval's upper end
-    return {metric: bootstrap_ci(columns[metric] - baseline[metric], groups, GUARD_RESAMPLES,
-                                 0, level)[2] for metric in GUARDED_METRICS}
+    test = GUARD_TEST if test is None else test
+    if test not in GUARD_TESTS:
+        raise ValueError(f'test must be one of {GUARD_TESTS}, got {test!r}')
+    bounds = {}
+    for metric in GUARDED_METRICS:
+        difference = columns[metric] - baseline[metric]
+        if test == 'bootstrap':
+            level = 2.0 * GUARD_CONFIDENCE - 1.0  # a two-sided interval's upper end
+            bounds[metric] = bootstrap_ci(difference, groups, GUARD_RESAMPLES, 0, level)[2]
+        else:
+            bounds[metric] = track_t_bound(difference, groups, GUARD_CONFIDENCE)
+    return bounds
+
+
+def change_interval(difference: np.ndarray, groups: np.ndarray,
+                    level: float = 0.95) -> tuple:
+    """Return the two-sided ``level`` interval (low, high) of a mean paired change, by track."""
+    one_sided = 0.5 * (1.0 + level)
+    return (-track_t_bound(-np.asarray(difference), groups, one_sided),
+            track_t_bound(difference, groups, one_sided))
+
+
+def student_t_quantile(probability: float, dof: int) -> float:
+    """
+    Return Student's t quantile for ``probability`` in (0.5, 1) and ``dof`` >= 1.
+
+    Exact for 1 and 2 degrees of freedom, else the Cornish-Fisher expansion about the
+    normal quantile (within 2e-3 of the table from 3 on at 0.95).
+    """
+    if dof == 1:
+        return math.tan(math.pi * (probability - 0.5))
+    if dof == 2:
+        return (2 * probability - 1) / math.sqrt(2 * probability * (1 - probability))
+    z = normal_quantile(probability)
+    return (z + (z ** 3 + z) / (4 * dof)
+            + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * dof ** 2)
+            + (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / (384 * dof ** 3)
+            + (79 * z ** 9 + 776 * z ** 7 + 1482 * z ** 5 - 1920 * z ** 3 - 945 * z)
+            / (92160 * dof ** 4))
+
+
+def normal_quantile(probability: float) -> float:
+    """Return the standard normal quantile (bisection on erf: exact to the last bits)."""
+    low, high = -40.0, 40.0
+    for _ in range(200):
+        middle = 0.5 * (low + high)
+        if 0.5 * math.erfc(-middle / math.sqrt(2.0)) < probability:
+            low = middle
+        else:
+            high = middle
+    return 0.5 * (low + high)
+
+
+def track_t_bound(difference: np.ndarray, groups: np.ndarray, confidence: float) -> float:
+    """
+    Return the upper one-sided bound of the mean per-forecast ``difference``, by track.
+
+    The mean over forecasts is a ratio of sums over tracks (``groups``); its standard
+    error is the one of a cluster sample (the tracks' sums of residuals, with the
+    G / (G - 1) correction), and the quantile Student's t with G - 1 degrees of freedom:
+    a few long tracks count as few observations, not as many forecasts. +inf with fewer
+    than two tracks (no spread to measure); NaN and infinite values are left out first.
+    """
+    difference = np.asarray(difference, dtype=np.float64).ravel()
+    groups = np.asarray(groups).ravel()
+    finite = np.isfinite(difference)
+    difference, groups = difference[finite], groups[finite]
+    if difference.size == 0:
+        return float('nan')
+    _, inverse = np.unique(groups, return_inverse=True)
+    count = int(inverse.max()) + 1
+    mean = float(difference.mean())
+    if count < 2:
+        return float('inf')
+    residuals = np.bincount(inverse, weights=difference - mean)
+    error = math.sqrt(count / (count - 1) * float(np.sum(residuals ** 2))) / difference.size
+    return mean + student_t_quantile(confidence, count - 1) * error
 
 
 def kept_sets(data: HeadData, probabilities: np.ndarray, methods, num_modes: int,
@@ -546,29 +638,61 @@ def pick_admissible(table: list, methods, objective: str = GUARDED,
 
     Rows are {name, metric: {method: figure}} and, for the guard's bounds, ``bound``
     ({metric: {method: bound}}, :func:`candidate_row`). A row is admissible when, for
-    every method, it passes the guard against row 0 (:func:`passes_guard`); of those, the
-    one with the lowest mean over the methods of the ranking figure (brier-minFDE_M under
-    ``'guarded'``, else the objective) wins, ties to the earlier (row 0, no head).
+    every method, it passes the guard against row 0 (:func:`passes_guard`) and, with
+    bounds under ``'guarded'``, its brier-minFDE_M is shown better than no head's for
+    one method at least (its bound below 0: a head no better than none on validation is
+    not kept for luck it did not show); of those, the one with the lowest mean over the
+    methods of the ranking figure (brier-minFDE_M under ``'guarded'``, else the
+    objective) wins, ties to the earlier (row 0, no head). Each row gets its ``verdict``
+    (:func:`guard_verdict`), the chosen one 'kept'.
     """
     if objective not in OBJECTIVES:
         raise ValueError(f'objective must be one of {OBJECTIVES}, got {objective!r}')
     ranking = 'brier_min_fde' if objective == GUARDED else objective
-    metrics = GUARDED_METRICS if objective == GUARDED else (objective,)
-
-    def per_method(row, method, key=None):
-        if key is not None:
-            return {metric: row[key][metric][method] for metric in metrics} \
-                if key in row else None
-        return {metric: row[metric][method] for metric in metrics}
     best = 0
     for index, row in enumerate(table[1:], start=1):
-        admissible = all(passes_guard(per_method(row, m), per_method(table[0], m),
-                                      objective, tolerance, per_method(row, m, 'bound'))
-                         for m in methods)
+        row['verdict'], admissible = guard_verdict(row, table[0], methods, objective,
+                                                   tolerance)
         if admissible and np.mean([row[ranking][m] for m in methods]) < np.mean(
                 [table[best][ranking][m] for m in methods]):
             best = index
+    table[0]['verdict'] = 'no head'
+    if best:
+        table[best]['verdict'] = 'kept'
     return best
+
+
+def guard_verdict(row: dict, base: dict, methods, objective: str = GUARDED,
+                  tolerance: float = DEFAULT_TOLERANCE) -> tuple:
+    """
+    Say whether ``row`` passes the guard against no head's row ``base``, and why not.
+
+    Returns (verdict, admissible): 'passes', or 'refused: ' and the first figure that
+    refuses it, with its bound beside what the tolerance allows ('greedy minFDE bound
+    +0.012 > 0.004 m'), or 'refused: no greedy brier gain shown (bound +0.001 >= 0)'.
+    """
+    metrics = GUARDED_METRICS if objective == GUARDED else (objective,)
+    bounds = row.get('bound')
+    for method in methods:
+        figures = {metric: row[metric][method] for metric in metrics}
+        baseline = {metric: base[metric][method] for metric in metrics}
+        given = None if bounds is None else {m: bounds[m][method] for m in metrics}
+        if passes_guard(figures, baseline, objective, tolerance, given):
+            continue
+        if objective != GUARDED:
+            return f'refused: {method} {METRIC_TITLES[objective]} worse', False
+        for metric in metrics:
+            worse = figures[metric] - baseline[metric] if given is None else given[metric]
+            slack = guard_slack(metric, baseline[metric], tolerance)
+            if not worse <= slack:
+                what = 'mean' if given is None else 'bound'
+                return (f'refused: {method} {METRIC_TITLES[metric]} {what} {worse:+.3g} > '
+                        f'{slack:.3g}'), False
+    if objective == GUARDED and bounds is not None and GUARD_REQUIRES_GAIN and not any(
+            bounds['brier_min_fde'][m] < 0 for m in methods):
+        shown = min(bounds['brier_min_fde'][m] for m in methods)
+        return f'refused: no brier gain shown (bound {shown:+.3g} >= 0)', False
+    return 'passes', True
 
 
 def fit_temperature(probabilities: np.ndarray, closest: np.ndarray,
@@ -709,26 +833,6 @@ def training_columns(train: HeadData, everything: HeadConfig, wanted_keys: list,
     return store, {key: np.concatenate(parts) for key, parts in entropies.items()}
 
 
-def validation_columns(val: HeadData, everything: HeadConfig, sigma_m: Optional[float],
-                       folder: Optional[str]) -> tuple:
-    """
-    Compute what the head sees of ``val``, a chunk at a time: (store, log-likelihoods).
-
-    The store (in ``folder``, None: memory) has ``features`` and ``log_p`` as
-    :func:`training_columns`; with ``sigma_m``, the trajectories' log-likelihoods (N, K)
-    are returned too, for the mixture NLL (else None).
-    """
-    store = ColumnStore(folder)
-    loglik = []
-    for _, chunk in val.chunks():
-        store.append('features', chunk.features(everything))
-        store.append('log_p', log_weights(chunk.probabilities).astype(np.float32))
-        if sigma_m is not None:
-            loglik.append(trajectory_log_likelihood(chunk.positions, chunk.covariances,
-                                                    chunk.truth, chunk.valid, sigma_m))
-    return store, np.concatenate(loglik) if loglik else None
-
-
 def window_rows_of(data, store: ColumnStore) -> int:
     """Rows of ``store`` to hold at once: all for a set in memory, else its memory limit's."""
     if isinstance(data, HeadData):
@@ -806,9 +910,15 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
         store, entropies = training_columns(
             train, everything, wanted_keys, nms_distance,
             None if isinstance(train, HeadData) else os.path.join(folder, 'train'))
-        val_store, val_loglik = validation_columns(
-            val, everything, config.sigma_m if criterion == 'mixture' else None,
+        # The validation set's own targets too: each candidate stops on its held-out loss.
+        val_store, _ = training_columns(
+            val, everything, wanted_keys, nms_distance,
             None if isinstance(val, HeadData) else os.path.join(folder, 'val'))
+        val_loglik = None
+        if criterion == 'mixture':
+            val_loglik = np.concatenate([trajectory_log_likelihood(
+                chunk.positions, chunk.covariances, chunk.truth, chunk.valid, config.sigma_m)
+                for _, chunk in val.chunks()])
         window_rows = window_rows_of(train, store)
         val_window_rows = window_rows_of(val, val_store)
 
@@ -817,15 +927,13 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                 return float(np.mean(mixture_nll(new_log_p, val_loglik)))
             return selected_nll(val, np.exp(new_log_p), selection_modes, nms_distance,
                                 config.sigma_m)
-        stopping_methods = list(methods) if methods else ['nms']
 
-        def selection_score(new_log_p):
-            return float(np.mean(list(selection_scores(
-                val, np.exp(new_log_p), stopping_methods, selection_modes,
-                nms_distance).values())))
-        # Each target stops on what it trains for: the E-step's likelihood on the NLL, the
-        # clustered target on the selection's brier-minFDE_M (its NLL only grows).
-        stopping = {'posterior': score, 'clustered': selection_score}
+        def own_target_loss(key):
+            # What training minimises, on validation: it falls when a candidate learns
+            # anything that carries over, whatever it does to a kept set (the guard's
+            # question, asked after training).
+            wanted = val_store.whole(target_column(key))
+            return lambda new_log_p: target_loss(new_log_p, wanted)
         before = score(val_store.whole('log_p'))
         several = len(feature_sets) > 1 or len(hidden_sizes) > 1
         results = {}
@@ -843,7 +951,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                                               window_rows, batch_size, cache)
                     with deterministic_training(seed):
                         head, _, ran = _train_one_seeded(
-                            variant, batches, val_inputs, stopping[target], epochs,
+                            variant, batches, val_inputs, own_target_loss(key), epochs,
                             learning_rate, patience, seed)
                     val_nll = score(val_inputs.log_weights(head))
                     name = f'temperature {temperature:g}'
@@ -853,7 +961,8 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                         name = f'{feature_set_label(groups)}, hidden {hidden}, {name}'
                     results[name] = {'val_nll': val_nll,
                                      'entropy_nats': float(np.mean(entropies[key])),
-                                     'epochs': ran, 'temperature': temperature,
+                                     'epochs': ran, 'best_epoch': head.best_epoch,
+                                     'temperature': temperature,
                                      'target': target,
                                      'feature_groups': list(groups), 'hidden': int(hidden)}
                     if progress is not None:
@@ -896,6 +1005,15 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                         f'{metric}_head': _figure(table[chosen][metric][m]),
                         f'{metric}_after': _figure(served[m][metric])})
                 validation[m]['temperature'] = calibration.get(m, 1.0)
+            if chosen:  # the head's change on validation, with its interval over tracks
+                outcomes = kept_outcomes(val, head, methods, selection_modes, nms_distance,
+                                         config.sigma_m)
+                for m in methods:
+                    for metric in GUARDED_METRICS:
+                        low, high = change_interval(
+                            outcomes[m][metric] - baseline_columns[m][metric], val.groups)
+                        validation[m].update({f'{metric}_change_low': _figure(low),
+                                              f'{metric}_change_high': _figure(high)})
             training.update(
                 val_nll_after=val_nll, chosen=name, candidates=table, objective=objective,
                 tolerance=float(tolerance) if objective == GUARDED else 0.0,
@@ -913,7 +1031,7 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                            entropy_nats=entry['entropy_nats'],
                            val_nll_before=before, val_nll_after=val_nll, by_candidate=results,
                            epochs=entry['epochs'], seconds=time.monotonic() - started,
-                           chosen=name)
+                           chosen=name, heads={n: h for n, h, _ in trained})
         return head, report
     finally:
         if folder is not None:

@@ -246,10 +246,44 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     print(f'chosen ({describe_objective(training)}): {report.chosen}; '
           f'{report.seconds:.0f} s; saved {out_dir}', file=out)
     print(format_validation(training['validation']), file=out)
-    if report.chosen == 'identity':
-        print('note: no head qualified for every method on validation, so the saved head '
-              'leaves the weights as they are (before its calibration)', file=sys.stderr)
+    print(describe_choice(training, modes), file=out)
     return training
+
+
+def describe_choice(training: dict, modes: int) -> str:
+    """
+    Say in one sentence what the chosen head does to the kept set on validation.
+
+    The change of each guarded figure per method with its 95 % interval over tracks; or,
+    when no candidate qualified, that the saved head is the identity and which figure
+    refused the candidate with the best brier-minFDE_M.
+    """
+    table, chosen = training['candidates'], training['chosen']
+    methods = training['validated_for']['methods']
+    if chosen == 'identity':
+        if len(table) < 2:
+            return 'result: no candidate was trained; the saved head is the identity'
+        best = min(table[1:], key=lambda row: sum(row['brier_min_fde'][m] for m in methods))
+        return (f'result: no candidate qualified for {", ".join(methods)} on validation, so '
+                f'the saved head is the identity (the weights as they are, before its '
+                f'calibration); the best by brier-minFDE_{modes}, {best["name"]}, was '
+                f'{best.get("verdict", "refused")}')
+    parts = []
+    for method in methods:
+        figures = training['validation'][method]
+        cells = []
+        for metric, title in (('brier_min_fde', f'brier-minFDE_{modes}'),
+                              ('min_fde', f'minFDE_{modes}'), ('nll', f'top-{modes} NLL')):
+            before, after = figures[f'{metric}_before'], figures[f'{metric}_head']
+            low, high = figures.get(f'{metric}_change_low'), figures.get(f'{metric}_change_high')
+            if before is None or after is None:
+                continue
+            interval = '' if low is None or high is None else \
+                f' (change {after - before:+.3g}, 95 % interval [{low:+.3g}, {high:+.3g}])'
+            cells.append(f'{title} {before:.3f} -> {after:.3f}{interval}')
+        parts.append(f'{method}: ' + ', '.join(cells))
+    return (f'result: on validation the head {chosen} changes the kept set of '
+            + '; '.join(parts))
 
 
 def format_validation(validation: dict) -> str:
