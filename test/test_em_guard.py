@@ -425,3 +425,70 @@ def test_a_trained_candidate_learns_its_target(data, target, temperature):
         with np.errstate(divide='ignore', invalid='ignore'):
             return float(-np.mean(np.where(wanted > 0, wanted * np.log(weights), 0.0).sum(1)))
     assert loss(held.rescored(head)) < loss(held.probabilities) - 0.01
+
+
+def test_a_head_must_show_a_gain_and_few_long_tracks_count_as_few():
+    rng = np.random.default_rng(11)
+    tracks = np.repeat(np.arange(30), 20).astype(str)
+    base = {'brier_min_fde': rng.uniform(0.5, 1.5, 600), 'min_fde': rng.uniform(0.2, 1, 600),
+            'nll': rng.normal(20.0, 5.0, 600)}
+    means = {k: {'nms': float(v.mean())} for k, v in base.items()}
+    # The same kept sets as no head's on validation: nothing shown, nothing kept.
+    same = {k: v.copy() for k, v in base.items()}
+    bounds = worse_bounds(same, base, tracks)
+    table = [dict(name='identity', **means),
+             dict(name='same', bound={k: {'nms': v} for k, v in bounds.items()}, **means)]
+    assert pick_admissible(table, ['nms']) == 0
+    assert table[1]['verdict'].startswith('refused: no brier gain shown')
+    assert table[0]['verdict'] == 'no head'
+    # A steady gain is kept, and says so.
+    better = {k: v - 0.02 * rng.random(600) for k, v in base.items()}
+    bounds = worse_bounds(better, base, tracks)
+    table.append(dict(name='better', bound={k: {'nms': v} for k, v in bounds.items()},
+                      **{k: {'nms': float(v.mean())} for k, v in better.items()}))
+    assert pick_admissible(table, ['nms']) == 2 and table[2]['verdict'] == 'kept'
+    # One track's forecasts are one observation: its spread is unknown, its bound open.
+    one = np.zeros(600, dtype=str)
+    assert worse_bounds(better, base, one)['min_fde'] == float('inf')
+    # Two long tracks bound the mean far more loosely than thirty short ones.
+    two = np.repeat(['a', 'b'], 300)
+    wider = worse_bounds(better, base, two)['min_fde'] - float(np.mean(better['min_fde']
+                                                                       - base['min_fde']))
+    narrow = bounds['min_fde'] - float(np.mean(better['min_fde'] - base['min_fde']))
+    assert wider > 2.0 * narrow > 0
+
+
+def test_the_candidate_table_shows_each_bound_and_why_a_row_was_refused():
+    from wta_pruner.tooling.tables import format_candidates
+    table = [row('identity', brier_min_fde=1.0, min_fde=0.50, nll=40.0, ece=0.05),
+             row('worse', brier_min_fde=0.9, min_fde=0.49, nll=39.0, ece=0.05),
+             row('better', brier_min_fde=0.8, min_fde=0.45, nll=35.0, ece=0.04)]
+    table[1]['bound'] = {'brier_min_fde': {'nms': -0.05}, 'min_fde': {'nms': 0.012},
+                         'nll': {'nms': -0.5}}
+    table[2]['bound'] = {'brier_min_fde': {'nms': -0.1}, 'min_fde': {'nms': -0.02},
+                         'nll': {'nms': -2.0}}
+    assert pick_admissible(table, ['nms']) == 2
+    text = format_candidates(table, ['nms'], 'better')
+    lines = text.splitlines()
+    assert lines[0].split()[:4] == ['candidate', 'nms', 'brier', 'bound']
+    worse = next(line for line in lines if 'worse' in line.split()[0:2])
+    assert '+0.012' in worse and 'refused: nms minFDE bound +0.012 > 0.0025' in worse
+    assert lines[-1].startswith('* better') and lines[-1].rstrip().endswith('kept')
+
+
+def test_training_is_the_same_whatever_method_the_head_serves(data):
+    # A candidate stops on its own target's held-out loss: what it learns cannot depend
+    # on a kept set of NMS (or any method) that the fit may not even serve.
+    train, val, _ = data
+    config = HeadConfig(num_modes=64, num_steps=SIM.num_steps, step_s=SIM.forecast_step_s)
+    heads, trained = [], []
+    for methods in (['greedy'], ['nms']):
+        _, report = fit_head(train, val, config, temperatures=(3.0,), epochs=3,
+                             targets=('clustered',), methods=methods, selection_modes=5,
+                             nms_distance=2.5, progress=None, calibrate=False)
+        trained.append({k: report.by_candidate['temperature 3'][k]
+                        for k in ('val_nll', 'epochs')})
+        heads.append(report.heads['temperature 3'])
+    assert trained[0] == trained[1]
+    for name, weights in heads[0].weights.items():
+        np.testing.assert_array_equal(weights, heads[1].weights[name])

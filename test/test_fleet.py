@@ -127,7 +127,7 @@ def test_fit_em_gives_the_same_head_on_one_and_two_workers(logs, clusters, tmp_p
             out = io.StringIO()
             with engines.using(engine):
                 fit_em_logs(logs['good'], str(folder), epochs=2, temperatures=[3.0],
-                            targets=['posterior'], out=out, memory_mb=memory_mb)
+                            targets=['posterior'], out=out, memory_mb=memory_mb, folds=1)
             assert ('at a time (--memory 4 MB)' in out.getvalue()) == bool(memory_mb)
             config = json.loads((folder / 'head.json').read_text())['config']
             heads[workers, memory_mb] = (config['data_hash'],
@@ -323,7 +323,8 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
                              str(tmp_path / f'{name}.json')] + options) == 0
                 assert main(['fit-em', *logs['good'], '--out', str(tmp_path / name),
                              '--epochs', '2', '--temperatures', '3', '--targets',
-                             'posterior', '--memory', '4'] + options + shards) == 0
+                             'posterior', '--memory', '4', '--folds', '1'] + options
+                            + shards) == 0
             result = json.loads((tmp_path / f'{name}.json').read_text())
             summary = result.pop('fleet')
             assert summary['skipped'] == 0 and summary['logs'] == len(logs['good']), summary

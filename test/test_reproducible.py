@@ -86,7 +86,7 @@ def test_forecaster_and_head_training_are_bitwise_reproducible(tmp_path,
             # short: chosen by brier-minFDE for NMS, where both candidates beat no head.
             run([command, 'fit-em', log, '--out', str(head), '--epochs', '4',
                  '--temperatures', '1', '3', '--targets', 'posterior', '--methods', 'nms',
-                 '--objective', 'brier_min_fde', '--seed', '0'], environment)
+                 '--objective', 'brier_min_fde', '--seed', '0', '--folds', '1'], environment)
         training = json.loads((head / 'head.json').read_text())['config']['training']
         assert training['chosen'] != 'identity', training['chosen']
         hashes[name] = (weights_hash(model, 'config.json'), weights_hash(head, 'head.json'))

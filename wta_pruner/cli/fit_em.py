@@ -35,7 +35,7 @@ def run_fit_em(args, out=sys.stdout) -> dict:
                        args.temperatures, args.val_fraction, args.hidden, args.epochs,
                        args.seed, out, args.methods, args.features, args.targets,
                        args.objective, args.tolerance, args.calibrate,
-                       memory_mb=args.memory)
+                       memory_mb=args.memory, folds=args.folds)
 
 
 def _feature_set(text: str) -> str:
@@ -51,7 +51,8 @@ def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.em_head import GUARDED, OBJECTIVES
     from wta_pruner.pruner.feature_layout import GROUPS
-    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
+    from wta_pruner.workbench.em import (DEFAULT_FOLDS, DEFAULT_TEMPERATURES,
+                                         DEFAULT_TOLERANCE, TARGETS)
     from wta_pruner.workbench.engine import add_engine_options
     from wta_pruner.workbench.fleet import DEFAULT_FIT_MEMORY_MB, on_engine
     parser = sub.add_parser('fit-em', help='fit the one-step-EM probability head on logs')
@@ -86,6 +87,10 @@ def add_fit_em_command(sub) -> None:
     parser.add_argument('--tolerance', type=_tolerance, default=DEFAULT_TOLERANCE,
                         help='the guard: how much worse than no head a figure may be at 95 %% '
                              'confidence, relative (0.005: 0.5 %%; for NLL of at least 1 nat)')
+    parser.add_argument('--folds', type=int, default=DEFAULT_FOLDS,
+                        help='choose the head by the guard on out-of-fold figures over this '
+                             'many folds of tracks, every candidate trained once per fold '
+                             '(1: on the validation split alone; default %(default)s)')
     parser.add_argument('--no-calibration', dest='calibrate', action='store_false',
                         help="fit no temperature for the kept modes' probabilities")
     parser.add_argument('--epochs', type=int, default=30)

@@ -28,6 +28,9 @@ TARGETS = ('posterior', 'clustered')  # what the head trains towards: :func:`pos
 # the rescored weights and the ties it breaks, so a head that changes nothing is not
 # refused. Here, not in em_fit: the command line's parser reads it without torch.
 DEFAULT_TOLERANCE = 0.005
+# fit-em chooses the head on out-of-fold figures over this many folds of tracks (1: on
+# its validation split alone): the guard's bounds then cover every track, not a fifth.
+DEFAULT_FOLDS = 5
 # The guards ``guard-power`` compares: (how the bound is computed, :func:`.em_fit.worse_bounds`;
 # whether brier-minFDE must be shown better than no head's), by name.
 GUARD_VARIANTS = {'bootstrap': ('bootstrap', False), 'tracks': ('tracks', False),

@@ -590,22 +590,80 @@ def candidate_row(name: str, data: HeadData, probabilities, methods,
     ``probabilities`` as :func:`chunk_weights` takes them (None, an array or a head).
     ``baseline``: an empty dict for no head's row, which it fills with that row's
     per-forecast figures; the same dict for every later row, which then gets ``bound``
-    ({metric: {method: bound}}, :func:`worse_bounds`). None: no bounds.
+    ({metric: {method: bound}}, :func:`worse_bounds`) and ``change`` ({metric:
+    {method: [low, high]}}, the 95 % interval of the mean change, :func:`change_interval`).
+    None: no bounds.
     """
+    return outcome_row(name, kept_outcomes(data, probabilities, methods, num_modes,
+                                           nms_distance, sigma_m), data.groups, baseline)
+
+
+def outcome_row(name: str, outcomes: dict, groups: np.ndarray,
+                baseline: Optional[dict] = None) -> dict:
+    """Make a candidate's row of its outcomes per method (:func:`kept_outcomes`)."""
     row = {'name': name}
     first = baseline is not None and not baseline
-    for method, outcome in kept_outcomes(data, probabilities, methods, num_modes,
-                                         nms_distance, sigma_m).items():
+    for method, outcome in outcomes.items():
         columns = {metric: outcome[metric] for metric in GUARDED_METRICS}
         for metric, value in figures_of(outcome).items():
             row.setdefault(metric, {})[method] = value
         if first:
             baseline[method] = columns
         elif baseline is not None:
-            for metric, bound in worse_bounds(columns, baseline[method],
-                                              data.groups).items():
+            for metric, bound in worse_bounds(columns, baseline[method], groups).items():
                 row.setdefault('bound', {}).setdefault(metric, {})[method] = bound
+                row.setdefault('change', {}).setdefault(metric, {})[method] = list(
+                    change_interval(columns[metric] - baseline[method][metric], groups))
     return row
+
+
+def fold_splits(data: HeadData, folds: int, seed: int) -> list:
+    """Return ``folds`` (train, validation) pairs: the tracks dealt into folds at random."""
+    tracks = np.unique(data.groups)
+    if folds < 2 or folds > len(tracks):
+        raise ValueError(f'folds must be 2 to {len(tracks)} (the tracks), got {folds}')
+    fold_of = dict(zip(np.random.default_rng(seed).permutation(tracks),
+                       np.arange(len(tracks)) % folds))
+    which = np.array([fold_of[group] for group in data.groups])
+    return [(data.subset(np.flatnonzero(which != k)), data.subset(np.flatnonzero(which == k)))
+            for k in range(folds)]
+
+
+def cross_validated_table(data: HeadData, config: HeadConfig, folds: int, seed: int,
+                          methods, selection_modes: int, nms_distance: float,
+                          objective: str = GUARDED, tolerance: float = DEFAULT_TOLERANCE,
+                          progress=None, **options) -> list:
+    """
+    Score every candidate's recipe out of fold: the guard's table over all of ``data``.
+
+    For each fold of tracks (:func:`fold_splits`), the candidates are trained on the
+    other folds (:func:`fit_head` with ``options``) and each one's kept sets scored on
+    the fold; the rows (:func:`outcome_row`) hold every forecast's out-of-fold figures,
+    so the guard's bounds are over every track of ``data``, not a fifth of them. A
+    candidate is a recipe (target, temperature, features, size): the head saved is the
+    recipe trained once more. Rows get their verdicts (:func:`pick_admissible`).
+    """
+    parts, groups = {}, []
+    for index, (train, val) in enumerate(fold_splits(data, folds, seed)):
+        _, report = fit_head(train, val, config, seed=seed, selection_modes=selection_modes,
+                             nms_distance=nms_distance, methods=methods, objective=objective,
+                             tolerance=tolerance, calibrate=False, progress=None, **options)
+        val = val.in_memory()
+        groups.append(val.groups)
+        for name, head in [('identity', None)] + list(report.heads.items()):
+            parts.setdefault(name, []).append(kept_outcomes(
+                val, head, methods, selection_modes, nms_distance, config.sigma_m))
+        if progress is not None:
+            progress.write(f'fold {index + 1} of {folds}: trained on {len(train)}, scored '
+                           f'{len(val)} forecasts\n')
+    groups = np.concatenate(groups)
+    baseline = {}
+    table = [outcome_row(name, {m: {key: np.concatenate([fold[m][key] for fold in per_fold])
+                                    for key in per_fold[0][m]} for m in methods},
+                         groups, baseline)
+             for name, per_fold in parts.items()]
+    pick_admissible(table, methods, objective, tolerance)
+    return table
 
 
 def guard_slack(metric: str, baseline: float, tolerance: float) -> float:
@@ -847,7 +905,8 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
              criterion: str = 'selected', progress=sys.stderr, methods=None,
              feature_sets=None, hidden_sizes=None, targets=('posterior',),
              objective: str = GUARDED, tolerance: float = DEFAULT_TOLERANCE,
-             calibrate: bool = True, scratch: Optional[str] = None) -> tuple:
+             calibrate: bool = True, scratch: Optional[str] = None,
+             choice_table: Optional[list] = None) -> tuple:
     """
     Fit the head; return (head, report), the head an :class:`~wta_pruner.pruner.em_head.EmHead`.
 
@@ -981,7 +1040,18 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
             chosen, table = choose_for_selection(val, candidates, methods, selection_modes,
                                                  nms_distance, objective, tolerance,
                                                  config.sigma_m, baseline_columns)
+            if choice_table is not None:  # chosen out of fold (:func:`cross_validated_table`)
+                names = [n for n, _ in candidates]
+                picked = choice_table[pick_admissible(choice_table, methods, objective,
+                                                      tolerance)]['name']
+                chosen = names.index(picked)
+                training['val_candidates'] = table
             name, head = candidates[chosen]
+            for row in table[1:] + (choice_table or [])[1:]:
+                # a candidate that never left the identity says so
+                if results.get(row['name'], {}).get('best_epoch', 1) == 0:
+                    row['verdict'] = ('untrained: no epoch beat the identity on its own '
+                                      'held-out target; ' + row['verdict'])
             # Its validation NLL was scored when it was trained; the identity's is ``before``.
             val_nll = results[name]['val_nll'] if head is not None else before
             if head is None:  # no candidate helps every method: the weights as they are
@@ -1005,17 +1075,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                         f'{metric}_head': _figure(table[chosen][metric][m]),
                         f'{metric}_after': _figure(served[m][metric])})
                 validation[m]['temperature'] = calibration.get(m, 1.0)
-            if chosen:  # the head's change on validation, with its interval over tracks
-                outcomes = kept_outcomes(val, head, methods, selection_modes, nms_distance,
-                                         config.sigma_m)
-                for m in methods:
-                    for metric in GUARDED_METRICS:
-                        low, high = change_interval(
-                            outcomes[m][metric] - baseline_columns[m][metric], val.groups)
-                        validation[m].update({f'{metric}_change_low': _figure(low),
-                                              f'{metric}_change_high': _figure(high)})
             training.update(
-                val_nll_after=val_nll, chosen=name, candidates=table, objective=objective,
+                val_nll_after=val_nll, chosen=name, objective=objective,
+                candidates=table if choice_table is None else choice_table,
                 tolerance=float(tolerance) if objective == GUARDED else 0.0,
                 confidence=GUARD_CONFIDENCE if objective == GUARDED else None,
                 validated_for={'methods': methods, 'num_modes': int(selection_modes),

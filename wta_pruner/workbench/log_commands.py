@@ -18,6 +18,7 @@ from typing import Optional
 
 from wta_pruner.pruner.methods import GREEDY, NMS
 from wta_pruner.tooling.tables import format_candidates, format_table
+from wta_pruner.workbench.em import DEFAULT_FOLDS
 from wta_pruner.workbench.evaluation import describe_counts, TABLE_COLUMNS
 from wta_pruner.workbench.fleet import score_logs
 from wta_pruner.workbench.scoring import check_settings, Collected, summarise
@@ -186,7 +187,8 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
                 methods=DEFAULT_METHODS, feature_sets=('all',),
                 targets=('posterior', 'clustered'), objective: str = None,
                 tolerance: float = None, calibrate: bool = True,
-                shards: Optional[str] = None, memory_mb: Optional[float] = None) -> dict:
+                shards: Optional[str] = None, memory_mb: Optional[float] = None,
+                folds: int = DEFAULT_FOLDS) -> dict:
     """
     Fit the head on ``logs`` for ``methods``, save it to ``out_dir``; return its record.
 
@@ -194,12 +196,16 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
     Each log is reduced to shards on the active engine (in ``shards``, default a
     temporary folder), and the fit reads the training and validation sets ``memory_mb``
     at a time (default :data:`~wta_pruner.workbench.fleet.DEFAULT_FIT_MEMORY_MB`).
+    With ``folds`` > 1 the head is chosen by the guard on out-of-fold figures over every
+    track (:func:`~wta_pruner.workbench.em_fit.cross_validated_table`); 1: on the
+    validation split alone.
     """
     from wta_pruner.pruner.em_head import describe_objective, GUARDED, HeadConfig, save_head
     from wta_pruner.tooling.mcap_log import LogError
     from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE
-    from wta_pruner.workbench.em_fit import (fit_head, parse_feature_set,
-                                             split_by_track)
+    from wta_pruner.workbench.em_fit import (cross_validated_table, fit_head,
+                                             parse_feature_set, split_by_track)
+    import numpy as np
     from wta_pruner.workbench.evaluation import describe_counts
     from wta_pruner.workbench import engine as engines
     from wta_pruner.workbench.fleet import DEFAULT_FIT_MEMORY_MB, head_shards_of_logs
@@ -227,36 +233,47 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
         hidden = [hidden] if isinstance(hidden, int) else list(hidden)
         config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
                             hidden=hidden[0], sigma_m=sigma)
-        head, report = fit_head(train, val, config, temperatures=temperatures,
-                                epochs=epochs, seed=seed, selection_modes=modes,
+        options = dict(temperatures=temperatures, epochs=epochs,
+                       feature_sets=[parse_feature_set(f) for f in feature_sets],
+                       hidden_sizes=hidden, targets=targets,
+                       scratch=shards or engines.active().scratch)
+        choice_table = None
+        folds = min(folds, len(np.unique(data.groups)))  # a fold holds a track at least
+        if folds > 1:
+            print(f'choosing out of fold: the candidates trained {folds} times, each fold '
+                  f'of tracks scored by the candidates trained on the others', file=out)
+            choice_table = cross_validated_table(
+                data, config, folds, seed, list(methods), modes, nms_distance, objective,
+                tolerance, progress=sys.stderr, **options)
+        head, report = fit_head(train, val, config, seed=seed, selection_modes=modes,
                                 nms_distance=nms_distance, methods=list(methods),
-                                feature_sets=[parse_feature_set(f) for f in feature_sets],
-                                hidden_sizes=hidden, targets=targets, objective=objective,
-                                tolerance=tolerance, calibrate=calibrate,
-                                scratch=shards or engines.active().scratch)
+                                objective=objective, tolerance=tolerance, calibrate=calibrate,
+                                choice_table=choice_table, **options)
     save_head(head, out_dir)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f'fit-em: the fit of {training_forecasts} forecasts peaked at {peak:.0f} MiB in this '
           'process', file=sys.stderr)
     training = head.config.training
-    print(f'validation figures of the kept {modes} modes per candidate (NMS '
-          f'{nms_distance:g} m; brier: brier-minFDE_{modes}, NLL: top-{modes} NLL, nats):',
-          file=out)
+    where = (f'out of fold ({folds} folds, {len(data)} forecasts)' if folds > 1 else
+             f'on validation ({len(val)} forecasts)')
+    print(f'figures of the kept {modes} modes per candidate {where} (NMS '
+          f'{nms_distance:g} m; brier: brier-minFDE_{modes}, NLL: top-{modes} NLL, nats; '
+          f"bound: the guard's 95 % upper bound of the change against no head):", file=out)
     print(format_candidates(training['candidates'], methods, report.chosen), file=out)
     print(f'chosen ({describe_objective(training)}): {report.chosen}; '
           f'{report.seconds:.0f} s; saved {out_dir}', file=out)
     print(format_validation(training['validation']), file=out)
-    print(describe_choice(training, modes), file=out)
+    print(describe_choice(training, modes, where), file=out)
     return training
 
 
-def describe_choice(training: dict, modes: int) -> str:
+def describe_choice(training: dict, modes: int, where: str = 'on validation') -> str:
     """
-    Say in one sentence what the chosen head does to the kept set on validation.
+    Say in one sentence what the chosen head does to the kept set (``where`` it was chosen).
 
-    The change of each guarded figure per method with its 95 % interval over tracks; or,
-    when no candidate qualified, that the saved head is the identity and which figure
-    refused the candidate with the best brier-minFDE_M.
+    The change of each guarded figure per method with its 95 % interval over tracks, from
+    the candidate table; or, when no candidate qualified, that the saved head is the
+    identity and which figure refused the candidate with the best brier-minFDE_M.
     """
     table, chosen = training['candidates'], training['chosen']
     methods = training['validated_for']['methods']
@@ -264,26 +281,24 @@ def describe_choice(training: dict, modes: int) -> str:
         if len(table) < 2:
             return 'result: no candidate was trained; the saved head is the identity'
         best = min(table[1:], key=lambda row: sum(row['brier_min_fde'][m] for m in methods))
-        return (f'result: no candidate qualified for {", ".join(methods)} on validation, so '
-                f'the saved head is the identity (the weights as they are, before its '
+        return (f'result: no candidate qualified for {", ".join(methods)} {where}, so the '
+                f'saved head is the identity (the weights as they are, before its '
                 f'calibration); the best by brier-minFDE_{modes}, {best["name"]}, was '
                 f'{best.get("verdict", "refused")}')
+    row = next(r for r in table if r['name'] == chosen)
     parts = []
     for method in methods:
-        figures = training['validation'][method]
         cells = []
         for metric, title in (('brier_min_fde', f'brier-minFDE_{modes}'),
                               ('min_fde', f'minFDE_{modes}'), ('nll', f'top-{modes} NLL')):
-            before, after = figures[f'{metric}_before'], figures[f'{metric}_head']
-            low, high = figures.get(f'{metric}_change_low'), figures.get(f'{metric}_change_high')
-            if before is None or after is None:
-                continue
-            interval = '' if low is None or high is None else \
-                f' (change {after - before:+.3g}, 95 % interval [{low:+.3g}, {high:+.3g}])'
-            cells.append(f'{title} {before:.3f} -> {after:.3f}{interval}')
+            before, after = table[0][metric][method], row[metric][method]
+            low, high = row.get('change', {}).get(metric, {}).get(method, (None, None))
+            interval = '' if low is None else f' [{low:+.3g}, {high:+.3g}]'
+            cells.append(f'{title} {before:.3f} -> {after:.3f} ({after - before:+.3g}'
+                         f'{interval})')
         parts.append(f'{method}: ' + ', '.join(cells))
-    return (f'result: on validation the head {chosen} changes the kept set of '
-            + '; '.join(parts))
+    return (f'result: {where}, the head ({chosen}) changes the kept set of '
+            + '; '.join(parts) + ' (change [95 % interval over tracks])')
 
 
 def format_validation(validation: dict) -> str:
