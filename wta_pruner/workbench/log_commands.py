@@ -233,10 +233,10 @@ def fit_em_logs(logs, out_dir: str, modes: int = 5, nms_distance: float = 1.0,
         hidden = [hidden] if isinstance(hidden, int) else list(hidden)
         config = HeadConfig(num_modes=num_modes, num_steps=num_steps, step_s=data.step_s,
                             hidden=hidden[0], sigma_m=sigma)
-        options = dict(temperatures=temperatures, epochs=epochs,
-                       feature_sets=[parse_feature_set(f) for f in feature_sets],
-                       hidden_sizes=hidden, targets=targets,
-                       scratch=shards or engines.active().scratch)
+        options = {'temperatures': temperatures, 'epochs': epochs,
+                   'feature_sets': [parse_feature_set(f) for f in feature_sets],
+                   'hidden_sizes': hidden, 'targets': targets,
+                   'scratch': shards or engines.active().scratch}
         choice_table = None
         folds = min(folds, len(np.unique(data.groups)))  # a fold holds a track at least
         if folds > 1:
