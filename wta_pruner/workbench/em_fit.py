@@ -2,13 +2,15 @@
 Fitting the one-step-EM probability head on forecasts with known ground truth.
 
 The data: K-mode forecasts the upstream model did not train on, with ground truth. For
-each temperature of a grid, the head is trained on the E-step responsibilities at that
-temperature with the soft cross-entropy, and early-stopped on the validation NLL of the
-ground truth under the mixture a planner receives: the M modes NMS keeps from the
-rescored weights. The temperature with the best validation NLL wins. (The NLL under all
-K modes barely moves with the weights and, tried first on ETH/UCY, always chose the
-near-one-hot temperature 1, which the top-M NLL on the test scenes showed was not the
-best.) Torch and numpy; no ROS.
+each temperature of a grid and target, a head (a candidate) is trained on the E-step
+responsibilities at that temperature with the soft cross-entropy, and early-stopped on
+the same loss towards the validation set's own targets: training learns its target,
+whatever that does to a kept set. Which candidate, if any, serves a selection is the
+guard's question, asked after training (:func:`pick_admissible`): on validation, or out
+of fold over every track (:func:`cross_validated_table`). (Stopped on NMS's top-M NLL
+instead, as before, a candidate's epoch was the luckiest of a noisy figure, and a
+posterior candidate that no epoch improved on it came back as the identity, even when
+greedy alone was served.) Torch and numpy; no ROS.
 """
 
 from dataclasses import dataclass, field, fields, replace
@@ -923,9 +925,10 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     ``hidden_sizes`` (default the config's) and temperature of ``temperatures``. The
     validation score (``criterion``) is ``'selected'``, the NLL under the
     ``selection_modes`` modes that NMS at ``nms_distance`` keeps (:func:`selected_nll`),
-    or ``'mixture'``, the NLL under all K modes; it stops each training and, without
-    ``methods``, chooses the head (the ``'clustered'`` target stops on the validation
-    brier-minFDE_M of ``methods``, or NMS, instead). ``targets`` are what the heads are
+    or ``'mixture'``, the NLL under all K modes; without ``methods`` it chooses the head.
+    Each training stops on its own target's soft cross-entropy on ``val``
+    (:func:`target_loss`); a candidate no epoch improves is the identity, and its
+    ``best_epoch`` in the report is 0. ``targets`` are what the heads are
     trained towards, each a candidate: ``'posterior'``, the paper's E-step
     responsibilities, and ``'clustered'``, the same moved to the mode a selection keeps of
     each group of modes within ``nms_distance`` (:func:`~.em.clustered`).
@@ -939,7 +942,9 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
     then gets a temperature for its kept set's probabilities where that lowers their ECE
     on ``val`` within the same guard (:func:`fit_calibration`, ``config.calibration``).
     The head's ``training`` records the objective, what it was validated for and the
-    figures of no head, of the head, and as served (calibrated).
+    figures of no head, of the head, and as served (calibrated). ``choice_table``, the
+    rows of :func:`cross_validated_table`, chooses the candidate by its out-of-fold
+    figures instead (recorded as ``candidates``, those on ``val`` as ``val_candidates``).
     """
     if criterion not in ('selected', 'mixture'):
         raise ValueError(f"criterion must be 'selected' or 'mixture', got {criterion!r}")
