@@ -32,9 +32,11 @@ DEFAULT_TOLERANCE = 0.005
 # its validation split alone): the guard's bounds then cover every track, not a fifth.
 DEFAULT_FOLDS = 5
 # The guards ``guard-power`` compares: (how the bound is computed, :func:`.em_fit.worse_bounds`;
-# whether brier-minFDE must be shown better than no head's), by name.
-GUARD_VARIANTS = {'bootstrap': ('bootstrap', False), 'tracks': ('tracks', False),
-                  'tracks, gain': ('tracks', True)}
+# whether brier-minFDE must be shown better than no head's; the fewest tracks that bound
+# anything), by name.
+GUARD_VARIANTS = {'bootstrap': ('bootstrap', False, 2), 'tracks': ('tracks', False, 2),
+                  'tracks, gain': ('tracks', True, 2),
+                  'tracks, gain, 20 tracks': ('tracks', True, 20)}
 CLUSTER_CHUNK = 1024  # agents per block of :func:`clustered`
 
 

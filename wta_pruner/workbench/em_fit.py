@@ -57,6 +57,7 @@ GUARD_RESAMPLES = 1000
 # brier-minFDE gain (:func:`pick_admissible`); docs/research.md measures the choice.
 GUARD_TESTS = ('bootstrap', 'tracks')
 GUARD_TEST = 'tracks'
+GUARD_MIN_TRACKS = 2  # fewer tracks than this bound nothing (+inf)
 GUARD_REQUIRES_GAIN = True
 METRIC_TITLES = {'brier_min_fde': 'brier', 'min_fde': 'minFDE', 'nll': 'NLL'}
 # The calibration's temperatures tried (log-spaced), fitted by the kept set's
@@ -463,7 +464,7 @@ def kept_outcomes(data: HeadData, weights, methods, num_modes: int, nms_distance
 
 
 def worse_bounds(columns: dict, baseline: dict, groups: np.ndarray,
-                 test: Optional[str] = None) -> dict:
+                 test: Optional[str] = None, min_tracks: Optional[int] = None) -> dict:
     """
     Return how much worse than no head a kept set may be on these data, per metric.
 
@@ -471,9 +472,11 @@ def worse_bounds(columns: dict, baseline: dict, groups: np.ndarray,
     (this kept set's per-forecast figure minus no head's, :func:`kept_columns`), by
     ``test`` of :data:`GUARD_TESTS` (default :data:`GUARD_TEST`): ``'bootstrap'``, the
     percentile bootstrap over tracks (``groups``) of :func:`~.evaluation.bootstrap_ci`;
-    ``'tracks'``, Student's t over the tracks' paired sums (:func:`track_t_bound`).
+    ``'tracks'``, Student's t over the tracks' paired sums (:func:`track_t_bound`), +inf
+    on fewer than ``min_tracks`` tracks (default :data:`GUARD_MIN_TRACKS`).
     """
     test = GUARD_TEST if test is None else test
+    min_tracks = GUARD_MIN_TRACKS if min_tracks is None else min_tracks
     if test not in GUARD_TESTS:
         raise ValueError(f'test must be one of {GUARD_TESTS}, got {test!r}')
     bounds = {}
@@ -483,7 +486,7 @@ def worse_bounds(columns: dict, baseline: dict, groups: np.ndarray,
             level = 2.0 * GUARD_CONFIDENCE - 1.0  # a two-sided interval's upper end
             bounds[metric] = bootstrap_ci(difference, groups, GUARD_RESAMPLES, 0, level)[2]
         else:
-            bounds[metric] = track_t_bound(difference, groups, GUARD_CONFIDENCE)
+            bounds[metric] = track_t_bound(difference, groups, GUARD_CONFIDENCE, min_tracks)
     return bounds
 
 
@@ -526,7 +529,8 @@ def normal_quantile(probability: float) -> float:
     return 0.5 * (low + high)
 
 
-def track_t_bound(difference: np.ndarray, groups: np.ndarray, confidence: float) -> float:
+def track_t_bound(difference: np.ndarray, groups: np.ndarray, confidence: float,
+                  min_tracks: int = 2) -> float:
     """
     Return the upper one-sided bound of the mean per-forecast ``difference``, by track.
 
@@ -534,7 +538,8 @@ def track_t_bound(difference: np.ndarray, groups: np.ndarray, confidence: float)
     error is the one of a cluster sample (the tracks' sums of residuals, with the
     G / (G - 1) correction), and the quantile Student's t with G - 1 degrees of freedom:
     a few long tracks count as few observations, not as many forecasts. +inf with fewer
-    than two tracks (no spread to measure); NaN and infinite values are left out first.
+    than ``min_tracks`` tracks (and always with one: no spread to measure); NaN and
+    infinite values are left out first.
     """
     difference = np.asarray(difference, dtype=np.float64).ravel()
     groups = np.asarray(groups).ravel()
@@ -545,7 +550,7 @@ def track_t_bound(difference: np.ndarray, groups: np.ndarray, confidence: float)
     _, inverse = np.unique(groups, return_inverse=True)
     count = int(inverse.max()) + 1
     mean = float(difference.mean())
-    if count < 2:
+    if count < max(2, min_tracks):
         return float('inf')
     residuals = np.bincount(inverse, weights=difference - mean)
     error = math.sqrt(count / (count - 1) * float(np.sum(residuals ** 2))) / difference.size

@@ -181,10 +181,10 @@ def classify(effect: dict, tolerance: float, gain: float = 0.05) -> str:
 def refusals(pool: Pool, head: str, method: str, rows: np.ndarray, tolerance: float,
              variant: str) -> list:
     """Return the guarded figures on which the guard ``variant`` refuses ``head`` ([]: kept)."""
-    test, gain = VARIANTS[variant]
+    test, gain, min_tracks = VARIANTS[variant]
     base = {k: v[rows] for k, v in pool.columns['no head'][method].items()}
     columns = {k: v[rows] for k, v in pool.columns[head][method].items()}
-    bounds = worse_bounds(columns, base, pool.groups[rows], test=test)
+    bounds = worse_bounds(columns, base, pool.groups[rows], test=test, min_tracks=min_tracks)
     failed = [m for m in GUARDED_METRICS
               if not bounds[m] <= guard_slack(m, float(np.nanmean(base[m])), tolerance)]
     if gain and not bounds['brier_min_fde'] < 0 and 'brier_min_fde' not in failed:
