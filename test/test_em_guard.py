@@ -452,8 +452,9 @@ def test_a_head_must_show_a_gain_and_few_long_tracks_count_as_few():
     assert worse_bounds(better, base, one)['min_fde'] == float('inf')
     # Two long tracks bound the mean far more loosely than thirty short ones.
     two = np.repeat(['a', 'b'], 300)
-    wider = worse_bounds(better, base, two)['min_fde'] - float(np.mean(better['min_fde']
-                                                                       - base['min_fde']))
+    assert worse_bounds(better, base, two)['min_fde'] == float('inf')  # below 20 tracks
+    wider = worse_bounds(better, base, two, min_tracks=2)['min_fde'] - float(
+        np.mean(better['min_fde'] - base['min_fde']))
     narrow = bounds['min_fde'] - float(np.mean(better['min_fde'] - base['min_fde']))
     assert wider > 2.0 * narrow > 0
 

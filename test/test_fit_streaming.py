@@ -197,12 +197,16 @@ def test_a_set_beyond_its_limit_streams_reproducibly(shards, tmp_path, monkeypat
     assert list(tmp_path.iterdir()) == []  # the training columns' files are gone
     # The same data: the same hash and scale as in memory; a trained head, scored on the
     # same validation figures (the identity's row is the in-memory one's, bit for bit).
-    whole, _ = _fit(*split_by_track(direct, 0.3, 0))
+    whole, whole_report = _fit(*split_by_track(direct, 0.3, 0))
     assert head.config.data_hash == whole.config.data_hash
     assert head.config.position_scale == pytest.approx(whole.config.position_scale, rel=1e-15)
     assert head.config.training['candidates'][0] == whole.config.training['candidates'][0]
     rows = head.config.training['candidates']
-    assert len(rows) == 3 and any(row['nll'] != rows[0]['nll'] for row in rows[1:])  # trained
+    # Every candidate trained its epochs; on a set this small none beats the identity on
+    # its own held-out target, so each is the identity's epoch 0 (as in memory).
+    assert len(rows) == 3 and all(entry['epochs'] == 3 for entry in report.by_candidate.values())
+    assert [entry['best_epoch'] for entry in report.by_candidate.values()] == [
+        entry['best_epoch'] for entry in whole_report.by_candidate.values()]
     assert all(np.isfinite(entry['val_nll']) for entry in report.by_candidate.values())
     assert (head.config.training['train_forecasts'],
             head.config.training['val_forecasts']) == (len(train), len(val))

@@ -36,7 +36,7 @@ DEFAULT_FOLDS = 5
 # anything), by name.
 GUARD_VARIANTS = {'bootstrap': ('bootstrap', False, 2), 'tracks': ('tracks', False, 2),
                   'tracks, gain': ('tracks', True, 2),
-                  'tracks, gain, 20 tracks': ('tracks', True, 20)}
+                  'tracks, gain, 20 tracks': ('tracks', True, 20)}  # the last: the default
 CLUSTER_CHUNK = 1024  # agents per block of :func:`clustered`
 
 

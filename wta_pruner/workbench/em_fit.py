@@ -57,7 +57,10 @@ GUARD_RESAMPLES = 1000
 # brier-minFDE gain (:func:`pick_admissible`); docs/research.md measures the choice.
 GUARD_TESTS = ('bootstrap', 'tracks')
 GUARD_TEST = 'tracks'
-GUARD_MIN_TRACKS = 2  # fewer tracks than this bound nothing (+inf)
+# Fewer tracks than this bound nothing (+inf): t over a dozen tracks is too narrow for a
+# head whose harm is rare (guard-power: inverted weights in 3 % of the forecasts kept 8 %
+# of the time at 200 forecasts, 14 tracks; with 20 no head that hurts above 3.5 %).
+GUARD_MIN_TRACKS = 20
 GUARD_REQUIRES_GAIN = True
 METRIC_TITLES = {'brier_min_fde': 'brier', 'min_fde': 'minFDE', 'nll': 'NLL'}
 # The calibration's temperatures tried (log-spaced), fitted by the kept set's
