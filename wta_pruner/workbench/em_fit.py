@@ -1055,16 +1055,21 @@ def fit_head(train: HeadData, val: HeadData, config: HeadConfig,
                                                  config.sigma_m, baseline_columns)
             if choice_table is not None:  # chosen out of fold (:func:`cross_validated_table`)
                 names = [n for n, _ in candidates]
-                picked = choice_table[pick_admissible(choice_table, methods, objective,
-                                                      tolerance)]['name']
+                # A recipe whose saved training never left the identity would be kept as
+                # the identity under its name: it is not a choice.
+                open_rows = [row for row in choice_table
+                             if results.get(row['name'], {}).get('best_epoch', 1) > 0]
+                picked = open_rows[pick_admissible(open_rows, methods, objective,
+                                                   tolerance)]['name']
                 chosen = names.index(picked)
                 training['val_candidates'] = table
             name, head = candidates[chosen]
             for row in table[1:] + (choice_table or [])[1:]:
                 # a candidate that never left the identity says so
                 if results.get(row['name'], {}).get('best_epoch', 1) == 0:
+                    verdict = 'passes' if row['verdict'] == 'kept' else row['verdict']
                     row['verdict'] = ('untrained: no epoch beat the identity on its own '
-                                      'held-out target; ' + row['verdict'])
+                                      'held-out target; ' + verdict)
             # Its validation NLL was scored when it was trained; the identity's is ``before``.
             val_nll = results[name]['val_nll'] if head is not None else before
             if head is None:  # no candidate helps every method: the weights as they are
