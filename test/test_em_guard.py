@@ -493,3 +493,28 @@ def test_training_is_the_same_whatever_method_the_head_serves(data):
     assert trained[0] == trained[1]
     for name, weights in heads[0].weights.items():
         np.testing.assert_array_equal(weights, heads[1].weights[name])
+
+
+def test_fit_ems_last_line_says_what_the_head_does_or_what_refused_the_best():
+    from wta_pruner.workbench.log_commands import describe_choice
+    table = [row('identity', brier_min_fde=1.0, min_fde=0.50, nll=40.0),
+             row('sharp', brier_min_fde=0.85, min_fde=0.60, nll=30.0),
+             row('small', brier_min_fde=0.98, min_fde=0.49, nll=39.0)]
+    for candidate in table[1:]:
+        candidate['bound'] = {k: {'nms': candidate[k]['nms'] - table[0][k]['nms'] + 0.005}
+                              for k in GUARDED_METRICS}
+        candidate['change'] = {k: {'nms': [candidate[k]['nms'] - table[0][k]['nms'] - 0.01,
+                                           candidate[k]['nms'] - table[0][k]['nms'] + 0.005]}
+                               for k in GUARDED_METRICS}
+    training = {'candidates': table, 'validated_for': {'methods': ['nms']}}
+    chosen = pick_admissible(table, ['nms'])
+    assert table[chosen]['name'] == 'small'
+    line = describe_choice(dict(training, chosen='small'), 5)
+    assert 'small' in line and 'minFDE_5 0.500 -> 0.490 (-0.01 [-0.02, -0.005])' in line
+    # Nothing qualifies: said, with the figure that refused the best by brier.
+    table[2]['bound']['nll']['nms'] = 5.0
+    assert pick_admissible(table, ['nms']) == 0
+    line = describe_choice(dict(training, chosen='identity'), 5)
+    assert line.startswith('result: no candidate qualified for nms')
+    assert 'the saved head is the identity' in line
+    assert 'sharp, was refused: nms minFDE bound +0.105 > 0.0025' in line

@@ -280,7 +280,9 @@ def describe_choice(training: dict, modes: int, where: str = 'on validation') ->
     if chosen == 'identity':
         if len(table) < 2:
             return 'result: no candidate was trained; the saved head is the identity'
-        best = min(table[1:], key=lambda row: sum(row['brier_min_fde'][m] for m in methods))
+        trained = [row for row in table[1:]
+                   if not row.get('verdict', '').startswith('untrained')] or table[1:]
+        best = min(trained, key=lambda row: sum(row['brier_min_fde'][m] for m in methods))
         return (f'result: no candidate qualified for {", ".join(methods)} {where}, so the '
                 f'saved head is the identity (the weights as they are, before its '
                 f'calibration); the best by brier-minFDE_{modes}, {best["name"]}, was '
