@@ -10,10 +10,14 @@ the clustered target on the methods' brier-minFDE_M), and the one saved is
 chosen for the selection methods it will serve (``--methods``, at ``--modes`` and
 ``--nms-distance``) among those heads and the identity (no change to the weights). By
 default (``--objective guarded``) a head qualifies only when, for each of those
-methods, its kept set is not worse than no head's on validation in brier-minFDE_M,
-minFDE_M and the top-M NLL, each within ``--tolerance`` (relative, 0.5 %) at 95 %
-confidence (a paired bootstrap over validation tracks); the qualifying one with the best
-brier-minFDE_M is kept, the identity when none qualifies.
+methods, its kept set is not worse than no head's in brier-minFDE_M, minFDE_M and the
+top-M NLL, each within ``--tolerance`` (relative, 0.5 %) at 95 % confidence, and its
+brier-minFDE_M shown better (paired per forecast, Student's t over at least 20 tracks),
+on out-of-fold figures over every track (``--folds``, 5: each candidate trained once per
+fold); the qualifying one with the best brier-minFDE_M is kept, the identity when none
+qualifies. The table shows each guarded figure's bound and each candidate's verdict, and
+the last line what the chosen head does (or which figure refused the best candidate).
+``guard-power`` measures how often this guard keeps heads that help or hurt.
 ``--objective brier_min_fde`` (or ``min_fde``, ``nll``) chooses on that figure alone,
 never worse than no head in it (``brier_min_fde`` is the choice before the guard).
 Then each method gets a temperature for its kept modes' probabilities, fitted on
