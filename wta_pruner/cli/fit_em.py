@@ -10,10 +10,14 @@ the clustered target on the methods' brier-minFDE_M), and the one saved is
 chosen for the selection methods it will serve (``--methods``, at ``--modes`` and
 ``--nms-distance``) among those heads and the identity (no change to the weights). By
 default (``--objective guarded``) a head qualifies only when, for each of those
-methods, its kept set is not worse than no head's on validation in brier-minFDE_M,
-minFDE_M and the top-M NLL, each within ``--tolerance`` (relative, 0.5 %) at 95 %
-confidence (a paired bootstrap over validation tracks); the qualifying one with the best
-brier-minFDE_M is kept, the identity when none qualifies.
+methods, its kept set is not worse than no head's in brier-minFDE_M, minFDE_M and the
+top-M NLL, each within ``--tolerance`` (relative, 0.5 %) at 95 % confidence, and its
+brier-minFDE_M shown better (paired per forecast, Student's t over at least 20 tracks),
+on out-of-fold figures over every track (``--folds``, 5: each candidate trained once per
+fold); the qualifying one with the best brier-minFDE_M is kept, the identity when none
+qualifies. The table shows each guarded figure's bound and each candidate's verdict, and
+the last line what the chosen head does (or which figure refused the best candidate).
+``guard-power`` measures how often this guard keeps heads that help or hurt.
 ``--objective brier_min_fde`` (or ``min_fde``, ``nll``) chooses on that figure alone,
 never worse than no head in it (``brier_min_fde`` is the choice before the guard).
 Then each method gets a temperature for its kept modes' probabilities, fitted on
@@ -35,7 +39,7 @@ def run_fit_em(args, out=sys.stdout) -> dict:
                        args.temperatures, args.val_fraction, args.hidden, args.epochs,
                        args.seed, out, args.methods, args.features, args.targets,
                        args.objective, args.tolerance, args.calibrate,
-                       memory_mb=args.memory)
+                       memory_mb=args.memory, folds=args.folds)
 
 
 def _feature_set(text: str) -> str:
@@ -51,7 +55,8 @@ def add_fit_em_command(sub) -> None:
     """Register ``fit-em`` on the ``wta_pruner`` parser."""
     from wta_pruner.pruner.em_head import GUARDED, OBJECTIVES
     from wta_pruner.pruner.feature_layout import GROUPS
-    from wta_pruner.workbench.em import DEFAULT_TEMPERATURES, DEFAULT_TOLERANCE, TARGETS
+    from wta_pruner.workbench.em import (DEFAULT_FOLDS, DEFAULT_TEMPERATURES,
+                                         DEFAULT_TOLERANCE, TARGETS)
     from wta_pruner.workbench.engine import add_engine_options
     from wta_pruner.workbench.fleet import (check_fit_memory, DEFAULT_FIT_MEMORY_MB,
                                             MIN_FIT_MEMORY_MB, on_engine)
@@ -87,6 +92,10 @@ def add_fit_em_command(sub) -> None:
     parser.add_argument('--tolerance', type=_tolerance, default=DEFAULT_TOLERANCE,
                         help='the guard: how much worse than no head a figure may be at 95 %% '
                              'confidence, relative (0.005: 0.5 %%; for NLL of at least 1 nat)')
+    parser.add_argument('--folds', type=int, default=DEFAULT_FOLDS,
+                        help='choose the head by the guard on out-of-fold figures over this '
+                             'many folds of tracks, every candidate trained once per fold '
+                             '(1: on the validation split alone; default %(default)s)')
     parser.add_argument('--no-calibration', dest='calibrate', action='store_false',
                         help="fit no temperature for the kept modes' probabilities")
     parser.add_argument('--epochs', type=int, default=30)
@@ -183,3 +192,55 @@ def add_em_diagnose_command(sub) -> None:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--json', help='also write the rows here')
     parser.set_defaults(func=run_em_diagnose)
+
+
+def run_guard_power(args, out=sys.stdout) -> dict:
+    """Run ``guard-power``: how often the guard keeps heads that help or hurt."""
+    from wta_pruner.workbench.guard_power import format_power, guard_power, VARIANTS
+    from wta_pruner.workbench.log_commands import json_ready
+    from wta_pruner.workbench.fleet import expand_logs
+    tests = args.tests or list(VARIANTS)
+    result = guard_power(expand_logs(args.train), expand_logs(args.pool),
+                         args.methods, args.modes, args.nms_distance, args.sizes, args.runs,
+                         args.held_out, args.tolerance, args.seed, tests, args.epochs,
+                         progress=sys.stderr)
+    settings = result['settings']
+    print(format_power(result, args.sizes, tests), file=out)
+    print(f'acceptance rate % [95 % Wilson interval] over {args.runs} validation sets per '
+          f'size, drawn by track from {result["rest"]} forecasts; true effect: change of '
+          f'the mean on {result["held_out"]} held-out forecasts ({result["held_out_tracks"]} '
+          f'tracks); hurts: worse than {100 * settings["tolerance"]:g} % in a figure; helps: '
+          'brier >= 5 % better, minFDE and NLL not worse', file=out)
+    if args.json:
+        import json
+        with open(args.json, 'w', encoding='utf-8') as stream:
+            json.dump(json_ready(result), stream, indent=2)
+    return result
+
+
+def add_guard_power_command(sub) -> None:
+    """Register ``guard-power`` on the ``wta_pruner`` parser."""
+    from wta_pruner.workbench.em import GUARD_VARIANTS as VARIANTS
+    parser = sub.add_parser('guard-power', help="measure the EM head's guard as a test: how "
+                            'often it keeps heads that help or hurt, on simulated logs')
+    parser.add_argument('--train', nargs='+', required=True,
+                        help='logs to train the heads on (as fit-em)')
+    parser.add_argument('--pool', nargs='+', required=True,
+                        help='other logs: the pool validation sets are drawn from and the '
+                             'true effects measured on')
+    parser.add_argument('--methods', nargs='+', choices=registry.names(),
+                        default=['greedy', 'nms'])
+    parser.add_argument('--modes', type=int, default=5)
+    parser.add_argument('--nms-distance', type=float, default=1.0, help='metres')
+    parser.add_argument('--sizes', type=int, nargs='+', default=[200, 800, 3000],
+                        help='validation forecasts per run')
+    parser.add_argument('--runs', type=int, default=200, help='validation sets per size')
+    parser.add_argument('--held-out', type=int, default=20000,
+                        help='forecasts held out to measure the true effects')
+    parser.add_argument('--tolerance', type=float, default=None)
+    parser.add_argument('--tests', nargs='+', choices=list(VARIANTS), default=None,
+                        help='the guards to measure (default: every one)')
+    parser.add_argument('--epochs', type=int, default=25)
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--json', help='also write the rates here')
+    parser.set_defaults(func=run_guard_power)

@@ -28,6 +28,15 @@ TARGETS = ('posterior', 'clustered')  # what the head trains towards: :func:`pos
 # the rescored weights and the ties it breaks, so a head that changes nothing is not
 # refused. Here, not in em_fit: the command line's parser reads it without torch.
 DEFAULT_TOLERANCE = 0.005
+# fit-em chooses the head on out-of-fold figures over this many folds of tracks (1: on
+# its validation split alone): the guard's bounds then cover every track, not a fifth.
+DEFAULT_FOLDS = 5
+# The guards ``guard-power`` compares: (how the bound is computed, :func:`.em_fit.worse_bounds`;
+# whether brier-minFDE must be shown better than no head's; the fewest tracks that bound
+# anything), by name.
+GUARD_VARIANTS = {'bootstrap': ('bootstrap', False, 2), 'tracks': ('tracks', False, 2),
+                  'tracks, gain': ('tracks', True, 2),
+                  'tracks, gain, 20 tracks': ('tracks', True, 20)}  # the last: the default
 CLUSTER_CHUNK = 1024  # agents per block of :func:`clustered`
 
 
