@@ -305,6 +305,11 @@ def mlp_corrections(features: np.ndarray, first_layer: np.ndarray, second_weight
     """
     Return the two-layer MLP's output relu(x W1^T + b1) w2 + b2 per mode (N, K), float32.
 
+    One compiled pass, a row at a time in a fixed order of sums and without fast-math,
+    so that a mode's output is the same whatever the batch it comes in (a BLAS product's
+    rows are not: its kernels block the rows by their count) and on every CPU (no fused
+    multiply-add, no reassociation), and no BLAS thread waits between messages.
+
     Parameters
     ----------
     features : (N, K, F + 1) array
@@ -314,17 +319,15 @@ def mlp_corrections(features: np.ndarray, first_layer: np.ndarray, second_weight
         :func:`~.feature_layout.first_layer_matrix`: the first bias comes with the
         product instead of a pass of its own.
     second_weight : (H,) array
+        The last layer's weights.
     second_bias : float
+        The last layer's bias.
 
     Returns
     -------
     (N, K) float32 array
         The torch module's numbers to float32 rounding.
 
-    One compiled pass, a row at a time in a fixed order of sums and without fast-math,
-    so that a mode's output is the same whatever the batch it comes in (a BLAS product's
-    rows are not: its kernels block the rows by their count) and on every CPU (no fused
-    multiply-add, no reassociation), and no BLAS thread waits between messages.
     """
     rows = np.ascontiguousarray(features, dtype=np.float32).reshape(-1, features.shape[-1])
     out = np.empty(rows.shape[0], dtype=np.float32)

@@ -117,6 +117,7 @@ def dispatch() -> dict:
         ``torch``: ATen's CPU capability; ``numba``: the target CPU and whether a
         compiled multiply-add uses 512- or 256-bit registers and FMA; ``glibc``: the
         x86-64 level of the loader's hwcaps.
+
     """
     import numpy as np
     from numpy.lib.introspect import opt_func_info
