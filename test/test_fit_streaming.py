@@ -190,10 +190,26 @@ def test_a_set_beyond_its_limit_streams_reproducibly(shards, tmp_path, monkeypat
         windows.append(len(visits))
         return iter(visits)
     monkeypatch.setattr(em_fit, 'epoch_windows', counted)
+    # Every epoch's held-out score, per candidate: the training itself, not only the
+    # head it returns (the identity's epoch 0 when no epoch beats it, as here).
+    traces, train_one = [], em_fit._train_one_seeded
+
+    def traced(config, batches, validation, score, *args, **kwargs):
+        trace = []
+        traces.append(trace)
+
+        def scored(log_weights):
+            trace.append(score(log_weights))
+            return trace[-1]
+        return train_one(config, batches, validation, scored, *args, **kwargs)
+    monkeypatch.setattr(em_fit, '_train_one_seeded', traced)
     head, report = _fit(train, val, tmp_path)
     assert min(windows) >= 2  # every epoch read its rows a window of blocks at a time
+    first, traces[:] = list(traces), []
     again, _ = _fit(*split_by_track(_limited(sharded, 9), 0.3, 0), tmp_path)
     _same_head(head, again)
+    assert traces == first  # the same training, epoch by epoch, bit for bit
+    assert any(len(set(trace)) > 1 for trace in first)  # and training moved the scores
     assert list(tmp_path.iterdir()) == []  # the training columns' files are gone
     # The same data: the same hash and scale as in memory; a trained head, scored on the
     # same validation figures (the identity's row is the in-memory one's, bit for bit).

@@ -349,3 +349,10 @@ def test_diagnostics_warn_then_error_while_input_gives_no_output(ros, ros_contex
     after = statuses()[seen + 1]
     assert after.level == after.OK and values(after)['reports_without_output'] == '0'
     assert after.message.startswith('waiting for input'), after.message
+    # Output beside malformed input in one report: WARN, the drops counted.
+    seen = len(statuses())
+    feed_until(lambda: any('input messages dropped (malformed' in s.message
+                           for s in statuses()[seen:]), 'a WARN beside output',
+               [bytes_in, bad[0]])
+    mixed = next(s for s in statuses()[seen:] if 'input messages dropped' in s.message)
+    assert mixed.level == mixed.WARN and not mixed.message.startswith('no output')

@@ -40,7 +40,12 @@ def test_each_restricted_level_takes_that_levels_code_paths():
     from wta_pruner.tooling.cpu_dispatch import dispatch
     native = dispatch() if 'WTA_PRUNER_CPU' not in os.environ else json.loads(
         _run(SHOW).splitlines()[-1])
+    from wta_pruner.tooling.cpu_dispatch import host_level
     for level, ceiling in (('x86-64-v3', 3), ('x86-64-v2', 2)):
+        if ceiling > host_level():
+            with pytest.raises(ValueError, match='cannot run'):
+                restricted_environment(level)  # it would compile what this CPU cannot run
+            continue
         paths = json.loads(_run(SHOW, level).splitlines()[-1])
         numpy_targets = set(paths['numpy'].values())
         assert not any('V4' in target or 'AVX512' in target for target in numpy_targets)

@@ -20,10 +20,11 @@ import sys
 import numpy as np
 
 from wta_pruner.pruner import methods as registry
+from wta_pruner.pruner.checkpoint import json_ready
 from wta_pruner.workbench.engine import add_engine_options
 from wta_pruner.workbench.evaluation import expected_calibration_error, MISS_RATES, reliability
 from wta_pruner.workbench.fleet import last_summary, on_engine
-from wta_pruner.workbench.log_commands import collect_logs, format_evaluation, json_ready
+from wta_pruner.workbench.log_commands import collect_logs, format_evaluation
 from wta_pruner.workbench.scoring import (Collected, EM_SUFFIX, MERGE_SEEDINGS, RANKS_SHOWN,
                                           summarise)
 

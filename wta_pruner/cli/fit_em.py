@@ -128,7 +128,7 @@ def _tolerance(text: str) -> float:
 
 def run_em_diagnose(args, out=sys.stdout) -> dict:
     """Run ``em-diagnose``: what limits the head, on held-out logs, scored on test logs."""
-    from wta_pruner.workbench.log_commands import json_ready
+    from wta_pruner.pruner.checkpoint import json_ready
     from wta_pruner.workbench.log_truth import logs_with_truth
     from wta_pruner.tooling.mcap_log import LogError
     from wta_pruner.workbench.em_diagnosis import diagnose
@@ -197,7 +197,7 @@ def add_em_diagnose_command(sub) -> None:
 def run_guard_power(args, out=sys.stdout) -> dict:
     """Run ``guard-power``: how often the guard keeps heads that help or hurt."""
     from wta_pruner.workbench.guard_power import format_power, guard_power, VARIANTS
-    from wta_pruner.workbench.log_commands import json_ready
+    from wta_pruner.pruner.checkpoint import json_ready
     from wta_pruner.workbench.fleet import expand_logs
     tests = args.tests or list(VARIANTS)
     result = guard_power(expand_logs(args.train), expand_logs(args.pool),

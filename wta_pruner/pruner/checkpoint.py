@@ -157,6 +157,17 @@ def decode_arrays(data: bytes, shapes: Dict[str, tuple], source: str,
     return arrays
 
 
+def json_ready(value):
+    """Replace non-finite floats by None, recursively, for JSON."""
+    if isinstance(value, dict):
+        return {key: json_ready(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(item) for item in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def save_checkpoint(folder: str, config_file: str, config: dict,
                     arrays: Dict[str, np.ndarray], extra: Optional[dict] = None) -> None:
     """Write ``weights.npz`` and ``config_file`` (the config, the weights' hash, ``extra``)."""
@@ -167,7 +178,8 @@ def save_checkpoint(folder: str, config_file: str, config: dict,
     record = {'config': config, 'weights_sha256': hashlib.sha256(data).hexdigest()}
     record.update(extra or {})
     with open(os.path.join(folder, config_file), 'w', encoding='utf-8') as stream:
-        json.dump(record, stream, indent=2)
+        # Plain JSON: an infinite bound (too few tracks to bound anything) is null.
+        json.dump(json_ready(record), stream, indent=2, allow_nan=False)
 
 
 def read_record(folder: str, config_file: str, what: str,

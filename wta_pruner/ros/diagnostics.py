@@ -172,7 +172,12 @@ class PruningStats:
     def problems(self, incompatible_publishers: int = 0) -> list:
         """Describe what went wrong since the last report (empty: nothing)."""
         found = []
+        # Without any output the run of reports without output says it (no_output).
+        dropped = (self.dropped_since_report['malformed']
+                   + self.dropped_since_report['frame_id_too_long']
+                   if self.published_since_report else 0)
         for count, text in (
+                (dropped, 'input messages dropped (malformed or frame_id too long)'),
                 (self.exceptions_since_report, 'errors survived'),
                 (self.rescore_failed_since_report, 'agents not rescored (the EM head failed)'),
                 (incompatible_publishers, 'input publishers with incompatible QoS'),

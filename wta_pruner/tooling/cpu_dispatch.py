@@ -18,7 +18,8 @@ OpenBLAS defects, and no figure the suite claims bit for bit goes through numpy'
 (docs/testing.md).
 
 ``python -m wta_pruner.tooling.cpu_dispatch exports LEVEL`` prints the shell exports
-(``tools/dev.sh`` evaluates them for ``WTA_PRUNER_CPU=LEVEL``); ``... show`` prints what
+(``tools/dev.sh`` evaluates them for ``WTA_PRUNER_CPU=LEVEL``); ``... levels`` the levels
+below this CPU's own (what ``.ci/run`` repeats the numeric tests at); ``... show`` what
 this process's libraries take.
 """
 
@@ -64,10 +65,46 @@ RESTRICTED = {
 ACROSS_CPU_RELATIVE_TOLERANCE = 1e-6
 
 
+# What each x86-64 level needs of the CPU, as numpy names the features it detects.
+_LEVEL_FEATURES = {
+    2: ('SSE42', 'POPCNT', 'SSSE3'),
+    3: ('AVX2', 'FMA3', 'BMI2', 'F16C'),
+    4: ('AVX512F', 'AVX512CD', 'AVX512BW', 'AVX512DQ', 'AVX512VL'),
+}
+
+
+def host_level() -> int:
+    """Return this CPU's x86-64 level (2, 3 or 4; 0 on another architecture)."""
+    import platform
+    if platform.machine() not in ('x86_64', 'AMD64'):
+        return 0
+    from numpy._core._multiarray_umath import __cpu_features__ as features
+    level = 1
+    for number in sorted(_LEVEL_FEATURES):
+        if not all(features.get(name, False) for name in _LEVEL_FEATURES[number]):
+            break
+        level = number
+    return level
+
+
+def levels_below_host() -> list:
+    """Return the levels of :data:`RESTRICTED` this CPU can show and does not run natively."""
+    host = host_level()
+    return [level for level in RESTRICTED if int(level[-1]) < host]
+
+
 def restricted_environment(level: str) -> dict:
-    """Return the environment variables that restrict every library to ``level``."""
+    """
+    Return the environment variables that restrict every library to ``level``.
+
+    ValueError for a level this CPU does not have: numba would compile instructions it
+    cannot run.
+    """
     if level not in RESTRICTED:
         raise ValueError(f'no such CPU level {level!r}; one of {", ".join(RESTRICTED)}')
+    if int(level[-1]) > host_level():
+        raise ValueError(f'this CPU cannot run {level} code (it is x86-64 level '
+                         f'{host_level()}): restrict to a level at or below its own')
     return dict(RESTRICTED[level])
 
 
@@ -136,7 +173,7 @@ def dispatch() -> dict:
 
 
 def main(argv=None) -> int:
-    """Print a level's shell exports (``exports LEVEL``) or this process's paths (``show``)."""
+    """Print a level's exports (``exports LEVEL``), ``levels`` below this CPU's, or ``show``."""
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ['exports'] and len(argv) == 2:
         try:
@@ -147,12 +184,15 @@ def main(argv=None) -> int:
         for name, value in environment.items():
             print(f"export {name}='{value}'")
         return 0
+    if argv == ['levels']:
+        print(' '.join(levels_below_host()))
+        return 0
     if argv == ['show']:
         import json
         print(json.dumps(dispatch(), indent=1, sort_keys=True))
         print('restricted to', os.environ.get('WTA_PRUNER_CPU', 'nothing'))
         return 0
-    print('usage: python -m wta_pruner.tooling.cpu_dispatch exports LEVEL | show',
+    print('usage: python -m wta_pruner.tooling.cpu_dispatch exports LEVEL | levels | show',
           file=sys.stderr)
     return 2
 

@@ -47,7 +47,7 @@ GUARDED_METRICS = ('brier_min_fde', 'min_fde', 'nll')
 # least this much (0.5 % of 1 nat).
 NLL_TOLERANCE_FLOOR = 1.0
 # The guard holds a head to the upper bound, at this one-sided confidence, of how much
-# worse than no head it is on validation (paired per forecast, bootstrap over tracks),
+# worse than no head it is on validation (paired per forecast, Student's t over tracks),
 # not to the mean alone: the best of many candidates on a few hundred forecasts is
 # partly the luckiest, and without this the highway's NMS head, 2 % better than none on
 # validation, was 3 % worse on test.
@@ -627,6 +627,10 @@ def outcome_row(name: str, outcomes: dict, groups: np.ndarray,
     return row
 
 
+# The part of a fold's training tracks its early stopping watches (fit-em's own split).
+STOPPING_FRACTION = 0.2
+
+
 def fold_splits(data: HeadData, folds: int, seed: int) -> list:
     """Return ``folds`` (train, validation) pairs: the tracks dealt into folds at random."""
     tracks = np.unique(data.groups)
@@ -647,15 +651,20 @@ def cross_validated_table(data: HeadData, config: HeadConfig, folds: int, seed: 
     Score every candidate's recipe out of fold: the guard's table over all of ``data``.
 
     For each fold of tracks (:func:`fold_splits`), the candidates are trained on the
-    other folds (:func:`fit_head` with ``options``) and each one's kept sets scored on
-    the fold; the rows (:func:`outcome_row`) hold every forecast's out-of-fold figures,
-    so the guard's bounds are over every track of ``data``, not a fifth of them. A
-    candidate is a recipe (target, temperature, features, size): the head saved is the
-    recipe trained once more. Rows get their verdicts (:func:`pick_admissible`).
+    other folds (:func:`fit_head` with ``options``), their early stopping watching a
+    fifth of those folds' tracks (:data:`STOPPING_FRACTION`), and each one's kept sets
+    scored on the fold, which nothing in its training saw; the rows
+    (:func:`outcome_row`) hold every forecast's out-of-fold figures, so the guard's
+    bounds are over every track of ``data``, not a fifth of them. A candidate is a
+    recipe (target, temperature, features, size): the head saved is the recipe trained
+    once more. Rows get their verdicts (:func:`pick_admissible`).
     """
     parts, groups = {}, []
     for index, (train, val) in enumerate(fold_splits(data, folds, seed)):
-        _, report = fit_head(train, val, config, seed=seed, selection_modes=selection_modes,
+        # Stopping on the held-out fold would pick each epoch by the data the guard judges.
+        fitting, stopping = split_by_track(train, STOPPING_FRACTION, seed)
+        _, report = fit_head(fitting, stopping, config, seed=seed,
+                             selection_modes=selection_modes,
                              nms_distance=nms_distance, methods=methods, objective=objective,
                              tolerance=tolerance, calibrate=False, progress=None, **options)
         val = val.in_memory()

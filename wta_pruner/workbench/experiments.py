@@ -254,7 +254,7 @@ def format_wta_reports(reports: dict) -> str:
 
 def write_json(path: str, data, out=sys.stdout) -> None:
     """Write ``data`` as indented JSON (numpy values as numbers) and say where."""
-    from wta_pruner.workbench.log_commands import json_ready
+    from wta_pruner.pruner.checkpoint import json_ready
     with open(path, 'w', encoding='utf-8') as stream:
         json.dump(json_ready(data), stream, indent=2)
     print(f'wrote {path}', file=out)

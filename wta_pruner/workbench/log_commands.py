@@ -169,17 +169,6 @@ def format_evaluation(result: dict) -> str:
     return '\n'.join(out)
 
 
-def json_ready(value):
-    """Replace non-finite floats by None, recursively, for JSON."""
-    if isinstance(value, dict):
-        return {key: json_ready(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_ready(item) for item in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 DEFAULT_METHODS = (GREEDY, NMS)  # what a head is for: rescoring, then picking
 
 
