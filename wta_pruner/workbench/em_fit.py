@@ -662,7 +662,10 @@ def cross_validated_table(data: HeadData, config: HeadConfig, folds: int, seed: 
     parts, groups = {}, []
     for index, (train, val) in enumerate(fold_splits(data, folds, seed)):
         # Stopping on the held-out fold would pick each epoch by the data the guard judges.
-        fitting, stopping = split_by_track(train, STOPPING_FRACTION, seed)
+        if len(np.unique(train.groups)) > 1:
+            fitting, stopping = split_by_track(train, STOPPING_FRACTION, seed)
+        else:  # one track to train on: it stops on itself, still never on the fold
+            fitting = stopping = train
         _, report = fit_head(fitting, stopping, config, seed=seed,
                              selection_modes=selection_modes,
                              nms_distance=nms_distance, methods=methods, objective=objective,
