@@ -2,12 +2,14 @@
 The node programs' entry points: the process's thread pools first, then the node.
 
 numpy's OpenBLAS starts its pool when numpy is imported, one thread per core, and a
-worker left without work spins for a while before it sleeps. The EM head's matrix
-products come every message (50 ms at 20 Hz), so one worker never slept: measured,
-1.28 cores for a node that needs 0.27 (issue 30). The node's products are small, and
-one thread does them faster, so these entry points put a limit in the environment
-before anything imports numpy (:func:`limit_thread_pools`), and only then import the
-node. A limit the user set, in any variable the library reads, stays as it is.
+worker left without work spins for a while before it sleeps. The EM head's first layer
+was a BLAS product every message (50 ms at 20 Hz), so one worker never slept:
+measured, 1.28 cores for a node that needs 0.27 (issue 30). That layer is a compiled
+loop now (:func:`~wta_pruner.pruner.head_features.mlp_corrections`), and the limit
+stays for any product numpy may still make: small ones, which one thread does faster.
+These entry points put it in the environment before anything imports numpy
+(:func:`limit_thread_pools`), and only then import the node. A limit the user set, in
+any variable the library reads, stays as it is.
 
 numba's pool is the same: it starts only for a ``parallel=True`` kernel, which the
 package has none of; its limit is set all the same, so that none ever spins.
