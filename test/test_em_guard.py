@@ -361,30 +361,19 @@ def test_on_the_demo_heads_lower_greedys_min_fde_and_not_nms_beyond_its_spread(t
     # modes of the demo's own log: the paper's effect, trajectories unchanged. (The
     # default guard keeps no head here: with a few validation tracks its bounds are
     # beyond the tolerance; docs/research.md.)
+    from demo_heads import demo_sets, fit_demo_head, min_fde_gain, MODES, NMS_DISTANCE
     from wta_pruner.pruner.methods import select
-    for seed, duration in ((0, 20.0), (1, 60.0), (2, 60.0)):
-        write_simulated_log(str(tmp_path / f'{seed}.mcap'),
-                            SimulationConfig(seed=seed, duration_s=duration))
-    demo, _ = head_data(logs_with_truth([str(tmp_path / '0.mcap')]))
-    held_out, _ = head_data(logs_with_truth([str(tmp_path / '1.mcap'),
-                                             str(tmp_path / '2.mcap')]))
-    train, val = split_by_track(held_out, 0.2, seed=0)
+    demo, train, val = demo_sets(tmp_path)
     gains = {'greedy': [], 'nms': []}
     for training_seed in DEMO_SEEDS:
-        head, report = fit_head(train, val, HeadConfig(num_modes=64, num_steps=25, step_s=0.2),
-                                temperatures=(3.0,), targets=('clustered',), epochs=25,
-                                patience=10, methods=METHODS, selection_modes=6,
-                                nms_distance=2.5, progress=None, objective='min_fde',
-                                seed=training_seed)
+        head, report = fit_demo_head(train, val, training_seed)
         assert report.chosen != 'identity'
         rescored = demo.rescored(head)
         for method in gains:
             before, after = (select(demo.positions, weights, demo.covariances, method=method,
-                                    num_modes=6, nms_distance=2.5)
+                                    num_modes=MODES, nms_distance=NMS_DISTANCE)
                              for weights in (demo.probabilities, rescored))
-            fde = [candidate_row('', demo, weights, [method], 6, 2.5)['min_fde'][method]
-                   for weights in (demo.probabilities, rescored)]
-            gains[method].append(1.0 - fde[1] / fde[0])
+            gains[method].append(min_fde_gain(demo, rescored, method))
             # The kept modes are input modes, as they were: only which ones changed.
             for kept in (before, after):
                 np.testing.assert_array_equal(kept.positions, np.take_along_axis(

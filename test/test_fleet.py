@@ -367,14 +367,19 @@ def test_an_existing_cluster_is_joined_by_its_address(logs, tmp_path):
     finally:
         # The workers first: a worker whose scheduler is gone takes seconds to close.
         for group in (workers, [scheduler]):
-            for process in group:
-                process.terminate()
-            for process in group:
-                try:
-                    process.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait()
+            _stop(group)
+
+
+def _stop(processes):
+    """Terminate ``processes`` together; kill any that has not ended within 30 s."""
+    for process in processes:
+        process.terminate()
+    for process in processes:
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
 
 
 def _main(argv):
@@ -534,12 +539,7 @@ def test_a_busy_scheduler_is_waited_for(tmp_path):
         timer.join()
     finally:
         scheduler.send_signal(signal.SIGCONT)
-        scheduler.terminate()
-        try:
-            scheduler.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            scheduler.kill()
-            scheduler.wait()
+        _stop([scheduler])
 
 
 def test_local_workers_are_capped_at_the_cores_and_memory(monkeypatch):
