@@ -10,8 +10,8 @@ from rclpy.serialization import deserialize_message, serialize_message
 from wta_pruner.pruner.pipeline import PruningConfig
 from wta_pruner.ros import forecast_cdr
 from wta_pruner.ros.conversions import agent_forecast, duration_from_ns, pose_from_xy_heading
-from wta_pruner.ros.forecast_cdr import (AGENT_FIELDS, CdrError, decode_forecast_array,
-                                         encode_forecast_array, is_little_endian_cdr, OutputAgent)
+from wta_pruner.ros.forecast_cdr import (AGENT_FIELDS, CDR_LE, CdrError, decode_forecast_array,
+                                         encode_forecast_array, OutputAgent)
 from wta_pruner.ros.pruning import CdrOutput, MessageOutput, prune_forecast_array
 from wta_pruner.tooling.simulated_log import forecast_message
 from wta_pruner_msgs.msg import AgentForecast, ForecastArray
@@ -106,7 +106,7 @@ def test_decoding_rclpy_bytes_gives_every_field_over_random_messages():
     for _ in range(60):
         msg = random_message(rng)
         data = serialize_message(msg)
-        assert is_little_endian_cdr(data)
+        assert data[:2] == CDR_LE  # what rclpy writes
         decoded = decode_forecast_array(data)
         assert decoded.header.stamp == (msg.header.stamp.sec, msg.header.stamp.nanosec)
         assert decoded.header.frame_id == msg.header.frame_id

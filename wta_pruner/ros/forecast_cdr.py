@@ -92,11 +92,6 @@ class DecodedForecastArray:
         self.selection = selection
 
 
-def is_little_endian_cdr(data: bytes) -> bool:
-    """Return true for bytes in plain little-endian CDR (what rclpy writes)."""
-    return data[:2] == CDR_LE
-
-
 def encapsulation_name(kind: bytes) -> str:
     """Return the name of a 2-byte encapsulation kind, with its hex digits."""
     name = {CDR_LE: 'plain CDR little-endian', CDR_BE: 'plain CDR big-endian',
