@@ -32,8 +32,7 @@ import sys
 _NUMPY_ABOVE_V3 = 'X86_V4 AVX512_ICL AVX512_SPR'
 # glibc's ifuncs (libm's exp and log have FMA variants) by its cpu tunables.
 _GLIBC_ABOVE_V3 = 'glibc.cpu.hwcaps=-AVX512F,-AVX512CD,-AVX512BW,-AVX512DQ,-AVX512VL'
-_GLIBC_ABOVE_V2 = ('glibc.cpu.hwcaps=-AVX512F,-AVX512CD,-AVX512BW,-AVX512DQ,-AVX512VL,'
-                   '-AVX2,-FMA,-AVX,-F16C,-BMI1,-BMI2,-LZCNT,-MOVBE')
+_GLIBC_ABOVE_V2 = _GLIBC_ABOVE_V3 + ',-AVX2,-FMA,-AVX,-F16C,-BMI1,-BMI2,-LZCNT,-MOVBE'
 
 RESTRICTED = {
     'x86-64-v3': {
