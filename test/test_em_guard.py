@@ -339,25 +339,22 @@ def test_evaluate_prints_each_em_rows_change_and_scores_the_calibration(data, tm
 
 # The demo test's thresholds, measured with tools/demo_gain_seeds.py (docs/testing.md,
 # "Thresholds with margins"): over 8 training seeds on each CPU level, one head's
-# relative minFDE gain on the demo log was, for greedy, mean 0.135 (sd 0.065) on
-# x86-64-v3 and 0.155 (sd 0.059) on x86-64-v2, and for NMS 0.049 (sd 0.071) and 0.071
-# (0.065). Another CPU moves a training as much as another seed does (seed 0 gave
-# greedy 0.081 on v3 and 0.203 on v2), so one head's gain can be anything from 3 % to
-# 21 %: the test averages three heads (seeds 0-2), whose mean has an sd of sd / sqrt(3).
-# Greedy's threshold is at most the mean minus 3 sd of that mean on every level (0.023
-# on v3, 0.052 on v2), and still a gain. NMS's mean minus 3 sd is below zero on every
-# level (-0.073, -0.042): the demo cannot show an NMS gain at this confidence, so the
-# test asks only that it is not worse than that.
-DEMO_GREEDY_GAIN = 0.02
-DEMO_NMS_GAIN = -0.08
+# relative minFDE gain on the demo log was, for greedy, mean 0.164 (sd 0.021) on
+# x86-64-v3 and 0.173 (sd 0.023) on x86-64-v2, and for NMS 0.082 (sd 0.023) and 0.091
+# (0.025). Another CPU moves a training as a seed does (seed 0: greedy 0.154 on v3,
+# 0.219 on v2), so the test averages three heads (seeds 0-2), whose mean has an sd of
+# sd / sqrt(3); each threshold is at most that mean minus 3 sd on every level (greedy
+# +0.127 on v3, +0.134 on v2; NMS +0.042, +0.049), and still a gain.
+DEMO_GREEDY_GAIN = 0.10
+DEMO_NMS_GAIN = 0.03
 DEMO_SEEDS = (0, 1, 2)
 
 
 @pytest.mark.slow  # training on 140 s of scenes, three times
-def test_on_the_demo_heads_lower_greedys_min_fde_and_not_nms_beyond_its_spread(tmp_path):
+def test_on_the_demo_heads_lower_greedys_and_nms_min_fde(tmp_path):
     # The demo generator's weights are WTA-like: each behaviour's prior shared by its
     # modes with noise, so greedy keeps duplicates and NMS noisy representatives. Heads
-    # fitted on other seeds' scenes and chosen for minFDE must make greedy keep better
+    # fitted on other seeds' scenes and chosen for minFDE must make both keep better
     # modes of the demo's own log: the paper's effect, trajectories unchanged. (The
     # default guard keeps no head here: with a few validation tracks its bounds are
     # beyond the tolerance; docs/research.md.)
