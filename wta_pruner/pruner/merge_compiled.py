@@ -142,12 +142,22 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
         positions.shape[2]
     num_clusters = centres.shape[1]
     has_covariances = covariances.shape[0] > 0
+    # Each mode as one contiguous row, x y x y ... and sx sy rho sx sy rho ...: every
+    # loop below then runs over consecutive elements (vectorised), the cross terms as
+    # products of neighbours, read at every 2nd or 3rd element.
+    num_points, num_entries = 2 * num_steps, 3 * num_steps
+    points = positions.reshape(num_agents, num_input, num_points)
+    entries = covariances.reshape(covariances.shape[0], covariances.shape[1],
+                                  covariances.shape[2] * 3)
     counts = np.empty(num_clusters, dtype=np.int64)
     averaged = np.empty(num_clusters, dtype=np.float64)
     member = np.empty(num_input, dtype=np.float64)
-    moment_xx = np.empty((num_clusters, num_steps), dtype=np.float64)
-    moment_yy = np.empty((num_clusters, num_steps), dtype=np.float64)
-    moment_xy = np.empty((num_clusters, num_steps), dtype=np.float64)
+    centre = np.empty((num_clusters, num_points), dtype=np.float64)
+    spread = np.empty((num_clusters, num_points), dtype=np.float64)  # d_x^2, d_y^2
+    cross = np.empty((num_clusters, num_points), dtype=np.float64)  # d_x d_y at 2t
+    variance = np.empty((num_clusters, num_entries), dtype=np.float64)  # sx^2, sy^2
+    covariance = np.empty((num_clusters, num_entries), dtype=np.float64)  # rho sx sy at 3t
+    offset = np.empty(num_points, dtype=np.float64)
     floor = SIGMA_FLOOR * SIGMA_FLOOR
     for n in range(num_agents):
         counts[:] = 0
@@ -162,41 +172,52 @@ def merged_moments(positions, covariances, weights, assignment, centres, masses,
             m = assignment[n, k]
             member[k] = (weights[n, k] / averaged[m] if averaged[m] > 0.0
                          else 1.0 / counts[m])
-        centres[n] = 0.0
+        centre[:] = 0.0
         for k in range(num_input):
-            m = assignment[n, k]
             w = member[k]
-            for t in range(num_steps):
-                centres[n, m, t, 0] += w * positions[n, k, t, 0]
-                centres[n, m, t, 1] += w * positions[n, k, t, 1]
-        if not has_covariances:
-            continue
-        moment_xx[:] = 0.0
-        moment_yy[:] = 0.0
-        moment_xy[:] = 0.0
-        for k in range(num_input):
-            m = assignment[n, k]
-            w = member[k]
-            xx = moment_xx[m]
-            yy = moment_yy[m]
-            xy = moment_xy[m]
-            centre = centres[n, m]
-            mode = positions[n, k]
-            sigma = covariances[n, k]
-            for t in range(num_steps):
-                sigma_x = np.float64(sigma[t, 0])
-                sigma_y = np.float64(sigma[t, 1])
-                dx = mode[t, 0] - centre[t, 0]
-                dy = mode[t, 1] - centre[t, 1]
-                xx[t] += w * (sigma_x * sigma_x + dx * dx)
-                yy[t] += w * (sigma_y * sigma_y + dy * dy)
-                xy[t] += w * (sigma[t, 2] * sigma_x * sigma_y + dx * dy)
+            row = centre[assignment[n, k]]
+            point = points[n, k]
+            for j in range(num_points):
+                row[j] += w * point[j]
         for m in range(num_clusters):
             for t in range(num_steps):
-                sigma_x = math.sqrt(max(moment_xx[m, t], floor))
-                sigma_y = math.sqrt(max(moment_yy[m, t], floor))
+                centres[n, m, t, 0] = centre[m, 2 * t]
+                centres[n, m, t, 1] = centre[m, 2 * t + 1]
+        if not has_covariances:
+            continue
+        spread[:] = 0.0
+        cross[:] = 0.0
+        variance[:] = 0.0
+        covariance[:] = 0.0
+        for k in range(num_input):
+            m = assignment[n, k]
+            w = member[k]
+            point = points[n, k]
+            own = centre[m]
+            for j in range(num_points):
+                offset[j] = point[j] - own[j]
+            row = spread[m]
+            for j in range(num_points):
+                row[j] += w * (offset[j] * offset[j])
+            row = cross[m]
+            for j in range(num_points - 1):
+                row[j] += w * (offset[j] * offset[j + 1])
+            entry = entries[n, k]
+            row = variance[m]
+            for j in range(num_entries):
+                value = np.float64(entry[j])
+                row[j] += w * (value * value)
+            row = covariance[m]
+            for j in range(num_entries - 2):
+                row[j] += w * (np.float64(entry[j]) * entry[j + 1] * entry[j + 2])
+        for m in range(num_clusters):
+            for t in range(num_steps):
+                sigma_x = math.sqrt(max(variance[m, 3 * t] + spread[m, 2 * t], floor))
+                sigma_y = math.sqrt(max(variance[m, 3 * t + 1] + spread[m, 2 * t + 1],
+                                        floor))
                 scale = sigma_x * sigma_y
-                rho = moment_xy[m, t] / scale if scale > 0.0 else 0.0
+                rho = ((covariance[m, 3 * t] + cross[m, 2 * t]) / scale if scale > 0.0
+                       else 0.0)
                 merged[n, m, t, 0] = sigma_x
                 merged[n, m, t, 1] = sigma_y
                 merged[n, m, t, 2] = min(max(rho, -RHO_LIMIT), RHO_LIMIT)
@@ -208,20 +229,25 @@ def _coverage_seeds(final_x, final_y, units, num_modes,
     # Integer masses: kept up to date by subtraction, exactly the fresh sums.
     num_agents, num_input = units.shape
     picks = np.empty((num_agents, num_modes), dtype=np.int64)
-    near = np.empty((num_input, num_input), dtype=np.bool_)
+    # int64, not bool: the masses are then branch-free sums of near * units.
+    near = np.empty((num_input, num_input), dtype=np.int64)
     mass = np.empty(num_input, dtype=np.int64)
     uncovered = np.empty(num_input, dtype=np.bool_)
     picked = np.empty(num_input, dtype=np.bool_)
     for n in range(num_agents):
         limit = squared_threshold[n]
-        mass[:] = 0
         for k in range(num_input):
+            x = final_x[n, k]
+            y = final_y[n, k]
             for j in range(num_input):
-                dx = final_x[n, k] - final_x[n, j]
-                dy = final_y[n, k] - final_y[n, j]
-                near[k, j] = dx * dx + dy * dy < limit or j == k
-                if near[k, j]:
-                    mass[k] += units[n, j]
+                dx = x - final_x[n, j]
+                dy = y - final_y[n, j]
+                near[k, j] = (dx * dx + dy * dy < limit) | (j == k)
+        for k in range(num_input):
+            total = 0
+            for j in range(num_input):
+                total += near[k, j] * units[n, j]
+            mass[k] = total
         uncovered[:] = True
         picked[:] = False
         for slot in range(num_modes):
@@ -236,11 +262,13 @@ def _coverage_seeds(final_x, final_y, units, num_modes,
             picks[n, slot] = choice
             picked[choice] = True
             for j in range(num_input):
-                if uncovered[j] and (near[choice, j] or j == choice):
+                if uncovered[j] and near[choice, j]:
                     uncovered[j] = False
+                    unit = units[n, j]
+                    # near is symmetric ((a - b)^2 == (b - a)^2 exactly): row j is
+                    # column j, read contiguously.
                     for k in range(num_input):
-                        if near[k, j]:
-                            mass[k] -= units[n, j]
+                        mass[k] -= near[j, k] * unit
     return picks
 
 

@@ -27,8 +27,9 @@ import numpy as np
 SIGMA_FLOOR = 1e-18  # metres; its square is still a normal float32
 RHO_LIMIT = 1.0 - 1e-6  # the largest |rho| published, < 1 in float32
 
-# Agents per block of the whole-path moments: a block's float64 terms (some 2 MB at
-# K = 64, T = 80) stay in the cache between its passes, which halves their cost.
+# Agents per block of the whole-path moments: fewer agents add numpy's per-call cost,
+# more leave the cache (at K = 64, T = 80 on a 2-core EPYC: 8 agents 7.2 ms, 16 6.7 ms,
+# 32 7.1 ms for 64 agents).
 BLOCK_AGENTS = 16
 
 
@@ -39,26 +40,26 @@ def _cluster_sums(cells: np.ndarray, values, num_cells: int) -> np.ndarray:
 
 
 def _member_sums(share: np.ndarray, assignment: np.ndarray, member: np.ndarray,
-                 term: np.ndarray) -> np.ndarray:
+                 planes: np.ndarray) -> np.ndarray:
     """
-    Return each cluster's weighted sum of ``term`` (N, K, L) over its members: (N, M, L).
+    Return each cluster's weighted sum of ``planes`` (J, N, K, T) over its members.
 
-    One product of the (N, M, K) member weights ``share`` with the terms by einsum's own
-    loops (``optimize`` off: no BLAS, whose order of summation, and so the last bit,
-    depends on its threads). Where a term is not finite (a float64 sigma of 1e200
-    squares to inf), that agent sums again over its members alone, in the modes' order,
-    since the product's 0 * inf would spoil its other clusters.
+    The result is (J, N, M, T). One product of the (N, M, K) member weights ``share``
+    with the planes by einsum's own loops (``optimize`` off: no BLAS, whose order of
+    summation, and so the last bit, depends on its threads). Where a term is not
+    finite (a float64 sigma of 1e200 squares to inf), that agent sums again over its
+    members alone, in the modes' order, since the product's 0 * inf would spoil its
+    other clusters.
     """
-    sums = np.einsum('nmk,nkl->nml', share, term, optimize=False)
-    spoiled = np.flatnonzero(~np.isfinite(sums).all(axis=(1, 2)))
-    if spoiled.size:
-        num_clusters, length = share.shape[1], term.shape[2]
-        cells = assignment[spoiled] + (np.arange(spoiled.size) * num_clusters)[:, None]
-        steps = (cells[:, :, None] * length + np.arange(length)).ravel()
-        sums[spoiled] = np.bincount(
-            steps, (member[spoiled, :, None] * term[spoiled]).ravel(),
-            minlength=spoiled.size * num_clusters * length).reshape(
-                spoiled.size, num_clusters, length)
+    sums = np.einsum('nmk,jnkt->jnmt', share, planes, optimize=False)
+    spoiled = np.flatnonzero(~np.isfinite(sums).all(axis=(0, 2, 3)))
+    num_clusters, num_steps = share.shape[1], planes.shape[3]
+    for agent in spoiled:
+        cells = (assignment[agent, :, None] * num_steps + np.arange(num_steps)).ravel()
+        for plane in range(planes.shape[0]):
+            sums[plane, agent] = np.bincount(
+                cells, (member[agent, :, None] * planes[plane, agent]).ravel(),
+                minlength=num_clusters * num_steps).reshape(num_clusters, num_steps)
     return sums
 
 
@@ -238,34 +239,33 @@ def _block_moments(positions, covariances, weights, assignment, centres, masses,
     # (N, M, K): each cluster's member weights, so that one product sums its members.
     share = np.zeros((num_agents, num_clusters, num_input))
     share[rows, assignment, np.arange(num_input)] = member
-    # Positions as (N, K, 2T) float64, x and y interleaved: one product sums both.
-    flat = positions.reshape(num_agents, num_input, num_steps * 2).astype(np.float64)
-    sums = _member_sums(share, assignment, member, flat)
-    centres[:] = sums.reshape(centres.shape)
+    # Positions as planes (2, N, K, T) float64, x then y: one casting copy, and then
+    # every pass below runs on whole contiguous planes (numpy's strided, casting loops
+    # and short inner loops cost several times more); one product sums both.
+    planes = np.empty((2, num_agents, num_input, num_steps))
+    planes[...] = np.moveaxis(positions, 3, 0)
+    sums = _member_sums(share, assignment, member, planes)
+    centres[:] = np.moveaxis(sums, 0, 3)
     if covariances.shape[0] == 0:
         return
-    # In place: each mode's offset from its own centre; then the moments' terms as
-    # planes (N, K, 3, T), contiguous per term, in float64.
-    flat -= sums[rows, assignment]
-    spread = flat.reshape(num_agents, num_input, num_steps, 2)
-    dx, dy = spread[..., 0], spread[..., 1]
-    sigma_x, sigma_y, rho = covariances[..., 0], covariances[..., 1], covariances[..., 2]
-    terms = np.empty((num_agents, num_input, 3, num_steps))
-    xx, yy, xy = terms[:, :, 0], terms[:, :, 1], terms[:, :, 2]
-    wide = np.float64
-    np.multiply(sigma_x, sigma_y, out=xy, dtype=wide)
-    xy *= rho  # (sigma_x sigma_y) rho
-    np.multiply(sigma_x, sigma_x, out=xx, dtype=wide)
-    np.multiply(sigma_y, sigma_y, out=yy, dtype=wide)
+    # In place: each mode's offset from its own centre; then the moments' terms in the
+    # covariances' own planes (3, N, K, T), float64.
+    planes -= sums[:, rows, assignment]
+    dx, dy = planes
+    terms = np.empty((3, num_agents, num_input, num_steps))
+    terms[...] = np.moveaxis(covariances, 3, 0)
+    xx, yy, xy = terms
+    xy *= xx
+    xy *= yy  # rho sigma_x sigma_y
+    xx *= xx
+    yy *= yy
     term = np.multiply(dx, dy)
     xy += term
     np.multiply(dx, dx, out=term)
     xx += term
     np.multiply(dy, dy, out=term)
     yy += term
-    moments = _member_sums(share, assignment, member, terms.reshape(
-        num_agents, num_input, 3 * num_steps)).reshape(num_agents, num_clusters, 3, num_steps)
-    moments = np.moveaxis(moments, 2, 3)
+    moments = np.moveaxis(_member_sums(share, assignment, member, terms), 0, 3)
     floor = SIGMA_FLOOR * SIGMA_FLOOR
     merged_x = np.sqrt(np.maximum(moments[..., 0], floor))
     merged_y = np.sqrt(np.maximum(moments[..., 1], floor))
