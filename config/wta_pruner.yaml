@@ -38,10 +38,11 @@ wta_pruner:
     # Most K-means iterations per message for merge. Range: 1..1000.
     merge_max_iterations: 10
     # The passes merge and aggregate run: numpy (no compiler loaded), or compiled (numba:
-    # some 3x faster at 64 agents of K = 64, T = 80, and some 110 MB more resident, loaded
-    # at start). Set at start only; an EM head changes nothing about it. Read only. Range:
-    # numpy, compiled.
-    merge_kernels: numpy
+    # some 5x faster at 64 agents of K = 64, T = 80, and some 110 MB more resident without
+    # an EM head, whose kernels load numba anyway); auto: compiled when the node starts
+    # with em_head_path set, numpy otherwise. Decided at start: a head loaded later
+    # changes nothing. Read only. Range: auto, numpy, compiled.
+    merge_kernels: auto
     # Deadline per message, received to published, ms; 0: none. Under a budget a method
     # whose predicted cost does not fit falls back (merge, nms, greedy) and merge stops
     # between iterations when time runs out (docs/latency-budget.md). Range: 0..10000.

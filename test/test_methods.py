@@ -84,6 +84,30 @@ def test_the_node_accepts_and_describes_a_registered_method(toy_method, ros_cont
         node.node.destroy_node()
 
 
+def test_auto_kernels_follow_the_head_given_at_start_and_no_later_one(ros_context,
+                                                                      tmp_path):
+    # The default, auto: compiled for a node started with a head (numba is loaded for
+    # the head anyway), numpy without one; a head set or cleared later changes nothing.
+    from wta_pruner.pruner.em_head import EmHead, HeadConfig, save_head
+    save_head(EmHead.identity(HeadConfig(num_modes=64, num_steps=12, step_s=0.1)),
+              str(tmp_path / 'head'))
+    started = {}
+    for name, head in (('with', str(tmp_path / 'head')), ('without', '')):
+        node = CapturedNode(ros_context, em_head_path=head, selection='merge')
+        try:
+            values = {kv.key: kv.value for kv in node.node._node_values()}
+            assert values['merge_kernels_parameter'] == 'auto'
+            started[name] = values['merge_kernels']
+            assert f"merge_kernels='{started[name]}'" in node.node._describe()
+            swapped = '' if head else str(tmp_path / 'head')
+            assert all(r.successful for r in node.node.set_parameters(
+                [Parameter('em_head_path', value=swapped)]))
+            assert node.node.config.merge_kernels == started[name]
+        finally:
+            node.node.destroy_node()
+    assert started == {'with': 'compiled', 'without': 'numpy'}
+
+
 def test_the_command_line_and_the_evaluation_rows_list_a_registered_method(
         toy_method, tmp_path):
     from wta_pruner.workbench.log_commands import evaluate_logs

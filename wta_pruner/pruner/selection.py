@@ -26,6 +26,25 @@ from wta_pruner.pruner.weights import normalize_probabilities
 NUMPY_KERNELS = 'numpy'  # merging's and aggregation's passes: numpy (the default)
 COMPILED_KERNELS = 'compiled'  # or numba's (:mod:`.merge_compiled`), chosen explicitly
 KERNEL_CHOICES = (NUMPY_KERNELS, COMPILED_KERNELS)
+# The node's choice at start: compiled when it starts with an EM head (whose kernels
+# load numba anyway, so compiled merging costs no memory there), numpy without.
+AUTO_KERNELS = 'auto'
+
+
+def resolve_merge_kernels(choice: str, with_head: bool) -> str:
+    """
+    Return the passes a node runs for the parameter ``choice``: numpy or compiled.
+
+    ``auto`` is compiled when the node starts with an EM head (``with_head``), numpy
+    otherwise; ``numpy`` and ``compiled`` are themselves. Decided once, at start: a head
+    loaded or swapped later changes nothing. ValueError for another name.
+    """
+    if choice == AUTO_KERNELS:
+        return COMPILED_KERNELS if with_head else NUMPY_KERNELS
+    if choice not in KERNEL_CHOICES:
+        raise ValueError(f'merge kernels must be one of {AUTO_KERNELS}, '
+                         f'{", ".join(KERNEL_CHOICES)}; got {choice!r}')
+    return choice
 
 
 def merge_passes(kernels: str):

@@ -57,7 +57,7 @@ from wta_pruner.pruner.em_head import (describe_objective, describe_validation, 
                                        validated_for, validation_mismatch)
 from wta_pruner.pruner.errors import one_line
 from wta_pruner.pruner.pipeline import PruningConfig, Timing
-from wta_pruner.pruner.selection import merge_passes
+from wta_pruner.pruner.selection import merge_passes, NUMPY_KERNELS, resolve_merge_kernels
 from wta_pruner.pruner.validation import (MAX_FRAME_ID_BYTES, REASON_TEXT,
                                           UNSUPPORTED_ENCAPSULATION)
 from wta_pruner.ros.diagnostics import pruning_status, PruningStats, UNMANAGED
@@ -204,6 +204,7 @@ class PrunerNodeCore:
         self._input = self._output = self._markers = None
         self._processing_time = self._diagnostics = self._timer = None
         self._parameter_callbacks_added = False
+        self._merge_kernels = NUMPY_KERNELS  # resolved from the parameter at start
 
     def _setup_parameters(self) -> None:
         self._parameter_specs = {spec.name: spec for spec in parameter_specs()}
@@ -382,6 +383,9 @@ class PrunerNodeCore:
 
     def _configure(self, starting: bool = False) -> None:
         value = {name: self.get_parameter(name).value for name in self._parameter_specs}
+        if starting:  # auto: decided by the head given at start, never by a later one
+            self._merge_kernels = resolve_merge_kernels(value['merge_kernels'],
+                                                        bool(value['em_head_path']))
         self._config = PruningConfig(
             selection=value['selection'], num_modes=value['num_modes'],
             nms_distance_m=value['nms_distance_m'],
@@ -389,7 +393,7 @@ class PrunerNodeCore:
             latency_budget_ms=value['latency_budget_ms'], max_agents=value['max_agents'],
             max_input_modes=value['max_input_modes'], max_mode_steps=value['max_mode_steps'],
             class_nms_distance_m=tuple(value[f'nms_distance_{name}_m'] for name in CLASS_NAMES),
-            min_probability=value['min_probability'], merge_kernels=value['merge_kernels'])
+            min_probability=value['min_probability'], merge_kernels=self._merge_kernels)
         merge_passes(self._config.merge_kernels)  # compiled at start, not by a message
         self._publish_markers = value['publish_markers']
         self._heads.apply(value['em_head_path'], wait=starting)
@@ -547,7 +551,9 @@ class PrunerNodeCore:
 
     def _node_values(self) -> list:
         """Return the key-value pairs only this kind of node reports: its merge kernels."""
-        return [KeyValue(key='merge_kernels', value=self._config.merge_kernels)]
+        return [KeyValue(key='merge_kernels', value=self._config.merge_kernels),
+                KeyValue(key='merge_kernels_parameter',
+                         value=self.get_parameter('merge_kernels').value)]
 
     def _lifecycle_state(self) -> str:
         """Return the lifecycle state /diagnostics reports: a plain node is unmanaged."""

@@ -16,7 +16,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType)
 
 from wta_pruner.pruner import methods as registry
-from wta_pruner.pruner.selection import KERNEL_CHOICES, NUMPY_KERNELS
+from wta_pruner.pruner.selection import AUTO_KERNELS, KERNEL_CHOICES
 
 NODE_NAME = 'wta_pruner'
 FORECAST_ARRAY = 'forecast_array'
@@ -97,11 +97,13 @@ def parameter_specs() -> Tuple[ParameterSpec, ...]:
                       '0: off.', 0.0, 1.0),
         ParameterSpec('merge_max_iterations', 10, 'Most K-means iterations per message for '
                       'merge.', 1, 1000),
-        ParameterSpec('merge_kernels', NUMPY_KERNELS, 'The passes merge and aggregate run: '
-                      'numpy (no compiler loaded), or compiled (numba: some 3x faster at 64 '
-                      'agents of K = 64, T = 80, and some 110 MB more resident, loaded '
-                      'at start). Set at start only; an EM head changes nothing about '
-                      'it.', choices=KERNEL_CHOICES, read_only=True),
+        ParameterSpec('merge_kernels', AUTO_KERNELS, 'The passes merge and aggregate run: '
+                      'numpy (no compiler loaded), or compiled (numba: some 5x faster at 64 '
+                      'agents of K = 64, T = 80, and some 110 MB more resident without an '
+                      'EM head, whose kernels load numba anyway); auto: compiled when the '
+                      'node starts with em_head_path set, numpy otherwise. Decided at '
+                      'start: a head loaded later changes nothing.',
+                      choices=(AUTO_KERNELS,) + KERNEL_CHOICES, read_only=True),
         ParameterSpec('latency_budget_ms', 0.0, 'Deadline per message, received to '
                       'published, ms; 0: none. Under a budget a method whose predicted '
                       'cost does not fit falls back (merge, nms, greedy) and merge stops '

@@ -12,7 +12,7 @@ from wta_pruner.tooling.bench.node import bench_node, bench_worst_case
 from wta_pruner.tooling.bench.pipeline import (bench_objects_pipeline, bench_pipeline,
                                                use_large_shm_transport)
 from wta_pruner.tooling.bench.report import format_tables, machine_info, write_report
-from wta_pruner.tooling.bench.settings import AGGREGATE, COMPILED, GREEDY, MERGE, NMS
+from wta_pruner.tooling.bench.settings import AGGREGATE, COMPILED, GREEDY, MERGE, NMS, NUMPY
 
 
 def run_bench(args) -> int:
@@ -66,9 +66,10 @@ def run_bench(args) -> int:
                                                 'merge_kernels': COMPILED},
                         f'auto, {args.node_budget_ms:g} ms': {
                             'selection': 'auto', 'latency_budget_ms': args.node_budget_ms},
+                        # merge_kernels auto: compiled with a head, numpy without
                         'em+merge': {'selection': MERGE, 'em_head_path': head},
-                        'em+merge, compiled': {'selection': MERGE, 'em_head_path': head,
-                                               'merge_kernels': COMPILED}}
+                        'em+merge, numpy': {'selection': MERGE, 'em_head_path': head,
+                                            'merge_kernels': NUMPY}}
             report['node'] = bench_node(variants, 8 if quick else args.node_messages,
                                         args.seed, log,
                                         0.0 if quick else args.node_pause_ms / 1000.0)
@@ -104,7 +105,8 @@ def run_bench(args) -> int:
                 None if quick or not args.sustain_seconds else (args.sustain_hz,
                                                                 args.sustain_seconds),
                 {name: value for name, value in (('input_queue_depth', args.input_queue_depth),
-                                                 ('qos_depth', args.output_depth))
+                                                 ('qos_depth', args.output_depth),
+                                                 ('merge_kernels', args.merge_kernels))
                  if value is not None})
     report['load_average_end'] = list(os.getloadavg())
     report['seconds'] = time.perf_counter() - started
@@ -152,6 +154,8 @@ def add_bench_command(sub) -> None:
                         help="the pipeline node's input_queue_depth (default: the node's)")
     parser.add_argument('--output-depth', type=int, default=None,
                         help="the pipeline node's qos_depth, its outputs' (default: the node's)")
+    parser.add_argument('--merge-kernels', choices=(NUMPY, COMPILED), default=None,
+                        help="the pipeline node's merge_kernels (default: the node's)")
     parser.add_argument('--budget-ms', type=float, default=30.0,
                         help='latency_budget_ms of the pipeline auto run at 20 Hz')
     parser.add_argument('--node-budget-ms', type=float, default=15.0,
