@@ -32,9 +32,24 @@ def time_to_ready(parameters: dict) -> tuple:
 
 
 def bench_startup(runs: int, head: str, log) -> list:
-    """Start the node ``runs`` times without and with the EM head ``head``; one row each."""
+    """
+    Start the node ``runs`` times in each configuration; one row each.
+
+    Without a head (the default selection, merge in numpy, merge compiled), with the EM
+    head ``head`` (merge_kernels auto: compiled), and the PredictedObjects node without a
+    head where autoware_perception_msgs is importable.
+    """
+    from wta_pruner.ros import autoware
+    from wta_pruner.ros.parameters import PREDICTED_OBJECTS
+    variants = [('no head', {}), ('no head, merge', {'selection': 'merge'}),
+                ('no head, merge, compiled', {'selection': 'merge',
+                                              'merge_kernels': 'compiled'}),
+                ('EM head', {'em_head_path': head})]
+    if autoware.available():  # the PredictedObjects node: its codec is compiled
+        variants.append(('PredictedObjects, no head', {'input_type': PREDICTED_OBJECTS,
+                                                       'output_type': PREDICTED_OBJECTS}))
     rows = []
-    for name, parameters in (('no head', {}), ('EM head', {'em_head_path': head})):
+    for name, parameters in variants:
         measured = [time_to_ready(parameters) for _ in range(runs)]
         ready = [m[0] for m in measured]
         resident = [m[1] for m in measured]
