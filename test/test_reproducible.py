@@ -58,9 +58,22 @@ def tracks_csv(path):
     path.write_text('\n'.join(rows) + '\n')
 
 
-def run(command, environment):
+# The commands of one condition in one process, one after the other, as `wta_pruner`
+# runs each: a process start (torch and all, seconds) per condition, not per command.
+COMMANDS = """
+import json, sys
+from wta_pruner.cli.main import main
+for argv in json.loads(sys.argv[1]):
+    status = main(argv)
+    if status:
+        sys.exit(status)
+"""
+
+
+def run(commands, environment):
     env = dict(os.environ, **environment)
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run([sys.executable, '-c', COMMANDS, json.dumps(commands)], env=env,
+                            capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
 
 
@@ -68,35 +81,37 @@ def weights_hash(folder, config_file):
     return json.loads((folder / config_file).read_text())['weights_sha256']
 
 
-def test_forecaster_and_head_training_are_bitwise_reproducible(tmp_path,
-                                                               installed_executable):
-    command = installed_executable('wta_pruner')
-    tracks = tmp_path / 'tracks.csv'
-    tracks_csv(tracks)
+def train_forecaster(model, seed):
+    """Return the ``wta_pruner`` arguments that train a small forecaster into ``model``."""
+    return ['train-forecaster', '--tracks', str(model.parent / 'tracks.csv'),
+            '--out', str(model), '--split', 'agent', '--history', '8', '--future', '12',
+            '--step', '0.4', '--modes', '16', '--hidden', '64', '--epochs', '3',
+            '--seed', str(seed)]
+
+
+def test_forecaster_and_head_training_are_bitwise_reproducible(tmp_path):
+    tracks_csv(tmp_path / 'tracks.csv')
     log = str(tmp_path / 'sim.mcap')
     write_simulated_log(log, SimulationConfig(seed=3, duration_s=12.0))
     hashes = {}
     for name, (companions, environment) in CONDITIONS.items():
         model, head = tmp_path / f'model {name}', tmp_path / f'head {name}'
+        commands = [train_forecaster(model, 0),
+                    # A trained head, not the identity the guard falls back to on a log
+                    # this short: chosen by brier-minFDE for NMS, where both candidates
+                    # beat no head.
+                    ['fit-em', log, '--out', str(head), '--epochs', '4',
+                     '--temperatures', '1', '3', '--targets', 'posterior', '--methods', 'nms',
+                     '--objective', 'brier_min_fde', '--seed', '0', '--folds', '1']]
+        if name == 'alone':  # and the seed matters: another seed, another model
+            commands.append(train_forecaster(tmp_path / 'model seed 1', 1))
         with beside(*companions):
-            run([command, 'train-forecaster', '--tracks', str(tracks), '--out', str(model),
-                 '--split', 'agent', '--history', '8', '--future', '12', '--step', '0.4',
-                 '--modes', '16', '--hidden', '64', '--epochs', '3', '--seed', '0'], environment)
-            # A trained head, not the identity the guard falls back to on a log this
-            # short: chosen by brier-minFDE for NMS, where both candidates beat no head.
-            run([command, 'fit-em', log, '--out', str(head), '--epochs', '4',
-                 '--temperatures', '1', '3', '--targets', 'posterior', '--methods', 'nms',
-                 '--objective', 'brier_min_fde', '--seed', '0', '--folds', '1'], environment)
+            run(commands, environment)
         training = json.loads((head / 'head.json').read_text())['config']['training']
         assert training['chosen'] != 'identity', training['chosen']
         hashes[name] = (weights_hash(model, 'config.json'), weights_hash(head, 'head.json'))
     assert len(set(hashes.values())) == 1, hashes
-    # And the seed matters: another seed, another model.
-    other = tmp_path / 'model seed 1'
-    run([command, 'train-forecaster', '--tracks', str(tracks), '--out', str(other),
-         '--split', 'agent', '--history', '8', '--future', '12', '--step', '0.4',
-         '--modes', '16', '--hidden', '64', '--epochs', '3', '--seed', '1'], {})
-    assert weights_hash(other, 'config.json') != hashes['alone'][0]
+    assert weights_hash(tmp_path / 'model seed 1', 'config.json') != hashes['alone'][0]
 
 
 def test_training_restores_the_thread_settings_of_the_process():
