@@ -12,6 +12,8 @@ import pytest
 from wta_pruner.ros.interfaces import DEFAULT_INPUT_TOPIC
 from wta_pruner.tooling.log_data import read_forecasts
 from wta_pruner.tooling.mcap_log import LogReader
+from wta_pruner.tooling.simulated_log import write_simulated_log
+from wta_pruner.tooling.simulation import SimulationConfig
 
 INSTALL = pathlib.Path(__file__).resolve().parents[1] / 'install'
 
@@ -85,8 +87,9 @@ def test_simulate_is_deterministic_by_seed(tmp_path, installed_executable):
 
 def test_record_captures_a_replay_with_remapping(tmp_path, installed_executable, ros_domain):
     log = tmp_path / 'in.mcap'
-    subprocess.run([installed_executable('wta_pruner'), 'simulate', '--out', str(log),
-                    '--duration', '8'], check=True, capture_output=True, timeout=60)
+    # What `wta_pruner simulate --duration 8` writes (test_simulate_is_deterministic_by_seed
+    # runs the command), without a process start.
+    write_simulated_log(str(log), SimulationConfig(duration_s=8.0))
     inputs = list(read_forecasts(LogReader(str(log))))
     recorded = tmp_path / 'out.mcap'
     recorder = subprocess.Popen(
@@ -112,6 +115,15 @@ def test_record_captures_a_replay_with_remapping(tmp_path, installed_executable,
     assert all(log_message.log_time_ns > 0 for log_message, _ in copies)
 
 
+@pytest.fixture(scope='module')
+def bad_inputs(tmp_path_factory):
+    """Return a folder with the simulated log ``in.mcap`` and an ``empty`` folder."""
+    folder = tmp_path_factory.mktemp('bad_inputs')
+    (folder / 'empty').mkdir()
+    write_simulated_log(str(folder / 'in.mcap'), SimulationConfig(duration_s=6.0))
+    return folder
+
+
 @pytest.mark.parametrize('arguments, message', [
     (['replay', 'missing.mcap'], 'missing.mcap: no such file'),
     (['replay', '{dir}'], 'is a directory, not an MCAP file'),
@@ -121,13 +133,10 @@ def test_record_captures_a_replay_with_remapping(tmp_path, installed_executable,
     (['replay', '{log}', '--topics', '/nope'], 'no topic /nope'),
     (['replay', '{log}', '--rate', '0'], '--rate: must be > 0'),
 ])
-def test_cli_errors_are_one_line(tmp_path, installed_executable, ros_domain, arguments,
+def test_cli_errors_are_one_line(bad_inputs, installed_executable, ros_domain, arguments,
                                  message):
-    log = tmp_path / 'in.mcap'
-    (tmp_path / 'empty').mkdir()
-    subprocess.run([installed_executable('wta_pruner'), 'simulate', '--out', str(log),
-                    '--duration', '6'], check=True, capture_output=True, timeout=60)
-    command = [installed_executable('wta_pruner')] + [a.format(log=log, dir=tmp_path)
+    log = bad_inputs / 'in.mcap'
+    command = [installed_executable('wta_pruner')] + [a.format(log=log, dir=bad_inputs)
                                                       for a in arguments]
     result = subprocess.run(command, capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
