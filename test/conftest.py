@@ -17,10 +17,23 @@ SHARED_DATA = ROOT.parent / 'shared' / 'data'
 _domains = itertools.count()
 # A test that takes one of these runs a node over DDS or an installed command.
 ROS_FIXTURES = frozenset({'ros_domain', 'ros_context', 'ros', 'installed_executable'})
+# The modules that take longest (seconds of --durations, summed), run first: tools/dev.sh
+# deals whole modules to the workers in collection order (--dist loadfile
+# --no-loadscope-reorder), and one begun last would keep its worker busy while the
+# others are idle. Only the order: a stale figure costs time, never a result.
+LONGEST_MODULES = ('test_fleet.py', 'test_lean_runtime.py', 'test_portable.py',
+                   'test_reproducible.py', 'test_forecast_pipeline.py',
+                   'test_install_and_cli.py', 'test_budget.py', 'test_em_guard.py',
+                   'test_toy.py', 'test_robustness.py', 'test_em.py', 'test_node.py')
 
 
 def pytest_collection_modifyitems(items):
-    """Mark every test ros, slow or fast (slow ones are marked in their modules)."""
+    """Mark every test ros, slow or fast (slow ones are marked in their modules); order."""
+    def rank(item):
+        name = item.path.name
+        return LONGEST_MODULES.index(name) if name in LONGEST_MODULES else len(
+            LONGEST_MODULES)
+    items.sort(key=rank)  # stable: the rest, and each module's tests, in their order
     for item in items:
         if item.get_closest_marker('slow') or item.get_closest_marker('linter'):
             continue

@@ -126,10 +126,12 @@ cmd=${1:-}
 case "$cmd" in
     setup) setup ;;
     demo) setup; exec wta_pruner demo "$@" ;;
-    # On every core, a test module per worker (its module fixtures built once); a later
-    # -n or --dist of yours wins, -n 0 runs in one process.
+    # On every core, a test module per worker (its module fixtures built once), the
+    # longest modules first (test/conftest.py); a later -n or --dist of yours wins, -n 0
+    # runs in one process.
     test) setup; build_test_fixtures; cd "$root"
-          exec python -m pytest -n "${WTA_PRUNER_TEST_WORKERS:-auto}" --dist loadfile "$@" ;;
+          exec python -m pytest -n "${WTA_PRUNER_TEST_WORKERS:-auto}" --dist loadfile \
+              --no-loadscope-reorder "$@" ;;
     shell) setup; exec "$@" ;;
     lock) lock ;;
     *) sed -n '2,20p' "$0" >&2; exit 2 ;;
