@@ -39,7 +39,7 @@ import numpy as np
 
 from wta_pruner.pruner.feature_layout import (group_widths, MOTION_WIDTH, NUM_AGENT_TYPES,
                                               TRAJECTORY_SAMPLES, UNCERTAINTY_WIDTH)
-from wta_pruner.pruner.kernel_cache import configure_kernel_cache, frozen, matching_flags
+from wta_pruner.pruner.kernel_cache import configure_kernel_cache, frozen
 from wta_pruner.pruner.weights import normalize_probabilities
 
 configure_kernel_cache()  # before the kernels: a cache numba can write (read-only installs)
@@ -99,9 +99,10 @@ def features_and_log_weights(positions: np.ndarray, probabilities: np.ndarray,
     out = np.empty((num_agents, num_modes, sum(widths.values()) + bool(bias_column)),
                    dtype=np.float32)
     logs = np.empty((num_agents, num_modes), dtype=np.float64)
-    positions, covariances = matching_flags(np.ascontiguousarray(positions),
-                                            np.ascontiguousarray(covariances))
-    # The small arrays copied: writable, as the kernel was warmed up for.
+    # Inputs read-only (no copy): the one type the kernel is compiled for (frozen);
+    # the small arrays copied, writable.
+    positions, covariances = (frozen(np.ascontiguousarray(positions)),
+                              frozen(np.ascontiguousarray(covariances)))
     _features(positions, np.array(weights, dtype=np.float64, order='C'),
               np.array(current, dtype=np.float64, order='C').reshape(num_agents, 2),
               np.array(headings, dtype=np.float64, order='C').reshape(num_agents),
@@ -121,13 +122,11 @@ def compile_kernels() -> None:
     for dtype in (np.float32, np.float64):
         positions = np.zeros((1, 2, 2, 2), dtype=dtype)
         covariances = np.ones((1, 2, 2, 3), dtype=dtype) * 0.5
-        for read in (lambda array: array, frozen):  # writable, and read-only (decoded)
-            for given in (read(covariances), None):
-                features = mode_features(read(positions), np.ones((1, 2)), np.zeros((1, 2)),
-                                         np.zeros(1), (1.0,), 1.0, 0.1, given)
-    for read in (lambda array: array, frozen):  # a served head's weights are read-only
-        mlp_corrections(features, read(np.zeros((features.shape[-1], 1), dtype=np.float32)),
-                        read(np.zeros(1, dtype=np.float32)), 0.0)
+        for given in (covariances, None):  # both read-only in the kernel (frozen)
+            features = mode_features(positions, np.ones((1, 2)), np.zeros((1, 2)),
+                                     np.zeros(1), (1.0,), 1.0, 0.1, given)
+    mlp_corrections(features, np.zeros((features.shape[-1], 1), dtype=np.float32),
+                    np.zeros(1, dtype=np.float32), 0.0)
 
 
 # Reassociation lets the sums over modes vectorise; no-NaN/no-inf are not assumed.
@@ -331,8 +330,9 @@ def mlp_corrections(features: np.ndarray, first_layer: np.ndarray, second_weight
     """
     rows = np.ascontiguousarray(features, dtype=np.float32).reshape(-1, features.shape[-1])
     out = np.empty(rows.shape[0], dtype=np.float32)
-    _mlp(rows, np.ascontiguousarray(first_layer, dtype=np.float32),
-         np.ascontiguousarray(second_weight, dtype=np.float32).reshape(-1),
+    # The weights read-only (a served head's are): one compiled type (frozen).
+    _mlp(frozen(rows), frozen(np.ascontiguousarray(first_layer, dtype=np.float32)),
+         frozen(np.ascontiguousarray(second_weight, dtype=np.float32).reshape(-1)),
          np.float32(second_bias), out)
     return out.reshape(features.shape[:-1])
 

@@ -85,25 +85,13 @@ def configure_kernel_cache():
 
 def frozen(array):
     """
-    Return a read-only view of ``array``, for warming kernels up.
+    Return a read-only view of ``array``: no copy.
 
     numba compiles a read-only array (a decoded message's, a served head's) as a type of
-    its own, so the kernels are warmed up with both; see :func:`matching_flags`.
+    its own. The kernels therefore take every input array read-only, writable or not,
+    so that one signature per dtype is compiled (and cached) instead of one per
+    combination of flags: half the compiling on a fresh install.
     """
     view = array.view()
     view.setflags(write=False)
     return view
-
-
-def matching_flags(first, second) -> tuple:
-    """
-    Return two arrays a kernel takes together, both writable or both read-only.
-
-    The kernels are warmed up for those two combinations only (and an empty ``second``
-    with either): where they differ, the read-only one is copied, rather than compiled
-    for in the middle of a message.
-    """
-    if second.size == 0 or first.flags.writeable == second.flags.writeable:
-        return first, second
-    return (first if first.flags.writeable else first.copy(),
-            second if second.flags.writeable else second.copy())

@@ -312,8 +312,7 @@ def _warm_up() -> None:
                         positions[:, :, -1, 1].astype(np.float64), weights, centres,
                         assignment, np.ones(1, dtype=bool), True, split)
         covariances = np.full((1, 2, 1, 3), 0.5, dtype=dtype)
-        for read in (lambda array: array, frozen):  # writable, and read-only (decoded)
-            for given in (read(covariances), np.zeros((0, 1, 1, 3), dtype=dtype)):
-                merged_moments(read(positions), given, weights, assignment,
-                               np.empty((1, 1, 1, 2)), np.empty((1, 1)),
-                               np.empty((1, 1, 1, 3)), weights)
+        # Inputs read-only, as merge_modes passes them (frozen): one type per dtype.
+        merged_moments(frozen(positions), frozen(covariances), weights, assignment,
+                       np.empty((1, 1, 1, 2)), np.empty((1, 1)), np.empty((1, 1, 1, 3)),
+                       weights)

@@ -19,7 +19,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from wta_pruner.pruner import merge_kernels
-from wta_pruner.pruner.kernel_cache import matching_flags
+from wta_pruner.pruner.kernel_cache import frozen
 from wta_pruner.pruner.weights import normalize_probabilities
 
 
@@ -266,10 +266,10 @@ def merge_modes(positions: np.ndarray, weights: np.ndarray,
     centres = np.empty((num_agents, num_clusters, num_steps, 2), dtype=np.float64)
     mass = np.empty((num_agents, num_clusters), dtype=np.float64)
     merged = np.empty((num_agents, num_clusters, num_steps, 3), dtype=np.float64)
-    passes.merged_moments(*matching_flags(
-        np.ascontiguousarray(positions, dtype=read_as),
-        np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
-        else np.ascontiguousarray(covariances, dtype=read_as)),
+    passes.merged_moments(
+        frozen(np.ascontiguousarray(positions, dtype=read_as)),
+        frozen(np.zeros((0, 1, 1, 3), dtype=read_as) if covariances is None
+               else np.ascontiguousarray(covariances, dtype=read_as)),
         means_of, assignment, centres, mass, merged, weights)
     return (centres.astype(dtype), mass,
             None if covariances is None else _narrowed(merged, dtype), assignment, iterations)
