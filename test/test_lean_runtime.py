@@ -263,3 +263,12 @@ def test_a_waiting_head_is_kept_replaced_dropped_and_retried_as_the_parameter_sa
     release.set()
     wait_for(lambda: bool(loaded))
     assert node._head is not None and heads.path == first and heads.waiting_path == ''
+
+
+def test_warm_kernels_compiles_the_groups_it_is_given_and_refuses_others(capsys):
+    # tools/dev.sh test runs it before the suite; a vehicle may run it after an install.
+    from wta_pruner.pruner import merge_compiled
+    from wta_pruner.ros import warm_kernels
+    assert warm_kernels.main(['merge', 'nope']) == 2
+    assert 'unknown kernel group(s) nope' in capsys.readouterr().err
+    assert warm_kernels.main(['merge']) == 0 and merge_compiled._warmed

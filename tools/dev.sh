@@ -101,6 +101,16 @@ build_test_fixtures() {
         --install-base test_install
 }
 
+warm_kernels() {
+    # The node's numba kernels compiled once into the package's cache, in two processes
+    # side by side, so that the suite's processes load them instead of each compiling
+    # them again (tests that need a cold cache make their own).
+    python -m wta_pruner.ros.warm_kernels head codec &
+    local first=$!
+    python -m wta_pruner.ros.warm_kernels merge || { wait "$first"; return 1; }
+    wait "$first"
+}
+
 lock() {
     # pip-tools in a venv of its own (pinned), resolving with this machine's pip
     # configuration (the CPU build of torch on disk); index options stay out of the lock.
@@ -129,7 +139,7 @@ case "$cmd" in
     # On every core, a test module per worker (its module fixtures built once), the
     # longest modules first (test/conftest.py); a later -n or --dist of yours wins, -n 0
     # runs in one process.
-    test) setup; build_test_fixtures; cd "$root"
+    test) setup; build_test_fixtures; cd "$root"; warm_kernels
           exec python -m pytest -n "${WTA_PRUNER_TEST_WORKERS:-auto}" --dist loadfile \
               --no-loadscope-reorder "$@" ;;
     shell) setup; exec "$@" ;;
