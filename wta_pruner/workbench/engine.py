@@ -275,7 +275,9 @@ class Engine:
     ``workers``: None for one per core, 0 for this process; ``scheduler``: the address
     of a running Dask scheduler (then ``workers`` is ignored); ``scratch``: a folder the
     workers and this process share, for what tasks write (fit-em's shards). Use as a
-    context manager; the cluster starts on entry and stops on exit.
+    context manager; the cluster starts on entry and stops on exit. Entered again while
+    started (:func:`using` an engine already in a ``with``), it is the same cluster, and
+    only the outermost exit stops it.
     """
 
     def __init__(self, workers: Optional[int] = 0, scheduler: Optional[str] = None,
@@ -300,6 +302,7 @@ class Engine:
         self._cluster = None
         self.peaks = {}  # worker -> peak resident MiB seen in its results
         self.started_s = 0.0
+        self._entered = 0  # nested with blocks: a second start would leak the first
 
     @property
     def in_process(self) -> bool:
@@ -308,6 +311,9 @@ class Engine:
 
     def __enter__(self) -> 'Engine':
         if self.in_process:
+            return self
+        if self._entered:
+            self._entered += 1
             return self
         started = time.perf_counter()
         try:
@@ -349,13 +355,17 @@ class Engine:
             raise EngineError(f'cannot start or reach {where}: '
                               f'{task_error_line(error)}') from None
         self.started_s = time.perf_counter() - started
+        self._entered = 1
         return self
 
     def __exit__(self, *exc_info) -> None:
-        self.close()
+        self._entered = max(0, self._entered - 1)
+        if not self._entered:
+            self.close()
 
     def close(self) -> None:
         """Stop the local cluster (a joined cluster is left running)."""
+        self._entered = 0
         if self.client is not None:
             self.client.close()
             self.client = None
