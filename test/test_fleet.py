@@ -47,8 +47,12 @@ def logs(tmp_path_factory):
 @pytest.fixture(scope='module')
 def clusters():
     """Local clusters of one and of two workers, started once for the module."""
-    with engines.Engine(workers=1) as one, engines.Engine(workers=2) as two:
-        yield {1: one, 2: two}
+    # The workers import this module to run its functions: the tests on their path.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
+        with engines.Engine(workers=1) as one, engines.Engine(workers=2) as two:
+            patch.undo()  # started: the environment as it was for the rest
+            yield {1: one, 2: two}
 
 
 def _scored(paths, engine, head=None):
@@ -96,6 +100,7 @@ def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs
     from wta_pruner.pruner.em_head import EmHead, HeadConfig
     head = EmHead.identity(HeadConfig(num_modes=64, num_steps=25, step_s=0.2))
     paths = logs['good']
+    clients = [engine.client for engine in clusters.values()]
     by_engine = {name: _scored(paths, engine, head)
                  for name, engine in [('process', engines.Engine(workers=0))]
                  + list(clusters.items())}
@@ -103,6 +108,8 @@ def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs
     counts = {}
     reference = score_batches(logs_with_truth(paths, counts=counts), counts, head=head,
                               **SETTINGS)
+    # Each with block ran on the module's clusters, started once, and left them running.
+    assert [engine.client for engine in clusters.values()] == clients
     for name, (collected, summary) in by_engine.items():
         _assert_rows_equal(_rows(collected), _rows(reference))
         assert collected.counts['agents'] == reference.counts['agents'] > 0, name
@@ -214,10 +221,9 @@ def record_and_stop_the_run(item) -> int:
 
 
 @SLOW
-def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, monkeypatch):
-    monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
+def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, clusters):
     items = [(str(tmp_path), index, 1) for index in range(12)]
-    with engines.Engine(workers=1) as engine:
+    with clusters[1] as engine:
         results = engine.run_all(record_and_stop_the_run, items, show_progress=False)
     assert results[0].value == 0 and results[1].stop and results[1].error == (
         'the folder is full')
@@ -228,11 +234,10 @@ def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, monke
 
 
 @SLOW
-def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, monkeypatch):
-    # The workers import this module to run its function: put the tests on their path.
-    monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
+def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, clusters):
+    # The module's last test on its clusters: its nanny replaces the worker it kills.
     items = [(str(tmp_path), index, 3) for index in range(8)]
-    with engines.Engine(workers=2) as engine:
+    with clusters[2] as engine:
         results = engine.run_all(record_and_die_once, items, show_progress=False)
     assert [r.value for r in results] == [i * i for i in range(8)]
     assert all(r.ok for r in results)
@@ -504,23 +509,27 @@ def test_a_server_that_answers_dask_with_something_else_is_one_line(logs, monkey
     def http(connection):
         connection.recv(4096)
         connection.sendall(b'HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n')
+    # Neither writes first: the probe's wait for a first word only delays the outcome.
+    monkeypatch.setattr(engines, 'HANDSHAKE_GRACE_S', 0.5)
     with _tcp_server(http) as address:
         line, _ = _one_error_line(['evaluate', logs['good'][0], '--scheduler', address])
     assert line.endswith(f'{address} answered, but not as a Dask scheduler (its reply is '
                          "not Dask's protocol)"), line
-    monkeypatch.setattr(engines, 'SCHEDULER_TIMEOUT_S', 3.0)
+    monkeypatch.setattr(engines, 'SCHEDULER_TIMEOUT_S', 1.0)
     with _tcp_server(lambda connection: None) as address:
         line, seconds = _one_error_line(['evaluate', logs['good'][0], '--scheduler',
                                          address])
-    assert line.endswith(f'no answer from the Dask scheduler at {address} within 3 s (busy '
+    assert line.endswith(f'no answer from the Dask scheduler at {address} within 1 s (busy '
                          'for that long, or not a Dask scheduler)'), line
     assert seconds < 30.0  # it waited for ever
 
 
 @SLOW
 def test_a_busy_scheduler_is_waited_for(tmp_path):
-    # A scheduler stopped for 6 s (its kernel still accepts connections) is joined once
-    # it goes on: the fast failure is for a port where nothing listens.
+    # A scheduler stopped for longer than the probe waits for its first word (its kernel
+    # still accepts connections) is joined once it goes on: the fast failure is for a
+    # port where nothing listens.
+    stopped_s = engines.HANDSHAKE_GRACE_S + 1.0
     scheduler_file = tmp_path / 'scheduler.json'
     scheduler = subprocess.Popen(
         [sys.executable, '-m', 'distributed.cli.dask_scheduler', '--host', '127.0.0.1',
@@ -531,11 +540,11 @@ def test_a_busy_scheduler_is_waited_for(tmp_path):
         scheduler.send_signal(signal.SIGSTOP)
         started = time.monotonic()
         import threading
-        timer = threading.Timer(6.0, scheduler.send_signal, (signal.SIGCONT,))
+        timer = threading.Timer(stopped_s, scheduler.send_signal, (signal.SIGCONT,))
         timer.start()
         with engines.Engine(scheduler=address) as engine:
             assert engine.workers == 0 and engine.client is not None
-        assert time.monotonic() - started >= 6.0
+        assert time.monotonic() - started >= stopped_s
         timer.join()
     finally:
         scheduler.send_signal(signal.SIGCONT)
