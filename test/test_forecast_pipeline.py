@@ -1,7 +1,11 @@
 """Forecast logs from tracks, the online forecaster node, and the commands around them."""
 
+import contextlib
+import io
+import os
 import pathlib
 import subprocess
+from unittest import mock
 
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -120,9 +124,11 @@ def test_online_chain_tracks_forecaster_pruner(tmp_path, model_and_log, ros,
                                  ros.node.get_subscriptions_info_by_topic(
                                      DEFAULT_INPUT_TOPIC)),
                      timeout_s=30.0, what="the pruner's subscription to the forecasts")
+        # At 8 times log speed: every queue on the way holds all of the log's messages
+        # (tracks 100, forecasts 64), so a reader that falls behind still loses none.
         replay = subprocess.run(
             [installed_executable('wta_pruner'), 'replay', log, '--topics', '/tracks',
-             '--rate', '4', '--wait-for-subscribers', '30'],
+             '--rate', '8', '--wait-for-subscribers', '30'],
             capture_output=True, text=True, timeout=120)
         assert replay.returncode == 0, replay.stderr
         ros.wait_for(lambda: len(pruned) >= len(offline), timeout_s=30.0,
@@ -172,12 +178,18 @@ def test_commands_train_and_forecast_from_csv(tmp_path, installed_executable):
     assert report.returncode == 0, report.stderr
     assert 'redundant' in report.stdout and (tmp_path / 'r.json').is_file()
     (tmp_path / 'model' / 'weights.npz').write_bytes(b'tampered')
-    refused = subprocess.run([tool, 'forecast', '--model', str(tmp_path / 'model'),
-                              '--tracks', str(csv), '--out', str(tmp_path / 'g.mcap')],
-                             capture_output=True, text=True, timeout=300)
-    assert refused.returncode == 2
-    assert 'do not match the hash' in refused.stderr
-    assert len(refused.stderr.strip().splitlines()) == 1
+    # The command the forecast above ran, in this process: a fourth start of torch
+    # would cost seconds (main() sets the math libraries' variables: restored after).
+    from wta_pruner.cli.main import main
+    errors = io.StringIO()
+    with mock.patch.dict(os.environ), contextlib.redirect_stdout(io.StringIO()), \
+            contextlib.redirect_stderr(errors):
+        code = main(['forecast', '--model', str(tmp_path / 'model'), '--tracks', str(csv),
+                     '--out', str(tmp_path / 'g.mcap')])
+    assert code == 2
+    assert 'do not match the hash' in errors.getvalue()
+    assert len(errors.getvalue().strip().splitlines()) == 1
+    assert not (tmp_path / 'g.mcap').exists()
 
 
 @pytest.mark.skipif(not ETH_UCY.is_dir(), reason=f'ETH/UCY data not found at {ETH_UCY}')
@@ -191,7 +203,8 @@ def test_real_eth_split_trains_and_shows_redundant_modes(tmp_path):
                              (val.history[::10], val.future[::10]),
                              ForecasterConfig(hidden=64), epochs=3, progress=None)[0]
     log = str(tmp_path / 'eth.mcap')
-    write_forecast_log(log, model, parts['test'])
+    # Every other test track: some 1300 agents over the whole split's time, half the cost.
+    write_forecast_log(log, model, parts['test'][::2])
     report = wta_report_of_logs([log])
     assert report['agents'] > 1000
     # The WTA failure: most modes end within 1 m of a higher-weighted one.
