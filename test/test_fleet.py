@@ -285,15 +285,26 @@ def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
     # must be made before torch first computes (reproducible.py), which this process is past.
     options = ['highway', '--duration', '40', '--epochs', '1', '--hidden', '8', '--seeds',
                '0', '1', '--no-em', '--no-finetune']
+    # Both at once: each waits on its own start-up and cluster, and a busy machine must
+    # not change what a seed gives (reproducible.py). Stderr to files: no pipe fills up.
+    runs = {}
     for workers in ('0', '2'):
-        run = subprocess.run([sys.executable, '-m', 'wta_pruner.cli.main'] + options + [
-            '--out', str(tmp_path / workers), '--workers', workers], capture_output=True,
-            text=True, timeout=600)
-        assert run.returncode == 0, run.stderr[-2000:]
-        if workers == '2':  # one progress line; each run's training in its own log
-            assert 'epoch 1/1' not in run.stderr and 'runs (scene, seed)' in run.stderr
-            for log in ('highway.log', 'seed_1/highway.log'):
-                assert 'epoch 1/1' in (tmp_path / workers / log).read_text(), log
+        with open(tmp_path / f'stderr_{workers}.txt', 'w') as stream:
+            runs[workers] = subprocess.Popen(
+                [sys.executable, '-m', 'wta_pruner.cli.main'] + options + [
+                    '--out', str(tmp_path / workers), '--workers', workers],
+                stdout=subprocess.DEVNULL, stderr=stream)
+    try:
+        for workers, run in runs.items():
+            run.wait(timeout=600)
+            stderr = (tmp_path / f'stderr_{workers}.txt').read_text()
+            assert run.returncode == 0, stderr[-2000:]
+            if workers == '2':  # one progress line; each run's training in its own log
+                assert 'epoch 1/1' not in stderr and 'runs (scene, seed)' in stderr
+                for log in ('highway.log', 'seed_1/highway.log'):
+                    assert 'epoch 1/1' in (tmp_path / workers / log).read_text(), log
+    finally:
+        _stop(list(runs.values()))  # one that timed out, or the other when one failed
     for name in ('wta_failure.json', 'seed_1/wta_failure.json',
                  'highway/model_wta/weights.npz', 'seed_1/highway/model_wta/weights.npz',
                  'seed_1/highway/model_direct/weights.npz'):
