@@ -536,10 +536,11 @@ def test_a_server_that_answers_dask_with_something_else_is_one_line(logs, monkey
 
 
 @SLOW
-def test_a_busy_scheduler_is_waited_for(tmp_path):
+def test_a_busy_scheduler_is_waited_for(tmp_path, monkeypatch):
     # A scheduler stopped for longer than the probe waits for its first word (its kernel
     # still accepts connections) is joined once it goes on: the fast failure is for a
     # port where nothing listens.
+    monkeypatch.setattr(engines, 'HANDSHAKE_GRACE_S', 0.5)
     stopped_s = engines.HANDSHAKE_GRACE_S + 1.0
     scheduler_file = tmp_path / 'scheduler.json'
     scheduler = subprocess.Popen(
