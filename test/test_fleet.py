@@ -234,8 +234,11 @@ def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, clust
 
 
 @SLOW
-def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, clusters):
-    # The module's last test on its clusters: its nanny replaces the worker it kills.
+def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, clusters,
+                                                               monkeypatch):
+    # The module's last test on its clusters: its nanny replaces the worker it kills,
+    # which imports this module too (the tests on its path).
+    monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
     items = [(str(tmp_path), index, 3) for index in range(8)]
     with clusters[2] as engine:
         results = engine.run_all(record_and_die_once, items, show_progress=False)
