@@ -47,12 +47,8 @@ def logs(tmp_path_factory):
 @pytest.fixture(scope='module')
 def clusters():
     """Local clusters of one and of two workers, started once for the module."""
-    # The workers import this module to run its functions: the tests on their path.
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
-        with engines.Engine(workers=1) as one, engines.Engine(workers=2) as two:
-            patch.undo()  # started: the environment as it was for the rest
-            yield {1: one, 2: two}
+    with engines.Engine(workers=1) as one, engines.Engine(workers=2) as two:
+        yield {1: one, 2: two}
 
 
 def _scored(paths, engine, head=None):
@@ -221,9 +217,10 @@ def record_and_stop_the_run(item) -> int:
 
 
 @SLOW
-def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, clusters):
+def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, monkeypatch):
+    monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
     items = [(str(tmp_path), index, 1) for index in range(12)]
-    with clusters[1] as engine:
+    with engines.Engine(workers=1) as engine:
         results = engine.run_all(record_and_stop_the_run, items, show_progress=False)
     assert results[0].value == 0 and results[1].stop and results[1].error == (
         'the folder is full')
@@ -234,13 +231,11 @@ def test_a_task_that_stops_the_run_cancels_the_rest_on_a_cluster(tmp_path, clust
 
 
 @SLOW
-def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, clusters,
-                                                               monkeypatch):
-    # The module's last test on its clusters: its nanny replaces the worker it kills,
-    # which imports this module too (the tests on its path).
+def test_a_killed_worker_costs_a_retry_of_its_task_not_the_run(tmp_path, monkeypatch):
+    # The workers import this module to run its function: put the tests on their path.
     monkeypatch.setenv('PYTHONPATH', TEST_DIR + os.pathsep + os.environ.get('PYTHONPATH', ''))
     items = [(str(tmp_path), index, 3) for index in range(8)]
-    with clusters[2] as engine:
+    with engines.Engine(workers=2) as engine:
         results = engine.run_all(record_and_die_once, items, show_progress=False)
     assert [r.value for r in results] == [i * i for i in range(8)]
     assert all(r.ok for r in results)
@@ -288,8 +283,8 @@ def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
     # must be made before torch first computes (reproducible.py), which this process is past.
     options = ['highway', '--duration', '40', '--epochs', '1', '--hidden', '8', '--seeds',
                '0', '1', '--no-em', '--no-finetune']
-    # Both at once: each waits on its own start-up and cluster, and a busy machine must
-    # not change what a seed gives (reproducible.py). Stderr to files: no pipe fills up.
+    # Both at once: one computes while the other starts up or waits on its cluster, and a
+    # busy machine must not change what a seed gives. Stderr to files: no pipe fills up.
     runs = {}
     for workers in ('0', '2'):
         with open(tmp_path / f'stderr_{workers}.txt', 'w') as stream:

@@ -124,8 +124,8 @@ def test_online_chain_tracks_forecaster_pruner(tmp_path, model_and_log, ros,
                                  ros.node.get_subscriptions_info_by_topic(
                                      DEFAULT_INPUT_TOPIC)),
                      timeout_s=30.0, what="the pruner's subscription to the forecasts")
-        # At 8 times log speed: every queue on the way holds all of the log's messages
-        # (tracks 100, forecasts 64), so a reader that falls behind still loses none.
+        # At 8 times log speed: the subscriptions' queues hold the whole log (tracks 100,
+        # forecasts 64), so a node that falls behind still loses no message.
         replay = subprocess.run(
             [installed_executable('wta_pruner'), 'replay', log, '--topics', '/tracks',
              '--rate', '8', '--wait-for-subscribers', '30'],
