@@ -96,6 +96,7 @@ def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs
     from wta_pruner.pruner.em_head import EmHead, HeadConfig
     head = EmHead.identity(HeadConfig(num_modes=64, num_steps=25, step_s=0.2))
     paths = logs['good']
+    clients = [engine.client for engine in clusters.values()]
     by_engine = {name: _scored(paths, engine, head)
                  for name, engine in [('process', engines.Engine(workers=0))]
                  + list(clusters.items())}
@@ -103,6 +104,8 @@ def test_evaluate_rows_are_bitwise_equal_on_one_and_two_workers_and_in_turn(logs
     counts = {}
     reference = score_batches(logs_with_truth(paths, counts=counts), counts, head=head,
                               **SETTINGS)
+    # Each with block ran on the module's clusters, started once, and left them running.
+    assert [engine.client for engine in clusters.values()] == clients
     for name, (collected, summary) in by_engine.items():
         _assert_rows_equal(_rows(collected), _rows(reference))
         assert collected.counts['agents'] == reference.counts['agents'] > 0, name
@@ -280,15 +283,26 @@ def test_experiment_runs_on_two_workers_give_what_they_give_in_turn(tmp_path):
     # must be made before torch first computes (reproducible.py), which this process is past.
     options = ['highway', '--duration', '40', '--epochs', '1', '--hidden', '8', '--seeds',
                '0', '1', '--no-em', '--no-finetune']
+    # Both at once: one computes while the other starts up or waits on its cluster, and a
+    # busy machine must not change what a seed gives. Stderr to files: no pipe fills up.
+    runs = {}
     for workers in ('0', '2'):
-        run = subprocess.run([sys.executable, '-m', 'wta_pruner.cli.main'] + options + [
-            '--out', str(tmp_path / workers), '--workers', workers], capture_output=True,
-            text=True, timeout=600)
-        assert run.returncode == 0, run.stderr[-2000:]
-        if workers == '2':  # one progress line; each run's training in its own log
-            assert 'epoch 1/1' not in run.stderr and 'runs (scene, seed)' in run.stderr
-            for log in ('highway.log', 'seed_1/highway.log'):
-                assert 'epoch 1/1' in (tmp_path / workers / log).read_text(), log
+        with open(tmp_path / f'stderr_{workers}.txt', 'w') as stream:
+            runs[workers] = subprocess.Popen(
+                [sys.executable, '-m', 'wta_pruner.cli.main'] + options + [
+                    '--out', str(tmp_path / workers), '--workers', workers],
+                stdout=subprocess.DEVNULL, stderr=stream)
+    try:
+        for workers, run in runs.items():
+            run.wait(timeout=600)
+            stderr = (tmp_path / f'stderr_{workers}.txt').read_text()
+            assert run.returncode == 0, stderr[-2000:]
+            if workers == '2':  # one progress line; each run's training in its own log
+                assert 'epoch 1/1' not in stderr and 'runs (scene, seed)' in stderr
+                for log in ('highway.log', 'seed_1/highway.log'):
+                    assert 'epoch 1/1' in (tmp_path / workers / log).read_text(), log
+    finally:
+        _stop(list(runs.values()))  # one that timed out, or the other when one failed
     for name in ('wta_failure.json', 'seed_1/wta_failure.json',
                  'highway/model_wta/weights.npz', 'seed_1/highway/model_wta/weights.npz',
                  'seed_1/highway/model_direct/weights.npz'):
@@ -504,23 +518,28 @@ def test_a_server_that_answers_dask_with_something_else_is_one_line(logs, monkey
     def http(connection):
         connection.recv(4096)
         connection.sendall(b'HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n')
+    # Neither writes first: the probe's wait for a first word only delays the outcome.
+    monkeypatch.setattr(engines, 'HANDSHAKE_GRACE_S', 0.5)
     with _tcp_server(http) as address:
         line, _ = _one_error_line(['evaluate', logs['good'][0], '--scheduler', address])
     assert line.endswith(f'{address} answered, but not as a Dask scheduler (its reply is '
                          "not Dask's protocol)"), line
-    monkeypatch.setattr(engines, 'SCHEDULER_TIMEOUT_S', 3.0)
+    monkeypatch.setattr(engines, 'SCHEDULER_TIMEOUT_S', 1.0)
     with _tcp_server(lambda connection: None) as address:
         line, seconds = _one_error_line(['evaluate', logs['good'][0], '--scheduler',
                                          address])
-    assert line.endswith(f'no answer from the Dask scheduler at {address} within 3 s (busy '
+    assert line.endswith(f'no answer from the Dask scheduler at {address} within 1 s (busy '
                          'for that long, or not a Dask scheduler)'), line
     assert seconds < 30.0  # it waited for ever
 
 
 @SLOW
-def test_a_busy_scheduler_is_waited_for(tmp_path):
-    # A scheduler stopped for 6 s (its kernel still accepts connections) is joined once
-    # it goes on: the fast failure is for a port where nothing listens.
+def test_a_busy_scheduler_is_waited_for(tmp_path, monkeypatch):
+    # A scheduler stopped for longer than the probe waits for its first word (its kernel
+    # still accepts connections) is joined once it goes on: the fast failure is for a
+    # port where nothing listens.
+    monkeypatch.setattr(engines, 'HANDSHAKE_GRACE_S', 0.5)
+    stopped_s = engines.HANDSHAKE_GRACE_S + 1.0
     scheduler_file = tmp_path / 'scheduler.json'
     scheduler = subprocess.Popen(
         [sys.executable, '-m', 'distributed.cli.dask_scheduler', '--host', '127.0.0.1',
@@ -531,11 +550,11 @@ def test_a_busy_scheduler_is_waited_for(tmp_path):
         scheduler.send_signal(signal.SIGSTOP)
         started = time.monotonic()
         import threading
-        timer = threading.Timer(6.0, scheduler.send_signal, (signal.SIGCONT,))
+        timer = threading.Timer(stopped_s, scheduler.send_signal, (signal.SIGCONT,))
         timer.start()
         with engines.Engine(scheduler=address) as engine:
             assert engine.workers == 0 and engine.client is not None
-        assert time.monotonic() - started >= 6.0
+        assert time.monotonic() - started >= stopped_s
         timer.join()
     finally:
         scheduler.send_signal(signal.SIGCONT)
