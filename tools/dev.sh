@@ -105,9 +105,9 @@ warm_kernels() {
     # The node's numba kernels compiled once into the package's cache, in two processes
     # side by side, so that the suite's processes load them instead of each compiling
     # them again (tests that need a cold cache make their own).
-    python -m wta_pruner.ros.warm_kernels head codec &
+    python -m wta_pruner.ros.warm_kernels head merge &  # about as long as the codec's
     local first=$!
-    python -m wta_pruner.ros.warm_kernels merge || { wait "$first"; return 1; }
+    python -m wta_pruner.ros.warm_kernels codec || { wait "$first"; return 1; }
     wait "$first"
 }
 
