@@ -38,9 +38,9 @@ wta_pruner:
     # Most K-means iterations per message for merge. Range: 1..1000.
     merge_max_iterations: 10
     # The passes merge and aggregate run: numpy (no compiler loaded), or compiled (numba:
-    # some 5x faster at 64 agents of K = 64, T = 80, and some 110 MB more resident without
-    # an EM head, whose kernels load numba anyway); auto: compiled when the node starts
-    # with em_head_path set, numpy otherwise. Decided at start: a head loaded later
+    # some 4.5x faster at 64 agents of K = 64, T = 80, and some 110 MB more resident
+    # without an EM head, whose kernels load numba anyway); auto: compiled when the node
+    # starts with em_head_path set, numpy otherwise. Decided at start: a head loaded later
     # changes nothing. Read only. Range: auto, numpy, compiled.
     merge_kernels: auto
     # Deadline per message, received to published, ms; 0: none. Under a budget a method

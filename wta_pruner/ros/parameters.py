@@ -98,7 +98,7 @@ def parameter_specs() -> Tuple[ParameterSpec, ...]:
         ParameterSpec('merge_max_iterations', 10, 'Most K-means iterations per message for '
                       'merge.', 1, 1000),
         ParameterSpec('merge_kernels', AUTO_KERNELS, 'The passes merge and aggregate run: '
-                      'numpy (no compiler loaded), or compiled (numba: some 5x faster at 64 '
+                      'numpy (no compiler loaded), or compiled (numba: some 4.5x faster at 64 '
                       'agents of K = 64, T = 80, and some 110 MB more resident without an '
                       'EM head, whose kernels load numba anyway); auto: compiled when the '
                       'node starts with em_head_path set, numpy otherwise. Decided at '
