@@ -36,7 +36,11 @@ DEFAULT_FOLDS = 5
 # anything), by name.
 GUARD_VARIANTS = {'bootstrap': ('bootstrap', False, 2), 'tracks': ('tracks', False, 2),
                   'tracks, gain': ('tracks', True, 2),
-                  'tracks, gain, 20 tracks': ('tracks', True, 20)}  # the last: the default
+                  'tracks, gain, 20 tracks': ('tracks', True, 20),  # fit-em's default
+                  # Measured beside it, not fit-em's: each forecast's top-M NLL capped at
+                  # the no-head set's 99th percentile of that validation set (the tail of
+                  # thousands of nats is what refuses most helpful heads at 800).
+                  'tracks, gain, 20 tracks, NLL capped': ('tracks', True, 20, 0.99)}
 CLUSTER_CHUNK = 1024  # agents per block of :func:`clustered`
 
 

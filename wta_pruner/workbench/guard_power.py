@@ -180,10 +180,20 @@ def classify(effect: dict, tolerance: float, gain: float = 0.05) -> str:
 
 def refusals(pool: Pool, head: str, method: str, rows: np.ndarray, tolerance: float,
              variant: str) -> list:
-    """Return the guarded figures on which the guard ``variant`` refuses ``head`` ([]: kept)."""
-    test, gain, min_tracks = VARIANTS[variant]
+    """
+    Return the guarded figures on which the guard ``variant`` refuses ``head`` ([]: kept).
+
+    A variant of :data:`VARIANTS` is (test, gain required, fewest tracks) and, for the
+    capped one, the quantile of the no-head set's per-forecast NLL on these ``rows`` at
+    which both sides' NLL is capped before the bound and the tolerance are taken.
+    """
+    test, gain, min_tracks, nll_quantile = (VARIANTS[variant] + (None,))[:4]
     base = {k: v[rows] for k, v in pool.columns['no head'][method].items()}
     columns = {k: v[rows] for k, v in pool.columns[head][method].items()}
+    if nll_quantile is not None:
+        cap = float(np.nanquantile(base['nll'], nll_quantile))
+        base['nll'] = np.minimum(base['nll'], cap)
+        columns['nll'] = np.minimum(columns['nll'], cap)
     bounds = worse_bounds(columns, base, pool.groups[rows], test=test, min_tracks=min_tracks)
     failed = [m for m in GUARDED_METRICS
               if not bounds[m] <= guard_slack(m, float(np.nanmean(base[m])), tolerance)]
