@@ -53,13 +53,15 @@ def _member_sums(share: np.ndarray, assignment: np.ndarray, member: np.ndarray,
     """
     sums = np.einsum('nmk,jnkt->jnmt', share, planes, optimize=False)
     spoiled = np.flatnonzero(~np.isfinite(sums).all(axis=(0, 2, 3)))
-    num_clusters, num_steps = share.shape[1], planes.shape[3]
-    for agent in spoiled:
-        cells = (assignment[agent, :, None] * num_steps + np.arange(num_steps)).ravel()
+    if spoiled.size:  # all spoiled agents at once, a plane at a time
+        num_clusters, num_steps = share.shape[1], planes.shape[3]
+        cells = assignment[spoiled] + (np.arange(spoiled.size) * num_clusters)[:, None]
+        steps = (cells[:, :, None] * num_steps + np.arange(num_steps)).ravel()
         for plane in range(planes.shape[0]):
-            sums[plane, agent] = np.bincount(
-                cells, (member[agent, :, None] * planes[plane, agent]).ravel(),
-                minlength=num_clusters * num_steps).reshape(num_clusters, num_steps)
+            sums[plane, spoiled] = np.bincount(
+                steps, (member[spoiled, :, None] * planes[plane, spoiled]).ravel(),
+                minlength=spoiled.size * num_clusters * num_steps).reshape(
+                    spoiled.size, num_clusters, num_steps)
     return sums
 
 

@@ -35,13 +35,13 @@ def bench_startup(runs: int, head: str, log) -> list:
     """
     Start the node ``runs`` times in each configuration; one row each.
 
-    Without a head (the default selection, merge in numpy, merge compiled), with the EM
+    Without a head (the default, merge in numpy; greedy; merge compiled), with the EM
     head ``head`` (merge_kernels auto: compiled), and the PredictedObjects node without a
     head where autoware_perception_msgs is importable.
     """
     from wta_pruner.ros import autoware
     from wta_pruner.ros.parameters import PREDICTED_OBJECTS
-    variants = [('no head', {}), ('no head, merge', {'selection': 'merge'}),
+    variants = [('no head', {}), ('no head, greedy', {'selection': 'greedy'}),
                 ('no head, merge, compiled', {'selection': 'merge',
                                               'merge_kernels': 'compiled'}),
                 ('EM head', {'em_head_path': head})]
